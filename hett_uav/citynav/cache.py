@@ -1,0 +1,80 @@
+"""The built-in synthetic city: where it lives, and generating it on first use."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import tempfile
+from pathlib import Path
+
+from hett_uav.citynav.layout import DataRoot
+from hett_uav.errors import DataRootError
+
+SYNTH_VERSION = "v1"
+DEFAULT_SEED = 0
+MANIFEST = "synth.json"
+_COMPLETE = ".complete"
+
+
+def cache_dir() -> Path:
+    """`$HETT_UAV_CACHE`, else `$XDG_CACHE_HOME/hett-uav`, else `~/.cache/hett-uav`."""
+    env = os.environ.get("HETT_UAV_CACHE")
+    if env:
+        return Path(env)
+    xdg = os.environ.get("XDG_CACHE_HOME")
+    return Path(xdg) / "hett-uav" if xdg else Path.home() / ".cache" / "hett-uav"
+
+
+def default_data_root() -> Path:
+    return cache_dir() / f"synth-{SYNTH_VERSION}-seed{DEFAULT_SEED}"
+
+
+def is_complete(path: Path) -> bool:
+    return (Path(path) / _COMPLETE).exists()
+
+
+def generate_into(out: Path, progress: bool = True, **synth_kwargs) -> Path:
+    """Generate a synthetic city into `out` via a temporary sibling folder renamed at the end."""
+    from hett_uav.citynav.synth import generate
+
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
+    try:
+        generate(tmp, progress=progress, **synth_kwargs)
+        (tmp / _COMPLETE).write_text("ok\n")
+        if out.exists():
+            shutil.rmtree(out)
+        os.replace(tmp, out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return out
+
+
+def ensure_data(path: str | Path | None = None, progress: bool = True) -> Path:
+    """The data root a command should use: `path` if given (it must exist), else the built-in city."""
+    if path is not None:
+        root = DataRoot(path)
+        root.check()
+        return root.path
+    root = default_data_root()
+    if not is_complete(root):
+        print(f"hett-uav: generating the built-in synthetic city into {root} (first use only)", flush=True)
+        generate_into(root, progress=progress, seed=DEFAULT_SEED)
+    return root
+
+
+def default_map_name(root: str | Path) -> str:
+    """The map commands use when none is named: the manifest's choice, else the first map of the root."""
+    root = Path(root)
+    manifest = root / MANIFEST
+    if manifest.exists():
+        name = json.loads(manifest.read_text(encoding="utf-8")).get("default_map")
+        if name:
+            return name
+    names = DataRoot(root).map_names()
+    if not names:
+        raise DataRootError(f"data root {root} has no maps under rgbd/")
+    return names[0]

@@ -1,0 +1,67 @@
+"""The `hett-uav` command: one entry point, one module per subcommand, imported only when used."""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+# subcommand -> (module, one-line help). Each module has `add_arguments(parser)` and `run(args) -> int`.
+COMMANDS: dict[str, tuple[str, str]] = {
+    "data": ("hett_uav.citynav.cli", "CityNav data: synth, info, render, show, audit"),
+    "sim": ("sim_bridge.cli", "run the software vehicle (MAVLink autopilot + CityNav camera)"),
+    "train": ("hett_uav.policy.cli_train", "train HETT (DAgger) or a baseline"),
+    "eval": ("hett_uav.policy.cli_eval", "evaluate an agent on a split"),
+    "plot": ("hett_uav.policy.cli_plot", "draw an evaluated episode on the orthophoto"),
+    "fly": ("hett_uav.onboard.cli_fly", "fly a vehicle to a goal described in plain language"),
+    "mission": ("hett_uav.onboard.cli_mission", "run scripted missions closed loop"),
+}
+
+
+def _available() -> dict[str, tuple[str, str]]:
+    out = {}
+    for name, (module, help_text) in COMMANDS.items():
+        if importlib.util.find_spec(module) is not None:
+            out[name] = (module, help_text)
+    return out
+
+
+def build_parser(only: str | None = None) -> argparse.ArgumentParser:
+    """Build the full parser; with `only`, import just that subcommand's module."""
+    parser = argparse.ArgumentParser(prog="hett-uav", description=__doc__)
+    from hett_uav import __version__
+
+    parser.add_argument("--version", action="version", version=f"hett-uav {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name, (module, help_text) in _available().items():
+        p = sub.add_parser(name, help=help_text, description=help_text)
+        if only is None or only == name:
+            mod = importlib.import_module(module)
+            mod.add_arguments(p)
+            p.set_defaults(_run=mod.run)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    from hett_uav.errors import HettError
+
+    argv = list(sys.argv[1:] if argv is None else argv)
+    first = next((a for a in argv if not a.startswith("-")), None)
+    only = first if first in COMMANDS else None
+    parser = build_parser(only)
+    args = parser.parse_args(argv)
+    if not getattr(args, "_run", None):
+        parser.print_help()
+        return 0 if args.command is None else 2
+    try:
+        return int(args._run(args) or 0)
+    except HettError as exc:
+        print(f"hett-uav {args.command}: error: {exc}", file=sys.stderr)
+        return exc.exit_code
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

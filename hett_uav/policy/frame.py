@@ -1,0 +1,95 @@
+"""The 410 m navigation frame the HETT policy reasons in, and the landmark map rasterised on it.
+
+A map's navigation frame is a 410 m x 410 m square anchored at the map's (x_min, y_max) corner
+(citynav-format.md, "Navigation map"). Positions inside it are expressed as unit coordinates
+
+    u = (x - x_min) / 410      (0 at the west edge, 1 at the east edge; column direction)
+    v = (y_max - y) / 410      (0 at the north edge, 1 at the south edge; row direction)
+
+so (u, v) index a top-down image of the frame exactly like a raster's (col, row). The network's goal
+g_t, the training label "goal normalised in the 410 m map frame", the landmark map and the historical
+grid all use these coordinates; `NavFrame` converts both ways.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+
+from hett_uav.errors import HettError
+
+NAV_FRAME_SIZE_M = 410.0
+ALT_SCALE_M = 100.0  # pose feature: (z - ground) / 100 m, so the fixed 50 m AGL reads 0.5
+
+
+class FrameError(HettError):
+    """Bad navigation-frame geometry or landmark polygons."""
+
+
+Polygon = Sequence[Sequence[float]]
+
+
+@dataclass(frozen=True)
+class NavFrame:
+    """Geometry of one map's navigation frame: anchor (x_min, y_max) in xy_map and the ground level."""
+
+    x_min: float
+    y_max: float
+    ground_level_m: float
+    size_m: float = NAV_FRAME_SIZE_M
+
+    def __post_init__(self) -> None:
+        for name in ("x_min", "y_max", "ground_level_m", "size_m"):
+            value = getattr(self, name)
+            if not isinstance(value, (int, float)) or not math.isfinite(value):
+                raise FrameError(f"NavFrame.{name} must be a finite number, got {value!r}")
+        if self.size_m <= 0:
+            raise FrameError(f"NavFrame.size_m must be positive, got {self.size_m}")
+
+    def xy_to_unit(self, x: float, y: float) -> tuple[float, float]:
+        """xy_map metres -> (u, v) unit coordinates (not clipped; outside the frame is < 0 or > 1)."""
+        return ((x - self.x_min) / self.size_m, (self.y_max - y) / self.size_m)
+
+    def unit_to_xy(self, u: float, v: float) -> tuple[float, float]:
+        """(u, v) unit coordinates -> xy_map metres."""
+        return (self.x_min + u * self.size_m, self.y_max - v * self.size_m)
+
+    def pose_features(self, x: float, y: float, z: float, yaw_rad: float) -> np.ndarray:
+        """The 5 pose features the network embeds: (u, v, (z - ground) / 100 m, sin yaw, cos yaw)."""
+        u, v = self.xy_to_unit(x, y)
+        return np.array(
+            [u, v, (z - self.ground_level_m) / ALT_SCALE_M, math.sin(yaw_rad), math.cos(yaw_rad)],
+            dtype=np.float32,
+        )
+
+    def landmark_map(self, polygons: Sequence[Polygon], size_px: int) -> np.ndarray:
+        """Rasterise filled landmark polygons (xy_map) on a (size_px, size_px) float32 map of the frame.
+
+        Pixel (row, col) covers v in [row, row+1) / size_px and u in [col, col+1) / size_px; landmark
+        pixels are 1.0, the rest 0.0. Polygons partly outside the frame are clipped by the raster.
+        """
+        import cv2
+
+        canvas = np.zeros((size_px, size_px), dtype=np.uint8)
+        shift = 4  # sub-pixel vertex precision for cv2.fillPoly
+        scale = size_px / self.size_m * (1 << shift)
+        contours = []
+        for i, poly in enumerate(polygons):
+            pts = np.asarray(poly, dtype=np.float64)
+            if pts.ndim != 2 or pts.shape[1] < 2 or pts.shape[0] < 3:
+                raise FrameError(
+                    f"landmark polygon {i} must be a list of at least 3 (x, y) points, got shape {pts.shape}"
+                )
+            if not np.all(np.isfinite(pts[:, :2])):
+                raise FrameError(f"landmark polygon {i} has non-finite coordinates")
+            cols = (pts[:, 0] - self.x_min) * scale - (1 << (shift - 1))
+            rows = (self.y_max - pts[:, 1]) * scale - (1 << (shift - 1))
+            # Clamp far-away vertices so int32 cannot overflow; the raster clips the rest.
+            lim = 4 * size_px * (1 << shift)
+            contours.append(np.stack([np.clip(cols, -lim, lim), np.clip(rows, -lim, lim)], 1).round().astype(np.int32))
+        if contours:
+            cv2.fillPoly(canvas, contours, 1, lineType=cv2.LINE_8, shift=shift)
+        return canvas.astype(np.float32)

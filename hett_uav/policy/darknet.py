@@ -173,7 +173,10 @@ def load_darknet_weights(net: Darknet53, path: str | Path) -> DarknetLoadReport:
             kernel = floats[pos: pos + c_out * c_in_file * kh * kw].reshape(c_out, c_in_file, kh, kw)
             pos += kernel.size
             if not (np.all(np.isfinite(kernel)) and np.all(var >= 0)):
-                raise DarknetWeightsError(f"{path}: conv {i} has non-finite weights or negative variance")
+                raise DarknetWeightsError(
+                    f"{path}: conv {i} has non-finite weights or negative variance: misaligned, "
+                    f"not a Darknet-53 file of this width/depth"
+                )
             layer.bn.bias.copy_(torch.from_numpy(beta.copy()))
             layer.bn.weight.copy_(torch.from_numpy(gamma.copy()))
             layer.bn.running_mean.copy_(torch.from_numpy(mean.copy()))

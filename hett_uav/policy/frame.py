@@ -49,6 +49,14 @@ class NavFrame:
         if self.size_m <= 0:
             raise FrameError(f"NavFrame.size_m must be positive, got {self.size_m}")
 
+    @classmethod
+    def from_bounds(cls, bounds: object) -> "NavFrame":
+        """From anything with x_min, y_max and ground_level_m (a MapBounds, a MapRaster)."""
+        try:
+            return cls(float(bounds.x_min), float(bounds.y_max), float(bounds.ground_level_m))  # type: ignore[attr-defined]
+        except AttributeError as e:
+            raise FrameError(f"{type(bounds).__name__} has no x_min / y_max / ground_level_m: {e}") from e
+
     def xy_to_unit(self, x: float, y: float) -> tuple[float, float]:
         """xy_map metres -> (u, v) unit coordinates (not clipped; outside the frame is < 0 or > 1)."""
         return ((x - self.x_min) / self.size_m, (self.y_max - y) / self.size_m)
@@ -93,3 +101,21 @@ class NavFrame:
         if contours:
             cv2.fillPoly(canvas, contours, 1, lineType=cv2.LINE_8, shift=shift)
         return canvas.astype(np.float32)
+
+
+PROGRESS_RANGE_M = 100.0
+
+
+def step_labels(frame: NavFrame, pose: Sequence[float], goal_xy_map: Sequence[float]) -> tuple[np.ndarray, np.ndarray, float]:
+    """Training labels of one state (the released recipe, citynav-format.md):
+
+    goal (u, v) of the target in the frame; heading (sin, cos) of the turn from the current yaw to the
+    bearing of the target (CCW positive, the network's a_t); progress clip(1 - dist_xy / 100 m, 0, 1).
+    """
+    x, y, _z, yaw_rad = (float(v) for v in pose)
+    gx, gy = float(goal_xy_map[0]), float(goal_xy_map[1])
+    turn = math.atan2(gy - y, gx - x) - yaw_rad
+    goal = np.array(frame.xy_to_unit(gx, gy), dtype=np.float32)
+    heading = np.array([math.sin(turn), math.cos(turn)], dtype=np.float32)
+    progress = min(1.0, max(0.0, 1.0 - math.hypot(gx - x, gy - y) / PROGRESS_RANGE_M))
+    return goal, heading, progress

@@ -1,0 +1,140 @@
+"""Checkpoints without pickle: tensors in `NAME.safetensors`, everything else in the `NAME.json` sidecar.
+
+Sidecar (JSON):
+    {"format": "hett-policy", "version": 1,
+     "model_config": HettConfig.to_dict(), "policy_config": PolicyConfig.to_dict(),
+     "vocab": Vocabulary.to_json() | null,
+     "tensors_sha256": hex digest of the .safetensors file, "meta": {...caller's JSON...}}
+
+Both files are written atomically, tensors first; the digest ties the pair together, so a crash between
+the two writes, a truncated or edited file, or a pair from two different runs raises `CheckpointError`
+instead of loading silently wrong weights. `extra_tensors` (e.g. a flattened optimizer state for resuming)
+are stored in the same safetensors file under the prefix "extra/".
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from hett_uav.errors import HettError
+from hett_uav.io import write_bytes, write_json
+from hett_uav.policy.model import ConfigError, HettConfig, HettModel
+from hett_uav.policy.policy import PolicyConfig, PolicyInputError
+from hett_uav.policy.text import TextEncoderError, Vocabulary
+
+FORMAT = "hett-policy"
+VERSION = 1
+EXTRA = "extra/"
+
+
+class CheckpointError(HettError):
+    """A checkpoint that is missing, corrupt, or does not match the network it describes."""
+
+
+@dataclass
+class Checkpoint:
+    """A loaded checkpoint: the network (eval mode), its policy config, caller metadata, extra tensors."""
+
+    model: HettModel
+    policy_config: PolicyConfig
+    meta: dict[str, Any] = field(default_factory=dict)
+    extra_tensors: dict[str, torch.Tensor] = field(default_factory=dict)
+
+
+def sidecar_path(path: str | Path) -> Path:
+    """The JSON sidecar of a `.safetensors` checkpoint path."""
+    return Path(path).with_suffix(".json")
+
+
+def save_checkpoint(path: str | Path, model: HettModel, policy_config: PolicyConfig | None = None,
+                    meta: dict[str, Any] | None = None, extra_tensors: dict[str, torch.Tensor] | None = None) -> Path:
+    """Write `path` (.safetensors) and its .json sidecar atomically; returns the tensors path."""
+    from safetensors.torch import save
+
+    path = Path(path)
+    if path.suffix != ".safetensors":
+        raise CheckpointError(f"checkpoint path {path} must end in .safetensors")
+    tensors = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
+    for k, v in (extra_tensors or {}).items():
+        tensors[EXTRA + k] = v.detach().cpu().contiguous()
+    blob = save(tensors, metadata={"format": FORMAT, "version": str(VERSION)})
+    vocab = getattr(model.text, "vocab", None)
+    sidecar = {
+        "format": FORMAT,
+        "version": VERSION,
+        "model_config": model.config.to_dict(),
+        "policy_config": (policy_config or PolicyConfig()).to_dict(),
+        "vocab": vocab.to_json() if vocab is not None else None,
+        "tensors_sha256": hashlib.sha256(blob).hexdigest(),
+        "meta": meta or {},
+    }
+    try:
+        json.dumps(sidecar)
+    except (TypeError, ValueError) as e:
+        raise CheckpointError(f"checkpoint meta must be JSON-serialisable: {e}") from e
+    write_bytes(path, blob)
+    write_json(sidecar_path(path), sidecar, indent=1)
+    return path
+
+
+def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> Checkpoint:
+    """Read a checkpoint pair, verify it and build the network in eval mode. Raises CheckpointError."""
+    from safetensors import SafetensorError
+    from safetensors.torch import load
+
+    path = Path(path)
+    side = sidecar_path(path)
+    for p in (path, side):
+        if not p.is_file():
+            raise CheckpointError(f"checkpoint file {p} does not exist")
+    try:
+        sidecar = json.loads(side.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise CheckpointError(f"{side}: not a readable JSON checkpoint sidecar: {e}") from e
+    if not isinstance(sidecar, dict) or sidecar.get("format") != FORMAT:
+        raise CheckpointError(f"{side}: 'format' is not {FORMAT!r}")
+    if sidecar.get("version") != VERSION:
+        raise CheckpointError(f"{side}: checkpoint version {sidecar.get('version')!r}, this code reads {VERSION}")
+    blob = path.read_bytes()
+    if hashlib.sha256(blob).hexdigest() != sidecar.get("tensors_sha256"):
+        raise CheckpointError(
+            f"{path}: tensors do not match the sidecar {side.name} (sha256 differs): the file is corrupt, "
+            f"truncated, or the pair comes from two different saves"
+        )
+    try:
+        tensors = load(blob)
+    except (SafetensorError, ValueError, RuntimeError) as e:
+        raise CheckpointError(f"{path}: not a readable safetensors file: {e}") from e
+    try:
+        config = HettConfig.from_dict(sidecar.get("model_config"))
+        policy_config = PolicyConfig.from_dict(sidecar.get("policy_config"))
+        vocab = Vocabulary.from_json(sidecar["vocab"]) if sidecar.get("vocab") is not None else None
+        model = HettModel(config, vocab)
+    except (ConfigError, PolicyInputError, TextEncoderError, KeyError) as e:
+        raise CheckpointError(f"{side}: {e}") from e
+    extra = {k[len(EXTRA):]: v for k, v in tensors.items() if k.startswith(EXTRA)}
+    state = {k: v for k, v in tensors.items() if not k.startswith(EXTRA)}
+    expected = model.state_dict()
+    missing = sorted(set(expected) - set(state))
+    unexpected = sorted(set(state) - set(expected))
+    wrong = sorted(k for k in set(expected) & set(state) if expected[k].shape != state[k].shape)
+    if missing or unexpected or wrong:
+        parts = []
+        if missing:
+            parts.append(f"missing {len(missing)} tensors (e.g. {missing[:3]})")
+        if unexpected:
+            parts.append(f"{len(unexpected)} unexpected tensors (e.g. {unexpected[:3]})")
+        if wrong:
+            k = wrong[0]
+            parts.append(f"{len(wrong)} shape mismatches (e.g. {k}: file {tuple(state[k].shape)}, "
+                         f"config {tuple(expected[k].shape)})")
+        raise CheckpointError(f"{path}: weights do not match the config in {side.name}: " + "; ".join(parts))
+    model.load_state_dict(state, strict=True)
+    model.to(map_location).eval()
+    return Checkpoint(model, policy_config, dict(sidecar.get("meta") or {}), extra)

@@ -1,0 +1,335 @@
+"""The two-stage HETT policy: the object evaluation and the onboard agent both drive, unchanged.
+
+    policy = Policy.from_checkpoint("runs/hett/best.safetensors")
+    policy.reset(instruction, landmarks, frame=NavFrame(x_min, y_max, ground_level_m))
+    while True:
+        d = policy.step(observation, (x, y, z, yaw_rad))      # observation.rgb, observation.depth_m
+        if d.stop:
+            break
+        fly to (d.target_xy_map, d.target_z), facing d.target_yaw_rad
+
+Control rule (PolicyConfig):
+* coarse stage: fly straight towards the predicted goal g_t (map xy via the 410 m frame), at most
+  `coarse_max_step_m` (50 m) per step, facing the direction of travel, at constant altitude;
+* once the agent is within `coarse_arrive_m` (5 m) of the predicted goal the fine stage takes over for
+  the rest of the episode. `fine_mode="turn_move"` (default, issue 4): turn by a_t and move
+  `fine_step_m` (5 m) along the new yaw. `fine_mode="released"` (the released code): move 5 m forward
+  if |a_t| < 15 deg, else only rotate by a_t;
+* stop, in either stage, when r_t > `stop_threshold` (tune it on validation), or when `max_steps` (20)
+  moves have been made: the call after the 20th move returns a stop without running the network.
+* a model built with `two_stage=False` (the ablation) has no coarse stage: the fine rule from step 1.
+
+Everything runs in eval mode under `torch.inference_mode`; no sampling, so decisions are deterministic.
+`PolicyBatch` runs many episodes in one network call per step and gives the same decisions.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+from dataclasses import asdict, dataclass, fields
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+import torch
+
+from hett_uav.errors import HettError
+from hett_uav.policy.frame import NavFrame, Polygon
+from hett_uav.policy.model import HettModel, preprocess_view
+
+RGB_SHAPE = (224, 224, 3)
+DEPTH_SHAPE = (256, 256)
+STAGES = ("coarse", "fine", "stop")
+
+
+class PolicyInputError(HettError):
+    """An observation, pose, instruction or call order the policy cannot accept."""
+
+
+def wrap_pi(a: float) -> float:
+    """Angle wrapped to (-pi, pi]."""
+    a = math.fmod(a + math.pi, 2.0 * math.pi)
+    if a <= 0.0:
+        a += 2.0 * math.pi
+    return a - math.pi
+
+
+@dataclass
+class PolicyConfig:
+    """Control-rule parameters (saved in checkpoints beside the network config)."""
+
+    coarse_max_step_m: float = 50.0
+    coarse_arrive_m: float = 5.0
+    fine_step_m: float = 5.0
+    fine_mode: str = "turn_move"  # "turn_move" or "released"
+    released_turn_min_rad: float = math.radians(15.0)
+    stop_threshold: float = 0.9
+    max_steps: int = 20
+
+    def __post_init__(self) -> None:
+        if self.fine_mode not in ("turn_move", "released"):
+            raise PolicyInputError(f"fine_mode must be 'turn_move' or 'released', got {self.fine_mode!r}")
+        if not 0.0 <= self.stop_threshold <= 1.0:
+            raise PolicyInputError(f"stop_threshold must be in [0, 1], got {self.stop_threshold}")
+        if self.max_steps < 1 or self.coarse_max_step_m <= 0 or self.fine_step_m <= 0 or self.coarse_arrive_m < 0:
+            raise PolicyInputError(f"bad PolicyConfig distances/limits: {self}")
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: Any) -> "PolicyConfig":
+        if not isinstance(d, dict):
+            raise PolicyInputError(f"policy config must be a JSON object, got {type(d).__name__}")
+        unknown = sorted(set(d) - {f.name for f in fields(cls)})
+        if unknown:
+            raise PolicyInputError(f"unknown policy config fields {unknown}")
+        return cls(**d)
+
+
+@dataclass(frozen=True)
+class Decision:
+    """One step's decision. Angles follow the yaw convention (CCW from +x east, rad).
+
+    stage:          "coarse", "fine" or "stop" (the stage that produced it)
+    goal_xy_map:    the predicted target g_t in map xy (metres); goal_unit the same as (u, v) in [0,1]^2
+    target_xy_map, target_z, target_yaw_rad: the commanded move (the current pose when stopping)
+    turn_rad:       a_t, the predicted turn relative to the current yaw (CCW positive)
+    progress:       r_t in [0, 1]
+    stop:           True when the episode ends here; reason "progress" or "max_steps" ("" otherwise)
+    step_index:     0-based index of this decision in the episode
+    """
+
+    stage: str
+    goal_xy_map: tuple[float, float]
+    goal_unit: tuple[float, float]
+    target_xy_map: tuple[float, float]
+    target_z: float
+    target_yaw_rad: float
+    turn_rad: float
+    progress: float
+    stop: bool
+    reason: str
+    step_index: int
+
+
+@dataclass
+class _Episode:
+    frame: NavFrame
+    moves: int = 0
+    calls: int = 0
+    fine: bool = False
+    done: Decision | None = None
+    history_v: list[torch.Tensor] | None = None
+    history_uv: list[tuple[float, float]] | None = None
+    last: Decision | None = None
+
+
+def _check_observation(obs: Any, i: int) -> tuple[np.ndarray, np.ndarray]:
+    try:
+        rgb, depth = np.asarray(obs.rgb), np.asarray(obs.depth_m)
+    except AttributeError as e:
+        raise PolicyInputError(f"observation {i} must have .rgb and .depth_m arrays") from e
+    if rgb.shape != RGB_SHAPE or rgb.dtype != np.uint8:
+        raise PolicyInputError(f"observation {i}: rgb must be {RGB_SHAPE} uint8, got {rgb.shape} {rgb.dtype}")
+    if depth.shape != DEPTH_SHAPE:
+        raise PolicyInputError(f"observation {i}: depth_m must be {DEPTH_SHAPE}, got {depth.shape}")
+    if not np.all(np.isfinite(depth)):
+        raise PolicyInputError(f"observation {i}: depth_m has non-finite values")
+    return rgb, depth.astype(np.float32, copy=False)
+
+
+def _check_pose(pose: Any, i: int) -> tuple[float, float, float, float]:
+    try:
+        x, y, z, yaw = (float(v) for v in pose)
+    except (TypeError, ValueError) as e:
+        raise PolicyInputError(f"pose {i} must be (x, y, z, yaw_rad) in xy_map, got {pose!r}") from e
+    if not all(math.isfinite(v) for v in (x, y, z, yaw)):
+        raise PolicyInputError(f"pose {i} has non-finite values: {pose!r}")
+    return x, y, z, yaw
+
+
+@contextlib.contextmanager
+def _eval_mode(model: torch.nn.Module):
+    """Eval mode and no autograd for one call, restoring the caller's train/eval mode (DAgger rollouts)."""
+    was_training = model.training
+    model.eval()
+    try:
+        with torch.inference_mode():
+            yield
+    finally:
+        model.train(was_training)
+
+
+class PolicyBatch:
+    """The two-stage policy over a batch of episodes, one network call per `step`.
+
+    The model is shared, not copied: a trainer can roll out the student with the weights it is
+    training; each call runs in eval mode and restores the model's mode afterwards.
+    """
+
+    def __init__(self, model: HettModel, config: PolicyConfig | None = None, device: str | torch.device = "cpu"):
+        self.model = model.to(device)
+        self.config = config or PolicyConfig()
+        self.device = torch.device(device)
+        self._episodes: list[_Episode] = []
+
+    def __len__(self) -> int:
+        return len(self._episodes)
+
+    def reset(self, instructions: Sequence[str], landmarks: Sequence[Sequence[Polygon]],
+              frames: Sequence[NavFrame]) -> None:
+        """Start one episode per instruction: encode it and its landmark map (cached for the episode)."""
+        if not (len(instructions) == len(landmarks) == len(frames)) or not instructions:
+            raise PolicyInputError(
+                f"reset needs equally many (>= 1) instructions, landmark lists and frames, got "
+                f"{len(instructions)}, {len(landmarks)}, {len(frames)}"
+            )
+        for i, fr in enumerate(frames):
+            if not isinstance(fr, NavFrame):
+                raise PolicyInputError(f"frame {i} must be a NavFrame, got {type(fr).__name__}")
+        cfg = self.model.config
+        maps = np.stack([fr.landmark_map(lm, cfg.landmark_px) for fr, lm in zip(frames, landmarks)])
+        with _eval_mode(self.model):
+            tokens = {k: v.to(self.device) for k, v in self.model.text.tokenize(list(instructions)).items()}
+            self._e, self._e_mask = self.model.encode_instruction(tokens)  # (B, N, D), (B, N)
+            self._l = self.model.encode_landmarks(torch.from_numpy(maps).unsqueeze(1).to(self.device))  # (B, D)
+        self._episodes = [_Episode(fr, history_v=[], history_uv=[]) for fr in frames]
+
+    def step(self, observations: Sequence[Any], poses: Sequence[Sequence[float]]) -> list[Decision]:
+        """Decide for every episode. Episodes that already stopped return their stop decision again
+        (their observation is not read and may be None)."""
+        if not self._episodes:
+            raise PolicyInputError("step called before reset")
+        if len(observations) != len(self._episodes) or len(poses) != len(self._episodes):
+            raise PolicyInputError(
+                f"step needs {len(self._episodes)} observations and poses, got {len(observations)} and {len(poses)}"
+            )
+        out: list[Decision | None] = [None] * len(self._episodes)
+        run, rgbs, depths, pose_list = [], [], [], []
+        for i, ep in enumerate(self._episodes):
+            if ep.done is not None:
+                out[i] = ep.done
+                continue
+            pose = _check_pose(poses[i], i)
+            if ep.moves >= self.config.max_steps:
+                out[i] = ep.done = self._stop(ep, pose, ep.last, "max_steps")
+                continue
+            rgb, depth = _check_observation(observations[i], i)
+            run.append(i)
+            rgbs.append(rgb)
+            depths.append(depth)
+            pose_list.append(pose)
+        if run:
+            with _eval_mode(self.model):
+                decisions = self._network_step(run, rgbs, depths, pose_list)
+            for i, dec in zip(run, decisions):
+                out[i] = dec
+        return out  # type: ignore[return-value]
+
+    def _network_step(self, run, rgbs, depths, poses) -> list[Decision]:
+        model, dev = self.model, self.device
+        idx = torch.tensor(run, device=dev)
+        e, e_mask, l = self._e[idx], self._e_mask[idx], self._l[idx]
+        view = preprocess_view(torch.from_numpy(np.stack(rgbs)).to(dev), torch.from_numpy(np.stack(depths)).to(dev))
+        feats = np.stack([self._episodes[i].frame.pose_features(*p) for i, p in zip(run, poses)])
+        pose_t = torch.from_numpy(feats).to(dev)  # (A, 5)
+        v = model.encode_view(view, e, e_mask)  # (A, D)
+        p = model.encode_pose(pose_t)  # (A, D)
+        for k, i in enumerate(run):
+            ep = self._episodes[i]
+            ep.history_v.append(v[k])
+            ep.history_uv.append((float(feats[k, 0]), float(feats[k, 1])))
+        t_max = max(len(self._episodes[i].history_v) for i in run)
+        m = v.new_zeros(len(run), t_max, v.shape[1])
+        uv = v.new_zeros(len(run), t_max, 2)
+        m_mask = torch.zeros(len(run), t_max, dtype=torch.bool, device=dev)
+        for k, i in enumerate(run):
+            ep = self._episodes[i]
+            n = len(ep.history_v)
+            m[k, :n] = torch.stack(ep.history_v)
+            uv[k, :n] = torch.tensor(ep.history_uv, dtype=uv.dtype, device=dev)
+            m_mask[k, :n] = True
+        f, f_mask = model.history_tokens(m, uv, m_mask, e, e_mask)
+        pred = model.decide(e, e_mask, l, f, f_mask, v, p)
+        goal = pred.goal.cpu().numpy().astype(np.float64)
+        turn = pred.turn_rad.cpu().numpy().astype(np.float64)
+        prog = pred.progress.cpu().numpy().astype(np.float64)
+        return [self._control(self._episodes[i], poses[k], goal[k], float(turn[k]), float(prog[k]))
+                for k, i in enumerate(run)]
+
+    def _control(self, ep: _Episode, pose, goal_unit, turn_rad: float, progress: float) -> Decision:
+        cfg = self.config
+        x, y, z, yaw = pose
+        gx, gy = ep.frame.unit_to_xy(float(goal_unit[0]), float(goal_unit[1]))
+        common = dict(goal_xy_map=(gx, gy), goal_unit=(float(goal_unit[0]), float(goal_unit[1])),
+                      target_z=z, turn_rad=turn_rad, progress=progress, step_index=ep.calls)
+        ep.calls += 1
+        if progress > cfg.stop_threshold:
+            ep.done = Decision(stage="stop", target_xy_map=(x, y), target_yaw_rad=yaw, stop=True,
+                               reason="progress", **common)
+            return ep.done
+        dist = math.hypot(gx - x, gy - y)
+        if not ep.fine and (not self.model.config.two_stage or dist <= cfg.coarse_arrive_m):
+            ep.fine = True
+        if not ep.fine:
+            step = min(cfg.coarse_max_step_m, dist)
+            bearing = math.atan2(gy - y, gx - x)
+            dec = Decision(stage="coarse", target_xy_map=(x + step * math.cos(bearing), y + step * math.sin(bearing)),
+                           target_yaw_rad=wrap_pi(bearing), stop=False, reason="", **common)
+        else:
+            if cfg.fine_mode == "turn_move" or abs(turn_rad) >= cfg.released_turn_min_rad:
+                new_yaw = wrap_pi(yaw + turn_rad)
+            else:
+                new_yaw = wrap_pi(yaw)
+            move = cfg.fine_step_m
+            if cfg.fine_mode == "released" and abs(turn_rad) >= cfg.released_turn_min_rad:
+                move = 0.0
+            dec = Decision(stage="fine", target_xy_map=(x + move * math.cos(new_yaw), y + move * math.sin(new_yaw)),
+                           target_yaw_rad=new_yaw, stop=False, reason="", **common)
+        ep.moves += 1
+        ep.last = dec
+        return dec
+
+    def _stop(self, ep: _Episode, pose, last: Decision | None, reason: str) -> Decision:
+        x, y, z, yaw = pose
+        goal = last.goal_xy_map if last else (x, y)
+        goal_unit = last.goal_unit if last else ep.frame.xy_to_unit(x, y)
+        dec = Decision(stage="stop", goal_xy_map=goal, goal_unit=goal_unit, target_xy_map=(x, y), target_z=z,
+                       target_yaw_rad=yaw, turn_rad=last.turn_rad if last else 0.0,
+                       progress=last.progress if last else 0.0, stop=True, reason=reason, step_index=ep.calls)
+        ep.calls += 1
+        return dec
+
+
+class Policy:
+    """One episode at a time: `reset(instruction, landmarks, frame=...)`, `step(observation, pose)`."""
+
+    def __init__(self, model: HettModel, config: PolicyConfig | None = None, device: str | torch.device = "cpu"):
+        self._batch = PolicyBatch(model, config, device)
+
+    @classmethod
+    def from_checkpoint(cls, path: str | Path, device: str | torch.device = "cpu", **overrides: Any) -> "Policy":
+        """Load a checkpoint's network and policy config; keyword overrides replace PolicyConfig fields."""
+        from hett_uav.policy.checkpoint import load_checkpoint
+
+        ck = load_checkpoint(path, map_location=device)
+        cfg = PolicyConfig.from_dict({**ck.policy_config.to_dict(), **overrides})
+        return cls(ck.model, cfg, device)
+
+    @property
+    def model(self) -> HettModel:
+        return self._batch.model
+
+    @property
+    def config(self) -> PolicyConfig:
+        return self._batch.config
+
+    def reset(self, instruction: str, landmarks: Sequence[Polygon], *, frame: NavFrame) -> None:
+        """Start an episode. landmarks: polygons in xy_map, each a list of (x, y); frame: the map's anchor."""
+        self._batch.reset([instruction], [landmarks], [frame])
+
+    def step(self, observation: Any, pose: Sequence[float]) -> Decision:
+        """Decide from an observation (rgb (224,224,3) uint8, depth_m (256,256)) and pose (x, y, z, yaw_rad)."""
+        return self._batch.step([observation], [pose])[0]

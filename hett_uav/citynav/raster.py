@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import io
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -115,8 +116,10 @@ def write_height_tif(path: str | Path, height_m: np.ndarray, x_min: float, y_max
         (_NODATA, "s", 0, f"{nodata:g}", False),
     ]
     kwargs = {"compression": "zlib", "compressionargs": {"level": 1}} if compress else {}
+    buf = io.BytesIO()
+    tifffile.imwrite(buf, arr, photometric="minisblack", extratags=extratags, **kwargs)
     with atomic_write(path, "wb") as f:
-        tifffile.imwrite(f, arr, photometric="minisblack", extratags=extratags, **kwargs)
+        f.write(buf.getbuffer())
 
 
 def read_height_tif(path: str | Path) -> tuple[np.ndarray, GridTransform | None]:

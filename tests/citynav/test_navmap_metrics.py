@@ -1,0 +1,99 @@
+"""The navigation frame and map, and the metrics on hand-computed trajectories."""
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from hett_uav.citynav import metrics as M
+from hett_uav.citynav.navmap import NavFrame, NavigationMap, footprint_xy, landmark_map
+
+
+def test_nav_frame_round_trips_and_orientation():
+    f = NavFrame(x_min=100.0, y_max=900.0)
+    assert f.size_m == 410.0 and f.size_px == 240
+    u, v = f.xy_to_uv(100.0 + 41.0, 900.0 - 205.0)
+    assert (float(u), float(v)) == pytest.approx((0.1, 0.5))
+    x, y = f.uv_to_xy(0.1, 0.5)
+    assert (float(x), float(y)) == pytest.approx((141.0, 695.0))
+    col, row = f.xy_to_px(100.0 + 410.0, 900.0 - 410.0)
+    assert (float(col), float(row)) == pytest.approx((240.0, 240.0))
+    x, y = f.px_to_xy(12.0, 60.0)
+    assert f.xy_to_px(x, y) == pytest.approx((12.0, 60.0))
+
+
+def test_landmark_map_rasterises_polygons():
+    f = NavFrame(0.0, 410.0)  # 410 m / 240 px: 1.708 m per pixel
+    square = [[41.0, 369.0], [82.0, 369.0], [82.0, 328.0], [41.0, 328.0]]  # u, v in [0.1, 0.2]
+    m = landmark_map([square], f)
+    assert m.shape == (240, 240) and m.dtype == np.float32
+    rows, cols = np.nonzero(m)
+    # pixels 24..47 lie inside; cv2 also fills pixels its boundary line touches (one more at most)
+    assert rows.min() == 24 and rows.max() in (47, 48) and cols.min() == 24 and cols.max() in (47, 48)
+    assert m.sum() == pytest.approx(24 * 24, rel=0.1)
+    assert landmark_map([square], f, size=120).shape == (120, 120)
+
+
+def test_navigation_map_footprints():
+    corners = footprint_xy(0.0, 0.0, 0.0, 10.0)
+    assert corners[0] == pytest.approx((10.0, 10.0))  # front-left of an east-facing agent: north-east
+    rot = footprint_xy(0.0, 0.0, math.pi / 4, 10.0)
+    assert np.linalg.norm(rot, axis=1) == pytest.approx([10 * math.sqrt(2)] * 4)
+    assert rot[0] == pytest.approx((0.0, 10 * math.sqrt(2)), abs=1e-9)
+    f = NavFrame(0.0, 410.0)
+    nm = NavigationMap(f, ground_level_m=5.0, landmark_polygons_xy=[[[0, 410], [41, 410], [41, 369]]])
+    nm.update((100.0, 300.0, 55.0, 0.0))  # 50 m above ground: 100 m x 100 m
+    view_a = nm.view.copy()
+    assert view_a.sum() == pytest.approx((100 * 240 / 410) ** 2, rel=0.05)
+    nm.update((300.0, 100.0, 55.0, math.pi / 4))
+    assert nm.view.sum() == pytest.approx(view_a.sum(), rel=0.05)  # rotation keeps the area
+    assert not np.any(nm.view * view_a)
+    assert nm.explored.sum() == pytest.approx(view_a.sum() + nm.view.sum(), rel=0.01)
+    arr = nm.as_array()
+    assert arr.shape == (3, 240, 240) and arr[2].sum() > 0
+
+
+def test_metric_functions_by_hand():
+    goal = (0.0, 0.0)
+    assert M.navigation_error((3.0, 4.0), goal) == 5.0
+    assert M.success((12.0, 16.0), goal) and not M.success((12.0, 16.01), goal)  # 20 m is a success
+    assert M.oracle_success([(100, 0), (15, 0), (50, 0)], goal) and not M.oracle_success([(100, 0), (21, 0)], goal)
+    assert M.path_length([(0, 0), (3, 4), (3, 10)]) == 11.0
+    assert M.spl(True, 150.0, 100.0) == pytest.approx(100 / 150)
+    assert M.spl(True, 80.0, 100.0) == 1.0  # l < l*: capped by max(l, l*)
+    assert M.spl(False, 100.0, 100.0) == 0.0
+    assert M.spl(True, 0.0, 0.0) == 0.0
+
+
+def test_episode_results_and_summary(tmp_path):
+    g = (100.0, 0.0, 10.0)
+    # A: straight to 10 m short of the goal, 50 m above it: success (2-D), fails in 3-D
+    a = M.EpisodeResult(("m", 1, 0), "val_seen", [(0, 0, 60), (50, 0, 60), (90, 0, 60)], g, "easy")
+    # B: passes 10 m from the goal, overshoots to 130, comes back to 125: 25 m off, oracle success only
+    b = M.EpisodeResult(("m", 2, 0), "val_seen", [(0, 0, 10), (110, 0, 10), (130, 0, 10), (125, 0, 10)], g,
+                        "hard")
+    # C: wanders away: only oracle success
+    c = M.EpisodeResult(("m", 3, 0), "val_seen", [(0, 0, 10), (95, 0, 10), (0, 100, 10)], g, "hard")
+    assert (a.ne, a.success, a.oracle_success) == (10.0, True, True)
+    assert a.spl == pytest.approx(100.0 / 100.0)  # l = 90 < l* = 100
+    assert a.success_3d is False and a.ne_3d == pytest.approx(math.hypot(10, 50))
+    assert (b.ne, b.success, b.oracle_success, b.path_length) == (25.0, False, True, 135.0)
+    assert c.ne == pytest.approx(math.hypot(100, 100)) and c.oracle_success and c.spl == 0.0
+    s = M.summarise([a, b, c])
+    allm = s["val_seen"]["all"]
+    assert allm["n"] == 3
+    assert allm["sr"] == pytest.approx(1 / 3) and allm["osr"] == 1.0
+    assert allm["ne_m"] == pytest.approx((10 + 25 + math.hypot(100, 100)) / 3)
+    assert allm["spl"] == pytest.approx(1 / 3)
+    assert allm["diagnostic_3d"]["sr_3d"] == 0.0
+    assert s["val_seen"]["easy"]["n"] == 1 and s["val_seen"]["hard"]["n"] == 2 and "medium" not in s["val_seen"]
+    assert "medium" not in M.summarise([a], by_difficulty=False)["val_seen"]
+    table = M.format_table(s)
+    assert "val_seen" in table and "33.33" in table and "100.00" in table
+    M.write_summary(tmp_path / "m.json", s, [a, b, c])
+    doc = json.loads((tmp_path / "m.json").read_text())
+    assert doc["metrics"]["val_seen"]["all"]["n"] == 3 and len(doc["episodes"]) == 3
+    assert doc["episodes"][1]["ne_m"] == 25.0
+    with pytest.raises(ValueError, match="no logged positions"):
+        M.EpisodeResult(("m", 4, 0), "val_seen", [], g)

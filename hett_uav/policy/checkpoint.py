@@ -47,6 +47,14 @@ class Checkpoint:
     extra_tensors: dict[str, torch.Tensor] = field(default_factory=dict)
 
 
+def default_checkpoint_path() -> Path | None:
+    """The shipped default checkpoint (trained on the built-in city by scripts/train_default.sh), if installed."""
+    from importlib import resources
+
+    path = Path(str(resources.files("hett_uav").joinpath("assets", "hett_default.safetensors")))
+    return path if path.exists() and sidecar_path(path).exists() else None
+
+
 def sidecar_path(path: str | Path) -> Path:
     """The JSON sidecar of a `.safetensors` checkpoint path."""
     return Path(path).with_suffix(".json")

@@ -1,0 +1,337 @@
+"""`hett-uav fly`: fly a vehicle to the goal a plain-language instruction describes.
+
+With only `--instruction`, it starts the software vehicle (`hett-uav sim`) as a child process on the
+default map of the built-in city and flies it; `--connect URL --camera URL` fly a vehicle that is already
+running. The instruction is grounded on the map's landmarks before anything starts: no landmark found
+-> an error and exit 2, nothing armed.
+
+Exit status: 0 the policy stopped and the vehicle holds / landed; 3 the flight ended otherwise (operator
+takeover, telemetry or camera lost); 2 a refused request (bad input, no landmark, real vehicle).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from hett_uav.errors import HettError
+
+SIGNING_ENV = "HETT_UAV_SIGNING_KEY"
+SUCCESS_RADIUS_M = 20.0
+
+
+def _start(text: str) -> tuple[float, float, float]:
+    parts = text.split(",")
+    try:
+        vals = tuple(float(p) for p in parts)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--start wants x,y,yaw_rad as numbers, got {text!r}") from None
+    if len(vals) != 3 or not all(math.isfinite(v) for v in vals):
+        raise argparse.ArgumentTypeError(f"--start wants three finite numbers x,y,yaw_rad, got {text!r}")
+    return vals  # type: ignore[return-value]
+
+
+def _episode(text: str) -> tuple[str, int]:
+    if text == "demo":
+        return ("demo", -1)
+    split, sep, n = text.partition(":")
+    try:
+        if not sep:
+            raise ValueError
+        return split, int(n)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--episode wants SPLIT:N, e.g. val_seen:3, got {text!r}") from None
+
+
+def _positive(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not v > 0 or not math.isfinite(v):
+        raise argparse.ArgumentTypeError(f"expected a finite number > 0, got {text!r}")
+    return v
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--instruction", help="where to go, in plain language (names a landmark of the map)")
+    parser.add_argument("--data", default=None, help="CityNav data root (default: the built-in synthetic city)")
+    parser.add_argument("--map", default=None, help="map name (default: the data root's default map)")
+    parser.add_argument("--start", type=_start, default=None, metavar="X,Y,YAW_RAD",
+                        help="start pose in xy_map of the simulator fly starts (default: the map centre)")
+    parser.add_argument("--episode", type=_episode, default=None, metavar="SPLIT:N",
+                        help="fly the N-th episode of a split: its map, start and instruction, scored on its "
+                             "target; 'demo' = the data root's demo episode (synth.json 'demo_episode', else val_seen:0)")
+    parser.add_argument("--policy", choices=("hett", "scripted"), default="hett",
+                        help="hett (the checkpoint) or scripted: fly to the first grounded landmark (NOT HETT; "
+                             "for testing the flight loop without a checkpoint)")
+    parser.add_argument("--checkpoint", default=None, help="HETT checkpoint (default: the shipped one)")
+    parser.add_argument("--speedup", type=_positive, default=None,
+                        help="sim seconds per wall second: passed to the simulator fly starts (default 5), and "
+                             "with --connect the rate the vehicle runs at (default 1)")
+    parser.add_argument("--connect", default=None, metavar="URL",
+                        help="MAVLink URL of a running vehicle, e.g. udpin:127.0.0.1:14540")
+    parser.add_argument("--camera", default=None, metavar="URL", help="camera endpoint tcp://127.0.0.1:PORT")
+    parser.add_argument("--gcs-port", type=int, default=14550,
+                        help="UDP port the simulator fly starts sends ground-station telemetry to (0 = none)")
+    parser.add_argument("--json", action="store_true", help="print the summary as JSON on the last stdout line")
+    parser.add_argument("--on-arrival", choices=("hold", "land"), default="hold", help="what to do where the policy stops")
+    parser.add_argument("--on-link-loss", choices=("hold", "land"), default="hold",
+                        help="after --link-loss-s of stale telemetry (the agent holds meanwhile): hold or land")
+    parser.add_argument("--link-loss-s", type=_positive, default=30.0, help="sim seconds of stale telemetry "
+                                                                            "before --on-link-loss acts")
+    parser.add_argument("--log-dir", default=None, help="folder for flight.tlog, decisions.jsonl, summary.json, "
+                                                        "flight.png (default: runs/fly-<UTC time>)")
+    parser.add_argument("--allow-real-vehicle", action="store_true",
+                        help="arm a vehicle that does not look like a simulator (a real aircraft)")
+    parser.add_argument("--setpoint-rate", type=_positive, default=20.0, help="setpoint stream rate, Hz of sim time (>= 10)")
+    parser.add_argument("--setpoint-frame", choices=("local_ned", "global_int"), default="local_ned",
+                        help="SET_POSITION_TARGET_LOCAL_NED or SET_POSITION_TARGET_GLOBAL_INT")
+    parser.add_argument("--signing-key-file", default=None,
+                        help=f"MAVLink 2 signing key file (64 hex digits or a passphrase); or set ${SIGNING_ENV}")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the simulator fly starts")
+    parser.add_argument("--no-png", action="store_true", help="skip the post-flight PNG")
+
+
+@dataclass
+class FlightPlan:
+    """Everything resolved before the vehicle is touched."""
+
+    root: Path
+    map_name: str
+    instruction: str
+    landmarks: list  # GroundedLandmark or CityObject
+    polygons: list
+    bounds: object
+    ground_level_m: float
+    anchor: object
+    start: tuple[float, float, float] | None
+    target_xy: tuple[float, float] | None
+    episode_label: str | None
+
+
+def demo_episode(root: Path) -> tuple[str, int]:
+    """The episode `--episode demo` flies: the manifest's `demo_episode` ("SPLIT:N"), else val_seen:0."""
+    manifest = Path(root) / "synth.json"
+    if manifest.exists():
+        text = json.loads(manifest.read_text(encoding="utf-8")).get("demo_episode")
+        if text:
+            return _episode(str(text))
+    return ("val_seen", 0)
+
+
+def plan_flight(args) -> FlightPlan:
+    """Resolve data, map, instruction, landmarks, bounds: every refusal happens here, before any link."""
+    from hett_uav.citynav import cache
+    from hett_uav.citynav.formats import load_objects
+    from hett_uav.citynav.geo import default_anchor, load_anchors
+    from hett_uav.citynav.layout import DataRoot
+    from hett_uav.citynav.raster import map_bounds_for
+    from hett_uav.errors import UnknownMapError
+    from hett_uav.onboard.grounding import GroundedLandmark, ground_instruction
+
+    root = cache.ensure_data(args.data)
+    droot = DataRoot(root)
+    start, target_xy, label, landmarks = args.start, None, None, None
+    instruction = args.instruction
+    if args.episode is not None:
+        from hett_uav.citynav.dataset import CityNavDataset
+
+        split, n = args.episode
+        if split == "demo":
+            split, n = demo_episode(root)
+        ds = CityNavDataset(root)
+        eps = ds.episodes(split)
+        if not 0 <= n < len(eps):
+            raise HettError(f"--episode {split}:{n}: the split has {len(eps)} episodes (0..{len(eps) - 1})")
+        ep = eps[n]
+        if args.map is not None and args.map != ep.map_name:
+            raise HettError(f"--map {args.map} contradicts --episode {split}:{n}, which is on {ep.map_name}")
+        map_name = ep.map_name
+        x, y, _, yaw = ep.start_pose()
+        start = start or (x, y, yaw)
+        instruction = instruction or ds.instruction(ep)
+        target_xy = tuple(ep.target_xy)
+        label = f"{split}:{n} {ep.episode_id}"
+        official = ds.landmarks_for(ep) if not args.instruction else []
+        if official:
+            landmarks = [GroundedLandmark(o.id, o.name, 100.0, "episode landmark phrase",
+                                          tuple((float(p[0]), float(p[1])) for p in o.contour),
+                                          tuple(float(v) for v in o.position[:3])) for o in official]
+    else:
+        map_name = args.map or cache.default_map_name(root)
+    if not instruction or not instruction.strip():
+        raise HettError("no instruction: pass --instruction \"...\" or --episode SPLIT:N")
+    droot.require_map(map_name)
+    objects = load_objects(droot.objects_path)
+    if map_name not in objects:
+        raise UnknownMapError(f"map {map_name!r} has no entry in {droot.objects_path}")
+    if landmarks is None:
+        landmarks = ground_instruction(instruction, objects[map_name], map_name)
+    bounds = map_bounds_for(droot, map_name)
+    if bounds is None:
+        raise UnknownMapError(f"map {map_name!r} is in no bounds table ({droot.bounds_path} or the published one)")
+    anchors = load_anchors(droot.anchors_path) if droot.anchors_path.exists() else None
+    if start is not None and not (bounds.x_min <= start[0] <= bounds.x_max and bounds.y_min <= start[1] <= bounds.y_max):
+        raise HettError(f"--start {start[0]:g},{start[1]:g} is outside {map_name} "
+                        f"(x {bounds.x_min:g}..{bounds.x_max:g}, y {bounds.y_min:g}..{bounds.y_max:g})")
+    return FlightPlan(root, map_name, instruction.strip(), landmarks, [list(lm.contour_xy) for lm in landmarks],
+                      bounds, bounds.ground_level_m, default_anchor(map_name, anchors), start, target_xy, label)
+
+
+def load_policy(args):
+    """(policy object, its name). The scripted policy says it is not HETT wherever it is named."""
+    if args.policy == "scripted":
+        from hett_uav.onboard.scripted import NAME, ScriptedPolicy
+
+        return ScriptedPolicy(), "scripted", NAME
+    from hett_uav.policy import checkpoint as ck
+    from hett_uav.policy.policy import Policy
+
+    path = args.checkpoint
+    if path is None:
+        finder = getattr(ck, "default_checkpoint_path", None)
+        path = finder() if finder is not None else None
+        if path is None or not Path(path).exists():
+            raise HettError("no shipped HETT checkpoint is installed; pass --checkpoint PATH "
+                            "(or --policy scripted to test the flight loop without HETT)")
+    if not Path(path).exists():
+        raise HettError(f"checkpoint {path} does not exist")
+    return Policy.from_checkpoint(path), "HETT", f"HETT ({path})"
+
+
+def signing_key(args) -> bytes | None:
+    from hett_uav.onboard.link import parse_signing_key
+
+    if args.signing_key_file:
+        try:
+            return parse_signing_key(Path(args.signing_key_file).read_text(encoding="utf-8"))
+        except OSError as exc:
+            raise HettError(f"cannot read --signing-key-file {args.signing_key_file}: {exc}") from None
+    if os.environ.get(SIGNING_ENV):
+        return parse_signing_key(os.environ[SIGNING_ENV])
+    return None
+
+
+def parse_camera_url(url: str) -> tuple[str, int]:
+    import re
+
+    m = re.fullmatch(r"tcp://([^:/]+):(\d+)/?", url.strip())
+    if not m or not 0 < int(m.group(2)) < 65536:
+        raise HettError(f"--camera wants tcp://HOST:PORT, got {url!r}")
+    return m.group(1), int(m.group(2))
+
+
+def summarise(plan: FlightPlan, result, policy_label: str, logs, speedup: float) -> dict:
+    s = {
+        "outcome": result.outcome, "detail": result.detail, "policy": policy_label, "map": plan.map_name,
+        "instruction": plan.instruction, "episode": plan.episode_label,
+        "landmarks": [{"id": lm.object_id, "name": lm.name, "score": lm.score} for lm in plan.landmarks],
+        "steps": result.steps, "final_xy_map": result.final_xy_map, "final_wgs84": result.final_wgs84,
+        "start_xy_map": result.start_xy_map, "path_length_m": round(result.path_length_m, 2),
+        "sim_time_s": round(result.sim_time_s, 2) if math.isfinite(result.sim_time_s) else None,
+        "wall_time_s": round(result.wall_time_s, 2), "speedup": speedup, "holds": result.holds,
+        "vehicle": result.vehicle_class, "log_dir": str(logs.dir) if logs else None,
+    }
+    if plan.target_xy is not None and result.final_xy_map is not None:
+        ne = math.hypot(result.final_xy_map[0] - plan.target_xy[0], result.final_xy_map[1] - plan.target_xy[1])
+        osr = min(math.hypot(x - plan.target_xy[0], y - plan.target_xy[1]) for x, y in result.track_xy)
+        s.update(target_xy_map=list(plan.target_xy), ne_m=round(ne, 2), success=ne <= SUCCESS_RADIUS_M,
+                 oracle_success=osr <= SUCCESS_RADIUS_M)
+    return s
+
+
+def run(args) -> int:
+    from hett_uav.citynav.geo import MapGeo
+    from hett_uav.onboard.agent import Agent, AgentConfig
+    from hett_uav.onboard.logs import FlightLogs, draw_flight_png
+    from hett_uav.onboard.safety import SafetyLimits
+    from hett_uav.policy.frame import NavFrame
+
+    if args.instruction is None and args.episode is None:
+        raise HettError("pass --instruction \"...\" (or --episode SPLIT:N)")
+    if args.connect and not args.camera:
+        raise HettError("--connect needs --camera tcp://HOST:PORT (the agent decides from camera frames)")
+    if args.camera and not args.connect:
+        raise HettError("--camera goes with --connect (without them, fly starts its own simulator)")
+    if args.connect and args.start is not None:
+        raise HettError("--start sets the pose of the simulator fly starts; it cannot move a running vehicle")
+    out = sys.stdout
+    # the setpoint thread must get the GIL within ~1 ms while inference runs (Python's default is 5 ms;
+    # at speedup 10 a 50 ms stall is already half of PX4's 1 s offboard-loss timeout)
+    sys.setswitchinterval(0.001)
+    say = lambda text: print(text, file=out, flush=True)  # noqa: E731
+    plan = plan_flight(args)
+    key = signing_key(args)
+    policy, policy_name, policy_label = load_policy(args)
+    say(f"map {plan.map_name}; instruction: {plan.instruction!r}")
+    say("landmarks: " + "; ".join(f"{lm.name} (id {lm.object_id}, {lm.how})" for lm in plan.landmarks))
+    say(f"policy: {policy_label}")
+    log_dir = Path(args.log_dir or Path("runs") / time.strftime("fly-%Y%m%d-%H%M%S", time.gmtime()))
+    logs = FlightLogs(log_dir)
+    logs.decisions.record("event", text="plan", map=plan.map_name, instruction=plan.instruction,
+                          policy=policy_label, landmarks=[lm.name for lm in plan.landmarks])
+    from hett_uav.onboard.camera import CameraClient
+    from hett_uav.onboard.link import MavlinkVehicle
+    from hett_uav.onboard.simproc import SimProcess
+
+    sim = vehicle = camera = None
+    try:
+        if args.connect:
+            speedup = args.speedup or 1.0
+            vehicle = MavlinkVehicle(args.connect, speedup=speedup, signing_key=key, on_message=logs.tlog.on_message)
+            camera = CameraClient(*parse_camera_url(args.camera))
+        else:
+            speedup = args.speedup or 5.0
+            vehicle = MavlinkVehicle("udpin:127.0.0.1:0", speedup=speedup, signing_key=key,
+                                     on_message=logs.tlog.on_message)
+            sim = SimProcess(plan.root, plan.map_name, vehicle.local_port, gcs_port=args.gcs_port,
+                             start=plan.start, speedup=speedup, seed=args.seed, log_path=log_dir / "sim.log")
+            for line in sim.lines:
+                say(f"sim: {line}")
+            if sim.camera is None:
+                raise HettError("the simulator printed no camera endpoint")
+            camera = CameraClient(*sim.camera)
+        geo = MapGeo(plan.anchor)
+        limits = SafetyLimits.for_map(plan.bounds, plan.ground_level_m)
+        cfg = AgentConfig(on_arrival=args.on_arrival, allow_real_vehicle=args.allow_real_vehicle,
+                          setpoint_rate_hz=args.setpoint_rate, setpoint_frame=args.setpoint_frame,
+                          policy_name=policy_name, on_link_loss=args.on_link_loss,
+                          stale_give_up_s=args.link_loss_s)
+        agent = Agent(vehicle, camera, policy, geo, limits, plan.ground_level_m, logs, cfg, print_fn=say)
+        nav_frame = NavFrame(plan.bounds.x_min, plan.bounds.y_max, plan.ground_level_m)
+        result = agent.fly(plan.instruction, plan.polygons, nav_frame)
+    finally:
+        for thing in (camera, vehicle):
+            if thing is not None:
+                thing.close()
+        if sim is not None:
+            sim.close()
+        logs.close()
+    summary = summarise(plan, result, policy_label, logs, speedup)
+    logs.write_summary(summary)
+    if not args.no_png:
+        from hett_uav.citynav.layout import DataRoot
+
+        rgb = DataRoot(plan.root).rgb_path(plan.map_name)
+        try:  # post-flight report: the flight is over, reading the orthophoto is allowed now
+            draw_flight_png(logs.png_path, rgb, plan.bounds, result.track_xy, result.decisions, result.start_xy_map,
+                            plan.target_xy, title=f"{policy_name}: {plan.instruction}")
+        except OSError as exc:
+            say(f"no flight.png: {exc}")
+    final = summary["final_xy_map"]
+    say(f"summary: {summary['outcome']} after {summary['steps']} decisions; final "
+        + (f"({final[0]:.1f}, {final[1]:.1f}, {final[2]:.1f})" if final else "unknown")
+        + f"; path {summary['path_length_m']:.1f} m; sim {summary['sim_time_s']} s, wall {summary['wall_time_s']} s"
+        + (f"; NE {summary['ne_m']:.1f} m, success {summary['success']}" if "ne_m" in summary else ""))
+    say(f"logs: {logs.tlog_path}, {logs.decisions_path}, {logs.summary_path}"
+        + ("" if args.no_png else f", {logs.png_path}"))
+    if args.json:
+        print(json.dumps(summary), flush=True)
+    return 0 if result.outcome == "arrived" else 3

@@ -1,0 +1,44 @@
+"""`hett-uav mission`: validate or fly scripted missions (YAML files in missions/) closed loop."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    sub = parser.add_subparsers(dest="mission_command", metavar="ACTION", required=True)
+    run_p = sub.add_parser("run", help="fly missions closed loop (agent and vehicle in separate processes)")
+    run_p.add_argument("target", metavar="FILE_OR_DIR", help="a mission YAML file or a folder of them")
+    run_p.add_argument("--data", default=None, help="CityNav data root (default: the built-in synthetic city)")
+    run_p.add_argument("--work-dir", default=None, help="where logs go (default: runs/missions-<UTC time>)")
+    run_p.add_argument("--json", action="store_true", help="also print the results as JSON on the last line")
+    check_p = sub.add_parser("check", help="validate mission files without flying")
+    check_p.add_argument("target", metavar="FILE_OR_DIR")
+
+
+def run(args) -> int:
+    from hett_uav.onboard.missions import collect_missions, format_table, run_mission
+
+    missions = collect_missions(args.target)
+    if args.mission_command == "check":
+        for m in missions:
+            print(f"{m.path}: ok ({m.name})")
+        return 0
+    work = Path(args.work_dir or Path("runs") / time.strftime("missions-%Y%m%d-%H%M%S", time.gmtime()))
+    results = []
+    t0 = time.monotonic()
+    for m in missions:
+        print(f"mission {m.name}: {m.instruction or 'episode ' + m.episode!r}", flush=True)
+        r = run_mission(m, args.data, work)
+        print(f"  {'PASS' if r.passed else 'FAIL'} {r.outcome} in {r.wall_time_s:.1f} s", flush=True)
+        results.append(r)
+    wall = time.monotonic() - t0
+    print(format_table(results))
+    print(f"{sum(r.passed for r in results)}/{len(results)} passed in {wall:.1f} s "
+          f"({60.0 * len(results) / wall:.1f} missions per minute); logs in {work}")
+    if args.json:
+        print(json.dumps([r.__dict__ for r in results]))
+    return 0 if all(r.passed for r in results) else 1

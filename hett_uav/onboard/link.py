@@ -1,0 +1,582 @@
+"""The agent's side of the MAVLink link: a small `Vehicle` interface, its pymavlink implementation and a fake.
+
+The agent only ever talks to a `Vehicle`: a telemetry snapshot (with the age of each part in sim seconds),
+arm, takeoff, mode changes, setpoints and STATUSTEXT. `MavlinkVehicle` implements it over pymavlink
+(MAVLink 2, optionally signed) as a companion computer (component 191, MAV_TYPE_ONBOARD_CONTROLLER
+heartbeat); `FakeVehicle` implements it in memory so unit tests run in milliseconds.
+
+Sim time. In accelerated runs every timestamp the vehicle sends is sim time, and the agent does not
+share the vehicle's clock. Ages are therefore measured on *arrival*: `age_s = wall seconds since the last
+message of that kind arrived * speedup`, with `speedup` the ratio the vehicle was started with. When the
+vehicle runs slower than that ratio (a loaded CPU) this overestimates ages, which errs towards holding.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import struct
+import threading
+import time
+from dataclasses import dataclass, field, replace
+from typing import Callable, Protocol
+
+os.environ["MAVLINK20"] = "1"  # MAVLink 2 (signing, extension fields) before mavutil loads
+from pymavlink import mavutil  # noqa: E402
+
+from hett_uav.errors import HettError  # noqa: E402
+
+mavlink = mavutil.mavlink
+
+#: PX4 custom modes (`main << 16 | sub << 24`).
+PX4_OFFBOARD = 6 << 16
+PX4_HOLD = (4 << 16) | (3 << 24)
+PX4_TAKEOFF = (4 << 16) | (2 << 24)
+PX4_LAND = (4 << 16) | (6 << 24)
+PX4_RTL = (4 << 16) | (5 << 24)
+PX4_POSITION = 3 << 16
+PX4_MODE_NAMES = {
+    PX4_OFFBOARD: "OFFBOARD", PX4_HOLD: "HOLD", PX4_TAKEOFF: "TAKEOFF", PX4_LAND: "LAND", PX4_RTL: "RTL",
+    PX4_POSITION: "POSITION", (4 << 16) | (4 << 24): "MISSION", 1 << 16: "MANUAL", 2 << 16: "ALTCTL",
+    7 << 16: "STABILIZED",
+}
+
+COMPANION_COMPONENT_ID = 191
+#: Position + yaw only: velocity, acceleration and yaw-rate fields ignored (the mask MAVSDK uses).
+POSITION_YAW_TYPE_MASK = 2552
+#: Parameters only simulators have: ours, PX4 SITL's and ArduPilot SITL's.
+SIMULATOR_PARAMS = ("SIM_GF_MAP", "SIM_BAT_DRAIN", "SIM_SPEEDUP")
+
+
+class LinkError(HettError):
+    """The vehicle did not answer, refused a command, or the link URL is unusable."""
+
+
+def mode_name(custom_mode: int | None) -> str:
+    if custom_mode is None:
+        return "UNKNOWN"
+    return PX4_MODE_NAMES.get(custom_mode, f"custom {custom_mode}")
+
+
+@dataclass(frozen=True)
+class LocalNedSetpoint:
+    """A position + yaw target in the vehicle's local NED frame (origin home)."""
+
+    north_m: float
+    east_m: float
+    down_m: float
+    yaw_ned_rad: float
+
+
+@dataclass(frozen=True)
+class GlobalSetpoint:
+    """A position + yaw target in WGS84 with AMSL altitude (SET_POSITION_TARGET_GLOBAL_INT, frame 5)."""
+
+    lat_deg: float
+    lon_deg: float
+    alt_amsl_m: float
+    yaw_ned_rad: float
+
+
+Setpoint = LocalNedSetpoint | GlobalSetpoint
+
+
+@dataclass(frozen=True)
+class Telemetry:
+    """One snapshot of what the agent knows about the vehicle. Ages are sim seconds; inf = never seen."""
+
+    lat_deg: float = math.nan
+    lon_deg: float = math.nan
+    alt_amsl_m: float = math.nan
+    alt_rel_m: float = math.nan
+    heading_rad: float = math.nan
+    north_m: float = math.nan
+    east_m: float = math.nan
+    down_m: float = math.nan
+    armed: bool = False
+    custom_mode: int | None = None
+    landed: bool | None = None
+    home_lat_deg: float = math.nan
+    home_lon_deg: float = math.nan
+    home_alt_amsl_m: float = math.nan
+    sensors_healthy: bool | None = None
+    autopilot: int | None = None
+    position_age_s: float = math.inf
+    heartbeat_age_s: float = math.inf
+    vehicle_time_s: float = math.nan  # the vehicle's clock (time_boot_ms) extrapolated to now
+
+    @property
+    def mode(self) -> str:
+        return mode_name(self.custom_mode)
+
+    @property
+    def has_position(self) -> bool:
+        return math.isfinite(self.position_age_s) and math.isfinite(self.lat_deg)
+
+    @property
+    def has_home(self) -> bool:
+        return math.isfinite(self.home_lat_deg)
+
+
+class Vehicle(Protocol):
+    """What the agent needs from a vehicle. Commands raise LinkError when refused or unanswered."""
+
+    speedup: float
+
+    def telemetry(self) -> Telemetry: ...
+    def wait_ready(self, timeout_s: float) -> Telemetry: ...
+    def simulator_evidence(self, timeout_s: float) -> str | None: ...
+    def set_param(self, name: str, value: float) -> float: ...
+    def arm(self) -> None: ...
+    def takeoff(self) -> None: ...
+    def set_mode(self, custom_mode: int) -> None: ...
+    def land(self) -> None: ...
+    def send_setpoint(self, setpoint: Setpoint) -> None: ...
+    def statustext(self, text: str, severity: int = mavlink.MAV_SEVERITY_INFO) -> None: ...
+    def close(self) -> None: ...
+
+
+def _px4_mode_params(custom_mode: int) -> tuple[float, float, float]:
+    """DO_SET_MODE params 1-3 for a PX4 custom mode."""
+    return float(mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED), float((custom_mode >> 16) & 0xFF), float(
+        (custom_mode >> 24) & 0xFF)
+
+
+class MavlinkVehicle:
+    """A vehicle over pymavlink: one receive thread keeps the telemetry snapshot and our heartbeat going.
+
+    `url` is a mavutil address (`udpin:127.0.0.1:0` binds an OS-chosen port; see `local_port`).
+    `on_message(msg, outgoing)` sees every message received and sent (the .tlog writer hooks in here).
+    """
+
+    def __init__(self, url: str, speedup: float = 1.0, target_system: int = 1, source_system: int | None = None,
+                 signing_key: bytes | None = None, on_message: Callable[[object, bool], None] | None = None,
+                 heartbeat_hz: float = 1.0):
+        if not speedup > 0:
+            raise LinkError(f"speedup must be > 0, got {speedup!r}")
+        self.url = url
+        self.speedup = float(speedup)
+        self.target_system = target_system
+        self._on_message = on_message
+        try:
+            self.conn = mavutil.mavlink_connection(
+                url, source_system=source_system or target_system, source_component=COMPANION_COMPONENT_ID,
+                autoreconnect=True)
+        except Exception as exc:  # mavutil raises bare OSError/ValueError on bad URLs
+            raise LinkError(f"cannot open MAVLink link {url!r}: {exc}") from None
+        if signing_key is not None:
+            if len(signing_key) != 32:
+                raise LinkError("a MAVLink 2 signing key is 32 bytes")
+            self.conn.setup_signing(signing_key, sign_outgoing=True)
+        if on_message is not None:
+            self.conn.mav.set_send_callback(self._sent)
+        self._lock = threading.Lock()
+        self._send_lock = threading.Lock()
+        self._state: dict[str, object] = {}
+        self._arrival: dict[str, float] = {}
+        self._boot_s = math.nan
+        self._boot_arrival = math.nan
+        self._acks: dict[int, tuple[int, float]] = {}
+        self._params: dict[str, tuple[float, float]] = {}
+        self._autopilot_version: object | None = None
+        self._heartbeat_period_wall_s = 1.0 / (heartbeat_hz * self.speedup)
+        self._t0 = time.monotonic()
+        self._stop = threading.Event()
+        self.messages_received = 0
+        self._thread = threading.Thread(target=self._run, name="mavlink-rx", daemon=True)
+        self._thread.start()
+
+    # --- plumbing -------------------------------------------------------------------------------
+    @property
+    def local_port(self) -> int | None:
+        """The UDP port this link listens on (for `udpin:...:0`), else None."""
+        port = getattr(self.conn, "port", None)
+        try:
+            return port.getsockname()[1]
+        except (AttributeError, OSError):
+            return None
+
+    def _sent(self, msg, *args, **kwargs) -> None:
+        if self._on_message is not None:
+            self._on_message(msg, True)
+
+    def _send(self, fn: Callable, *args) -> None:
+        with self._send_lock:
+            fn(*args)
+
+    def _time_boot_ms(self) -> int:
+        return int(((time.monotonic() - self._t0) * self.speedup * 1000.0)) & 0xFFFFFFFF
+
+    def _run(self) -> None:
+        next_hb = 0.0
+        while not self._stop.is_set():
+            now = time.monotonic()
+            if now >= next_hb:
+                next_hb = now + self._heartbeat_period_wall_s
+                try:
+                    self._send(self.conn.mav.heartbeat_send, mavlink.MAV_TYPE_ONBOARD_CONTROLLER,
+                               mavlink.MAV_AUTOPILOT_INVALID, 0, 0, mavlink.MAV_STATE_ACTIVE)
+                except OSError:
+                    pass  # udpin has no peer until the vehicle's first packet
+            try:
+                msg = self.conn.recv_match(blocking=True, timeout=min(0.05, self._heartbeat_period_wall_s))
+            except (OSError, struct.error):
+                continue
+            if msg is None:
+                continue
+            if self.messages_received == 0:
+                next_hb = 0.0  # the first packet gives udpin its peer: introduce ourselves now
+            self._handle(msg)
+
+    def _handle(self, msg) -> None:
+        mtype = msg.get_type()
+        if mtype == "BAD_DATA":
+            return
+        if self._on_message is not None:
+            self._on_message(msg, False)
+        if msg.get_srcSystem() != self.target_system:
+            return
+        self.messages_received += 1
+        now = time.monotonic()
+        with self._lock:
+            if mtype == "HEARTBEAT":
+                if msg.get_srcComponent() != 1 or msg.type == mavlink.MAV_TYPE_GCS:
+                    return
+            elif mtype == "COMMAND_ACK":
+                self._acks[msg.command] = (msg.result, now)
+            elif mtype == "PARAM_VALUE":
+                pid = msg.param_id if isinstance(msg.param_id, str) else msg.param_id.decode(errors="replace")
+                self._params[pid.rstrip("\x00")] = (msg.param_value, now)
+            elif mtype == "AUTOPILOT_VERSION":
+                self._autopilot_version = msg
+            tb = getattr(msg, "time_boot_ms", None)
+            if tb is not None and mtype in ("GLOBAL_POSITION_INT", "LOCAL_POSITION_NED", "ATTITUDE"):
+                self._boot_s, self._boot_arrival = tb / 1000.0, now
+            self._state[mtype] = msg
+            self._arrival[mtype] = now
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=2.0)
+        try:
+            self.conn.close()
+        except OSError:
+            pass
+
+    # --- telemetry ------------------------------------------------------------------------------
+    def _age(self, mtype: str, now: float) -> float:
+        t = self._arrival.get(mtype)
+        return math.inf if t is None else (now - t) * self.speedup
+
+    def telemetry(self) -> Telemetry:
+        now = time.monotonic()
+        with self._lock:
+            s = dict(self._state)
+            pos_age = self._age("GLOBAL_POSITION_INT", now)
+            hb_age = self._age("HEARTBEAT", now)
+            vt = self._boot_s + (now - self._boot_arrival) * self.speedup
+        kw: dict[str, object] = {"position_age_s": pos_age, "heartbeat_age_s": hb_age, "vehicle_time_s": vt}
+        if (g := s.get("GLOBAL_POSITION_INT")) is not None:
+            kw.update(lat_deg=g.lat * 1e-7, lon_deg=g.lon * 1e-7, alt_amsl_m=g.alt * 1e-3,
+                      alt_rel_m=g.relative_alt * 1e-3)
+            if g.hdg != 65535:
+                kw["heading_rad"] = math.radians(g.hdg / 100.0)
+        if (a := s.get("ATTITUDE")) is not None:
+            kw["heading_rad"] = float(a.yaw)
+        if (loc := s.get("LOCAL_POSITION_NED")) is not None:
+            kw.update(north_m=loc.x, east_m=loc.y, down_m=loc.z)
+        if (hb := s.get("HEARTBEAT")) is not None:
+            kw.update(armed=bool(hb.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED), custom_mode=int(hb.custom_mode),
+                      autopilot=int(hb.autopilot))
+        if (h := s.get("HOME_POSITION")) is not None:
+            kw.update(home_lat_deg=h.latitude * 1e-7, home_lon_deg=h.longitude * 1e-7, home_alt_amsl_m=h.altitude * 1e-3)
+        if (e := s.get("EXTENDED_SYS_STATE")) is not None:
+            kw["landed"] = e.landed_state == mavlink.MAV_LANDED_STATE_ON_GROUND
+        if (st := s.get("SYS_STATUS")) is not None:
+            need = st.onboard_control_sensors_present & st.onboard_control_sensors_enabled
+            kw["sensors_healthy"] = (st.onboard_control_sensors_health & need) == need
+        return Telemetry(**kw)
+
+    def _request_message(self, msg_id: int) -> None:
+        self._send(self.conn.mav.command_long_send, self.target_system, 1, mavlink.MAV_CMD_REQUEST_MESSAGE, 0,
+                   float(msg_id), 0, 0, 0, 0, 0, 0)
+
+    def wait_ready(self, timeout_s: float = 30.0) -> Telemetry:
+        """Wait (wall seconds) for an autopilot heartbeat, a position, a home position and healthy sensors."""
+        deadline = time.monotonic() + timeout_s
+        next_request = 0.0
+        while True:
+            t = self.telemetry()
+            if t.heartbeat_age_s < 3.0 and t.position_age_s < 1.0 and t.has_home and t.sensors_healthy is not False:
+                return t
+            now = time.monotonic()
+            if now > deadline:
+                missing = [name for ok, name in ((t.heartbeat_age_s < 3.0, "heartbeat"),
+                                                 (t.position_age_s < 1.0, "GLOBAL_POSITION_INT"),
+                                                 (t.has_home, "HOME_POSITION"),
+                                                 (t.sensors_healthy is not False, "healthy SYS_STATUS")) if not ok]
+                raise LinkError(f"vehicle on {self.url} not ready after {timeout_s:.0f} s: no {', '.join(missing)}")
+            if now >= next_request and t.heartbeat_age_s < math.inf:
+                next_request = now + 0.5
+                self._request_message(mavlink.MAVLINK_MSG_ID_HOME_POSITION)
+            time.sleep(0.01)
+
+    # --- commands -------------------------------------------------------------------------------
+    def command(self, cmd: int, *params: float, timeout_s: float = 1.5, retries: int = 3) -> None:
+        """COMMAND_LONG to the autopilot, waiting (wall seconds per try) for its ACK; refusal -> LinkError."""
+        p = list(params) + [0.0] * (7 - len(params))
+        for attempt in range(retries):
+            sent = time.monotonic()
+            self._send(self.conn.mav.command_long_send, self.target_system, 1, cmd, attempt, *p)
+            while time.monotonic() - sent < timeout_s:
+                with self._lock:
+                    ack = self._acks.get(cmd)
+                if ack is not None and ack[1] >= sent:
+                    if ack[0] in (mavlink.MAV_RESULT_ACCEPTED, mavlink.MAV_RESULT_IN_PROGRESS):
+                        return
+                    name = mavlink.enums["MAV_RESULT"][ack[0]].name if ack[0] in mavlink.enums["MAV_RESULT"] else ack[0]
+                    raise LinkError(f"vehicle refused command {cmd}: {name}")
+                time.sleep(0.005)
+        raise LinkError(f"no COMMAND_ACK for command {cmd} after {retries} tries")
+
+    def set_param(self, name: str, value: float, timeout_s: float = 1.5) -> float:
+        for _ in range(3):
+            sent = time.monotonic()
+            self._send(self.conn.mav.param_set_send, self.target_system, 1, name.encode(), float(value),
+                       mavlink.MAV_PARAM_TYPE_REAL32)
+            while time.monotonic() - sent < timeout_s:
+                with self._lock:
+                    got = self._params.get(name)
+                if got is not None and got[1] >= sent:
+                    if abs(got[0] - value) > 1e-3 * max(1.0, abs(value)):
+                        raise LinkError(f"vehicle kept {name} = {got[0]} instead of {value}")
+                    return float(got[0])
+                time.sleep(0.005)
+        raise LinkError(f"no PARAM_VALUE for {name} after PARAM_SET")
+
+    def read_param(self, name: str, timeout_s: float = 0.5) -> float | None:
+        sent = time.monotonic()
+        self._send(self.conn.mav.param_request_read_send, self.target_system, 1, name.encode(), -1)
+        while time.monotonic() - sent < timeout_s:
+            with self._lock:
+                got = self._params.get(name)
+            if got is not None and got[1] >= sent:
+                return float(got[0])
+            time.sleep(0.005)
+        return None
+
+    def simulator_evidence(self, timeout_s: float = 1.0) -> str | None:
+        """Why we believe this is a simulator (a SIM_* parameter it answers for), or None."""
+        for name in SIMULATOR_PARAMS:
+            if self.read_param(name, timeout_s=timeout_s / len(SIMULATOR_PARAMS)) is not None:
+                return f"answers for simulator parameter {name}"
+        return None
+
+    def arm(self) -> None:
+        self.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1.0)
+
+    def takeoff(self) -> None:
+        nan = math.nan
+        self.command(mavlink.MAV_CMD_NAV_TAKEOFF, nan, nan, nan, nan, nan, nan, nan)
+
+    def set_mode(self, custom_mode: int) -> None:
+        self.command(mavlink.MAV_CMD_DO_SET_MODE, *_px4_mode_params(custom_mode))
+
+    def land(self) -> None:
+        nan = math.nan
+        self.command(mavlink.MAV_CMD_NAV_LAND, 0, 0, 0, nan, nan, nan, nan)
+
+    def send_setpoint(self, setpoint: Setpoint) -> None:
+        tb = self._time_boot_ms()
+        if isinstance(setpoint, LocalNedSetpoint):
+            self._send(self.conn.mav.set_position_target_local_ned_send, tb, self.target_system, 1,
+                       mavlink.MAV_FRAME_LOCAL_NED, POSITION_YAW_TYPE_MASK, setpoint.north_m, setpoint.east_m,
+                       setpoint.down_m, 0, 0, 0, 0, 0, 0, setpoint.yaw_ned_rad, 0)
+        elif isinstance(setpoint, GlobalSetpoint):
+            self._send(self.conn.mav.set_position_target_global_int_send, tb, self.target_system, 1,
+                       mavlink.MAV_FRAME_GLOBAL_INT, POSITION_YAW_TYPE_MASK, int(round(setpoint.lat_deg * 1e7)),
+                       int(round(setpoint.lon_deg * 1e7)), setpoint.alt_amsl_m, 0, 0, 0, 0, 0, 0,
+                       setpoint.yaw_ned_rad, 0)
+        else:
+            raise TypeError(f"not a setpoint: {setpoint!r}")
+
+    def statustext(self, text: str, severity: int = mavlink.MAV_SEVERITY_INFO) -> None:
+        self._send(self.conn.mav.statustext_send, severity, text.encode("utf-8")[:50])
+
+
+def parse_signing_key(text: str) -> bytes:
+    """A signing key from text: 64 hex digits are the key itself, anything else is a passphrase (SHA-256,
+    as MAVProxy's `signing key <passphrase>`)."""
+    import hashlib
+
+    text = text.strip()
+    if len(text) == 64:
+        try:
+            return bytes.fromhex(text)
+        except ValueError:
+            pass
+    if not text:
+        raise LinkError("empty signing key")
+    return hashlib.sha256(text.encode("utf-8")).digest()
+
+
+# ------------------------------------------------------------------------------------------------
+@dataclass
+class FakeVehicle:
+    """An in-memory vehicle in a NED frame about home: flies straight at `speed_m_s` towards the latest
+    setpoint in Offboard, climbs to `takeoff_alt_m` on takeoff. Time runs at `speedup` x wall time.
+
+    Offboard is left for Hold when setpoints stop for `offboard_loss_s` (sim time), as PX4 does.
+    Test hooks: `freeze_telemetry()` (positions stop arriving), `operator_mode(custom_mode)` (a takeover),
+    `is_simulator`, `refuse` (command ids to refuse). `setpoints` records (wall time, setpoint)."""
+
+    home_lat_deg: float = 52.4775
+    home_lon_deg: float = -1.9020
+    home_alt_amsl_m: float = 10.0
+    speed_m_s: float = 10.0
+    climb_m_s: float = 5.0
+    speedup: float = 1.0
+    takeoff_alt_m: float = 2.5
+    is_simulator: bool = True
+    offboard_loss_s: float = 1.0
+    refuse: set[int] = field(default_factory=set)
+    setpoints: list[tuple[float, Setpoint]] = field(default_factory=list)
+    statustexts: list[str] = field(default_factory=list)
+    commands: list[str] = field(default_factory=list)
+
+    def __post_init__(self):
+        from hett_uav.citynav.geo import NedFrame
+
+        self.ned = NedFrame(self.home_lat_deg, self.home_lon_deg, self.home_alt_amsl_m)
+        self._lock = threading.Lock()
+        self._ned = [0.0, 0.0, 0.0]
+        self._yaw = 0.0
+        self._armed = False
+        self._mode = PX4_HOLD
+        self._target: tuple[float, float, float, float] | None = None
+        self._last_wall = time.monotonic()
+        self._sim_s = 0.0
+        self._frozen_at: float | None = None
+        self._frozen: Telemetry | None = None
+        self._last_setpoint_sim_s = -math.inf
+        self._offboard_ready_since: float | None = None
+
+    def _advance(self) -> None:
+        now = time.monotonic()
+        dt = (now - self._last_wall) * self.speedup
+        self._last_wall = now
+        self._sim_s += dt
+        if not self._armed:
+            return
+        if self._mode == PX4_TAKEOFF:
+            goal = (self._ned[0], self._ned[1], -self.takeoff_alt_m, self._yaw)
+        elif self._mode == PX4_OFFBOARD and self._target is not None:
+            if self._sim_s - self._last_setpoint_sim_s > self.offboard_loss_s:
+                self._mode = PX4_HOLD  # offboard loss failsafe, as PX4 with COM_OBL_RC_ACT=5
+                return
+            goal = self._target
+        elif self._mode == PX4_LAND:
+            goal = (self._ned[0], self._ned[1], 0.0, self._yaw)
+        else:
+            return
+        dn, de, dd = goal[0] - self._ned[0], goal[1] - self._ned[1], goal[2] - self._ned[2]
+        h = math.hypot(dn, de)
+        step_h = min(h, self.speed_m_s * dt)
+        if h > 0:
+            self._ned[0] += dn / h * step_h
+            self._ned[1] += de / h * step_h
+        self._ned[2] += max(-self.climb_m_s * dt, min(self.climb_m_s * dt, dd))
+        self._yaw = goal[3]
+        if self._mode == PX4_TAKEOFF and abs(self._ned[2] + self.takeoff_alt_m) < 0.05:
+            self._mode = PX4_HOLD
+        if self._mode == PX4_LAND and self._ned[2] >= -0.01:
+            self._armed = False
+
+    def _snapshot(self) -> Telemetry:
+        lat, lon, alt = self.ned.ned_to_wgs84(*self._ned)
+        return Telemetry(
+            lat_deg=lat, lon_deg=lon, alt_amsl_m=alt, alt_rel_m=-self._ned[2], heading_rad=self._yaw,
+            north_m=self._ned[0], east_m=self._ned[1], down_m=self._ned[2], armed=self._armed,
+            custom_mode=self._mode, landed=self._ned[2] > -0.1, home_lat_deg=self.home_lat_deg,
+            home_lon_deg=self.home_lon_deg, home_alt_amsl_m=self.home_alt_amsl_m, sensors_healthy=True,
+            autopilot=mavlink.MAV_AUTOPILOT_PX4, position_age_s=0.0, heartbeat_age_s=0.0, vehicle_time_s=self._sim_s)
+
+    def telemetry(self) -> Telemetry:
+        with self._lock:
+            self._advance()
+            if self._frozen is not None:
+                age = self._sim_s - self._frozen_at
+                return replace(self._frozen, position_age_s=age, heartbeat_age_s=age, vehicle_time_s=self._sim_s)
+            return self._snapshot()
+
+    def freeze_telemetry(self, frozen: bool = True) -> None:
+        with self._lock:
+            self._advance()
+            self._frozen, self._frozen_at = (self._snapshot(), self._sim_s) if frozen else (None, None)
+
+    def operator_mode(self, custom_mode: int) -> None:
+        with self._lock:
+            self._advance()
+            self._mode = custom_mode
+
+    def wait_ready(self, timeout_s: float = 30.0) -> Telemetry:
+        return self.telemetry()
+
+    def simulator_evidence(self, timeout_s: float = 1.0) -> str | None:
+        return "fake vehicle" if self.is_simulator else None
+
+    def _cmd(self, name: str, cmd_id: int) -> None:
+        self.commands.append(name)
+        if cmd_id in self.refuse:
+            raise LinkError(f"vehicle refused command {cmd_id}: DENIED")
+
+    def set_param(self, name: str, value: float) -> float:
+        self.commands.append(f"param {name}={value:g}")
+        if name == "MIS_TAKEOFF_ALT":
+            self.takeoff_alt_m = float(value)
+        return float(value)
+
+    def arm(self) -> None:
+        self._cmd("arm", mavlink.MAV_CMD_COMPONENT_ARM_DISARM)
+        with self._lock:
+            self._advance()
+            self._armed = True
+
+    def takeoff(self) -> None:
+        self._cmd("takeoff", mavlink.MAV_CMD_NAV_TAKEOFF)
+        with self._lock:
+            if not self._armed:
+                raise LinkError("vehicle refused command 22: not armed")
+            self._advance()
+            self._mode = PX4_TAKEOFF
+
+    def set_mode(self, custom_mode: int) -> None:
+        self._cmd(f"mode {mode_name(custom_mode)}", mavlink.MAV_CMD_DO_SET_MODE)
+        with self._lock:
+            self._advance()
+            if custom_mode == PX4_OFFBOARD and self._sim_s - self._last_setpoint_sim_s > 0.5:
+                raise LinkError("vehicle refused command 176: no offboard setpoints streaming")
+            self._mode = custom_mode
+
+    def land(self) -> None:
+        self._cmd("land", mavlink.MAV_CMD_NAV_LAND)
+        with self._lock:
+            self._advance()
+            self._mode = PX4_LAND
+
+    def send_setpoint(self, setpoint: Setpoint) -> None:
+        with self._lock:
+            self._advance()
+            self.setpoints.append((time.monotonic(), setpoint))
+            self._last_setpoint_sim_s = self._sim_s
+            if isinstance(setpoint, GlobalSetpoint):
+                n, e, d = self.ned.wgs84_to_ned(setpoint.lat_deg, setpoint.lon_deg, setpoint.alt_amsl_m)
+            else:
+                n, e, d = setpoint.north_m, setpoint.east_m, setpoint.down_m
+            self._target = (n, e, d, setpoint.yaw_ned_rad)
+
+    def statustext(self, text: str, severity: int = mavlink.MAV_SEVERITY_INFO) -> None:
+        self.statustexts.append(text)
+
+    def close(self) -> None:
+        pass

@@ -1,0 +1,538 @@
+"""Scripted missions: one YAML file per mission, flown closed loop and checked against its expectations.
+
+    name: merton-hall-typo            # optional, default: the file name
+    map: tinytown_block_1             # optional, default: the data root's default map
+    start: [1120, 2120, 0.0]          # optional x, y, yaw_rad in xy_map (default: the map centre)
+    instruction: "fly to the merton hal"
+    episode: val_seen:0               # instead of map/start/instruction: a dataset episode (or "demo");
+                                      # reach_within_m then scores against the episode's target
+    policy: hett                      # hett (default) or scripted (NOT HETT: tests the loop only)
+    speedup: 10                       # sim seconds per wall second (default 10)
+    on_arrival: hold                  # hold or land
+    setpoint_frame: local_ned         # local_ned (default) or global_int
+    timeout_s: 240                    # wall seconds before the mission is failed and everything killed
+    expect:
+      reach_within_m: 20              # the final position within this of the target (2-D)
+      target_xy: [1175, 2175]         # ... the target, or
+      target_landmark: Merton Hall    # ... a landmark whose footprint centroid is the target
+      refuse_to_start: true           # the agent must exit non-zero and the vehicle never arm
+      operator_takeover_at_step: 2    # the runner, as operator, switches to Hold at that decision;
+                                      # the agent must report the takeover and stop commanding
+      watched_by_mavproxy: true       # a MAVProxy on the GCS port must see the agent's STATUSTEXT
+
+`{landmark:N}` in `instruction` or `expect.target_landmark` stands for the N-th named landmark of the map
+(by object id, duplicates merged), so built-in missions survive a regenerated city with other names.
+
+A wrong field is a MissionError naming the file and the field. The runner (`run_mission`) starts the agent
+(`hett-uav fly`) as a child process, which starts the vehicle as its own child: three processes, loopback
+ports chosen by the OS, all of them stopped at the end.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import re
+
+from hett_uav.errors import FormatError
+
+_PLACEHOLDER = re.compile(r"\{landmark:(\d+)\}")
+
+TOP_FIELDS = {"name", "map", "start", "instruction", "episode", "policy", "speedup", "on_arrival", "timeout_s", "expect",
+              "description", "checkpoint", "setpoint_frame"}
+EXPECT_FIELDS = {"reach_within_m", "target_xy", "target_landmark", "refuse_to_start", "operator_takeover_at_step",
+                 "watched_by_mavproxy", "outcome"}
+OUTCOMES = ("arrived", "operator_takeover", "telemetry_lost", "camera_lost", "step_limit")
+
+
+class MissionError(FormatError):
+    """A mission file that does not follow the schema: names the file and the field."""
+
+    def __init__(self, path, field: str | None, problem: str):
+        super().__init__(path, None, field, problem)
+
+
+@dataclass
+class Expect:
+    reach_within_m: float | None = None
+    target_xy: tuple[float, float] | None = None
+    target_landmark: str | None = None
+    refuse_to_start: bool = False
+    operator_takeover_at_step: int | None = None
+    watched_by_mavproxy: bool = False
+    outcome: str | None = None
+
+
+@dataclass
+class Mission:
+    path: Path
+    name: str
+    instruction: str | None
+    episode: str | None = None
+    map: str | None = None
+    start: tuple[float, float, float] | None = None
+    policy: str = "hett"
+    checkpoint: str | None = None
+    speedup: float = 10.0
+    on_arrival: str = "hold"
+    setpoint_frame: str = "local_ned"
+    timeout_s: float = 240.0
+    description: str = ""
+    expect: Expect = field(default_factory=Expect)
+
+
+def _number(path, fld, v, positive=False, integer=False):
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+        raise MissionError(path, fld, f"expected a number, got {v!r}")
+    if integer and int(v) != v:
+        raise MissionError(path, fld, f"expected an integer, got {v!r}")
+    if positive and not v > 0:
+        raise MissionError(path, fld, f"must be > 0, got {v!r}")
+    return int(v) if integer else float(v)
+
+
+def _vector(path, fld, v, n):
+    if not isinstance(v, (list, tuple)) or len(v) != n:
+        raise MissionError(path, fld, f"expected a list of {n} numbers, got {v!r}")
+    return tuple(_number(path, f"{fld}[{i}]", x) for i, x in enumerate(v))
+
+
+def _string(path, fld, v):
+    if not isinstance(v, str) or not v.strip():
+        raise MissionError(path, fld, f"expected a non-empty string, got {v!r}")
+    return v.strip()
+
+
+def _bool(path, fld, v):
+    if not isinstance(v, bool):
+        raise MissionError(path, fld, f"expected true or false, got {v!r}")
+    return v
+
+
+def load_mission(path: str | Path) -> Mission:
+    """Read and validate one mission file."""
+    import yaml
+
+    path = Path(path)
+    try:
+        raw = yaml.safe_load(path.read_text(encoding="utf-8"))
+    except OSError as exc:
+        raise MissionError(path, None, f"cannot read: {exc}") from None
+    except yaml.YAMLError as exc:
+        raise MissionError(path, None, f"not valid YAML: {exc}") from None
+    if not isinstance(raw, dict):
+        raise MissionError(path, None, "expected a mapping of mission fields")
+    unknown = sorted(set(raw) - TOP_FIELDS)
+    if unknown:
+        raise MissionError(path, unknown[0], f"unknown field; known fields: {', '.join(sorted(TOP_FIELDS))}")
+    if "instruction" not in raw and "episode" not in raw:
+        raise MissionError(path, "instruction", "missing (give an instruction or an episode)")
+    m = Mission(path=path, name=_string(path, "name", raw["name"]) if "name" in raw else path.stem,
+                instruction=_string(path, "instruction", raw["instruction"]) if "instruction" in raw else None)
+    if "episode" in raw:
+        ep = _string(path, "episode", raw["episode"])
+        split, sep, n = ep.partition(":")
+        if ep != "demo" and not (sep and split and n.isdigit()):
+            raise MissionError(path, "episode", f"expected SPLIT:N (e.g. val_seen:0) or demo, got {ep!r}")
+        m.episode = ep
+    if "map" in raw:
+        m.map = _string(path, "map", raw["map"])
+    if "start" in raw:
+        m.start = _vector(path, "start", raw["start"], 3)
+    if "policy" in raw:
+        if raw["policy"] not in ("hett", "scripted"):
+            raise MissionError(path, "policy", f"expected hett or scripted, got {raw['policy']!r}")
+        m.policy = raw["policy"]
+    if "checkpoint" in raw:
+        m.checkpoint = _string(path, "checkpoint", raw["checkpoint"])
+    if "speedup" in raw:
+        m.speedup = _number(path, "speedup", raw["speedup"], positive=True)
+    if "on_arrival" in raw:
+        if raw["on_arrival"] not in ("hold", "land"):
+            raise MissionError(path, "on_arrival", f"expected hold or land, got {raw['on_arrival']!r}")
+        m.on_arrival = raw["on_arrival"]
+    if "setpoint_frame" in raw:
+        if raw["setpoint_frame"] not in ("local_ned", "global_int"):
+            raise MissionError(path, "setpoint_frame", f"expected local_ned or global_int, got {raw['setpoint_frame']!r}")
+        m.setpoint_frame = raw["setpoint_frame"]
+    if "timeout_s" in raw:
+        m.timeout_s = _number(path, "timeout_s", raw["timeout_s"], positive=True)
+    if "description" in raw:
+        m.description = _string(path, "description", raw["description"])
+    ex = raw.get("expect", {})
+    if not isinstance(ex, dict):
+        raise MissionError(path, "expect", "expected a mapping of expectations")
+    unknown = sorted(set(ex) - EXPECT_FIELDS)
+    if unknown:
+        raise MissionError(path, f"expect.{unknown[0]}", f"unknown expectation; known: {', '.join(sorted(EXPECT_FIELDS))}")
+    e = m.expect
+    if "reach_within_m" in ex:
+        e.reach_within_m = _number(path, "expect.reach_within_m", ex["reach_within_m"], positive=True)
+    if "target_xy" in ex:
+        e.target_xy = _vector(path, "expect.target_xy", ex["target_xy"], 2)
+    if "target_landmark" in ex:
+        e.target_landmark = _string(path, "expect.target_landmark", ex["target_landmark"])
+    if "refuse_to_start" in ex:
+        e.refuse_to_start = _bool(path, "expect.refuse_to_start", ex["refuse_to_start"])
+    if "operator_takeover_at_step" in ex:
+        v = _number(path, "expect.operator_takeover_at_step", ex["operator_takeover_at_step"], integer=True)
+        if v < 0:
+            raise MissionError(path, "expect.operator_takeover_at_step", f"must be >= 0, got {v}")
+        e.operator_takeover_at_step = v
+    if "watched_by_mavproxy" in ex:
+        e.watched_by_mavproxy = _bool(path, "expect.watched_by_mavproxy", ex["watched_by_mavproxy"])
+    if "outcome" in ex:
+        if ex["outcome"] not in OUTCOMES:
+            raise MissionError(path, "expect.outcome", f"expected one of {', '.join(OUTCOMES)}, got {ex['outcome']!r}")
+        e.outcome = ex["outcome"]
+    if e.target_xy is not None and e.target_landmark is not None:
+        raise MissionError(path, "expect.target_xy", "give expect.target_xy or expect.target_landmark, not both")
+    if e.reach_within_m is not None and e.target_xy is None and e.target_landmark is None and m.episode is None:
+        raise MissionError(path, "expect.reach_within_m",
+                           "needs a target: expect.target_xy, expect.target_landmark, or an episode")
+    if (e.target_xy is not None or e.target_landmark is not None) and e.reach_within_m is None:
+        raise MissionError(path, "expect.reach_within_m", "a target without reach_within_m checks nothing")
+    if e.refuse_to_start and (e.reach_within_m is not None or e.operator_takeover_at_step is not None):
+        raise MissionError(path, "expect.refuse_to_start", "a refused mission cannot also reach a target or be taken over")
+    return m
+
+
+def resolve_landmarks(m: Mission, data_root: str | Path) -> Mission:
+    """A copy of `m` with every `{landmark:N}` replaced by the N-th named landmark of its map."""
+    import dataclasses
+
+    if not any(_PLACEHOLDER.search(t or "") for t in (m.instruction, m.expect.target_landmark)):
+        return m
+    from hett_uav.citynav import cache
+    from hett_uav.citynav.formats import load_objects
+    from hett_uav.citynav.layout import DataRoot
+    from hett_uav.onboard.grounding import landmarks_of
+
+    name = m.map or cache.default_map_name(data_root)
+    names = [o.name for o in landmarks_of(load_objects(DataRoot(data_root).objects_path).get(name, {}))]
+
+    def sub(text: str | None, fld: str) -> str | None:
+        if text is None:
+            return None
+
+        def one(match):
+            i = int(match.group(1))
+            if i >= len(names):
+                raise MissionError(m.path, fld, f"{match.group(0)}: {name} has only {len(names)} named landmarks")
+            return names[i]
+
+        return _PLACEHOLDER.sub(one, text)
+
+    expect = dataclasses.replace(m.expect, target_landmark=sub(m.expect.target_landmark, "expect.target_landmark"))
+    return dataclasses.replace(m, instruction=sub(m.instruction, "instruction"), expect=expect)
+
+
+def collect_missions(target: str | Path) -> list[Mission]:
+    """One file, or every *.yaml / *.yml in a folder (sorted); every file is validated before any flies."""
+    target = Path(target)
+    if target.is_dir():
+        files = sorted([*target.glob("*.yaml"), *target.glob("*.yml")])
+        if not files:
+            raise MissionError(target, None, "no *.yaml mission files in this folder")
+    elif target.exists():
+        files = [target]
+    else:
+        raise MissionError(target, None, "no such mission file or folder")
+    return [load_mission(f) for f in files]
+
+
+# ------------------------------------------------------------------------------------------------
+@dataclass
+class MissionResult:
+    name: str
+    passed: bool
+    outcome: str
+    reasons: list[str]
+    steps: int | None = None
+    ne_m: float | None = None
+    sim_time_s: float | None = None
+    wall_time_s: float = 0.0
+    speedup: float | None = None
+    exit_code: int | None = None
+    log_dir: str = ""
+
+
+class GcsObserver:
+    """The runner's ground station: listens where telemetry goes, records armed/mode/STATUSTEXT, and can
+    send the operator's mode change."""
+
+    def __init__(self, port: int):
+        os.environ.setdefault("MAVLINK20", "1")
+        from pymavlink import mavutil
+
+        self.mavutil = mavutil
+        self.conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=255, source_component=190)
+        self.port = self.conn.port.getsockname()[1]
+        self.ever_armed = False
+        self.modes: list[int] = []
+        self.statustexts: list[tuple[int, int, str]] = []  # (sysid, compid, text)
+        self.companion_seen = False
+        self.heartbeats = 0
+        self._stop = threading.Event()
+        self._t = threading.Thread(target=self._run, daemon=True, name="gcs-observer")
+        self._t.start()
+
+    def _run(self) -> None:
+        mav = self.mavutil.mavlink
+        last_hb = 0.0
+        while not self._stop.is_set():
+            now = time.monotonic()
+            if now - last_hb > 0.2:
+                last_hb = now
+                try:
+                    self.conn.mav.heartbeat_send(mav.MAV_TYPE_GCS, mav.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+                except OSError:
+                    pass
+            try:
+                msg = self.conn.recv_match(blocking=True, timeout=0.05)
+            except OSError:
+                continue
+            if msg is None:
+                continue
+            kind = msg.get_type()
+            if kind == "HEARTBEAT":
+                if msg.get_srcComponent() == 191:
+                    self.companion_seen = True
+                elif msg.get_srcComponent() == 1:
+                    self.heartbeats += 1
+                    if msg.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED:
+                        self.ever_armed = True
+                    if not self.modes or self.modes[-1] != msg.custom_mode:
+                        self.modes.append(int(msg.custom_mode))
+            elif kind == "STATUSTEXT":
+                text = msg.text if isinstance(msg.text, str) else msg.text.decode(errors="replace")
+                self.statustexts.append((msg.get_srcSystem(), msg.get_srcComponent(), text.rstrip("\x00")))
+
+    def set_hold(self) -> None:
+        mav = self.mavutil.mavlink
+        for _ in range(3):
+            self.conn.mav.command_long_send(1, 1, mav.MAV_CMD_DO_SET_MODE, 0, 1, 4, 3, 0, 0, 0, 0)
+            time.sleep(0.02)
+
+    def close(self) -> None:
+        self._stop.set()
+        self._t.join(timeout=2)
+        self.conn.close()
+
+
+def _free_udp_port() -> int:
+    from hett_uav.onboard.simproc import free_udp_port
+
+    return free_udp_port()
+
+
+def _target_of(m: Mission, data_root: Path, map_name: str | None) -> tuple[float, float] | None:
+    e = m.expect
+    if e.target_xy is not None:
+        return e.target_xy
+    if e.target_landmark is None:
+        return None
+    from hett_uav.citynav import cache
+    from hett_uav.citynav.formats import load_objects
+    from hett_uav.citynav.layout import DataRoot
+    from hett_uav.onboard.grounding import landmarks_of, normalise
+    from hett_uav.onboard.scripted import polygon_centroid
+
+    name = map_name or cache.default_map_name(data_root)
+    objs = load_objects(DataRoot(data_root).objects_path).get(name, {})
+    for obj in landmarks_of(objs):
+        if normalise(obj.name) == normalise(e.target_landmark):
+            return polygon_centroid(obj.contour)
+    raise MissionError(m.path, "expect.target_landmark", f"no landmark named {e.target_landmark!r} on {name}")
+
+
+def _kill_group(proc: subprocess.Popen) -> None:
+    if proc.poll() is None:
+        try:
+            os.killpg(proc.pid, signal.SIGTERM)
+            proc.wait(5)
+        except (ProcessLookupError, subprocess.TimeoutExpired):
+            try:
+                os.killpg(proc.pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+            proc.wait(5)
+
+
+def run_mission(m: Mission, data_root: str | Path | None, work_dir: str | Path) -> MissionResult:
+    """Fly one mission closed loop and check its expectations."""
+    from hett_uav.citynav import cache
+    from hett_uav.onboard.logs import read_jsonl
+
+    root = cache.ensure_data(data_root)
+    m = resolve_landmarks(m, root)
+    work = Path(work_dir) / m.name
+    if work.exists():
+        shutil.rmtree(work)
+    work.mkdir(parents=True)
+    target = _target_of(m, root, m.map)
+    gcs = GcsObserver(0)
+    mavproxy = None
+    obs_port = gcs.port
+    wall0 = time.monotonic()
+    reasons: list[str] = []
+    try:
+        if m.expect.watched_by_mavproxy:
+            exe = shutil.which("mavproxy.py") or str(Path(sys.executable).parent / "mavproxy.py")
+            if not Path(exe).exists():
+                raise MissionError(m.path, "expect.watched_by_mavproxy", "mavproxy.py is not installed")
+            vehicle_gcs_port = _free_udp_port()
+            mp_log = open(work / "mavproxy.out", "wb")
+            mavproxy = subprocess.Popen(
+                [sys.executable, exe, f"--master=udpin:127.0.0.1:{vehicle_gcs_port}", f"--out=udp:127.0.0.1:{obs_port}",
+                 "--daemon", "--nowait", "--cmd=set param_ftp false", f"--state-basedir={work}"],
+                stdin=subprocess.PIPE, stdout=mp_log, stderr=subprocess.STDOUT, cwd=work, start_new_session=True)
+            mp_log.close()
+        else:
+            vehicle_gcs_port = obs_port
+        cmd = [sys.executable, "-m", "hett_uav.cli", "fly", "--data", str(root), "--speedup", repr(m.speedup), "--gcs-port", str(vehicle_gcs_port), "--json", "--log-dir", str(work / "logs"),
+               "--policy", m.policy, "--on-arrival", m.on_arrival, "--setpoint-frame", m.setpoint_frame]
+        if m.instruction:
+            cmd += ["--instruction", m.instruction]
+        if m.episode:
+            cmd += ["--episode", m.episode]
+        if m.map:
+            cmd += ["--map", m.map]
+        if m.start:
+            cmd += ["--start", ",".join(repr(v) for v in m.start)]
+        if m.checkpoint:
+            cmd += ["--checkpoint", m.checkpoint]
+        agent_out = open(work / "agent.out", "wb")
+        agent = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=agent_out, start_new_session=True)
+        agent_out.close()
+        stdout_lines: list[bytes] = []
+        reader = threading.Thread(target=lambda: stdout_lines.extend(agent.stdout), daemon=True)
+        reader.start()
+        took_over_at = None
+        decisions_path = work / "logs" / "decisions.jsonl"
+        deadline = wall0 + m.timeout_s
+        while agent.poll() is None and time.monotonic() < deadline:
+            n = m.expect.operator_takeover_at_step
+            if n is not None and took_over_at is None and decisions_path.exists():
+                steps = [r for r in read_jsonl(decisions_path) if r.get("kind") == "decision"]
+                if len(steps) > n:
+                    gcs.set_hold()
+                    took_over_at = time.monotonic()
+            time.sleep(0.02)
+        if agent.poll() is None:
+            reasons.append(f"agent still running after {m.timeout_s:g} s: killed")
+            _kill_group(agent)
+        reader.join(timeout=5)
+        agent.stdout.close()
+        time.sleep(0.3)  # let the last STATUSTEXT / heartbeats arrive
+    finally:
+        gcs.close()
+        if mavproxy is not None:
+            _kill_group(mavproxy)
+    wall = time.monotonic() - wall0
+    summary: dict[str, Any] = {}
+    for line in reversed(stdout_lines):
+        try:
+            summary = json.loads(line)
+            break
+        except ValueError:
+            continue
+    (work / "agent.stdout").write_bytes(b"".join(stdout_lines))
+    code = agent.returncode
+    outcome = summary.get("outcome", "refused" if code == 2 else f"exit {code}")
+    e = m.expect
+    ne = None
+    if e.refuse_to_start:
+        if code != 2:
+            reasons.append(f"expected a refusal (exit 2), got exit {code}")
+        if gcs.ever_armed:
+            reasons.append("the vehicle armed although the mission had to be refused")
+    else:
+        if not summary:
+            reasons.append(f"agent printed no JSON summary (exit {code}); see {work / 'agent.out'}")
+        want = e.outcome or ("operator_takeover" if e.operator_takeover_at_step is not None else "arrived")
+        if summary and outcome != want:
+            reasons.append(f"outcome {outcome}, expected {want}")
+        if e.operator_takeover_at_step is not None:
+            if took_over_at is None:
+                reasons.append(f"the flight never reached step {e.operator_takeover_at_step}")
+            else:
+                late = _setpoints_after_takeover(work / "logs" / "flight.tlog", gcs)
+                if late:
+                    reasons.append(late)
+        if target is not None and summary.get("final_xy_map"):
+            fx, fy = summary["final_xy_map"][:2]
+            ne = math.hypot(fx - target[0], fy - target[1])
+        elif summary.get("ne_m") is not None:
+            ne = float(summary["ne_m"])
+        if e.reach_within_m is not None:
+            if ne is None:
+                reasons.append("no final position or target to check reach_within_m against")
+            elif ne > e.reach_within_m:
+                reasons.append(f"ended {ne:.1f} m from the target (allowed {e.reach_within_m:g} m)")
+        if e.watched_by_mavproxy:
+            agent_texts = [t for s, c, t in gcs.statustexts if c == 191]
+            if not agent_texts:
+                reasons.append("MAVProxy on the GCS port forwarded no STATUSTEXT from the agent (component 191)")
+            if not gcs.heartbeats:
+                reasons.append("MAVProxy on the GCS port forwarded no vehicle heartbeat")
+    return MissionResult(m.name, not reasons, outcome, reasons, summary.get("steps"), ne, summary.get("sim_time_s"),
+                         wall, summary.get("speedup"), code, str(work))
+
+
+def _setpoints_after_takeover(tlog: Path, gcs: GcsObserver) -> str | None:
+    """The agent must stop commanding once the vehicle reports a mode other than Offboard: count the
+    setpoints it sent after the first vehicle heartbeat that showed the operator's Hold."""
+    os.environ.setdefault("MAVLINK20", "1")
+    from pymavlink import mavutil
+
+    if not tlog.exists():
+        return "no flight.tlog to check the takeover"
+    log = mavutil.mavlink_connection(str(tlog))
+    offboard_seen = hold_seen = False
+    after = 0
+    while True:
+        msg = log.recv_match()
+        if msg is None:
+            break
+        kind = msg.get_type()
+        if kind == "HEARTBEAT" and msg.get_srcComponent() == 1:
+            if msg.custom_mode == 6 << 16:
+                offboard_seen = True
+            elif offboard_seen and msg.custom_mode == (4 << 16 | 3 << 24):
+                hold_seen = True
+        elif kind.startswith("SET_POSITION_TARGET") and hold_seen:
+            after += 1
+    log.close()
+    if not hold_seen:
+        return "the vehicle never reported the operator's Hold"
+    # setpoints already queued in the streamer when the Hold heartbeat arrived: at most a couple
+    return f"the agent sent {after} setpoints after the vehicle reported Hold" if after > 3 else None
+
+
+def format_table(results: list[MissionResult]) -> str:
+    head = ["mission", "result", "outcome", "steps", "NE m", "sim s", "wall s", "x real time"]
+    rows = []
+    for r in results:
+        ratio = (r.sim_time_s / r.wall_time_s) if r.sim_time_s and r.wall_time_s else None
+        rows.append([r.name, "PASS" if r.passed else "FAIL", r.outcome, "" if r.steps is None else str(r.steps),
+                     "" if r.ne_m is None else f"{r.ne_m:.1f}", "" if r.sim_time_s is None else f"{r.sim_time_s:.1f}",
+                     f"{r.wall_time_s:.1f}", "" if ratio is None else f"{ratio:.1f}"])
+    widths = [max(len(h), *(len(row[i]) for row in rows)) if rows else len(h) for i, h in enumerate(head)]
+    lines = ["  ".join(h.ljust(w) for h, w in zip(head, widths)), "  ".join("-" * w for w in widths)]
+    lines += ["  ".join(c.ljust(w) for c, w in zip(row, widths)) for row in rows]
+    for r in results:
+        for why in r.reasons:
+            lines.append(f"{r.name}: {why}")
+    return "\n".join(lines)

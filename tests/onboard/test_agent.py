@@ -1,0 +1,167 @@
+import threading
+import time
+
+import pytest
+
+from hett_uav.onboard.agent import Agent, AgentConfig
+from hett_uav.onboard.link import PX4_HOLD, LocalNedSetpoint
+from hett_uav.onboard.safety import RealVehicleError
+from hett_uav.onboard.scripted import ScriptedPolicy
+from hett_uav.policy.frame import NavFrame
+
+from conftest import GROUND_M
+
+SQUARE = [[(250.0, 250.0), (270.0, 250.0), (270.0, 270.0), (250.0, 270.0)]]
+FRAME = NavFrame(0.0, 400.0, GROUND_M)
+
+
+class SlowPolicy(ScriptedPolicy):
+    def __init__(self, delay_wall_s=0.0, on_step=None, **kw):
+        super().__init__(**kw)
+        self.delay_wall_s, self.on_step = delay_wall_s, on_step
+
+    def step(self, observation, pose):
+        if self.on_step is not None:
+            self.on_step(self.calls)
+        time.sleep(self.delay_wall_s)
+        return super().step(observation, pose)
+
+
+def make_agent(vehicle, camera, geo, limits, policy=None, **cfg):
+    lines = []
+    agent = Agent(vehicle, camera, policy or ScriptedPolicy(), geo, limits, GROUND_M,
+                  config=AgentConfig(policy_name="test", **cfg), print_fn=lines.append)
+    return agent, lines
+
+
+def test_flies_to_the_goal_and_holds(vehicle, camera, geo, limits):
+    agent, lines = make_agent(vehicle, camera, geo, limits)
+    r = agent.fly("to the square", SQUARE, FRAME)
+    assert r.outcome == "arrived"
+    assert vehicle.commands[:3] == ["param MIS_TAKEOFF_ALT=50", "arm", "takeoff"]
+    assert vehicle.commands[-2:] == ["mode OFFBOARD", "mode HOLD"]
+    x, y, z = r.final_xy_map
+    assert abs(x - 260.0) < 5 and abs(y - 260.0) < 5 and z == pytest.approx(GROUND_M + 50.0, abs=1.0)
+    assert [d["stage"] for d in r.decisions][-1] == "stop"
+    assert all(d["step_distance_m"] <= 50.0 + 1e-6 for d in r.decisions)
+    assert sum(l.startswith("step ") for l in lines) == len(r.decisions)
+    assert any("stage coarse" in t for t in vehicle.statustexts)
+
+
+def test_lands_on_arrival_when_asked(vehicle, camera, geo, limits):
+    agent, _ = make_agent(vehicle, camera, geo, limits, on_arrival="land")
+    r = agent.fly("to the square", SQUARE, FRAME)
+    assert r.outcome == "arrived" and vehicle.commands[-1] == "land"
+    assert not vehicle.telemetry().armed
+
+
+def test_goal_outside_the_map_is_clamped(vehicle, camera, geo, limits):
+    policy = ScriptedPolicy(goal_xy_map=(900.0, 260.0), max_steps=12)
+    agent, _ = make_agent(vehicle, camera, geo, limits, policy=policy)
+    agent.fly("off the map", SQUARE, FRAME)
+    assert any(d["clamped"] for d in agent.result.decisions)
+    for _, sp in vehicle.setpoints:
+        x, y, z = vehicle_xy(vehicle, geo, sp)
+        assert limits.contains(x, y, z)
+
+
+def vehicle_xy(vehicle, geo, sp):
+    lat, lon, alt = vehicle.ned.ned_to_wgs84(sp.north_m, sp.east_m, sp.down_m)
+    return geo.wgs84_to_xy(lat, lon, alt)
+
+
+def test_operator_takeover_stops_commanding(vehicle, camera, geo, limits):
+    def take_over(step):
+        if step == 2:
+            threading.Timer(0.01, vehicle.operator_mode, args=(PX4_HOLD,)).start()
+
+    agent, lines = make_agent(vehicle, camera, geo, limits, policy=SlowPolicy(0.05, take_over))
+    r = agent.fly("to the square", SQUARE, FRAME)
+    assert r.outcome == "operator_takeover" and "HOLD" in r.detail
+    n = len(vehicle.setpoints)
+    time.sleep(0.1)
+    assert len(vehicle.setpoints) == n
+    assert "mode HOLD" not in vehicle.commands  # the agent did not command anything after the takeover
+    assert any("operator took control" in t for t in vehicle.statustexts)
+
+
+def test_stale_telemetry_holds_then_resumes(vehicle, camera, geo, limits):
+    frozen = {}
+
+    def unfreeze():
+        frozen["off"] = time.monotonic()
+        vehicle.freeze_telemetry(False)
+
+    calls = []
+
+    def freeze(step):
+        calls.append(time.monotonic())
+        if step == 1 and not frozen:
+            frozen["on"] = time.monotonic()
+            vehicle.freeze_telemetry(True)
+            frozen["ned"] = (vehicle._frozen.north_m, vehicle._frozen.east_m)
+            threading.Timer(0.3, unfreeze).start()  # 6 s sim at 20x
+
+    agent, lines = make_agent(vehicle, camera, geo, limits, policy=SlowPolicy(0.0, freeze))
+    r = agent.fly("to the square", SQUARE, FRAME)
+    assert r.outcome == "arrived" and r.holds >= 1
+    assert any("holding: position telemetry" in l for l in lines)
+    # once the telemetry was 1 s (sim) old, only the last fresh position went out until it came back
+    t_held = frozen["on"] + 1.5 / vehicle.speedup
+    held = [sp for t, sp in vehicle.setpoints if t_held <= t < frozen["off"] - 0.01]
+    assert len(held) > 10
+    assert {(round(sp.north_m, 2), round(sp.east_m, 2)) for sp in held} == {tuple(round(v, 2) for v in frozen["ned"])}
+    assert not [t for t in calls if frozen["on"] < t < frozen["off"]]  # no decision while stale
+
+
+def test_stale_frames_are_retaken_not_decided_on(vehicle, camera, geo, limits):
+    camera.stale_for = 2
+    agent, lines = make_agent(vehicle, camera, geo, limits)
+    r = agent.fly("to the square", SQUARE, FRAME)
+    assert r.outcome == "arrived"
+    assert camera.captures == len(r.decisions) + 2
+    assert sum("stale frame" in l for l in lines) == 2
+
+
+def test_camera_that_never_answers_ends_in_hold(vehicle, camera, geo, limits):
+    def broken(timeout_s=5.0):
+        raise TimeoutError("no frame")
+
+    camera.capture = broken
+    agent, _ = make_agent(vehicle, camera, geo, limits, max_frame_attempts=3)
+    r = agent.fly("to the square", SQUARE, FRAME)
+    assert r.outcome == "camera_lost" and r.steps == 0
+    assert vehicle.commands[-1] == "mode HOLD"
+
+
+def test_real_vehicle_is_never_armed(vehicle, camera, geo, limits):
+    vehicle.is_simulator = False
+    agent, _ = make_agent(vehicle, camera, geo, limits)
+    with pytest.raises(RealVehicleError):
+        agent.fly("to the square", SQUARE, FRAME)
+    assert "arm" not in vehicle.commands and not vehicle.setpoints
+
+
+def test_link_lost_for_good_lands_when_configured(vehicle, camera, geo, limits):
+    def freeze(step):
+        if step == 1:
+            vehicle.freeze_telemetry(True)
+
+    agent, lines = make_agent(vehicle, camera, geo, limits, policy=SlowPolicy(0.0, freeze), stale_give_up_s=5.0,
+                              on_link_loss="land")
+    r = agent.fly("to the square", SQUARE, FRAME)
+    assert r.outcome == "telemetry_lost"
+    assert vehicle.commands[-1] == "land"
+
+
+def test_error_mid_flight_leaves_the_vehicle_holding(vehicle, camera, geo, limits):
+    class Broken(ScriptedPolicy):
+        def step(self, observation, pose):
+            if self.calls == 1:
+                raise RuntimeError("network exploded")
+            return super().step(observation, pose)
+
+    agent, _ = make_agent(vehicle, camera, geo, limits, policy=Broken())
+    with pytest.raises(RuntimeError, match="exploded"):
+        agent.fly("to the square", SQUARE, FRAME)
+    assert vehicle.commands[-1] == "mode HOLD" and not agent.streamer.running

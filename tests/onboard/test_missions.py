@@ -1,0 +1,68 @@
+from pathlib import Path
+
+import pytest
+
+from hett_uav.onboard.missions import MissionError, collect_missions, load_mission
+
+HERE = Path(__file__).parent
+
+
+def write(tmp_path, text, name="m.yaml"):
+    p = tmp_path / name
+    p.write_text(text)
+    return p
+
+
+def test_shipped_test_missions_validate():
+    ms = collect_missions(HERE / "missions")
+    assert {m.name for m in ms} >= {"reach_merton_hall", "refuse_unknown_landmark", "operator_takeover",
+                                    "watched_by_mavproxy"}
+
+
+def test_repo_missions_validate():
+    folder = HERE.parents[1] / "missions"
+    if not any(folder.glob("*.yaml")):
+        pytest.skip("no built-in missions yet")
+    assert collect_missions(folder)
+
+
+def test_a_full_mission(tmp_path):
+    m = load_mission(write(tmp_path, """
+name: x
+map: a_block_1
+start: [1, 2, 0.5]
+instruction: go to the hall
+speedup: 4
+expect: {reach_within_m: 15, target_xy: [3, 4]}
+"""))
+    assert m.start == (1.0, 2.0, 0.5) and m.expect.reach_within_m == 15.0 and m.expect.target_xy == (3.0, 4.0)
+
+
+@pytest.mark.parametrize("text, field", [
+    ("instruction: x\nspeeedup: 3\n", "speeedup"),
+    ("instruction: x\nstart: [1, 2]\n", "start"),
+    ("instruction: x\nstart: [1, two, 3]\n", "start[1]"),
+    ("instruction: x\nspeedup: -1\n", "speedup"),
+    ("instruction: ''\n", "instruction"),
+    ("map: a_block_1\n", "instruction"),
+    ("instruction: x\nexpect: {reach_within: 3}\n", "expect.reach_within"),
+    ("instruction: x\nexpect: {reach_within_m: 3}\n", "expect.reach_within_m"),
+    ("instruction: x\nexpect: {refuse_to_start: yes please}\n", "expect.refuse_to_start"),
+    ("instruction: x\nexpect: {operator_takeover_at_step: 1.5}\n", "expect.operator_takeover_at_step"),
+    ("instruction: x\npolicy: magic\n", "policy"),
+])
+def test_wrong_field_is_named(tmp_path, text, field):
+    p = write(tmp_path, text)
+    with pytest.raises(MissionError) as info:
+        load_mission(p)
+    assert str(p) in str(info.value) and f"field '{field}'" in str(info.value)
+
+
+def test_bad_yaml_and_missing_paths(tmp_path):
+    with pytest.raises(MissionError, match="not valid YAML"):
+        load_mission(write(tmp_path, "instruction: [unclosed\n"))
+    with pytest.raises(MissionError, match="no such mission"):
+        collect_missions(tmp_path / "nope.yaml")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(MissionError, match="no \\*.yaml"):
+        collect_missions(tmp_path / "empty")

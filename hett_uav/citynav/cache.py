@@ -26,8 +26,21 @@ def cache_dir() -> Path:
     return Path(xdg) / "hett-uav" if xdg else Path.home() / ".cache" / "hett-uav"
 
 
+def generator_fingerprint() -> str:
+    """A digest of the generator's source: a changed generator never reuses a city cached by an older one."""
+    import hashlib
+    from importlib import resources
+
+    digest = hashlib.sha256()
+    pkg = resources.files("hett_uav.citynav.synth")
+    for name in sorted(p.name for p in pkg.iterdir() if p.name.endswith(".py")):
+        digest.update(name.encode())
+        digest.update(pkg.joinpath(name).read_bytes().replace(b"\r\n", b"\n"))
+    return digest.hexdigest()[:12]
+
+
 def default_data_root() -> Path:
-    return cache_dir() / f"synth-{SYNTH_VERSION}-seed{DEFAULT_SEED}"
+    return cache_dir() / f"synth-{SYNTH_VERSION}-seed{DEFAULT_SEED}-{generator_fingerprint()}"
 
 
 def is_complete(path: Path) -> bool:

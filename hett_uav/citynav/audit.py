@@ -96,8 +96,8 @@ def find_mentions(instruction: str, names: list[str]) -> list[Mention]:
             for i in range(len(windows)):
                 if col[i] == 0 or (col[i] <= budget and windows[i][0] == nn[0] and _wordwise(windows[i], nn)):
                     found.append(Mention(name, i, i + k, int(col[i])))
-    # an exact mention beats a typo of another name on the same words; longer names beat nested ones
-    found.sort(key=lambda m: (m.edits, -(m.end - m.start), m.start))
+    # a longer name beats a name nested in it (even when the longer one carries the typo), then fewer edits
+    found.sort(key=lambda m: (-(m.end - m.start), m.edits, m.start))
     kept: list[Mention] = []
     for m in found:
         if all(m.end <= o.start or m.start >= o.end for o in kept):

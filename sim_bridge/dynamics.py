@@ -108,7 +108,7 @@ class PointMass:
 
     def step(self, s: VehicleState, sp: Setpoint | None, lim: Limits, dt_s: float, armed: bool,
              dist: Disturbances | None = None) -> None:
-        err = dist.gps_err if dist is not None else (0.0, 0.0, 0.0)
+        err = [float(e) for e in dist.gps_err] if dist is not None else (0.0, 0.0, 0.0)
         ex, ey, ez = s.x_m + err[0], s.y_m + err[1], s.z_m + err[2]
         v_max = lim.speed_xy_m_s if sp is None or sp.speed_xy_m_s is None else min(lim.speed_xy_m_s, sp.speed_xy_m_s)
         flying = armed and not (s.on_ground and (sp is None or not self._wants_up(sp, ez)))

@@ -89,10 +89,22 @@ def encode_value(pdef: ParamDef, value: float) -> tuple[float, int]:
 
 
 def decode_value(pdef: ParamDef, wire_value: float, wire_type: int) -> float:
-    """A PARAM_SET value back to a number: INT32 bytewise (PX4); a float for an int param is rounded."""
-    if pdef.is_int and wire_type in (1, 2, 3, 4, 5, 6):
-        return float(struct.unpack("<i", struct.pack("<f", wire_value))[0])
-    return float(wire_value)
+    """A PARAM_SET value back to a number.
+
+    Integer parameters arrive bytewise (PX4's encoding, what MAVSDK sends a PX4 autopilot) or as a
+    plain float (C cast, what some ground stations send): the bytewise reading is used when it is in
+    range, else the float when that is a whole number in range.
+    """
+    if not pdef.is_int:
+        return float(wire_value)
+    candidates = []
+    if wire_type in (1, 2, 3, 4, 5, 6):
+        candidates.append(float(struct.unpack("<i", struct.pack("<f", wire_value))[0]))
+    candidates.append(float(wire_value))
+    for value in candidates:
+        if math.isfinite(value) and value == round(value) and pdef.min_value <= value <= pdef.max_value:
+            return value
+    return candidates[0]
 
 
 class ParamStore:

@@ -48,6 +48,27 @@ class World:
         name = map_name or default_map_name(root)
         return cls.from_raster(load_map(root, name))
 
+    @classmethod
+    def synthetic(cls, name: str = "birmingham_block_0", size_px: int = 4001, ground_level_m: float = 10.0,
+                  seed: int = 0) -> "World":
+        """A textured map with box buildings, full CityNav block size by default (benches, demos)."""
+        import numpy as np
+
+        from hett_uav.citynav.raster import MapRaster
+
+        rng = np.random.default_rng(seed)
+        yy, xx = np.mgrid[0:size_px, 0:size_px]
+        rgb = np.stack([(xx * 7) % 256, (yy * 5) % 256, ((xx // 64 + yy // 64) % 2) * 180], -1).astype(np.uint8)
+        height = np.full((size_px, size_px), np.nan, np.float32)
+        for _ in range(max(1, size_px // 100)):
+            r, c = rng.integers(0, max(1, size_px - 300), 2)
+            h, w = rng.integers(80, 300, 2)
+            height[r:r + h, c:c + w] = ground_level_m + float(rng.uniform(4.0, 40.0))
+            rgb[r:r + h, c:c + w] = rng.integers(0, 255, 3)
+        half = size_px * 0.1 / 2
+        raster = MapRaster(name, rgb, height, x_min=-half, y_max=half, res_m=0.1, ground_level_m=ground_level_m)
+        return cls.from_raster(raster)
+
     @property
     def centre_xy(self) -> tuple[float, float]:
         return (0.5 * (self.x_min + self.x_max), 0.5 * (self.y_min + self.y_max))

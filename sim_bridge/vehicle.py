@@ -1,0 +1,438 @@
+"""The software vehicle: commander + telemetry + MAVLink links + camera, stepped by one SimClock.
+
+`SimVehicle(config)` runs in-process (start()/stop(), or `with SimVehicle(cfg) as v:`), with ports
+chosen by the caller; `hett-uav sim` runs the same class as its own process. One loop thread owns the
+vehicle: it waits for datagrams until the next step is due, handles them, then steps the commander and
+sends whatever telemetry is due on each link. The camera serves from its own threads and reads the
+true pose under the vehicle's lock.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import selectors
+import threading
+import time
+from dataclasses import dataclass, field
+
+os.environ.setdefault("MAVLINK20", "1")
+
+from hett_uav.citynav.geo import heading_to_yaw  # noqa: E402
+from hett_uav.errors import HettError  # noqa: E402
+from sim_bridge import telemetry as T  # noqa: E402
+from sim_bridge.camera import CameraServer  # noqa: E402
+from sim_bridge.clock import SimClock  # noqa: E402
+from sim_bridge.commander import (MAV_RESULT_ACCEPTED, MAV_RESULT_DENIED,  # noqa: E402
+                                  SEV_WARNING, Commander, Mode)
+from sim_bridge.dynamics import Setpoint  # noqa: E402
+from sim_bridge.link import Link, TcpServer, UdpLink  # noqa: E402
+from sim_bridge.mission import MissionProtocol  # noqa: E402
+from sim_bridge.params import ParamError, ParamStore, decode_value, encode_value  # noqa: E402
+from sim_bridge.world import World, WorldError  # noqa: E402
+
+MAV_TYPE_GCS = 6
+MAV_CMD_SET_MESSAGE_INTERVAL = 511
+MAV_CMD_REQUEST_MESSAGE = 512
+MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES = 520
+MAV_CMD_GET_HOME_POSITION = 410
+
+
+class VehicleError(HettError):
+    """A vehicle that cannot start as configured (port in use, start outside the map, ...)."""
+
+
+@dataclass
+class VehicleConfig:
+    """How to run the vehicle. Ports: None = endpoint off; bind ports 0 = OS picks."""
+
+    world: World
+    start_x_m: float | None = None
+    start_y_m: float | None = None
+    start_yaw_rad: float = 0.0
+    speedup: float | None = 1.0
+    dt_s: float = 0.02
+    seed: int = 0
+    host: str = "127.0.0.1"
+    api_port: int | None = 14540
+    gcs_port: int | None = 14550
+    api_bind_port: int = 0
+    gcs_bind_port: int = 0
+    tcp_port: int | None = None
+    camera_port: int | None = None
+    sysid: int = 1
+    params: dict[str, float] = field(default_factory=dict)
+
+
+class SimVehicle:
+    """A PX4-flavoured quadrotor over MAVLink with a CityNav camera."""
+
+    def __init__(self, config: VehicleConfig):
+        self.config = config
+        w = config.world
+        x0 = config.start_x_m if config.start_x_m is not None else w.centre_xy[0]
+        y0 = config.start_y_m if config.start_y_m is not None else w.centre_xy[1]
+        if not w.contains_xy(x0, y0):
+            raise WorldError(f"start ({x0:.1f}, {y0:.1f}) is outside map {w.name} "
+                             f"[{w.x_min:.1f}..{w.x_max:.1f}] x [{w.y_min:.1f}..{w.y_max:.1f}]")
+        self.params = ParamStore(config.params)
+        self.clock = SimClock(config.speedup, config.dt_s)
+        self.commander = Commander(w, self.params, x0, y0, config.start_yaw_rad, seed=config.seed)
+        self.sysid = config.sysid
+        self.protocol = MissionProtocol(self.commander.mission, self.commander.mission_changed_by_upload,
+                                        self.commander.mission_upload_blocker, self.commander.say)
+        self.lock = threading.RLock()
+        self.links: list[Link] = []
+        self.tcp: TcpServer | None = None
+        self.camera: CameraServer | None = None
+        self._sel: selectors.BaseSelector | None = None
+        self._thread: threading.Thread | None = None
+        self._stop = threading.Event()
+        self._last_mode = (self.commander.mode, self.commander.armed)
+        self._home_version = self.commander.home_version
+        self.error: BaseException | None = None
+        self.endpoints: dict[str, tuple[str, int]] = {}
+        self.endpoint_lines: list[str] = []
+        self.trace: list[tuple[float, float, float, float, float]] | None = None
+        self._text_id = 0
+
+    # ------------------------------------------------------------------ lifecycle
+    def open(self) -> None:
+        """Open the sockets and the camera (no thread yet); `start` calls it."""
+        if self._sel is not None:
+            return
+        c = self.config
+        self._sel = selectors.DefaultSelector()
+        try:
+            if c.api_port is not None:
+                self._add_udp("api", "onboard", c.api_bind_port, c.api_port)
+            if c.gcs_port is not None:
+                self._add_udp("gcs", "gcs", c.gcs_bind_port, c.gcs_port)
+            if c.tcp_port is not None:
+                self.tcp = TcpServer((c.host, c.tcp_port), self.sysid)
+                self._sel.register(self.tcp, selectors.EVENT_READ, None)
+                self.endpoints["tcp"] = self.tcp.local_address
+                self.endpoint_lines.append(self.tcp.describe())
+            if c.camera_port is not None:
+                self.camera = CameraServer(c.world.renderer(), self.true_pose, c.host, c.camera_port)
+                self.endpoints["camera"] = self.camera.local_address
+                self.endpoint_lines.append(self.camera.describe())
+        except OSError as exc:
+            self.close()
+            raise VehicleError(f"cannot open vehicle endpoint: {exc}") from None
+
+    def _add_udp(self, name: str, profile: str, bind_port: int, target_port: int) -> None:
+        c = self.config
+        link = UdpLink(name, profile, self.sysid, (c.host, bind_port), (c.host, target_port) if target_port else None)
+        self.links.append(link)
+        self._sel.register(link, selectors.EVENT_READ, link)
+        self.endpoints[name] = link.local_address
+        self.endpoint_lines.append(link.describe())
+
+    def start(self) -> "SimVehicle":
+        """Open endpoints and run the vehicle loop in a background thread."""
+        if self._thread is not None:
+            return self
+        self.open()
+        if self.camera is not None:
+            self.camera.start()
+        self._stop.clear()
+        self._thread = threading.Thread(target=self._loop, name="sim-vehicle", daemon=True)
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        """Stop the loop and close every endpoint (safe to call twice)."""
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=5.0)
+            self._thread = None
+        self.close()
+
+    def close(self) -> None:
+        if self.camera is not None:
+            self.camera.stop()
+            self.camera = None
+        for link in self.links:
+            link.close()
+        self.links = []
+        if self.tcp is not None:
+            self.tcp.close()
+            self.tcp = None
+        if self._sel is not None:
+            self._sel.close()
+            self._sel = None
+
+    def __enter__(self) -> "SimVehicle":
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+    def wait_sim(self, sim_s: float, timeout_wall_s: float = 60.0) -> None:
+        """Block until sim time has advanced by `sim_s` (for in-process callers)."""
+        target = self.clock.now_s + sim_s
+        deadline = time.monotonic() + timeout_wall_s
+        while self.clock.now_s < target:
+            if self.error is not None:
+                raise VehicleError(f"vehicle loop failed: {self.error}")
+            if time.monotonic() > deadline:
+                raise VehicleError(f"sim time did not advance {sim_s} s within {timeout_wall_s} s")
+            time.sleep(0.002)
+
+    # ------------------------------------------------------------------ loop
+    def _loop(self) -> None:
+        self.clock.restart_pacing()
+        try:
+            while not self._stop.is_set():
+                due = self.clock.wall_due()
+                while True:
+                    timeout = due - time.monotonic()
+                    self._poll(max(timeout, 0.0))
+                    if time.monotonic() >= due or self._stop.is_set():
+                        break
+                self.step()
+        except BaseException as exc:  # surfaced by wait_sim and the CLI
+            self.error = exc
+            raise
+
+    def _poll(self, timeout_s: float) -> None:
+        if self._sel is None:
+            return
+        for key, _ in self._sel.select(timeout_s):
+            obj = key.fileobj
+            if obj is self.tcp:
+                client = self.tcp.accept()
+                if client is not None:
+                    self.links.append(client)
+                    self._sel.register(client, selectors.EVENT_READ, client)
+                continue
+            link = key.data
+            msgs = link.read()
+            with self.lock:
+                for m in msgs:
+                    try:
+                        self.handle(m, link)
+                    except (ValueError, TypeError, OverflowError, ParamError) as exc:
+                        # a malformed request must not stop the vehicle; the sender hears why
+                        self.commander.say(SEV_WARNING, f"rejected {m.get_type()}: {exc}")
+            if link.closed and not isinstance(link, UdpLink):
+                self._sel.unregister(link)
+                link.close()
+                self.links.remove(link)
+
+    def run_steps(self, n: int) -> None:
+        """Step the vehicle n times right now, serving sockets between steps (no pacing)."""
+        for _ in range(n):
+            self._poll(0.0)
+            self.step()
+
+    def step(self) -> None:
+        with self.lock:
+            cmd = self.commander
+            now = self.clock.tick()
+            cmd.step(now, self.clock.dt_s)
+            self.protocol.poll()
+            if self.trace is not None:
+                s = cmd.state
+                self.trace.append((now, s.x_m, s.y_m, s.z_m, s.yaw_rad))
+            if not self.links:
+                cmd.events.clear()
+                cmd.reached.clear()
+                return
+            snap = None
+            eps = 0.5 * self.clock.dt_s
+            urgent = []
+            if (cmd.mode, cmd.armed) != self._last_mode:
+                self._last_mode = (cmd.mode, cmd.armed)
+                urgent.append(T.HEARTBEAT)
+            if cmd.home_version != self._home_version:
+                self._home_version = cmd.home_version
+                urgent.append(T.HOME_POSITION)
+            events, cmd.events = cmd.events, []
+            reached, cmd.reached = cmd.reached, []
+            mission_changed, cmd.mission_changed = cmd.mission_changed, False
+            for link in self.links:
+                due = link.streams.due(now, eps)
+                for msg_id in urgent:
+                    if msg_id not in due:
+                        due.append(msg_id)
+                if mission_changed and T.MISSION_CURRENT not in due:
+                    due.append(T.MISSION_CURRENT)
+                for sev, text in events:
+                    for msg in self._statustext(link, sev, text):
+                        link.send(msg)
+                for seq in reached:
+                    link.send(link.mav.mission_item_reached_encode(seq))
+                for msg_id in due:
+                    if snap is None:
+                        snap = T.snapshot(cmd)
+                    link.send(T.build(msg_id, link.mav, cmd, snap, self.clock))
+
+    def _statustext(self, link: Link, severity: int, text: str) -> list:
+        """STATUSTEXT, in 50-byte chunks sharing an id when longer (MAVLink 2 chunking)."""
+        data = text.encode("utf-8", "replace")
+        if len(data) <= 50:
+            return [link.mav.statustext_encode(severity, data)]
+        self._text_id = self._text_id % 65535 + 1
+        chunks = [data[i:i + 50] for i in range(0, len(data), 50)]
+        return [link.mav.statustext_encode(severity, c, self._text_id, i) for i, c in enumerate(chunks)]
+
+    # ------------------------------------------------------------------ state for callers
+    def true_pose(self) -> tuple[float, float, float, float, float, float, float, float]:
+        """(sim_time_s, x_m, y_m, z_m, yaw_rad, lat_deg, lon_deg, alt_amsl_m): the true pose now."""
+        with self.lock:
+            s = self.commander.state
+            t, x, y, z, yaw = self.clock.now_s, s.x_m, s.y_m, s.z_m, s.yaw_rad
+        lat, lon, alt = self.config.world.geo.xy_to_wgs84(x, y, z)
+        return (t, x, y, z, yaw, lat, lon, alt)
+
+    # ------------------------------------------------------------------ message handling
+    def handle(self, msg, link: Link) -> None:
+        """Act on one received message (call with the lock held)."""
+        kind = msg.get_type()
+        tgt = getattr(msg, "target_system", 0)
+        if tgt not in (0, self.sysid):
+            return
+        if getattr(msg, "target_component", 0) not in (0, 1) and kind not in ("MISSION_ACK",):
+            return
+        cmd = self.commander
+        if kind == "HEARTBEAT":
+            if msg.type == MAV_TYPE_GCS:
+                cmd.gcs_heartbeat()
+        elif kind in ("COMMAND_LONG", "COMMAND_INT"):
+            self._command(msg, link)
+        elif kind == "SET_MODE":
+            mode = Mode.from_custom_mode(msg.custom_mode)
+            if mode is not None and msg.base_mode & 1:
+                cmd.set_mode(mode)
+        elif kind == "PARAM_REQUEST_LIST":
+            for i, name in enumerate(self.params.names()):
+                self._send_param(link, name, i)
+        elif kind == "PARAM_REQUEST_READ":
+            self._param_read(msg, link)
+        elif kind == "PARAM_SET":
+            self._param_set(msg, link)
+        elif kind in ("SET_POSITION_TARGET_LOCAL_NED", "SET_POSITION_TARGET_GLOBAL_INT"):
+            sp = self._offboard_setpoint(msg)
+            if sp is not None:
+                cmd.offboard_input(sp)
+        elif kind == "MISSION_SET_CURRENT":
+            cmd.set_mission_current(msg.seq)
+        elif kind == "MANUAL_CONTROL":
+            cmd.manual_input(msg.x / 1000.0, msg.y / 1000.0, msg.z / 1000.0, msg.r / 1000.0)
+        else:
+            self.protocol.handle(msg, link)
+
+    def _command(self, msg, link: Link) -> None:
+        is_int = msg.get_type() == "COMMAND_INT"
+        if is_int:
+            p = [msg.param1, msg.param2, msg.param3, msg.param4, float("nan"), float("nan"), msg.z]
+            frame, x_int, y_int = msg.frame, msg.x, msg.y
+        else:
+            p = [msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6, msg.param7]
+            frame, x_int, y_int = 0, None, None
+        c = msg.command
+        after = None
+        if c == MAV_CMD_SET_MESSAGE_INTERVAL:
+            ok = math.isfinite(p[0]) and math.isfinite(p[1]) and link.streams.set_interval(
+                int(p[0]), p[1], self.clock.now_s)
+            result = MAV_RESULT_ACCEPTED if ok else MAV_RESULT_DENIED
+        elif c in (MAV_CMD_REQUEST_MESSAGE, MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES, MAV_CMD_GET_HOME_POSITION):
+            msg_id = {MAV_CMD_REQUEST_MESSAGE: int(p[0]) if math.isfinite(p[0]) else -1,
+                      MAV_CMD_GET_HOME_POSITION: T.HOME_POSITION}.get(
+                c, T.AUTOPILOT_VERSION)
+            result = MAV_RESULT_ACCEPTED if msg_id in T.STREAMABLE else MAV_RESULT_DENIED
+            if result == MAV_RESULT_ACCEPTED:
+                after = msg_id
+        else:
+            try:
+                result, _why = self.commander.command(c, p, frame, is_int, x_int, y_int)
+            except ParamError as exc:
+                self.commander.say(SEV_WARNING, str(exc))
+                result = MAV_RESULT_DENIED
+        link.send(link.mav.command_ack_encode(c, result, 0, 0, msg.get_srcSystem(), msg.get_srcComponent()))
+        if after is not None:
+            link.send(T.build(after, link.mav, self.commander, T.snapshot(self.commander), self.clock))
+        if c in (400, 176, 22, 21, 20, 300):
+            self._last_mode = (None, None)  # announce the new state at once
+
+    def _send_param(self, link: Link, name: str, index: int) -> None:
+        pdef = self.params.definition(name)
+        value, ptype = encode_value(pdef, self.params[name])
+        link.send(link.mav.param_value_encode(name.encode(), value, ptype, len(self.params), index))
+
+    def _param_read(self, msg, link: Link) -> None:
+        try:
+            if msg.param_index >= 0:
+                name = self.params.name_at(msg.param_index)
+            else:
+                name = _param_name(msg.param_id)
+                self.params.definition(name)
+        except ParamError:
+            return  # PX4 stays silent about unknown parameters
+        self._send_param(link, name, self.params.index_of(name))
+
+    def _param_set(self, msg, link: Link) -> None:
+        name = _param_name(msg.param_id)
+        try:
+            pdef = self.params.definition(name)
+            self.params.set(name, decode_value(pdef, msg.param_value, msg.param_type))
+        except ParamError as exc:
+            self.commander.say(SEV_WARNING, str(exc))
+            try:
+                self.params.definition(name)
+            except ParamError:
+                return
+        self._send_param(link, name, self.params.index_of(name))
+
+    def _offboard_setpoint(self, msg) -> Setpoint | None:
+        """SET_POSITION_TARGET_* -> Setpoint in xy_map, following the type_mask (None if unusable)."""
+        cmd = self.commander
+        mask = msg.type_mask
+        use_pos = not mask & 0b111
+        use_vel = not mask & 0b111000
+        use_yaw = not mask & 1024
+        use_rate = not mask & 2048
+        heading_now = math.pi / 2 - cmd.state.yaw_rad
+        sp = Setpoint()
+        if msg.get_type() == "SET_POSITION_TARGET_LOCAL_NED":
+            frame = msg.coordinate_frame
+            if frame not in (1, 7, 8, 9):
+                return None
+            n, e, d = msg.x, msg.y, msg.z
+            vn, ve, vd = msg.vx, msg.vy, msg.vz
+            if frame in (8, 9):
+                ch, sh = math.cos(heading_now), math.sin(heading_now)
+                n, e = n * ch - e * sh, n * sh + e * ch
+                vn, ve = vn * ch - ve * sh, vn * sh + ve * ch
+            if use_pos:
+                if frame != 1:
+                    cn, ce, cd = cmd.origin.xy_to_ned(*cmd.estimated_xyz())
+                    n, e, d = n + cn, e + ce, d + cd
+                sp.x_m, sp.y_m, sp.z_m = cmd.origin.ned_to_xy(n, e, d)
+        else:
+            frame = msg.coordinate_frame
+            if frame not in (0, 3, 5, 6):
+                return None
+            vn, ve, vd = msg.vx, msg.vy, msg.vz
+            if use_pos:
+                sp.x_m, sp.y_m, sp.z_m = cmd.global_to_xy(msg.lat_int / 1e7, msg.lon_int / 1e7, msg.alt,
+                                                          frame in (3, 6))
+        if use_vel:
+            sp.vn_m_s, sp.ve_m_s, sp.vu_m_s = vn, ve, -vd
+        if use_yaw and math.isfinite(msg.yaw):
+            sp.yaw_rad = heading_to_yaw(msg.yaw)
+        elif use_rate and math.isfinite(msg.yaw_rate):
+            sp.yaw_rate_rad_s = -msg.yaw_rate
+        if not (use_pos or use_vel):
+            return None
+        if any(v is not None and not math.isfinite(v) for v in (sp.x_m, sp.y_m, sp.z_m, sp.vn_m_s, sp.ve_m_s, sp.vu_m_s)):
+            return None
+        return sp
+
+
+def _param_name(raw) -> str:
+    if isinstance(raw, bytes):
+        raw = raw.decode("ascii", "replace")
+    return raw.rstrip("\x00")

@@ -1,5 +1,5 @@
 description: The operator switches the vehicle to Hold right after the first decision; the agent stops commanding.
-instruction: "Fly to {landmark:9}"
+instruction: "Fly to {landmark:5}"
 policy: scripted
 speedup: 10
 timeout_s: 180

@@ -47,13 +47,43 @@ def is_complete(path: Path) -> bool:
     return (Path(path) / _COMPLETE).exists()
 
 
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def remove_stale_temps(out: Path) -> list[Path]:
+    """Remove `.NAME.PID.*` siblings of `out` left by a generator that was killed (its PID no longer runs);
+    returns what was removed. A killed process cannot clean up after itself; the next run does."""
+    out = Path(out)
+    removed = []
+    if not out.parent.is_dir():
+        return removed
+    for p in out.parent.glob(f".{out.name}.*"):
+        pid_text = p.name[len(out.name) + 2:].split(".", 1)[0]
+        if not p.is_dir() or not pid_text.isdigit() or int(pid_text) == os.getpid() or _pid_alive(int(pid_text)):
+            continue
+        shutil.rmtree(p, ignore_errors=True)
+        removed.append(p)
+    return removed
+
+
 def generate_into(out: Path, progress: bool = True, **synth_kwargs) -> Path:
-    """Generate a synthetic city into `out` via a temporary sibling folder renamed at the end."""
+    """Generate a synthetic city into `out` via a temporary sibling folder renamed at the end.
+
+    `out` is replaced only once the new city is complete: a run killed midway leaves the old one intact
+    (and its `.NAME.PID.*` temporary folder, which the next run removes)."""
     from hett_uav.citynav.synth import generate
 
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
+    remove_stale_temps(out)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.{os.getpid()}.", dir=out.parent))
     try:
         generate(tmp, progress=progress, **synth_kwargs)
         (tmp / _COMPLETE).write_text("ok\n")

@@ -59,6 +59,16 @@ def _positive(text: str) -> float:
     return v
 
 
+class _RefuseKeyOnCommandLine(argparse.Action):
+    """`--signing-key VALUE` is refused without echoing VALUE: a key on the command line is visible to every
+    user in `ps` and lands in shell history. (Without this, argparse would take it as an abbreviation of
+    --signing-key-file and print the key back in its error.)"""
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        parser.error(f"{option_string} is refused: never put a signing key on the command line; "
+                     f"use --signing-key-file FILE or ${SIGNING_ENV}")
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--instruction", help="where to go, in plain language (names a landmark of the map)")
     parser.add_argument("--data", default=None, help="CityNav data root (default: the built-in synthetic city)")
@@ -95,6 +105,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="SET_POSITION_TARGET_LOCAL_NED or SET_POSITION_TARGET_GLOBAL_INT")
     parser.add_argument("--signing-key-file", default=None,
                         help=f"MAVLink 2 signing key file (64 hex digits or a passphrase); or set ${SIGNING_ENV}")
+    parser.add_argument("--signing-key", nargs="?", action=_RefuseKeyOnCommandLine, help=argparse.SUPPRESS)
     parser.add_argument("--seed", type=int, default=0, help="seed of the simulator fly starts")
     parser.add_argument("--no-png", action="store_true", help="skip the post-flight PNG")
 

@@ -168,6 +168,9 @@ class MavlinkVehicle:
             if len(signing_key) != 32:
                 raise LinkError("a MAVLink 2 signing key is 32 bytes")
             self.conn.setup_signing(signing_key, sign_outgoing=True)
+        #: with a key, packets that are unsigned or signed with another key are dropped and counted here
+        self.signed = signing_key is not None
+        self.signature_rejects = 0
         if on_message is not None:
             self.conn.mav.set_send_callback(self._sent)
         self._lock = threading.Lock()
@@ -231,6 +234,8 @@ class MavlinkVehicle:
     def _handle(self, msg) -> None:
         mtype = msg.get_type()
         if mtype == "BAD_DATA":
+            if self.signed and "signature" in str(getattr(msg, "reason", "")):
+                self.signature_rejects += 1
             return
         if self._on_message is not None:
             self._on_message(msg, False)
@@ -315,7 +320,12 @@ class MavlinkVehicle:
                                                  (t.position_age_s < 1.0, "GLOBAL_POSITION_INT"),
                                                  (t.has_home, "HOME_POSITION"),
                                                  (t.sensors_healthy is not False, "healthy SYS_STATUS")) if not ok]
-                raise LinkError(f"vehicle on {self.url} not ready after {timeout_s:.0f} s: no {', '.join(missing)}")
+                why = ""
+                if self.signature_rejects:
+                    why = (f" ({self.signature_rejects} packets dropped as unsigned or signed with another key: "
+                           f"does the vehicle sign with the same key?)")
+                raise LinkError(f"vehicle on {self.url} not ready after {timeout_s:.0f} s: no {', '.join(missing)}"
+                                + why)
             if now >= next_request and t.heartbeat_age_s < math.inf:
                 next_request = now + 0.5
                 self._request_message(mavlink.MAVLINK_MSG_ID_HOME_POSITION)

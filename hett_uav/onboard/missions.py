@@ -46,6 +46,7 @@ from typing import Any
 import re
 
 from hett_uav.errors import FormatError
+from hett_uav.io import write_bytes
 
 _PLACEHOLDER = re.compile(r"\{landmark:(\d+)\}")
 
@@ -130,7 +131,10 @@ def load_mission(path: str | Path) -> Mission:
     except OSError as exc:
         raise MissionError(path, None, f"cannot read: {exc}") from None
     except yaml.YAMLError as exc:
-        raise MissionError(path, None, f"not valid YAML: {exc}") from None
+        mark = getattr(exc, "problem_mark", None)
+        where = f" (line {mark.line + 1}, column {mark.column + 1})" if mark is not None else ""
+        what = getattr(exc, "problem", None) or " ".join(str(exc).split())
+        raise MissionError(path, None, f"not valid YAML{where}: {what}") from None
     if not isinstance(raw, dict):
         raise MissionError(path, None, "expected a mapping of mission fields")
     unknown = sorted(set(raw) - TOP_FIELDS)
@@ -448,7 +452,7 @@ def run_mission(m: Mission, data_root: str | Path | None, work_dir: str | Path) 
             break
         except ValueError:
             continue
-    (work / "agent.stdout").write_bytes(b"".join(stdout_lines))
+    write_bytes(work / "agent.stdout", b"".join(stdout_lines))
     code = agent.returncode
     outcome = summary.get("outcome", "refused" if code == 2 else f"exit {code}")
     e = m.expect

@@ -4,6 +4,11 @@ Request/response on 127.0.0.1: the client sends a capture request, the server sn
 true pose and sim time at that instant, renders, and replies with one frame. The wire format is in
 docs/camera-protocol.md; the agent-side client is hett_uav.onboard.camera (which must not import
 sim_bridge, so the format constants are repeated there; a test checks both agree).
+
+Hostile clients are bounded: at most MAX_CLIENTS connections at once (a new client evicts the one
+idle longest, so idle connections cannot lock the agent out), a request must complete within
+PARTIAL_REQUEST_S of its first byte, a connection idle for CLIENT_IDLE_S is closed, and a bad request
+is answered with status 1 and the connection closed; all are counted (`stats()`).
 """
 
 from __future__ import annotations
@@ -11,6 +16,7 @@ from __future__ import annotations
 import socket
 import struct
 import threading
+import time
 from typing import Callable
 
 import numpy as np
@@ -24,6 +30,9 @@ OP_CAPTURE = 1
 STATUS_OK, STATUS_BAD_REQUEST, STATUS_RENDER_FAILED = 0, 1, 2
 REQUEST_SIZE = struct.calcsize(REQUEST_FMT)
 RESPONSE_SIZE = struct.calcsize(RESPONSE_FMT)
+MAX_CLIENTS = 8
+CLIENT_IDLE_S = 300.0
+PARTIAL_REQUEST_S = 5.0
 
 #: (capture_time_s, x_m, y_m, z_m, yaw_rad, lat_deg, lon_deg, alt_amsl_m) of the true pose now.
 PoseSource = Callable[[], tuple[float, float, float, float, float, float, float, float]]
@@ -56,7 +65,8 @@ def _recv_exact(conn: socket.socket, n: int) -> bytes | None:
 class CameraServer:
     """Serves capture requests on a local TCP port; one thread per client, renders on request."""
 
-    def __init__(self, renderer, pose_source: PoseSource, host: str = "127.0.0.1", port: int = 0):
+    def __init__(self, renderer, pose_source: PoseSource, host: str = "127.0.0.1", port: int = 0,
+                 max_clients: int = MAX_CLIENTS, idle_s: float = CLIENT_IDLE_S):
         self.renderer = renderer
         self.pose_source = pose_source
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
@@ -67,8 +77,14 @@ class CameraServer:
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
-        self._conns: set[socket.socket] = set()
+        self._conns: dict[socket.socket, float] = {}  # connection -> wall time of its last request
+        self._conns_lock = threading.Lock()
         self.frames_served = 0
+        self.bad_requests = 0
+        self.clients_evicted = 0
+        self.clients_timed_out = 0
+        self.max_clients = max_clients
+        self.idle_s = idle_s
         self._accept_thread = threading.Thread(target=self._accept_loop, name="sim-camera-accept", daemon=True)
 
     @property
@@ -100,8 +116,20 @@ class CameraServer:
                 continue
             except OSError:
                 break
+            self._threads = [t for t in self._threads if t.is_alive()]
+            if len(self._conns) >= self.max_clients:
+                with self._conns_lock:
+                    idlest = min(self._conns, key=self._conns.get, default=None)
+                    self._conns.pop(idlest, None)
+                if idlest is not None:
+                    self.clients_evicted += 1
+                    try:
+                        idlest.shutdown(socket.SHUT_RDWR)
+                    except OSError:
+                        pass
             conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-            self._conns.add(conn)
+            with self._conns_lock:
+                self._conns[conn] = time.monotonic()
             t = threading.Thread(target=self._serve, args=(conn,), name="sim-camera-client", daemon=True)
             self._threads.append(t)
             t.start()
@@ -109,11 +137,24 @@ class CameraServer:
     def _serve(self, conn: socket.socket) -> None:
         try:
             while not self._stop.is_set():
-                req = _recv_exact(conn, REQUEST_SIZE)
-                if req is None:
+                try:
+                    conn.settimeout(self.idle_s)
+                    first = conn.recv(REQUEST_SIZE)
+                    if not first:
+                        return
+                    conn.settimeout(PARTIAL_REQUEST_S)
+                    rest = _recv_exact(conn, REQUEST_SIZE - len(first)) if len(first) < REQUEST_SIZE else b""
+                except socket.timeout:
+                    self.clients_timed_out += 1
                     return
+                if rest is None:
+                    return
+                req = first + rest
+                with self._conns_lock:
+                    self._conns[conn] = time.monotonic()
                 magic, version, op = struct.unpack(REQUEST_FMT, req)
                 if magic != REQUEST_MAGIC or version != VERSION or op != OP_CAPTURE:
+                    self.bad_requests += 1
                     conn.sendall(encode_error(STATUS_BAD_REQUEST,
                                               f"bad request: magic {magic!r} version {version} op {op}"))
                     return
@@ -128,11 +169,17 @@ class CameraServer:
         except OSError:
             return
         finally:
-            self._conns.discard(conn)
+            with self._conns_lock:
+                self._conns.pop(conn, None)
             try:
                 conn.close()
             except OSError:
                 pass
+
+    def stats(self) -> dict:
+        return {"frames_served": self.frames_served, "bad_requests": self.bad_requests,
+                "clients_evicted": self.clients_evicted, "clients_timed_out": self.clients_timed_out,
+                "clients": len(self._conns)}
 
     def stop(self) -> None:
         self._stop.set()
@@ -140,7 +187,9 @@ class CameraServer:
             self.sock.close()
         except OSError:
             pass
-        for c in list(self._conns):
+        with self._conns_lock:
+            conns = list(self._conns)
+        for c in conns:
             try:
                 c.shutdown(socket.SHUT_RDWR)
             except OSError:

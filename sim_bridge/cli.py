@@ -1,8 +1,14 @@
-"""`hett-uav sim`: run the software vehicle as its own process and print its endpoints."""
+"""`hett-uav sim`: run the software vehicle as its own process and print its endpoints.
+
+The signing key is read from `--signing-key-file` or $HETT_UAV_SIGNING_KEY (never from the command
+line). `kill -USR1` prints a `sim stats {...}` line (what was received, accepted and dropped); one is
+also printed on exit.
+"""
 
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import signal
 import sys
@@ -41,6 +47,24 @@ def _param(text: str) -> tuple[str, float]:
         raise argparse.ArgumentTypeError(f"--param wants NAME=VALUE, got {text!r}") from None
 
 
+def _sysid(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"sysid must be an integer, got {text!r}") from None
+    if not 1 <= value <= 250:
+        raise argparse.ArgumentTypeError(f"sysid must be in 1..250, got {value}")
+    return value
+
+
+class _RefuseKeyOnCommandLine(argparse.Action):
+    """`--signing-key SECRET` is refused (a key on the command line shows in `ps`), as `hett-uav fly` does."""
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        parser.error(f"{option_string} is refused: never put a signing key on the command line; "
+                     "use --signing-key-file FILE or $HETT_UAV_SIGNING_KEY")
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--data", default=None, help="CityNav data root (default: the built-in synthetic city)")
     parser.add_argument("--map", default=None, help="map name (default: the data root's first map)")
@@ -56,19 +80,31 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0, help="seed of wind gusts and GPS noise")
     parser.add_argument("--param", type=_param, action="append", default=[], metavar="NAME=VALUE",
                         help="set a vehicle parameter at boot (repeatable), e.g. SIM_WIND_SPD=3")
+    parser.add_argument("--sysid", type=_sysid, default=1, help="MAVLink system id of the vehicle (1..250)")
+    parser.add_argument("--signing-key-file", default=None, metavar="PATH",
+                        help="MAVLink 2 signing key: 64 hex digits or a passphrase (SHA-256, as MAVProxy's "
+                             "`signing key`); default $HETT_UAV_SIGNING_KEY; the vehicle then signs what it sends")
+    parser.add_argument("--signing-key", nargs="?", action=_RefuseKeyOnCommandLine, help=argparse.SUPPRESS)
+    parser.add_argument("--require-signing", action="store_true",
+                        help="drop every unsigned or wrongly signed message (telemetry still goes out)")
 
 
 def run(args: argparse.Namespace) -> int:
-    from sim_bridge.vehicle import SimVehicle, VehicleConfig
+    from sim_bridge.signing import load_signing_key
+    from sim_bridge.vehicle import SimVehicle, VehicleConfig, VehicleError
     from sim_bridge.world import World, parse_start
 
+    key = load_signing_key(args.signing_key_file)
+    if args.require_signing and key is None:
+        raise VehicleError("--require-signing needs a key: --signing-key-file PATH or $HETT_UAV_SIGNING_KEY")
     world = World.load(args.data, args.map)
     x0, y0, yaw0 = parse_start(args.start) if args.start else (*world.centre_xy, 0.0)
     cfg = VehicleConfig(
         world=world, start_x_m=x0, start_y_m=y0, start_yaw_rad=yaw0,
         speedup=None if math.isinf(args.speedup) else args.speedup, seed=args.seed,
         api_port=args.api_port or None, gcs_port=args.gcs_port or None, tcp_port=args.tcp_port,
-        camera_port=None if args.no_camera else args.camera_port, params=dict(args.param),
+        camera_port=None if args.no_camera else args.camera_port, params=dict(args.param), sysid=args.sysid,
+        signing_key=key, require_signing=args.require_signing,
     )
     vehicle = SimVehicle(cfg)
     done = threading.Event()
@@ -76,18 +112,26 @@ def run(args: argparse.Namespace) -> int:
     def _stop(signum, frame):
         done.set()
 
+    want_stats = threading.Event()
     signal.signal(signal.SIGTERM, _stop)
     signal.signal(signal.SIGINT, _stop)
+    signal.signal(signal.SIGUSR1, lambda signum, frame: want_stats.set())
     vehicle.start()
     try:
-        print(f"sim map {world.name} start {x0:.2f},{y0:.2f},{yaw0:.4f} speedup {args.speedup:g} seed {args.seed}")
+        signed = "required" if args.require_signing else "on" if key is not None else "off"
+        print(f"sim map {world.name} start {x0:.2f},{y0:.2f},{yaw0:.4f} speedup {args.speedup:g} seed {args.seed} "
+              f"sysid {args.sysid} signing {signed}")
         for line in vehicle.endpoint_lines:
             print(line)
         print("sim ready", flush=True)
-        while not done.wait(0.5):
+        while not done.wait(0.2):
+            if want_stats.is_set():
+                want_stats.clear()
+                print("sim stats " + json.dumps(vehicle.stats(), sort_keys=True), flush=True)
             if vehicle.error is not None:
                 print(f"hett-uav sim: error: vehicle loop failed: {vehicle.error}", file=sys.stderr)
                 return 1
+        print("sim stats " + json.dumps(vehicle.stats(), sort_keys=True), flush=True)
     finally:
         vehicle.stop()
     return 0

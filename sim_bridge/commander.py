@@ -34,6 +34,7 @@ ALT_ACCEPT_M = 0.8
 OFFBOARD_MIN_RATE_HZ = 2.0
 OFFBOARD_STREAM_S = 1.0
 LAND_ALT_SLOW_M = 10.0
+MAX_ALT_M = 1.0e5
 
 
 class Mode(enum.Enum):
@@ -79,6 +80,10 @@ class NavTarget:
 
 def _finite(v) -> bool:
     return v is not None and math.isfinite(v)
+
+
+def _on_globe(lat_deg: float, lon_deg: float) -> bool:
+    return -90.0 <= lat_deg <= 90.0 and -180.0 <= lon_deg <= 180.0
 
 
 def _as_int(v: float, default: int = 0) -> int:
@@ -128,6 +133,9 @@ class Commander:
         self._manual_last = -math.inf
         self.last_setpoint: Setpoint | None = None
         self.failsafe_active = False
+        self.comm_errors = 0
+        self.comm_drop_rate_cpct = 0
+        self.setpoints_refused = 0
 
     # ---------------------------------------------------------------- helpers
     def say(self, severity: int, text: str) -> None:
@@ -356,13 +364,18 @@ class Commander:
         return MAV_RESULT_ACCEPTED, ""
 
     def _xy_from_command(self, p, is_int, x_int, y_int) -> tuple[float, float] | None:
+        """(lat_deg, lon_deg) of a command, None when it gives none; ValueError when off the globe."""
         if is_int:
             if x_int in (None, 0) and y_int in (None, 0):
                 return None
-            return x_int / 1e7, y_int / 1e7
-        if _finite(p[4]) and _finite(p[5]) and not (p[4] == 0 and p[5] == 0):
-            return p[4], p[5]
-        return None
+            ll = x_int / 1e7, y_int / 1e7
+        elif _finite(p[4]) and _finite(p[5]) and not (p[4] == 0 and p[5] == 0):
+            ll = p[4], p[5]
+        else:
+            return None
+        if not _on_globe(*ll):
+            raise ValueError(f"latitude/longitude {ll[0]}, {ll[1]} off the globe")
+        return ll
 
     def _cmd_takeoff(self, p, is_int, x_int, y_int) -> tuple[int, str]:
         if not self.armed:
@@ -372,6 +385,8 @@ class Commander:
             return MAV_RESULT_DENIED, "already flying"
         ex, ey, ez = self.estimated_xyz()
         z = self.home_xyz[2] + self.params["MIS_TAKEOFF_ALT"]
+        if _finite(p[6]) and abs(p[6]) > MAX_ALT_M:
+            raise ValueError(f"takeoff altitude {p[6]} m out of range")
         if _finite(p[6]):
             z_req = self.world.geo.wgs84_to_xy(*self.world.geo.xy_to_wgs84(ex, ey, 0.0)[:2], p[6])[2]
             if z_req < self.home_xyz[2] + 1.0:
@@ -395,6 +410,8 @@ class Commander:
             return MAV_RESULT_DENIED, "not flying"
         ex, ey, ez = self.estimated_xyz()
         ll = self._xy_from_command(p, is_int, x_int, y_int)
+        if _finite(p[6]) and abs(p[6]) > MAX_ALT_M:
+            raise ValueError(f"reposition altitude {p[6]} m out of range")
         relative = frame in (3, 6)
         if ll is None:
             x, y = ex, ey
@@ -415,6 +432,8 @@ class Commander:
     # ---------------------------------------------------------------- inputs
     def offboard_input(self, sp: Setpoint) -> None:
         """A setpoint from SET_POSITION_TARGET_* (xy_map); counted for PX4's stream rule."""
+        if not sp.is_finite():
+            raise ValueError("setpoint not finite")
         self._offboard_sp = sp
         self._offboard_last = self.now_s
         self._offboard_times.append(self.now_s)
@@ -439,6 +458,13 @@ class Commander:
         p = self.params
         self.dist.step(dt_s, p["SIM_WIND_SPD"], p["SIM_WIND_DIR"], p["SIM_GPS_NOISE"])
         sp = self._setpoint() if self.armed else None
+        if sp is not None and not sp.is_finite():
+            # last line of defence: never integrate NaN/Inf into the state; hold where we are instead
+            self.setpoints_refused += 1
+            self.say(SEV_CRITICAL, f"Setpoint not finite in {self.mode.name}: holding")
+            self._enter(Mode.HOLD)
+            self.failsafe_active = True
+            sp = self._setpoint()
         self.last_setpoint = sp
         self.model.step(self.state, sp, self.limits(), dt_s, self.armed, self.dist)
         self.battery.step(dt_s, self.armed and not self.landed, p["SIM_BAT_FLIGHT_S"])
@@ -680,10 +706,12 @@ class Commander:
             return self._land_setpoint(x, y, self.state.yaw_rad)
         yaw = heading_to_yaw(math.radians(it.param4)) if _finite(it.param4) else None
         nav = NavTarget(x, y, z, yaw, self._mission_speed)
-        radius = it.param2 if it.command == M.MAV_CMD_NAV_WAYPOINT and it.param2 > 0 else self.params["NAV_ACC_RAD"]
+        radius = it.param2 if it.command == M.MAV_CMD_NAV_WAYPOINT and _finite(it.param2) and it.param2 > 0 \
+            else self.params["NAV_ACC_RAD"]
         close = math.hypot(x - ex, y - ey) <= radius and abs(z - ez) <= ALT_ACCEPT_M
         if close and it.command != M.MAV_CMD_NAV_LOITER_UNLIM:
-            hold_s = max(it.param1, 0.0) if it.command in (M.MAV_CMD_NAV_WAYPOINT, M.MAV_CMD_NAV_LOITER_TIME) else 0.0
+            timed = it.command in (M.MAV_CMD_NAV_WAYPOINT, M.MAV_CMD_NAV_LOITER_TIME) and _finite(it.param1)
+            hold_s = max(it.param1, 0.0) if timed else 0.0
             if self._hold_until is None:
                 self._hold_until = self.now_s + hold_s
             if self.now_s >= self._hold_until:

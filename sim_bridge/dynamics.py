@@ -68,6 +68,12 @@ class Setpoint:
     yaw_rate_rad_s: float | None = None
     speed_xy_m_s: float | None = None  # a tighter horizontal limit (cruise speed in auto modes)
 
+    def is_finite(self) -> bool:
+        """No NaN/Inf on any commanded axis (None = not commanded is fine)."""
+        return all(v is None or math.isfinite(v) for v in (
+            self.x_m, self.y_m, self.z_m, self.ve_m_s, self.vn_m_s, self.vu_m_s, self.yaw_rad, self.yaw_rate_rad_s,
+            self.speed_xy_m_s))
+
 
 def _approach_speed(dist_m: float, v_max: float, acc: float) -> float:
     """Speed towards a target that can still stop there: min(v_max, k*d, sqrt(2*a*d))."""

@@ -3,6 +3,12 @@
 A Link is one MAVLink channel of the vehicle: its own sequence numbers and its own stream table.
 A UDP endpoint is one link shared by every peer that talks to it (as a PX4 MAVLink instance); each
 TCP client gets a link of its own. Sockets are non-blocking and served by the vehicle's loop.
+
+Hostile input is bounded here: a read takes at most a fixed number of datagrams (or TCP chunks), so a
+flood cannot starve the vehicle's step; each UDP datagram is parsed on its own (a truncated frame
+cannot swallow the next datagram); a UDP address becomes a telemetry peer only after it has sent one
+well-formed MAVLink message, and the peer table has a cap. Malformed frames come back as BAD_DATA
+messages for the vehicle to count.
 """
 
 from __future__ import annotations
@@ -13,9 +19,25 @@ import time
 # the MAVLink 2 dialect module itself, so the vehicle speaks v2 however mavutil was configured
 from pymavlink.dialects.v20 import common as mavlink
 
+from sim_bridge import signing
 from sim_bridge.telemetry import StreamTable
 
 PEER_TIMEOUT_WALL_S = 30.0
+MAX_UDP_PEERS = 32
+MAX_DATAGRAMS_PER_READ = 64
+MAX_TCP_CHUNKS_PER_READ = 2
+TCP_CHUNK_BYTES = 8192
+MAX_SEEN_COMPONENTS = 64
+
+
+class RxCounters:
+    """What the links counted below the message level (the vehicle counts the rest)."""
+
+    def __init__(self):
+        self.datagrams = 0
+        self.bytes = 0
+        self.truncated = 0
+        self.peers_refused = 0
 
 
 def _parser():
@@ -24,21 +46,73 @@ def _parser():
     return p
 
 
+def _reset(parser) -> int:
+    """Forget a parser's partial frame; returns how many bytes it was holding."""
+    left = parser.buf_len()
+    parser.buf = bytearray()
+    parser.buf_index = 0
+    parser.expected_length = mavlink.HEADER_LEN_V1 + 2
+    parser.have_prefix_error = False
+    return left
+
+
+def _parse(parser, data: bytes) -> list:
+    """Every frame in `data` (BAD_DATA for garbage); a parser exception becomes one BAD_DATA."""
+    try:
+        return parser.parse_buffer(data) or []
+    except Exception as exc:  # pymavlink raises more than MAVError on some malformed payloads
+        _reset(parser)
+        return [mavlink.MAVLink_bad_data(bytearray(data[:32]), f"parser error: {exc}")]
+
+
+def is_valid(msg) -> bool:
+    """A well-formed message of a known type (not BAD_DATA, not an unknown id)."""
+    kind = msg.get_type()
+    return kind != "BAD_DATA" and not kind.startswith("UNKNOWN")
+
+
 class Link:
     """One MAVLink channel: encoder (sysid/compid of the autopilot), streams, and where bytes go."""
 
-    def __init__(self, name: str, profile: str, sysid: int, compid: int = 1):
+    def __init__(self, name: str, profile: str, sysid: int, compid: int = 1, signing_key: bytes | None = None,
+                 link_id: int = 0, counters: RxCounters | None = None):
         self.name = name
         self.mav = mavlink.MAVLink(self, srcSystem=sysid, srcComponent=compid)
+        self.signed = signing_key is not None
+        if self.signed:
+            signing.sign_outgoing(self.mav, signing_key, link_id)
         self.streams = StreamTable(profile)
+        self.counters = counters or RxCounters()
         self.sent = 0
+        self.forwarded = 0
         self.received = 0
         self.closed = False
+        self.seen: dict[tuple[int, int], None] = {}  # (sysid, compid) heard here, least recent first
 
     def send(self, msg) -> None:
         if msg is not None and not self.closed:
+            if self.signed:  # keep the signing clock at wall time, or fresh listeners take us for a replay
+                self.mav.signing.timestamp = max(self.mav.signing.timestamp, signing.timestamp_now())
             self.mav.send(msg)
             self.sent += 1
+
+    def forward(self, raw: bytes) -> None:
+        """Pass on another party's frame unchanged (its own ids, sequence and signature)."""
+        if not self.closed:
+            self.write(raw)
+            self.forwarded += 1
+
+    def saw(self, sysid: int, compid: int) -> None:
+        """Remember a sender; the table keeps the MAX_SEEN_COMPONENTS most recent (strangers cannot fill it)."""
+        key = (sysid, compid)
+        self.seen.pop(key, None)
+        self.seen[key] = None
+        if len(self.seen) > MAX_SEEN_COMPONENTS:
+            self.seen.pop(next(iter(self.seen)))
+
+    def has_seen(self, sysid: int, compid: int) -> bool:
+        """PX4's forwarding rule: a targeted message goes only to links where its target was heard."""
+        return any(s == sysid and (compid == 0 or c == compid) for s, c in self.seen)
 
     def write(self, buf: bytes) -> None:  # the encoder's file
         raise NotImplementedError
@@ -48,17 +122,54 @@ class Link:
         return True
 
 
+class MemoryLink(Link):
+    """A link without a socket (in-process tests, fuzzing, soaks): frames sent are kept, up to `keep`."""
+
+    def __init__(self, name: str = "mem", profile: str = "onboard", sysid: int = 1, keep: int = 1000, **kw):
+        super().__init__(name, profile, sysid, **kw)
+        self.parser = _parser()
+        self.keep = keep
+        self.out: list[bytes] = []
+        self.bytes_out = 0
+
+    def write(self, buf: bytes) -> None:
+        self.bytes_out += len(buf)
+        if len(self.out) >= self.keep:
+            del self.out[: self.keep // 2]
+        self.out.append(bytes(buf))
+
+    def parse_datagram(self, data: bytes) -> list:
+        """Frames in `data`, parsed as one UDP datagram (a trailing partial frame is counted as truncated)."""
+        msgs = _parse(self.parser, data)
+        if _reset(self.parser):
+            self.counters.truncated += 1
+        self.counters.datagrams += 1
+        self.counters.bytes += len(data)
+        self.received += len(msgs)
+        return msgs
+
+    def sent_messages(self) -> list:
+        """Decode what was sent (BAD_DATA never expected)."""
+        p = _parser()
+        out = []
+        for buf in self.out:
+            out.extend(p.parse_buffer(buf) or [])
+        return out
+
+
 class UdpLink(Link):
     """A UDP socket that sends to a default target and to every peer that has sent to it."""
 
-    def __init__(self, name: str, profile: str, sysid: int, bind: tuple[str, int], target: tuple[str, int] | None):
-        super().__init__(name, profile, sysid)
+    def __init__(self, name: str, profile: str, sysid: int, bind: tuple[str, int], target: tuple[str, int] | None,
+                 **kw):
+        super().__init__(name, profile, sysid, **kw)
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 1 << 20)
         self.sock.bind(bind)
         self.sock.setblocking(False)
         self.target = target
-        self.peers: dict[tuple[str, int], list] = {}  # addr -> [parser, last_seen_wall]
+        self.parser = _parser()
+        self.peers: dict[tuple[str, int], float] = {}  # addr -> last_seen_wall
 
     @property
     def local_address(self) -> tuple[str, int]:
@@ -72,7 +183,7 @@ class UdpLink(Link):
     def write(self, buf: bytes) -> None:
         now = time.monotonic()
         sent_to_target = False
-        for addr, (_, seen) in list(self.peers.items()):
+        for addr, seen in list(self.peers.items()):
             if now - seen > PEER_TIMEOUT_WALL_S:
                 del self.peers[addr]
                 continue
@@ -90,26 +201,33 @@ class UdpLink(Link):
     def fileno(self) -> int:
         return self.sock.fileno()
 
-    def read(self) -> list:
-        """Drain the socket; parsed messages in arrival order."""
+    def read(self) -> tuple[list, bool]:
+        """Up to MAX_DATAGRAMS_PER_READ datagrams: (frames in arrival order, BAD_DATA included; more waiting)."""
         out = []
-        while True:
+        c = self.counters
+        for _ in range(MAX_DATAGRAMS_PER_READ):
             try:
                 data, addr = self.sock.recvfrom(65535)
             except (BlockingIOError, InterruptedError):
-                break
+                return out, False
             except OSError:
-                break
-            entry = self.peers.get(addr[:2])
-            if entry is None:
-                entry = self.peers[addr[:2]] = [_parser(), 0.0]
-            entry[1] = time.monotonic()
-            msgs = entry[0].parse_buffer(data) or []
-            for m in msgs:
-                if m.get_type() != "BAD_DATA":
-                    out.append(m)
-        self.received += len(out)
-        return out
+                return out, False
+            c.datagrams += 1
+            c.bytes += len(data)
+            msgs = _parse(self.parser, data)
+            if _reset(self.parser):
+                c.truncated += 1
+            addr = addr[:2]
+            if addr in self.peers:
+                self.peers[addr] = time.monotonic()
+            elif any(is_valid(m) for m in msgs):
+                if len(self.peers) < MAX_UDP_PEERS:
+                    self.peers[addr] = time.monotonic()
+                else:
+                    c.peers_refused += 1
+            out.extend(msgs)
+            self.received += len(msgs)
+        return out, True
 
     def close(self) -> None:
         self.closed = True
@@ -119,8 +237,8 @@ class UdpLink(Link):
 class TcpClientLink(Link):
     """One accepted TCP client; slow readers lose messages rather than stall the vehicle."""
 
-    def __init__(self, name: str, sysid: int, sock: socket.socket, addr):
-        super().__init__(name, "gcs", sysid)
+    def __init__(self, name: str, sysid: int, sock: socket.socket, addr, **kw):
+        super().__init__(name, "gcs", sysid, **kw)
         self.sock = sock
         self.sock.setblocking(False)
         self.sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
@@ -138,22 +256,26 @@ class TcpClientLink(Link):
     def fileno(self) -> int:
         return self.sock.fileno()
 
-    def read(self) -> list:
+    def read(self) -> tuple[list, bool]:
+        """Up to MAX_TCP_CHUNKS_PER_READ chunks: (frames, BAD_DATA included; more waiting)."""
         out = []
-        while True:
+        c = self.counters
+        for _ in range(MAX_TCP_CHUNKS_PER_READ):
             try:
-                data = self.sock.recv(65536)
+                data = self.sock.recv(TCP_CHUNK_BYTES)
             except (BlockingIOError, InterruptedError):
-                break
+                return out, False
             except OSError:
                 self.closed = True
-                break
+                return out, False
             if not data:
                 self.closed = True
-                break
-            out.extend(m for m in (self.parser.parse_buffer(data) or []) if m.get_type() != "BAD_DATA")
-        self.received += len(out)
-        return out
+                return out, False
+            c.bytes += len(data)
+            msgs = _parse(self.parser, data)
+            out.extend(msgs)
+            self.received += len(msgs)
+        return out, True
 
     def close(self) -> None:
         self.closed = True
@@ -166,13 +288,16 @@ class TcpClientLink(Link):
 class TcpServer:
     """Accepts MAVLink TCP clients (as PX4 SITL's TCP port)."""
 
-    def __init__(self, bind: tuple[str, int], sysid: int):
+    def __init__(self, bind: tuple[str, int], sysid: int, max_clients: int = 16, **link_kw):
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
         self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         self.sock.bind(bind)
         self.sock.listen(8)
         self.sock.setblocking(False)
         self.sysid = sysid
+        self.max_clients = max_clients
+        self.link_kw = link_kw
+        self.refused = 0
         self._n = 0
 
     @property
@@ -186,13 +311,20 @@ class TcpServer:
     def fileno(self) -> int:
         return self.sock.fileno()
 
-    def accept(self) -> TcpClientLink | None:
+    def accept(self, n_clients: int) -> TcpClientLink | None:
+        """The next client, or None (none waiting, or `n_clients` already at the cap: that one is closed)."""
         try:
             conn, addr = self.sock.accept()
         except (BlockingIOError, InterruptedError, OSError):
             return None
+        if n_clients >= self.max_clients:
+            self.refused += 1
+            conn.close()
+            return None
         self._n += 1
-        return TcpClientLink(f"tcp{self._n}", self.sysid, conn, addr)
+        kw = dict(self.link_kw)
+        kw["link_id"] = (kw.get("link_id", 2) + self._n) & 0xFF
+        return TcpClientLink(f"tcp{self._n}", self.sysid, conn, addr, **kw)
 
     def close(self) -> None:
         self.sock.close()

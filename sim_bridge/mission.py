@@ -38,11 +38,16 @@ MAV_MISSION_ERROR = 1
 MAV_MISSION_UNSUPPORTED_FRAME = 2
 MAV_MISSION_UNSUPPORTED = 3
 MAV_MISSION_NO_SPACE = 4
+MAV_MISSION_INVALID_PARAM1 = 5
+MAV_MISSION_INVALID_PARAM5_X = 9
+MAV_MISSION_INVALID_PARAM6_Y = 10
+MAV_MISSION_INVALID_PARAM7 = 11
 MAV_MISSION_INVALID_SEQUENCE = 13
 MAV_MISSION_DENIED = 14
 MAV_MISSION_OPERATION_CANCELLED = 15
 
 MAX_ITEMS = 2000
+MAX_ALT_M = 1.0e5
 REQUEST_RETRY_WALL_S = 0.5
 REQUEST_RETRIES = 5
 
@@ -64,9 +69,22 @@ class MissionItem:
     autocontinue: int = 1
 
     def problem(self) -> tuple[int, str] | None:
-        """(MAV_MISSION_RESULT, why) if the vehicle cannot fly this item, else None."""
+        """(MAV_MISSION_RESULT, why) if the vehicle cannot fly this item, else None.
+
+        Besides unsupported commands and frames: a navigation item needs a finite altitude within
+        MAX_ALT_M, a position on the globe, and finite (or NaN = default) hold time and radius.
+        """
         if self.command not in SUPPORTED_COMMANDS:
             return MAV_MISSION_UNSUPPORTED, f"item {self.seq}: command {self.command} not supported"
+        if self.command in NAV_COMMANDS and self.command != MAV_CMD_NAV_RETURN_TO_LAUNCH:
+            if not (math.isfinite(self.alt_m) and abs(self.alt_m) <= MAX_ALT_M):
+                return MAV_MISSION_INVALID_PARAM7, f"item {self.seq}: altitude {self.alt_m} not usable"
+            if math.isfinite(self.lat_deg) and not -90.0 <= self.lat_deg <= 90.0:
+                return MAV_MISSION_INVALID_PARAM5_X, f"item {self.seq}: latitude {self.lat_deg} off the globe"
+            if math.isfinite(self.lon_deg) and not -180.0 <= self.lon_deg <= 180.0:
+                return MAV_MISSION_INVALID_PARAM6_Y, f"item {self.seq}: longitude {self.lon_deg} off the globe"
+            if math.isinf(self.param1) or math.isinf(self.param2):
+                return MAV_MISSION_INVALID_PARAM1, f"item {self.seq}: infinite hold time or radius"
         if self.command in NAV_COMMANDS and self.command != MAV_CMD_NAV_RETURN_TO_LAUNCH:
             if self.frame not in GLOBAL_FRAMES:
                 return MAV_MISSION_UNSUPPORTED_FRAME, f"item {self.seq}: frame {self.frame} not supported"

@@ -167,7 +167,8 @@ def build(msg_id: int, mav, cmd: Commander, snap: Snapshot, clock):
             health |= SENSOR_BATTERY
         b = cmd.battery
         return mav.sys_status_encode(sensors, sensors, health, 150, int(b.voltage_v(cmd.armed) * 1000),
-                                     int(b.current_a(cmd.armed) * 100), int(round(b.remaining * 100)), 0, 0, 0, 0, 0, 0)
+                                     int(b.current_a(cmd.armed) * 100), int(round(b.remaining * 100)),
+                                     min(cmd.comm_drop_rate_cpct, 10000), cmd.comm_errors, 0, 0, 0, 0)
     if msg_id == SYSTEM_TIME:
         return mav.system_time_encode(clock.unix_usec, clock.time_boot_ms)
     if msg_id == GPS_RAW_INT:

@@ -5,6 +5,10 @@ chosen by the caller; `hett-uav sim` runs the same class as its own process. One
 vehicle: it waits for datagrams until the next step is due, handles them, then steps the commander and
 sends whatever telemetry is due on each link. The camera serves from its own threads and reads the
 true pose under the vehicle's lock.
+
+Every received frame goes through `_receive`: counted (sim_bridge.guard), checked against the signing
+key when there is one, forwarded to the other links unless it is addressed to the autopilot alone
+(PX4's MAVLink forwarding, so a ground station sees the companion computer), then handled.
 """
 
 from __future__ import annotations
@@ -26,9 +30,11 @@ from sim_bridge.clock import SimClock  # noqa: E402
 from sim_bridge.commander import (MAV_RESULT_ACCEPTED, MAV_RESULT_DENIED,  # noqa: E402
                                   SEV_WARNING, Commander, Mode)
 from sim_bridge.dynamics import Setpoint  # noqa: E402
-from sim_bridge.link import Link, TcpServer, UdpLink  # noqa: E402
+from sim_bridge.guard import RxStats  # noqa: E402
+from sim_bridge.link import Link, RxCounters, TcpServer, UdpLink, is_valid  # noqa: E402
 from sim_bridge.mission import MissionProtocol  # noqa: E402
 from sim_bridge.params import ParamError, ParamStore, decode_value, encode_value  # noqa: E402
+from sim_bridge.signing import SignatureChecker, sign_outgoing  # noqa: E402
 from sim_bridge.world import World, WorldError  # noqa: E402
 
 MAV_TYPE_GCS = 6
@@ -36,6 +42,16 @@ MAV_CMD_SET_MESSAGE_INTERVAL = 511
 MAV_CMD_REQUEST_MESSAGE = 512
 MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES = 520
 MAV_CMD_GET_HOME_POSITION = 410
+#: Accepted unsigned even when signing is required (radio link status carries no command; as PX4).
+UNSIGNED_ALLOWED = {109, 166}  # RADIO_STATUS, RADIO
+#: Frames handled per link per step at most; the rest wait in the socket (or the kernel drops them).
+MAX_FRAMES_PER_STEP = 256
+MAX_COORD_LOCAL_M = 1.0e5
+MAX_SPEED_M_S = 100.0
+
+
+class BadInput(ValueError):
+    """A message whose values the vehicle will not act on (NaN/Inf, out of range, unusable frame)."""
 
 
 class VehicleError(HettError):
@@ -62,6 +78,8 @@ class VehicleConfig:
     camera_port: int | None = None
     sysid: int = 1
     params: dict[str, float] = field(default_factory=dict)
+    signing_key: bytes | None = field(default=None, repr=False)
+    require_signing: bool = False
 
 
 class SimVehicle:
@@ -75,7 +93,11 @@ class SimVehicle:
         if not w.contains_xy(x0, y0):
             raise WorldError(f"start ({x0:.1f}, {y0:.1f}) is outside map {w.name} "
                              f"[{w.x_min:.1f}..{w.x_max:.1f}] x [{w.y_min:.1f}..{w.y_max:.1f}]")
-        self.params = ParamStore(config.params)
+        if config.require_signing and config.signing_key is None:
+            raise VehicleError("require_signing needs a signing key (--signing-key-file or $HETT_UAV_SIGNING_KEY)")
+        if not 1 <= config.sysid <= 250:
+            raise VehicleError(f"sysid must be in 1..250, got {config.sysid}")
+        self.params = ParamStore({**config.params, "MAV_SYS_ID": config.sysid})
         self.clock = SimClock(config.speedup, config.dt_s)
         self.commander = Commander(w, self.params, x0, y0, config.start_yaw_rad, seed=config.seed)
         self.sysid = config.sysid
@@ -95,6 +117,13 @@ class SimVehicle:
         self.endpoint_lines: list[str] = []
         self.trace: list[tuple[float, float, float, float, float]] | None = None
         self._text_id = 0
+        self.rx = RxStats()
+        self.internal_errors = 0
+        self.rx_counters = RxCounters()
+        self.signer = SignatureChecker(config.signing_key) if config.signing_key is not None else None
+        self._rx_budget: dict[int, int] = {}
+        self._throttled: list[Link] = []
+        self._link_kw = dict(signing_key=config.signing_key, counters=self.rx_counters)
 
     # ------------------------------------------------------------------ lifecycle
     def open(self) -> None:
@@ -109,7 +138,7 @@ class SimVehicle:
             if c.gcs_port is not None:
                 self._add_udp("gcs", "gcs", c.gcs_bind_port, c.gcs_port)
             if c.tcp_port is not None:
-                self.tcp = TcpServer((c.host, c.tcp_port), self.sysid)
+                self.tcp = TcpServer((c.host, c.tcp_port), self.sysid, link_id=2, **self._link_kw)
                 self._sel.register(self.tcp, selectors.EVENT_READ, None)
                 self.endpoints["tcp"] = self.tcp.local_address
                 self.endpoint_lines.append(self.tcp.describe())
@@ -123,7 +152,8 @@ class SimVehicle:
 
     def _add_udp(self, name: str, profile: str, bind_port: int, target_port: int) -> None:
         c = self.config
-        link = UdpLink(name, profile, self.sysid, (c.host, bind_port), (c.host, target_port) if target_port else None)
+        link = UdpLink(name, profile, self.sysid, (c.host, bind_port), (c.host, target_port) if target_port else None,
+                       link_id=len(self.links), **self._link_kw)
         self.links.append(link)
         self._sel.register(link, selectors.EVENT_READ, link)
         self.endpoints[name] = link.local_address
@@ -202,24 +232,104 @@ class SimVehicle:
         for key, _ in self._sel.select(timeout_s):
             obj = key.fileobj
             if obj is self.tcp:
-                client = self.tcp.accept()
+                client = self.tcp.accept(sum(1 for ln in self.links if not isinstance(ln, UdpLink)))
                 if client is not None:
                     self.links.append(client)
                     self._sel.register(client, selectors.EVENT_READ, client)
                 continue
             link = key.data
-            msgs = link.read()
+            if link.closed:
+                continue
+            msgs, more = link.read()
             with self.lock:
                 for m in msgs:
-                    try:
-                        self.handle(m, link)
-                    except (ValueError, TypeError, OverflowError, ParamError) as exc:
-                        # a malformed request must not stop the vehicle; the sender hears why
-                        self.commander.say(SEV_WARNING, f"rejected {m.get_type()}: {exc}")
+                    self._receive(m, link)
             if link.closed and not isinstance(link, UdpLink):
                 self._sel.unregister(link)
                 link.close()
                 self.links.remove(link)
+                continue
+            used = self._rx_budget.get(id(link), 0) + len(msgs) + (1 if more else 0)
+            self._rx_budget[id(link)] = used
+            if more and used >= MAX_FRAMES_PER_STEP:
+                # over budget this step: stop listening until the next step (a flood waits in the socket)
+                self._sel.unregister(link)
+                self._throttled.append(link)
+
+    def receive_datagram(self, data: bytes, link) -> None:
+        """Handle `data` as if it had arrived on `link` as one datagram (a MemoryLink; in-process tests)."""
+        msgs = link.parse_datagram(data)
+        with self.lock:
+            for m in msgs:
+                self._receive(m, link)
+
+    def add_link(self, link: Link) -> Link:
+        """Attach a socket-less link (MemoryLink) sharing the vehicle's counters and signing key."""
+        link.counters = self.rx_counters
+        if self.config.signing_key is not None and not link.signed:
+            sign_outgoing(link.mav, self.config.signing_key, 200 + len(self.links))
+            link.signed = True
+        self.links.append(link)
+        return link
+
+    def _unthrottle(self) -> None:
+        self._rx_budget.clear()
+        for link in self._throttled:
+            if self._sel is not None and not link.closed:
+                self._sel.register(link, selectors.EVENT_READ, link)
+        self._throttled = []
+
+    def _receive(self, msg, link: Link) -> None:
+        """Count, authenticate, forward and handle one received frame (lock held)."""
+        rx = self.rx
+        if not is_valid(msg):
+            if msg.get_type() == "BAD_DATA":
+                rx.drop("corrupt", str(getattr(msg, "reason", "")))
+            else:
+                rx.drop("unknown id", msg.get_type())
+            return
+        src = (msg.get_srcSystem(), msg.get_srcComponent())
+        if src == (self.sysid, 1):
+            rx.drop("own id", f"{msg.get_type()} claiming to be this autopilot")
+            return
+        if self.signer is not None:
+            why = self.signer.check(msg)
+            if why == "unsigned":
+                if self.config.require_signing and msg.get_msgId() not in UNSIGNED_ALLOWED:
+                    rx.drop("unsigned", f"{msg.get_type()} from {src[0]}/{src[1]}")
+                    return
+            elif why is not None:
+                rx.drop(why, f"{msg.get_type()} from {src[0]}/{src[1]}")
+                return
+        link.saw(*src)
+        self._forward(msg, link)
+        try:
+            self.handle(msg, link)
+        except (ValueError, TypeError, OverflowError, ParamError) as exc:
+            # a malformed request must not stop the vehicle; it is counted and reported (rate-limited)
+            rx.drop("invalid value", f"{msg.get_type()}: {exc}")
+            return
+        except Exception as exc:  # a handler bug: the vehicle keeps flying; counted apart so tests catch it
+            self.internal_errors += 1
+            rx.drop("invalid value", f"internal error on {msg.get_type()}: {exc!r}")
+            return
+        rx.accept()
+
+    def _forward(self, msg, link: Link) -> None:
+        """PX4's MAVLink forwarding: pass a frame to the other links unless it is for the autopilot alone."""
+        tsys = getattr(msg, "target_system", 0)
+        tcomp = getattr(msg, "target_component", 0)
+        if tsys == self.sysid and tcomp == 1:
+            return
+        raw = None
+        for other in self.links:
+            if other is link or other.closed:
+                continue
+            if tsys != 0 and not other.has_seen(tsys, tcomp):
+                continue
+            if raw is None:
+                raw = bytes(msg.get_msgbuf())
+            other.forward(raw)
 
     def run_steps(self, n: int) -> None:
         """Step the vehicle n times right now, serving sockets between steps (no pacing)."""
@@ -228,10 +338,12 @@ class SimVehicle:
             self.step()
 
     def step(self) -> None:
+        self._unthrottle()
         with self.lock:
             cmd = self.commander
             now = self.clock.tick()
             cmd.step(now, self.clock.dt_s)
+            self._update_rx_health(now)
             self.protocol.poll()
             if self.trace is not None:
                 s = cmd.state
@@ -268,6 +380,30 @@ class SimVehicle:
                     if snap is None:
                         snap = T.snapshot(cmd)
                     link.send(T.build(msg_id, link.mav, cmd, snap, self.clock))
+
+    def _update_rx_health(self, now_s: float) -> None:
+        """Fold the links' counters into `rx`, publish them to SYS_STATUS, announce drops (rate-limited)."""
+        rx, c, cmd = self.rx, self.rx_counters, self.commander
+        rx.counts["truncated"] = c.truncated
+        rx.counts["peer refused"] = c.peers_refused + (self.tcp.refused if self.tcp is not None else 0)
+        if self.clock.steps % 10 == 0:
+            cmd.comm_drop_rate_cpct = rx.drop_rate_cpct(now_s)
+        cmd.comm_errors = min(rx.dropped, 65535)
+        text = rx.report(now_s)
+        if text:
+            cmd.say(SEV_WARNING, text)
+
+    def stats(self) -> dict:
+        """Counters for callers and the CLI: frames by outcome, bytes and datagrams in, per-link traffic."""
+        with self.lock:
+            out = dict(self.rx.counts)
+            out.update(dropped=self.rx.dropped, datagrams=self.rx_counters.datagrams, bytes_in=self.rx_counters.bytes,
+                       sim_time_s=round(self.clock.now_s, 3),
+                       links={ln.name: {"sent": ln.sent, "received": ln.received, "forwarded": ln.forwarded}
+                              for ln in self.links})
+            if self.camera is not None:
+                out["camera"] = self.camera.stats()
+        return out
 
     def _statustext(self, link: Link, severity: int, text: str) -> list:
         """STATUSTEXT, in 50-byte chunks sharing an id when longer (MAVLink 2 chunking)."""
@@ -314,13 +450,13 @@ class SimVehicle:
         elif kind == "PARAM_SET":
             self._param_set(msg, link)
         elif kind in ("SET_POSITION_TARGET_LOCAL_NED", "SET_POSITION_TARGET_GLOBAL_INT"):
-            sp = self._offboard_setpoint(msg)
-            if sp is not None:
-                cmd.offboard_input(sp)
+            cmd.offboard_input(self._offboard_setpoint(msg))
         elif kind == "MISSION_SET_CURRENT":
             cmd.set_mission_current(msg.seq)
         elif kind == "MANUAL_CONTROL":
-            cmd.manual_input(msg.x / 1000.0, msg.y / 1000.0, msg.z / 1000.0, msg.r / 1000.0)
+            def axis(v, lo=-1.0):
+                return min(max(v / 1000.0, lo), 1.0)
+            cmd.manual_input(axis(msg.x), axis(msg.y), axis(msg.z, 0.0), axis(msg.r))
         else:
             self.protocol.handle(msg, link)
 
@@ -386,8 +522,13 @@ class SimVehicle:
                 return
         self._send_param(link, name, self.params.index_of(name))
 
-    def _offboard_setpoint(self, msg) -> Setpoint | None:
-        """SET_POSITION_TARGET_* -> Setpoint in xy_map, following the type_mask (None if unusable)."""
+    def _offboard_setpoint(self, msg) -> Setpoint:
+        """SET_POSITION_TARGET_* -> Setpoint in xy_map, following the type_mask; BadInput if unusable.
+
+        NaN/Inf in a used field, a position beyond MAX_COORD_LOCAL_M or off the globe, or a speed above
+        MAX_SPEED_M_S is refused: the setpoint is ignored (the vehicle keeps the last good one), never
+        flown towards.
+        """
         cmd = self.commander
         mask = msg.type_mask
         use_pos = not mask & 0b111
@@ -399,8 +540,10 @@ class SimVehicle:
         if msg.get_type() == "SET_POSITION_TARGET_LOCAL_NED":
             frame = msg.coordinate_frame
             if frame not in (1, 7, 8, 9):
-                return None
+                raise BadInput(f"frame {frame} not supported")
             n, e, d = msg.x, msg.y, msg.z
+            if use_pos and not all(math.isfinite(v) and abs(v) <= MAX_COORD_LOCAL_M for v in (n, e, d)):
+                raise BadInput(f"position {n}, {e}, {d} not finite or beyond {MAX_COORD_LOCAL_M:g} m")
             vn, ve, vd = msg.vx, msg.vy, msg.vz
             if frame in (8, 9):
                 ch, sh = math.cos(heading_now), math.sin(heading_now)
@@ -414,21 +557,26 @@ class SimVehicle:
         else:
             frame = msg.coordinate_frame
             if frame not in (0, 3, 5, 6):
-                return None
+                raise BadInput(f"frame {frame} not supported")
             vn, ve, vd = msg.vx, msg.vy, msg.vz
+            if use_pos and not (abs(msg.lat_int) <= 900_000_000 and abs(msg.lon_int) <= 1_800_000_000
+                                and math.isfinite(msg.alt) and abs(msg.alt) <= MAX_COORD_LOCAL_M):
+                raise BadInput(f"position {msg.lat_int}, {msg.lon_int}, {msg.alt} off the globe or not finite")
             if use_pos:
                 sp.x_m, sp.y_m, sp.z_m = cmd.global_to_xy(msg.lat_int / 1e7, msg.lon_int / 1e7, msg.alt,
                                                           frame in (3, 6))
         if use_vel:
+            if not all(math.isfinite(v) and abs(v) <= MAX_SPEED_M_S for v in (vn, ve, vd)):
+                raise BadInput(f"velocity {vn}, {ve}, {vd} not finite or above {MAX_SPEED_M_S:g} m/s")
             sp.vn_m_s, sp.ve_m_s, sp.vu_m_s = vn, ve, -vd
         if use_yaw and math.isfinite(msg.yaw):
             sp.yaw_rad = heading_to_yaw(msg.yaw)
         elif use_rate and math.isfinite(msg.yaw_rate):
             sp.yaw_rate_rad_s = -msg.yaw_rate
         if not (use_pos or use_vel):
-            return None
+            raise BadInput(f"type_mask {mask:#x} uses neither position nor velocity")
         if any(v is not None and not math.isfinite(v) for v in (sp.x_m, sp.y_m, sp.z_m, sp.vn_m_s, sp.ve_m_s, sp.vu_m_s)):
-            return None
+            raise BadInput("position not finite after conversion")
         return sp
 
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-from hett_uav.citynav.geo import GeoAnchor, MapGeo, default_anchor
+from hett_uav.citynav.geo import GeoAnchor, MapGeo, default_anchor, load_anchors
 from hett_uav.errors import HettError
 
 
@@ -46,7 +46,7 @@ class World:
 
         root = ensure_data(data_root)
         name = map_name or default_map_name(root)
-        return cls.from_raster(load_map(root, name))
+        return cls.from_raster(load_map(root, name), default_anchor(name, load_anchors_of(root)))
 
     @classmethod
     def synthetic(cls, name: str = "birmingham_block_0", size_px: int = 4001, ground_level_m: float = 10.0,
@@ -84,6 +84,14 @@ class World:
         from hett_uav.citynav.render import Renderer
 
         return Renderer(self.raster)
+
+
+def load_anchors_of(data_root: str | Path) -> dict[str, GeoAnchor] | None:
+    """The data root's `rgbd/anchors.json` if it has one (the agent reads the same file), else None."""
+    from hett_uav.citynav.layout import DataRoot
+
+    path = DataRoot(data_root).anchors_path
+    return load_anchors(path) if path.exists() else None
 
 
 def parse_start(text: str) -> tuple[float, float, float]:

@@ -10,6 +10,7 @@ sent.
 from __future__ import annotations
 
 import argparse
+import ipaddress
 import math
 import os
 import random
@@ -167,7 +168,13 @@ def hostile_frame(kind: str, rng: random.Random, mav_plain, mav_wrong_key, targe
 
 def flood(host: str, port: int, seconds: float, kinds=KINDS, tcp: bool = False, seed: int = 0,
           max_frames: int | None = None) -> int:
-    """Send hostile frames as fast as possible for `seconds` (or `max_frames`); returns frames sent."""
+    """Send hostile frames as fast as possible for `seconds` (or `max_frames`); returns frames sent.
+
+    Only loopback targets are allowed: this is a test tool for a vehicle on this machine, never a network one.
+    """
+    addr = ipaddress.ip_address(socket.gethostbyname(host))
+    if not addr.is_loopback:
+        raise ValueError(f"flood target {host} ({addr}) is not a loopback address")
     rng = random.Random(seed)
     plain = encoder()
     wrong = encoder(key=b"\x13" * 32)

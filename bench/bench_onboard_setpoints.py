@@ -13,7 +13,6 @@ set. A new target is sent at once, so intervals around a decision are shorter th
 from __future__ import annotations
 
 import argparse
-import math
 import os
 import socket
 import statistics

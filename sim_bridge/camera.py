@@ -2,8 +2,8 @@
 
 Request/response on 127.0.0.1: the client sends a capture request, the server snapshots the vehicle's
 true pose and sim time at that instant, renders, and replies with one frame. The wire format is in
-docs/camera-protocol.md; the agent-side client is hett_uav.onboard.camera (which must not import
-sim_bridge, so the format constants are repeated there; a test checks both agree).
+docs/camera-protocol.md; the agent-side client is hett_uav.onboard.camera. Both take the format's
+constants from hett_uav.wire (the agent must not import sim_bridge).
 
 Hostile clients are bounded: at most MAX_CLIENTS connections at once (a new client evicts the one
 idle longest, so idle connections cannot lock the agent out), a request must complete within
@@ -21,15 +21,19 @@ from typing import Callable
 
 import numpy as np
 
-REQUEST_FMT = "<4sHH"
-REQUEST_MAGIC = b"HCRQ"
-RESPONSE_FMT = "<4sHHIdddddddd6HI"
-RESPONSE_MAGIC = b"HCFR"
-VERSION = 1
-OP_CAPTURE = 1
-STATUS_OK, STATUS_BAD_REQUEST, STATUS_RENDER_FAILED = 0, 1, 2
-REQUEST_SIZE = struct.calcsize(REQUEST_FMT)
-RESPONSE_SIZE = struct.calcsize(RESPONSE_FMT)
+from hett_uav.wire import (  # the wire format, shared with the other end
+    CAMERA_REQUEST_FMT as REQUEST_FMT,
+    CAMERA_REQUEST_MAGIC as REQUEST_MAGIC,
+    CAMERA_RESPONSE_FMT as RESPONSE_FMT,
+    CAMERA_RESPONSE_MAGIC as RESPONSE_MAGIC,
+    CAMERA_VERSION as VERSION,
+    CAMERA_OP_CAPTURE as OP_CAPTURE,
+    CAMERA_REQUEST_SIZE as REQUEST_SIZE,
+    CAMERA_STATUS_OK as STATUS_OK,
+    CAMERA_STATUS_BAD_REQUEST as STATUS_BAD_REQUEST,
+    CAMERA_STATUS_RENDER_FAILED as STATUS_RENDER_FAILED,
+)
+
 MAX_CLIENTS = 8
 CLIENT_IDLE_S = 300.0
 PARTIAL_REQUEST_S = 5.0

@@ -1,6 +1,6 @@
 """MAVLink 2 message signing for the vehicle: the shared key, and checks of received signatures.
 
-The key format mirrors the agent's (`hett_uav.onboard.link.parse_signing_key`) so one key file serves
+The key format is the agent's (`hett_uav.wire.parse_signing_key`) so one key file serves
 both sides: 64 hex digits are the 32-byte key itself; any other text is a passphrase whose SHA-256 is
 the key, which is what MAVProxy's `signing key <passphrase>` does. The key comes from a file
 (`--signing-key-file`) or the `HETT_UAV_SIGNING_KEY` environment variable, never from the command line.
@@ -18,53 +18,16 @@ from __future__ import annotations
 
 import hashlib
 import hmac
-import os
 import struct
 import time
-from pathlib import Path
 
-from hett_uav.errors import HettError
+from hett_uav.wire import SIGNING_ENV, SigningKeyError, load_signing_key, parse_signing_key  # noqa: F401 (re-exported)
 
-SIGNING_ENV = "HETT_UAV_SIGNING_KEY"
 SIGNATURE_LEN = 13
 IFLAG_SIGNED = 0x01
 EPOCH_2015_S = 1420070400
 NEW_STREAM_MAX_BEHIND = 60 * 100_000  # one minute in 10 us units
 MAX_STREAMS = 1024
-
-
-class SigningKeyError(HettError):
-    """A signing key that cannot be read or is empty."""
-
-
-def parse_signing_key(text: str) -> bytes:
-    """Key text -> 32 bytes: 64 hex digits are the key, anything else a passphrase (SHA-256, as MAVProxy)."""
-    text = text.strip()
-    if len(text) == 64:
-        try:
-            return bytes.fromhex(text)
-        except ValueError:
-            pass
-    if not text:
-        raise SigningKeyError("empty signing key")
-    return hashlib.sha256(text.encode("utf-8")).digest()
-
-
-def load_signing_key(path: str | Path | None = None, environ: dict | None = None) -> bytes | None:
-    """The key from `path` if given, else from $HETT_UAV_SIGNING_KEY, else None (signing off)."""
-    if path is not None:
-        try:
-            text = Path(path).read_text(encoding="utf-8")
-        except (OSError, UnicodeDecodeError) as exc:
-            raise SigningKeyError(f"cannot read signing key file {path}: {exc}") from None
-        try:
-            return parse_signing_key(text)
-        except SigningKeyError:
-            raise SigningKeyError(f"signing key file {path} is empty") from None
-    env = os.environ if environ is None else environ
-    if env.get(SIGNING_ENV, "").strip():
-        return parse_signing_key(env[SIGNING_ENV])
-    return None
 
 
 def timestamp_now() -> int:

@@ -1,7 +1,7 @@
 """Camera client: asks the vehicle's camera for a frame ("capture now") over local TCP.
 
 Wire format: docs/camera-protocol.md. This module does not import sim_bridge (the agent only talks
-to the vehicle over MAVLink and this socket); the format constants are repeated here on purpose.
+to the vehicle over MAVLink and this socket); the format's constants come from hett_uav.wire.
 Every frame carries its capture time (sim seconds) and the true pose it was rendered at, so a caller
 can reject a stale frame against telemetry time.
 """
@@ -16,16 +16,17 @@ from dataclasses import dataclass
 import numpy as np
 
 from hett_uav.errors import HettError
-
-REQUEST_FMT = "<4sHH"
-REQUEST_MAGIC = b"HCRQ"
-RESPONSE_FMT = "<4sHHIdddddddd6HI"
-RESPONSE_MAGIC = b"HCFR"
-VERSION = 1
-OP_CAPTURE = 1
-RESPONSE_SIZE = struct.calcsize(RESPONSE_FMT)
-MAX_PAYLOAD_BYTES = 64 * 1024 * 1024
-STATUS_TEXT = {1: "bad request", 2: "render failed"}
+from hett_uav.wire import (  # the wire format, shared with the other end
+    CAMERA_REQUEST_FMT as REQUEST_FMT,
+    CAMERA_REQUEST_MAGIC as REQUEST_MAGIC,
+    CAMERA_RESPONSE_FMT as RESPONSE_FMT,
+    CAMERA_RESPONSE_MAGIC as RESPONSE_MAGIC,
+    CAMERA_VERSION as VERSION,
+    CAMERA_OP_CAPTURE as OP_CAPTURE,
+    CAMERA_RESPONSE_SIZE as RESPONSE_SIZE,
+    CAMERA_MAX_PAYLOAD_BYTES as MAX_PAYLOAD_BYTES,
+    CAMERA_STATUS_TEXT as STATUS_TEXT,
+)
 
 
 class CameraError(HettError):
@@ -58,7 +59,7 @@ def parse_header(head: bytes) -> tuple:
     if len(head) != RESPONSE_SIZE:
         raise CameraError(f"camera header: expected {RESPONSE_SIZE} bytes, got {len(head)}")
     fields = struct.unpack(RESPONSE_FMT, head)
-    magic, version, status = fields[0], fields[1], fields[2]
+    magic, version = fields[0], fields[1]
     if magic != RESPONSE_MAGIC:
         raise CameraError(f"camera header: bad magic {magic!r} (expected {RESPONSE_MAGIC!r})")
     if version != VERSION:

@@ -14,7 +14,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
 import sys
 import time
 from dataclasses import dataclass
@@ -22,7 +21,7 @@ from pathlib import Path
 
 from hett_uav.errors import HettError
 
-SIGNING_ENV = "HETT_UAV_SIGNING_KEY"
+from hett_uav.wire import SIGNING_ENV
 SUCCESS_RADIUS_M = 20.0
 
 
@@ -218,16 +217,12 @@ def load_policy(args):
 
 
 def signing_key(args) -> bytes | None:
-    from hett_uav.onboard.link import parse_signing_key
+    from hett_uav.wire import SigningKeyError, load_signing_key
 
-    if args.signing_key_file:
-        try:
-            return parse_signing_key(Path(args.signing_key_file).read_text(encoding="utf-8"))
-        except OSError as exc:
-            raise HettError(f"cannot read --signing-key-file {args.signing_key_file}: {exc}") from None
-    if os.environ.get(SIGNING_ENV):
-        return parse_signing_key(os.environ[SIGNING_ENV])
-    return None
+    try:
+        return load_signing_key(args.signing_key_file)
+    except SigningKeyError as exc:
+        raise SigningKeyError(f"--signing-key-file: {exc}" if args.signing_key_file else str(exc)) from None
 
 
 def parse_camera_url(url: str) -> tuple[str, int]:

@@ -25,6 +25,7 @@ os.environ["MAVLINK20"] = "1"  # MAVLink 2 (signing, extension fields) before ma
 from pymavlink import mavutil  # noqa: E402
 
 from hett_uav.errors import HettError  # noqa: E402
+from hett_uav.wire import parse_signing_key  # noqa: E402,F401 (re-exported for callers of the link)
 
 mavlink = mavutil.mavlink
 
@@ -414,24 +415,6 @@ class MavlinkVehicle:
         self._send(self.conn.mav.statustext_send, severity, text.encode("utf-8")[:50])
 
 
-def parse_signing_key(text: str) -> bytes:
-    """A signing key from text: 64 hex digits are the key itself, anything else is a passphrase (SHA-256,
-    as MAVProxy's `signing key <passphrase>`)."""
-    import hashlib
-
-    text = text.strip()
-    if len(text) == 64:
-        try:
-            return bytes.fromhex(text)
-        except ValueError:
-            pass
-    if not text:
-        raise LinkError("empty signing key")
-    return hashlib.sha256(text.encode("utf-8")).digest()
-
-
-# ------------------------------------------------------------------------------------------------
-@dataclass
 class FakeVehicle:
     """An in-memory vehicle in a NED frame about home: flies straight at `speed_m_s` towards the latest
     setpoint in Offboard, climbs to `takeoff_alt_m` on takeoff. Time runs at `speedup` x wall time.

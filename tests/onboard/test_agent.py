@@ -4,7 +4,7 @@ import time
 import pytest
 
 from hett_uav.onboard.agent import Agent, AgentConfig
-from hett_uav.onboard.link import PX4_HOLD, LocalNedSetpoint
+from hett_uav.onboard.link import PX4_HOLD
 from hett_uav.onboard.safety import RealVehicleError
 from hett_uav.onboard.scripted import ScriptedPolicy
 from hett_uav.policy.frame import NavFrame

@@ -3,7 +3,7 @@
 import pytest
 
 from hett_uav.cli import main
-from tinycity import MAP, make_tiny_city
+from tinycity import make_tiny_city
 
 
 @pytest.fixture(scope="module")

@@ -11,7 +11,6 @@ import numpy as np
 import pytest
 
 from hett_uav.citynav.render import Renderer
-from hett_uav.onboard import camera as client_mod
 from hett_uav.onboard.camera import CameraClient, CameraError
 from sim_bridge import camera as server_mod
 from sim_bridge.clock import ClockError, SimClock
@@ -20,10 +19,10 @@ from sim_bridge.params import ParamError, ParamStore, decode_value, encode_value
 from sim_bridge.vehicle import SimVehicle, VehicleConfig
 
 
-def test_wire_constants_agree():
-    for name in ("REQUEST_FMT", "REQUEST_MAGIC", "RESPONSE_FMT", "RESPONSE_MAGIC", "VERSION", "OP_CAPTURE"):
-        assert getattr(client_mod, name) == getattr(server_mod, name), name
-    assert server_mod.RESPONSE_SIZE == 92
+def test_wire_sizes_are_the_documented_ones():
+    from hett_uav import wire
+
+    assert (wire.CAMERA_REQUEST_SIZE, wire.CAMERA_RESPONSE_SIZE) == (8, 92)  # docs/camera-protocol.md
 
 
 @pytest.mark.mavlink

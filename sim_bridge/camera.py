@@ -29,6 +29,7 @@ from hett_uav.wire import (  # the wire format, shared with the other end
     CAMERA_VERSION as VERSION,
     CAMERA_OP_CAPTURE as OP_CAPTURE,
     CAMERA_REQUEST_SIZE as REQUEST_SIZE,
+    CAMERA_RESPONSE_SIZE as RESPONSE_SIZE,  # noqa: F401 (part of this module's protocol surface)
     CAMERA_STATUS_OK as STATUS_OK,
     CAMERA_STATUS_BAD_REQUEST as STATUS_BAD_REQUEST,
     CAMERA_STATUS_RENDER_FAILED as STATUS_RENDER_FAILED,

@@ -415,6 +415,8 @@ class MavlinkVehicle:
         self._send(self.conn.mav.statustext_send, severity, text.encode("utf-8")[:50])
 
 
+# ------------------------------------------------------------------------------------------------
+@dataclass
 class FakeVehicle:
     """An in-memory vehicle in a NED frame about home: flies straight at `speed_m_s` towards the latest
     setpoint in Offboard, climbs to `takeoff_alt_m` on takeoff. Time runs at `speedup` x wall time.

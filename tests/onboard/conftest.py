@@ -12,7 +12,7 @@ from hett_uav.citynav.mapinfo import MapBounds
 from hett_uav.onboard.link import FakeVehicle
 from hett_uav.onboard.safety import SafetyLimits
 
-GROUND_M = 10.0
+from fakemap import GROUND_M
 
 
 @dataclass

@@ -9,7 +9,7 @@ from hett_uav.onboard.safety import RealVehicleError
 from hett_uav.onboard.scripted import ScriptedPolicy
 from hett_uav.policy.frame import NavFrame
 
-from conftest import GROUND_M
+from fakemap import GROUND_M
 
 SQUARE = [[(250.0, 250.0), (270.0, 250.0), (270.0, 270.0), (250.0, 270.0)]]
 FRAME = NavFrame(0.0, 400.0, GROUND_M)

@@ -1,0 +1,3 @@
+"""Constants of the unit tests' fake map (conftest builds the fixtures on them)."""
+
+GROUND_M = 10.0

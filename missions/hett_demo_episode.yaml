@@ -1,5 +1,5 @@
-description: The demo episode flown by HETT with the shipped checkpoint, scored against its target (20 m).
-episode: demo
+description: The README's demo episode (val_seen:2) flown by HETT with the shipped checkpoint, scored against its target (20 m).
+episode: val_seen:2
 policy: hett
 speedup: 10
 timeout_s: 300

@@ -1,0 +1,647 @@
+"""The baseline rows of the CityNav tables: Random, Seq2Seq, CMA, MGP, Human and Oracle.
+
+* Random: a uniformly random CityNav action each step (STOP included), at most 500 actions.
+* Seq2Seq (Anderson et al., VLN): instruction encoder (mean of token embeddings) + a GRU over
+  [view feature; previous action] -> logits over the six actions.
+* CMA (cross-modal attention, VLN-CE): a GRU over the view and previous action whose state attends
+  over the instruction tokens and, with that context, over the 4 x 4 view cells; a second GRU -> logits.
+  Both see the RGB-D view downsampled to 32 x 32 and are trained by teacher forcing on the lookahead
+  teacher's actions (`citynav.teacher`) plus DAgger: their own rollouts, relabelled by the teacher from
+  each visited pose along the reference path.
+* MGP (map-based goal predictor, CityNav): a CNN over the 240 x 240 navigation map channels (view area,
+  explored area, landmark polygons; `citynav.navmap`), conditioned on the instruction (FiLM), regresses
+  the target in the 410 m frame; the agent flies towards it up to 50 m a step and stops within 5 m of
+  it (at most 20 steps). Trained like HETT's coarse stage (demonstration states + its own rollouts,
+  goal MSE). The released MGP also projects open-vocabulary detections of the target and surroundings
+  onto the map; no such detector is available offline, so this MGP has the three geometric channels only.
+* Human: replays the demonstration (the reference path), ending at its final point.
+* Oracle: flies straight to the target, 50 m at a time, and stops on it.
+
+Learned baselines are saved as `NAME.safetensors` + `NAME.json` (kind, config, vocabulary; no pickle).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import random
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Sequence
+
+import cv2
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from hett_uav.citynav.navmap import NavFrame as MapFrame
+from hett_uav.citynav.navmap import NavigationMap, landmark_map
+from hett_uav.citynav.teacher import Action, apply_action, teacher_action, teacher_rollout
+from hett_uav.errors import HettError
+from hett_uav.io import write_bytes, write_json
+from hett_uav.policy.evaluate import Step, Task, World, evaluate, select
+from hett_uav.policy.policy import wrap_pi
+from hett_uav.policy.text import HashedTextEncoder, Vocabulary
+
+N_ACTIONS = len(Action)
+MAX_ACTIONS = 500
+VIEW_PX = 32
+MAP_PX = 240
+MGP_INPUT_PX = 120
+COARSE_STEP_M = 50.0
+ARRIVE_M = 5.0
+MAX_MACRO_STEPS = 20
+BASELINE_FORMAT = "hett-baseline"
+LEARNED = ("seq2seq", "cma", "mgp")
+
+
+class BaselineError(HettError):
+    """A baseline that cannot be built, trained or loaded."""
+
+
+# ---------------------------------------------------------------------------------------------------
+# rule-based rows
+
+
+class RandomAgent:
+    """Uniform random discrete actions, seeded per episode (stable across batch sizes)."""
+
+    name = "random"
+    needs_observation = False
+    max_calls = MAX_ACTIONS + 1
+
+    def __init__(self, seed: int = 0):
+        self.seed = seed
+
+    def reset(self, tasks: Sequence[Task]) -> None:
+        self._rngs = [random.Random(f"{self.seed}/{t.episode_id}") for t in tasks]
+        self._n = [0] * len(tasks)
+
+    def act(self, observations, poses) -> list[Step]:
+        out = []
+        for i, pose in enumerate(poses):
+            a = Action(self._rngs[i].randrange(N_ACTIONS))
+            self._n[i] += 1
+            if a == Action.STOP or self._n[i] > MAX_ACTIONS:
+                out.append(Step(tuple(pose), True, {"action": int(Action.STOP), "reason": "stop"}))
+            else:
+                out.append(Step(apply_action(tuple(pose), a), False, {"action": int(a)}))
+        return out
+
+
+class HumanAgent:
+    """Replays the demonstration: the reference path point by point; final position = its end."""
+
+    name = "human"
+    needs_observation = False
+
+    def __init__(self):
+        self.max_calls = 1
+
+    def reset(self, tasks: Sequence[Task]) -> None:
+        self._paths = [t.reference_path() for t in tasks]
+        self._k = [0] * len(tasks)
+        self.max_calls = max(len(p) for p in self._paths) + 1
+
+    def act(self, observations, poses) -> list[Step]:
+        out = []
+        for i, pose in enumerate(poses):
+            self._k[i] += 1
+            path = self._paths[i]
+            if self._k[i] >= len(path):
+                out.append(Step(tuple(pose), True, {"reason": "end_of_path"}))
+                continue
+            x, y, z = path[self._k[i]]
+            yaw = math.atan2(y - pose[1], x - pose[0]) if math.hypot(x - pose[0], y - pose[1]) > 1e-9 else pose[3]
+            out.append(Step((x, y, z, wrap_pi(yaw)), False, {}))
+        return out
+
+
+class OracleAgent:
+    """Flies straight to the target, at most 50 m a step, and stops on it."""
+
+    name = "oracle"
+    needs_observation = False
+    max_calls = MAX_MACRO_STEPS * 10
+
+    def reset(self, tasks: Sequence[Task]) -> None:
+        self._targets = [t.target_xy for t in tasks]
+
+    def act(self, observations, poses) -> list[Step]:
+        out = []
+        for (gx, gy), pose in zip(self._targets, poses):
+            x, y, z, yaw = pose
+            d = math.hypot(gx - x, gy - y)
+            if d < 1e-6:
+                out.append(Step(tuple(pose), True, {"reason": "at_target"}))
+                continue
+            s = min(COARSE_STEP_M, d)
+            b = math.atan2(gy - y, gx - x)
+            out.append(Step((x + s * math.cos(b), y + s * math.sin(b), z, b), False, {}))
+        return out
+
+
+# ---------------------------------------------------------------------------------------------------
+# learned models
+
+
+@dataclass
+class BaselineConfig:
+    kind: str = "seq2seq"  # seq2seq, cma, mgp
+    d: int = 128
+    text_dim: int = 64
+    text_buckets: int = 4096
+    max_tokens: int = 64
+
+    def __post_init__(self):
+        if self.kind not in LEARNED:
+            raise BaselineError(f"unknown learned baseline {self.kind!r}; expected one of {', '.join(LEARNED)}")
+
+
+class ViewCNN(nn.Module):
+    """(B, 4, 32, 32) RGB-D -> (B, 64, 4, 4) feature cells."""
+
+    def __init__(self):
+        super().__init__()
+        self.net = nn.Sequential(nn.Conv2d(4, 32, 3, 2, 1), nn.ReLU(), nn.Conv2d(32, 64, 3, 2, 1), nn.ReLU(),
+                                 nn.Conv2d(64, 64, 3, 2, 1), nn.ReLU())
+
+    def forward(self, x):
+        return self.net(x)
+
+
+class ActionPolicy(nn.Module):
+    """Seq2Seq or CMA over discrete actions; `forward` on whole sequences, `step` for rollouts."""
+
+    def __init__(self, cfg: BaselineConfig, vocab: Vocabulary):
+        super().__init__()
+        self.cfg = cfg
+        d = cfg.d
+        self.text = HashedTextEncoder(vocab, cfg.text_dim, cfg.text_buckets, cfg.max_tokens)
+        self.text_proj = nn.Linear(cfg.text_dim, d)
+        self.cnn = ViewCNN()
+        self.vis = nn.Linear(64, d)
+        self.prev = nn.Embedding(N_ACTIONS + 1, 32)  # index N_ACTIONS = "no previous action"
+        self.gru1 = nn.GRUCell(d + 32 + (d if cfg.kind == "seq2seq" else 0), d)
+        if cfg.kind == "cma":
+            self.q_text = nn.Linear(d, d)
+            self.q_vis = nn.Linear(2 * d, d)
+            self.gru2 = nn.GRUCell(3 * d, d)
+        self.head = nn.Sequential(nn.Linear(d, d), nn.ReLU(), nn.Linear(d, N_ACTIONS))
+
+    def encode_text(self, texts: Sequence[str], device) -> tuple[torch.Tensor, torch.Tensor]:
+        tokens = {k: v.to(device) for k, v in self.text.tokenize(list(texts)).items()}
+        e, mask = self.text(tokens)
+        return self.text_proj(e), mask  # (B, N, d), (B, N)
+
+    def init_state(self, b: int, device) -> list[torch.Tensor]:
+        return [torch.zeros(b, self.cfg.d, device=device) for _ in range(2)]
+
+    def step(self, view, prev_action, e, e_mask, state):
+        """view (B, 4, 32, 32), prev_action (B,) long -> logits (B, 6), new state."""
+        cells = self.vis(self.cnn(view).flatten(2).transpose(1, 2))  # (B, 16, d)
+        v = cells.mean(1)
+        pa = self.prev(prev_action)
+        m = e_mask.unsqueeze(-1).float()
+        if self.cfg.kind == "seq2seq":
+            inst = (e * m).sum(1) / m.sum(1).clamp(min=1)
+            h = self.gru1(torch.cat([v, pa, inst], -1), state[0])
+            return self.head(h), [h, state[1]]
+        h1 = self.gru1(torch.cat([v, pa], -1), state[0])
+        att = torch.einsum("bd,bnd->bn", self.q_text(h1), e) / math.sqrt(e.shape[-1])
+        att = att.masked_fill(~e_mask, float("-inf")).softmax(-1)
+        t_ctx = torch.einsum("bn,bnd->bd", att, e)
+        q = self.q_vis(torch.cat([h1, t_ctx], -1))
+        va = (torch.einsum("bd,bcd->bc", q, cells) / math.sqrt(q.shape[-1])).softmax(-1)
+        v_ctx = torch.einsum("bc,bcd->bd", va, cells)
+        h2 = self.gru2(torch.cat([h1, t_ctx, v_ctx], -1), state[1])
+        return self.head(h2), [h1, h2]
+
+    def forward(self, views, prev, texts, mask):
+        """views (B, T, 4, 32, 32), prev (B, T), mask (B, T) -> logits (B, T, 6)."""
+        b, t = prev.shape
+        e, e_mask = self.encode_text(texts, views.device)
+        state = self.init_state(b, views.device)
+        out = []
+        for k in range(t):
+            logits, state = self.step(views[:, k], prev[:, k], e, e_mask, state)
+            out.append(logits)
+        return torch.stack(out, 1)
+
+
+class MGPNet(nn.Module):
+    """(B, 3, 120, 120) navigation map + instruction -> goal (B, 2) unit (u, v) in [0, 1]."""
+
+    def __init__(self, cfg: BaselineConfig, vocab: Vocabulary):
+        super().__init__()
+        self.cfg = cfg
+        d = cfg.d
+        self.text = HashedTextEncoder(vocab, cfg.text_dim, cfg.text_buckets, cfg.max_tokens)
+        self.text_proj = nn.Linear(cfg.text_dim, d)
+        chans = [3 + 2, 32, 64, 64, 128]  # + 2 coordinate channels
+        self.convs = nn.ModuleList(nn.Conv2d(a, b, 3, 2, 1) for a, b in zip(chans, chans[1:]))
+        self.films = nn.ModuleList(nn.Linear(d, 2 * b) for b in chans[1:])
+        self.head = nn.Sequential(nn.Flatten(), nn.Linear(128 * 8 * 8, d), nn.ReLU(), nn.Linear(d, 2))
+
+    def forward(self, maps: torch.Tensor, texts: Sequence[str]) -> torch.Tensor:
+        tokens = {k: v.to(maps.device) for k, v in self.text.tokenize(list(texts)).items()}
+        e, mask = self.text(tokens)
+        m = mask.unsqueeze(-1).float()
+        t = self.text_proj((e * m).sum(1) / m.sum(1).clamp(min=1))  # (B, d)
+        b, _, h, w = maps.shape
+        ys, xs = torch.meshgrid(torch.linspace(0, 1, h, device=maps.device),
+                                torch.linspace(0, 1, w, device=maps.device), indexing="ij")
+        x = torch.cat([maps, xs.expand(b, 1, h, w), ys.expand(b, 1, h, w)], 1)
+        for conv, film in zip(self.convs, self.films):
+            x = conv(x)
+            g, bias = film(t).chunk(2, -1)
+            x = F.relu(x * (1 + g[..., None, None]) + bias[..., None, None])
+        x = F.adaptive_avg_pool2d(x, 8)
+        return torch.sigmoid(self.head(x))
+
+
+def build_baseline(cfg: BaselineConfig, vocab: Vocabulary) -> nn.Module:
+    return MGPNet(cfg, vocab) if cfg.kind == "mgp" else ActionPolicy(cfg, vocab)
+
+
+def save_baseline(path: str | Path, model: nn.Module, meta: dict | None = None) -> Path:
+    """`path` (.safetensors) + `.json` sidecar (kind, config, vocabulary, sha256 of the tensors)."""
+    from safetensors.torch import save
+
+    path = Path(path)
+    if path.suffix != ".safetensors":
+        raise BaselineError(f"baseline checkpoint path {path} must end in .safetensors")
+    blob = save({k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()})
+    side = {"format": BASELINE_FORMAT, "version": 1, "config": asdict(model.cfg),
+            "vocab": model.text.vocab.to_json(), "tensors_sha256": hashlib.sha256(blob).hexdigest(),
+            "meta": meta or {}}
+    write_bytes(path, blob)
+    write_json(path.with_suffix(".json"), side, indent=1)
+    return path
+
+
+def load_baseline(path: str | Path, kind: str | None = None) -> tuple[nn.Module, dict]:
+    """A baseline checkpoint -> (model in eval mode, sidecar). BaselineError names what is wrong."""
+    from safetensors.torch import load
+
+    path = Path(path)
+    side_path = path.with_suffix(".json")
+    for p in (path, side_path):
+        if not p.is_file():
+            raise BaselineError(f"baseline checkpoint file {p} does not exist")
+    try:
+        side = json.loads(side_path.read_text(encoding="utf-8"))
+    except (OSError, json.JSONDecodeError) as e:
+        raise BaselineError(f"{side_path}: not a readable baseline sidecar: {e}") from e
+    if not isinstance(side, dict) or side.get("format") != BASELINE_FORMAT:
+        raise BaselineError(f"{side_path}: not a baseline checkpoint (format != {BASELINE_FORMAT!r})")
+    blob = path.read_bytes()
+    if hashlib.sha256(blob).hexdigest() != side.get("tensors_sha256"):
+        raise BaselineError(f"{path}: tensors do not match {side_path.name} (sha256 differs)")
+    try:
+        cfg = BaselineConfig(**side["config"])
+        model = build_baseline(cfg, Vocabulary.from_json(side["vocab"]))
+        model.load_state_dict(load(blob), strict=True)
+    except (KeyError, TypeError, RuntimeError, ValueError, HettError) as e:
+        raise BaselineError(f"{path}: cannot build the baseline it describes: {e}") from e
+    if kind is not None and cfg.kind != kind:
+        raise BaselineError(f"{path} holds a {cfg.kind} baseline, not {kind}")
+    return model.eval(), side
+
+
+# ---------------------------------------------------------------------------------------------------
+# observations and maps
+
+
+def small_view(obs) -> np.ndarray:
+    """Observation -> (4, 32, 32) float32: RGB / 255 and depth / 200, area-averaged."""
+    rgb = cv2.resize(obs.rgb, (VIEW_PX, VIEW_PX), interpolation=cv2.INTER_AREA).astype(np.float32) / 255.0
+    depth = cv2.resize(obs.depth_m, (VIEW_PX, VIEW_PX), interpolation=cv2.INTER_AREA) / 200.0
+    return np.concatenate([rgb.transpose(2, 0, 1), depth[None]], 0).astype(np.float32)
+
+
+def nav_maps_along(task: Task, poses: Sequence[Sequence[float]]) -> np.ndarray:
+    """(T, 3, 120, 120) uint8 navigation maps (view, explored, landmark) after each pose, 2 x 2 max-pooled."""
+    nm = NavigationMap(MapFrame(task.frame.x_min, task.frame.y_max), task.ground_level_m, task.landmarks)
+    out = []
+    for p in poses:
+        nm.update(p)
+        a = nm.as_array()
+        a = a.reshape(3, MGP_INPUT_PX, 2, MGP_INPUT_PX, 2).max(axis=(2, 4))
+        out.append((a > 0.5).astype(np.uint8))
+    return np.stack(out)
+
+
+# ---------------------------------------------------------------------------------------------------
+# agents driven by the evaluator
+
+
+class ActionAgent:
+    """Seq2Seq / CMA: greedy actions, at most 500."""
+
+    needs_observation = True
+    max_calls = MAX_ACTIONS + 1
+
+    def __init__(self, model: ActionPolicy, device="cpu"):
+        self.model = model.eval().to(device)
+        self.name = model.cfg.kind
+        self.device = torch.device(device)
+
+    @torch.inference_mode()
+    def reset(self, tasks: Sequence[Task]) -> None:
+        self._e, self._m = self.model.encode_text([t.instruction for t in tasks], self.device)
+        self._state = self.model.init_state(len(tasks), self.device)
+        self._prev = torch.full((len(tasks),), N_ACTIONS, dtype=torch.long, device=self.device)
+        self._n = [0] * len(tasks)
+
+    @torch.inference_mode()
+    def act(self, observations, poses) -> list[Step]:
+        live = [i for i, o in enumerate(observations) if o is not None]
+        out: list[Step] = [Step(tuple(p), True, {"reason": "stop"}) for p in poses]
+        if not live:
+            return out
+        idx = torch.tensor(live, device=self.device)
+        views = torch.from_numpy(np.stack([small_view(observations[i]) for i in live])).to(self.device)
+        state = [s[idx] for s in self._state]
+        logits, state = self.model.step(views, self._prev[idx], self._e[idx], self._m[idx], state)
+        for s_all, s_new in zip(self._state, state):
+            s_all[idx] = s_new
+        acts = logits.argmax(-1)
+        self._prev[idx] = acts
+        for k, i in enumerate(live):
+            a = Action(int(acts[k]))
+            self._n[i] += 1
+            if a == Action.STOP or self._n[i] > MAX_ACTIONS:
+                out[i] = Step(tuple(poses[i]), True, {"action": int(Action.STOP), "reason": "stop"})
+            else:
+                out[i] = Step(apply_action(tuple(poses[i]), a), False, {"action": int(a)})
+        return out
+
+
+class MGPAgent:
+    """MGP: re-predict the goal from the navigation map each step; fly to it; stop on arrival."""
+
+    name = "mgp"
+    needs_observation = False
+    max_calls = MAX_MACRO_STEPS + 1
+
+    def __init__(self, model: MGPNet, device="cpu"):
+        self.model = model.eval().to(device)
+        self.device = torch.device(device)
+
+    def reset(self, tasks: Sequence[Task]) -> None:
+        self._tasks = list(tasks)
+        self._maps = [NavigationMap(MapFrame(t.frame.x_min, t.frame.y_max), t.ground_level_m, t.landmarks)
+                      for t in tasks]
+        self._n = [0] * len(tasks)
+
+    @torch.inference_mode()
+    def act(self, observations, poses) -> list[Step]:
+        arrays = []
+        for nm, p in zip(self._maps, poses):
+            nm.update(p)
+            a = nm.as_array().reshape(3, MGP_INPUT_PX, 2, MGP_INPUT_PX, 2).max(axis=(2, 4))
+            arrays.append((a > 0.5).astype(np.float32))
+        goal = self.model(torch.from_numpy(np.stack(arrays)).to(self.device),
+                          [t.instruction for t in self._tasks]).cpu().numpy()
+        out = []
+        for i, (t, pose) in enumerate(zip(self._tasks, poses)):
+            gx, gy = t.frame.unit_to_xy(float(goal[i, 0]), float(goal[i, 1]))
+            x, y, z, yaw = pose
+            d = math.hypot(gx - x, gy - y)
+            info = {"goal_xy_map": [round(gx, 3), round(gy, 3)]}
+            self._n[i] += 1
+            if d <= ARRIVE_M or self._n[i] > MAX_MACRO_STEPS:
+                out.append(Step(tuple(pose), True, {**info, "reason": "arrived" if d <= ARRIVE_M else "max_steps"}))
+                continue
+            s = min(COARSE_STEP_M, d)
+            b = math.atan2(gy - y, gx - x)
+            out.append(Step((x + s * math.cos(b), y + s * math.sin(b), z, b), False, info))
+        return out
+
+
+def make_agent(kind: str, model: nn.Module | None = None, device="cpu", seed: int = 0):
+    """The evaluation agent of a baseline row."""
+    if kind == "random":
+        return RandomAgent(seed)
+    if kind == "human":
+        return HumanAgent()
+    if kind == "oracle":
+        return OracleAgent()
+    if kind in ("seq2seq", "cma"):
+        return ActionAgent(model, device)
+    if kind == "mgp":
+        return MGPAgent(model, device)
+    raise BaselineError(f"unknown baseline {kind!r}")
+
+
+# ---------------------------------------------------------------------------------------------------
+# training: teacher forcing + DAgger
+
+
+@dataclass
+class BaselineTrainConfig:
+    kind: str = "mgp"
+    out: str = "runs/mgp"
+    data: str | None = None
+    refined: bool = True
+    iterations: int = 4
+    episodes_per_iter: int = 128
+    steps_per_iter: int = 150
+    batch_size: int = 16
+    lr: float = 1e-3
+    seed: int = 0
+    val_split: str = "val_unseen"
+    val_episodes: int = 64
+    max_train_actions: int = 200  # teacher/student sequences are cut here for training
+    goal_warmup_steps: int = 0  # MGP: goal steps on translated landmark maps first (as HETT's warm-up)
+    progress: bool = True
+    model: dict = field(default_factory=dict)
+
+
+@dataclass
+class _Seq:
+    task: int
+    inputs: np.ndarray  # views (T, 4, 32, 32) float16 or maps (T, 3, 120, 120) uint8
+    labels: np.ndarray  # actions (T,) or goals (T, 2)
+    prev: np.ndarray | None = None  # previous actions (T,)
+
+
+class BaselineTrainer:
+    """DAgger for the learned baselines; mirrors `train.Trainer` at a smaller scale."""
+
+    def __init__(self, cfg: BaselineTrainConfig, world: World | None = None, train_tasks=None, val_tasks=None):
+        self.cfg = cfg
+        if world is None:
+            from hett_uav.citynav.cache import ensure_data
+
+            world = World(ensure_data(cfg.data), refined=cfg.refined)
+        self.world = world
+        self.train_tasks = train_tasks if train_tasks is not None else world.tasks("train_seen")
+        self.val_tasks = val_tasks if val_tasks is not None else select(
+            world.tasks(cfg.val_split), cfg.val_episodes or None, seed=cfg.seed)
+        torch.manual_seed(cfg.seed)
+        vocab = Vocabulary.build(t.instruction for t in self.train_tasks)
+        self.model = build_baseline(BaselineConfig(kind=cfg.kind, **cfg.model), vocab)
+        self.opt = torch.optim.AdamW(self.model.parameters(), lr=cfg.lr, weight_decay=0.01)
+        self.buffer: list[_Seq] = []
+        self.history: list[dict] = []
+        self.out = Path(cfg.out)
+
+    # rollouts --------------------------------------------------------------------------------------
+    def _views(self, task: Task, poses) -> np.ndarray:
+        r = self.world.renderer(task.map_name)
+        return np.stack([small_view(r.render(*p)) for p in poses]).astype(np.float16)
+
+    def teacher_seq(self, ti: int) -> _Seq:
+        task = self.train_tasks[ti]
+        if self.cfg.kind == "mgp":
+            from hett_uav.policy.train import teacher_forced_poses
+
+            poses = teacher_forced_poses(task)
+            return _Seq(ti, nav_maps_along(task, poses), self._goal_labels(task, len(poses)))
+        actions, poses = teacher_rollout(task.start, task.reference_path(), max_actions=self.cfg.max_train_actions)
+        n = min(len(actions), len(poses), self.cfg.max_train_actions)
+        actions, poses = actions[:n], poses[:n]
+        prev = np.array([N_ACTIONS] + actions[:-1])
+        return _Seq(ti, self._views(task, poses), np.array(actions), prev)
+
+    def _goal_labels(self, task: Task, n: int) -> np.ndarray:
+        u, v = task.frame.xy_to_unit(*task.target_xy)
+        return np.tile(np.clip([u, v], 0.0, 1.0), (n, 1)).astype(np.float32)
+
+    def student_seqs(self, ids: list[int]) -> list[_Seq]:
+        """The model's own rollouts; every visited pose relabelled by the teacher (actions) or the target (goal)."""
+        tasks = [self.train_tasks[i] for i in ids]
+        agent = make_agent(self.cfg.kind, self.model)
+        from hett_uav.policy.evaluate import run_episodes
+
+        limit = self.cfg.max_train_actions
+        if self.cfg.kind != "mgp":
+            agent.max_calls = limit
+        results = run_episodes(agent, self.world, tasks, batch_size=16)
+        self.model.train()
+        out = []
+        for ti, task, res in zip(ids, tasks, results):
+            poses = [tuple(res["trajectory"][k]) for k in res["decision_at"]]
+            if not poses:
+                continue
+            if self.cfg.kind == "mgp":
+                out.append(_Seq(ti, nav_maps_along(task, poses), self._goal_labels(task, len(poses))))
+                continue
+            path = task.reference_path()
+            idx, labels = 0, []
+            for p in poses:
+                a, idx = teacher_action(p, path, idx)
+                labels.append(int(a))
+            acts = [int(pr.get("action", 0)) for pr in res["predictions"]][: len(poses)]
+            prev = np.array([N_ACTIONS] + acts[:-1])
+            out.append(_Seq(ti, self._views(task, poses), np.array(labels), prev))
+        return out
+
+    # training --------------------------------------------------------------------------------------
+    def _loss(self, seqs: list[_Seq]) -> torch.Tensor:
+        texts = [self.train_tasks[s.task].instruction for s in seqs]
+        if self.cfg.kind == "mgp":
+            maps, goals, rep = [], [], []
+            for s, t in zip(seqs, texts):
+                k = random.randrange(len(s.inputs))
+                maps.append(s.inputs[k])
+                goals.append(s.labels[k])
+                rep.append(t)
+            pred = self.model(torch.from_numpy(np.stack(maps)).float(), rep)
+            return F.mse_loss(pred, torch.from_numpy(np.stack(goals)))
+        t = max(len(s.labels) for s in seqs)
+        b = len(seqs)
+        views = torch.zeros(b, t, 4, VIEW_PX, VIEW_PX)
+        prev = torch.full((b, t), N_ACTIONS, dtype=torch.long)
+        labels = torch.full((b, t), -100, dtype=torch.long)
+        for k, s in enumerate(seqs):
+            n = len(s.labels)
+            views[k, :n] = torch.from_numpy(s.inputs.astype(np.float32))
+            prev[k, :n] = torch.from_numpy(s.prev)
+            labels[k, :n] = torch.from_numpy(s.labels)
+        logits = self.model(views, prev, texts, labels >= 0)
+        return F.cross_entropy(logits.reshape(-1, N_ACTIONS), labels.reshape(-1), ignore_index=-100)
+
+    def train_steps(self, n: int, bar: bool = False) -> list[float]:
+        self.model.train()
+        losses = []
+        it = range(n)
+        if bar:
+            from tqdm import tqdm
+
+            it = tqdm(it, desc=f"train {self.cfg.kind}", unit="step", leave=False)
+        for _ in it:
+            seqs = random.sample(self.buffer, min(self.cfg.batch_size, len(self.buffer)))
+            loss = self._loss(seqs)
+            self.opt.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(self.model.parameters(), 1.0)
+            self.opt.step()
+            losses.append(loss.item())
+        return losses
+
+    def goal_warmup(self, n_steps: int, rng: np.random.Generator) -> list[float]:
+        """MGP: the goal from the landmark channel alone (view and explored empty, as before the first
+        step) on translated copies of the training problems, the same augmentation HETT's warm-up uses."""
+        from hett_uav.policy.train import shifted_goal_sample
+
+        self.model.train()
+        losses = []
+        for _ in range(n_steps):
+            ids = rng.choice(len(self.train_tasks), size=min(32, len(self.train_tasks)), replace=False)
+            tasks = [self.train_tasks[i] for i in ids]
+            maps, goals = [], []
+            for t in tasks:
+                polys, g = shifted_goal_sample(t, rng)
+                a = np.zeros((3, MGP_INPUT_PX, MGP_INPUT_PX), np.float32)
+                lm = landmark_map(polys, MapFrame(t.frame.x_min, t.frame.y_max))
+                a[2] = lm.reshape(MGP_INPUT_PX, 2, MGP_INPUT_PX, 2).max(axis=(1, 3)) > 0.5
+                maps.append(a)
+                goals.append(g)
+            pred = self.model(torch.from_numpy(np.stack(maps)), [t.instruction for t in tasks])
+            loss = F.mse_loss(pred, torch.from_numpy(np.stack(goals)))
+            self.opt.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(self.model.parameters(), 1.0)
+            self.opt.step()
+            losses.append(loss.item())
+        return losses
+
+    def validate(self) -> dict:
+        rep = evaluate(make_agent(self.cfg.kind, self.model), self.world, self.val_tasks, self.cfg.val_split)
+        self.model.train()
+        return rep["summary"]["all"]
+
+    def fit(self, log=print) -> dict:
+        best = -1.0
+        for it in range(self.cfg.iterations):
+            t0 = time.perf_counter()
+            random.seed(self.cfg.seed * 1000 + it)
+            torch.manual_seed(self.cfg.seed * 1000 + it)
+            rng = np.random.default_rng([self.cfg.seed, it])
+            if it == 0 and self.cfg.kind == "mgp" and self.cfg.goal_warmup_steps:
+                warm = self.goal_warmup(self.cfg.goal_warmup_steps, rng)
+                if log is not None:
+                    log(f"mgp goal warm-up: loss {warm[0]:.4f} -> {np.mean(warm[-20:]):.4f}")
+            ids = sorted(rng.permutation(len(self.train_tasks))[: self.cfg.episodes_per_iter].tolist())
+            self.buffer.extend(self.teacher_seq(i) for i in ids)
+            if it > 0:  # the first iteration is pure teacher forcing
+                self.buffer.extend(self.student_seqs(ids))
+            losses = self.train_steps(self.cfg.steps_per_iter, bar=self.cfg.progress)
+            val = self.validate()
+            row = {"iteration": it, "loss_first": losses[0], "loss_last": float(np.mean(losses[-10:])),
+                   "val": val, "seconds": time.perf_counter() - t0}
+            self.history.append(row)
+            if val["sr_pct"] > best:
+                best = val["sr_pct"]
+                save_baseline(self.out / "best.safetensors", self.model, {"train_config": asdict(self.cfg),
+                                                                          "iteration": it, "history": self.history})
+            if log is not None:
+                log(f"{self.cfg.kind} iter {it}: loss {row['loss_first']:.4f} -> {row['loss_last']:.4f}, "
+                    f"{self.cfg.val_split} SR {val['sr_pct']:.1f}% NE {val['ne_m']:.1f} m, {row['seconds']:.0f} s")
+        return {"best_sr_pct": best, "history": self.history, "best": str(self.out / "best.safetensors")}

@@ -1,0 +1,121 @@
+"""`hett-uav eval`: score an agent on a split (per difficulty), keep every episode, write JSON.
+
+    hett-uav eval --split val_unseen --agent hett [--checkpoint P] [--json OUT]
+
+HETT without --checkpoint uses the shipped default (`hett_uav/assets/hett_default.safetensors`); the
+learned baselines need --checkpoint. Under torchrun the episodes are sharded across ranks and gathered.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+from pathlib import Path
+
+from hett_uav.errors import HettError
+
+DEFAULT_CHECKPOINT = Path(__file__).resolve().parent.parent / "assets" / "hett_default.safetensors"
+AGENTS = ("hett", "mgp", "seq2seq", "cma", "random", "oracle", "human")
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--data", metavar="ROOT", help="CityNav data root (default: the built-in synthetic city)")
+    p.add_argument("--split", required=True, help="val_seen, val_unseen, test_unseen (or train_seen)")
+    p.add_argument("--agent", required=True, choices=AGENTS)
+    p.add_argument("--checkpoint", metavar="P", help="checkpoint (.safetensors) of a learned agent")
+    p.add_argument("--json", metavar="OUT", help="write the full report (summary + every episode) here")
+    p.add_argument("--original", action="store_true", help="evaluate on the original annotations, not the refined ones")
+    p.add_argument("--episodes", type=int, help="evaluate a seeded subset of this many episodes")
+    p.add_argument("--seed", type=int, default=0, help="seed of the subset and of the random agent")
+    p.add_argument("--batch-size", type=int, default=16, help="episodes stepped together")
+    p.add_argument("--stop-threshold", type=float, help="HETT: override the checkpoint's tuned stop threshold")
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--threads", type=int, help="torch CPU threads")
+    p.add_argument("--no-progress", action="store_true")
+
+
+def load_agent(kind: str, checkpoint: str | None, device: str = "cpu", seed: int = 0,
+               stop_threshold: float | None = None):
+    """(agent, description of what was loaded) for an agent name and checkpoint."""
+    from hett_uav.policy import baselines
+
+    if kind == "hett":
+        from hett_uav.policy.evaluate import HettAgent
+        from hett_uav.policy.policy import PolicyBatch, PolicyConfig
+
+        from hett_uav.policy.checkpoint import load_checkpoint
+
+        path = Path(checkpoint) if checkpoint else DEFAULT_CHECKPOINT
+        if not checkpoint and not path.exists():
+            raise HettError(f"no --checkpoint given and the shipped default {path} is missing "
+                            f"(train it with scripts/train_default.sh)")
+        ck = load_checkpoint(path, map_location=device)
+        pcfg = ck.policy_config
+        if stop_threshold is not None:
+            pcfg = PolicyConfig(**{**pcfg.to_dict(), "stop_threshold": stop_threshold})
+        return HettAgent(PolicyBatch(ck.model, pcfg, device)), {
+            "checkpoint": str(path), "model_config": ck.model.config.to_dict(), "policy_config": pcfg.to_dict(),
+            "train_config": ck.meta.get("train_config")}
+    if stop_threshold is not None:
+        raise HettError("--stop-threshold applies to --agent hett only")
+    if kind in baselines.LEARNED:
+        if not checkpoint:
+            raise HettError(f"--agent {kind} needs --checkpoint (train one with `hett-uav train --agent {kind}`)")
+        model, side = baselines.load_baseline(checkpoint, kind)
+        return baselines.make_agent(kind, model, device), {
+            "checkpoint": str(checkpoint), "config": side["config"],
+            "train_config": side.get("meta", {}).get("train_config")}
+    if checkpoint:
+        raise HettError(f"--agent {kind} takes no checkpoint")
+    return baselines.make_agent(kind, seed=seed), {}
+
+
+def run(args) -> int:
+    from hett_uav.citynav.cache import ensure_data
+    from hett_uav.citynav.layout import SPLITS
+    from hett_uav.policy.evaluate import EvalError, World, evaluate, select, write_report
+
+    if args.split not in SPLITS:
+        raise EvalError(f"unknown split {args.split!r}; expected one of {', '.join(SPLITS)}")
+    if args.batch_size < 1:
+        raise EvalError(f"--batch-size must be positive, got {args.batch_size}")
+    import torch
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    agent, loaded = load_agent(args.agent, args.checkpoint, args.device, args.seed, args.stop_threshold)
+    root = ensure_data(args.data)
+    world = World(root, refined=not args.original)
+    tasks = select(world.tasks(args.split), args.episodes, seed=args.seed)
+    if not tasks:
+        raise EvalError(f"split {args.split!r} of {root} has no episodes")
+    rank, world_size = 0, 1
+    if int(os.environ.get("WORLD_SIZE", "1")) > 1:
+        from hett_uav.policy.train import init_distributed
+
+        rank, world_size, _ = init_distributed("cpu" if args.device == "cpu" else args.device)
+    meta = {"data_root": str(root), "refined": not args.original, "episodes_requested": args.episodes,
+            "seed": args.seed, "world_size": world_size, **loaded}
+    try:
+        report = evaluate(agent, world, tasks, args.split, args.batch_size, progress=not args.no_progress and rank == 0,
+                          meta=meta, rank=rank, world_size=world_size)
+    finally:
+        if world_size > 1:
+            import torch.distributed as dist
+
+            dist.destroy_process_group()
+    if rank != 0:
+        return 0
+    print(format_summary(report))
+    if args.json:
+        write_report(args.json, report)
+        print(f"wrote {args.json}")
+    return 0
+
+
+def format_summary(report: dict) -> str:
+    lines = [f"{report['agent']} on {report['split']} ({report['episodes_per_s']:.2f} episodes/s)",
+             f"{'subset':<8}{'n':>6}{'NE m':>9}{'SR %':>8}{'OSR %':>8}{'SPL %':>8}"]
+    for name, m in report["summary"].items():
+        lines.append(f"{name:<8}{m['n']:>6}{m['ne_m']:>9.1f}{m['sr_pct']:>8.2f}{m['osr_pct']:>8.2f}{m['spl_pct']:>8.2f}")
+    return "\n".join(lines)

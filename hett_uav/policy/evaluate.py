@@ -1,0 +1,430 @@
+"""Batched evaluation of an agent on a CityNav split: every episode's trajectory, predictions and metrics.
+
+    world = World(root, refined=True)
+    tasks = world.tasks("val_unseen")
+    report = evaluate(HettAgent(policy_batch), world, tasks, split="val_unseen")
+    write_report("eval.json", report)
+
+An agent is anything with `reset(tasks)` and `act(observations, poses) -> list[Step]` (see `Agent`): it
+is driven over a batch of episodes in lock step, one call per macro-step for the whole batch, so the
+network of a learned agent runs once per step for all of them. The HETT rows are driven by
+`hett_uav.policy.policy.PolicyBatch`, the same object `Policy` (the onboard agent's) wraps, so the
+decisions are the ones the vehicle would take.
+
+Protocol (citynav-format.md): agents start at the episode's start pose at ground + 50 m; the metrics are
+2-D with a 20 m threshold (NE, SR, OSR over the logged poses, SPL with l* the straight start-target
+distance), per split and per difficulty where the difficulty files exist.
+"""
+
+from __future__ import annotations
+
+import math
+import random
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Protocol, Sequence
+
+import numpy as np
+
+from hett_uav.citynav.episodes import fly_altitude, reference_path
+from hett_uav.citynav.formats import Episode
+from hett_uav.citynav.layout import DIFFICULTIES, SPLITS
+from hett_uav.errors import DataRootError, HettError
+from hett_uav.io import write_json
+from hett_uav.policy.frame import NavFrame
+
+LOG_STEP_M = 5.0
+REPORT_KIND = "hett-eval"
+REPORT_VERSION = 1
+AGENTS = ("hett", "mgp", "seq2seq", "cma", "random", "oracle", "human")
+
+Pose = tuple[float, float, float, float]
+Polygon = list[tuple[float, float]]
+
+
+class EvalError(HettError):
+    """An evaluation request that cannot be run (bad split, agent, episode selection)."""
+
+
+# ---------------------------------------------------------------------------------------------------
+# episodes and the world they live in
+
+
+@dataclass
+class Task:
+    """One episode with what an agent may know at its start: instruction, named landmarks, frame."""
+
+    episode: Episode
+    map_name: str
+    instruction: str
+    landmarks: list[Polygon]
+    frame: NavFrame
+    start: Pose
+    target_xy: tuple[float, float]
+    difficulty: str | None = None
+
+    @property
+    def episode_id(self) -> str:
+        m, o, d = self.episode.episode_id
+        return f"{m}/{o}/{d}"
+
+    @property
+    def ground_level_m(self) -> float:
+        return self.frame.ground_level_m
+
+    def reference_path(self) -> list[tuple[float, float, float]]:
+        """The demonstration as the teacher follows it (start, 5 m strides, final marker) at ground + 50 m."""
+        return reference_path(self.episode, ground_level_m=self.ground_level_m)
+
+
+def make_task(episode: Episode, landmarks: Sequence[Sequence[Sequence[float]]], x_min: float, y_max: float,
+              ground_level_m: float, difficulty: str | None = None) -> Task:
+    """A Task from an episode, its landmark polygons (xy_map) and the map's anchor and ground level."""
+    x, y, _, yaw = episode.start_pose()
+    polys = [[(float(p[0]), float(p[1])) for p in poly] for poly in landmarks if len(poly) >= 3]
+    return Task(episode, episode.map_name, episode.instruction, polys,
+                NavFrame(float(x_min), float(y_max), float(ground_level_m)),
+                (x, y, fly_altitude(ground_level_m), yaw), episode.target_xy, difficulty)
+
+
+def _polygon_of(obj: Any) -> list:
+    contour = getattr(obj, "contour", obj)
+    return [list(p[:2]) for p in contour]
+
+
+class World:
+    """A data root's episodes as Tasks (landmarks matched as the released code does) and a renderer per map.
+
+    Backed by `hett_uav.citynav.dataset.CityNavDataset`; `from_parts` builds an in-memory world for tests.
+    """
+
+    def __init__(self, root: str | Path | None, refined: bool = True, max_cached_maps: int = 16):
+        self.refined = refined
+        self._tasks: dict[str, list[Task]] = {}
+        self._rasters: dict[str, Any] = {}
+        self._renderers: dict[str, Any] = {}
+        self.dataset = None
+        if root is not None:
+            from hett_uav.citynav.dataset import CityNavDataset
+
+            self.dataset = CityNavDataset(root, refined=refined, max_cached_maps=max_cached_maps)
+
+    @classmethod
+    def from_parts(cls, rasters: dict, tasks: dict[str, list[Task]]) -> "World":
+        """An in-memory world (tests, benches): rasters by map name and tasks by split."""
+        w = cls(None)
+        w._rasters = dict(rasters)
+        w._tasks = {k: list(v) for k, v in tasks.items()}
+        return w
+
+    @property
+    def root(self) -> Path | None:
+        return None if self.dataset is None else self.dataset.root.path
+
+    def raster(self, map_name: str):
+        if self.dataset is not None:
+            return self.dataset.raster(map_name)
+        if map_name not in self._rasters:
+            raise EvalError(f"map {map_name!r} is not in this world (maps: {', '.join(sorted(self._rasters))})")
+        return self._rasters[map_name]
+
+    def renderer(self, map_name: str):
+        if self.dataset is not None:
+            return self.dataset.renderer(map_name)
+        if map_name not in self._renderers:
+            from hett_uav.citynav.render import Renderer
+
+            self._renderers[map_name] = Renderer(self.raster(map_name))
+        return self._renderers[map_name]
+
+    def tasks(self, split: str) -> list[Task]:
+        """Every episode of `split` as a Task, grouped by map (the renderer cache then rarely misses)."""
+        if split not in SPLITS:
+            raise EvalError(f"unknown split {split!r}; expected one of {', '.join(SPLITS)}")
+        if split in self._tasks:
+            return self._tasks[split]
+        if self.dataset is None:
+            raise EvalError(f"split {split!r} is not in this in-memory world (splits: {', '.join(self._tasks)})")
+        ds = self.dataset
+        if not ds.has_split(split):
+            raise DataRootError(f"split {split!r} has no episode file {ds.episodes_path(split)}")
+        episodes = sorted(ds.episodes(split), key=lambda e: e.map_name)
+        tasks = []
+        for ep in episodes:
+            fr = ds.nav_frame(ep.map_name)
+            polys = [_polygon_of(o) for o in ds.landmarks_for(ep)]
+            if not ep.instruction:
+                ep.descriptions = [ds.instruction(ep)]
+            tasks.append(make_task(ep, polys, fr.x_min, fr.y_max, ds.ground_level(ep.map_name), ds.difficulty_of(ep)))
+        self._tasks[split] = tasks
+        return tasks
+
+
+def select(tasks: Sequence[Task], limit: int | None = None, seed: int = 0) -> list[Task]:
+    """A reproducible subset: all tasks, or `limit` of them drawn without replacement with `seed`, in order."""
+    tasks = list(tasks)
+    if limit is None or limit >= len(tasks):
+        return tasks
+    if limit < 1:
+        raise EvalError(f"episode limit must be positive, got {limit}")
+    idx = sorted(random.Random(seed).sample(range(len(tasks)), limit))
+    return [tasks[i] for i in idx]
+
+
+# ---------------------------------------------------------------------------------------------------
+# agents
+
+
+@dataclass
+class Step:
+    """An agent's answer for one episode: the pose to move to (x, y, z, yaw_rad), stop, and what it predicted."""
+
+    pose: Pose
+    stop: bool
+    info: dict[str, Any] = field(default_factory=dict)
+
+
+class Agent(Protocol):
+    """Batched agent interface the evaluator drives."""
+
+    name: str
+    max_calls: int  # act() calls per episode after which the evaluator ends it
+    needs_observation: bool
+
+    def reset(self, tasks: Sequence[Task]) -> None: ...
+
+    def act(self, observations: Sequence[Any], poses: Sequence[Pose]) -> list[Step]: ...
+
+
+class HettAgent:
+    """The HETT rows: a `PolicyBatch` (the object behind the onboard `Policy`) as an evaluation agent."""
+
+    name = "hett"
+    needs_observation = True
+
+    def __init__(self, policy_batch):
+        self.policy = policy_batch
+        self.max_calls = policy_batch.config.max_steps + 1
+
+    def reset(self, tasks: Sequence[Task]) -> None:
+        self.policy.reset([t.instruction for t in tasks], [t.landmarks for t in tasks], [t.frame for t in tasks])
+
+    def act(self, observations, poses) -> list[Step]:
+        out = []
+        for d in self.policy.step(observations, poses):
+            info = {"stage": d.stage, "goal_xy_map": [round(v, 3) for v in d.goal_xy_map],
+                    "progress": round(d.progress, 5), "turn_rad": round(d.turn_rad, 5)}
+            if d.stop:
+                info["reason"] = d.reason
+            out.append(Step((d.target_xy_map[0], d.target_xy_map[1], d.target_z, d.target_yaw_rad), d.stop, info))
+        return out
+
+
+# ---------------------------------------------------------------------------------------------------
+# metrics (citynav-format.md, "Metrics": 2-D, 20 m)
+
+
+def episode_metrics(trajectory: Sequence[Sequence[float]], target_xy: Sequence[float]) -> dict[str, float]:
+    """NE, success, oracle success, SPL and path length of one logged trajectory (`citynav.metrics`)."""
+    from hett_uav.citynav import metrics as M
+
+    xy = [(p[0], p[1]) for p in trajectory]
+    ok = M.success(xy[-1], target_xy)
+    length = M.path_length(xy)
+    return {"ne_m": M.navigation_error(xy[-1], target_xy), "success": float(ok),
+            "oracle_success": float(M.oracle_success(xy, target_xy)),
+            "spl": M.spl(ok, length, M.navigation_error(xy[0], target_xy)), "path_length_m": length}
+
+
+def straight_poses(pose: Sequence[float], target: Sequence[float], step_m: float = LOG_STEP_M) -> list[Pose]:
+    """The logged poses of a move from `pose` to `target` (x, y, z, yaw): one every 5 m of horizontal travel
+    (as `CityNavEnv` logs primitive steps), the last one the target itself; a turn in place logs one pose."""
+    x0, y0, z0, _ = (float(v) for v in pose)
+    x1, y1, z1, yaw1 = (float(v) for v in target)
+    d = math.hypot(x1 - x0, y1 - y0)
+    n = max(1, math.ceil(d / step_m - 1e-9))
+    out = []
+    for k in range(1, n):
+        f = k * step_m / d
+        out.append((x0 + f * (x1 - x0), y0 + f * (y1 - y0), z0 + f * (z1 - z0), yaw1))
+    out.append((x1, y1, z1, yaw1))
+    return out
+
+
+def summarise(episodes: Sequence[dict]) -> dict[str, dict[str, float]]:
+    """Rows "all" and one per difficulty present: n, NE (m), SR, OSR, SPL (%)."""
+    groups: dict[str, list[dict]] = {"all": list(episodes)}
+    for d in DIFFICULTIES:
+        sel = [e for e in episodes if e.get("difficulty") == d]
+        if sel:
+            groups[d] = sel
+    out = {}
+    for name, eps in groups.items():
+        n = len(eps)
+        if n == 0:
+            out[name] = {"n": 0, "ne_m": float("nan"), "sr_pct": 0.0, "osr_pct": 0.0, "spl_pct": 0.0}
+            continue
+        out[name] = {
+            "n": n,
+            "ne_m": sum(e["ne_m"] for e in eps) / n,
+            "sr_pct": 100.0 * sum(e["success"] for e in eps) / n,
+            "osr_pct": 100.0 * sum(e["oracle_success"] for e in eps) / n,
+            "spl_pct": 100.0 * sum(e["spl"] for e in eps) / n,
+        }
+    return out
+
+
+# ---------------------------------------------------------------------------------------------------
+# the evaluation loop
+
+
+def run_episodes(agent: Agent, world: World, tasks: Sequence[Task], batch_size: int = 16,
+                 progress: bool = False, desc: str = "eval") -> list[dict]:
+    """Drive `agent` over `tasks` in batches; one result dict per task, in task order."""
+    if batch_size < 1:
+        raise EvalError(f"batch size must be positive, got {batch_size}")
+    tasks = list(tasks)
+    results: list[dict] = []
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(tasks), desc=desc, unit="ep", leave=False)
+    for lo in range(0, len(tasks), batch_size):
+        chunk = tasks[lo: lo + batch_size]
+        results.extend(_run_batch(agent, world, chunk))
+        if bar is not None:
+            bar.update(len(chunk))
+    if bar is not None:
+        bar.close()
+    return results
+
+
+def _run_batch(agent: Agent, world: World, tasks: list[Task]) -> list[dict]:
+    agent.reset(tasks)
+    n = len(tasks)
+    poses: list[Pose] = [t.start for t in tasks]
+    trajs: list[list[Pose]] = [[p] for p in poses]
+    preds: list[list[dict]] = [[] for _ in tasks]
+    at: list[list[int]] = [[] for _ in tasks]  # trajectory index of the pose each decision was made at
+    done = [False] * n
+    reasons = [""] * n
+    for _ in range(agent.max_calls):
+        active = [i for i in range(n) if not done[i]]
+        if not active:
+            break
+        obs: list[Any] = [None] * n
+        if agent.needs_observation:
+            for i in active:
+                obs[i] = world.renderer(tasks[i].map_name).render(*poses[i])
+        steps = agent.act(obs, poses)
+        for i in active:
+            st = steps[i]
+            preds[i].append(st.info)
+            at[i].append(len(trajs[i]) - 1)
+            if st.stop:
+                done[i] = True
+                reasons[i] = st.info.get("reason", "stop")
+                continue
+            trajs[i].extend(straight_poses(poses[i], st.pose))
+            poses[i] = trajs[i][-1]
+    out = []
+    for i, t in enumerate(tasks):
+        m = episode_metrics(trajs[i], t.target_xy)
+        out.append({
+            "episode_id": t.episode_id, "map_name": t.map_name, "difficulty": t.difficulty,
+            "instruction": t.instruction, "target_xy": list(t.target_xy),
+            "trajectory": [[round(v, 3) for v in p] for p in trajs[i]], "decision_at": at[i],
+            "predictions": preds[i], "end_reason": reasons[i] or "max_calls", **m,
+        })
+    return out
+
+
+def evaluate(agent: Agent, world: World, tasks: Sequence[Task], split: str, batch_size: int = 16,
+             progress: bool = False, meta: dict | None = None, rank: int = 0, world_size: int = 1) -> dict:
+    """Evaluate `agent` on `tasks`; with world_size > 1 each rank runs tasks[rank::world_size] and the
+    results are gathered (torch.distributed must be initialised). Returns the JSON report."""
+    tasks = list(tasks)
+    t0 = time.perf_counter()
+    mine = tasks[rank::world_size] if world_size > 1 else tasks
+    results = run_episodes(agent, world, mine, batch_size, progress, desc=f"eval {split}")
+    if world_size > 1:
+        results = gather_results(results, len(tasks), rank, world_size)
+    seconds = time.perf_counter() - t0
+    return {
+        "kind": REPORT_KIND, "version": REPORT_VERSION, "agent": agent.name, "split": split,
+        "summary": summarise(results), "seconds": seconds,
+        "episodes_per_s": len(tasks) / seconds if seconds > 0 else float("inf"),
+        "meta": dict(meta or {}), "episodes": results,
+    }
+
+
+def gather_results(results: list[dict], n_total: int, rank: int, world_size: int) -> list[dict]:
+    """All ranks' shards (rank r holds tasks r, r + W, ...) back in task order, on every rank."""
+    import torch.distributed as dist
+
+    shards: list[Any] = [None] * world_size
+    dist.all_gather_object(shards, results)
+    out: list[dict] = [None] * n_total  # type: ignore[list-item]
+    for r, shard in enumerate(shards):
+        for k, res in enumerate(shard):
+            out[r + k * world_size] = res
+    if any(o is None for o in out):
+        raise EvalError(f"gathered {sum(o is not None for o in out)} of {n_total} evaluation results")
+    return out
+
+
+# ---------------------------------------------------------------------------------------------------
+# stop-threshold tuning from one run that never stops on progress
+
+
+def truncate_at_threshold(result: dict, threshold: float) -> dict:
+    """The result the same episode would have had with `threshold`: it stops at the first decision whose
+    progress exceeds it. Exact because decisions before the stop do not depend on the threshold; needs
+    a run with stop_threshold = 1 (no progress stops) and per-step "progress" predictions."""
+    traj, preds = result["trajectory"], result["predictions"]
+    stop_at = None
+    for k, p in enumerate(preds):
+        if p.get("stage") == "stop":
+            break
+        if p["progress"] > threshold:
+            stop_at = k
+            break
+    if stop_at is None:
+        return result
+    new_traj = traj[: result["decision_at"][stop_at] + 1]
+    p = dict(preds[stop_at], stage="stop", reason="progress")
+    out = dict(result, trajectory=new_traj, predictions=preds[:stop_at] + [p], end_reason="progress")
+    out.update(episode_metrics(new_traj, result["target_xy"]))
+    return out
+
+
+def tune_stop_threshold(results: Sequence[dict], thresholds: Sequence[float]) -> tuple[float, dict[float, dict]]:
+    """The threshold with the best SR (ties: lower NE, then the higher threshold), and every row."""
+    table = {}
+    for th in thresholds:
+        table[float(th)] = summarise([truncate_at_threshold(r, th) for r in results])["all"]
+    best = max(table, key=lambda th: (table[th]["sr_pct"], -table[th]["ne_m"], th))
+    return best, table
+
+
+DEFAULT_THRESHOLDS = tuple(round(x, 2) for x in np.arange(0.5, 1.0, 0.02))
+
+
+def write_report(path: str | Path, report: dict) -> None:
+    write_json(path, report, indent=None)
+
+
+def load_report(path: str | Path) -> dict:
+    """Read an evaluation JSON written by `write_report`; EvalError when it is not one."""
+    import json
+
+    path = Path(path)
+    try:
+        rep = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, json.JSONDecodeError) as e:
+        raise EvalError(f"{path}: not a readable evaluation report: {e}") from e
+    if not isinstance(rep, dict) or rep.get("kind") != REPORT_KIND:
+        raise EvalError(f"{path}: not a hett-uav evaluation report (kind != {REPORT_KIND!r})")
+    return rep

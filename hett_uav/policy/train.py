@@ -1,0 +1,739 @@
+"""DAgger training of the HETT network, single process or DDP under torchrun.
+
+Per iteration, for a fresh draw of training episodes:
+  1. teacher-forced rollout: the states of the demonstration (the reference path sampled every
+     `teacher_spacing_m`, at most `max_states` of them, facing the direction of travel);
+  2. student rollout: the current network flies the episode through `PolicyBatch` (the control rule
+     the evaluator and the onboard agent use);
+  3. the teacher relabels every visited state of both (`citynav.teacher.hett_labels`: the goal
+     normalised in the 410 m frame, the relative heading as (sin, cos), progress = clip(1 - d / 100 m,
+     0, 1)), the rollouts join the aggregated buffer, and the network takes `steps_per_iter` AdamW
+     steps on episode prefixes drawn from it (loss 2.0 goal + 1.5 heading + 0.1 progress);
+  4. validation on `val_split` with the stop threshold tuned from one run (`evaluate.tune_stop_threshold`);
+     the best validation SR is kept as `best.safetensors` with that threshold in its policy config.
+
+Speed on CPUs: with `freeze_visual` (the default) the Darknet encoder keeps its initial (or loaded
+Darknet) weights, its batch-norm statistics calibrated once on training views, so each visited state is
+encoded once (teacher states once per episode, student states by a hook during the rollout itself) and
+training only runs the rest of the network on the cached 7 x 7 feature maps. `freeze_visual=False` trains
+end to end, re-rendering every view (for GPUs).
+
+`last.safetensors` (checkpoint.py: tensors + JSON sidecar, no pickle) also holds the optimizer state and
+the buffer's visited poses, so `resume=True` continues from the last finished iteration. Randomness is
+seeded per (seed, iteration, rank), so a resumed run draws what the uninterrupted one would have.
+
+DDP: launched by torchrun (`RANK`, `WORLD_SIZE`, `LOCAL_RANK`), gloo on CPU and nccl on GPU; ranks
+roll out disjoint shards of each iteration's episodes, gradients are all-reduced by
+DistributedDataParallel, and validation shards episodes across ranks and gathers the results.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import math
+import os
+import time
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+import torch
+import torch.nn as nn
+
+from hett_uav.citynav.navmap import NavFrame as LabelFrame
+from hett_uav.citynav.teacher import hett_labels
+from hett_uav.errors import HettError
+from hett_uav.policy.evaluate import (DEFAULT_THRESHOLDS, HettAgent, Task, World, evaluate, select,
+                                      tune_stop_threshold)
+from hett_uav.policy.model import HettBatch, HettConfig, HettModel, HettTargets, preprocess_view
+from hett_uav.policy.policy import PolicyBatch, PolicyConfig, wrap_pi
+from hett_uav.policy.text import Vocabulary
+
+Pose = tuple[float, float, float, float]
+
+
+class TrainError(HettError):
+    """A training request that cannot run (bad config, missing data, unusable checkpoint to resume)."""
+
+
+@dataclass
+class TrainConfig:
+    """Everything a training run depends on; saved in every checkpoint's meta."""
+
+    data: str | None = None  # data root; None = the built-in synthetic city
+    out: str = "runs/hett"
+    refined: bool = True  # train (and validate) on processed_citynav/ (HETT's refined annotations)
+    iterations: int = 6
+    episodes_per_iter: int = 128
+    steps_per_iter: int = 150
+    batch_size: int = 8
+    lr: float = 1e-4
+    weight_decay: float = 0.01
+    grad_clip: float = 1.0
+    seed: int = 0
+    freeze_visual: bool = True
+    darknet_weights: str = ""
+    teacher_spacing_m: float = 50.0
+    goal_warmup_steps: int = 0  # coarse-stage goal steps with translation augmentation before DAgger
+    goal_warmup_batch: int = 32
+    max_states: int = 20
+    val_split: str = "val_unseen"
+    val_episodes: int = 64  # 0 = the whole split
+    eval_batch: int = 16
+    device: str = "auto"  # auto, cpu, cuda, cuda:N
+    threads: int = 0  # torch CPU threads; 0 = torch's default
+    resume: bool = False
+    progress: bool = True
+    model: dict = field(default_factory=dict)  # HettConfig overrides
+    policy: dict = field(default_factory=dict)  # PolicyConfig overrides
+
+    def __post_init__(self) -> None:
+        for name in ("iterations", "episodes_per_iter", "batch_size", "max_states", "eval_batch"):
+            if getattr(self, name) < 1:
+                raise TrainError(f"{name} must be at least 1, got {getattr(self, name)}")
+        if self.steps_per_iter < 0 or self.val_episodes < 0 or self.goal_warmup_steps < 0:
+            raise TrainError("steps_per_iter and val_episodes must be >= 0")
+        if not (self.lr > 0 and math.isfinite(self.lr)):
+            raise TrainError(f"lr must be a positive number, got {self.lr}")
+        if self.teacher_spacing_m <= 0:
+            raise TrainError(f"teacher_spacing_m must be positive, got {self.teacher_spacing_m}")
+        for what, cls, overrides in (("model", HettConfig, self.model), ("policy", PolicyConfig, self.policy)):
+            if not isinstance(overrides, dict):
+                raise TrainError(f"{what} overrides must be a mapping of {cls.__name__} fields")
+            unknown = sorted(set(overrides) - {f.name for f in fields(cls)})
+            if unknown:
+                raise TrainError(f"unknown {what} config fields {unknown} (see {cls.__name__})")
+            cls(**overrides)  # range checks raise their own HettError
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "TrainConfig":
+        unknown = sorted(set(d) - {f.name for f in fields(cls)})
+        if unknown:
+            raise TrainError(f"unknown training config fields {unknown}")
+        return cls(**d)
+
+
+# ---------------------------------------------------------------------------------------------------
+# the teacher
+
+
+def teacher_forced_poses(task: Task, spacing_m: float = 50.0, max_states: int = 20) -> list[Pose]:
+    """The demonstration's states: the start, then the reference path every `spacing_m` of arc length
+    and its end, facing the direction of travel; at most `max_states` (evenly thinned, ends kept)."""
+    path = np.asarray(task.reference_path(), dtype=np.float64)
+    z = task.start[2]
+    seg = np.linalg.norm(np.diff(path[:, :2], axis=0), axis=1)
+    arc = np.concatenate([[0.0], np.cumsum(seg)])
+    total = float(arc[-1])
+    marks = list(np.arange(spacing_m, total, spacing_m)) + ([total] if total > 1e-6 else [])
+    poses: list[Pose] = [task.start]
+    for s in marks:
+        x = float(np.interp(s, arc, path[:, 0]))
+        y = float(np.interp(s, arc, path[:, 1]))
+        px, py = poses[-1][0], poses[-1][1]
+        yaw = math.atan2(y - py, x - px) if math.hypot(x - px, y - py) > 1e-6 else poses[-1][3]
+        poses.append((x, y, z, wrap_pi(yaw)))
+    if len(poses) > max_states:
+        keep = np.unique(np.round(np.linspace(0, len(poses) - 1, max_states)).astype(int))
+        poses = [poses[i] for i in keep]
+    return poses
+
+
+def teacher_labels(task: Task, poses: Sequence[Sequence[float]]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The labels of visited poses: goal (T, 2) unit (u, v) in [0, 1], heading (T, 2) = (sin, cos) of
+    the turn to the target, progress (T,) = clip(1 - dist_xy / 100 m, 0, 1)."""
+    frame = LabelFrame(task.frame.x_min, task.frame.y_max)
+    goal = np.zeros((len(poses), 2), np.float32)
+    heading = np.zeros((len(poses), 2), np.float32)
+    prog = np.zeros(len(poses), np.float32)
+    for k, p in enumerate(poses):
+        lab = hett_labels(tuple(float(v) for v in p[:4]), task.target_xy, frame)
+        goal[k] = (min(max(lab.goal_u, 0.0), 1.0), min(max(lab.goal_v, 0.0), 1.0))
+        heading[k] = (lab.heading_sin, lab.heading_cos)
+        prog[k] = lab.progress
+    return goal, heading, prog
+
+
+def shifted_goal_sample(task: Task, rng: np.random.Generator, margin: float = 0.02):
+    """Translation augmentation of the goal problem: the named landmarks and the target moved together by
+    one random offset that keeps them inside the frame. Returns (landmark polygons, goal (u, v))."""
+    fr = task.frame
+    pts = [fr.xy_to_unit(x, y) for poly in task.landmarks for (x, y) in poly] + [fr.xy_to_unit(*task.target_xy)]
+    uv = np.clip(np.array(pts, dtype=np.float64), -1.0, 2.0)
+    lo, hi = margin - uv.min(0), (1.0 - margin) - uv.max(0)
+    off = np.where(hi > lo, rng.uniform(np.minimum(lo, hi), np.maximum(lo, hi)), 0.0)
+    dx, dy = off[0] * fr.size_m, -off[1] * fr.size_m
+    polys = [[(x + dx, y + dy) for (x, y) in poly] for poly in task.landmarks]
+    goal = np.clip(np.array(fr.xy_to_unit(task.target_xy[0] + dx, task.target_xy[1] + dy)), 0.0, 1.0)
+    return polys, goal.astype(np.float32)
+
+
+@dataclass
+class Rollout:
+    """The states one rollout visited (the poses each decision was taken at) and their cached features."""
+
+    task: int
+    poses: np.ndarray  # (T, 4) x, y, z, yaw_rad
+    kind: str  # "teacher" or "student"
+    feats: torch.Tensor | None = None  # (T, C, 7, 7) float16 when the visual encoder is frozen
+
+
+# ---------------------------------------------------------------------------------------------------
+# distributed helpers
+
+
+def init_distributed(device: str = "auto") -> tuple[int, int, torch.device]:
+    """(rank, world_size, device). Under torchrun (WORLD_SIZE > 1) joins the process group: nccl when
+    the device is CUDA, gloo otherwise."""
+    import torch.distributed as dist
+
+    world_size = int(os.environ.get("WORLD_SIZE", "1"))
+    local_rank = int(os.environ.get("LOCAL_RANK", "0"))
+    if device == "auto":
+        device = "cuda" if torch.cuda.is_available() else "cpu"
+    dev = torch.device(device)
+    if dev.type == "cuda":
+        if not torch.cuda.is_available():
+            raise TrainError(f"device {device!r} requested but CUDA is not available")
+        dev = torch.device("cuda", local_rank if world_size > 1 else (dev.index or 0))
+        torch.cuda.set_device(dev)
+    if world_size > 1 and not dist.is_initialized():
+        dist.init_process_group("nccl" if dev.type == "cuda" else "gloo")
+    rank = dist.get_rank() if dist.is_initialized() else 0
+    return rank, (dist.get_world_size() if dist.is_initialized() else 1), dev
+
+
+class _Passthrough(nn.Module):
+    """Stands in for the frozen Darknet while training on cached feature maps."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return x
+
+
+# ---------------------------------------------------------------------------------------------------
+# optimizer state and buffer as plain tensors (no pickle)
+
+
+def optimizer_to_tensors(opt: torch.optim.Optimizer) -> tuple[dict[str, torch.Tensor], list[dict]]:
+    sd = opt.state_dict()
+    tensors = {}
+    for pid, st in sd["state"].items():
+        for k, v in st.items():
+            tensors[f"optim/{pid}/{k}"] = v if torch.is_tensor(v) else torch.tensor(v)
+    groups = [{k: (list(v) if isinstance(v, tuple) else v) for k, v in g.items()} for g in sd["param_groups"]]
+    return tensors, groups
+
+
+def optimizer_from_tensors(opt: torch.optim.Optimizer, tensors: dict[str, torch.Tensor], groups: list[dict]) -> None:
+    state: dict[int, dict[str, torch.Tensor]] = {}
+    for key, v in tensors.items():
+        if key.startswith("optim/"):
+            _, pid, k = key.split("/", 2)
+            state.setdefault(int(pid), {})[k] = v
+    pg = [{k: (tuple(v) if k == "betas" else v) for k, v in g.items()} for g in groups]
+    opt.load_state_dict({"state": state, "param_groups": pg})
+
+
+def buffer_to_tensors(buffer: Sequence[Rollout]) -> dict[str, torch.Tensor]:
+    if not buffer:
+        return {}
+    index = torch.tensor([[r.task, len(r.poses), r.kind == "student"] for r in buffer], dtype=torch.int64)
+    return {"buffer/index": index, "buffer/poses": torch.from_numpy(np.concatenate([r.poses for r in buffer]))}
+
+
+def buffer_from_tensors(tensors: dict[str, torch.Tensor]) -> list[Rollout]:
+    if "buffer/index" not in tensors:
+        return []
+    poses = tensors["buffer/poses"].numpy()
+    out, at = [], 0
+    for task, n, student in tensors["buffer/index"].tolist():
+        out.append(Rollout(int(task), poses[at: at + n].copy(), "student" if student else "teacher"))
+        at += n
+    return out
+
+
+# ---------------------------------------------------------------------------------------------------
+# the trainer
+
+
+class Trainer:
+    """One DAgger run. `fit()` does everything; the pieces are public for tests and benches."""
+
+    def __init__(self, config: TrainConfig, world: World | None = None, train_tasks: list[Task] | None = None,
+                 val_tasks: list[Task] | None = None, rank: int = 0, world_size: int = 1,
+                 device: torch.device | str = "cpu"):
+        self.cfg = config
+        self.rank, self.world_size = rank, world_size
+        self.device = torch.device(device)
+        if config.threads > 0:
+            torch.set_num_threads(config.threads)
+        if world is None:
+            from hett_uav.citynav.cache import ensure_data
+
+            world = World(ensure_data(config.data), refined=config.refined)
+        self.world = world
+        self.train_tasks = train_tasks if train_tasks is not None else world.tasks("train_seen")
+        if not self.train_tasks:
+            raise TrainError("no training episodes")
+        if val_tasks is None:
+            val_tasks = select(world.tasks(config.val_split), config.val_episodes or None, seed=config.seed)
+        self.val_tasks = val_tasks
+        self.out = Path(config.out)
+        self.buffer: list[Rollout] = []
+        self._teacher_cache: dict[int, Rollout] = {}
+        self._landmark_cache: dict[int, torch.Tensor] = {}
+        self.history: list[dict] = []
+        self.best_sr = -1.0
+        self.start_iteration = 0
+        self.stop_threshold = PolicyConfig(**config.policy).stop_threshold
+        self._build()
+
+    # -- setup ------------------------------------------------------------------------------------------
+
+    def _build(self) -> None:
+        cfg = self.cfg
+        resume_ck = None
+        last = self.out / "last.safetensors"
+        if cfg.resume and last.exists():
+            from hett_uav.policy.checkpoint import CheckpointError, load_checkpoint
+
+            try:
+                resume_ck = load_checkpoint(last)
+            except CheckpointError as e:
+                raise TrainError(f"cannot resume from {last}: {e}") from e
+            self.model = resume_ck.model
+        elif cfg.resume and not last.exists():
+            raise TrainError(f"resume requested but {last} does not exist")
+        else:
+            torch.manual_seed(cfg.seed)
+            vocab = Vocabulary.build(t.instruction for t in self.train_tasks)
+            self.model = HettModel(HettConfig(**cfg.model), vocab)
+            if cfg.darknet_weights:
+                from hett_uav.policy.darknet import load_darknet_weights
+
+                load_darknet_weights(self.model.darknet, cfg.darknet_weights)
+        self.model.to(self.device)
+        self.policy_config = PolicyConfig(**{**cfg.policy})
+        self.darknet = self.model.darknet
+        if cfg.freeze_visual:
+            self.darknet.requires_grad_(False)
+            self.darknet.eval()
+        params = [p for p in self.model.parameters() if p.requires_grad]
+        self.opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
+        self.ddp = None
+        if resume_ck is not None:
+            meta = resume_ck.meta
+            optimizer_from_tensors(self.opt, resume_ck.extra_tensors, meta["optimizer_groups"])
+            self.start_iteration = int(meta["iteration"]) + 1
+            self.best_sr = float(meta["best_sr"])
+            self.history = list(meta["history"])
+            self.stop_threshold = float(meta["stop_threshold"])
+            everything = buffer_from_tensors(resume_ck.extra_tensors)
+            self.buffer = everything[self.rank::self.world_size]
+            self._calibrated = True
+        else:
+            self._calibrated = bool(cfg.darknet_weights) or not cfg.freeze_visual
+        if self.world_size > 1:
+            from torch.nn.parallel import DistributedDataParallel as DDP
+
+            ids = [self.device.index] if self.device.type == "cuda" else None
+            with self._visual_swapped():
+                try:  # newer torch: buffers synced at init only
+                    self.ddp = DDP(self.model, device_ids=ids, forward_sync_buffers=False)
+                except TypeError:
+                    self.ddp = DDP(self.model, device_ids=ids, broadcast_buffers=False)
+            self._broadcast_darknet()
+
+    def _broadcast_darknet(self) -> None:
+        import torch.distributed as dist
+
+        for t in self.darknet.state_dict().values():
+            dist.broadcast(t, 0)
+
+    @contextlib.contextmanager
+    def _visual_swapped(self):
+        """With a frozen encoder, the model reads cached feature maps: Darknet is a passthrough inside."""
+        if not self.cfg.freeze_visual:
+            yield
+            return
+        self.model.darknet = _Passthrough()
+        try:
+            yield
+        finally:
+            self.model.darknet = self.darknet
+
+    def _calibrate(self, views: torch.Tensor) -> None:
+        """Batch-norm statistics of the frozen random Darknet from training views (cumulative average)."""
+        bns = [m for m in self.darknet.modules() if isinstance(m, nn.BatchNorm2d)]
+        saved = [m.momentum for m in bns]
+        for m in bns:
+            m.reset_running_stats()
+            m.momentum = None
+        self.darknet.train()
+        with torch.no_grad():
+            for lo in range(0, len(views), 16):
+                self.darknet(views[lo: lo + 16].to(self.device))
+        for m, mom in zip(bns, saved):
+            m.momentum = mom
+        self.darknet.eval()
+        self._calibrated = True
+
+    # -- observations -------------------------------------------------------------------------------------
+
+    def render_views(self, task: Task, poses: Sequence[Sequence[float]]) -> torch.Tensor:
+        """(T, 4, 224, 224) preprocessed RGB-D views of poses (float32, on CPU)."""
+        rend = self.world.renderer(task.map_name)
+        obs = [rend.render(*p[:4]) for p in poses]
+        rgb = torch.from_numpy(np.stack([o.rgb for o in obs]))
+        depth = torch.from_numpy(np.stack([o.depth_m for o in obs]))
+        return preprocess_view(rgb, depth)
+
+    def _features(self, views: torch.Tensor) -> torch.Tensor:
+        with torch.no_grad():
+            out = [self.darknet(views[lo: lo + 16].to(self.device)) for lo in range(0, len(views), 16)]
+        return torch.cat(out).to(torch.float16).cpu()
+
+    def landmark_map(self, ti: int) -> torch.Tensor:
+        if ti not in self._landmark_cache:
+            t = self.train_tasks[ti]
+            self._landmark_cache[ti] = torch.from_numpy(t.frame.landmark_map(t.landmarks, self.model.config.landmark_px))
+        return self._landmark_cache[ti]
+
+    # -- rollouts -------------------------------------------------------------------------------------------
+
+    def teacher_rollouts(self, task_ids: Sequence[int]) -> list[Rollout]:
+        out = []
+        todo = [ti for ti in task_ids if ti not in self._teacher_cache]
+        if todo and self.cfg.freeze_visual and not self._calibrated:
+            views = [self.render_views(self.train_tasks[ti], teacher_forced_poses(self.train_tasks[ti],
+                     self.cfg.teacher_spacing_m, self.cfg.max_states)[:4]) for ti in sorted(todo)[:32]]
+            self._calibrate(torch.cat(views)[:128])
+        for ti in task_ids:
+            if ti not in self._teacher_cache:
+                task = self.train_tasks[ti]
+                poses = np.array(teacher_forced_poses(task, self.cfg.teacher_spacing_m, self.cfg.max_states))
+                r = Rollout(ti, poses, "teacher")
+                if self.cfg.freeze_visual:
+                    r.feats = self._features(self.render_views(task, poses))
+                self._teacher_cache[ti] = r
+            out.append(self._teacher_cache[ti])
+        return out
+
+    def student_rollouts(self, task_ids: Sequence[int], batch: int = 16) -> list[Rollout]:
+        """Fly the current network on the tasks through PolicyBatch; record the pose (and, frozen, the
+        Darknet features, by a hook) of every network decision."""
+        out = []
+        for lo in range(0, len(task_ids), batch):
+            out.extend(self._student_batch(list(task_ids[lo: lo + batch])))
+        return out
+
+    def _student_batch(self, task_ids: list[int]) -> list[Rollout]:
+        tasks = [self.train_tasks[ti] for ti in task_ids]
+        pcfg = PolicyConfig(**{**self.policy_config.to_dict(), "stop_threshold": self.stop_threshold})
+        was_training = self.model.training
+        pb = PolicyBatch(self.model, pcfg, self.device)
+        pb.reset([t.instruction for t in tasks], [t.landmarks for t in tasks], [t.frame for t in tasks])
+        n = len(tasks)
+        poses = [t.start for t in tasks]
+        visited: list[list[Pose]] = [[] for _ in range(n)]
+        feats: list[list[torch.Tensor]] = [[] for _ in range(n)]
+        done, moves = [False] * n, [0] * n
+        captured: list[torch.Tensor] = []
+        hook = self.darknet.register_forward_hook(lambda m, i, o: captured.append(o))
+        try:
+            for _ in range(pcfg.max_steps + 1):
+                active = [i for i in range(n) if not done[i]]
+                if not active:
+                    break
+                ran = [i for i in active if moves[i] < pcfg.max_steps]
+                obs = [None] * n
+                for i in ran:
+                    obs[i] = self.world.renderer(tasks[i].map_name).render(*poses[i])
+                captured.clear()
+                decisions = pb.step(obs, poses)
+                if ran and self.cfg.freeze_visual:
+                    f = captured[0].clone().to(torch.float16).cpu()
+                    if f.shape[0] != len(ran):
+                        raise TrainError(f"feature hook saw {f.shape[0]} views for {len(ran)} episodes")
+                    for k, i in enumerate(ran):
+                        feats[i].append(f[k])
+                for i in ran:
+                    visited[i].append(poses[i])
+                for i in active:
+                    d = decisions[i]
+                    if d.stop:
+                        done[i] = True
+                    else:
+                        moves[i] += 1
+                        poses[i] = (d.target_xy_map[0], d.target_xy_map[1], d.target_z, d.target_yaw_rad)
+        finally:
+            hook.remove()
+            self.model.train(was_training)
+            if self.cfg.freeze_visual:
+                self.darknet.eval()
+        return [Rollout(ti, np.array(visited[i]), "student", torch.stack(feats[i]) if feats[i] else None)
+                for i, ti in enumerate(task_ids) if visited[i]]
+
+    def ensure_features(self, rollouts: Sequence[Rollout]) -> None:
+        """Encode rollouts restored without features (after a resume)."""
+        if not self.cfg.freeze_visual:
+            return
+        for r in rollouts:
+            if r.feats is None:
+                r.feats = self._features(self.render_views(self.train_tasks[r.task], r.poses))
+
+    # -- batches and steps ----------------------------------------------------------------------------------
+
+    def make_batch(self, rollouts: Sequence[Rollout]) -> tuple[HettBatch, HettTargets]:
+        """Padded (B, T) batch of whole rollouts and their teacher labels."""
+        b = len(rollouts)
+        t = max(len(r.poses) for r in rollouts)
+        tasks = [self.train_tasks[r.task] for r in rollouts]
+        tokens = {k: v.to(self.device) for k, v in self.model.text.tokenize([x.instruction for x in tasks]).items()}
+        lm = torch.stack([self.landmark_map(r.task) for r in rollouts]).unsqueeze(1)
+        pose = torch.zeros(b, t, 5)
+        mask = torch.zeros(b, t, dtype=torch.bool)
+        goal, heading, prog = torch.zeros(b, t, 2), torch.zeros(b, t, 2), torch.zeros(b, t)
+        views = []
+        for k, (r, task) in enumerate(zip(rollouts, tasks)):
+            n = len(r.poses)
+            pose[k, :n] = torch.from_numpy(np.stack([task.frame.pose_features(*p) for p in r.poses]))
+            mask[k, :n] = True
+            g, h, p = teacher_labels(task, r.poses)
+            goal[k, :n], heading[k, :n], prog[k, :n] = torch.from_numpy(g), torch.from_numpy(h), torch.from_numpy(p)
+            v = r.feats.float() if self.cfg.freeze_visual else self.render_views(task, r.poses)
+            pad = torch.zeros((t - n,) + tuple(v.shape[1:]))
+            views.append(torch.cat([v, pad]))
+        d = self.device
+        batch = HettBatch(tokens, lm.to(d), torch.stack(views).to(d), pose.to(d), mask.to(d))
+        return batch, HettTargets(goal.to(d), heading.to(d), prog.to(d))
+
+    def loss_on(self, rollouts: Sequence[Rollout]) -> float:
+        """The loss on a fixed set of rollouts, without a step (eval mode, no grad)."""
+        self.ensure_features(rollouts)
+        was = self.model.training
+        self.model.eval()
+        with torch.no_grad(), self._visual_swapped():
+            out = self.model(*self.make_batch(rollouts))
+        self.model.train(was)
+        return float(out.loss)
+
+    def train_steps(self, n_steps: int, rng: np.random.Generator, bar: bool = False) -> list[float]:
+        """n_steps AdamW steps on batches drawn from this rank's buffer; the per-step losses."""
+        if not self.buffer:
+            raise TrainError("the training buffer is empty")
+        self.ensure_features(self.buffer)
+        net = self.ddp if self.ddp is not None else self.model
+        self.model.train()
+        if self.cfg.freeze_visual:
+            self.darknet.eval()
+        losses = []
+        it = range(n_steps)
+        pbar = None
+        if bar:
+            from tqdm import tqdm
+
+            it = pbar = tqdm(it, desc="train", unit="step", leave=False)
+        params = [p for p in self.model.parameters() if p.requires_grad]
+        with self._visual_swapped():
+            for _ in it:
+                idx = rng.choice(len(self.buffer), size=min(self.cfg.batch_size, len(self.buffer)), replace=False)
+                batch, targets = self.make_batch([self.buffer[i] for i in idx])
+                out = net(batch, targets)
+                self.opt.zero_grad(set_to_none=True)
+                out.loss.backward()
+                if self.cfg.grad_clip > 0:
+                    torch.nn.utils.clip_grad_norm_(params, self.cfg.grad_clip)
+                self.opt.step()
+                losses.append(out.loss.item())
+                if pbar is not None:
+                    pbar.set_postfix(loss=f"{losses[-1]:.4f}")
+        return losses
+
+    def goal_loss(self, tasks: Sequence[Task], samples) -> torch.Tensor:
+        """Weighted goal MSE of the coarse stage at an episode's first step (no history) on
+        (landmark polygons, goal) samples."""
+        m, cfg, dev = self.model, self.model.config, self.device
+        lm = np.stack([t.frame.landmark_map(p, cfg.landmark_px) for t, (p, _) in zip(tasks, samples)])
+        goal = torch.from_numpy(np.stack([g for _, g in samples])).to(dev)
+        tokens = {k: v.to(dev) for k, v in m.text.tokenize([t.instruction for t in tasks]).items()}
+        b, d, s2 = len(tasks), cfg.d_model, cfg.history_grid ** 2
+        e, e_mask = m.encode_instruction(tokens)
+        l = m.encode_landmarks(torch.from_numpy(lm).unsqueeze(1).to(dev))
+        f = e.new_zeros(b, s2, d)
+        f_mask = torch.zeros(b, s2, dtype=torch.bool, device=dev)
+        out = m.decide(e, e_mask, l, f, f_mask, e.new_zeros(b, d), e.new_zeros(b, d))
+        return cfg.goal_weight * ((out.goal - goal) ** 2).mean()
+
+    def goal_warmup(self, n_steps: int, rng: np.random.Generator, bar: bool = False) -> list[float]:
+        """Supervise the coarse stage's goal alone (no history yet, as at an episode's first step) on
+        translated copies of the training problems; cheap (no views), so it runs many more samples than
+        DAgger can. The loss is the goal term of the training loss."""
+        m, cfg = self.model, self.model.config
+        net = self.ddp if self.ddp is not None else None
+        params = [p for p in m.parameters() if p.requires_grad]
+        m.train()
+        losses = []
+        it = range(n_steps)
+        if bar:
+            from tqdm import tqdm
+
+            it = tqdm(it, desc="goal warm-up", unit="step", leave=False)
+        for _ in it:
+            ids = rng.choice(len(self.train_tasks), size=min(self.cfg.goal_warmup_batch, len(self.train_tasks)),
+                             replace=False)
+            tasks = [self.train_tasks[i] for i in ids]
+            loss = self.goal_loss(tasks, [shifted_goal_sample(t, rng) for t in tasks])
+            self.opt.zero_grad(set_to_none=True)
+            loss.backward()
+            if net is not None:  # outside DDP's forward: average the gradients by hand
+                import torch.distributed as dist
+
+                for p in params:
+                    if p.grad is None:
+                        p.grad = torch.zeros_like(p)
+                    dist.all_reduce(p.grad)
+                    p.grad /= self.world_size
+            if self.cfg.grad_clip > 0:
+                torch.nn.utils.clip_grad_norm_(params, self.cfg.grad_clip)
+            self.opt.step()
+            losses.append(loss.item())
+        return losses
+
+    # -- validation, checkpoints ----------------------------------------------------------------------------
+
+    def validate(self) -> dict:
+        """Validation SR with the stop threshold tuned on the same run (never stopping on progress)."""
+        pcfg = PolicyConfig(**{**self.policy_config.to_dict(), "stop_threshold": 1.0})
+        agent = HettAgent(PolicyBatch(self.model, pcfg, self.device))
+        report = evaluate(agent, self.world, self.val_tasks, self.cfg.val_split, self.cfg.eval_batch,
+                          progress=self.cfg.progress and self.rank == 0, rank=self.rank, world_size=self.world_size)
+        self.model.train()
+        best, table = tune_stop_threshold(report["episodes"], DEFAULT_THRESHOLDS)
+        return {"stop_threshold": best, **table[best], "no_stop_sr_pct": report["summary"]["all"]["sr_pct"]}
+
+    def _gather_buffer(self) -> list[Rollout]:
+        if self.world_size == 1:
+            return list(self.buffer)
+        import torch.distributed as dist
+
+        mine = [(r.task, r.poses, r.kind) for r in self.buffer]
+        shards: list[Any] = [None] * self.world_size
+        dist.all_gather_object(shards, mine)
+        return [Rollout(t, p, k) for shard in shards for (t, p, k) in shard]
+
+    def save(self, name: str, iteration: int, with_state: bool) -> Path | None:
+        """Write `out/name.safetensors` (rank 0 only); with_state adds optimizer and buffer for resuming."""
+        from hett_uav.policy.checkpoint import save_checkpoint
+
+        everything = self._gather_buffer() if with_state else []
+        if self.rank != 0:
+            return None
+        extra, groups = optimizer_to_tensors(self.opt) if with_state else ({}, [])
+        if with_state:
+            extra.update(buffer_to_tensors(everything))
+        meta = {"train_config": self.cfg.to_dict(), "iteration": iteration, "best_sr": self.best_sr,
+                "stop_threshold": self.stop_threshold, "history": self.history, "optimizer_groups": groups,
+                "world_size": self.world_size}
+        pcfg = PolicyConfig(**{**self.policy_config.to_dict(), "stop_threshold": self.stop_threshold})
+        return save_checkpoint(self.out / f"{name}.safetensors", self.model, pcfg, meta, extra)
+
+    # -- the loop -------------------------------------------------------------------------------------------------
+
+    def iteration_tasks(self, iteration: int) -> list[int]:
+        """This rank's share of the episodes drawn for an iteration (the draw is the same on every rank)."""
+        rng = np.random.default_rng([self.cfg.seed, iteration])
+        n = len(self.train_tasks)
+        order = rng.permutation(n)
+        k = min(self.cfg.episodes_per_iter, n)
+        chosen = sorted(order[:k].tolist(), key=lambda i: (self.train_tasks[i].map_name, i))
+        return chosen[self.rank::self.world_size]
+
+    def run_iteration(self, iteration: int) -> dict:
+        t0 = time.perf_counter()
+        torch.manual_seed(self.cfg.seed * 1000 + iteration)
+        rng = np.random.default_rng([self.cfg.seed, iteration, self.rank])
+        warm = []
+        if iteration == 0 and self.cfg.goal_warmup_steps:
+            warm = self.goal_warmup(self.cfg.goal_warmup_steps, rng, bar=self.cfg.progress and self.rank == 0)
+        ids = self.iteration_tasks(iteration)
+        teacher = self.teacher_rollouts(ids)
+        student = self.student_rollouts(ids, self.cfg.eval_batch)
+        self.buffer.extend(teacher)
+        self.buffer.extend(student)
+        t1 = time.perf_counter()
+        losses = self.train_steps(self.cfg.steps_per_iter, rng, bar=self.cfg.progress and self.rank == 0)
+        t2 = time.perf_counter()
+        val = self.validate()
+        t3 = time.perf_counter()
+        n_states = sum(len(r.poses) for r in teacher + student)
+        row = {"iteration": iteration, "episodes": len(ids) * self.world_size, "states": n_states,
+               "goal_warmup": {"steps": len(warm), "loss_first": warm[0], "loss_last": float(np.mean(warm[-20:]))}
+               if warm else None,
+               "buffer_rollouts": len(self.buffer), "loss_first": losses[0] if losses else None,
+               "loss_last": float(np.mean(losses[-10:])) if losses else None, "val": val,
+               "seconds": {"rollouts": t1 - t0, "train": t2 - t1, "validate": t3 - t2},
+               "train_samples_per_s": (len(losses) * self.cfg.batch_size) / (t2 - t1) if losses else 0.0}
+        self.history.append(row)
+        improved = val["sr_pct"] > self.best_sr
+        if improved:
+            self.best_sr = val["sr_pct"]
+            self.stop_threshold = val["stop_threshold"]
+            self.save("best", iteration, with_state=False)
+        self.save("last", iteration, with_state=True)
+        if self.rank == 0:
+            from hett_uav.io import write_json
+
+            write_json(self.out / "train_log.json", {"config": self.cfg.to_dict(), "history": self.history}, indent=1)
+        return row
+
+    def fit(self, log=print) -> dict:
+        """Run the remaining iterations; returns {"best_sr_pct", "stop_threshold", "history", "best"}."""
+        for it in range(self.start_iteration, self.cfg.iterations):
+            row = self.run_iteration(it)
+            if self.rank == 0 and log is not None:
+                v = row["val"]
+                log(f"iter {it}: loss {row['loss_first']:.4f} -> {row['loss_last']:.4f}, "
+                    f"{self.cfg.val_split} SR {v['sr_pct']:.1f}% NE {v['ne_m']:.1f} m "
+                    f"(stop > {v['stop_threshold']:.2f}), {sum(row['seconds'].values()):.0f} s")
+        return {"best_sr_pct": self.best_sr, "stop_threshold": self.stop_threshold, "history": self.history,
+                "best": str(self.out / "best.safetensors")}
+
+
+def train(config: TrainConfig, log=print) -> dict:
+    """Entry point: set up (DDP when launched by torchrun), train, clean up."""
+    import torch.distributed as dist
+
+    rank, world_size, device = init_distributed(config.device)
+    try:
+        trainer = Trainer(config, rank=rank, world_size=world_size, device=device)
+        result = trainer.fit(log=log if rank == 0 else None)
+    finally:
+        if dist.is_initialized():
+            dist.destroy_process_group()
+    return result
+
+
+def load_config_file(path: str | Path) -> dict:
+    """A JSON or YAML file of TrainConfig fields."""
+    path = Path(path)
+    if not path.is_file():
+        raise TrainError(f"config file {path} does not exist")
+    text = path.read_text(encoding="utf-8")
+    try:
+        if path.suffix in (".yaml", ".yml"):
+            import yaml
+
+            data = yaml.safe_load(text)
+        else:
+            data = json.loads(text)
+    except Exception as e:  # yaml and json raise different types
+        raise TrainError(f"{path}: not a readable config: {e}") from e
+    if not isinstance(data, dict):
+        raise TrainError(f"{path}: a config file holds a mapping of TrainConfig fields")
+    return data

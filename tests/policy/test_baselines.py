@@ -1,0 +1,126 @@
+"""Baselines: Human and Oracle rows, Random, the learned Seq2Seq / CMA / MGP, their checkpoints."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from hett_uav.citynav.teacher import Action
+from hett_uav.policy.baselines import (ActionPolicy, BaselineConfig, BaselineError, BaselineTrainConfig,
+                                       BaselineTrainer, MGPNet, build_baseline, load_baseline, make_agent,
+                                       nav_maps_along, save_baseline)
+from hett_uav.policy.evaluate import evaluate
+from hett_uav.policy.text import Vocabulary
+
+from .fake_city import INSTRUCTIONS, make_world
+
+
+@pytest.fixture(scope="module")
+def world():
+    return make_world(n_train=4, n_val=4)
+
+
+def test_human_ends_at_the_end_of_the_reference_path(world):
+    tasks = world.tasks("val_unseen")
+    rep = evaluate(make_agent("human"), world, tasks, "val_unseen")
+    for t, ep in zip(tasks, rep["episodes"]):
+        end = t.reference_path()[-1]
+        assert ep["trajectory"][-1][:2] == pytest.approx(end[:2], abs=1e-3)
+        marker = t.episode.final_marker_xyz
+        assert ep["ne_m"] == pytest.approx(np.hypot(end[0] - t.target_xy[0], end[1] - t.target_xy[1]), abs=1e-3)
+        assert np.hypot(end[0] - marker[0], end[1] - marker[1]) < 10.0
+
+
+def test_oracle_flies_straight_and_stops_on_the_target(world):
+    rep = evaluate(make_agent("oracle"), world, world.tasks("val_unseen"), "val_unseen")
+    assert rep["summary"]["all"]["sr_pct"] == 100.0
+    assert rep["summary"]["all"]["spl_pct"] == pytest.approx(100.0)
+    assert all(e["ne_m"] < 1e-6 for e in rep["episodes"])
+
+
+def test_random_is_seeded_per_episode(world):
+    tasks = world.tasks("val_unseen")
+    a = evaluate(make_agent("random", seed=1), world, tasks, "val_unseen", batch_size=4)["episodes"]
+    b = evaluate(make_agent("random", seed=1), world, tasks, "val_unseen", batch_size=1)["episodes"]
+    c = evaluate(make_agent("random", seed=2), world, tasks, "val_unseen")["episodes"]
+    assert [e["trajectory"] for e in a] == [e["trajectory"] for e in b]
+    assert [e["trajectory"] for e in a] != [e["trajectory"] for e in c]
+    for e in a:
+        assert all(p["action"] in range(6) for p in e["predictions"])
+        assert e["predictions"][-1]["action"] == int(Action.STOP) or len(e["predictions"]) == 501
+
+
+@pytest.mark.parametrize("kind", ["seq2seq", "cma"])
+def test_action_policies_shapes_and_masking(kind):
+    torch.manual_seed(0)
+    net = build_baseline(BaselineConfig(kind=kind, d=32, text_dim=16, text_buckets=64), Vocabulary.build(INSTRUCTIONS))
+    assert isinstance(net, ActionPolicy)
+    views = torch.rand(2, 5, 4, 32, 32)
+    prev = torch.randint(0, 7, (2, 5))
+    out = net(views, prev, INSTRUCTIONS[:2], torch.ones(2, 5, dtype=torch.bool))
+    assert out.shape == (2, 5, 6)
+    # padding tokens of a shorter instruction do not change its logits
+    solo = net(views[:1], prev[:1], INSTRUCTIONS[:1], torch.ones(1, 5, dtype=torch.bool))
+    pair = net(views[:1].expand(2, -1, -1, -1, -1), prev[:1].expand(2, -1), [INSTRUCTIONS[0], INSTRUCTIONS[2] * 3],
+               torch.ones(2, 5, dtype=torch.bool))
+    torch.testing.assert_close(solo[0], pair[0], atol=1e-5, rtol=1e-5)
+
+
+def test_mgp_maps_and_goal(world):
+    task = world.tasks("val_unseen")[0]
+    maps = nav_maps_along(task, [task.start, (task.start[0] + 50, task.start[1], task.start[2], 0.0)])
+    assert maps.shape == (2, 3, 120, 120) and maps.dtype == np.uint8
+    assert maps[1, 1].sum() > maps[0, 1].sum()  # explored area grows
+    assert maps[0, 2].sum() > 0  # the landmark is drawn
+    net = MGPNet(BaselineConfig(kind="mgp", d=32, text_dim=16, text_buckets=64), Vocabulary.build(INSTRUCTIONS))
+    g = net(torch.from_numpy(maps).float(), [task.instruction] * 2)
+    assert g.shape == (2, 2) and bool(((g > 0) & (g < 1)).all())
+
+
+@pytest.mark.parametrize("kind", ["mgp", "seq2seq"])
+def test_baseline_training_lowers_its_loss_and_round_trips(world, tmp_path, kind):
+    torch.manual_seed(0)
+    cfg = BaselineTrainConfig(kind=kind, out=str(tmp_path / kind), iterations=1, episodes_per_iter=4,
+                              steps_per_iter=0, batch_size=4, lr=3e-3, progress=False, max_train_actions=40,
+                              model={"d": 32, "text_dim": 16, "text_buckets": 64})
+    tr = BaselineTrainer(cfg, world=world)
+    tr.buffer = [tr.teacher_seq(i) for i in range(4)]
+    torch.manual_seed(1)
+    import random
+
+    random.seed(0)
+    before = tr._loss(tr.buffer).item()
+    tr.train_steps(30)
+    random.seed(0)
+    after = tr._loss(tr.buffer).item()
+    assert after < 0.8 * before, (before, after)
+    students = tr.student_seqs([0, 1])
+    assert len(students) == 2 and all(len(s.labels) == len(s.inputs) for s in students)
+    p = save_baseline(tmp_path / "b.safetensors", tr.model)
+    back, side = load_baseline(p, kind)
+    assert side["config"]["kind"] == kind
+    for k, v in tr.model.state_dict().items():
+        torch.testing.assert_close(v, back.state_dict()[k])
+
+
+def test_baseline_checkpoint_errors(tmp_path):
+    p = save_baseline(tmp_path / "m.safetensors", build_baseline(BaselineConfig(kind="mgp", d=16), Vocabulary.build(["a"])))
+    with pytest.raises(BaselineError, match="not cma"):
+        load_baseline(p, "cma")
+    p.write_bytes(p.read_bytes() + b"x")
+    with pytest.raises(BaselineError, match="sha256"):
+        load_baseline(p)
+    with pytest.raises(BaselineError, match="does not exist"):
+        load_baseline(tmp_path / "none.safetensors")
+    with pytest.raises(BaselineError, match="unknown learned baseline"):
+        BaselineConfig(kind="aerialvln")
+
+
+def test_mgp_goal_warmup_lowers_the_goal_loss(world, tmp_path):
+    torch.manual_seed(0)
+    cfg = BaselineTrainConfig(kind="mgp", out=str(tmp_path / "m"), progress=False, lr=3e-3,
+                              model={"d": 32, "text_dim": 16, "text_buckets": 64})
+    tr = BaselineTrainer(cfg, world=world)
+    losses = tr.goal_warmup(40, np.random.default_rng(0))
+    assert np.mean(losses[-5:]) < 0.5 * np.mean(losses[:5])

@@ -1,0 +1,216 @@
+"""Batched evaluation: per-difficulty JSON, the same decisions as a one-episode Policy replay, the CLI."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from hett_uav.cli import main
+from hett_uav.policy.checkpoint import save_checkpoint
+from hett_uav.policy.evaluate import (EvalError, HettAgent, episode_metrics, evaluate, load_report, select,
+                                      straight_poses, summarise, truncate_at_threshold, tune_stop_threshold,
+                                      write_report)
+from hett_uav.policy.model import HettModel
+from hett_uav.policy.policy import Policy, PolicyBatch, PolicyConfig
+from hett_uav.policy.text import Vocabulary
+
+from .fake_city import INSTRUCTIONS, make_world, tiny_config
+
+
+@pytest.fixture(scope="module")
+def world():
+    return make_world(n_train=4, n_val=6)
+
+
+@pytest.fixture(scope="module")
+def net():
+    torch.manual_seed(3)
+    return HettModel(tiny_config(), Vocabulary.build(INSTRUCTIONS)).eval()
+
+
+def test_report_has_per_difficulty_rows_and_every_episode(world, net, tmp_path):
+    tasks = world.tasks("val_unseen")
+    rep = evaluate(HettAgent(PolicyBatch(net, PolicyConfig(max_steps=5))), world, tasks, "val_unseen", batch_size=4)
+    assert set(rep["summary"]) == {"all", "easy", "medium", "hard"}
+    assert rep["summary"]["all"]["n"] == 6 and sum(rep["summary"][d]["n"] for d in ("easy", "medium", "hard")) == 6
+    for row in rep["summary"].values():
+        assert set(row) == {"n", "ne_m", "sr_pct", "osr_pct", "spl_pct"}
+    ep = rep["episodes"][0]
+    assert len(ep["predictions"]) == len(ep["decision_at"]) >= 1
+    assert {"stage", "goal_xy_map", "progress", "turn_rad"} <= set(ep["predictions"][0])
+    steps = np.diff(np.asarray(ep["trajectory"])[:, :2], axis=0)
+    assert np.all(np.hypot(steps[:, 0], steps[:, 1]) <= 5.0 + 2e-3)  # logged every 5 m at most (3-decimal JSON)
+    path = tmp_path / "e.json"
+    write_report(path, rep)
+    back = load_report(path)
+    assert back["summary"]["all"]["sr_pct"] == pytest.approx(rep["summary"]["all"]["sr_pct"])
+    assert [e["episode_id"] for e in back["episodes"]] == [t.episode_id for t in tasks]
+
+
+def test_evaluation_decisions_equal_a_policy_replay(world, net):
+    """The batched evaluator and the onboard-style Policy loop take the same decisions for an episode."""
+    tasks = world.tasks("val_unseen")
+    rep = evaluate(HettAgent(PolicyBatch(net, PolicyConfig(max_steps=6, stop_threshold=0.97))), world, tasks,
+                   "val_unseen", batch_size=3)
+    for k in (0, 4):
+        task, ep = tasks[k], rep["episodes"][k]
+        policy = Policy(net, PolicyConfig(max_steps=6, stop_threshold=0.97))
+        policy.reset(task.instruction, task.landmarks, frame=task.frame)
+        pose = task.start
+        replay = []
+        for _ in range(10):
+            d = policy.step(world.renderer(task.map_name).render(*pose), pose)
+            replay.append(d)
+            if d.stop:
+                break
+            pose = (d.target_xy_map[0], d.target_xy_map[1], d.target_z, d.target_yaw_rad)
+        assert [d.stage for d in replay] == [p["stage"] for p in ep["predictions"]]
+        for d, p in zip(replay, ep["predictions"]):
+            assert d.goal_xy_map == pytest.approx(p["goal_xy_map"], abs=2e-3)
+            assert d.progress == pytest.approx(p["progress"], abs=1e-4)
+        assert ep["trajectory"][-1][:2] == pytest.approx(list(pose[:2]), abs=2e-3)
+
+
+def test_threshold_truncation_equals_a_real_run(world, net):
+    tasks = world.tasks("val_unseen")
+    free = evaluate(HettAgent(PolicyBatch(net, PolicyConfig(max_steps=6, stop_threshold=1.0))), world, tasks,
+                    "val_unseen")["episodes"]
+    progress = sorted(p["progress"] for e in free for p in e["predictions"] if "progress" in p and p["stage"] != "stop")
+    th = float(np.median(progress))  # some episodes stop early, some do not
+    real = evaluate(HettAgent(PolicyBatch(net, PolicyConfig(max_steps=6, stop_threshold=th))), world, tasks,
+                    "val_unseen")["episodes"]
+    for f, r in zip(free, real):
+        t = truncate_at_threshold(f, th)
+        assert t["trajectory"] == r["trajectory"]
+        assert t["ne_m"] == pytest.approx(r["ne_m"])
+    best, table = tune_stop_threshold(free, [th, 0.99])
+    assert best in table and table[th]["n"] == len(tasks)
+
+
+def test_metrics_hand_made():
+    traj = [(0.0, 0.0, 60.0, 0.0), (30.0, 0.0, 60.0, 0.0), (30.0, 40.0, 60.0, 0.0)]
+    m = episode_metrics(traj, (30.0, 25.0))
+    assert m["ne_m"] == pytest.approx(15.0) and m["success"] == 1.0 and m["oracle_success"] == 1.0
+    assert m["path_length_m"] == pytest.approx(70.0)
+    assert m["spl"] == pytest.approx(math.hypot(30, 25) / 70.0)
+    rows = summarise([dict(m, difficulty="easy"), dict(episode_metrics(traj, (300.0, 0.0)), difficulty="hard")])
+    assert rows["all"]["sr_pct"] == 50.0 and rows["easy"]["sr_pct"] == 100.0 and rows["hard"]["sr_pct"] == 0.0
+    assert "medium" not in rows
+
+
+def test_straight_poses_log_every_5_m():
+    poses = straight_poses((0.0, 0.0, 60.0, 0.0), (12.0, 0.0, 60.0, 0.0))
+    assert [p[0] for p in poses] == pytest.approx([5.0, 10.0, 12.0])
+    assert straight_poses((0.0, 0.0, 60.0, 0.0), (0.0, 0.0, 60.0, 1.0)) == [(0.0, 0.0, 60.0, 1.0)]
+
+
+def test_select_is_seeded_and_ordered(world):
+    tasks = world.tasks("val_unseen")
+    a, b = select(tasks, 3, seed=5), select(tasks, 3, seed=5)
+    assert [t.episode_id for t in a] == [t.episode_id for t in b]
+    assert len(a) == 3 and select(tasks, None) == tasks
+    with pytest.raises(EvalError):
+        select(tasks, 0)
+
+
+# -- the CLI ----------------------------------------------------------------------------------------
+
+
+def test_cli_rejects_a_bad_checkpoint(tmp_path, capsys, net):
+    bad = tmp_path / "bad.safetensors"
+    save_checkpoint(bad, net)
+    bad.write_bytes(bad.read_bytes()[:-10])  # truncated
+    for path in (bad, tmp_path / "missing.safetensors"):
+        rc = main(["eval", "--split", "val_unseen", "--agent", "hett", "--checkpoint", str(path)])
+        err = capsys.readouterr().err
+        assert rc == 2 and "error" in err and str(path) in err
+
+
+def test_cli_rejects_a_bad_split_and_agent(capsys):
+    assert main(["eval", "--split", "val_nowhere", "--agent", "oracle"]) == 2
+    assert "unknown split 'val_nowhere'" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as e:
+        main(["eval", "--split", "val_unseen", "--agent", "superman"])
+    assert e.value.code == 2
+    assert "invalid choice: 'superman'" in capsys.readouterr().err
+    assert main(["eval", "--split", "val_unseen", "--agent", "mgp"]) == 2
+    assert "needs --checkpoint" in capsys.readouterr().err
+    assert main(["eval", "--split", "val_unseen", "--agent", "oracle", "--checkpoint", "x.safetensors"]) == 2
+    assert "takes no checkpoint" in capsys.readouterr().err
+
+
+def test_cli_rejects_a_baseline_checkpoint_of_the_wrong_kind(tmp_path, capsys):
+    from hett_uav.policy.baselines import BaselineConfig, build_baseline, save_baseline
+
+    p = save_baseline(tmp_path / "m.safetensors", build_baseline(BaselineConfig(kind="mgp"), Vocabulary.build(["a"])))
+    assert main(["eval", "--split", "val_unseen", "--agent", "cma", "--checkpoint", str(p)]) == 2
+    assert "holds a mgp baseline, not cma" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_cli_train_eval_plot_on_a_data_root(tmp_path, capsys):
+    """End to end through the CLI on a CityNav root on disk: train a tiny HETT, evaluate it, plot it."""
+    import json
+
+    from .fake_city import TINY, write_root
+
+    root = tmp_path / "city"
+    write_root(root)
+    run = tmp_path / "run"
+    model = [a for k, v in TINY.items() for a in ("--model", f"{k}={json.dumps(list(v) if isinstance(v, tuple) else v)}")]
+    rc = main(["train", "--data", str(root), "--out", str(run), "--iterations", "1", "--episodes-per-iter", "4",
+               "--steps-per-iter", "3", "--batch-size", "2", "--val-episodes", "3", "--goal-warmup", "2",
+               "--no-progress", "--install", str(tmp_path / "installed"), *model])
+    assert rc == 0, capsys.readouterr().err
+    assert (tmp_path / "installed.safetensors").exists() and (tmp_path / "installed.json").exists()
+    out = tmp_path / "hett.json"
+    assert main(["eval", "--data", str(root), "--split", "val_unseen", "--agent", "hett", "--checkpoint",
+                 str(run / "best.safetensors"), "--json", str(out), "--no-progress"]) == 0
+    rep = load_report(out)
+    from hett_uav.policy.evaluate import World
+
+    assert all(len(t.landmarks) == 1 for t in World(root).tasks("val_unseen"))  # matched "white hall"
+    assert set(rep["summary"]) == {"all", "easy", "medium", "hard"} and rep["summary"]["all"]["n"] == 3
+    assert rep["meta"]["policy_config"]["stop_threshold"] == pytest.approx(
+        json.loads((run / "best.json").read_text())["policy_config"]["stop_threshold"])
+    assert "White Hall" not in rep["episodes"][0]["instruction"]  # the instruction text, not the landmark name
+    png = tmp_path / "ep.png"
+    assert main(["plot", "--report", str(out), "--index", "1", "--out", str(png)]) == 0
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert main(["eval", "--data", str(root), "--split", "test_unseen", "--agent", "human", "--original",
+                 "--no-progress"]) == 0
+    assert "human on test_unseen" in capsys.readouterr().out
+    assert main(["train", "--data", str(root), "--model", "history_grid=99"]) == 2
+    assert "history_grid" in capsys.readouterr().err
+    assert main(["train", "--data", str(root), "--model", "widht=3"]) == 2
+    assert "unknown model config fields ['widht']" in capsys.readouterr().err
+
+
+def test_make_results_builds_the_tables_and_checks(tmp_path):
+    import importlib.util
+    from pathlib import Path
+
+    spec = importlib.util.spec_from_file_location("make_results", Path(__file__).parents[2] / "scripts" / "make_results.py")
+    mr = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mr)
+    evals = tmp_path / "evals"
+
+    def report(agent, sr):
+        row = {"n": 10, "ne_m": 30.0, "sr_pct": sr, "osr_pct": sr + 5, "spl_pct": sr / 2}
+        return {"kind": "hett-eval", "agent": agent, "split": "x", "summary": {"all": row}, "meta": {}, "episodes": []}
+
+    for row, agent, sr_pct in (("hett", "hett", 30.0), ("mgp", "mgp", 10.0), ("seq2seq", "seq2seq", 1.0),
+                               ("cma", "cma", 2.0), ("abl_hett", "hett", 20.0), ("abl_g0", "hett", 25.0)):
+        for split in ("val_seen", "val_unseen", "test_unseen"):
+            write_report(evals / f"{row}.{split}.json", report(agent, sr_pct))
+    out = tmp_path / "results.md"
+    assert mr.main(["--evals", str(evals), "--out", str(out)]) == 0
+    text = out.read_text()
+    assert "| HETT* (shipped default) | 30.0 / 30.00 / 35.00 / 15.00" in text
+    assert "- PASS: Val unseen: HETT SR (30.00) >= 2 x MGP SR (10.00)" in text
+    assert "- FAIL: Val seen: HETT without the history grid has lower SR (25.00 < 20.00)" in text
+    assert "- MISSING: Val seen: HETT with a 7 x 7 grid" in text
+    assert mr.main(["--evals", str(tmp_path / "none"), "--out", str(out)]) == 2

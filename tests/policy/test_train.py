@@ -1,0 +1,157 @@
+"""DAgger training: the teacher's labels, the rollouts, a loss that goes down, resuming."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from hett_uav.citynav.formats import Episode
+from hett_uav.policy.checkpoint import load_checkpoint
+from hett_uav.policy.evaluate import make_task
+from hett_uav.policy.train import (TrainConfig, TrainError, Trainer, buffer_from_tensors, buffer_to_tensors,
+                                   Rollout, teacher_forced_poses, teacher_labels)
+
+from .fake_city import TINY, make_world
+
+
+def _task(traj, target=(100.0, 360.0), marker=None):
+    marker = marker or [target[0], target[1], 12.0]
+    ep = Episode("cambridge", 3, [5], [0], ["the red car"], traj, [marker], [[target[0], target[1], 11.0]],
+                 1.0, 0.0, "train_seen")
+    return make_task(ep, [], 0.0, 410.0, 10.0)
+
+
+def test_teacher_labels_hand_made():
+    task = _task([[100.0, 310.0, 60.0, 0.0, 0.0]])
+    # at (100, 310) facing east, the target (100, 360) is 50 m due north: a quarter turn left
+    goal, heading, progress = teacher_labels(task, [(100.0, 310.0, 60.0, 0.0), (100.0, 360.0, 60.0, 1.0),
+                                                    (100.0, 150.0, 60.0, math.pi / 2)])
+    np.testing.assert_allclose(goal[0], [100.0 / 410.0, 50.0 / 410.0], atol=1e-6)
+    np.testing.assert_allclose(heading[0], [1.0, 0.0], atol=1e-6)  # (sin, cos) of +90 deg
+    assert progress[0] == pytest.approx(0.5)  # 1 - 50 / 100
+    assert progress[1] == pytest.approx(1.0)  # on the target
+    assert progress[2] == pytest.approx(0.0)  # 210 m away: clipped
+    np.testing.assert_allclose(heading[2], [0.0, 1.0], atol=1e-6)  # facing north, target straight ahead
+    np.testing.assert_allclose(goal[1], goal[0])  # the goal label does not depend on the pose
+
+
+def test_goal_label_outside_frame_is_clipped():
+    task = _task([[100.0, 310.0, 60.0, 0.0, 0.0]], target=(500.0, 450.0))
+    goal, _, _ = teacher_labels(task, [(100.0, 310.0, 60.0, 0.0)])
+    np.testing.assert_allclose(goal[0], [1.0, 0.0])
+
+
+def test_teacher_forced_poses_follow_the_demonstration():
+    traj = [[0.0, 200.0, 60.0, 0.0, 0.0], [200.0, 200.0, 60.0, 0.0, 0.0]]
+    task = _task(traj, target=(205.0, 200.0), marker=[200.0, 200.0, 12.0])
+    poses = teacher_forced_poses(task, spacing_m=50.0, max_states=20)
+    xs = [p[0] for p in poses]
+    assert poses[0] == task.start
+    assert xs[:5] == pytest.approx([0.0, 50.0, 100.0, 150.0, xs[4]])
+    assert xs[-1] == pytest.approx(200.0, abs=1e-6)
+    assert all(p[2] == pytest.approx(60.0) for p in poses)  # ground 10 m + 50 m
+    assert all(abs(p[3]) < 1e-6 for p in poses[1:])  # facing east, the direction of travel
+    few = teacher_forced_poses(task, spacing_m=10.0, max_states=5)
+    assert len(few) == 5 and few[0] == poses[0] and few[-1][0] == pytest.approx(200.0)
+
+
+def _config(tmp_path, **kw):
+    base = dict(out=str(tmp_path / "run"), iterations=1, episodes_per_iter=4, steps_per_iter=25, batch_size=4,
+                lr=2e-3, model=TINY, val_episodes=3, progress=False, seed=1)
+    return TrainConfig(**{**base, **kw})
+
+
+def test_tiny_training_run_lowers_its_loss(tmp_path):
+    torch.set_num_threads(1)
+    world = make_world()
+    tr = Trainer(_config(tmp_path), world=world)
+    ids = tr.iteration_tasks(0)
+    fixed = tr.teacher_rollouts(ids)
+    assert all(r.feats is not None and r.feats.dtype == torch.float16 for r in fixed)
+    before = tr.loss_on(fixed)
+    tr.buffer.extend(fixed)
+    tr.train_steps(40, np.random.default_rng(0))
+    after = tr.loss_on(fixed)
+    assert after < 0.7 * before, (before, after)
+
+
+def test_student_rollouts_record_every_decision_with_its_features(tmp_path):
+    world = make_world()
+    tr = Trainer(_config(tmp_path, policy={"max_steps": 4}), world=world)
+    rolls = tr.student_rollouts([0, 1, 2])
+    assert [r.task for r in rolls] == [0, 1, 2]
+    for r in rolls:
+        assert 1 <= len(r.poses) <= 4
+        assert r.feats.shape == (len(r.poses), TINY["visual_channels"], 7, 7)
+        # the recorded features are the frozen encoder's output for the recorded poses
+        again = tr._features(tr.render_views(tr.train_tasks[r.task], r.poses))
+        torch.testing.assert_close(again.float(), r.feats.float(), atol=2e-3, rtol=1e-2)
+
+
+def test_fit_writes_checkpoints_and_resumes(tmp_path):
+    world = make_world()
+    cfg = _config(tmp_path, iterations=1, steps_per_iter=3)
+    out = Trainer(cfg, world=world).fit(log=None)
+    run = tmp_path / "run"
+    best = load_checkpoint(run / "best.safetensors")
+    assert best.policy_config.stop_threshold == pytest.approx(out["stop_threshold"])
+    last = load_checkpoint(run / "last.safetensors")
+    assert any(k.startswith("optim/") for k in last.extra_tensors)
+    assert last.meta["iteration"] == 0
+    log = json.loads((run / "train_log.json").read_text())
+    assert len(log["history"]) == 1 and "val" in log["history"][0]
+
+    resumed = Trainer(_config(tmp_path, iterations=2, steps_per_iter=3, resume=True), world=world)
+    assert resumed.start_iteration == 1
+    assert len(resumed.buffer) == log["history"][0]["buffer_rollouts"]
+    assert resumed.opt.state_dict()["state"], "optimizer state restored"
+    for k, v in resumed.model.state_dict().items():
+        torch.testing.assert_close(v, last.model.state_dict()[k])
+    resumed.fit(log=None)
+    assert load_checkpoint(run / "last.safetensors").meta["iteration"] == 1
+
+
+def test_resume_without_a_checkpoint_is_refused(tmp_path):
+    with pytest.raises(TrainError, match="does not exist"):
+        Trainer(_config(tmp_path, resume=True), world=make_world())
+
+
+def test_buffer_round_trip():
+    rs = [Rollout(3, np.random.rand(4, 4), "teacher"), Rollout(1, np.random.rand(2, 4), "student")]
+    back = buffer_from_tensors(buffer_to_tensors(rs))
+    assert [(r.task, r.kind) for r in back] == [(3, "teacher"), (1, "student")]
+    np.testing.assert_allclose(back[0].poses, rs[0].poses)
+
+
+@pytest.mark.parametrize("bad, match", [({"iterations": 0}, "iterations"), ({"lr": -1.0}, "lr"),
+                                        ({"teacher_spacing_m": 0.0}, "spacing")])
+def test_bad_config_is_refused(bad, match):
+    with pytest.raises(TrainError, match=match):
+        TrainConfig(**bad)
+    with pytest.raises(TrainError, match="unknown"):
+        TrainConfig.from_dict({"iterationz": 3})
+
+
+def test_shifted_goal_sample_moves_landmarks_and_goal_together():
+    from hett_uav.policy.train import shifted_goal_sample
+
+    task = _task([[100.0, 310.0, 60.0, 0.0, 0.0]], target=(120.0, 330.0))
+    task.landmarks = [[(100.0, 300.0), (110.0, 300.0), (110.0, 290.0)]]
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        polys, goal = shifted_goal_sample(task, rng)
+        gx, gy = task.frame.unit_to_xy(*goal)
+        dx, dy = polys[0][0][0] - 100.0, polys[0][0][1] - 300.0
+        assert (gx - 120.0, gy - 330.0) == pytest.approx((dx, dy), abs=1e-3)  # one offset for both
+        assert 0.0 <= goal.min() and goal.max() <= 1.0
+
+
+def test_goal_warmup_lowers_the_goal_loss(tmp_path):
+    tr = Trainer(_config(tmp_path, lr=3e-3, goal_warmup_batch=4), world=make_world())
+    losses = tr.goal_warmup(150, np.random.default_rng(0))
+    assert len(losses) == 150
+    assert np.mean(losses[-20:]) < 0.75 * np.mean(losses[:20])

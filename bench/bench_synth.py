@@ -41,6 +41,31 @@ def bench_map(name: str, out: Path, seed: int = 0) -> dict:
             "objects": len(plan.items), "plan_s": t1 - t0, "paint_s": t2 - t1, "save_s": t3 - t2, "total_s": t3 - t0}
 
 
+def landmark_centroid_results(root: Path, refined: bool = True):
+    """A rule that flies straight to the named landmark's centroid and stops: how far the landmark alone gets.
+
+    Uses the official phrase-to-landmark matching (CityNavDataset.landmarks_for); the first matched landmark's
+    polygon centroid is the final position. Episodes without a matched landmark fly nowhere (stay at start)."""
+    from shapely.geometry import Polygon
+
+    from hett_uav.citynav.dataset import CityNavDataset
+    from hett_uav.citynav.layout import EVAL_SPLITS
+    from hett_uav.citynav.metrics import EpisodeResult
+
+    ds = CityNavDataset(root, refined=refined)
+    out = []
+    for split in EVAL_SPLITS:
+        for e in ds.episodes(split):
+            if e.dist_marker_to_target > 30.0:  # the released filter
+                continue
+            x0, y0, z0, _ = e.start_pose()
+            lms = [o for o in ds.landmarks_for(e) if len(o.contour) >= 3]
+            end = Polygon(lms[0].contour).centroid.coords[0] if lms else (x0, y0)
+            out.append(EpisodeResult(e.episode_id, split, [(x0, y0, z0), (end[0], end[1], z0)], e.target_xyz,
+                                     ds.difficulty_of(e)))
+    return out
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--maps", nargs="*", default=list(DEFAULT_MAPS))
@@ -68,6 +93,8 @@ def main() -> int:
             for refined in (True, False):
                 print(f"demonstrations ({'refined' if refined else 'original'} set, filtered as released):")
                 print(format_table(summarise(demonstration_results(Path(tmp) / "city", refined=refined))))
+            print("fly to the named landmark's centroid and stop (refined set):")
+            print(format_table(summarise(landmark_centroid_results(Path(tmp) / "city"))))
     return 0
 
 

@@ -6,8 +6,11 @@ Sidecar (JSON):
      "vocab": Vocabulary.to_json() | null,
      "tensors_sha256": hex digest of the .safetensors file, "meta": {...caller's JSON...}}
 
-Both files are written atomically, tensors first; the digest ties the pair together, so a crash between
-the two writes, a truncated or edited file, or a pair from two different runs raises `CheckpointError`
+A save stages both files completely (`NAME.safetensors.new`, `NAME.json.new`, each written atomically)
+before it renames either into place, tensors first. A crash before the renames leaves the old pair; a crash
+between them leaves new tensors beside the staged new sidecar, which `load_checkpoint` then renames into
+place (roll forward). So a checkpoint is always the old one or the new one, never a mix. The digest ties
+the pair together: a truncated or edited file, or a pair from two different runs, raises `CheckpointError`
 instead of loading silently wrong weights. `extra_tensors` (e.g. a flattened optimizer state for resuming)
 are stored in the same safetensors file under the prefix "extra/".
 """
@@ -16,6 +19,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -86,9 +90,29 @@ def save_checkpoint(path: str | Path, model: HettModel, policy_config: PolicyCon
         json.dumps(sidecar)
     except (TypeError, ValueError) as e:
         raise CheckpointError(f"checkpoint meta must be JSON-serialisable: {e}") from e
-    write_bytes(path, blob)
-    write_json(sidecar_path(path), sidecar, indent=1)
+    side = sidecar_path(path)
+    staged_tensors, staged_side = _staged(path), _staged(side)
+    write_bytes(staged_tensors, blob)
+    write_json(staged_side, sidecar, indent=1)
+    os.replace(staged_tensors, path)
+    os.replace(staged_side, side)
     return path
+
+
+def _staged(path: Path) -> Path:
+    return path.with_name(path.name + ".new")
+
+
+def _roll_forward(path: Path, side: Path, digest: str) -> bool:
+    """Finish a save that crashed between its two renames: the staged sidecar that matches the tensors."""
+    staged = _staged(side)
+    try:
+        if json.loads(staged.read_text(encoding="utf-8")).get("tensors_sha256") != digest:
+            return False
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError, AttributeError):
+        return False
+    os.replace(staged, side)
+    return True
 
 
 def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> Checkpoint:
@@ -98,9 +122,14 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
 
     path = Path(path)
     side = sidecar_path(path)
-    for p in (path, side):
-        if not p.is_file():
-            raise CheckpointError(f"checkpoint file {p} does not exist")
+    if not path.is_file():
+        raise CheckpointError(f"checkpoint file {path} does not exist")
+    blob = path.read_bytes()
+    digest = hashlib.sha256(blob).hexdigest()
+    if _staged(side).is_file() and not _staged(path).is_file():
+        _roll_forward(path, side, digest)
+    if not side.is_file():
+        raise CheckpointError(f"checkpoint file {side} does not exist")
     try:
         sidecar = json.loads(side.read_text(encoding="utf-8"))
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
@@ -109,8 +138,7 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
         raise CheckpointError(f"{side}: 'format' is not {FORMAT!r}")
     if sidecar.get("version") != VERSION:
         raise CheckpointError(f"{side}: checkpoint version {sidecar.get('version')!r}, this code reads {VERSION}")
-    blob = path.read_bytes()
-    if hashlib.sha256(blob).hexdigest() != sidecar.get("tensors_sha256"):
+    if digest != sidecar.get("tensors_sha256"):
         raise CheckpointError(
             f"{path}: tensors do not match the sidecar {side.name} (sha256 differs): the file is corrupt, "
             f"truncated, or the pair comes from two different saves"

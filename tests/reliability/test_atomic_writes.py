@@ -175,9 +175,6 @@ def test_crash_between_tensors_and_sidecar_never_loads_mixed_weights(tmp_path, m
         assert ck.meta == {"epoch": 1}  # only the old pair may load, never new tensors under an old sidecar
 
 
-@pytest.mark.xfail(strict=True, reason="needs hett_uav/policy/checkpoint.py: the tensors file is replaced before "
-                                       "the sidecar, so a crash between the two writes leaves neither the old nor "
-                                       "the new checkpoint loadable")
 def test_crash_between_tensors_and_sidecar_keeps_the_old_checkpoint(tmp_path, monkeypatch):
     from hett_uav.policy.checkpoint import load_checkpoint, save_checkpoint
 
@@ -226,3 +223,24 @@ def test_generator_killed_midway_leaves_the_old_city(tiny_root, tmp_path):
     assert stale  # a killed process cannot clean up; the next run does:
     assert cache.remove_stale_temps(out) == stale
     assert sorted(q.name for q in tmp_path.iterdir()) == ["city"]
+
+
+def test_crash_between_the_two_renames_rolls_forward_to_the_new_checkpoint(tmp_path, monkeypatch):
+    import os
+
+    import hett_uav.policy.checkpoint as ck
+
+    model = _tiny_model()
+    path = ck.save_checkpoint(tmp_path / "ck.safetensors", model, meta={"epoch": 1})
+    real_replace = os.replace
+
+    def die_before_the_sidecar_rename(src, dst):
+        if str(dst) == str(ck.sidecar_path(path)):  # the tensors are already in place: the commit's 2nd rename
+            raise OSError(errno.EIO, "power lost")
+        real_replace(src, dst)
+    monkeypatch.setattr(os, "replace", die_before_the_sidecar_rename)
+    with pytest.raises(OSError):
+        ck.save_checkpoint(path, _tiny_model_changed(model), meta={"epoch": 2})
+    monkeypatch.undo()
+    assert ck.load_checkpoint(path).meta == {"epoch": 2}
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["ck.json", "ck.safetensors"]

@@ -2,31 +2,17 @@
 
 It is NOT HETT. It exists so the flight loop can be tested (and flown with `--policy scripted`) without a
 trained checkpoint; it has the same `reset(instruction, landmarks, frame=...)` / `step(observation, pose)`
-interface and returns decisions with the same fields as `hett_uav.policy.policy.Decision`.
+interface and returns the same `hett_uav.policy.decision.Decision` (a torch-free module).
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 from typing import Any, Sequence
 
+from hett_uav.policy.decision import Decision
+
 NAME = "scripted landmark-centroid policy (not HETT)"
-
-
-@dataclass(frozen=True)
-class ScriptedDecision:
-    stage: str
-    goal_xy_map: tuple[float, float]
-    goal_unit: tuple[float, float]
-    target_xy_map: tuple[float, float]
-    target_z: float
-    target_yaw_rad: float
-    turn_rad: float
-    progress: float
-    stop: bool
-    reason: str
-    step_index: int
 
 
 def polygon_centroid(points: Sequence[Sequence[float]]) -> tuple[float, float]:
@@ -70,7 +56,7 @@ class ScriptedPolicy:
             return (math.nan, math.nan)
         return ((x - self._frame.x_min) / 410.0, (self._frame.y_max - y) / 410.0)
 
-    def step(self, observation: Any, pose: Sequence[float]) -> ScriptedDecision:
+    def step(self, observation: Any, pose: Sequence[float]) -> Decision:
         if self.goal is None:
             raise RuntimeError("step called before reset")
         x, y, z, yaw = (float(v) for v in pose)
@@ -81,11 +67,11 @@ class ScriptedPolicy:
         self.calls += 1
         common = dict(goal_xy_map=(gx, gy), goal_unit=self._unit(gx, gy), target_z=z, progress=progress, step_index=i)
         if dist <= self.arrive_m or i >= self.max_steps:
-            return ScriptedDecision("stop", target_xy_map=(x, y), target_yaw_rad=yaw, turn_rad=0.0, stop=True,
+            return Decision("stop", target_xy_map=(x, y), target_yaw_rad=yaw, turn_rad=0.0, stop=True,
                                     reason="progress" if dist <= self.arrive_m else "max_steps", **common)
         bearing = math.atan2(gy - y, gx - x)
         step = min(self.max_step_m, dist)
         stage = "coarse" if dist > self.max_step_m else "fine"
         turn = math.atan2(math.sin(bearing - yaw), math.cos(bearing - yaw))
-        return ScriptedDecision(stage, target_xy_map=(x + step * math.cos(bearing), y + step * math.sin(bearing)),
+        return Decision(stage, target_xy_map=(x + step * math.cos(bearing), y + step * math.sin(bearing)),
                                 target_yaw_rad=bearing, turn_rad=turn, stop=False, reason="", **common)

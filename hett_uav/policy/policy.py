@@ -35,6 +35,7 @@ import numpy as np
 import torch
 
 from hett_uav.errors import HettError
+from hett_uav.policy.decision import Decision
 from hett_uav.policy.frame import NavFrame, Polygon
 from hett_uav.policy.model import HettModel, preprocess_view
 
@@ -86,32 +87,6 @@ class PolicyConfig:
         if unknown:
             raise PolicyInputError(f"unknown policy config fields {unknown}")
         return cls(**d)
-
-
-@dataclass(frozen=True)
-class Decision:
-    """One step's decision. Angles follow the yaw convention (CCW from +x east, rad).
-
-    stage:          "coarse", "fine" or "stop" (the stage that produced it)
-    goal_xy_map:    the predicted target g_t in map xy (metres); goal_unit the same as (u, v) in [0,1]^2
-    target_xy_map, target_z, target_yaw_rad: the commanded move (the current pose when stopping)
-    turn_rad:       a_t, the predicted turn relative to the current yaw (CCW positive)
-    progress:       r_t in [0, 1]
-    stop:           True when the episode ends here; reason "progress" or "max_steps" ("" otherwise)
-    step_index:     0-based index of this decision in the episode
-    """
-
-    stage: str
-    goal_xy_map: tuple[float, float]
-    goal_unit: tuple[float, float]
-    target_xy_map: tuple[float, float]
-    target_z: float
-    target_yaw_rad: float
-    turn_rad: float
-    progress: float
-    stop: bool
-    reason: str
-    step_index: int
 
 
 @dataclass

@@ -199,13 +199,13 @@ class _StopPolicy:
         self.calls = 0
 
     def step(self, observation, pose):
-        from hett_uav.onboard.scripted import ScriptedDecision
+        from hett_uav.policy.decision import Decision
 
         x, y, _, yaw = pose
         stop = self.calls >= 1
         target = (x, y) if stop else (X_MAX + self.beyond_m, y)
         self.calls += 1
-        return ScriptedDecision("stop" if stop else "coarse", target, (0.0, 0.0), target, GROUND_M + 50.0,
+        return Decision("stop" if stop else "coarse", target, (0.0, 0.0), target, GROUND_M + 50.0,
                                 0.0 if not stop else yaw, 0.0, 1.0 if stop else 0.0, stop,
                                 "progress" if stop else "", self.calls - 1)
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import importlib.util
 import sys
 
 # subcommand -> (module, one-line help). Each module has `add_arguments(parser)` and `run(args) -> int`.

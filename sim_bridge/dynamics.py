@@ -12,17 +12,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from hett_uav.citynav.geo import wrap_pi
+
 GRAVITY_M_S2 = 9.80665
 POS_GAIN_1_S = 1.0
 YAW_GAIN_1_S = 2.0
 LANDED_EPS_M = 0.05
-
-
-def _wrap_pi(a: float) -> float:
-    a = math.fmod(a + math.pi, 2.0 * math.pi)
-    if a <= 0.0:
-        a += 2.0 * math.pi
-    return a - math.pi
 
 
 @dataclass
@@ -156,13 +151,13 @@ class PointMass:
         s.vu_m_s += au * dt_s
         # yaw
         if sp is not None and sp.yaw_rad is not None:
-            rate = YAW_GAIN_1_S * _wrap_pi(sp.yaw_rad - s.yaw_rad)
+            rate = YAW_GAIN_1_S * wrap_pi(sp.yaw_rad - s.yaw_rad)
         elif sp is not None and sp.yaw_rate_rad_s is not None:
             rate = sp.yaw_rate_rad_s
         else:
             rate = 0.0
         s.yaw_rate_rad_s = min(max(rate, -lim.yaw_rate_rad_s), lim.yaw_rate_rad_s)
-        s.yaw_rad = _wrap_pi(s.yaw_rad + s.yaw_rate_rad_s * dt_s)
+        s.yaw_rad = wrap_pi(s.yaw_rad + s.yaw_rate_rad_s * dt_s)
         # integrate (wind acts on the true position; the position loop corrects it)
         we, wn = (dist.wind_e_m_s, dist.wind_n_m_s) if dist is not None else (0.0, 0.0)
         s.x_m += (s.ve_m_s + 0.3 * we) * dt_s
@@ -199,8 +194,8 @@ class PointMass:
         s.z_m = max(s.z_m, self.ground_level_m)
         self._touch_down(s)
         if armed and sp is not None and sp.yaw_rad is not None:
-            rate = min(max(YAW_GAIN_1_S * _wrap_pi(sp.yaw_rad - s.yaw_rad), -lim.yaw_rate_rad_s), lim.yaw_rate_rad_s)
-            s.yaw_rad = _wrap_pi(s.yaw_rad + rate * dt_s)
+            rate = min(max(YAW_GAIN_1_S * wrap_pi(sp.yaw_rad - s.yaw_rad), -lim.yaw_rate_rad_s), lim.yaw_rate_rad_s)
+            s.yaw_rad = wrap_pi(s.yaw_rad + rate * dt_s)
 
 
 def attitude_from_accel(ae: float, an: float, heading_rad: float) -> tuple[float, float]:

@@ -29,7 +29,7 @@ import random
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Sequence
 
 import cv2
 import numpy as np
@@ -43,7 +43,7 @@ from hett_uav.citynav.teacher import Action, apply_action, teacher_action, teach
 from hett_uav.errors import HettError
 from hett_uav.io import write_bytes, write_json
 from hett_uav.policy.evaluate import Step, Task, World, evaluate, select
-from hett_uav.policy.policy import wrap_pi
+from hett_uav.citynav.geo import wrap_pi
 from hett_uav.policy.text import HashedTextEncoder, Vocabulary
 
 N_ACTIONS = len(Action)

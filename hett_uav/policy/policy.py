@@ -34,6 +34,7 @@ from typing import Any, Sequence
 import numpy as np
 import torch
 
+from hett_uav.citynav.geo import wrap_pi
 from hett_uav.errors import HettError
 from hett_uav.policy.decision import Decision
 from hett_uav.policy.frame import NavFrame, Polygon
@@ -46,14 +47,6 @@ STAGES = ("coarse", "fine", "stop")
 
 class PolicyInputError(HettError):
     """An observation, pose, instruction or call order the policy cannot accept."""
-
-
-def wrap_pi(a: float) -> float:
-    """Angle wrapped to (-pi, pi]."""
-    a = math.fmod(a + math.pi, 2.0 * math.pi)
-    if a <= 0.0:
-        a += 2.0 * math.pi
-    return a - math.pi
 
 
 @dataclass

@@ -48,7 +48,8 @@ from hett_uav.errors import HettError
 from hett_uav.policy.evaluate import (DEFAULT_THRESHOLDS, HettAgent, Task, World, evaluate, select,
                                       tune_stop_threshold)
 from hett_uav.policy.model import HettBatch, HettConfig, HettModel, HettTargets, preprocess_view
-from hett_uav.policy.policy import PolicyBatch, PolicyConfig, wrap_pi
+from hett_uav.citynav.geo import wrap_pi
+from hett_uav.policy.policy import PolicyBatch, PolicyConfig
 from hett_uav.policy.text import Vocabulary
 
 Pose = tuple[float, float, float, float]
@@ -574,7 +575,7 @@ class Trainer:
         """Supervise the coarse stage's goal alone (no history yet, as at an episode's first step) on
         translated copies of the training problems; cheap (no views), so it runs many more samples than
         DAgger can. The loss is the goal term of the training loss."""
-        m, cfg = self.model, self.model.config
+        m = self.model
         net = self.ddp if self.ddp is not None else None
         params = [p for p in m.parameters() if p.requires_grad]
         m.train()

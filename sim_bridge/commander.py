@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import enum
 import math
+import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -95,8 +97,9 @@ class Commander:
     """The vehicle's modes, commands, navigation and failsafes over a point-mass model."""
 
     def __init__(self, world, params: ParamStore, start_x_m: float, start_y_m: float, start_yaw_rad: float,
-                 seed: int = 0):
+                 seed: int = 0, wall_clock: Callable[[], float] = time.monotonic):
         self.world = world
+        self.wall_clock = wall_clock
         self.params = params
         self.state = VehicleState(start_x_m, start_y_m, world.ground_level_m, wrap_pi(start_yaw_rad))
         self.model = PointMass(world.ground_level_m)
@@ -125,6 +128,7 @@ class Commander:
         self._offboard_sp: Setpoint | None = None
         self._offboard_times: list[float] = []
         self._offboard_last = -math.inf
+        self._offboard_last_wall = -math.inf
         self._gcs_last: float | None = None
         self._gcs_lost = False
         self._fence_breached = False
@@ -436,6 +440,7 @@ class Commander:
             raise ValueError("setpoint not finite")
         self._offboard_sp = sp
         self._offboard_last = self.now_s
+        self._offboard_last_wall = self.wall_clock()
         self._offboard_times.append(self.now_s)
         cut = self.now_s - 3.0
         while self._offboard_times and self._offboard_times[0] < cut:
@@ -506,7 +511,8 @@ class Commander:
 
     def _check_failsafes(self) -> None:
         p = self.params
-        if self.mode == Mode.OFFBOARD and self.now_s - self._offboard_last > p["COM_OF_LOSS_T"]:
+        if (self.mode == Mode.OFFBOARD and self.now_s - self._offboard_last > p["COM_OF_LOSS_T"]
+                and self.wall_clock() - self._offboard_last_wall > p["SIM_OF_LOSS_WALL"]):
             act = {3: "Return", 4: "Land", 5: "Hold"}[int(p["COM_OBL_RC_ACT"])]
             if self.landed and act == "Return":
                 act = "Hold"

@@ -53,6 +53,8 @@ PARAM_DEFS: tuple[ParamDef, ...] = (
     _f("MPC_LAND_SPEED", 0.7, 0.2, 3.0, "final landing descent speed (m/s)"),
     _f("NAV_ACC_RAD", 2.0, 0.05, 200.0, "mission / goto acceptance radius (m)"),
     _f("COM_OF_LOSS_T", 1.0, 0.1, 60.0, "offboard setpoint loss timeout (s, sim time)"),
+    _f("SIM_OF_LOSS_WALL", 0.3, 0.0, 10.0, "offboard loss also needs this long without a setpoint in wall time "
+       "(s): at a speedup K a client cannot be K times as punctual"),
     _i("COM_OBL_RC_ACT", 5, 3, 5, "offboard loss action: 3 Return, 4 Land, 5 Hold", (3, 4, 5)),
     _f("COM_DL_LOSS_T", 10.0, 1.0, 300.0, "datalink (GCS heartbeat) loss timeout (s, sim time)"),
     _i("NAV_DLL_ACT", 0, 0, 3, "datalink loss action: 0 off, 1 Hold, 2 Return, 3 Land", (0, 1, 2, 3)),

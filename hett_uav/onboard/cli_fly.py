@@ -81,6 +81,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="hett (the checkpoint) or scripted: fly to the first grounded landmark (NOT HETT; "
                              "for testing the flight loop without a checkpoint)")
     parser.add_argument("--checkpoint", default=None, help="HETT checkpoint (default: the shipped one)")
+    parser.add_argument("--threads", type=int, default=1, metavar="N",
+                        help="CPU threads for the policy (default 1: the other cores stay with the setpoint stream "
+                             "and the simulator, whose offboard-loss timeout is K times shorter at speedup K)")
     parser.add_argument("--speedup", type=_positive, default=None,
                         help="sim seconds per wall second: passed to the simulator fly starts (default 5), and "
                              "with --connect the rate the vehicle runs at (default 1)")
@@ -201,8 +204,14 @@ def load_policy(args):
         from hett_uav.onboard.scripted import NAME, ScriptedPolicy
 
         return ScriptedPolicy(), "scripted", NAME
+    import torch
+
     from hett_uav.policy import checkpoint as ck
     from hett_uav.policy.policy import Policy
+
+    if args.threads < 1:
+        raise HettError(f"--threads must be >= 1, got {args.threads}")
+    torch.set_num_threads(args.threads)
 
     path = args.checkpoint
     if path is None:

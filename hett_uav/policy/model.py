@@ -28,7 +28,7 @@ Choices the paper leaves open, made here:
   includes step t itself (M_t = M_{t-1} U [V_t, p_t]).
 * The coarse and fine stages are two transformer stacks with separate weights (they read different
   token sets). `two_stage=False` is the ablation with one stack over all tokens predicting all three
-  outputs (the policy then flies by heading only). `history_grid=0` drops the F_t tokens.
+  outputs (the policy then flies to its goal every step, no refinement stage). `history_grid=0` drops the F_t tokens.
 * Losses are MSE, averaged over valid steps: 2.0 goal + 1.5 heading (on the tanh pair vs (sin, cos))
   + 0.1 progress (label clip(1 - dist / 100 m, 0, 1)).
 """

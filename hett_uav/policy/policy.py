@@ -17,7 +17,9 @@ Control rule (PolicyConfig):
   if |a_t| < 15 deg, else only rotate by a_t;
 * stop, in either stage, when r_t > `stop_threshold` (tune it on validation), or when `max_steps` (20)
   moves have been made: the call after the 20th move returns a stop without running the network.
-* a model built with `two_stage=False` (the ablation) has no coarse stage: the fine rule from step 1.
+* a model built with `two_stage=False` (the ablation) is one stage: every step flies towards g_t
+  (re-predicted from all tokens, the view included) by the coarse rule, and the episode stops once the
+  agent is within `coarse_arrive_m` of g_t (reason "goal"): goal prediction without the refinement.
 
 Everything runs in eval mode under `torch.inference_mode`; no sampling, so decisions are deterministic.
 `PolicyBatch` runs many episodes in one network call per step and gives the same decisions.
@@ -239,7 +241,11 @@ class PolicyBatch:
                                reason="progress", **common)
             return ep.done
         dist = math.hypot(gx - x, gy - y)
-        if not ep.fine and (not self.model.config.two_stage or dist <= cfg.coarse_arrive_m):
+        if not self.model.config.two_stage and dist <= cfg.coarse_arrive_m:
+            ep.done = Decision(stage="stop", target_xy_map=(x, y), target_yaw_rad=yaw, stop=True,
+                               reason="goal", **common)
+            return ep.done
+        if not ep.fine and self.model.config.two_stage and dist <= cfg.coarse_arrive_m:
             ep.fine = True
         if not ep.fine:
             step = min(cfg.coarse_max_step_m, dist)

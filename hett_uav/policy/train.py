@@ -79,6 +79,7 @@ class TrainConfig:
     teacher_spacing_m: float = 50.0
     goal_warmup_steps: int = 0  # coarse-stage goal steps with translation augmentation before DAgger
     goal_warmup_batch: int = 32
+    goal_aux_batch: int = 0  # translated goal problems added to every DAgger step's loss (0 = none)
     max_states: int = 20
     val_split: str = "val_unseen"
     val_episodes: int = 64  # 0 = the whole split
@@ -94,8 +95,8 @@ class TrainConfig:
         for name in ("iterations", "episodes_per_iter", "batch_size", "max_states", "eval_batch"):
             if getattr(self, name) < 1:
                 raise TrainError(f"{name} must be at least 1, got {getattr(self, name)}")
-        if self.steps_per_iter < 0 or self.val_episodes < 0 or self.goal_warmup_steps < 0:
-            raise TrainError("steps_per_iter and val_episodes must be >= 0")
+        if self.steps_per_iter < 0 or self.val_episodes < 0 or self.goal_warmup_steps < 0 or self.goal_aux_batch < 0:
+            raise TrainError("steps_per_iter, val_episodes, goal_warmup_steps and goal_aux_batch must be >= 0")
         if not (self.lr > 0 and math.isfinite(self.lr)):
             raise TrainError(f"lr must be a positive number, got {self.lr}")
         if self.teacher_spacing_m <= 0:
@@ -546,12 +547,15 @@ class Trainer:
                 idx = rng.choice(len(self.buffer), size=min(self.cfg.batch_size, len(self.buffer)), replace=False)
                 batch, targets = self.make_batch([self.buffer[i] for i in idx])
                 out = net(batch, targets)
+                loss = out.loss
+                if self.cfg.goal_aux_batch:
+                    loss = loss + self._aux_goal_loss(rng)
                 self.opt.zero_grad(set_to_none=True)
-                out.loss.backward()
+                loss.backward()
                 if self.cfg.grad_clip > 0:
                     torch.nn.utils.clip_grad_norm_(params, self.cfg.grad_clip)
                 self.opt.step()
-                losses.append(out.loss.item())
+                losses.append(loss.item())
                 if pbar is not None:
                     pbar.set_postfix(loss=f"{losses[-1]:.4f}")
         return losses
@@ -570,6 +574,14 @@ class Trainer:
         f_mask = torch.zeros(b, s2, dtype=torch.bool, device=dev)
         out = m.decide(e, e_mask, l, f, f_mask, e.new_zeros(b, d), e.new_zeros(b, d))
         return cfg.goal_weight * ((out.goal - goal) ** 2).mean()
+
+    def _aux_goal_loss(self, rng: np.random.Generator) -> torch.Tensor:
+        """The warm-up's goal loss on `goal_aux_batch` translated problems: DAgger's few rollouts per step
+        alone let the coarse stage forget the landmark-to-goal mapping (validation SR fell from 35 % to a few
+        % over later iterations); this keeps it trained on many placements while DAgger teaches the rest."""
+        ids = rng.choice(len(self.train_tasks), size=min(self.cfg.goal_aux_batch, len(self.train_tasks)), replace=False)
+        tasks = [self.train_tasks[i] for i in ids]
+        return self.goal_loss(tasks, [shifted_goal_sample(t, rng) for t in tasks])
 
     def goal_warmup(self, n_steps: int, rng: np.random.Generator, bar: bool = False) -> list[float]:
         """Supervise the coarse stage's goal alone (no history yet, as at an episode's first step) on

@@ -83,12 +83,19 @@ def test_stop_on_progress_and_after_max_steps(model, frame):
     assert ds[4].reason == "max_steps" and ds[4].step_index == 4
 
 
-def test_single_stage_ablation_flies_by_heading_from_the_start(vocab, frame):
+def test_single_stage_ablation_flies_to_its_goal_and_stops_there(vocab, frame):
     torch.manual_seed(0)
     model = HettModel(tiny_config(two_stage=False), vocab)
     _fix_outputs(model, goal_unit=(0.9, 0.9), progress=0.1, turn_rad=0.3)
     d = _run(Policy(model), frame, 1)[0]
-    assert d.stage == "fine" and d.target_yaw_rad == pytest.approx(0.3, abs=1e-5)
+    gx, gy = frame.unit_to_xy(0.9, 0.9)
+    bearing = math.atan2(gy - 120.0, gx - 50.0)
+    assert d.stage == "coarse" and not d.stop and d.target_yaw_rad == pytest.approx(bearing, abs=1e-5)
+    assert math.hypot(d.target_xy_map[0] - 50.0, d.target_xy_map[1] - 120.0) == pytest.approx(50.0, abs=1e-6)
+    # no refinement stage: within coarse_arrive_m of its goal it stops there, where a two-stage model turns fine
+    _fix_outputs(model, goal_unit=frame.xy_to_unit(52.0, 121.0))
+    d = _run(Policy(model), frame, 2)
+    assert d[0].stop and d[0].reason == "goal" and d[0].target_xy_map == (50.0, 120.0) and d[1] == d[0]
 
 
 def test_decisions_are_deterministic_and_batch_matches_single(model, frame):

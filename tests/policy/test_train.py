@@ -155,3 +155,29 @@ def test_goal_warmup_lowers_the_goal_loss(tmp_path):
     losses = tr.goal_warmup(150, np.random.default_rng(0))
     assert len(losses) == 150
     assert np.mean(losses[-20:]) < 0.75 * np.mean(losses[:20])
+
+
+def test_goal_aux_keeps_the_warmed_up_goal_skill_through_dagger_steps(tmp_path):
+    """DAgger steps on a few rollouts drift the coarse stage's goal on translated problems; the aux term
+    (goal_aux_batch) holds it near what the warm-up reached."""
+    torch.set_num_threads(1)
+    from hett_uav.policy.train import shifted_goal_sample
+
+    def goal_loss_after(aux: int) -> tuple[float, float]:
+        torch.manual_seed(0)
+        tr = Trainer(_config(tmp_path / f"aux{aux}", lr=3e-3, goal_warmup_batch=8, goal_aux_batch=aux),
+                     world=make_world())
+        tr.goal_warmup(150, np.random.default_rng(0))
+        probe_rng = np.random.default_rng(7)
+        tasks = [tr.train_tasks[i % len(tr.train_tasks)] for i in range(16)]
+        samples = [shifted_goal_sample(t, probe_rng) for t in tasks]
+        with torch.no_grad():
+            warmed = float(tr.goal_loss(tasks, samples))
+        tr.buffer.extend(tr.teacher_rollouts(tr.iteration_tasks(0)))
+        tr.train_steps(60, np.random.default_rng(1))
+        with torch.no_grad():
+            return warmed, float(tr.goal_loss(tasks, samples))
+
+    warmed, plain = goal_loss_after(0)
+    _, kept = goal_loss_after(8)
+    assert kept < plain, (warmed, plain, kept)

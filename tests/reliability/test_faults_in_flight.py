@@ -8,7 +8,9 @@ import math
 
 import pytest
 import scenarios as S
-from harness import GROUND_M, PX4_HOLD, X_MAX
+from harness import GROUND_M, PX4_HOLD, SPEEDUP, X_MAX
+
+from sim_bridge.params import ParamStore
 
 pytestmark = [pytest.mark.mavlink, pytest.mark.slow, pytest.mark.timeout(120)]
 
@@ -16,9 +18,12 @@ pytestmark = [pytest.mark.mavlink, pytest.mark.slow, pytest.mark.timeout(120)]
 @pytest.mark.parametrize("obl_action", [5, 4, 3], ids=["hold", "land", "return"])
 def test_agent_killed_vehicle_fails_safe_and_logs_survive(rig, obl_action):
     r = S.agent_killed(rig(params={"COM_OBL_RC_ACT": obl_action}), obl_action)
-    # the vehicle leaves Offboard within its COM_OF_LOSS_T (1 s sim) plus one telemetry period
+    # the vehicle leaves Offboard after COM_OF_LOSS_T of sim time and SIM_OF_LOSS_WALL of wall time
+    # (whichever is longer at this speedup), plus one telemetry period
     assert r["mode"] == {5: "HOLD", 4: "LAND", 3: "RTL"}[obl_action]
-    assert 0.5 <= r["reaction_sim_s"] <= 2.0, r["reaction_sim_s"]
+    defaults = ParamStore()
+    want_s = max(defaults["COM_OF_LOSS_T"], defaults["SIM_OF_LOSS_WALL"] * SPEEDUP)
+    assert want_s - 0.5 <= r["reaction_sim_s"] <= want_s + 1.5, (r["reaction_sim_s"], want_s)
     assert "offboard signal lost" in r["failsafe_text"]
     assert "OFFBOARD" not in r["modes_after"]
     if obl_action == 5:  # holds where it was: stopped, near the kill point, at altitude

@@ -99,6 +99,35 @@ def test_prearm_refuses_before_position_is_valid(world):
     assert c.arm()[0] == 0 and c.armed
 
 
+def test_offboard_loss_needs_sim_and_wall_time_without_setpoints(world):
+    """At a speedup K the loss timeout in sim time is K times shorter in wall time; the failsafe also waits
+    SIM_OF_LOSS_WALL of wall time, so a client stalled by its own CPU for a moment is not failed."""
+    from sim_bridge.commander import Commander, Mode
+    from sim_bridge.dynamics import Setpoint
+    from sim_bridge.params import ParamStore
+
+    wall = [100.0]
+    params = ParamStore()
+    c = Commander(world, params, 0.0, 0.0, 0.0, wall_clock=lambda: wall[0])
+    now = 0.0
+    for _ in range(150):  # 3 s sim of a 50 Hz stream, 30 ms wall apart (speedup ~0.7)
+        now += 0.02
+        wall[0] += 0.03
+        c.offboard_input(Setpoint(0.0, 0.0, world.ground_level_m + 5.0))
+        c.step(now, 0.02)
+    assert c.arm()[0] == 0
+    assert c.set_mode(Mode.OFFBOARD)[0] == 0 and c.mode == Mode.OFFBOARD
+    # the stream stops: 2 s of sim pass in 0.2 s of wall (10x) -> no failsafe yet
+    for _ in range(100):
+        now += 0.02
+        wall[0] += 0.002
+        c.step(now, 0.02)
+    assert c.mode == Mode.OFFBOARD
+    wall[0] += params["SIM_OF_LOSS_WALL"]
+    c.step(now + 0.02, 0.02)
+    assert c.mode == Mode.HOLD and any("offboard signal lost" in t for _, t in c.events)
+
+
 def test_takeoff_nan_uses_mis_takeoff_alt_then_land_disarms(make_vehicle):
     v, g = make_vehicle(speedup=10)
     _fly_up(g, 7.0)

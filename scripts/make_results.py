@@ -5,11 +5,12 @@
 
 Files are named `{row}.{split}.json`; rows:
   main table      random, human, seq2seq, cma, mgp, hett (the shipped default), oracle (refined annotations)
-  ablations       trained with the smaller recipe of scripts/run_ablations.sh:
+  ablations       trained by scripts/train_default.sh with one change each (scripts/run_ablations.sh); the
+                  full-HETT row of each table is the shipped default, `hett`:
   components      abl_s1_g0 (one stage, no history), abl_g0 (two-stage, no history),
-                  abl_s1 (one stage, history), abl_hett (both)
-  grid size       abl_g0, abl_g3, abl_hett (5 x 5), abl_g7
-  annotations     abl_original / abl_hett (trained and evaluated on original / refined), mgp_original / mgp
+                  abl_s1 (one stage, history), hett (both)
+  grid size       abl_g0, abl_g3, hett (5 x 5), abl_g7
+  annotations     abl_original / hett (trained and evaluated on original / refined), mgp_original / mgp
 The paper's numbers (real CityNav, `hett-paper.tex` tables) are printed beside ours for reference only:
 the built-in city is a different, smaller world, so only the orderings are comparable.
 """
@@ -40,24 +41,24 @@ PAPER_COMPONENTS = {
     "abl_s1_g0": ((39.72, 24.98, 42.59), (56.32, 13.27, 29.11)),
     "abl_g0": ((40.47, 26.19, 48.58), (56.33, 14.68, 34.71)),
     "abl_s1": ((36.38, 29.31, 41.78), (52.99, 15.28, 26.88)),
-    "abl_hett": ((37.24, 31.09, 51.86), (51.34, 19.10, 34.78)),
+    "hett": ((37.24, 31.09, 51.86), (51.34, 19.10, 34.78)),
 }
-COMPONENT_ROWS = (("abl_s1_g0", "-", "-"), ("abl_g0", "yes", "-"), ("abl_s1", "-", "yes"), ("abl_hett", "yes", "yes"))
+COMPONENT_ROWS = (("abl_s1_g0", "-", "-"), ("abl_g0", "yes", "-"), ("abl_s1", "-", "yes"), ("hett", "yes", "yes"))
 PAPER_GRID = {
     "abl_g0": ((40.47, 26.19, 48.58), (56.33, 14.68, 34.71)),
     "abl_g3": ((39.92, 27.87, 52.11), (53.98, 18.61, 36.41)),
-    "abl_hett": ((37.24, 31.09, 51.86), (51.34, 19.10, 34.78)),
+    "hett": ((37.24, 31.09, 51.86), (51.34, 19.10, 34.78)),
     "abl_g7": ((37.28, 27.45, 41.26), (54.43, 17.87, 32.81)),
 }
-GRID_ROWS = (("abl_g0", "0 x 0"), ("abl_g3", "3 x 3"), ("abl_hett", "5 x 5"), ("abl_g7", "7 x 7"))
+GRID_ROWS = (("abl_g0", "0 x 0"), ("abl_g3", "3 x 3"), ("hett", "5 x 5"), ("abl_g7", "7 x 7"))
 # Paper: dataset refinement ablation for MGP (NE, SR, OSR); HETT rows from the main table.
 PAPER_ANNOT = {
     "mgp_original": ((53.0, 16.93, 29.90), (73.8, 8.35, 17.91)),
     "mgp": ((48.1, 19.17, 35.51), (66.5, 10.47, 28.06)),
     "abl_original": ((45.2, 25.16, 48.40), (62.1, 17.48, 25.09)),
-    "abl_hett": ((37.2, 31.09, 51.86), (51.3, 19.10, 34.78)),
+    "hett": ((37.2, 31.09, 51.86), (51.3, 19.10, 34.78)),
 }
-ANNOT_ROWS = (("abl_original", "HETT", "original"), ("abl_hett", "HETT", "refined"),
+ANNOT_ROWS = (("abl_original", "HETT", "original"), ("hett", "HETT", "refined"),
               ("mgp_original", "MGP", "original"), ("mgp", "MGP", "refined"))
 
 
@@ -108,12 +109,13 @@ def main_table(evals) -> list[str]:
 
 
 def small_table(evals, rows, paper, first_cols: list[str], label_of) -> list[str]:
-    head = "| " + " | ".join(first_cols) + " | Val seen NE / SR / OSR | Val unseen NE / SR / OSR | paper (val seen; val unseen) |"
-    lines = [head, "|" + "---|" * (len(first_cols) + 3)]
+    head = ("| " + " | ".join(first_cols) + " | " + " | ".join(f"{SPLIT_TITLES[s]} NE / SR / OSR" for s in SPLITS)
+            + " | paper (val seen; val unseen) |")
+    lines = [head, "|" + "---|" * (len(first_cols) + len(SPLITS) + 1)]
     for r in rows:
         row = r[0]
         cells = []
-        for s in ("val_seen", "val_unseen"):
+        for s in SPLITS:
             v = ours(evals, row, s, ("ne_m", "sr_pct", "osr_pct"))
             cells.append(" / ".join([_fmt(v[0])] + [_fmt(x, 2) for x in v[1:]]))
         p = paper.get(row)
@@ -137,14 +139,14 @@ def checks(evals) -> list[str]:
         claim(f"{SPLIT_TITLES[s]}: HETT SR above every other learned baseline "
               f"({', '.join(f'{k} {_fmt(v, 2)}' for k, v in others.items())})",
               None if h is None or any(v is None for v in others.values()) else all(h > v for v in others.values()))
-    for s in ("val_seen", "val_unseen"):
-        full = sr(evals, "abl_hett", s)
+    for s in SPLITS:
+        full = sr(evals, "hett", s)
         for row, what in (("abl_g0", "without the history grid"), ("abl_s1", "without the two-stage policy"),
                           ("abl_s1_g0", "without both"), ("abl_g3", "with a 3 x 3 grid"), ("abl_g7", "with a 7 x 7 grid")):
             v = sr(evals, row, s)
             claim(f"{SPLIT_TITLES[s]}: HETT {what} has lower SR ({_fmt(v, 2)} < {_fmt(full, 2)})",
                   None if v is None or full is None else v < full)
-        for a, ref_row, orig_row in (("HETT", "abl_hett", "abl_original"), ("MGP", "mgp", "mgp_original")):
+        for a, ref_row, orig_row in (("HETT", "hett", "abl_original"), ("MGP", "mgp", "mgp_original")):
             ref, orig = sr(evals, ref_row, s), sr(evals, orig_row, s)
             claim(f"{SPLIT_TITLES[s]}: {a} refined beats original annotations ({_fmt(ref, 2)} > {_fmt(orig, 2)})",
                   None if ref is None or orig is None else ref > orig)
@@ -173,9 +175,10 @@ def render(evals, source: str) -> str:
         "Our numbers are on the built-in synthetic city (small models trained on 2 CPU cores, see "
         "`scripts/train_default.sh` and `scripts/run_ablations.sh`); the paper's (in small print) are on the "
         "real CityNav data with the full model on GPUs, for reference only. Our HETT rows are trained and "
-        "evaluated on the refined annotations unless marked original, as the paper's HETT*. The ablation "
-        "tables' rows (`abl_*`) share one smaller recipe (`scripts/run_ablations.sh`), so they compare with "
-        "each other, not with the shipped default of the main table.",
+        "evaluated on the refined annotations unless marked original, as the paper's HETT*. The full-HETT "
+        "row of every ablation table is the shipped default; each ablation row (`abl_*`) is trained by the "
+        "same command and recipe (`scripts/train_default.sh`) with one component changed "
+        "(`scripts/run_ablations.sh`). The paper reports its ablations on the validation splits only.",
         "",
         "## Main table",
         "",

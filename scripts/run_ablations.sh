@@ -6,12 +6,12 @@
 #     TRAIN_DEFAULT=1 bash scripts/run_ablations.sh  # also (re)train the shipped default first
 #     ROWS="abl_g3 mgp" STAGE=train bash scripts/run_ablations.sh  # only these training rows
 #
-# The main table's HETT row is the shipped default (scripts/train_default.sh; HETT_CKPT to override).
-# Ablation rows (abl_*) and the baselines use one smaller recipe, set by ITERS, EPISODES, STEPS, VAL,
-# WARMUP; EVAL_EPISODES evaluates a seeded subset of each split (empty = whole splits), SUB_EVAL_EPISODES
-# a smaller one for the ablation rows and the 500-action Seq2Seq / CMA (all rows of a table share the
-# same seeded subset); JOBS runs that
-# many trainings / evaluations at once with THREADS torch threads each.
+# The full-HETT row of every table is the shipped default (scripts/train_default.sh; HETT_CKPT to
+# override). The ablation rows (abl_*) are trained by the very same script and recipe with one change
+# each (EXTRA), so each row differs from the default in its ablated component only. The baselines use a
+# smaller recipe, set by ITERS, EPISODES, STEPS, VAL, WARMUP. EVAL_EPISODES evaluates a seeded subset of
+# each split (empty = whole splits), SUB_EVAL_EPISODES a smaller one for the 500-action Seq2Seq / CMA;
+# JOBS runs that many trainings / evaluations at once with THREADS torch threads each.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 HETT=${HETT:-hett-uav}
@@ -32,14 +32,15 @@ RECIPE=(--iterations "${ITERS:-2}" --episodes-per-iter "${EPISODES:-48}" --steps
 mkdir -p "$RUNS" "$EVALS"
 
 # row | training arguments
-TRAIN_ROWS=(
-  "abl_hett|--agent hett --goal-warmup ${WARMUP:-300} --lr 5e-4 --threads $THREADS"
-  "abl_g0|--agent hett --goal-warmup ${WARMUP:-300} --lr 5e-4 --threads $THREADS --model history_grid=0"
-  "abl_g3|--agent hett --goal-warmup ${WARMUP:-300} --lr 5e-4 --threads $THREADS --model history_grid=3"
-  "abl_g7|--agent hett --goal-warmup ${WARMUP:-300} --lr 5e-4 --threads $THREADS --model history_grid=7"
-  "abl_s1|--agent hett --goal-warmup ${WARMUP:-300} --lr 5e-4 --threads $THREADS --model two_stage=false"
-  "abl_s1_g0|--agent hett --goal-warmup ${WARMUP:-300} --lr 5e-4 --threads $THREADS --model two_stage=false --model history_grid=0"
-  "abl_original|--agent hett --goal-warmup ${WARMUP:-300} --lr 5e-4 --threads $THREADS --original"
+HETT_ROWS=(  # row | what differs from the default recipe (scripts/train_default.sh)
+  "abl_g0|--model history_grid=0"
+  "abl_g3|--model history_grid=3"
+  "abl_g7|--model history_grid=7"
+  "abl_s1|--model two_stage=false"
+  "abl_s1_g0|--model two_stage=false --model history_grid=0"
+  "abl_original|--original"
+)
+TRAIN_ROWS=(  # row | training arguments (baselines, smaller recipe)
   "mgp|--agent mgp --threads $THREADS --goal-warmup ${WARMUP:-300} --lr 1e-3 --iterations $((${ITERS:-2} + 1))"
   "mgp_original|--agent mgp --threads $THREADS --goal-warmup ${WARMUP:-300} --lr 1e-3 --original --iterations $((${ITERS:-2} + 1))"
   "seq2seq|--agent seq2seq --threads $THREADS --lr 1e-3 --iterations $((${ITERS:-2} + 1))"
@@ -63,6 +64,11 @@ if [[ "$STAGE" == all || "$STAGE" == train ]]; then
     if [[ "${TRAIN_DEFAULT:-0}" == 1 ]]; then  # the shipped default too, in the same queue
       echo "env -u WARMUP -u ITERS -u EPISODES -u STEPS -u VAL OUT=$RUNS/hett_default THREADS=$THREADS bash scripts/train_default.sh > $RUNS/hett_default.log 2>&1 && echo trained hett_default"
     fi
+    for entry in "${HETT_ROWS[@]}"; do
+      row=${entry%%|*}; args=${entry#*|}
+      if [[ -n "${ROWS:-}" && " $ROWS " != *" $row "* ]]; then continue; fi
+      echo "env -u WARMUP -u ITERS -u EPISODES -u STEPS -u VAL OUT=$RUNS/$row THREADS=$THREADS INSTALL=0 EXTRA='--no-progress $args' bash scripts/train_default.sh > $RUNS/$row.log 2>&1 && echo trained $row"
+    done
     for entry in "${TRAIN_ROWS[@]}"; do
       row=${entry%%|*}; args=${entry#*|}
       if [[ -n "${ROWS:-}" && " $ROWS " != *" $row "* ]]; then continue; fi
@@ -83,12 +89,12 @@ if [[ "$STAGE" == all || "$STAGE" == eval ]]; then
         echo "$HETT eval ${DATA_ARGS[*]} --split $split --agent $agent --checkpoint $RUNS/$agent/best.safetensors ${SUB_ARGS[*]} --json $EVALS/$agent.$split.json > /dev/null"
       done
     done
-    for split in val_seen val_unseen; do
-      for row in abl_hett abl_g0 abl_g3 abl_g7 abl_s1 abl_s1_g0; do
-        echo "$HETT eval ${DATA_ARGS[*]} --split $split --agent hett --checkpoint $RUNS/$row/best.safetensors ${SUB_ARGS[*]} --json $EVALS/$row.$split.json > /dev/null"
+    for split in val_seen val_unseen test_unseen; do
+      for row in abl_g0 abl_g3 abl_g7 abl_s1 abl_s1_g0; do
+        echo "$HETT eval ${DATA_ARGS[*]} --split $split --agent hett --checkpoint $RUNS/$row/best.safetensors ${EVAL_ARGS[*]} --json $EVALS/$row.$split.json > /dev/null"
       done
-      echo "$HETT eval ${DATA_ARGS[*]} --split $split --agent hett --original --checkpoint $RUNS/abl_original/best.safetensors ${SUB_ARGS[*]} --json $EVALS/abl_original.$split.json > /dev/null"
-      echo "$HETT eval ${DATA_ARGS[*]} --split $split --agent mgp --original --checkpoint $RUNS/mgp_original/best.safetensors ${SUB_ARGS[*]} --json $EVALS/mgp_original.$split.json > /dev/null"
+      echo "$HETT eval ${DATA_ARGS[*]} --split $split --agent hett --original --checkpoint $RUNS/abl_original/best.safetensors ${EVAL_ARGS[*]} --json $EVALS/abl_original.$split.json > /dev/null"
+      echo "$HETT eval ${DATA_ARGS[*]} --split $split --agent mgp --original --checkpoint $RUNS/mgp_original/best.safetensors ${EVAL_ARGS[*]} --json $EVALS/mgp_original.$split.json > /dev/null"
     done
   } | run_jobs || echo "run_ablations: some evaluations failed; their rows stay empty" >&2
 fi

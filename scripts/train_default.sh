@@ -7,17 +7,22 @@
 # Budget: at most an hour on 2 CPU cores (the default CPU network; frozen, BN-calibrated Darknet
 # features are cached per visited state, see hett_uav/policy/train.py). Recipe: a goal warm-up of the
 # coarse stage on translated copies of the training problems, then DAgger iterations (teacher-forced +
-# student rollouts, teacher relabelling), the best iteration on val_unseen SR kept with its tuned stop
-# threshold. Environment overrides: OUT (run folder), THREADS, SEED, DATA (a CityNav root instead of
-# the built-in city), and the recipe sizes WARMUP, ITERS, EPISODES, STEPS, VAL.
+# student rollouts, teacher relabelling) whose every step also keeps the goal loss on translated
+# problems (--goal-aux); rollouts, validation and the kept weights use a moving average of the weights
+# (--ema); the best iteration on val_unseen SR is kept with its tuned stop threshold.
+# Environment overrides: OUT (run folder), THREADS, SEED, DATA (a CityNav root instead of the built-in
+# city), the recipe sizes WARMUP, AUX, EMA, ITERS, EPISODES, STEPS, VAL, and for the ablation rows of
+# scripts/run_ablations.sh (same recipe): EXTRA (more `hett-uav train` arguments) and INSTALL=0.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 HETT=${HETT:-hett-uav}
 OUT=${OUT:-runs/hett_default}
-DATA_ARGS=()
-if [[ -n "${DATA:-}" ]]; then DATA_ARGS=(--data "$DATA"); fi
-exec $HETT train --agent hett "${DATA_ARGS[@]}" --out "$OUT" --seed "${SEED:-0}" --threads "${THREADS:-2}" \
+ARGS=()
+if [[ -n "${DATA:-}" ]]; then ARGS+=(--data "$DATA"); fi
+if [[ "${INSTALL:-1}" == 1 ]]; then ARGS+=(--install hett_uav/assets/hett_default.safetensors); fi
+# shellcheck disable=SC2206  # EXTRA is a list of words on purpose
+ARGS+=(${EXTRA:-})
+exec $HETT train --agent hett --out "$OUT" --seed "${SEED:-0}" --threads "${THREADS:-2}" \
   --iterations "${ITERS:-5}" --episodes-per-iter "${EPISODES:-64}" --steps-per-iter "${STEPS:-60}" \
-  --batch-size 8 --lr 5e-4 --val-split val_unseen --val-episodes "${VAL:-48}" \
-  --goal-warmup "${WARMUP:-600}" \
-  --install hett_uav/assets/hett_default.safetensors
+  --batch-size 8 --lr 5e-4 --val-split val_unseen --val-episodes "${VAL:-96}" \
+  --goal-warmup "${WARMUP:-600}" --goal-aux "${AUX:-16}" --ema "${EMA:-0.98}" "${ARGS[@]}"

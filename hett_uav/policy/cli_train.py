@@ -19,6 +19,7 @@ _FLAGS = {  # flag dest -> TrainConfig / BaselineTrainConfig field
     "steps_per_iter": "steps_per_iter", "batch_size": "batch_size", "lr": "lr", "seed": "seed",
     "val_split": "val_split", "val_episodes": "val_episodes", "goal_warmup": "goal_warmup_steps",
     "goal_aux": "goal_aux_batch",
+    "ema": "ema_decay",
 }
 
 
@@ -37,6 +38,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--goal-warmup", type=int, help="HETT / MGP: goal warm-up steps on translated problems before DAgger")
     p.add_argument("--goal-aux", type=int, metavar="N",
                    help="HETT: N translated goal problems added to every DAgger step's loss (keeps the warm-up's goal skill)")
+    p.add_argument("--ema", type=float, metavar="DECAY",
+                   help="HETT: roll out, validate and keep a moving average of the weights (e.g. 0.98; 0 = off)")
     p.add_argument("--val-split", choices=("val_seen", "val_unseen"), help="split that picks the best checkpoint")
     p.add_argument("--val-episodes", type=int, help="validation episodes per iteration (0 = all)")
     p.add_argument("--device", help="auto, cpu, cuda or cuda:N (HETT only)")

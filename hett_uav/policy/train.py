@@ -11,6 +11,8 @@ Per iteration, for a fresh draw of training episodes:
      steps on episode prefixes drawn from it (loss 2.0 goal + 1.5 heading + 0.1 progress);
   4. validation on `val_split` with the stop threshold tuned from one run (`evaluate.tune_stop_threshold`);
      the best validation SR is kept as `best.safetensors` with that threshold in its policy config.
+With `ema_decay` the student rollouts, the validation and `best` use a moving average of the weights
+over the DAgger steps; with `goal_aux_batch` every DAgger step also keeps the warm-up's goal loss.
 
 Speed on CPUs: with `freeze_visual` (the default) the Darknet encoder keeps its initial (or loaded
 Darknet) weights, its batch-norm statistics calibrated once on training views, so each visited state is
@@ -80,6 +82,7 @@ class TrainConfig:
     goal_warmup_steps: int = 0  # coarse-stage goal steps with translation augmentation before DAgger
     goal_warmup_batch: int = 32
     goal_aux_batch: int = 0  # translated goal problems added to every DAgger step's loss (0 = none)
+    ema_decay: float = 0.0  # exponential moving average of the weights over DAgger steps (0 = off)
     max_states: int = 20
     val_split: str = "val_unseen"
     val_episodes: int = 64  # 0 = the whole split
@@ -99,6 +102,8 @@ class TrainConfig:
             raise TrainError("steps_per_iter, val_episodes, goal_warmup_steps and goal_aux_batch must be >= 0")
         if not (self.lr > 0 and math.isfinite(self.lr)):
             raise TrainError(f"lr must be a positive number, got {self.lr}")
+        if not 0.0 <= self.ema_decay < 1.0:
+            raise TrainError(f"ema_decay must be in [0, 1), got {self.ema_decay}")
         if self.teacher_spacing_m <= 0:
             raise TrainError(f"teacher_spacing_m must be positive, got {self.teacher_spacing_m}")
         for what, cls, overrides in (("model", HettConfig, self.model), ("policy", PolicyConfig, self.policy)):
@@ -293,6 +298,7 @@ class Trainer:
         self.best_sr = -1.0
         self.start_iteration = 0
         self.stop_threshold = PolicyConfig(**config.policy).stop_threshold
+        self.ema: dict[str, torch.Tensor] | None = None
         self._build()
 
     # -- setup ------------------------------------------------------------------------------------------
@@ -335,6 +341,8 @@ class Trainer:
             self.best_sr = float(meta["best_sr"])
             self.history = list(meta["history"])
             self.stop_threshold = float(meta["stop_threshold"])
+            ema = {k[len("ema/"):]: v.to(self.device) for k, v in resume_ck.extra_tensors.items() if k.startswith("ema/")}
+            self.ema = ema or None
             everything = buffer_from_tensors(resume_ck.extra_tensors)
             self.buffer = everything[self.rank::self.world_size]
             self._calibrated = True
@@ -368,6 +376,39 @@ class Trainer:
             yield
         finally:
             self.model.darknet = self.darknet
+
+    def _ema_update(self) -> None:
+        """Fold the weights after an optimizer step into the moving average (started at the first DAgger
+        step, so the warm-up's end is where it begins)."""
+        if not self.cfg.ema_decay:
+            return
+        trained = {n: p.detach() for n, p in self.model.named_parameters() if p.requires_grad}
+        if self.ema is None:
+            self.ema = {n: t.clone() for n, t in trained.items()}
+            return
+        with torch.no_grad():
+            for n, t in trained.items():
+                self.ema[n].lerp_(t, 1.0 - self.cfg.ema_decay)
+
+    @contextlib.contextmanager
+    def _ema_applied(self):
+        """The averaged weights in the model for the duration (student rollouts, validation, `best`): the
+        policy DAgger rolls out and keeps is the average, whose SR swings far less between iterations than
+        the raw weights' do on a few rollouts per step."""
+        if self.ema is None:
+            yield
+            return
+        params = dict(self.model.named_parameters())
+        saved = {n: params[n].detach().clone() for n in self.ema}
+        with torch.no_grad():
+            for n, t in self.ema.items():
+                params[n].copy_(t)
+        try:
+            yield
+        finally:
+            with torch.no_grad():
+                for n, t in saved.items():
+                    params[n].copy_(t)
 
     def _calibrate(self, views: torch.Tensor) -> None:
         """Batch-norm statistics of the frozen random Darknet from training views (cumulative average)."""
@@ -430,8 +471,9 @@ class Trainer:
         """Fly the current network on the tasks through PolicyBatch; record the pose (and, frozen, the
         Darknet features, by a hook) of every network decision."""
         out = []
-        for lo in range(0, len(task_ids), batch):
-            out.extend(self._student_batch(list(task_ids[lo: lo + batch])))
+        with self._ema_applied():
+            for lo in range(0, len(task_ids), batch):
+                out.extend(self._student_batch(list(task_ids[lo: lo + batch])))
         return out
 
     def _student_batch(self, task_ids: list[int]) -> list[Rollout]:
@@ -555,6 +597,7 @@ class Trainer:
                 if self.cfg.grad_clip > 0:
                     torch.nn.utils.clip_grad_norm_(params, self.cfg.grad_clip)
                 self.opt.step()
+                self._ema_update()
                 losses.append(loss.item())
                 if pbar is not None:
                     pbar.set_postfix(loss=f"{losses[-1]:.4f}")
@@ -624,8 +667,10 @@ class Trainer:
         """Validation SR with the stop threshold tuned on the same run (never stopping on progress)."""
         pcfg = PolicyConfig(**{**self.policy_config.to_dict(), "stop_threshold": 1.0})
         agent = HettAgent(PolicyBatch(self.model, pcfg, self.device))
-        report = evaluate(agent, self.world, self.val_tasks, self.cfg.val_split, self.cfg.eval_batch,
-                          progress=self.cfg.progress and self.rank == 0, rank=self.rank, world_size=self.world_size)
+        with self._ema_applied():
+            report = evaluate(agent, self.world, self.val_tasks, self.cfg.val_split, self.cfg.eval_batch,
+                              progress=self.cfg.progress and self.rank == 0, rank=self.rank,
+                              world_size=self.world_size)
         self.model.train()
         best, table = tune_stop_threshold(report["episodes"], DEFAULT_THRESHOLDS)
         return {"stop_threshold": best, **table[best], "no_stop_sr_pct": report["summary"]["all"]["sr_pct"]}
@@ -650,11 +695,15 @@ class Trainer:
         extra, groups = optimizer_to_tensors(self.opt) if with_state else ({}, [])
         if with_state:
             extra.update(buffer_to_tensors(everything))
+            extra.update({f"ema/{n}": t for n, t in (self.ema or {}).items()})
         meta = {"train_config": self.cfg.to_dict(), "iteration": iteration, "best_sr": self.best_sr,
                 "stop_threshold": self.stop_threshold, "history": self.history, "optimizer_groups": groups,
                 "world_size": self.world_size}
         pcfg = PolicyConfig(**{**self.policy_config.to_dict(), "stop_threshold": self.stop_threshold})
-        return save_checkpoint(self.out / f"{name}.safetensors", self.model, pcfg, meta, extra)
+        if with_state:  # the raw weights, to continue training; the average rides along in `extra`
+            return save_checkpoint(self.out / f"{name}.safetensors", self.model, pcfg, meta, extra)
+        with self._ema_applied():
+            return save_checkpoint(self.out / f"{name}.safetensors", self.model, pcfg, meta, extra)
 
     # -- the loop -------------------------------------------------------------------------------------------------
 

@@ -203,7 +203,7 @@ def test_make_results_builds_the_tables_and_checks(tmp_path):
         return {"kind": "hett-eval", "agent": agent, "split": "x", "summary": {"all": row}, "meta": {}, "episodes": []}
 
     for row, agent, sr_pct in (("hett", "hett", 30.0), ("mgp", "mgp", 10.0), ("seq2seq", "seq2seq", 1.0),
-                               ("cma", "cma", 2.0), ("abl_hett", "hett", 20.0), ("abl_g0", "hett", 25.0)):
+                               ("cma", "cma", 2.0), ("abl_g0", "hett", 35.0)):
         for split in ("val_seen", "val_unseen", "test_unseen"):
             write_report(evals / f"{row}.{split}.json", report(agent, sr_pct))
     out = tmp_path / "results.md"
@@ -211,6 +211,8 @@ def test_make_results_builds_the_tables_and_checks(tmp_path):
     text = out.read_text()
     assert "| HETT* (shipped default) | 30.0 / 30.00 / 35.00 / 15.00" in text
     assert "- PASS: Val unseen: HETT SR (30.00) >= 2 x MGP SR (10.00)" in text
-    assert "- FAIL: Val seen: HETT without the history grid has lower SR (25.00 < 20.00)" in text
+    assert "- FAIL: Val seen: HETT without the history grid has lower SR (35.00 < 30.00)" in text
+    assert "- FAIL: Test unseen: HETT without the history grid has lower SR (35.00 < 30.00)" in text
+    assert "| 0 x 0 | 30.0 / 35.00 / 40.00 | 30.0 / 35.00 / 40.00 | 30.0 / 35.00 / 40.00 |" in text
     assert "- MISSING: Val seen: HETT with a 7 x 7 grid" in text
     assert mr.main(["--evals", str(tmp_path / "none"), "--out", str(out)]) == 2

@@ -282,6 +282,11 @@ class Commander:
         self._phase = ""
         self._hold_until = None
         if mode == Mode.HOLD:
+            if nav is None:  # as PX4's navigator: hold where braking at MPC_ACC_HOR ends, not behind it
+                stop_m = (s.ve_m_s ** 2 + s.vn_m_s ** 2) / (2.0 * self.params["MPC_ACC_HOR"])
+                speed = math.hypot(s.ve_m_s, s.vn_m_s)
+                if speed > 0.1:
+                    ex, ey = ex + stop_m * s.ve_m_s / speed, ey + stop_m * s.vn_m_s / speed
             self._nav = nav or NavTarget(ex, ey, ez, s.yaw_rad)
         elif mode == Mode.TAKEOFF:
             self._nav = nav or NavTarget(ex, ey, self.home_xyz[2] + self.params["MIS_TAKEOFF_ALT"], s.yaw_rad)

@@ -24,18 +24,21 @@ def test_agent_killed_vehicle_fails_safe_and_logs_survive(rig, obl_action):
     defaults = ParamStore()
     want_s = max(defaults["COM_OF_LOSS_T"], defaults["SIM_OF_LOSS_WALL"] * SPEEDUP)
     assert want_s - 0.5 <= r["reaction_sim_s"] <= want_s + 1.5, (r["reaction_sim_s"], want_s)
+    # until then it flies on towards its last setpoint: at most full speed for the reaction, then braking
+    v_max, a_max = defaults["MPC_XY_VEL_MAX"], defaults["MPC_ACC_HOR"]
+    drift_m = v_max * (want_s + 0.5) + v_max ** 2 / (2 * a_max)
     assert "offboard signal lost" in r["failsafe_text"]
     assert "OFFBOARD" not in r["modes_after"]
     if obl_action == 5:  # holds where it was: stopped, near the kill point, at altitude
         after = r["samples_after"]
-        assert r["max_from_kill_m"] < 40.0
+        assert r["max_from_kill_m"] < drift_m, (r["max_from_kill_m"], drift_m)
         assert math.hypot(after[-1].x_m - after[-6].x_m, after[-1].y_m - after[-6].y_m) < 1.0
         assert abs(after[-1].z_m - r["at_kill"].z_m) < 3.0
     elif obl_action == 4:  # lands below where it was
-        assert r["max_from_kill_m"] < 40.0
+        assert r["max_from_kill_m"] < drift_m, (r["max_from_kill_m"], drift_m)
         assert r["samples_after"][-1].z_m < GROUND_M + 1.0
     else:  # returns home and never strays further than it already was
-        assert r["max_from_home_m"] <= math.hypot(r["at_kill"].x_m - S.HOME.x_m, r["at_kill"].y_m - S.HOME.y_m) + 40.0
+        assert r["max_from_home_m"] <= math.hypot(r["at_kill"].x_m - S.HOME.x_m, r["at_kill"].y_m - S.HOME.y_m) + drift_m
     # logs survive kill -9: the .tlog reads to the end and reaches the last second; every JSONL line parses
     msgs = r["tlog"]
     assert len(msgs) > 100 and not any(m.get_type() == "BAD_DATA" for m in msgs)

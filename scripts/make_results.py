@@ -212,6 +212,8 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--evals", required=True, help="folder of {row}.{split}.json evaluation reports")
     ap.add_argument("--out", default="docs/results.md")
+    ap.add_argument("--summaries-to", metavar="DIR",
+                    help="also write each report without its per-episode records into DIR (what docs/results/evals keeps)")
     args = ap.parse_args(argv)
     folder = Path(args.evals)
     if not folder.is_dir():
@@ -224,8 +226,20 @@ def main(argv=None) -> int:
     sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
     from hett_uav.io import atomic_write
 
+    source = args.evals
+    if args.summaries_to:
+        from hett_uav.io import write_json
+
+        out_dir = Path(args.summaries_to)
+        out_dir.mkdir(parents=True, exist_ok=True)
+        for (row, split), rep in sorted(evals.items()):
+            slim = {k: v for k, v in rep.items() if k != "episodes"}
+            if "episodes" in rep:
+                slim["episodes_stripped"] = len(rep["episodes"])
+            write_json(out_dir / f"{row}.{split}.json", slim, indent=1)
+        source = args.summaries_to
     with atomic_write(args.out) as f:
-        f.write(render(evals, args.evals))
+        f.write(render(evals, source))
     print(f"wrote {args.out} from {len(evals)} reports")
     return 0
 

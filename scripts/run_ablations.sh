@@ -100,5 +100,5 @@ if [[ "$STAGE" == all || "$STAGE" == eval ]]; then
 fi
 
 if [[ "$STAGE" == all || "$STAGE" == eval || "$STAGE" == results ]]; then
-  ${PYTHON:-python3} scripts/make_results.py --evals "$EVALS" --out docs/results.md
+  ${PYTHON:-python3} scripts/make_results.py --evals "$EVALS" --out docs/results.md --summaries-to docs/results/evals
 fi

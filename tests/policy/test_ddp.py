@@ -39,7 +39,8 @@ def _worker(rank: int, port: int, out_dir: str) -> None:
     try:
         world = make_world(n_train=4, n_val=5)
         cfg = TrainConfig(out=os.path.join(out_dir, "run"), iterations=1, episodes_per_iter=4, steps_per_iter=2,
-                          batch_size=2, lr=1e-3, model=TINY, val_episodes=5, progress=False, seed=0)
+                          batch_size=2, lr=1e-3, model=TINY, val_episodes=5, progress=False, seed=0,
+                          goal_aux_batch=2, ema_decay=0.5)
         tr = Trainer(cfg, world=world, rank=r, world_size=w, device=dev)
         ids = tr.iteration_tasks(0)
         tr.buffer = tr.teacher_rollouts(ids)
@@ -56,8 +57,9 @@ def _worker(rank: int, port: int, out_dir: str) -> None:
             tr.model.zero_grad()
             tr.ddp(*batch).loss.backward()
         grad_err = max(float((p.grad - g).abs().max()) for p, g in zip(params, local))
-        tr.train_steps(2, np.random.default_rng([0, r]))
-        flat = torch.cat([p.detach().flatten() for p in tr.model.parameters()])
+        tr.train_steps(2, np.random.default_rng([0, r]))  # the aux goal draws differ per rank
+        flat = torch.cat([p.detach().flatten() for p in tr.model.parameters()]
+                         + [t.flatten() for _, t in sorted(tr.ema.items())])
         gathered = [torch.zeros_like(flat) for _ in range(w)]
         dist.all_gather(gathered, flat)
         param_diff = float((gathered[0] - gathered[1]).abs().max())
@@ -79,7 +81,7 @@ def test_two_gloo_ranks_agree(tmp_path):
     assert not set(res[0]["ids"]) & set(res[1]["ids"])
     for r in res:
         assert r["grad_err"] < 1e-5
-        assert r["param_diff"] == 0.0  # same weights after steps on different data
+        assert r["param_diff"] == 0.0  # same weights (and moving averages) after steps on different data
     assert res[0]["episodes"] == res[1]["episodes"]  # every rank has the gathered results
     assert res[0]["saved"] and res[1]["saved"] is None  # only rank 0 writes
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 
 import numpy as np
@@ -216,3 +217,8 @@ def test_make_results_builds_the_tables_and_checks(tmp_path):
     assert "| 0 x 0 | 30.0 / 35.00 / 40.00 | 30.0 / 35.00 / 40.00 | 30.0 / 35.00 / 40.00 |" in text
     assert "- MISSING: Val seen: HETT with a 7 x 7 grid" in text
     assert mr.main(["--evals", str(tmp_path / "none"), "--out", str(out)]) == 2
+    slim = tmp_path / "slim"
+    assert mr.main(["--evals", str(evals), "--out", str(out), "--summaries-to", str(slim)]) == 0
+    kept = json.loads((slim / "hett.val_unseen.json").read_text())
+    assert "episodes" not in kept and kept["episodes_stripped"] == 0 and kept["summary"]["all"]["sr_pct"] == 30.0
+    assert f"reports in `{slim}`" in out.read_text()

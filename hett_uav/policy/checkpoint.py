@@ -99,6 +99,28 @@ def save_checkpoint(path: str | Path, model: HettModel, policy_config: PolicyCon
     return path
 
 
+def copy_checkpoint(src: str | Path, dst: str | Path) -> Path:
+    """Copy a checkpoint pair with the same staging as a save (so `dst` is the old pair or the new one);
+    the source pair must match its digest. Returns the destination tensors path."""
+    src, dst = Path(src), Path(dst)
+    if dst.suffix != ".safetensors":
+        raise CheckpointError(f"checkpoint path {dst} must end in .safetensors")
+    try:
+        blob, side_text = src.read_bytes(), sidecar_path(src).read_text(encoding="utf-8")
+        digest = json.loads(side_text).get("tensors_sha256")
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError, AttributeError) as e:
+        raise CheckpointError(f"cannot read checkpoint {src}: {e}") from e
+    if digest != hashlib.sha256(blob).hexdigest():
+        raise CheckpointError(f"{src} does not match the digest in {sidecar_path(src)}")
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    side = sidecar_path(dst)
+    write_bytes(_staged(dst), blob)
+    write_bytes(_staged(side), side_text.encode("utf-8"))
+    os.replace(_staged(dst), dst)
+    os.replace(_staged(side), side)
+    return dst
+
+
 def _staged(path: Path) -> Path:
     return path.with_name(path.name + ".new")
 

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import shutil
 from pathlib import Path
 
 from hett_uav.errors import HettError
@@ -89,15 +88,13 @@ def _settings(args) -> dict:
 
 
 def install(best: Path, dest: str) -> Path:
-    """Copy a checkpoint pair to dest (.safetensors added when missing)."""
+    """Copy a checkpoint pair to dest (.safetensors added when missing), staged as a save is."""
+    from hett_uav.policy.checkpoint import copy_checkpoint
+
     dst = Path(dest)
     if dst.suffix != ".safetensors":
         dst = dst.with_suffix(".safetensors")
-    dst.parent.mkdir(parents=True, exist_ok=True)
-    shutil.copyfile(best.with_suffix(".json"), dst.with_suffix(".json.tmp"))
-    shutil.copyfile(best, dst)
-    Path(dst.with_suffix(".json.tmp")).replace(dst.with_suffix(".json"))
-    return dst
+    return copy_checkpoint(best, dst)
 
 
 def run(args) -> int:

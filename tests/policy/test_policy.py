@@ -187,6 +187,22 @@ def test_corrupt_or_mismatched_checkpoints_raise(model, vocab, tmp_path):
         save_checkpoint(tmp_path / "ck.pt", model)
 
 
+def test_installing_a_checkpoint_copies_a_verified_pair(model, frame, tmp_path):
+    from hett_uav.policy.cli_train import install
+
+    src = save_checkpoint(tmp_path / "run" / "best.safetensors", model, PolicyConfig(stop_threshold=0.9))
+    dst = install(src, str(tmp_path / "assets" / "default"))
+    assert dst == tmp_path / "assets" / "default.safetensors" and sidecar_path(dst).exists()
+    assert _run(Policy.from_checkpoint(dst), frame, 3) == _run(Policy.from_checkpoint(src), frame, 3)
+    assert not list((tmp_path / "assets").glob("*.new"))
+    blob = bytearray(src.read_bytes())
+    blob[-1] ^= 0xFF
+    src.write_bytes(bytes(blob))  # a source that no longer matches its digest is not installed
+    with pytest.raises(CheckpointError, match="digest"):
+        install(src, str(dst))
+    assert _run(Policy.from_checkpoint(dst), frame, 3)  # the installed pair is untouched
+
+
 def test_policy_restores_train_mode_and_uses_eval_batch_norm(model, frame):
     _fix_outputs(model, progress=0.1)
     ref = _run(Policy(model), frame, 2)

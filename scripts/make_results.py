@@ -85,7 +85,7 @@ def ours(evals, row, split, keys=("ne_m", "sr_pct", "osr_pct", "spl_pct")):
     if rep is None:
         return [None] * len(keys)
     s = rep["summary"]["all"]
-    return [s[k] for k in keys]
+    return [s.get(k) for k in keys]
 
 
 def sr(evals, row, split):
@@ -121,6 +121,26 @@ def small_table(evals, rows, paper, first_cols: list[str], label_of) -> list[str
         p = paper.get(row)
         ptxt = "; ".join(" / ".join(f"{x:.2f}" for x in sp) for sp in p) if p else "–"
         lines.append("| " + " | ".join(label_of(r)) + " | " + " | ".join(cells) + f" | {ptxt} |")
+    return lines
+
+
+DIAG_ROWS = (("hett", "HETT (default)"), ("abl_g0", "no history"), ("abl_g3", "3 x 3 grid"), ("abl_g7", "7 x 7 grid"),
+             ("abl_s1", "one stage"), ("abl_s1_g0", "one stage, no history"), ("abl_original", "original annotations"),
+             ("mgp", "MGP"))
+
+
+def diag_table(evals) -> list[str]:
+    """First-goal error and fine-stage heading error (evaluate._diagnostics) per row and split."""
+    head = ("| row | " + " | ".join(f"{SPLIT_TITLES[s]} goal err (m) / fine heading err (deg)" for s in SPLITS) + " |")
+    lines = [head, "|---|" + "---|" * len(SPLITS)]
+    for row, title in DIAG_ROWS:
+        if not any((row, s) in evals for s in SPLITS):
+            continue
+        cells = []
+        for s in SPLITS:
+            g, h = ours(evals, row, s, ("goal_err_m", "fine_heading_err_deg")) if (row, s) in evals else (None, None)
+            cells.append(f"{_fmt(g)} / {_fmt(h, 0)}")
+        lines.append(f"| {title} | " + " | ".join(cells) + " |")
     return lines
 
 
@@ -195,6 +215,15 @@ def render(evals, source: str) -> str:
         "## Annotations: original (noisy) vs refined",
         "",
         *small_table(evals, ANNOT_ROWS, PAPER_ANNOT, ["agent", "annotations"], lambda r: [r[1], r[2]]),
+        "",
+        "## Diagnostics: what the learned parts predict",
+        "",
+        "Goal err: the median distance from the first predicted goal (landmarks and instruction only) to the "
+        "target. Fine heading err: the mean angle between the heading the fine stage commands and the bearing "
+        "to the target; 90 degrees is chance. Both come from the per-episode records "
+        "(`hett_uav/policy/evaluate.py`, `_diagnostics`).",
+        "",
+        *diag_table(evals),
         "",
         "## Checks",
         "",

@@ -94,7 +94,8 @@ def run(args) -> int:
         from hett_uav.policy.train import init_distributed
 
         rank, world_size, _ = init_distributed("cpu" if args.device == "cpu" else args.device)
-    meta = {"data_root": str(root), "refined": not args.original, "episodes_requested": args.episodes,
+    label = str(root) if args.data else f"built-in synthetic city ({root.name})"  # not this machine's cache path
+    meta = {"data_root": label, "refined": not args.original, "episodes_requested": args.episodes,
             "seed": args.seed, "world_size": world_size, **loaded}
     try:
         report = evaluate(agent, world, tasks, args.split, args.batch_size, progress=not args.no_progress and rank == 0,

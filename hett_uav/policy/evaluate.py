@@ -29,6 +29,7 @@ import numpy as np
 
 from hett_uav.citynav.episodes import fly_altitude, reference_path
 from hett_uav.citynav.formats import Episode
+from hett_uav.citynav.geo import wrap_pi
 from hett_uav.citynav.layout import DIFFICULTIES, SPLITS
 from hett_uav.errors import DataRootError, HettError
 from hett_uav.io import write_json
@@ -271,7 +272,33 @@ def summarise(episodes: Sequence[dict]) -> dict[str, dict[str, float]]:
             "sr_pct": 100.0 * sum(e["success"] for e in eps) / n,
             "osr_pct": 100.0 * sum(e["oracle_success"] for e in eps) / n,
             "spl_pct": 100.0 * sum(e["spl"] for e in eps) / n,
+            **_diagnostics(eps),
         }
+    return out
+
+
+def _diagnostics(episodes: Sequence[dict]) -> dict[str, float]:
+    """What a goal-predicting agent's records allow (absent keys where they do not): `goal_err_m`, the median
+    distance from the first predicted goal to the target, and `fine_heading_err_deg`, the mean angle between
+    the fine stage's commanded heading and the bearing to the target (90 = no better than chance)."""
+    goal_err, heading_err = [], []
+    for e in episodes:
+        preds = e.get("predictions") or []
+        if not preds or "target_xy" not in e:
+            continue
+        tx, ty = e["target_xy"]
+        if preds and "goal_xy_map" in preds[0]:
+            gx, gy = preds[0]["goal_xy_map"]
+            goal_err.append(math.hypot(gx - tx, gy - ty))
+        for p, k in zip(preds, e.get("decision_at") or []):
+            if p.get("stage") == "fine" and "turn_rad" in p:
+                x, y, _, yaw = e["trajectory"][k][:4]
+                heading_err.append(abs(wrap_pi(yaw + p["turn_rad"] - math.atan2(ty - y, tx - x))))
+    out = {}
+    if goal_err:
+        out["goal_err_m"] = float(np.median(goal_err))
+    if heading_err:
+        out["fine_heading_err_deg"] = math.degrees(float(np.mean(heading_err)))
     return out
 
 

@@ -38,7 +38,7 @@ def test_report_has_per_difficulty_rows_and_every_episode(world, net, tmp_path):
     assert set(rep["summary"]) == {"all", "easy", "medium", "hard"}
     assert rep["summary"]["all"]["n"] == 6 and sum(rep["summary"][d]["n"] for d in ("easy", "medium", "hard")) == 6
     for row in rep["summary"].values():
-        assert set(row) == {"n", "ne_m", "sr_pct", "osr_pct", "spl_pct"}
+        assert {"n", "ne_m", "sr_pct", "osr_pct", "spl_pct", "goal_err_m"} <= set(row)
     ep = rep["episodes"][0]
     assert len(ep["predictions"]) == len(ep["decision_at"]) >= 1
     assert {"stage", "goal_xy_map", "progress", "turn_rad"} <= set(ep["predictions"][0])
@@ -100,6 +100,22 @@ def test_metrics_hand_made():
     rows = summarise([dict(m, difficulty="easy"), dict(episode_metrics(traj, (300.0, 0.0)), difficulty="hard")])
     assert rows["all"]["sr_pct"] == 50.0 and rows["easy"]["sr_pct"] == 100.0 and rows["hard"]["sr_pct"] == 0.0
     assert "medium" not in rows
+
+
+def test_summary_diagnostics_hand_made():
+    """Median first-goal error and the fine stage's heading error against the bearing to the target."""
+    traj = [(0.0, 0.0, 60.0, 0.0), (10.0, 0.0, 60.0, math.pi / 2)]
+    target = (10.0, 10.0)  # from (10, 0) facing north (yaw pi/2) the target is straight ahead
+    preds = [{"stage": "coarse", "goal_xy_map": [10.0, 4.0], "turn_rad": 0.0},
+             {"stage": "fine", "goal_xy_map": [10.0, 4.0], "turn_rad": math.radians(30.0)},
+             {"stage": "fine", "goal_xy_map": [10.0, 4.0], "turn_rad": math.radians(-90.0)}]
+    e1 = dict(episode_metrics(traj, target), target_xy=list(target), trajectory=traj, decision_at=[0, 1, 1],
+              predictions=preds)
+    e2 = dict(e1, predictions=[dict(preds[0], goal_xy_map=[10.0, 30.0])], decision_at=[0])
+    row = summarise([e1, e2])["all"]
+    assert row["goal_err_m"] == pytest.approx((6.0 + 20.0) / 2)  # median of two
+    assert row["fine_heading_err_deg"] == pytest.approx((30.0 + 90.0) / 2)
+    assert "goal_err_m" not in summarise([dict(e1, predictions=[{"stage": "move"}])])["all"]  # no goals logged
 
 
 def test_straight_poses_log_every_5_m():

@@ -101,21 +101,3 @@ class NavFrame:
         if contours:
             cv2.fillPoly(canvas, contours, 1, lineType=cv2.LINE_8, shift=shift)
         return canvas.astype(np.float32)
-
-
-PROGRESS_RANGE_M = 100.0
-
-
-def step_labels(frame: NavFrame, pose: Sequence[float], goal_xy_map: Sequence[float]) -> tuple[np.ndarray, np.ndarray, float]:
-    """Training labels of one state (the released recipe, citynav-format.md):
-
-    goal (u, v) of the target in the frame; heading (sin, cos) of the turn from the current yaw to the
-    bearing of the target (CCW positive, the network's a_t); progress clip(1 - dist_xy / 100 m, 0, 1).
-    """
-    x, y, _z, yaw_rad = (float(v) for v in pose)
-    gx, gy = float(goal_xy_map[0]), float(goal_xy_map[1])
-    turn = math.atan2(gy - y, gx - x) - yaw_rad
-    goal = np.array(frame.xy_to_unit(gx, gy), dtype=np.float32)
-    heading = np.array([math.sin(turn), math.cos(turn)], dtype=np.float32)
-    progress = min(1.0, max(0.0, 1.0 - math.hypot(gx - x, gy - y) / PROGRESS_RANGE_M))
-    return goal, heading, progress

@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from hett_uav.policy.darknet import Darknet53, DarknetWeightsError, load_darknet_weights
-from hett_uav.policy.frame import FrameError, NavFrame, step_labels
+from hett_uav.policy.frame import FrameError, NavFrame
 from hett_uav.policy.model import (
     ConfigError, HettBatch, HettConfig, HettModel, HettTargets, grid_aggregate, grid_cell_ids, make_batch,
     preprocess_view,
@@ -178,15 +178,6 @@ def _batch(model: HettModel, b: int, t: int, seed: int = 0) -> tuple[HettBatch, 
     targets = HettTargets(torch.rand(b, 2, generator=g), torch.stack([ang.sin(), ang.cos()], -1),
                           torch.rand(b, t, generator=g))
     return batch, targets
-
-
-def test_step_labels_follow_the_released_recipe():
-    fr = NavFrame(x_min=0.0, y_max=410.0, ground_level_m=0.0)
-    goal, heading, progress = step_labels(fr, (100.0, 100.0, 50.0, math.pi / 2), (100.0 - 30.0, 100.0))
-    assert goal.tolist() == pytest.approx([70.0 / 410.0, 310.0 / 410.0])
-    assert heading.tolist() == pytest.approx([1.0, 0.0], abs=1e-6)  # target due west, facing north: +90 deg
-    assert progress == pytest.approx(0.7)
-    assert step_labels(fr, (0.0, 0.0, 0.0, 0.0), (300.0, 0.0))[2] == 0.0
 
 
 @pytest.mark.parametrize("grid,two_stage", [(0, True), (3, True), (5, True), (7, True), (5, False)])

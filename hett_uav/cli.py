@@ -12,6 +12,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "data": ("hett_uav.citynav.cli", "CityNav data: synth, info, render, show, audit"),
     "sim": ("sim_bridge.cli", "run the software vehicle (MAVLink autopilot + CityNav camera)"),
     "train": ("hett_uav.policy.cli_train", "train HETT (DAgger) or a baseline"),
+    "pretrain-visual": ("hett_uav.policy.pretrain", "pretrain the CPU Darknet on training-map views (colour layout)"),
     "eval": ("hett_uav.policy.cli_eval", "evaluate an agent on a split"),
     "plot": ("hett_uav.policy.cli_plot", "draw an evaluated episode on the orthophoto"),
     "fly": ("hett_uav.onboard.cli_fly", "fly a vehicle to a goal described in plain language"),

@@ -45,6 +45,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--threads", type=int, help="torch CPU threads")
     p.add_argument("--resume", action="store_true", help="continue from OUT/last.safetensors (HETT only)")
     p.add_argument("--train-visual", action="store_true", help="train the Darknet encoder end to end (slow on CPU)")
+    p.add_argument("--visual-init", metavar="PATH",
+                   help="HETT: Darknet state from `hett-uav pretrain-visual`, loaded before the encoder is frozen")
     p.add_argument("--darknet-weights", metavar="PATH", help="Darknet/YOLOv3 .weights for the visual encoder")
     p.add_argument("--model", action="append", default=[], metavar="KEY=VALUE",
                    help="network config override (HettConfig field, e.g. history_grid=3); repeatable")
@@ -112,6 +114,8 @@ def run(args) -> int:
             d["freeze_visual"] = False
         if args.darknet_weights:
             d["darknet_weights"] = args.darknet_weights
+        if args.visual_init:
+            d["visual_init"] = args.visual_init
         policy = parse_overrides(args.policy, "policy")
         if policy:
             d["policy"] = {**d.get("policy", {}), **policy}
@@ -119,7 +123,7 @@ def run(args) -> int:
     else:
         from hett_uav.policy.baselines import BaselineTrainConfig, BaselineTrainer
 
-        for flag in ("resume", "train_visual", "darknet_weights", "device"):
+        for flag in ("resume", "train_visual", "darknet_weights", "visual_init", "device"):
             if getattr(args, flag):
                 raise HettError(f"--{flag.replace('_', '-')} applies to --agent hett only")
         if args.policy:

@@ -78,6 +78,7 @@ class TrainConfig:
     seed: int = 0
     freeze_visual: bool = True
     darknet_weights: str = ""
+    visual_init: str = ""  # a `hett-uav pretrain-visual` result loaded into the Darknet before freezing it
     teacher_spacing_m: float = 50.0
     goal_warmup_steps: int = 0  # coarse-stage goal steps with translation augmentation before DAgger
     goal_warmup_batch: int = 32
@@ -325,6 +326,13 @@ class Trainer:
                 from hett_uav.policy.darknet import load_darknet_weights
 
                 load_darknet_weights(self.model.darknet, cfg.darknet_weights)
+            if cfg.visual_init:
+                from hett_uav.policy.pretrain import PretrainError, load_visual_init
+
+                try:
+                    load_visual_init(self.model.darknet, cfg.visual_init)
+                except PretrainError as e:
+                    raise TrainError(str(e)) from e
         self.model.to(self.device)
         self.policy_config = PolicyConfig(**{**cfg.policy})
         self.darknet = self.model.darknet
@@ -347,7 +355,7 @@ class Trainer:
             self.buffer = everything[self.rank::self.world_size]
             self._calibrated = True
         else:
-            self._calibrated = bool(cfg.darknet_weights) or not cfg.freeze_visual
+            self._calibrated = bool(cfg.darknet_weights or cfg.visual_init) or not cfg.freeze_visual
         if self.world_size > 1:
             from torch.nn.parallel import DistributedDataParallel as DDP
 

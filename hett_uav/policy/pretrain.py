@@ -15,6 +15,7 @@ Darknet's state (weights and batch-norm statistics) in a safetensors file that `
 
 from __future__ import annotations
 
+import json
 import math
 import time
 from dataclasses import asdict, dataclass
@@ -174,7 +175,8 @@ def pretrain(cfg: PretrainConfig, world=None, log=print) -> dict:
         raise PretrainError(f"--out {out} must end in .safetensors")
     out.parent.mkdir(parents=True, exist_ok=True)
     state = {k: v.detach().contiguous() for k, v in net.state_dict().items()}
-    write_bytes(out, save(state, metadata={"format": "hett-visual-init", "model": str(asdict(mc)["darknet_width"])}))
+    darknet = {"width": mc.darknet_width, "depth": list(mc.darknet_depth), "channels": mc.visual_channels}
+    write_bytes(out, save(state, metadata={"format": "hett-visual-init", "darknet": json.dumps(darknet)}))
     write_json(out.with_suffix(".json"), figures, indent=1)
     return figures
 

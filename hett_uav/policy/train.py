@@ -599,7 +599,7 @@ class Trainer:
                 out = net(batch, targets)
                 loss = out.loss
                 if self.cfg.goal_aux_batch:
-                    loss = loss + self._aux_goal_loss(rng)
+                    loss = loss + self._translated_goal_loss(rng, self.cfg.goal_aux_batch)
                 self.opt.zero_grad(set_to_none=True)
                 loss.backward()
                 if self.cfg.grad_clip > 0:
@@ -626,11 +626,12 @@ class Trainer:
         out = m.decide(e, e_mask, l, f, f_mask, e.new_zeros(b, d), e.new_zeros(b, d))
         return cfg.goal_weight * ((out.goal - goal) ** 2).mean()
 
-    def _aux_goal_loss(self, rng: np.random.Generator) -> torch.Tensor:
-        """The warm-up's goal loss on `goal_aux_batch` translated problems: DAgger's few rollouts per step
-        alone let the coarse stage forget the landmark-to-goal mapping (validation SR fell from 35 % to a few
-        % over later iterations); this keeps it trained on many placements while DAgger teaches the rest."""
-        ids = rng.choice(len(self.train_tasks), size=min(self.cfg.goal_aux_batch, len(self.train_tasks)), replace=False)
+    def _translated_goal_loss(self, rng: np.random.Generator, n: int) -> torch.Tensor:
+        """The goal loss on n training problems, each translated by a random offset (`shifted_goal_sample`).
+        The warm-up's whole loss; in DAgger steps (`goal_aux_batch`) it keeps the landmark-to-goal mapping
+        that the few rollouts a step would otherwise let the coarse stage forget (validation SR fell from
+        35 % to a few % over later iterations without it)."""
+        ids = rng.choice(len(self.train_tasks), size=min(n, len(self.train_tasks)), replace=False)
         tasks = [self.train_tasks[i] for i in ids]
         return self.goal_loss(tasks, [shifted_goal_sample(t, rng) for t in tasks])
 
@@ -649,10 +650,7 @@ class Trainer:
 
             it = tqdm(it, desc="goal warm-up", unit="step", leave=False)
         for _ in it:
-            ids = rng.choice(len(self.train_tasks), size=min(self.cfg.goal_warmup_batch, len(self.train_tasks)),
-                             replace=False)
-            tasks = [self.train_tasks[i] for i in ids]
-            loss = self.goal_loss(tasks, [shifted_goal_sample(t, rng) for t in tasks])
+            loss = self._translated_goal_loss(rng, self.cfg.goal_warmup_batch)
             self.opt.zero_grad(set_to_none=True)
             loss.backward()
             if net is not None:  # outside DDP's forward: average the gradients by hand

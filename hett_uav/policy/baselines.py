@@ -42,7 +42,7 @@ from hett_uav.citynav.navmap import NavigationMap, landmark_map
 from hett_uav.citynav.teacher import Action, apply_action, teacher_action, teacher_rollout
 from hett_uav.errors import HettError
 from hett_uav.io import write_bytes, write_json
-from hett_uav.policy.evaluate import Step, Task, World, evaluate, select
+from hett_uav.policy.evaluate import Step, Task, World, better_validation, evaluate, select
 from hett_uav.citynav.geo import wrap_pi
 from hett_uav.policy.text import HashedTextEncoder, Vocabulary
 
@@ -618,7 +618,7 @@ class BaselineTrainer:
         return rep["summary"]["all"]
 
     def fit(self, log=print) -> dict:
-        best = -1.0
+        best, best_ne = -1.0, math.inf
         for it in range(self.cfg.iterations):
             t0 = time.perf_counter()
             random.seed(self.cfg.seed * 1000 + it)
@@ -637,8 +637,8 @@ class BaselineTrainer:
             row = {"iteration": it, "loss_first": losses[0], "loss_last": float(np.mean(losses[-10:])),
                    "val": val, "seconds": time.perf_counter() - t0}
             self.history.append(row)
-            if val["sr_pct"] > best:
-                best = val["sr_pct"]
+            if better_validation(val["sr_pct"], val["ne_m"], best, best_ne):
+                best, best_ne = val["sr_pct"], val["ne_m"]
                 save_baseline(self.out / "best.safetensors", self.model, {"train_config": asdict(self.cfg),
                                                                           "iteration": it, "history": self.history})
             if log is not None:

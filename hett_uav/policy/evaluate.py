@@ -277,6 +277,12 @@ def summarise(episodes: Sequence[dict]) -> dict[str, dict[str, float]]:
     return out
 
 
+def better_validation(sr_pct: float, ne_m: float, best_sr_pct: float, best_ne_m: float) -> bool:
+    """Model selection: the higher validation SR; at equal SR the lower NE (so a run whose iterations all
+    score 0 % keeps the one that ends nearest its targets, not merely the first)."""
+    return (sr_pct, -ne_m) > (best_sr_pct, -best_ne_m)
+
+
 def _diagnostics(episodes: Sequence[dict]) -> dict[str, float]:
     """What a goal-predicting agent's records allow (absent keys where they do not): `goal_err_m`, the median
     distance from the first predicted goal to the target, and `fine_heading_err_deg`, the mean angle between

@@ -47,8 +47,8 @@ import torch.nn as nn
 from hett_uav.citynav.navmap import NavFrame as LabelFrame
 from hett_uav.citynav.teacher import hett_labels
 from hett_uav.errors import HettError
-from hett_uav.policy.evaluate import (DEFAULT_THRESHOLDS, HettAgent, Task, World, evaluate, select,
-                                      tune_stop_threshold)
+from hett_uav.policy.evaluate import (DEFAULT_THRESHOLDS, HettAgent, Task, World, better_validation, evaluate,
+                                      select, tune_stop_threshold)
 from hett_uav.policy.model import HettBatch, HettConfig, HettModel, HettTargets, preprocess_view
 from hett_uav.citynav.geo import wrap_pi
 from hett_uav.policy.policy import PolicyBatch, PolicyConfig
@@ -297,6 +297,7 @@ class Trainer:
         self._landmark_cache: dict[int, torch.Tensor] = {}
         self.history: list[dict] = []
         self.best_sr = -1.0
+        self.best_ne_m = math.inf
         self.start_iteration = 0
         self.stop_threshold = PolicyConfig(**config.policy).stop_threshold
         self.ema: dict[str, torch.Tensor] | None = None
@@ -347,6 +348,8 @@ class Trainer:
             optimizer_from_tensors(self.opt, resume_ck.extra_tensors, meta["optimizer_groups"])
             self.start_iteration = int(meta["iteration"]) + 1
             self.best_sr = float(meta["best_sr"])
+            best_ne = meta.get("best_ne_m")  # None before any validation (JSON has no inf)
+            self.best_ne_m = math.inf if best_ne is None else float(best_ne)
             self.history = list(meta["history"])
             self.stop_threshold = float(meta["stop_threshold"])
             ema = {k[len("ema/"):]: v.to(self.device) for k, v in resume_ck.extra_tensors.items() if k.startswith("ema/")}
@@ -703,6 +706,7 @@ class Trainer:
             extra.update(buffer_to_tensors(everything))
             extra.update({f"ema/{n}": t for n, t in (self.ema or {}).items()})
         meta = {"train_config": self.cfg.to_dict(), "iteration": iteration, "best_sr": self.best_sr,
+                "best_ne_m": self.best_ne_m if math.isfinite(self.best_ne_m) else None,
                 "stop_threshold": self.stop_threshold, "history": self.history, "optimizer_groups": groups,
                 "world_size": self.world_size}
         pcfg = PolicyConfig(**{**self.policy_config.to_dict(), "stop_threshold": self.stop_threshold})
@@ -748,9 +752,9 @@ class Trainer:
                "seconds": {"rollouts": t1 - t0, "train": t2 - t1, "validate": t3 - t2},
                "train_samples_per_s": (len(losses) * self.cfg.batch_size) / (t2 - t1) if losses else 0.0}
         self.history.append(row)
-        improved = val["sr_pct"] > self.best_sr
+        improved = better_validation(val["sr_pct"], val["ne_m"], self.best_sr, self.best_ne_m)
         if improved:
-            self.best_sr = val["sr_pct"]
+            self.best_sr, self.best_ne_m = val["sr_pct"], val["ne_m"]
             self.stop_threshold = val["stop_threshold"]
             self.save("best", iteration, with_state=False)
         self.save("last", iteration, with_state=True)

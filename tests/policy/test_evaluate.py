@@ -11,7 +11,7 @@ import torch
 
 from hett_uav.cli import main
 from hett_uav.policy.checkpoint import save_checkpoint
-from hett_uav.policy.evaluate import (EvalError, HettAgent, episode_metrics, evaluate, load_report, select,
+from hett_uav.policy.evaluate import (EvalError, HettAgent, better_validation, episode_metrics, evaluate, load_report, select,
                                       straight_poses, summarise, truncate_at_threshold, tune_stop_threshold,
                                       write_report)
 from hett_uav.policy.model import HettModel
@@ -116,6 +116,14 @@ def test_summary_diagnostics_hand_made():
     assert row["goal_err_m"] == pytest.approx((6.0 + 20.0) / 2)  # median of two
     assert row["fine_heading_err_deg"] == pytest.approx((30.0 + 90.0) / 2)
     assert "goal_err_m" not in summarise([dict(e1, predictions=[{"stage": "move"}])])["all"]  # no goals logged
+
+
+def test_model_selection_prefers_sr_then_lower_ne():
+    assert better_validation(10.0, 90.0, 5.0, 20.0)  # more successes win whatever the NE
+    assert better_validation(0.0, 200.0, 0.0, 2500.0)  # all at 0 %: nearer the targets wins
+    assert not better_validation(0.0, 2500.0, 0.0, 200.0)
+    assert not better_validation(5.0, 20.0, 5.0, 20.0)  # a tie keeps the earlier one
+    assert better_validation(0.0, 3000.0, -1.0, math.inf)  # the first iteration always counts
 
 
 def test_straight_poses_log_every_5_m():

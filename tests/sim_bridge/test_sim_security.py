@@ -209,11 +209,18 @@ def test_mavproxy_gets_in_with_signing_key_passphrase(world, tmp_path):
     try:
         assert wait(lambda: v.rx.counts["unsigned"] > 0, 30), "MAVProxy never talked to the vehicle"
         send("param set MIS_TAKEOFF_ALT 7")
+        # unsigned, MAVProxy cannot even fetch the parameter list, so nothing may change
         assert not wait(lambda: v.params["MIS_TAKEOFF_ALT"] == 7.0, 2.0), "an unsigned PARAM_SET was obeyed"
         send(f"signing key {PASSPHRASE}")
-        time.sleep(0.5)
-        send("param set MIS_TAKEOFF_ALT 4")
-        assert wait(lambda: v.params["MIS_TAKEOFF_ALT"] == 4.0, 15), "the signed MAVProxy was not let in"
+        # MAVProxy sends a PARAM_SET only for a parameter it has fetched, and its list download starts once the
+        # vehicle answers it (signed now): ask again every 2 s, as an operator would, for up to 30 s
+        let_in = False
+        for _ in range(15):
+            send("param set MIS_TAKEOFF_ALT 4")
+            if wait(lambda: v.params["MIS_TAKEOFF_ALT"] == 4.0, 2.0):
+                let_in = True
+                break
+        assert let_in, "the signed MAVProxy was not let in"
         assert v.rx.counts["accepted"] > 0
     finally:
         try:

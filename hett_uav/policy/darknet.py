@@ -118,6 +118,24 @@ class Darknet53(nn.Module):
         return convs
 
 
+def calibrate_batch_norm(net: nn.Module, views: torch.Tensor, device: torch.device | str | None = None,
+                         batch: int = 16) -> None:
+    """Replace the batch-norm statistics of `net` by their cumulative average over `views` (no gradient),
+    then leave it in eval mode: how a frozen encoder is given statistics of the views it will encode."""
+    bns = [m for m in net.modules() if isinstance(m, nn.BatchNorm2d)]
+    saved = [m.momentum for m in bns]
+    for m in bns:
+        m.reset_running_stats()
+        m.momentum = None
+    net.train()
+    with torch.no_grad():
+        for lo in range(0, len(views), batch):
+            net(views[lo: lo + batch].to(device=device, dtype=torch.float32))
+    for m, mom in zip(bns, saved):
+        m.momentum = mom
+    net.eval()
+
+
 @dataclass(frozen=True)
 class DarknetLoadReport:
     """What `load_darknet_weights` did: header version, convs loaded, floats left unread in the file."""

@@ -27,7 +27,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from hett_uav.errors import HettError
-from hett_uav.policy.darknet import Darknet53
+from hett_uav.policy.darknet import Darknet53, calibrate_batch_norm
 from hett_uav.policy.model import HettConfig, preprocess_view
 
 COLOUR_BINS = 64  # RGB cube, 4 levels a channel
@@ -129,8 +129,7 @@ def pretrain(cfg: PretrainConfig, world=None, log=print) -> dict:
     params = list(net.parameters()) + list(head.parameters())
     opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=0.01)
 
-    def loss_of(x, y):
-        logits = head(net(x.float()))
+    def bce(logits, y):
         return F.binary_cross_entropy_with_logits(logits, y.float(), pos_weight=pos_weight.view(1, -1, 1, 1))
 
     def val_figures():
@@ -142,8 +141,7 @@ def pretrain(cfg: PretrainConfig, world=None, log=print) -> dict:
         head.train()
         pred, y = logits > 0, y_val
         tp = float((pred & y).sum())
-        return {"val_loss": float(F.binary_cross_entropy_with_logits(logits, y.float(),
-                                                                      pos_weight=pos_weight.view(1, -1, 1, 1))),
+        return {"val_loss": float(bce(logits, y)),
                 "val_precision": tp / max(1.0, float(pred.sum())), "val_recall": tp / max(1.0, float(y.sum()))}
 
     before = val_figures()
@@ -151,21 +149,14 @@ def pretrain(cfg: PretrainConfig, world=None, log=print) -> dict:
     losses = []
     for step in range(cfg.steps):
         idx = torch.from_numpy(rng.choice(len(x_tr), size=cfg.batch_size, replace=False))
-        loss = loss_of(x_tr[idx], y_tr[idx])
+        loss = bce(head(net(x_tr[idx].float())), y_tr[idx])
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
         losses.append(loss.item())
         if log is not None and (step + 1) % max(1, cfg.steps // 5) == 0:
             log(f"pretrain step {step + 1}/{cfg.steps}: loss {np.mean(losses[-20:]):.4f}", flush=True)
-    # batch-norm statistics over the training views, as the frozen encoder will see them (eval mode)
-    bns = [m for m in net.modules() if isinstance(m, nn.BatchNorm2d)]
-    for m in bns:
-        m.reset_running_stats()
-        m.momentum = None
-    with torch.no_grad():
-        for i in range(0, min(len(x_tr), 512), 32):
-            net(x_tr[i: i + 32].float())
+    calibrate_batch_norm(net, x_tr[:512])  # the statistics the frozen encoder will run with
     after = val_figures()
     figures = {"config": asdict(cfg), "views": cfg.views, "render_s": render_s, "train_s": time.perf_counter() - t1,
                "loss_first": float(np.mean(losses[: min(20, len(losses) // 2 or 1)])), "loss_last": float(np.mean(losses[-20:])),

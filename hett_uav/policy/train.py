@@ -49,6 +49,7 @@ from hett_uav.citynav.teacher import hett_labels
 from hett_uav.errors import HettError
 from hett_uav.policy.evaluate import (DEFAULT_THRESHOLDS, HettAgent, Task, World, better_validation, evaluate,
                                       select, tune_stop_threshold)
+from hett_uav.policy.darknet import calibrate_batch_norm
 from hett_uav.policy.model import HettBatch, HettConfig, HettModel, HettTargets, preprocess_view
 from hett_uav.citynav.geo import wrap_pi
 from hett_uav.policy.policy import PolicyBatch, PolicyConfig
@@ -423,18 +424,7 @@ class Trainer:
 
     def _calibrate(self, views: torch.Tensor) -> None:
         """Batch-norm statistics of the frozen random Darknet from training views (cumulative average)."""
-        bns = [m for m in self.darknet.modules() if isinstance(m, nn.BatchNorm2d)]
-        saved = [m.momentum for m in bns]
-        for m in bns:
-            m.reset_running_stats()
-            m.momentum = None
-        self.darknet.train()
-        with torch.no_grad():
-            for lo in range(0, len(views), 16):
-                self.darknet(views[lo: lo + 16].to(self.device))
-        for m, mom in zip(bns, saved):
-            m.momentum = mom
-        self.darknet.eval()
+        calibrate_batch_norm(self.darknet, views, self.device)
         self._calibrated = True
 
     # -- observations -------------------------------------------------------------------------------------

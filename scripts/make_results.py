@@ -138,7 +138,7 @@ def diag_table(evals) -> list[str]:
             continue
         cells = []
         for s in SPLITS:
-            g, h = ours(evals, row, s, ("goal_err_m", "fine_heading_err_deg")) if (row, s) in evals else (None, None)
+            g, h = ours(evals, row, s, ("goal_err_m", "fine_heading_err_deg"))
             cells.append(f"{_fmt(g)} / {_fmt(h, 0)}")
         lines.append(f"| {title} | " + " | ".join(cells) + " |")
     return lines

@@ -90,13 +90,17 @@ def save_checkpoint(path: str | Path, model: HettModel, policy_config: PolicyCon
         json.dumps(sidecar)
     except (TypeError, ValueError) as e:
         raise CheckpointError(f"checkpoint meta must be JSON-serialisable: {e}") from e
-    side = sidecar_path(path)
-    staged_tensors, staged_side = _staged(path), _staged(side)
-    write_bytes(staged_tensors, blob)
-    write_json(staged_side, sidecar, indent=1)
-    os.replace(staged_tensors, path)
-    os.replace(staged_side, side)
+    _write_pair(path, blob, sidecar)
     return path
+
+
+def _write_pair(path: Path, blob: bytes, sidecar: dict[str, Any]) -> None:
+    """Stage both files completely, then rename tensors first (the module docstring's protocol)."""
+    side = sidecar_path(path)
+    write_bytes(_staged(path), blob)
+    write_json(_staged(side), sidecar, indent=1)
+    os.replace(_staged(path), path)
+    os.replace(_staged(side), side)
 
 
 def copy_checkpoint(src: str | Path, dst: str | Path) -> Path:
@@ -106,18 +110,14 @@ def copy_checkpoint(src: str | Path, dst: str | Path) -> Path:
     if dst.suffix != ".safetensors":
         raise CheckpointError(f"checkpoint path {dst} must end in .safetensors")
     try:
-        blob, side_text = src.read_bytes(), sidecar_path(src).read_text(encoding="utf-8")
-        digest = json.loads(side_text).get("tensors_sha256")
+        blob, sidecar = src.read_bytes(), json.loads(sidecar_path(src).read_text(encoding="utf-8"))
+        digest = sidecar.get("tensors_sha256")
     except (OSError, UnicodeDecodeError, json.JSONDecodeError, AttributeError) as e:
         raise CheckpointError(f"cannot read checkpoint {src}: {e}") from e
     if digest != hashlib.sha256(blob).hexdigest():
         raise CheckpointError(f"{src} does not match the digest in {sidecar_path(src)}")
     dst.parent.mkdir(parents=True, exist_ok=True)
-    side = sidecar_path(dst)
-    write_bytes(_staged(dst), blob)
-    write_bytes(_staged(side), side_text.encode("utf-8"))
-    os.replace(_staged(dst), dst)
-    os.replace(_staged(side), side)
+    _write_pair(dst, blob, sidecar)
     return dst
 
 

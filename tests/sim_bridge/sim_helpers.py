@@ -8,8 +8,14 @@ from __future__ import annotations
 
 import math
 import os
+import re
+import shutil
 import socket
+import subprocess
+import sys
+import threading
 import time
+from pathlib import Path
 
 os.environ.setdefault("MAVLINK20", "1")
 
@@ -132,3 +138,50 @@ class Gcs:
 
 def nan7():
     return [math.nan] * 7
+
+
+# beside this interpreter (a virtualenv's bin/), else on PATH
+MAVPROXY = str(Path(sys.executable).parent / "mavproxy.py")
+if not Path(MAVPROXY).exists():
+    MAVPROXY = shutil.which("mavproxy.py") or MAVPROXY
+
+
+def wait_for(pred, timeout_s: float, poll_s: float = 0.05) -> bool:
+    """Poll `pred` until it holds (True) or `timeout_s` of wall time has passed (False)."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if pred():
+            return True
+        time.sleep(poll_s)
+    return False
+
+
+class Mavproxy:
+    """MAVProxy as a subprocess on a ground-station UDP port: commands on stdin, its output lines collected."""
+
+    def __init__(self, port: int, workdir: Path):
+        self.proc = subprocess.Popen(
+            [MAVPROXY, f"--master=udpin:127.0.0.1:{port}", "--cmd=set param_ftp false", "--nowait",
+             f"--state-basedir={workdir}"],
+            stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=workdir)
+        self.lines: list[str] = []
+        threading.Thread(target=lambda: self.lines.extend(iter(self.proc.stdout.readline, "")), daemon=True).start()
+
+    def send(self, cmd: str) -> None:
+        self.proc.stdin.write(cmd + "\n")
+        self.proc.stdin.flush()
+
+    def said(self, pattern: str) -> bool:
+        return any(re.search(pattern, ln) for ln in list(self.lines))
+
+    def stop(self) -> None:
+        """`exit`, then kill if it has not ended within 10 s."""
+        try:
+            self.send("exit")
+        except (BrokenPipeError, OSError):
+            pass
+        try:
+            self.proc.wait(10)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait(5)

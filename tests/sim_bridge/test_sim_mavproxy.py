@@ -3,34 +3,20 @@
 from __future__ import annotations
 
 import re
-import shutil
-import subprocess
-import sys
-import threading
-import time
 from pathlib import Path
 
 import pytest
 
-from sim_helpers import free_port
+from sim_helpers import MAVPROXY, Mavproxy, free_port, wait_for
 from sim_bridge.commander import Mode
 from sim_bridge.vehicle import SimVehicle, VehicleConfig
 
 pytestmark = [pytest.mark.mavlink, pytest.mark.slow]
 
-# beside this interpreter (a virtualenv's bin/), else on PATH
-MAVPROXY = str(Path(sys.executable).parent / "mavproxy.py")
-if not Path(MAVPROXY).exists():
-    MAVPROXY = shutil.which("mavproxy.py") or MAVPROXY
-
 
 def _wait(pred, what: str, timeout_s: float):
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if pred():
-            return
-        time.sleep(0.05)
-    raise AssertionError(f"MAVProxy flow: {what} not reached within {timeout_s} s")
+    if not wait_for(pred, timeout_s):
+        raise AssertionError(f"MAVProxy flow: {what} not reached within {timeout_s} s")
 
 
 @pytest.mark.skipif(not Path(MAVPROXY).exists(), reason="MAVProxy (mavproxy.py) not installed")
@@ -38,24 +24,11 @@ def test_mavproxy_params_mode_arm_takeoff_land(world, tmp_path):
     port = free_port()
     v = SimVehicle(VehicleConfig(world=world, speedup=2.0, api_port=None, gcs_port=port))
     v.start()
-    proc = subprocess.Popen(
-        [MAVPROXY, f"--master=udpin:127.0.0.1:{port}", "--cmd=set param_ftp false", "--nowait",
-         f"--state-basedir={tmp_path}"],
-        stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=tmp_path)
-    lines: list[str] = []
-    reader = threading.Thread(target=lambda: lines.extend(iter(proc.stdout.readline, "")), daemon=True)
-    reader.start()
-
-    def send(cmd: str):
-        proc.stdin.write(cmd + "\n")
-        proc.stdin.flush()
-
-    def said(pattern: str) -> bool:
-        return any(re.search(pattern, ln) for ln in list(lines))
-
+    mp = Mavproxy(port, tmp_path)
+    send, said = mp.send, mp.said
     try:
         _wait(lambda: said(r"Received \d+ parameters"), "parameter download", 30)
-        n = int(next(re.search(r"Received (\d+) parameters", ln).group(1) for ln in lines if "Received" in ln))
+        n = int(next(re.search(r"Received (\d+) parameters", ln).group(1) for ln in mp.lines if "Received" in ln))
         assert n == len(v.params)
         send("param set MIS_TAKEOFF_ALT 4")
         _wait(lambda: v.params["MIS_TAKEOFF_ALT"] == 4.0, "param set", 10)
@@ -74,13 +47,5 @@ def test_mavproxy_params_mode_arm_takeoff_land(world, tmp_path):
         assert v.commander.state.on_ground
         assert said("ARMED") and said("ACCEPTED")
     finally:
-        try:
-            send("exit")
-        except (BrokenPipeError, OSError):
-            pass
-        try:
-            proc.wait(timeout=5)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(timeout=5)
+        mp.stop()
         v.stop()

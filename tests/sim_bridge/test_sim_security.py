@@ -12,7 +12,7 @@ import time
 from pathlib import Path
 
 import pytest
-from sim_helpers import Gcs, free_port, nan7
+from sim_helpers import MAVPROXY, Gcs, Mavproxy, free_port, nan7, wait_for
 
 from sim_bridge import redteam as R
 from sim_bridge.commander import Mode
@@ -178,9 +178,6 @@ def test_signed_owner_over_udp_while_strangers_are_dropped(world):
         stranger.close()
 
 
-MAVPROXY = str(Path(sys.executable).parent / "mavproxy.py")
-
-
 @pytest.mark.slow
 @pytest.mark.skipif(not Path(MAVPROXY).exists(), reason="MAVProxy (mavproxy.py) not installed")
 def test_mavproxy_gets_in_with_signing_key_passphrase(world, tmp_path):
@@ -189,47 +186,25 @@ def test_mavproxy_gets_in_with_signing_key_passphrase(world, tmp_path):
     v = SimVehicle(VehicleConfig(world=world, speedup=2.0, api_port=None, gcs_port=port, signing_key=KEY,
                                  require_signing=True))
     v.start()
-    proc = subprocess.Popen(
-        [MAVPROXY, f"--master=udpin:127.0.0.1:{port}", "--cmd=set param_ftp false", "--nowait",
-         f"--state-basedir={tmp_path}"],
-        stdin=subprocess.PIPE, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, text=True, cwd=tmp_path)
-
-    def send(cmd: str):
-        proc.stdin.write(cmd + "\n")
-        proc.stdin.flush()
-
-    def wait(pred, timeout_s):
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            if pred():
-                return True
-            time.sleep(0.05)
-        return False
+    mp = Mavproxy(port, tmp_path)
+    send = mp.send
 
     try:
-        assert wait(lambda: v.rx.counts["unsigned"] > 0, 30), "MAVProxy never talked to the vehicle"
+        assert wait_for(lambda: v.rx.counts["unsigned"] > 0, 30), "MAVProxy never talked to the vehicle"
         send("param set MIS_TAKEOFF_ALT 7")
         # unsigned, MAVProxy cannot even fetch the parameter list, so nothing may change
-        assert not wait(lambda: v.params["MIS_TAKEOFF_ALT"] == 7.0, 2.0), "an unsigned PARAM_SET was obeyed"
+        assert not wait_for(lambda: v.params["MIS_TAKEOFF_ALT"] == 7.0, 2.0), "an unsigned PARAM_SET was obeyed"
         send(f"signing key {PASSPHRASE}")
         # MAVProxy sends a PARAM_SET only for a parameter it has fetched, and its list download starts once the
         # vehicle answers it (signed now): ask again every 2 s, as an operator would, for up to 30 s
         let_in = False
         for _ in range(15):
             send("param set MIS_TAKEOFF_ALT 4")
-            if wait(lambda: v.params["MIS_TAKEOFF_ALT"] == 4.0, 2.0):
+            if wait_for(lambda: v.params["MIS_TAKEOFF_ALT"] == 4.0, 2.0):
                 let_in = True
                 break
         assert let_in, "the signed MAVProxy was not let in"
         assert v.rx.counts["accepted"] > 0
     finally:
-        try:
-            send("exit")
-        except (BrokenPipeError, OSError):
-            pass
-        try:
-            proc.wait(10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(5)
+        mp.stop()
         v.stop()

@@ -66,8 +66,11 @@ def _fill(img: np.ndarray, polygon_xy: Sequence[Sequence[float]], frame: NavFram
     if len(pts) < 3:
         return
     cols, rows = frame.xy_to_px(pts[:, 0], pts[:, 1])
-    # cv2 fills pixel centres; shift=4 keeps 1/16 px precision, -0.5 moves edge units to centre units
-    poly = np.round(np.stack([cols - 0.5, rows - 0.5], axis=1) * 16).astype(np.int32)
+    # cv2 fills pixel centres; shift=4 keeps 1/16 px precision, -0.5 moves edge units to centre units.
+    # Far-away vertices are clamped so int32 cannot overflow; the raster clips the rest.
+    lim = 4.0 * frame.size_px
+    edge = np.clip(np.stack([cols - 0.5, rows - 0.5], axis=1), -lim, lim)
+    poly = np.round(edge * 16).astype(np.int32)
     cv2.fillPoly(img, [poly], float(value), lineType=cv2.LINE_8, shift=4)
 
 

@@ -173,6 +173,30 @@ class ViewCNN(nn.Module):
         return self.net(x)
 
 
+class InstructionEncoder(nn.Module):
+    """The baselines' text path: hashed token embeddings projected to width d, (B, N, d) and mask (B, N)."""
+
+    def __init__(self, cfg: BaselineConfig, vocab: Vocabulary):
+        super().__init__()
+        self.text = HashedTextEncoder(vocab, cfg.text_dim, cfg.text_buckets, cfg.max_tokens)
+        self.proj = nn.Linear(cfg.text_dim, cfg.d)
+
+    @property
+    def vocab(self) -> Vocabulary:
+        return self.text.vocab
+
+    def forward(self, texts: Sequence[str], device) -> tuple[torch.Tensor, torch.Tensor]:
+        tokens = {k: v.to(device) for k, v in self.text.tokenize(list(texts)).items()}
+        e, mask = self.text(tokens)
+        return self.proj(e), mask
+
+
+def masked_mean(e: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Mean of (B, N, d) over the valid tokens of mask (B, N) -> (B, d)."""
+    m = mask.unsqueeze(-1).to(e.dtype)
+    return (e * m).sum(1) / m.sum(1).clamp(min=1)
+
+
 class ActionPolicy(nn.Module):
     """Seq2Seq or CMA over discrete actions; `forward` on whole sequences, `step` for rollouts."""
 
@@ -180,8 +204,7 @@ class ActionPolicy(nn.Module):
         super().__init__()
         self.cfg = cfg
         d = cfg.d
-        self.text = HashedTextEncoder(vocab, cfg.text_dim, cfg.text_buckets, cfg.max_tokens)
-        self.text_proj = nn.Linear(cfg.text_dim, d)
+        self.instruction = InstructionEncoder(cfg, vocab)
         self.cnn = ViewCNN()
         self.vis = nn.Linear(64, d)
         self.prev = nn.Embedding(N_ACTIONS + 1, 32)  # index N_ACTIONS = "no previous action"
@@ -193,9 +216,7 @@ class ActionPolicy(nn.Module):
         self.head = nn.Sequential(nn.Linear(d, d), nn.ReLU(), nn.Linear(d, N_ACTIONS))
 
     def encode_text(self, texts: Sequence[str], device) -> tuple[torch.Tensor, torch.Tensor]:
-        tokens = {k: v.to(device) for k, v in self.text.tokenize(list(texts)).items()}
-        e, mask = self.text(tokens)
-        return self.text_proj(e), mask  # (B, N, d), (B, N)
+        return self.instruction(texts, device)  # (B, N, d), (B, N)
 
     def init_state(self, b: int, device) -> list[torch.Tensor]:
         return [torch.zeros(b, self.cfg.d, device=device) for _ in range(2)]
@@ -205,10 +226,8 @@ class ActionPolicy(nn.Module):
         cells = self.vis(self.cnn(view).flatten(2).transpose(1, 2))  # (B, 16, d)
         v = cells.mean(1)
         pa = self.prev(prev_action)
-        m = e_mask.unsqueeze(-1).float()
         if self.cfg.kind == "seq2seq":
-            inst = (e * m).sum(1) / m.sum(1).clamp(min=1)
-            h = self.gru1(torch.cat([v, pa, inst], -1), state[0])
+            h = self.gru1(torch.cat([v, pa, masked_mean(e, e_mask)], -1), state[0])
             return self.head(h), [h, state[1]]
         h1 = self.gru1(torch.cat([v, pa], -1), state[0])
         att = torch.einsum("bd,bnd->bn", self.q_text(h1), e) / math.sqrt(e.shape[-1])
@@ -239,18 +258,14 @@ class MGPNet(nn.Module):
         super().__init__()
         self.cfg = cfg
         d = cfg.d
-        self.text = HashedTextEncoder(vocab, cfg.text_dim, cfg.text_buckets, cfg.max_tokens)
-        self.text_proj = nn.Linear(cfg.text_dim, d)
+        self.instruction = InstructionEncoder(cfg, vocab)
         chans = [3 + 2, 32, 64, 64, 128]  # + 2 coordinate channels
         self.convs = nn.ModuleList(nn.Conv2d(a, b, 3, 2, 1) for a, b in zip(chans, chans[1:]))
         self.films = nn.ModuleList(nn.Linear(d, 2 * b) for b in chans[1:])
         self.head = nn.Sequential(nn.Flatten(), nn.Linear(128 * 8 * 8, d), nn.ReLU(), nn.Linear(d, 2))
 
     def forward(self, maps: torch.Tensor, texts: Sequence[str]) -> torch.Tensor:
-        tokens = {k: v.to(maps.device) for k, v in self.text.tokenize(list(texts)).items()}
-        e, mask = self.text(tokens)
-        m = mask.unsqueeze(-1).float()
-        t = self.text_proj((e * m).sum(1) / m.sum(1).clamp(min=1))  # (B, d)
+        t = masked_mean(*self.instruction(texts, maps.device))  # (B, d)
         b, _, h, w = maps.shape
         ys, xs = torch.meshgrid(torch.linspace(0, 1, h, device=maps.device),
                                 torch.linspace(0, 1, w, device=maps.device), indexing="ij")
@@ -276,7 +291,7 @@ def save_baseline(path: str | Path, model: nn.Module, meta: dict | None = None) 
         raise BaselineError(f"baseline checkpoint path {path} must end in .safetensors")
     blob = save({k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()})
     side = {"format": BASELINE_FORMAT, "version": 1, "config": asdict(model.cfg),
-            "vocab": model.text.vocab.to_json(), "tensors_sha256": hashlib.sha256(blob).hexdigest(),
+            "vocab": model.instruction.vocab.to_json(), "tensors_sha256": hashlib.sha256(blob).hexdigest(),
             "meta": meta or {}}
     write_bytes(path, blob)
     write_json(path.with_suffix(".json"), side, indent=1)

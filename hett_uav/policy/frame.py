@@ -79,12 +79,10 @@ class NavFrame:
         Pixel (row, col) covers v in [row, row+1) / size_px and u in [col, col+1) / size_px; landmark
         pixels are 1.0, the rest 0.0. Polygons partly outside the frame are clipped by the raster.
         """
-        import cv2
+        from hett_uav.citynav.navmap import NavFrame as RasterFrame
+        from hett_uav.citynav.navmap import landmark_map
 
-        canvas = np.zeros((size_px, size_px), dtype=np.uint8)
-        shift = 4  # sub-pixel vertex precision for cv2.fillPoly
-        scale = size_px / self.size_m * (1 << shift)
-        contours = []
+        checked = []
         for i, poly in enumerate(polygons):
             pts = np.asarray(poly, dtype=np.float64)
             if pts.ndim != 2 or pts.shape[1] < 2 or pts.shape[0] < 3:
@@ -93,11 +91,5 @@ class NavFrame:
                 )
             if not np.all(np.isfinite(pts[:, :2])):
                 raise FrameError(f"landmark polygon {i} has non-finite coordinates")
-            cols = (pts[:, 0] - self.x_min) * scale - (1 << (shift - 1))
-            rows = (self.y_max - pts[:, 1]) * scale - (1 << (shift - 1))
-            # Clamp far-away vertices so int32 cannot overflow; the raster clips the rest.
-            lim = 4 * size_px * (1 << shift)
-            contours.append(np.stack([np.clip(cols, -lim, lim), np.clip(rows, -lim, lim)], 1).round().astype(np.int32))
-        if contours:
-            cv2.fillPoly(canvas, contours, 1, lineType=cv2.LINE_8, shift=shift)
-        return canvas.astype(np.float32)
+            checked.append(pts[:, :2])
+        return landmark_map(checked, RasterFrame(self.x_min, self.y_max, self.size_m, int(size_px)))

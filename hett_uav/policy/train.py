@@ -182,6 +182,28 @@ def shifted_goal_sample(task: Task, rng: np.random.Generator, margin: float = 0.
     return polys, goal.astype(np.float32)
 
 
+def near_target_walk(task: Task, rng: np.random.Generator, n_states: int = 8, spread_m: float = 30.0,
+                     step_m: float = 5.0, p_face: float = 0.5) -> list[Pose]:
+    """States like the fine stage's, for probing it: a start |N(0, spread_m)| (at most 2.5 spread_m) from
+    the target in a random direction with a random yaw, at the episode's altitude; before each next state
+    the walker turns to face the target with probability p_face, else by a N(0, 1 rad) turn, then moves
+    step_m ahead. spread_m = 30 m is about the coarse stage's median goal error on unseen maps."""
+    tx, ty = task.target_xy
+    r = min(abs(float(rng.normal(0.0, spread_m))), 2.5 * spread_m)
+    a = float(rng.uniform(-math.pi, math.pi))
+    x, y, z = tx + r * math.cos(a), ty + r * math.sin(a), float(task.start[2])
+    yaw = float(rng.uniform(-math.pi, math.pi))
+    poses: list[Pose] = []
+    for _ in range(n_states):
+        poses.append((x, y, z, yaw))
+        if rng.random() < p_face:
+            yaw = math.atan2(ty - y, tx - x)
+        else:
+            yaw = wrap_pi(yaw + float(rng.normal(0.0, 1.0)))
+        x, y = x + step_m * math.cos(yaw), y + step_m * math.sin(yaw)
+    return poses
+
+
 @dataclass
 class Rollout:
     """The states one rollout visited (the poses each decision was taken at) and their cached features."""
@@ -450,23 +472,31 @@ class Trainer:
 
     # -- rollouts -------------------------------------------------------------------------------------------
 
+    def ensure_calibrated(self, task_ids: Sequence[int]) -> None:
+        """Calibrate a frozen random Darknet's batch norm once, on the first teacher views of up to 32 of
+        the given training tasks (a no-op for loaded or trained encoders)."""
+        if not task_ids or not self.cfg.freeze_visual or self._calibrated:
+            return
+        views = [self.render_views(self.train_tasks[ti], teacher_forced_poses(self.train_tasks[ti],
+                 self.cfg.teacher_spacing_m, self.cfg.max_states)[:4]) for ti in sorted(task_ids)[:32]]
+        self._calibrate(torch.cat(views)[:128])
+
+    def encode_rollout(self, task: Task, ti: int, poses: Sequence[Sequence[float]], kind: str) -> Rollout:
+        """A Rollout of `poses` on `task` (index ti of the task list it will be batched with), with its
+        Darknet features when the encoder is frozen."""
+        r = Rollout(ti, np.asarray(poses, dtype=np.float64), kind)
+        if self.cfg.freeze_visual:
+            r.feats = self._features(self.render_views(task, r.poses))
+        return r
+
     def teacher_rollouts(self, task_ids: Sequence[int]) -> list[Rollout]:
-        out = []
-        todo = [ti for ti in task_ids if ti not in self._teacher_cache]
-        if todo and self.cfg.freeze_visual and not self._calibrated:
-            views = [self.render_views(self.train_tasks[ti], teacher_forced_poses(self.train_tasks[ti],
-                     self.cfg.teacher_spacing_m, self.cfg.max_states)[:4]) for ti in sorted(todo)[:32]]
-            self._calibrate(torch.cat(views)[:128])
+        self.ensure_calibrated([ti for ti in task_ids if ti not in self._teacher_cache])
         for ti in task_ids:
             if ti not in self._teacher_cache:
                 task = self.train_tasks[ti]
-                poses = np.array(teacher_forced_poses(task, self.cfg.teacher_spacing_m, self.cfg.max_states))
-                r = Rollout(ti, poses, "teacher")
-                if self.cfg.freeze_visual:
-                    r.feats = self._features(self.render_views(task, poses))
-                self._teacher_cache[ti] = r
-            out.append(self._teacher_cache[ti])
-        return out
+                poses = teacher_forced_poses(task, self.cfg.teacher_spacing_m, self.cfg.max_states)
+                self._teacher_cache[ti] = self.encode_rollout(task, ti, poses, "teacher")
+        return [self._teacher_cache[ti] for ti in task_ids]
 
     def student_rollouts(self, task_ids: Sequence[int], batch: int = 16) -> list[Rollout]:
         """Fly the current network on the tasks through PolicyBatch; record the pose (and, frozen, the
@@ -524,21 +554,25 @@ class Trainer:
         return [Rollout(ti, np.array(visited[i]), "student", torch.stack(feats[i]) if feats[i] else None)
                 for i, ti in enumerate(task_ids) if visited[i]]
 
-    def ensure_features(self, rollouts: Sequence[Rollout]) -> None:
+    def ensure_features(self, rollouts: Sequence[Rollout], task_list: Sequence[Task] | None = None) -> None:
         """Encode rollouts restored without features (after a resume)."""
         if not self.cfg.freeze_visual:
             return
+        task_list = self.train_tasks if task_list is None else task_list
         for r in rollouts:
             if r.feats is None:
-                r.feats = self._features(self.render_views(self.train_tasks[r.task], r.poses))
+                r.feats = self._features(self.render_views(task_list[r.task], r.poses))
 
     # -- batches and steps ----------------------------------------------------------------------------------
 
-    def make_batch(self, rollouts: Sequence[Rollout]) -> tuple[HettBatch, HettTargets]:
-        """Padded (B, T) batch of whole rollouts and their teacher labels."""
+    def make_batch(self, rollouts: Sequence[Rollout], task_list: Sequence[Task] | None = None
+                   ) -> tuple[HettBatch, HettTargets]:
+        """Padded (B, T) batch of whole rollouts and their teacher labels; `Rollout.task` indexes
+        task_list (default: the training tasks)."""
         b = len(rollouts)
         t = max(len(r.poses) for r in rollouts)
-        tasks = [self.train_tasks[r.task] for r in rollouts]
+        task_list = self.train_tasks if task_list is None else task_list
+        tasks = [task_list[r.task] for r in rollouts]
         tokens = {k: v.to(self.device) for k, v in self.model.text.tokenize([x.instruction for x in tasks]).items()}
         lm = torch.stack([self.landmark_map(r.task) for r in rollouts]).unsqueeze(1)
         pose = torch.zeros(b, t, 5)
@@ -567,6 +601,24 @@ class Trainer:
             out = self.model(*self.make_batch(rollouts))
         self.model.train(was)
         return float(out.loss)
+
+    def heading_error_deg(self, rollouts: Sequence[Rollout], task_list: Sequence[Task] | None = None,
+                          batch: int = 32) -> float:
+        """Mean angle (degrees) between the heading the network predicts at every state of the rollouts and
+        the teacher's (the turn to face the target); eval mode, no gradient. 90 is what a heading that
+        knows nothing scores on headings spread over the circle."""
+        self.ensure_features(rollouts, task_list)
+        was = self.model.training
+        self.model.eval()
+        errs = []
+        with torch.no_grad(), self._visual_swapped():
+            for lo in range(0, len(rollouts), batch):
+                b, tg = self.make_batch(rollouts[lo: lo + batch], task_list)
+                out = self.model(b)
+                e = torch.atan2(tg.heading[..., 0], tg.heading[..., 1]) - out.turn_rad
+                errs.append(torch.atan2(torch.sin(e), torch.cos(e)).abs()[b.step_mask])
+        self.model.train(was)
+        return math.degrees(float(torch.cat(errs).mean()))
 
     def train_steps(self, n_steps: int, rng: np.random.Generator, bar: bool = False) -> list[float]:
         """n_steps AdamW steps on batches drawn from this rank's buffer; the per-step losses."""

@@ -13,7 +13,7 @@ from hett_uav.citynav.formats import Episode
 from hett_uav.policy.checkpoint import load_checkpoint
 from hett_uav.policy.evaluate import make_task
 from hett_uav.policy.train import (TrainConfig, TrainError, Trainer, buffer_from_tensors, buffer_to_tensors,
-                                   Rollout, teacher_forced_poses, teacher_labels)
+                                   Rollout, near_target_walk, teacher_forced_poses, teacher_labels)
 
 from .fake_city import TINY, make_world
 
@@ -203,3 +203,40 @@ def test_ema_weights_are_applied_for_rollouts_and_kept_through_a_resume(tmp_path
     assert torch.equal(back.ema[name], tr.ema[name])
     with pytest.raises(TrainError, match="ema_decay"):
         TrainConfig(ema_decay=1.0)
+
+
+def test_near_target_walk_geometry():
+    task = _task([[0.0, 200.0, 60.0, 0.0, 0.0]], target=(205.0, 200.0))
+    a = near_target_walk(task, np.random.default_rng(3), n_states=8, spread_m=30.0, step_m=5.0)
+    b = near_target_walk(task, np.random.default_rng(3), n_states=8, spread_m=30.0, step_m=5.0)
+    assert a == b and len(a) == 8
+    assert math.dist(a[0][:2], task.target_xy) <= 75.0 + 1e-9  # at most 2.5 spread
+    assert all(p[2] == task.start[2] for p in a)
+    steps = [math.dist(p[:2], q[:2]) for p, q in zip(a, a[1:])]
+    assert steps == pytest.approx([5.0] * 7)
+    for p, q in zip(a, a[1:]):  # each move goes along the yaw of the state it arrives at
+        assert math.atan2(q[1] - p[1], q[0] - p[0]) == pytest.approx(q[3], abs=1e-9)
+    always = near_target_walk(task, np.random.default_rng(4), n_states=6, p_face=1.0)
+    for p, q in zip(always, always[1:]):  # facing the target before every move
+        assert q[3] == pytest.approx(math.atan2(task.target_xy[1] - p[1], task.target_xy[0] - p[0]), abs=1e-9)
+
+
+def test_heading_error_falls_with_training_on_walks(tmp_path):
+    torch.set_num_threads(1)
+    tr = Trainer(_config(tmp_path), world=make_world())
+    rng = np.random.default_rng(0)
+    tr.ensure_calibrated(list(range(len(tr.train_tasks))))
+    walks = [tr.encode_rollout(tr.train_tasks[i % len(tr.train_tasks)], i % len(tr.train_tasks),
+                               near_target_walk(tr.train_tasks[i % len(tr.train_tasks)], rng), "walk")
+             for i in range(8)]
+    before = tr.heading_error_deg(walks)
+    assert 0.0 <= before <= 180.0
+    tr.buffer = walks
+    tr.train_steps(60, rng)
+    after = tr.heading_error_deg(walks)
+    assert after < 0.8 * before, (before, after)
+    # the held-out form: rollouts index an explicit task list, not the training tasks
+    other = [tr.train_tasks[-1]]
+    r = tr.encode_rollout(other[0], 0, near_target_walk(other[0], rng), "walk")
+    assert tr.heading_error_deg([r], other) == pytest.approx(tr.heading_error_deg(
+        [Rollout(len(tr.train_tasks) - 1, r.poses, "walk", r.feats)]))

@@ -43,6 +43,8 @@ def main(argv: list[str] | None = None) -> int:
     a = ap.parse_args(argv)
     if a.walks < 1 or a.steps < 1 or a.rounds < 1 or a.heldout < 1:
         ap.error("--walks, --steps, --rounds and --heldout must be positive")
+    if a.rounds > a.steps:
+        ap.error(f"--rounds ({a.rounds}) cannot exceed --steps ({a.steps})")
     try:
         torch.set_num_threads(a.threads)
         cfg = TrainConfig(data=a.data, progress=False, lr=a.lr, batch_size=16, seed=a.seed, val_split=a.heldout_split,

@@ -464,7 +464,11 @@ class Trainer:
             out = [self.darknet(views[lo: lo + 16].to(self.device)) for lo in range(0, len(views), 16)]
         return torch.cat(out).to(torch.float16).cpu()
 
-    def landmark_map(self, ti: int) -> torch.Tensor:
+    def landmark_map(self, ti: int, task_list: Sequence[Task] | None = None) -> torch.Tensor:
+        """The landmark map of task ti of task_list (default: the training tasks, whose maps are cached)."""
+        if task_list is not None and task_list is not self.train_tasks:
+            t = task_list[ti]
+            return torch.from_numpy(t.frame.landmark_map(t.landmarks, self.model.config.landmark_px))
         if ti not in self._landmark_cache:
             t = self.train_tasks[ti]
             self._landmark_cache[ti] = torch.from_numpy(t.frame.landmark_map(t.landmarks, self.model.config.landmark_px))
@@ -574,7 +578,7 @@ class Trainer:
         task_list = self.train_tasks if task_list is None else task_list
         tasks = [task_list[r.task] for r in rollouts]
         tokens = {k: v.to(self.device) for k, v in self.model.text.tokenize([x.instruction for x in tasks]).items()}
-        lm = torch.stack([self.landmark_map(r.task) for r in rollouts]).unsqueeze(1)
+        lm = torch.stack([self.landmark_map(r.task, task_list) for r in rollouts]).unsqueeze(1)
         pose = torch.zeros(b, t, 5)
         mask = torch.zeros(b, t, dtype=torch.bool)
         goal, heading, prog = torch.zeros(b, t, 2), torch.zeros(b, t, 2), torch.zeros(b, t)

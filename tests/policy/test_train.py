@@ -235,8 +235,14 @@ def test_heading_error_falls_with_training_on_walks(tmp_path):
     tr.train_steps(60, rng)
     after = tr.heading_error_deg(walks)
     assert after < 0.8 * before, (before, after)
-    # the held-out form: rollouts index an explicit task list, not the training tasks
-    other = [tr.train_tasks[-1]]
+    # the held-out form: rollouts index an explicit task list (its instruction, landmarks and labels),
+    # not the training tasks
+    t0 = tr.train_tasks[0]
+    other = [make_task(t0.episode, [[(30.0, 30.0), (90.0, 30.0), (90.0, 90.0)]], t0.frame.x_min, t0.frame.y_max,
+                       t0.frame.ground_level_m)]
     r = tr.encode_rollout(other[0], 0, near_target_walk(other[0], rng), "walk")
-    assert tr.heading_error_deg([r], other) == pytest.approx(tr.heading_error_deg(
-        [Rollout(len(tr.train_tasks) - 1, r.poses, "walk", r.feats)]))
+    batch, _ = tr.make_batch([r], other)
+    want = other[0].frame.landmark_map(other[0].landmarks, tr.model.config.landmark_px)
+    assert not np.array_equal(want, tr.landmark_map(0).numpy())
+    np.testing.assert_array_equal(batch.landmark_map[0, 0].cpu().numpy(), want)
+    assert 0.0 <= tr.heading_error_deg([r], other) <= 180.0

@@ -22,7 +22,6 @@ import torch
 
 from hett_uav.errors import HettError
 from hett_uav.io import write_json
-from hett_uav.policy.evaluate import select
 from hett_uav.policy.train import TrainConfig, Trainer, near_target_walk
 
 
@@ -56,7 +55,7 @@ def main(argv: list[str] | None = None) -> int:
         ids = rng.integers(0, len(tr.train_tasks), a.walks)
         tr.buffer = [tr.encode_rollout(tr.train_tasks[ti], int(ti), near_target_walk(tr.train_tasks[ti], rng), "walk")
                      for ti in ids]
-        held_tasks = select(tr.world.tasks(a.heldout_split), a.heldout, seed=a.seed)
+        held_tasks = tr.val_tasks  # a.heldout episodes of a.heldout_split, chosen as training validation is
         held = [tr.encode_rollout(t, k, near_target_walk(t, rng), "walk") for k, t in enumerate(held_tasks)]
         seen = tr.buffer[: len(held)]
         rows = [{"steps": 0, "train_deg": tr.heading_error_deg(seen), "heldout_deg": tr.heading_error_deg(held, held_tasks)}]

@@ -25,6 +25,12 @@ from hett_uav.io import write_json
 from hett_uav.policy.train import TrainConfig, Trainer, near_target_walk
 
 
+def report(row: dict) -> None:
+    loss = f" (loss {row['loss']:.4f})" if "loss" in row else ""
+    print(f"step {row['steps']:5d}: heading error train {row['train_deg']:5.1f} deg, held-out "
+          f"{row['heldout_deg']:5.1f} deg{loss}")
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", default=None, help="CityNav data root (default: the built-in synthetic city)")
@@ -61,7 +67,7 @@ def main(argv: list[str] | None = None) -> int:
         rows = [{"steps": 0, "train_deg": tr.heading_error_deg(seen), "heldout_deg": tr.heading_error_deg(held, held_tasks)}]
         print(f"{len(tr.buffer)} training walks, {len(held)} held-out ({a.heldout_split}); encoded in "
               f"{time.perf_counter() - t0:.0f} s")
-        print(f"step {0:5d}: heading error train {rows[0]['train_deg']:5.1f} deg, held-out {rows[0]['heldout_deg']:5.1f} deg")
+        report(rows[0])
         done = 0
         for r in range(a.rounds):
             n = a.steps * (r + 1) // a.rounds - done
@@ -70,8 +76,7 @@ def main(argv: list[str] | None = None) -> int:
             row = {"steps": done, "loss": float(np.mean(losses[-50:])), "train_deg": tr.heading_error_deg(seen),
                    "heldout_deg": tr.heading_error_deg(held, held_tasks)}
             rows.append(row)
-            print(f"step {done:5d}: heading error train {row['train_deg']:5.1f} deg, held-out "
-                  f"{row['heldout_deg']:5.1f} deg (loss {row['loss']:.4f})")
+            report(row)
     except HettError as e:
         print(f"probe_fine_heading: {e}", file=sys.stderr)
         return 2

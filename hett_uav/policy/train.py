@@ -466,13 +466,14 @@ class Trainer:
 
     def landmark_map(self, ti: int, task_list: Sequence[Task] | None = None) -> torch.Tensor:
         """The landmark map of task ti of task_list (default: the training tasks, whose maps are cached)."""
-        if task_list is not None and task_list is not self.train_tasks:
-            t = task_list[ti]
-            return torch.from_numpy(t.frame.landmark_map(t.landmarks, self.model.config.landmark_px))
-        if ti not in self._landmark_cache:
-            t = self.train_tasks[ti]
-            self._landmark_cache[ti] = torch.from_numpy(t.frame.landmark_map(t.landmarks, self.model.config.landmark_px))
-        return self._landmark_cache[ti]
+        cached = task_list is None or task_list is self.train_tasks
+        if cached and ti in self._landmark_cache:
+            return self._landmark_cache[ti]
+        t = (self.train_tasks if cached else task_list)[ti]
+        m = torch.from_numpy(t.frame.landmark_map(t.landmarks, self.model.config.landmark_px))
+        if cached:
+            self._landmark_cache[ti] = m
+        return m
 
     # -- rollouts -------------------------------------------------------------------------------------------
 

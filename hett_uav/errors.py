@@ -5,10 +5,20 @@ from __future__ import annotations
 from pathlib import Path
 
 
+# Exit codes of every `hett-uav` command (docs/onboard.md lists them for `fly` and `mission`).
+EXIT_OK = 0  # done: a flight ended by the policy's stop (or the command did what it was asked)
+EXIT_INTERNAL = 1  # an internal error: a bug, reported with where its log is
+EXIT_REFUSED = 2  # bad input or a refused request, before anything was armed or written
+EXIT_INCOMPLETE = 3  # a flight that ended without the policy's stop: step limit, left the map
+EXIT_OPERATOR = 4  # an operator took over (mode change from a ground station)
+EXIT_FLIGHT_FAILED = 5  # a flight that failed: failsafe, link, telemetry or camera lost, a dead thread
+EXIT_INTERRUPTED = 130  # SIGINT / SIGTERM (after the vehicle was told to hold)
+
+
 class HettError(Exception):
     """Base class for every error caused by bad input or a refused request."""
 
-    exit_code = 2
+    exit_code = EXIT_REFUSED
 
 
 class FormatError(HettError):

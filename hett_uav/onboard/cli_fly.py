@@ -21,6 +21,7 @@ from pathlib import Path
 
 from hett_uav.errors import HettError
 
+from hett_uav.onboard.outcomes import exit_code
 from hett_uav.wire import SIGNING_ENV
 SUCCESS_RADIUS_M = 20.0
 
@@ -349,4 +350,4 @@ def run(args) -> int:
         + ("" if args.no_png else f", {logs.png_path}"))
     if args.json:
         print(json.dumps(summary), flush=True)
-    return 0 if result.outcome == "arrived" else 3
+    return exit_code(result.outcome)

@@ -47,6 +47,7 @@ import re
 
 from hett_uav.errors import FormatError
 from hett_uav.io import write_bytes
+from hett_uav.onboard.outcomes import OUTCOMES
 
 _PLACEHOLDER = re.compile(r"\{landmark:(\d+)\}")
 
@@ -54,7 +55,6 @@ TOP_FIELDS = {"name", "map", "start", "instruction", "episode", "policy", "speed
               "description", "checkpoint", "setpoint_frame"}
 EXPECT_FIELDS = {"reach_within_m", "target_xy", "target_landmark", "refuse_to_start", "operator_takeover_at_step",
                  "watched_by_mavproxy", "outcome"}
-OUTCOMES = ("arrived", "operator_takeover", "telemetry_lost", "camera_lost", "step_limit")
 
 
 class MissionError(FormatError):

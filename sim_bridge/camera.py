@@ -9,10 +9,14 @@ Hostile clients are bounded: at most MAX_CLIENTS connections at once (a new clie
 idle longest, so idle connections cannot lock the agent out), a request must complete within
 PARTIAL_REQUEST_S of its first byte, a connection idle for CLIENT_IDLE_S is closed, and a bad request
 is answered with status 1 and the connection closed; all are counted (`stats()`).
+
+Lockstep (a vehicle started with `--lockstep`): a connection that sends a run-until request becomes the
+clock's one controller until it closes; the vehicle's clock then advances only as far as it asks.
 """
 
 from __future__ import annotations
 
+import math
 import socket
 import struct
 import threading
@@ -28,6 +32,9 @@ from hett_uav.wire import (  # the wire format, shared with the other end
     CAMERA_RESPONSE_MAGIC as RESPONSE_MAGIC,
     CAMERA_VERSION as VERSION,
     CAMERA_OP_CAPTURE as OP_CAPTURE,
+    CAMERA_OP_RUN_UNTIL as OP_RUN_UNTIL,
+    CAMERA_RUN_UNTIL_ARG_FMT as RUN_UNTIL_ARG_FMT,
+    CAMERA_STATUS_LOCKSTEP_REFUSED as STATUS_LOCKSTEP_REFUSED,
     CAMERA_REQUEST_SIZE as REQUEST_SIZE,
     CAMERA_RESPONSE_SIZE as RESPONSE_SIZE,  # noqa: F401 (part of this module's protocol surface)
     CAMERA_STATUS_OK as STATUS_OK,
@@ -71,7 +78,7 @@ class CameraServer:
     """Serves capture requests on a local TCP port; one thread per client, renders on request."""
 
     def __init__(self, renderer, pose_source: PoseSource, host: str = "127.0.0.1", port: int = 0,
-                 max_clients: int = MAX_CLIENTS, idle_s: float = CLIENT_IDLE_S):
+                 max_clients: int = MAX_CLIENTS, idle_s: float = CLIENT_IDLE_S, lockstep=None):
         self.renderer = renderer
         self.pose_source = pose_source
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
@@ -90,6 +97,9 @@ class CameraServer:
         self.clients_timed_out = 0
         self.max_clients = max_clients
         self.idle_s = idle_s
+        self.lockstep = lockstep  # the vehicle's SimClock when lockstep is on, else None
+        self._controller: socket.socket | None = None
+        self.lockstep_requests = 0
         self._accept_thread = threading.Thread(target=self._accept_loop, name="sim-camera-accept", daemon=True)
 
     @property
@@ -158,6 +168,10 @@ class CameraServer:
                 with self._conns_lock:
                     self._conns[conn] = time.monotonic()
                 magic, version, op = struct.unpack(REQUEST_FMT, req)
+                if magic == REQUEST_MAGIC and version == VERSION and op == OP_RUN_UNTIL:
+                    if not self._run_until(conn):
+                        return
+                    continue
                 if magic != REQUEST_MAGIC or version != VERSION or op != OP_CAPTURE:
                     self.bad_requests += 1
                     conn.sendall(encode_error(STATUS_BAD_REQUEST,
@@ -174,6 +188,9 @@ class CameraServer:
         except OSError:
             return
         finally:
+            if self._controller is conn:
+                self._controller = None
+                self.lockstep.release()
             with self._conns_lock:
                 self._conns.pop(conn, None)
             try:
@@ -181,10 +198,39 @@ class CameraServer:
             except OSError:
                 pass
 
+    def _run_until(self, conn: socket.socket) -> bool:
+        """A lockstep request: run the clock to the requested sim time, answer with the pose held at.
+
+        False when the connection must close (a malformed request)."""
+        arg = _recv_exact(conn, struct.calcsize(RUN_UNTIL_ARG_FMT))
+        if arg is None:
+            return False
+        (until_s,) = struct.unpack(RUN_UNTIL_ARG_FMT, arg)
+        if not math.isfinite(until_s):
+            self.bad_requests += 1
+            conn.sendall(encode_error(STATUS_BAD_REQUEST, f"bad request: run-until time {until_s!r}"))
+            return False
+        why = None
+        if self.lockstep is None:
+            why = "lockstep is off on this vehicle (start it with --lockstep)"
+        elif self._controller not in (None, conn):
+            why = "another client holds the lockstep clock"
+        if why is not None:
+            conn.sendall(encode_error(STATUS_LOCKSTEP_REFUSED, why))
+            return True
+        self._controller = conn
+        self.lockstep_requests += 1
+        if self.lockstep.run_until(until_s) is None:
+            conn.sendall(encode_error(STATUS_LOCKSTEP_REFUSED, "the vehicle did not reach the requested time"))
+            return True
+        pose = self.pose_source()
+        conn.sendall(struct.pack(RESPONSE_FMT, RESPONSE_MAGIC, VERSION, STATUS_OK, 0, *pose, 0, 0, 0, 0, 0, 0, 0))
+        return True
+
     def stats(self) -> dict:
         return {"frames_served": self.frames_served, "bad_requests": self.bad_requests,
                 "clients_evicted": self.clients_evicted, "clients_timed_out": self.clients_timed_out,
-                "clients": len(self._conns)}
+                "clients": len(self._conns), "lockstep_requests": self.lockstep_requests}
 
     def stop(self) -> None:
         self._stop.set()

@@ -37,6 +37,16 @@ def _speedup(text: str) -> float:
     return value
 
 
+def _positive_s(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"seconds must be a number, got {text!r}") from None
+    if not (value > 0 and math.isfinite(value)):
+        raise argparse.ArgumentTypeError(f"seconds must be > 0, got {value}")
+    return value
+
+
 def _param(text: str) -> tuple[str, float]:
     name, sep, value = text.partition("=")
     try:
@@ -85,13 +95,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="MAVLink 2 signing key: 64 hex digits or a passphrase (SHA-256, as MAVProxy's "
                              "`signing key`); default $HETT_UAV_SIGNING_KEY; the vehicle then signs what it sends")
     parser.add_argument("--signing-key", nargs="?", action=_RefuseKeyOnCommandLine, help=argparse.SUPPRESS)
+    parser.add_argument("--lockstep", action="store_true",
+                        help="let one client hold the clock over the camera endpoint (docs/camera-protocol.md): "
+                             "sim time then advances only as far as it asks; clients that never ask see a "
+                             "free-running vehicle")
+    parser.add_argument("--lockstep-timeout", type=_positive_s, default=None, metavar="WALL_S",
+                        help="wall seconds a lockstep hold lasts without a request before the clock runs "
+                             "free again (default 5)")
     parser.add_argument("--require-signing", action="store_true",
                         help="drop every unsigned or wrongly signed message (telemetry still goes out)")
 
 
 def run(args: argparse.Namespace) -> int:
     from sim_bridge.signing import load_signing_key
-    from sim_bridge.vehicle import SimVehicle, VehicleConfig, VehicleError
+    from sim_bridge.vehicle import LOCKSTEP_TIMEOUT_WALL_S, SimVehicle, VehicleConfig, VehicleError
     from sim_bridge.world import World, parse_start
 
     key = load_signing_key(args.signing_key_file)
@@ -104,7 +121,8 @@ def run(args: argparse.Namespace) -> int:
         speedup=None if math.isinf(args.speedup) else args.speedup, seed=args.seed,
         api_port=args.api_port or None, gcs_port=args.gcs_port or None, tcp_port=args.tcp_port,
         camera_port=None if args.no_camera else args.camera_port, params=dict(args.param), sysid=args.sysid,
-        signing_key=key, require_signing=args.require_signing,
+        signing_key=key, require_signing=args.require_signing, lockstep=args.lockstep,
+        lockstep_timeout_wall_s=args.lockstep_timeout or LOCKSTEP_TIMEOUT_WALL_S,
     )
     vehicle = SimVehicle(cfg)
     done = threading.Event()
@@ -120,7 +138,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         signed = "required" if args.require_signing else "on" if key is not None else "off"
         print(f"sim map {world.name} start {x0:.2f},{y0:.2f},{yaw0:.4f} speedup {args.speedup:g} seed {args.seed} "
-              f"sysid {args.sysid} signing {signed}")
+              f"sysid {args.sysid} signing {signed} lockstep {'on' if args.lockstep else 'off'}")
         for line in vehicle.endpoint_lines:
             print(line)
         print("sim ready", flush=True)

@@ -5,12 +5,20 @@ step is due. Every rate, timeout and timestamp of the vehicle reads `now_s`, so 
 behaves exactly like one at 1x, only K times faster. If the CPU falls behind, the clock does not try
 to catch up by more than `max_lag_wall_s` (sim time simply slows down); `ratio()` reports what was
 achieved.
+
+Lockstep (`lockstep_timeout_wall_s` set): one client may hold the clock. `run_until(t)` lets sim time
+run up to `t` and returns once the vehicle stands still there; the vehicle then waits (serving its
+sockets, stepping nothing) until the next `run_until`. A client that neither asks again nor
+`release`s within `lockstep_timeout_wall_s` of wall time loses its hold: the clock runs free again,
+so a dead or hung client cannot freeze the vehicle (its offboard-loss failsafe then acts).
 """
 
 from __future__ import annotations
 
 import math
+import threading
 import time
+from collections.abc import Callable
 
 from hett_uav.errors import HettError
 
@@ -22,7 +30,8 @@ class ClockError(HettError):
 class SimClock:
     """Stepped sim clock paced against the wall clock (`speedup=None` or `inf`: unpaced)."""
 
-    def __init__(self, speedup: float | None = 1.0, dt_s: float = 0.02, max_lag_wall_s: float = 0.25):
+    def __init__(self, speedup: float | None = 1.0, dt_s: float = 0.02, max_lag_wall_s: float = 0.25,
+                 lockstep_timeout_wall_s: float | None = None):
         if speedup is not None and not (speedup > 0.0):
             raise ClockError(f"speedup must be > 0 (or None for as fast as possible), got {speedup!r}")
         if not (0.0 < dt_s <= 0.1):
@@ -36,6 +45,22 @@ class SimClock:
         self._pace_wall0 = self._wall0
         self._pace_sim0 = 0.0
         self.unix_epoch_s = time.time()
+        if lockstep_timeout_wall_s is not None and not lockstep_timeout_wall_s > 0:
+            raise ClockError(f"lockstep timeout must be > 0 s, got {lockstep_timeout_wall_s!r}")
+        self.lockstep_timeout_wall_s = lockstep_timeout_wall_s
+        self.hold_until_s: float | None = None
+        self.on_grant: Callable[[], None] = lambda: None
+        self.holds = 0
+        self.releases_by_timeout = 0
+        self._ls = threading.Condition()
+        self._grants = 0
+        self._announced = 0
+        self._held_since_wall = math.inf
+
+    @property
+    def lockstep(self) -> bool:
+        """Whether a client may hold this clock (`hett-uav sim --lockstep`)."""
+        return self.lockstep_timeout_wall_s is not None
 
     @property
     def now_s(self) -> float:
@@ -54,6 +79,70 @@ class SimClock:
     def unix_usec(self) -> int:
         """Sim-time Unix clock: the wall time at boot plus sim seconds since boot."""
         return int((self.unix_epoch_s + self._now_s) * 1e6)
+
+    # ------------------------------------------------------------------ lockstep
+    def blocked(self) -> bool:
+        """True while a lockstep hold forbids the next step."""
+        until = self.hold_until_s
+        return until is not None and self._now_s + self.dt_s > until + 1e-9
+
+    def run_until(self, until_s: float, timeout_wall_s: float = 30.0) -> float | None:
+        """Hold the clock at the last step <= `until_s`; wait until the vehicle stands there.
+
+        Returns the sim time held at, or None if the vehicle did not get there in `timeout_wall_s`."""
+        with self._ls:
+            self._grants += 1
+            gen = self._grants
+            self.hold_until_s = float(until_s)
+        self.on_grant()
+        deadline = time.monotonic() + timeout_wall_s
+        with self._ls:
+            while self._announced < gen:
+                left = deadline - time.monotonic()
+                if left <= 0 or self.hold_until_s is None:
+                    return None
+                self._ls.wait(left)
+            return self._now_s
+
+    def release(self) -> None:
+        """End the hold: the clock runs free (paced at `speedup`)."""
+        with self._ls:
+            self.hold_until_s = None
+            self._ls.notify_all()
+        self.on_grant()
+
+    def hold_pending(self) -> bool:
+        """A hold the vehicle has reached but not yet announced (it sends its marker, then `announce`s)."""
+        return self.blocked() and self._announced < self._grants
+
+    def announce(self) -> None:
+        """Called by the vehicle loop once it stands still at the hold and has sent what was due."""
+        with self._ls:
+            self._announced = self._grants
+            self.holds += 1
+            self._held_since_wall = time.monotonic()
+            self._ls.notify_all()
+
+    def hold_expired(self) -> bool:
+        """A hold older than the lockstep timeout (the client is gone or hung): release it; True if so."""
+        if self.hold_until_s is None or self.lockstep_timeout_wall_s is None:
+            return False
+        if time.monotonic() - self._held_since_wall <= self.lockstep_timeout_wall_s:
+            return False
+        self.releases_by_timeout += 1
+        self.release()
+        return True
+
+    def hold_wait_wall_s(self) -> float:
+        """Wall seconds the vehicle may wait in the current hold before `hold_expired`."""
+        if self.lockstep_timeout_wall_s is None:
+            return 0.05
+        return max(0.0, self._held_since_wall + self.lockstep_timeout_wall_s - time.monotonic())
+
+    def resume_pacing(self) -> None:
+        """Pace from now on after a hold, without resetting `ratio()`'s origin."""
+        self._pace_wall0 = time.monotonic()
+        self._pace_sim0 = self._now_s
 
     def restart_pacing(self) -> None:
         """Pace from now on (call when a loop starts, so set-up time is not counted as lag)."""

@@ -16,6 +16,7 @@ from __future__ import annotations
 import math
 import os
 import selectors
+import socket
 import threading
 import time
 from dataclasses import dataclass, field
@@ -48,6 +49,9 @@ UNSIGNED_ALLOWED = {109, 166}  # RADIO_STATUS, RADIO
 MAX_FRAMES_PER_STEP = 256
 MAX_COORD_LOCAL_M = 1.0e5
 MAX_SPEED_M_S = 100.0
+#: Wall seconds a lockstep hold lasts without a word from its client before the clock runs free.
+LOCKSTEP_TIMEOUT_WALL_S = 5.0
+_WAKE = object()
 
 
 class BadInput(ValueError):
@@ -80,6 +84,8 @@ class VehicleConfig:
     params: dict[str, float] = field(default_factory=dict)
     signing_key: bytes | None = field(default=None, repr=False)
     require_signing: bool = False
+    lockstep: bool = False
+    lockstep_timeout_wall_s: float = LOCKSTEP_TIMEOUT_WALL_S
 
 
 class SimVehicle:
@@ -98,7 +104,8 @@ class SimVehicle:
         if not 1 <= config.sysid <= 250:
             raise VehicleError(f"sysid must be in 1..250, got {config.sysid}")
         self.params = ParamStore({**config.params, "MAV_SYS_ID": config.sysid})
-        self.clock = SimClock(config.speedup, config.dt_s)
+        self.clock = SimClock(config.speedup, config.dt_s,
+                              lockstep_timeout_wall_s=config.lockstep_timeout_wall_s if config.lockstep else None)
         self.commander = Commander(w, self.params, x0, y0, config.start_yaw_rad, seed=config.seed)
         self.sysid = config.sysid
         self.protocol = MissionProtocol(self.commander.mission, self.commander.mission_changed_by_upload,
@@ -124,6 +131,8 @@ class SimVehicle:
         self._rx_budget: dict[int, int] = {}
         self._throttled: list[Link] = []
         self._link_kw = dict(signing_key=config.signing_key, counters=self.rx_counters)
+        self._wake_r: socket.socket | None = None
+        self._wake_w: socket.socket | None = None
 
     # ------------------------------------------------------------------ lifecycle
     def open(self) -> None:
@@ -132,6 +141,11 @@ class SimVehicle:
             return
         c = self.config
         self._sel = selectors.DefaultSelector()
+        self._wake_r, self._wake_w = socket.socketpair()
+        self._wake_r.setblocking(False)
+        self._wake_w.setblocking(False)
+        self._sel.register(self._wake_r, selectors.EVENT_READ, _WAKE)
+        self.clock.on_grant = self._wake
         try:
             if c.api_port is not None:
                 self._add_udp("api", "onboard", c.api_bind_port, c.api_port)
@@ -143,7 +157,8 @@ class SimVehicle:
                 self.endpoints["tcp"] = self.tcp.local_address
                 self.endpoint_lines.append(self.tcp.describe())
             if c.camera_port is not None:
-                self.camera = CameraServer(c.world.renderer(), self.true_pose, c.host, c.camera_port)
+                self.camera = CameraServer(c.world.renderer(), self.true_pose, c.host, c.camera_port,
+                                           lockstep=self.clock if self.clock.lockstep else None)
                 self.endpoints["camera"] = self.camera.local_address
                 self.endpoint_lines.append(self.camera.describe())
         except OSError as exc:
@@ -192,6 +207,18 @@ class SimVehicle:
         if self._sel is not None:
             self._sel.close()
             self._sel = None
+        for sock in (self._wake_r, self._wake_w):
+            if sock is not None:
+                sock.close()
+        self._wake_r = self._wake_w = None
+
+    def _wake(self) -> None:
+        """Wake the loop from another thread (a lockstep grant or release)."""
+        try:
+            if self._wake_w is not None:
+                self._wake_w.send(b"w")
+        except OSError:
+            pass  # the pipe is full: the loop is awake anyway
 
     def __enter__(self) -> "SimVehicle":
         return self.start()
@@ -213,9 +240,15 @@ class SimVehicle:
     # ------------------------------------------------------------------ loop
     def _loop(self) -> None:
         self.clock.restart_pacing()
+        clock = self.clock
         try:
             while not self._stop.is_set():
-                due = self.clock.wall_due()
+                if clock.blocked():
+                    self._hold()
+                    if not clock.blocked():
+                        clock.resume_pacing()
+                    continue
+                due = clock.wall_due()
                 while True:
                     timeout = due - time.monotonic()
                     self._poll(max(timeout, 0.0))
@@ -226,11 +259,32 @@ class SimVehicle:
             self.error = exc
             raise
 
+    def _hold(self) -> None:
+        """Stand still in a lockstep hold: announce it once, serve sockets, give up after the timeout."""
+        clock = self.clock
+        if clock.hold_pending():
+            with self.lock:
+                for link in self.links:
+                    link.send(T.build(T.SYSTEM_TIME, link.mav, self.commander, None, clock))
+            clock.announce()
+        self._poll(min(clock.hold_wait_wall_s(), 0.5))
+        if clock.hold_expired():
+            with self.lock:
+                self.commander.say(SEV_WARNING, f"Lockstep client silent for {clock.lockstep_timeout_wall_s:g} s "
+                                                "(wall): clock runs free")
+
     def _poll(self, timeout_s: float) -> None:
         if self._sel is None:
             return
         for key, _ in self._sel.select(timeout_s):
             obj = key.fileobj
+            if key.data is _WAKE:
+                try:
+                    while obj.recv(4096):
+                        pass
+                except OSError:
+                    pass
+                continue
             if obj is self.tcp:
                 client = self.tcp.accept(sum(1 for ln in self.links if not isinstance(ln, UdpLink)))
                 if client is not None:

@@ -1,0 +1,99 @@
+"""Lockstep: a client holds the vehicle's clock over the camera endpoint; everyone else sees it free-running."""
+
+from __future__ import annotations
+
+import socket
+import struct
+import time
+
+import pytest
+
+from hett_uav import wire
+from hett_uav.onboard.camera import CameraClient
+from hett_uav.onboard.lockstep import LockstepClient, LockstepError
+
+pytestmark = pytest.mark.mavlink
+
+
+def _wait_sim_time(v, at_least_s: float, timeout_s: float = 5.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while v.clock.now_s < at_least_s:
+        assert time.monotonic() < deadline, f"sim time stuck at {v.clock.now_s} (wanted {at_least_s})"
+        time.sleep(0.005)
+
+
+def test_run_until_holds_the_clock_and_the_frame_is_taken_there(make_vehicle):
+    v, g = make_vehicle(speedup=None, camera=True, lockstep=True)
+    ls = LockstepClient(*v.endpoints["camera"])
+    try:
+        t0 = ls.run_until(0.0)
+        time.sleep(0.2)  # unpaced: free, the vehicle would run hundreds of steps in this time
+        assert v.clock.now_s == t0
+        t1 = ls.run_until(t0 + 1.0)
+        assert t1 == pytest.approx(t0 + 1.0, abs=1e-6) and v.clock.now_s == t1
+        assert ls.run_until(t1 + 0.03) == pytest.approx(t1 + 0.02, abs=1e-6)  # the last step <= the request
+        with CameraClient(*v.endpoints["camera"]) as cam:
+            f1, f2 = cam.capture(5.0), cam.capture(5.0)
+        assert f1.capture_time_s == f2.capture_time_s == v.clock.now_s
+        # the vehicle marks every hold with a SYSTEM_TIME sent after that step's telemetry
+        m = g.wait("SYSTEM_TIME", lambda m: m.time_boot_ms >= int(t1 * 1000) - 1, 5)
+        assert m is not None
+    finally:
+        ls.close()
+    _wait_sim_time(v, v.clock.now_s + 5.0)  # the connection closed: the clock runs free again
+
+
+def test_a_silent_lockstep_client_loses_its_hold_after_the_timeout(make_vehicle):
+    v, g = make_vehicle(speedup=None, camera=True, lockstep=True, lockstep_timeout_wall_s=0.5)
+    ls = LockstepClient(*v.endpoints["camera"])
+    try:
+        held = ls.run_until(0.5)
+        time.sleep(0.2)
+        assert v.clock.now_s == held
+        _wait_sim_time(v, held + 5.0, timeout_s=5.0)  # silent for 0.5 s wall: free again
+        assert v.clock.releases_by_timeout == 1
+        g.wait_text("Lockstep client silent", 5.0)
+        assert ls.run_until(v.clock.now_s + 1.0) > held  # asking again takes the hold back
+    finally:
+        ls.close()
+
+
+def test_without_lockstep_the_vehicle_refuses_and_keeps_the_connection(make_vehicle):
+    v, _g = make_vehicle(speedup=20.0, camera=True)
+    ls = LockstepClient(*v.endpoints["camera"])
+    try:
+        with pytest.raises(LockstepError, match="lockstep is off"):
+            ls.run_until(1.0)
+        t = v.clock.now_s
+        _wait_sim_time(v, t + 1.0)
+        with pytest.raises(LockstepError, match="lockstep is off"):
+            ls.run_until(1.0)  # the same connection still answers
+    finally:
+        ls.close()
+
+
+def test_one_controller_at_a_time_and_bad_times_are_refused(make_vehicle):
+    v, _g = make_vehicle(speedup=None, camera=True, lockstep=True)
+    a, b = LockstepClient(*v.endpoints["camera"]), LockstepClient(*v.endpoints["camera"])
+    try:
+        held = a.run_until(0.2)
+        with pytest.raises(LockstepError, match="another client"):
+            b.run_until(10.0)
+        assert v.clock.now_s == held
+        raw = socket.create_connection(v.endpoints["camera"], timeout=5)
+        raw.sendall(struct.pack(wire.CAMERA_REQUEST_FMT, wire.CAMERA_REQUEST_MAGIC, wire.CAMERA_VERSION,
+                                wire.CAMERA_OP_RUN_UNTIL) + struct.pack("<d", float("nan")))
+        head = raw.recv(wire.CAMERA_RESPONSE_SIZE)
+        assert struct.unpack(wire.CAMERA_RESPONSE_FMT, head)[2] == wire.CAMERA_STATUS_BAD_REQUEST
+        raw.close()
+    finally:
+        a.close()
+        b.close()
+
+
+def test_a_stock_client_sees_a_free_running_lockstep_vehicle(make_vehicle):
+    """Nobody asks for lockstep: telemetry flows and sim time advances as without --lockstep."""
+    v, g = make_vehicle(speedup=20.0, camera=True, lockstep=True)
+    first = g.wait("GLOBAL_POSITION_INT", None, 5).time_boot_ms
+    later = g.wait("GLOBAL_POSITION_INT", lambda m: m.time_boot_ms > first + 2000, 5)
+    assert later is not None and v.clock.holds == 0

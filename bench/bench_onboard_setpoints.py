@@ -75,7 +75,7 @@ def main() -> None:
 
     policy = None
     if not args.no_network:
-        from hett_uav.policy.frame import NavFrame
+        from hett_uav.citynav.navmap import NavFrame
         from hett_uav.policy.model import HettConfig, HettModel
         from hett_uav.policy.text import Vocabulary
         from hett_uav.policy.policy import Policy, PolicyConfig

@@ -17,7 +17,7 @@ import time
 import numpy as np
 import torch
 
-from hett_uav.policy.frame import NavFrame
+from hett_uav.citynav.navmap import NavFrame
 from hett_uav.policy.model import HettConfig, HettModel, HettTargets, make_batch
 from hett_uav.policy.policy import Policy, PolicyBatch, PolicyConfig
 from hett_uav.policy.text import Vocabulary

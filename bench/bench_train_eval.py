@@ -31,16 +31,17 @@ def main() -> int:
 
     from hett_uav.citynav.cache import ensure_data
     from hett_uav.policy.baselines import BaselineConfig, MGPAgent, build_baseline
-    from hett_uav.policy.evaluate import HettAgent, World, run_episodes, select
+    from hett_uav.citynav.tasks import Benchmark, select
+    from hett_uav.policy.evaluate import HettAgent, run_episodes
     from hett_uav.policy.policy import PolicyBatch, PolicyConfig
     from hett_uav.policy.text import Vocabulary
     from hett_uav.policy.train import Trainer, TrainConfig
 
     torch.set_num_threads(args.threads)
-    world = World(ensure_data(args.data))
+    bench = Benchmark(ensure_data(args.data))
     cfg = TrainConfig(out="/tmp/hett-bench-run", iterations=1, episodes_per_iter=args.episodes, steps_per_iter=0,
                       val_episodes=4, progress=False)
-    tr = Trainer(cfg, world=world)
+    tr = Trainer(cfg, bench=bench)
     print(f"torch threads {torch.get_num_threads()}, HETT default config, {tr.model.num_params() / 1e6:.2f} M parameters")
     ids = tr.iteration_tasks(0)
 
@@ -70,18 +71,18 @@ def main() -> int:
     print(f"goal warm-up (batch {cfg.goal_warmup_batch}): {args.steps / dt:.2f} steps/s, "
           f"{args.steps * cfg.goal_warmup_batch / dt:.0f} samples/s")
 
-    tasks = select(world.tasks("val_unseen"), args.episodes, seed=0)
+    tasks = select(bench.tasks("val_unseen"), args.episodes, seed=0)
     for batch in (16, 1):
         agent = HettAgent(PolicyBatch(tr.model, PolicyConfig(stop_threshold=1.0)))
         t = time.perf_counter()
-        res = run_episodes(agent, world, tasks, batch_size=batch)
+        res = run_episodes(agent, bench, tasks, batch_size=batch)
         dt = time.perf_counter() - t
         decisions = sum(len(r["predictions"]) for r in res)
         print(f"HETT evaluation, batch {batch:>2}: {len(tasks) / dt:.2f} episodes/s "
               f"({decisions / dt:.1f} decisions/s, 21 decisions an episode at most)")
     mgp = build_baseline(BaselineConfig(kind="mgp"), Vocabulary.build([t.instruction for t in tasks]))
     t = time.perf_counter()
-    run_episodes(MGPAgent(mgp), world, tasks, batch_size=16)
+    run_episodes(MGPAgent(mgp), bench, tasks, batch_size=16)
     dt = time.perf_counter() - t
     print(f"MGP evaluation, batch 16: {len(tasks) / dt:.2f} episodes/s")
     return 0

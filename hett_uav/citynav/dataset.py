@@ -201,5 +201,6 @@ class CityNavDataset:
         return b.ground_level_m if b is not None else self.raster(map_name).ground_level_m
 
     def nav_frame(self, map_name: str) -> NavFrame:
-        """The map's 410 m navigation frame, anchored at the raster's (x_min, y_max)."""
-        return NavFrame.for_raster(self.raster(map_name))
+        """The map's 410 m navigation frame, anchored at the raster's (x_min, y_max), at its ground level."""
+        r = self.raster(map_name)
+        return NavFrame(float(r.x_min), float(r.y_max), float(self.ground_level(map_name)))

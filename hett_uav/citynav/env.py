@@ -107,7 +107,7 @@ class CityNavEnv:
         landmarks = self.dataset.landmarks_for(ep)
         self._landmark_polys = [np.asarray(o.contour, dtype=np.float64).reshape(-1, 2) for o in landmarks]
         if self.use_nav_map:
-            self.nav_map = NavigationMap(self.dataset.nav_frame(ep.map_name), ground, self._landmark_polys)
+            self.nav_map = NavigationMap(self.dataset.nav_frame(ep.map_name), self._landmark_polys)
             self.nav_map.update(self.pose)
         return self._obs(), self._info(left_map=False)
 

@@ -17,7 +17,8 @@ import math
 import numpy as np
 
 from hett_uav.citynav.formats import Episode
-from hett_uav.citynav.teacher import MAX_TEACHER_ACTIONS, Pose, teacher_rollout
+from hett_uav.citynav.geo import Pose
+from hett_uav.citynav.teacher import MAX_TEACHER_ACTIONS, teacher_rollout
 
 FLY_ALT_AGL_M = 50.0
 STEP_M = 5.0

@@ -18,6 +18,9 @@ from pyproj import Transformer
 
 from hett_uav.errors import FormatError
 
+#: An agent's pose: (x, y, z, yaw_rad) in xy_map, z absolute, yaw CCW from east wrapped to (-pi, pi].
+Pose = tuple[float, float, float, float]
+
 #: Default anchors near the two surveyed cities (SensatUrban: Birmingham and Cambridge, UK).
 DEFAULT_ANCHORS = {
     "birmingham": (52.4775, -1.9020, 0.0),

@@ -18,10 +18,8 @@ from typing import Sequence
 
 import numpy as np
 
-from hett_uav.citynav.geo import wrap_pi
+from hett_uav.citynav.geo import Pose, wrap_pi
 from hett_uav.citynav.navmap import NavFrame
-
-Pose = tuple[float, float, float, float]
 
 FORWARD_M = 5.0
 TURN_RAD = math.pi / 6.0
@@ -192,6 +190,6 @@ class HettLabels:
 def hett_labels(pose: Pose, goal_xy: Sequence[float], frame: NavFrame, cells: int = GRID_CELLS) -> HettLabels:
     """All HETT labels of a pose for a goal; the goal is normalised in the map's 410 m frame (u east, v south)."""
     s, c = relative_heading_sincos(pose, goal_xy)
-    u, v = frame.xy_to_uv(goal_xy[0], goal_xy[1])
+    u, v = frame.xy_to_unit(goal_xy[0], goal_xy[1])
     u, v = float(u), float(v)
     return HettLabels(progress_label(pose[:2], goal_xy), s, c, u, v, grid_cell((u, v), cells))

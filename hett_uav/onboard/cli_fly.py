@@ -268,7 +268,7 @@ def run(args) -> int:
     from hett_uav.onboard.agent import Agent, AgentConfig
     from hett_uav.onboard.logs import FlightLogs, draw_flight_png
     from hett_uav.onboard.safety import SafetyLimits
-    from hett_uav.policy.frame import NavFrame
+    from hett_uav.citynav.navmap import NavFrame
 
     if args.instruction is None and args.episode is None:
         raise HettError("pass --instruction \"...\" (or --episode SPLIT:N)")

@@ -37,12 +37,12 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from hett_uav.citynav.navmap import NavFrame as MapFrame
 from hett_uav.citynav.navmap import NavigationMap, landmark_map
 from hett_uav.citynav.teacher import Action, apply_action, teacher_action, teacher_rollout
 from hett_uav.errors import HettError
 from hett_uav.io import write_bytes, write_json
-from hett_uav.policy.evaluate import Step, Task, World, better_validation, evaluate, select
+from hett_uav.citynav.tasks import Benchmark, Step, Task, select
+from hett_uav.policy.evaluate import better_validation, evaluate
 from hett_uav.citynav.geo import wrap_pi
 from hett_uav.policy.text import HashedTextEncoder, Vocabulary
 
@@ -340,7 +340,7 @@ def small_view(obs) -> np.ndarray:
 
 def nav_maps_along(task: Task, poses: Sequence[Sequence[float]]) -> np.ndarray:
     """(T, 3, 120, 120) uint8 navigation maps (view, explored, landmark) after each pose, 2 x 2 max-pooled."""
-    nm = NavigationMap(MapFrame(task.frame.x_min, task.frame.y_max), task.ground_level_m, task.landmarks)
+    nm = NavigationMap(task.frame, task.landmarks)
     out = []
     for p in poses:
         nm.update(p)
@@ -409,7 +409,7 @@ class MGPAgent:
 
     def reset(self, tasks: Sequence[Task]) -> None:
         self._tasks = list(tasks)
-        self._maps = [NavigationMap(MapFrame(t.frame.x_min, t.frame.y_max), t.ground_level_m, t.landmarks)
+        self._maps = [NavigationMap(t.frame, t.landmarks)
                       for t in tasks]
         self._n = [0] * len(tasks)
 
@@ -488,16 +488,16 @@ class _Seq:
 class BaselineTrainer:
     """DAgger for the learned baselines; mirrors `train.Trainer` at a smaller scale."""
 
-    def __init__(self, cfg: BaselineTrainConfig, world: World | None = None, train_tasks=None, val_tasks=None):
+    def __init__(self, cfg: BaselineTrainConfig, bench: Benchmark | None = None, train_tasks=None, val_tasks=None):
         self.cfg = cfg
-        if world is None:
+        if bench is None:
             from hett_uav.citynav.cache import ensure_data
 
-            world = World(ensure_data(cfg.data), refined=cfg.refined)
-        self.world = world
-        self.train_tasks = train_tasks if train_tasks is not None else world.tasks("train_seen")
+            bench = Benchmark(ensure_data(cfg.data), refined=cfg.refined)
+        self.bench = bench
+        self.train_tasks = train_tasks if train_tasks is not None else bench.tasks("train_seen")
         self.val_tasks = val_tasks if val_tasks is not None else select(
-            world.tasks(cfg.val_split), cfg.val_episodes or None, seed=cfg.seed)
+            bench.tasks(cfg.val_split), cfg.val_episodes or None, seed=cfg.seed)
         torch.manual_seed(cfg.seed)
         vocab = Vocabulary.build(t.instruction for t in self.train_tasks)
         self.model = build_baseline(BaselineConfig(kind=cfg.kind, **cfg.model), vocab)
@@ -508,7 +508,7 @@ class BaselineTrainer:
 
     # rollouts --------------------------------------------------------------------------------------
     def _views(self, task: Task, poses) -> np.ndarray:
-        r = self.world.renderer(task.map_name)
+        r = self.bench.renderer(task.map_name)
         return np.stack([small_view(r.render(*p)) for p in poses]).astype(np.float16)
 
     def teacher_seq(self, ti: int) -> _Seq:
@@ -537,7 +537,7 @@ class BaselineTrainer:
         limit = self.cfg.max_train_actions
         if self.cfg.kind != "mgp":
             agent.max_calls = limit
-        results = run_episodes(agent, self.world, tasks, batch_size=16)
+        results = run_episodes(agent, self.bench, tasks, batch_size=16)
         self.model.train()
         out = []
         for ti, task, res in zip(ids, tasks, results):
@@ -614,7 +614,7 @@ class BaselineTrainer:
             for t in tasks:
                 polys, g = shifted_goal_sample(t, rng)
                 a = np.zeros((3, MGP_INPUT_PX, MGP_INPUT_PX), np.float32)
-                lm = landmark_map(polys, MapFrame(t.frame.x_min, t.frame.y_max))
+                lm = landmark_map(polys, t.frame.with_size_px(MAP_PX))
                 a[2] = lm.reshape(MGP_INPUT_PX, 2, MGP_INPUT_PX, 2).max(axis=(1, 3)) > 0.5
                 maps.append(a)
                 goals.append(g)
@@ -628,7 +628,7 @@ class BaselineTrainer:
         return losses
 
     def validate(self) -> dict:
-        rep = evaluate(make_agent(self.cfg.kind, self.model), self.world, self.val_tasks, self.cfg.val_split)
+        rep = evaluate(make_agent(self.cfg.kind, self.model), self.bench, self.val_tasks, self.cfg.val_split)
         self.model.train()
         return rep["summary"]["all"]
 

@@ -73,7 +73,8 @@ def load_agent(kind: str, checkpoint: str | None, device: str = "cpu", seed: int
 def run(args) -> int:
     from hett_uav.citynav.cache import ensure_data
     from hett_uav.citynav.layout import SPLITS
-    from hett_uav.policy.evaluate import EvalError, World, evaluate, select, write_report
+    from hett_uav.citynav.tasks import Benchmark, select
+    from hett_uav.policy.evaluate import EvalError, evaluate, write_report
 
     if args.split not in SPLITS:
         raise EvalError(f"unknown split {args.split!r}; expected one of {', '.join(SPLITS)}")
@@ -85,8 +86,8 @@ def run(args) -> int:
         torch.set_num_threads(args.threads)
     agent, loaded = load_agent(args.agent, args.checkpoint, args.device, args.seed, args.stop_threshold)
     root = ensure_data(args.data)
-    world = World(root, refined=not args.original)
-    tasks = select(world.tasks(args.split), args.episodes, seed=args.seed)
+    bench = Benchmark(root, refined=not args.original)
+    tasks = select(bench.tasks(args.split), args.episodes, seed=args.seed)
     if not tasks:
         raise EvalError(f"split {args.split!r} of {root} has no episodes")
     rank, world_size = 0, 1
@@ -98,7 +99,7 @@ def run(args) -> int:
     meta = {"data_root": label, "refined": not args.original, "episodes_requested": args.episodes,
             "seed": args.seed, "world_size": world_size, **loaded}
     try:
-        report = evaluate(agent, world, tasks, args.split, args.batch_size, progress=not args.no_progress and rank == 0,
+        report = evaluate(agent, bench, tasks, args.split, args.batch_size, progress=not args.no_progress and rank == 0,
                           meta=meta, rank=rank, world_size=world_size)
     finally:
         if world_size > 1:

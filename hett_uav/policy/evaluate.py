@@ -1,11 +1,11 @@
 """Batched evaluation of an agent on a CityNav split: every episode's trajectory, predictions and metrics.
 
-    world = World(root, refined=True)
-    tasks = world.tasks("val_unseen")
-    report = evaluate(HettAgent(policy_batch), world, tasks, split="val_unseen")
+    bench = Benchmark(root, refined=True)
+    tasks = bench.tasks("val_unseen")
+    report = evaluate(HettAgent(policy_batch), bench, tasks, split="val_unseen")
     write_report("eval.json", report)
 
-An agent is anything with `reset(tasks)` and `act(observations, poses) -> list[Step]` (see `Agent`): it
+An agent is a `citynav.tasks.NavAgent` (`reset(tasks)`, `act(observations, poses) -> list[Step]`): it
 is driven over a batch of episodes in lock step, one call per macro-step for the whole batch, so the
 network of a learned agent runs once per step for all of them. The HETT rows are driven by
 `hett_uav.policy.policy.PolicyBatch`, the same object `Policy` (the onboard agent's) wraps, so the
@@ -19,29 +19,22 @@ distance), per split and per difficulty where the difficulty files exist.
 from __future__ import annotations
 
 import math
-import random
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Protocol, Sequence
+from typing import Any, Sequence
 
 import numpy as np
 
-from hett_uav.citynav.episodes import fly_altitude, reference_path
-from hett_uav.citynav.formats import Episode
-from hett_uav.citynav.geo import wrap_pi
-from hett_uav.citynav.layout import DIFFICULTIES, SPLITS
-from hett_uav.errors import DataRootError, HettError
+from hett_uav.citynav.geo import Pose, wrap_pi
+from hett_uav.citynav.layout import DIFFICULTIES
+from hett_uav.citynav.tasks import Benchmark, NavAgent, Step, Task
+from hett_uav.errors import HettError
 from hett_uav.io import write_json
-from hett_uav.policy.frame import NavFrame
 
 LOG_STEP_M = 5.0
 REPORT_KIND = "hett-eval"
 REPORT_VERSION = 1
 AGENTS = ("hett", "mgp", "seq2seq", "cma", "random", "oracle", "human")
-
-Pose = tuple[float, float, float, float]
-Polygon = list[tuple[float, float]]
 
 
 class EvalError(HettError):
@@ -49,153 +42,7 @@ class EvalError(HettError):
 
 
 # ---------------------------------------------------------------------------------------------------
-# episodes and the world they live in
-
-
-@dataclass
-class Task:
-    """One episode with what an agent may know at its start: instruction, named landmarks, frame."""
-
-    episode: Episode
-    map_name: str
-    instruction: str
-    landmarks: list[Polygon]
-    frame: NavFrame
-    start: Pose
-    target_xy: tuple[float, float]
-    difficulty: str | None = None
-
-    @property
-    def episode_id(self) -> str:
-        m, o, d = self.episode.episode_id
-        return f"{m}/{o}/{d}"
-
-    @property
-    def ground_level_m(self) -> float:
-        return self.frame.ground_level_m
-
-    def reference_path(self) -> list[tuple[float, float, float]]:
-        """The demonstration as the teacher follows it (start, 5 m strides, final marker) at ground + 50 m."""
-        return reference_path(self.episode, ground_level_m=self.ground_level_m)
-
-
-def make_task(episode: Episode, landmarks: Sequence[Sequence[Sequence[float]]], x_min: float, y_max: float,
-              ground_level_m: float, difficulty: str | None = None) -> Task:
-    """A Task from an episode, its landmark polygons (xy_map) and the map's anchor and ground level."""
-    x, y, _, yaw = episode.start_pose()
-    polys = [[(float(p[0]), float(p[1])) for p in poly] for poly in landmarks if len(poly) >= 3]
-    return Task(episode, episode.map_name, episode.instruction, polys,
-                NavFrame(float(x_min), float(y_max), float(ground_level_m)),
-                (x, y, fly_altitude(ground_level_m), yaw), episode.target_xy, difficulty)
-
-
-def _polygon_of(obj: Any) -> list:
-    contour = getattr(obj, "contour", obj)
-    return [list(p[:2]) for p in contour]
-
-
-class World:
-    """A data root's episodes as Tasks (landmarks matched as the released code does) and a renderer per map.
-
-    Backed by `hett_uav.citynav.dataset.CityNavDataset`; `from_parts` builds an in-memory world for tests.
-    """
-
-    def __init__(self, root: str | Path | None, refined: bool = True, max_cached_maps: int = 16):
-        self.refined = refined
-        self._tasks: dict[str, list[Task]] = {}
-        self._rasters: dict[str, Any] = {}
-        self._renderers: dict[str, Any] = {}
-        self.dataset = None
-        if root is not None:
-            from hett_uav.citynav.dataset import CityNavDataset
-
-            self.dataset = CityNavDataset(root, refined=refined, max_cached_maps=max_cached_maps)
-
-    @classmethod
-    def from_parts(cls, rasters: dict, tasks: dict[str, list[Task]]) -> "World":
-        """An in-memory world (tests, benches): rasters by map name and tasks by split."""
-        w = cls(None)
-        w._rasters = dict(rasters)
-        w._tasks = {k: list(v) for k, v in tasks.items()}
-        return w
-
-    @property
-    def root(self) -> Path | None:
-        return None if self.dataset is None else self.dataset.root.path
-
-    def raster(self, map_name: str):
-        if self.dataset is not None:
-            return self.dataset.raster(map_name)
-        if map_name not in self._rasters:
-            raise EvalError(f"map {map_name!r} is not in this world (maps: {', '.join(sorted(self._rasters))})")
-        return self._rasters[map_name]
-
-    def renderer(self, map_name: str):
-        if self.dataset is not None:
-            return self.dataset.renderer(map_name)
-        if map_name not in self._renderers:
-            from hett_uav.citynav.render import Renderer
-
-            self._renderers[map_name] = Renderer(self.raster(map_name))
-        return self._renderers[map_name]
-
-    def tasks(self, split: str) -> list[Task]:
-        """Every episode of `split` as a Task, grouped by map (the renderer cache then rarely misses)."""
-        if split not in SPLITS:
-            raise EvalError(f"unknown split {split!r}; expected one of {', '.join(SPLITS)}")
-        if split in self._tasks:
-            return self._tasks[split]
-        if self.dataset is None:
-            raise EvalError(f"split {split!r} is not in this in-memory world (splits: {', '.join(self._tasks)})")
-        ds = self.dataset
-        if not ds.has_split(split):
-            raise DataRootError(f"split {split!r} has no episode file {ds.episodes_path(split)}")
-        episodes = sorted(ds.episodes(split), key=lambda e: e.map_name)
-        tasks = []
-        for ep in episodes:
-            fr = ds.nav_frame(ep.map_name)
-            polys = [_polygon_of(o) for o in ds.landmarks_for(ep)]
-            if not ep.instruction:
-                ep.descriptions = [ds.instruction(ep)]
-            tasks.append(make_task(ep, polys, fr.x_min, fr.y_max, ds.ground_level(ep.map_name), ds.difficulty_of(ep)))
-        self._tasks[split] = tasks
-        return tasks
-
-
-def select(tasks: Sequence[Task], limit: int | None = None, seed: int = 0) -> list[Task]:
-    """A reproducible subset: all tasks, or `limit` of them drawn without replacement with `seed`, in order."""
-    tasks = list(tasks)
-    if limit is None or limit >= len(tasks):
-        return tasks
-    if limit < 1:
-        raise EvalError(f"episode limit must be positive, got {limit}")
-    idx = sorted(random.Random(seed).sample(range(len(tasks)), limit))
-    return [tasks[i] for i in idx]
-
-
-# ---------------------------------------------------------------------------------------------------
 # agents
-
-
-@dataclass
-class Step:
-    """An agent's answer for one episode: the pose to move to (x, y, z, yaw_rad), stop, and what it predicted."""
-
-    pose: Pose
-    stop: bool
-    info: dict[str, Any] = field(default_factory=dict)
-
-
-class Agent(Protocol):
-    """Batched agent interface the evaluator drives."""
-
-    name: str
-    max_calls: int  # act() calls per episode after which the evaluator ends it
-    needs_observation: bool
-
-    def reset(self, tasks: Sequence[Task]) -> None: ...
-
-    def act(self, observations: Sequence[Any], poses: Sequence[Pose]) -> list[Step]: ...
 
 
 class HettAgent:
@@ -312,7 +159,7 @@ def _diagnostics(episodes: Sequence[dict]) -> dict[str, float]:
 # the evaluation loop
 
 
-def run_episodes(agent: Agent, world: World, tasks: Sequence[Task], batch_size: int = 16,
+def run_episodes(agent: NavAgent, bench: Benchmark, tasks: Sequence[Task], batch_size: int = 16,
                  progress: bool = False, desc: str = "eval") -> list[dict]:
     """Drive `agent` over `tasks` in batches; one result dict per task, in task order."""
     if batch_size < 1:
@@ -326,7 +173,7 @@ def run_episodes(agent: Agent, world: World, tasks: Sequence[Task], batch_size: 
         bar = tqdm(total=len(tasks), desc=desc, unit="ep", leave=False)
     for lo in range(0, len(tasks), batch_size):
         chunk = tasks[lo: lo + batch_size]
-        results.extend(_run_batch(agent, world, chunk))
+        results.extend(_run_batch(agent, bench, chunk))
         if bar is not None:
             bar.update(len(chunk))
     if bar is not None:
@@ -334,7 +181,7 @@ def run_episodes(agent: Agent, world: World, tasks: Sequence[Task], batch_size: 
     return results
 
 
-def _run_batch(agent: Agent, world: World, tasks: list[Task]) -> list[dict]:
+def _run_batch(agent: NavAgent, bench: Benchmark, tasks: list[Task]) -> list[dict]:
     agent.reset(tasks)
     n = len(tasks)
     poses: list[Pose] = [t.start for t in tasks]
@@ -350,7 +197,7 @@ def _run_batch(agent: Agent, world: World, tasks: list[Task]) -> list[dict]:
         obs: list[Any] = [None] * n
         if agent.needs_observation:
             for i in active:
-                obs[i] = world.renderer(tasks[i].map_name).render(*poses[i])
+                obs[i] = bench.renderer(tasks[i].map_name).render(*poses[i])
         steps = agent.act(obs, poses)
         for i in active:
             st = steps[i]
@@ -374,14 +221,14 @@ def _run_batch(agent: Agent, world: World, tasks: list[Task]) -> list[dict]:
     return out
 
 
-def evaluate(agent: Agent, world: World, tasks: Sequence[Task], split: str, batch_size: int = 16,
+def evaluate(agent: NavAgent, bench: Benchmark, tasks: Sequence[Task], split: str, batch_size: int = 16,
              progress: bool = False, meta: dict | None = None, rank: int = 0, world_size: int = 1) -> dict:
     """Evaluate `agent` on `tasks`; with world_size > 1 each rank runs tasks[rank::world_size] and the
     results are gathered (torch.distributed must be initialised). Returns the JSON report."""
     tasks = list(tasks)
     t0 = time.perf_counter()
     mine = tasks[rank::world_size] if world_size > 1 else tasks
-    results = run_episodes(agent, world, mine, batch_size, progress, desc=f"eval {split}")
+    results = run_episodes(agent, bench, mine, batch_size, progress, desc=f"eval {split}")
     if world_size > 1:
         results = gather_results(results, len(tasks), rank, world_size)
     seconds = time.perf_counter() - t0

@@ -2,7 +2,7 @@
 
 Shapes: B batch, T time steps, N instruction tokens, D model width, C visual channels, S history grid
 side (S*S cells), S_L landmark map side. Positions are unit coordinates (u, v) of the 410 m navigation
-frame (see `hett_uav.policy.frame`).
+frame (see `hett_uav.citynav.navmap`).
 
     E   = TextProj(TextEncoder(instruction))            (B, N, D)   with padding mask (B, N)
     L   = MLP(CNN(landmark map))                         (B, D)      filled polygons of named landmarks

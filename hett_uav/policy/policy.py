@@ -39,7 +39,7 @@ import torch
 from hett_uav.citynav.geo import wrap_pi
 from hett_uav.errors import HettError
 from hett_uav.policy.decision import Decision
-from hett_uav.policy.frame import NavFrame, Polygon
+from hett_uav.citynav.navmap import NavFrame, Polygon
 from hett_uav.policy.model import HettModel, preprocess_view
 
 RGB_SHAPE = (224, 224, 3)

@@ -93,22 +93,22 @@ def sample_poses(tasks, n: int, spread_m: float, rng: np.random.Generator) -> li
     return out
 
 
-def pretrain(cfg: PretrainConfig, world=None, log=print) -> dict:
+def pretrain(cfg: PretrainConfig, bench=None, log=print) -> dict:
     """Render views, fit Darknet + a 1x1 head to the colour layout, write the Darknet state. Returns figures."""
     from safetensors.torch import save
 
     from hett_uav.io import write_bytes, write_json
-    from hett_uav.policy.evaluate import World
+    from hett_uav.citynav.tasks import Benchmark
 
     if cfg.threads > 0:
         torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
-    if world is None:
+    if bench is None:
         from hett_uav.citynav.cache import ensure_data
 
-        world = World(ensure_data(cfg.data))
-    tasks = world.tasks("train_seen")
+        bench = Benchmark(ensure_data(cfg.data))
+    tasks = bench.tasks("train_seen")
     if not tasks:
         raise PretrainError("no training episodes to render views around")
     mc = HettConfig(**(cfg.model or {}))
@@ -117,7 +117,7 @@ def pretrain(cfg: PretrainConfig, world=None, log=print) -> dict:
     t0 = time.perf_counter()
     views, targets = [], []
     for map_name, pose in sample_poses(tasks, cfg.views, cfg.spread_m, rng):
-        obs = world.renderer(map_name).render(*pose)
+        obs = bench.renderer(map_name).render(*pose)
         rgb = torch.from_numpy(obs.rgb).unsqueeze(0)
         views.append(preprocess_view(rgb, torch.from_numpy(obs.depth_m).unsqueeze(0)).half())
         targets.append(colour_layout(rgb, cfg.min_pixels).bool())

@@ -44,18 +44,15 @@ import numpy as np
 import torch
 import torch.nn as nn
 
-from hett_uav.citynav.navmap import NavFrame as LabelFrame
+from hett_uav.citynav.geo import Pose, wrap_pi
+from hett_uav.citynav.tasks import Benchmark, Task, select
 from hett_uav.citynav.teacher import hett_labels
 from hett_uav.errors import HettError
-from hett_uav.policy.evaluate import (DEFAULT_THRESHOLDS, HettAgent, Task, World, better_validation, evaluate,
-                                      select, tune_stop_threshold)
 from hett_uav.policy.darknet import calibrate_batch_norm
+from hett_uav.policy.evaluate import DEFAULT_THRESHOLDS, HettAgent, better_validation, evaluate, tune_stop_threshold
 from hett_uav.policy.model import HettBatch, HettConfig, HettModel, HettTargets, preprocess_view
-from hett_uav.citynav.geo import wrap_pi
 from hett_uav.policy.policy import PolicyBatch, PolicyConfig
 from hett_uav.policy.text import Vocabulary
-
-Pose = tuple[float, float, float, float]
 
 
 class TrainError(HettError):
@@ -156,7 +153,7 @@ def teacher_forced_poses(task: Task, spacing_m: float = 50.0, max_states: int = 
 def teacher_labels(task: Task, poses: Sequence[Sequence[float]]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The labels of visited poses: goal (T, 2) unit (u, v) in [0, 1], heading (T, 2) = (sin, cos) of
     the turn to the target, progress (T,) = clip(1 - dist_xy / 100 m, 0, 1)."""
-    frame = LabelFrame(task.frame.x_min, task.frame.y_max)
+    frame = task.frame
     goal = np.zeros((len(poses), 2), np.float32)
     heading = np.zeros((len(poses), 2), np.float32)
     prog = np.zeros(len(poses), np.float32)
@@ -295,7 +292,7 @@ def buffer_from_tensors(tensors: dict[str, torch.Tensor]) -> list[Rollout]:
 class Trainer:
     """One DAgger run. `fit()` does everything; the pieces are public for tests and benches."""
 
-    def __init__(self, config: TrainConfig, world: World | None = None, train_tasks: list[Task] | None = None,
+    def __init__(self, config: TrainConfig, bench: Benchmark | None = None, train_tasks: list[Task] | None = None,
                  val_tasks: list[Task] | None = None, rank: int = 0, world_size: int = 1,
                  device: torch.device | str = "cpu"):
         self.cfg = config
@@ -303,16 +300,16 @@ class Trainer:
         self.device = torch.device(device)
         if config.threads > 0:
             torch.set_num_threads(config.threads)
-        if world is None:
+        if bench is None:
             from hett_uav.citynav.cache import ensure_data
 
-            world = World(ensure_data(config.data), refined=config.refined)
-        self.world = world
-        self.train_tasks = train_tasks if train_tasks is not None else world.tasks("train_seen")
+            bench = Benchmark(ensure_data(config.data), refined=config.refined)
+        self.bench = bench
+        self.train_tasks = train_tasks if train_tasks is not None else bench.tasks("train_seen")
         if not self.train_tasks:
             raise TrainError("no training episodes")
         if val_tasks is None:
-            val_tasks = select(world.tasks(config.val_split), config.val_episodes or None, seed=config.seed)
+            val_tasks = select(bench.tasks(config.val_split), config.val_episodes or None, seed=config.seed)
         self.val_tasks = val_tasks
         self.out = Path(config.out)
         self.buffer: list[Rollout] = []
@@ -453,7 +450,7 @@ class Trainer:
 
     def render_views(self, task: Task, poses: Sequence[Sequence[float]]) -> torch.Tensor:
         """(T, 4, 224, 224) preprocessed RGB-D views of poses (float32, on CPU)."""
-        rend = self.world.renderer(task.map_name)
+        rend = self.bench.renderer(task.map_name)
         obs = [rend.render(*p[:4]) for p in poses]
         rgb = torch.from_numpy(np.stack([o.rgb for o in obs]))
         depth = torch.from_numpy(np.stack([o.depth_m for o in obs]))
@@ -533,7 +530,7 @@ class Trainer:
                 ran = [i for i in active if moves[i] < pcfg.max_steps]
                 obs = [None] * n
                 for i in ran:
-                    obs[i] = self.world.renderer(tasks[i].map_name).render(*poses[i])
+                    obs[i] = self.bench.renderer(tasks[i].map_name).render(*poses[i])
                 captured.clear()
                 decisions = pb.step(obs, poses)
                 if ran and self.cfg.freeze_visual:
@@ -724,7 +721,7 @@ class Trainer:
         pcfg = PolicyConfig(**{**self.policy_config.to_dict(), "stop_threshold": 1.0})
         agent = HettAgent(PolicyBatch(self.model, pcfg, self.device))
         with self._ema_applied():
-            report = evaluate(agent, self.world, self.val_tasks, self.cfg.val_split, self.cfg.eval_batch,
+            report = evaluate(agent, self.bench, self.val_tasks, self.cfg.val_split, self.cfg.eval_batch,
                               progress=self.cfg.progress and self.rank == 0, rank=self.rank,
                               world_size=self.world_size)
         self.model.train()

@@ -135,7 +135,7 @@ def test_hett_labels():
     assert (s, c) == pytest.approx((1.0, 0.0))
     s, c = relative_heading_sincos((0, 0, 50, math.pi / 2), (10, 0))  # facing north, goal east: to the right
     assert (s, c) == pytest.approx((-1.0, 0.0), abs=1e-12)
-    frame = NavFrame(x_min=100.0, y_max=500.0)
+    frame = NavFrame(x_min=100.0, y_max=500.0, ground_level_m=0.0)
     lab = hett_labels((150.0, 300.0, 60.0, 0.0), (100.0 + 0.5 * 410, 500.0 - 0.9 * 410), frame)
     assert (lab.goal_u, lab.goal_v) == pytest.approx((0.5, 0.9))
     assert lab.goal_cell == 4 * 5 + 2

@@ -7,7 +7,7 @@ from hett_uav.onboard.agent import Agent, AgentConfig
 from hett_uav.onboard.link import PX4_HOLD
 from hett_uav.onboard.safety import RealVehicleError
 from hett_uav.onboard.scripted import ScriptedPolicy
-from hett_uav.policy.frame import NavFrame
+from hett_uav.citynav.navmap import NavFrame
 
 from fakemap import GROUND_M
 

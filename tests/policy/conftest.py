@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from hett_uav.policy.frame import NavFrame
+from hett_uav.citynav.navmap import NavFrame
 from hett_uav.policy.model import HettConfig, HettModel
 from hett_uav.policy.text import Vocabulary
 

@@ -8,7 +8,7 @@ import numpy as np
 
 from hett_uav.citynav.formats import Episode
 from hett_uav.citynav.raster import MapRaster
-from hett_uav.policy.evaluate import Task, World, make_task
+from hett_uav.citynav.tasks import Benchmark, Task, make_task
 from hett_uav.policy.model import HettConfig
 
 MAP = "birmingham_block_1"
@@ -61,8 +61,8 @@ def make_tasks(n: int, split: str = "train_seen", difficulty: str | None = None)
                       difficulty or (diffs[k % 3] if split != "train_seen" else None)) for k in range(n)]
 
 
-def make_world(n_train: int = 4, n_val: int = 3) -> World:
-    return World.from_parts({MAP: make_raster()}, {
+def make_bench(n_train: int = 4, n_val: int = 3) -> Benchmark:
+    return Benchmark.from_parts({MAP: make_raster()}, {
         "train_seen": make_tasks(n_train), "val_seen": make_tasks(n_val, "val_seen"),
         "val_unseen": make_tasks(n_val, "val_unseen"), "test_unseen": make_tasks(n_val, "test_unseen")})
 

@@ -13,17 +13,17 @@ from hett_uav.policy.baselines import (ActionPolicy, BaselineConfig, BaselineErr
 from hett_uav.policy.evaluate import evaluate
 from hett_uav.policy.text import Vocabulary
 
-from .fake_city import INSTRUCTIONS, make_world
+from .fake_city import INSTRUCTIONS, make_bench
 
 
 @pytest.fixture(scope="module")
-def world():
-    return make_world(n_train=4, n_val=4)
+def bench():
+    return make_bench(n_train=4, n_val=4)
 
 
-def test_human_ends_at_the_end_of_the_reference_path(world):
-    tasks = world.tasks("val_unseen")
-    rep = evaluate(make_agent("human"), world, tasks, "val_unseen")
+def test_human_ends_at_the_end_of_the_reference_path(bench):
+    tasks = bench.tasks("val_unseen")
+    rep = evaluate(make_agent("human"), bench, tasks, "val_unseen")
     for t, ep in zip(tasks, rep["episodes"]):
         end = t.reference_path()[-1]
         assert ep["trajectory"][-1][:2] == pytest.approx(end[:2], abs=1e-3)
@@ -32,18 +32,18 @@ def test_human_ends_at_the_end_of_the_reference_path(world):
         assert np.hypot(end[0] - marker[0], end[1] - marker[1]) < 10.0
 
 
-def test_oracle_flies_straight_and_stops_on_the_target(world):
-    rep = evaluate(make_agent("oracle"), world, world.tasks("val_unseen"), "val_unseen")
+def test_oracle_flies_straight_and_stops_on_the_target(bench):
+    rep = evaluate(make_agent("oracle"), bench, bench.tasks("val_unseen"), "val_unseen")
     assert rep["summary"]["all"]["sr_pct"] == 100.0
     assert rep["summary"]["all"]["spl_pct"] == pytest.approx(100.0)
     assert all(e["ne_m"] < 1e-6 for e in rep["episodes"])
 
 
-def test_random_is_seeded_per_episode(world):
-    tasks = world.tasks("val_unseen")
-    a = evaluate(make_agent("random", seed=1), world, tasks, "val_unseen", batch_size=4)["episodes"]
-    b = evaluate(make_agent("random", seed=1), world, tasks, "val_unseen", batch_size=1)["episodes"]
-    c = evaluate(make_agent("random", seed=2), world, tasks, "val_unseen")["episodes"]
+def test_random_is_seeded_per_episode(bench):
+    tasks = bench.tasks("val_unseen")
+    a = evaluate(make_agent("random", seed=1), bench, tasks, "val_unseen", batch_size=4)["episodes"]
+    b = evaluate(make_agent("random", seed=1), bench, tasks, "val_unseen", batch_size=1)["episodes"]
+    c = evaluate(make_agent("random", seed=2), bench, tasks, "val_unseen")["episodes"]
     assert [e["trajectory"] for e in a] == [e["trajectory"] for e in b]
     assert [e["trajectory"] for e in a] != [e["trajectory"] for e in c]
     for e in a:
@@ -67,8 +67,8 @@ def test_action_policies_shapes_and_masking(kind):
     torch.testing.assert_close(solo[0], pair[0], atol=1e-5, rtol=1e-5)
 
 
-def test_mgp_maps_and_goal(world):
-    task = world.tasks("val_unseen")[0]
+def test_mgp_maps_and_goal(bench):
+    task = bench.tasks("val_unseen")[0]
     maps = nav_maps_along(task, [task.start, (task.start[0] + 50, task.start[1], task.start[2], 0.0)])
     assert maps.shape == (2, 3, 120, 120) and maps.dtype == np.uint8
     assert maps[1, 1].sum() > maps[0, 1].sum()  # explored area grows
@@ -79,12 +79,12 @@ def test_mgp_maps_and_goal(world):
 
 
 @pytest.mark.parametrize("kind", ["mgp", "seq2seq"])
-def test_baseline_training_lowers_its_loss_and_round_trips(world, tmp_path, kind):
+def test_baseline_training_lowers_its_loss_and_round_trips(bench, tmp_path, kind):
     torch.manual_seed(0)
     cfg = BaselineTrainConfig(kind=kind, out=str(tmp_path / kind), iterations=1, episodes_per_iter=4,
                               steps_per_iter=0, batch_size=4, lr=3e-3, progress=False, max_train_actions=40,
                               model={"d": 32, "text_dim": 16, "text_buckets": 64})
-    tr = BaselineTrainer(cfg, world=world)
+    tr = BaselineTrainer(cfg, bench=bench)
     tr.buffer = [tr.teacher_seq(i) for i in range(4)]
     torch.manual_seed(1)
     import random
@@ -117,10 +117,10 @@ def test_baseline_checkpoint_errors(tmp_path):
         BaselineConfig(kind="aerialvln")
 
 
-def test_mgp_goal_warmup_lowers_the_goal_loss(world, tmp_path):
+def test_mgp_goal_warmup_lowers_the_goal_loss(bench, tmp_path):
     torch.manual_seed(0)
     cfg = BaselineTrainConfig(kind="mgp", out=str(tmp_path / "m"), progress=False, lr=3e-3,
                               model={"d": 32, "text_dim": 16, "text_buckets": 64})
-    tr = BaselineTrainer(cfg, world=world)
+    tr = BaselineTrainer(cfg, bench=bench)
     losses = tr.goal_warmup(40, np.random.default_rng(0))
     assert np.mean(losses[-5:]) < 0.5 * np.mean(losses[:5])

@@ -12,7 +12,7 @@ import pytest
 import torch
 import torch.multiprocessing as mp
 
-from .fake_city import TINY, make_world
+from .fake_city import TINY, make_bench
 
 WORLD = 2
 
@@ -37,11 +37,11 @@ def _worker(rank: int, port: int, out_dir: str) -> None:
     r, w, dev = init_distributed("cpu")
     assert (r, w) == (rank, WORLD) and dist.get_backend() == "gloo"
     try:
-        world = make_world(n_train=4, n_val=5)
+        bench = make_bench(n_train=4, n_val=5)
         cfg = TrainConfig(out=os.path.join(out_dir, "run"), iterations=1, episodes_per_iter=4, steps_per_iter=2,
                           batch_size=2, lr=1e-3, model=TINY, val_episodes=5, progress=False, seed=0,
                           goal_aux_batch=2, ema_decay=0.5)
-        tr = Trainer(cfg, world=world, rank=r, world_size=w, device=dev)
+        tr = Trainer(cfg, bench=bench, rank=r, world_size=w, device=dev)
         ids = tr.iteration_tasks(0)
         tr.buffer = tr.teacher_rollouts(ids)
         # gradients: DDP's gradient equals the mean of the ranks' local gradients
@@ -63,7 +63,7 @@ def _worker(rank: int, port: int, out_dir: str) -> None:
         gathered = [torch.zeros_like(flat) for _ in range(w)]
         dist.all_gather(gathered, flat)
         param_diff = float((gathered[0] - gathered[1]).abs().max())
-        rep = evaluate(HettAgent(PolicyBatch(tr.model, PolicyConfig(max_steps=4))), world, world.tasks("val_unseen"),
+        rep = evaluate(HettAgent(PolicyBatch(tr.model, PolicyConfig(max_steps=4))), bench, bench.tasks("val_unseen"),
                        "val_unseen", rank=r, world_size=w)
         saved = tr.save("last", 0, with_state=True)
         Path(out_dir, f"rank{r}.json").write_text(json.dumps({
@@ -92,8 +92,8 @@ def test_two_gloo_ranks_agree(tmp_path):
 
     ck = load_checkpoint(tmp_path / "run" / "last.safetensors")
     assert ck.extra_tensors["buffer/index"].shape[0] == res[0]["buffer"] + res[1]["buffer"]
-    world = make_world(n_train=4, n_val=5)
-    single = evaluate(HettAgent(PolicyBatch(ck.model, PolicyConfig(max_steps=4))), world, world.tasks("val_unseen"),
+    bench = make_bench(n_train=4, n_val=5)
+    single = evaluate(HettAgent(PolicyBatch(ck.model, PolicyConfig(max_steps=4))), bench, bench.tasks("val_unseen"),
                       "val_unseen")
     assert [e["episode_id"] for e in single["episodes"]] == [e["episode_id"] for e in res[0]["episodes"]]
     for a, b in zip(single["episodes"], res[0]["episodes"]):

@@ -11,19 +11,20 @@ import torch
 
 from hett_uav.cli import main
 from hett_uav.policy.checkpoint import save_checkpoint
-from hett_uav.policy.evaluate import (EvalError, HettAgent, better_validation, episode_metrics, evaluate, load_report, select,
+from hett_uav.citynav.tasks import TaskError, select
+from hett_uav.policy.evaluate import (HettAgent, better_validation, episode_metrics, evaluate, load_report,
                                       straight_poses, summarise, truncate_at_threshold, tune_stop_threshold,
                                       write_report)
 from hett_uav.policy.model import HettModel
 from hett_uav.policy.policy import Policy, PolicyBatch, PolicyConfig
 from hett_uav.policy.text import Vocabulary
 
-from .fake_city import INSTRUCTIONS, make_world, tiny_config
+from .fake_city import INSTRUCTIONS, make_bench, tiny_config
 
 
 @pytest.fixture(scope="module")
-def world():
-    return make_world(n_train=4, n_val=6)
+def bench():
+    return make_bench(n_train=4, n_val=6)
 
 
 @pytest.fixture(scope="module")
@@ -32,9 +33,9 @@ def net():
     return HettModel(tiny_config(), Vocabulary.build(INSTRUCTIONS)).eval()
 
 
-def test_report_has_per_difficulty_rows_and_every_episode(world, net, tmp_path):
-    tasks = world.tasks("val_unseen")
-    rep = evaluate(HettAgent(PolicyBatch(net, PolicyConfig(max_steps=5))), world, tasks, "val_unseen", batch_size=4)
+def test_report_has_per_difficulty_rows_and_every_episode(bench, net, tmp_path):
+    tasks = bench.tasks("val_unseen")
+    rep = evaluate(HettAgent(PolicyBatch(net, PolicyConfig(max_steps=5))), bench, tasks, "val_unseen", batch_size=4)
     assert set(rep["summary"]) == {"all", "easy", "medium", "hard"}
     assert rep["summary"]["all"]["n"] == 6 and sum(rep["summary"][d]["n"] for d in ("easy", "medium", "hard")) == 6
     for row in rep["summary"].values():
@@ -51,10 +52,10 @@ def test_report_has_per_difficulty_rows_and_every_episode(world, net, tmp_path):
     assert [e["episode_id"] for e in back["episodes"]] == [t.episode_id for t in tasks]
 
 
-def test_evaluation_decisions_equal_a_policy_replay(world, net):
+def test_evaluation_decisions_equal_a_policy_replay(bench, net):
     """The batched evaluator and the onboard-style Policy loop take the same decisions for an episode."""
-    tasks = world.tasks("val_unseen")
-    rep = evaluate(HettAgent(PolicyBatch(net, PolicyConfig(max_steps=6, stop_threshold=0.97))), world, tasks,
+    tasks = bench.tasks("val_unseen")
+    rep = evaluate(HettAgent(PolicyBatch(net, PolicyConfig(max_steps=6, stop_threshold=0.97))), bench, tasks,
                    "val_unseen", batch_size=3)
     for k in (0, 4):
         task, ep = tasks[k], rep["episodes"][k]
@@ -63,7 +64,7 @@ def test_evaluation_decisions_equal_a_policy_replay(world, net):
         pose = task.start
         replay = []
         for _ in range(10):
-            d = policy.step(world.renderer(task.map_name).render(*pose), pose)
+            d = policy.step(bench.renderer(task.map_name).render(*pose), pose)
             replay.append(d)
             if d.stop:
                 break
@@ -75,13 +76,13 @@ def test_evaluation_decisions_equal_a_policy_replay(world, net):
         assert ep["trajectory"][-1][:2] == pytest.approx(list(pose[:2]), abs=2e-3)
 
 
-def test_threshold_truncation_equals_a_real_run(world, net):
-    tasks = world.tasks("val_unseen")
-    free = evaluate(HettAgent(PolicyBatch(net, PolicyConfig(max_steps=6, stop_threshold=1.0))), world, tasks,
+def test_threshold_truncation_equals_a_real_run(bench, net):
+    tasks = bench.tasks("val_unseen")
+    free = evaluate(HettAgent(PolicyBatch(net, PolicyConfig(max_steps=6, stop_threshold=1.0))), bench, tasks,
                     "val_unseen")["episodes"]
     progress = sorted(p["progress"] for e in free for p in e["predictions"] if "progress" in p and p["stage"] != "stop")
     th = float(np.median(progress))  # some episodes stop early, some do not
-    real = evaluate(HettAgent(PolicyBatch(net, PolicyConfig(max_steps=6, stop_threshold=th))), world, tasks,
+    real = evaluate(HettAgent(PolicyBatch(net, PolicyConfig(max_steps=6, stop_threshold=th))), bench, tasks,
                     "val_unseen")["episodes"]
     for f, r in zip(free, real):
         t = truncate_at_threshold(f, th)
@@ -132,12 +133,12 @@ def test_straight_poses_log_every_5_m():
     assert straight_poses((0.0, 0.0, 60.0, 0.0), (0.0, 0.0, 60.0, 1.0)) == [(0.0, 0.0, 60.0, 1.0)]
 
 
-def test_select_is_seeded_and_ordered(world):
-    tasks = world.tasks("val_unseen")
+def test_select_is_seeded_and_ordered(bench):
+    tasks = bench.tasks("val_unseen")
     a, b = select(tasks, 3, seed=5), select(tasks, 3, seed=5)
     assert [t.episode_id for t in a] == [t.episode_id for t in b]
     assert len(a) == 3 and select(tasks, None) == tasks
-    with pytest.raises(EvalError):
+    with pytest.raises(TaskError):
         select(tasks, 0)
 
 
@@ -195,9 +196,9 @@ def test_cli_train_eval_plot_on_a_data_root(tmp_path, capsys):
     assert main(["eval", "--data", str(root), "--split", "val_unseen", "--agent", "hett", "--checkpoint",
                  str(run / "best.safetensors"), "--json", str(out), "--no-progress"]) == 0
     rep = load_report(out)
-    from hett_uav.policy.evaluate import World
+    from hett_uav.citynav.tasks import Benchmark
 
-    assert all(len(t.landmarks) == 1 for t in World(root).tasks("val_unseen"))  # matched "white hall"
+    assert all(len(t.landmarks) == 1 for t in Benchmark(root).tasks("val_unseen"))  # matched "white hall"
     assert set(rep["summary"]) == {"all", "easy", "medium", "hard"} and rep["summary"]["all"]["n"] == 3
     assert rep["meta"]["policy_config"]["stop_threshold"] == pytest.approx(
         json.loads((run / "best.json").read_text())["policy_config"]["stop_threshold"])

@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from hett_uav.policy.darknet import Darknet53, DarknetWeightsError, load_darknet_weights
-from hett_uav.policy.frame import FrameError, NavFrame
+from hett_uav.citynav.navmap import FrameError, NavFrame
 from hett_uav.policy.model import (
     ConfigError, HettBatch, HettConfig, HettModel, HettTargets, grid_aggregate, grid_cell_ids, make_batch,
     preprocess_view,

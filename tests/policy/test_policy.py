@@ -10,7 +10,7 @@ import torch
 
 from hett_uav.errors import HettError
 from hett_uav.policy.checkpoint import CheckpointError, load_checkpoint, save_checkpoint, sidecar_path
-from hett_uav.policy.frame import NavFrame
+from hett_uav.citynav.navmap import NavFrame
 from hett_uav.policy.model import HettModel
 from hett_uav.policy.policy import Policy, PolicyBatch, PolicyConfig, PolicyInputError
 

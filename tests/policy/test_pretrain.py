@@ -13,7 +13,7 @@ from hett_uav.policy.pretrain import (PretrainConfig, PretrainError, colour_layo
                                       sample_poses)
 from hett_uav.policy.train import TrainConfig, TrainError, Trainer
 
-from .fake_city import TINY, make_world
+from .fake_city import TINY, make_bench
 
 
 def test_colour_layout_hand_made():
@@ -30,8 +30,8 @@ def test_colour_layout_hand_made():
 
 
 def test_poses_are_drawn_around_training_episodes_only():
-    world = make_world()
-    tasks = world.tasks("train_seen")
+    bench = make_bench()
+    tasks = bench.tasks("train_seen")
     poses = sample_poses(tasks, 50, 30.0, np.random.default_rng(0))
     for map_name, (x, y, z, _yaw) in poses:
         near = min(min(np.hypot(x - t.target_xy[0], y - t.target_xy[1]), np.hypot(x - t.start[0], y - t.start[1]))
@@ -41,19 +41,19 @@ def test_poses_are_drawn_around_training_episodes_only():
 
 def test_short_pretraining_learns_the_layout_and_training_loads_it(tmp_path):
     torch.set_num_threads(1)
-    world = make_world()
+    bench = make_bench()
     out = tmp_path / "vi.safetensors"
     f = pretrain(PretrainConfig(out=str(out), views=64, steps=60, batch_size=8, lr=3e-3, model=TINY, spread_m=40.0),
-                 world=world, log=None)
+                 bench=bench, log=None)
     assert f["after"]["val_loss"] < 0.8 * f["before"]["val_loss"], f
     assert json.loads(out.with_suffix(".json").read_text())["after"] == f["after"]
     cfg = TrainConfig(out=str(tmp_path / "run"), iterations=1, episodes_per_iter=2, steps_per_iter=1, batch_size=2,
                       model=TINY, val_episodes=2, progress=False, visual_init=str(out))
-    tr = Trainer(cfg, world=world)
+    tr = Trainer(cfg, bench=bench)
     net = Darknet53(4, 0.125, (0, 0, 1, 1, 0), 32)
     load_visual_init(net, out)
     for (k, a), b in zip(net.state_dict().items(), tr.model.darknet.state_dict().values()):
         assert torch.equal(a, b), k
     assert tr._calibrated  # its batch-norm statistics are kept, not recalibrated on random weights
     with pytest.raises(TrainError, match="does not fit"):
-        Trainer(TrainConfig(**{**cfg.to_dict(), "model": {**TINY, "visual_channels": 16}}), world=world)
+        Trainer(TrainConfig(**{**cfg.to_dict(), "model": {**TINY, "visual_channels": 16}}), bench=bench)

@@ -11,11 +11,11 @@ import torch
 
 from hett_uav.citynav.formats import Episode
 from hett_uav.policy.checkpoint import load_checkpoint
-from hett_uav.policy.evaluate import make_task
+from hett_uav.citynav.tasks import make_task
 from hett_uav.policy.train import (TrainConfig, TrainError, Trainer, buffer_from_tensors, buffer_to_tensors,
                                    Rollout, near_target_walk, teacher_forced_poses, teacher_labels)
 
-from .fake_city import TINY, make_world
+from .fake_city import TINY, make_bench
 
 
 def _task(traj, target=(100.0, 360.0), marker=None):
@@ -67,8 +67,8 @@ def _config(tmp_path, **kw):
 
 def test_tiny_training_run_lowers_its_loss(tmp_path):
     torch.set_num_threads(1)
-    world = make_world()
-    tr = Trainer(_config(tmp_path), world=world)
+    bench = make_bench()
+    tr = Trainer(_config(tmp_path), bench=bench)
     ids = tr.iteration_tasks(0)
     fixed = tr.teacher_rollouts(ids)
     assert all(r.feats is not None and r.feats.dtype == torch.float16 for r in fixed)
@@ -80,8 +80,8 @@ def test_tiny_training_run_lowers_its_loss(tmp_path):
 
 
 def test_student_rollouts_record_every_decision_with_its_features(tmp_path):
-    world = make_world()
-    tr = Trainer(_config(tmp_path, policy={"max_steps": 4}), world=world)
+    bench = make_bench()
+    tr = Trainer(_config(tmp_path, policy={"max_steps": 4}), bench=bench)
     rolls = tr.student_rollouts([0, 1, 2])
     assert [r.task for r in rolls] == [0, 1, 2]
     for r in rolls:
@@ -93,9 +93,9 @@ def test_student_rollouts_record_every_decision_with_its_features(tmp_path):
 
 
 def test_fit_writes_checkpoints_and_resumes(tmp_path):
-    world = make_world()
+    bench = make_bench()
     cfg = _config(tmp_path, iterations=1, steps_per_iter=3)
-    out = Trainer(cfg, world=world).fit(log=None)
+    out = Trainer(cfg, bench=bench).fit(log=None)
     run = tmp_path / "run"
     best = load_checkpoint(run / "best.safetensors")
     assert best.policy_config.stop_threshold == pytest.approx(out["stop_threshold"])
@@ -105,7 +105,7 @@ def test_fit_writes_checkpoints_and_resumes(tmp_path):
     log = json.loads((run / "train_log.json").read_text())
     assert len(log["history"]) == 1 and "val" in log["history"][0]
 
-    resumed = Trainer(_config(tmp_path, iterations=2, steps_per_iter=3, resume=True), world=world)
+    resumed = Trainer(_config(tmp_path, iterations=2, steps_per_iter=3, resume=True), bench=bench)
     assert resumed.start_iteration == 1
     assert len(resumed.buffer) == log["history"][0]["buffer_rollouts"]
     assert resumed.opt.state_dict()["state"], "optimizer state restored"
@@ -117,7 +117,7 @@ def test_fit_writes_checkpoints_and_resumes(tmp_path):
 
 def test_resume_without_a_checkpoint_is_refused(tmp_path):
     with pytest.raises(TrainError, match="does not exist"):
-        Trainer(_config(tmp_path, resume=True), world=make_world())
+        Trainer(_config(tmp_path, resume=True), bench=make_bench())
 
 
 def test_buffer_round_trip():
@@ -151,7 +151,7 @@ def test_shifted_goal_sample_moves_landmarks_and_goal_together():
 
 
 def test_goal_warmup_lowers_the_goal_loss(tmp_path):
-    tr = Trainer(_config(tmp_path, lr=3e-3, goal_warmup_batch=4), world=make_world())
+    tr = Trainer(_config(tmp_path, lr=3e-3, goal_warmup_batch=4), bench=make_bench())
     losses = tr.goal_warmup(150, np.random.default_rng(0))
     assert len(losses) == 150
     assert np.mean(losses[-20:]) < 0.75 * np.mean(losses[:20])
@@ -166,7 +166,7 @@ def test_goal_aux_keeps_the_warmed_up_goal_skill_through_dagger_steps(tmp_path):
     def goal_loss_after(aux: int) -> tuple[float, float]:
         torch.manual_seed(0)
         tr = Trainer(_config(tmp_path / f"aux{aux}", lr=3e-3, goal_warmup_batch=8, goal_aux_batch=aux),
-                     world=make_world())
+                     bench=make_bench())
         tr.goal_warmup(150, np.random.default_rng(0))
         probe_rng = np.random.default_rng(7)
         tasks = [tr.train_tasks[i % len(tr.train_tasks)] for i in range(16)]
@@ -186,7 +186,7 @@ def test_goal_aux_keeps_the_warmed_up_goal_skill_through_dagger_steps(tmp_path):
 def test_ema_weights_are_applied_for_rollouts_and_kept_through_a_resume(tmp_path):
     torch.set_num_threads(1)
     cfg = _config(tmp_path, ema_decay=0.9, iterations=2, steps_per_iter=6)
-    tr = Trainer(cfg, world=make_world())
+    tr = Trainer(cfg, bench=make_bench())
     tr.buffer.extend(tr.teacher_rollouts(tr.iteration_tasks(0)))
     tr.train_steps(6, np.random.default_rng(0))
     name, live = next((n, p.detach().clone()) for n, p in tr.model.named_parameters() if p.requires_grad)
@@ -198,7 +198,7 @@ def test_ema_weights_are_applied_for_rollouts_and_kept_through_a_resume(tmp_path
     tr.save("last", 0, with_state=True)
     assert torch.equal(dict(load_checkpoint(tmp_path / "run" / "best.safetensors").model.named_parameters())[name],
                        tr.ema[name])
-    back = Trainer(TrainConfig(**{**cfg.to_dict(), "resume": True}), world=make_world())
+    back = Trainer(TrainConfig(**{**cfg.to_dict(), "resume": True}), bench=make_bench())
     assert torch.equal(dict(back.model.named_parameters())[name], live)
     assert torch.equal(back.ema[name], tr.ema[name])
     with pytest.raises(TrainError, match="ema_decay"):
@@ -223,7 +223,7 @@ def test_near_target_walk_geometry():
 
 def test_heading_error_falls_with_training_on_walks(tmp_path):
     torch.set_num_threads(1)
-    tr = Trainer(_config(tmp_path), world=make_world())
+    tr = Trainer(_config(tmp_path), bench=make_bench())
     rng = np.random.default_rng(0)
     tr.ensure_calibrated(list(range(len(tr.train_tasks))))
     walks = [tr.encode_rollout(tr.train_tasks[i % len(tr.train_tasks)], i % len(tr.train_tasks),

@@ -7,7 +7,15 @@ vehicle has reached the step, and only a fresh frame is decided on. Before every
 asks `_guard`: stale telemetry -> hold the last fresh position; the vehicle out of Offboard (or disarmed)
 when the agent did not ask for it -> the operator (or a failsafe) has taken over: stop sending at once.
 
-Time: waits are in sim seconds, measured as wall seconds * vehicle.speedup (see link.py).
+Time: waits are in sim seconds: wall seconds * vehicle.speedup for a paced vehicle, the vehicle's own
+clock for an unpaced one (see link.py). Waits wake on the telemetry they wait for (`wait_update`).
+
+Lockstep (a `LockstepClient`, hett_uav.onboard.lockstep): the agent owns the vehicle's clock. Sim time
+runs only inside waits, one setpoint period at a time: the agent sends the current setpoint, lets the
+vehicle run one period and stop, and reads everything it sent up to there (`sync_through`) before it
+checks the wait's condition again. Frames are taken, decisions made and commands sent while the vehicle
+stands still, so the flight is the same at any speedup and any load (docs/onboard.md). The setpoint
+thread does not run then: setpoints go out once per period of sim time, from the waits.
 """
 
 from __future__ import annotations
@@ -20,6 +28,7 @@ from typing import Any, Callable
 from hett_uav.citynav.geo import MapGeo, heading_to_yaw, wrap_pi
 from hett_uav.errors import HettError
 from hett_uav.onboard.link import PX4_HOLD, PX4_OFFBOARD, LinkError, Setpoint, Telemetry, Vehicle, mode_name
+from hett_uav.onboard.lockstep import LockstepError
 from hett_uav.onboard.logs import FlightLogs
 from hett_uav.onboard.safety import FIXED_AGL_M, SafetyLimits, check_simulator
 from hett_uav.onboard.setpoints import SetpointStreamer
@@ -89,8 +98,12 @@ class Agent:
 
     def __init__(self, vehicle: Vehicle, camera: Any, policy: Any, geo: MapGeo, limits: SafetyLimits,
                  ground_level_m: float, logs: FlightLogs | None = None, config: AgentConfig | None = None,
-                 print_fn: Callable[[str], None] = print):
+                 print_fn: Callable[[str], None] = print, lockstep: Any = None):
         self.vehicle, self.camera, self.policy, self.geo = vehicle, camera, policy, geo
+        #: a LockstepClient: the agent then advances the vehicle's clock itself (None: it runs free)
+        self.lockstep = lockstep
+        self._vehicle_clock = bool(getattr(vehicle, "vehicle_clock", False)) or lockstep is not None
+        self._streaming = False
         self.limits, self.ground_level_m, self.logs = limits, ground_level_m, logs
         self.cfg = config or AgentConfig()
         self.print = print_fn
@@ -108,8 +121,54 @@ class Agent:
         self.result: FlightResult | None = None
 
     # --- helpers --------------------------------------------------------------------------------
+    def _sim_now(self) -> float:
+        """Sim seconds on the clock the waits measure by (any origin)."""
+        if self._vehicle_clock:
+            return self.vehicle.telemetry().vehicle_time_s
+        return time.monotonic() * self.vehicle.speedup
+
+    def _stale_now(self) -> float:
+        """The clock stale telemetry is timed by: sim seconds when paced, else wall (a silent unpaced
+        vehicle's own clock stops)."""
+        return time.monotonic() * (1.0 if self._vehicle_clock else self.vehicle.speedup)
+
+    def _advance(self) -> None:
+        """Lockstep: send the current setpoint, let the vehicle run one setpoint period, read it all."""
+        if self._streaming and self.streamer is not None:
+            self.streamer.send_once()
+        ls = self.lockstep
+        try:
+            held = ls.run_until(ls.now_s + 1.0 / self.cfg.setpoint_rate_hz)
+            self.vehicle.sync_through(held)
+        except (LockstepError, LinkError) as exc:
+            raise _Lost("telemetry_lost", f"lockstep: {exc}") from None
+
+    def _engage_lockstep(self) -> None:
+        """Take the vehicle's clock and stop on an even second, so every flight starts at the same phase
+        of the vehicle's telemetry schedule (rates divide 2 s)."""
+        if hasattr(self.vehicle, "wall_stale_s"):
+            self.vehicle.wall_stale_s = None
+        try:
+            t0 = self.lockstep.run_until(0.0)
+            self.vehicle.sync_through(self.lockstep.run_until(2.0 * math.floor(t0 / 2.0) + 2.0))
+        except (LockstepError, LinkError) as exc:
+            raise FlightError(f"cannot take the vehicle's clock (lockstep): {exc}") from None
+        self._event(f"lockstep: the vehicle's clock runs only while the agent waits (from "
+                    f"t={self.lockstep.now_s:.2f} s)", statustext=False)
+
     def _sim_sleep(self, sim_s: float) -> None:
-        time.sleep(max(0.0, sim_s / self.vehicle.speedup))
+        if self.lockstep is not None:
+            end = self.lockstep.now_s + sim_s - 1e-6
+            while self.lockstep.now_s < end:
+                self._advance()
+        elif self._vehicle_clock:
+            end = self._sim_now() + sim_s
+            seen = self.vehicle.updates()
+            deadline = time.monotonic() + max(5.0, sim_s)
+            while self._sim_now() < end and time.monotonic() < deadline:
+                seen = self.vehicle.wait_update(seen, 0.1)
+        else:
+            time.sleep(max(0.0, sim_s / self.vehicle.speedup))
 
     def _event(self, text: str, severity: int = SEV_INFO, statustext: bool = True, **fields) -> None:
         self.print(f"[agent] {text}")
@@ -164,21 +223,22 @@ class Agent:
         return "send"
 
     # --- phases ---------------------------------------------------------------------------------
-    def _wait(self, cond: Callable[[Telemetry], bool], timeout_s: float, what: str, poll_wall_s: float = 0.01,
+    def _wait(self, cond: Callable[[Telemetry], bool], timeout_s: float, what: str, poll_wall_s: float = 0.1,
               watch_takeover: bool = False) -> Telemetry | None:
-        """Poll telemetry until `cond`; holds (stale) do not count towards the timeout beyond stale_give_up_s.
+        """Wait until telemetry satisfies `cond`, waking on each new sample (lockstep: running the clock one
+        setpoint period at a time); holds (stale) do not count towards the timeout beyond stale_give_up_s.
         Returns None if a takeover happened while waiting (with watch_takeover)."""
-        start = time.monotonic()
-        stale_since = None
+        start = self._sim_now()
+        stale_since = stale_sim_since = None
+        seen = self.vehicle.updates()
         while True:
             if watch_takeover and self._takeover is not None:
                 return None
             t = self.vehicle.telemetry()
             problem = self.limits.telemetry_problem(t)
-            now = time.monotonic()
             if problem is None:
                 if stale_since is not None:
-                    start += now - stale_since
+                    start += self._sim_now() - stale_sim_since
                     self._event("telemetry fresh again, resuming", SEV_NOTICE)
                     stale_since = None
                 self._note_track(t)
@@ -186,13 +246,16 @@ class Agent:
                     return t
             else:
                 if stale_since is None:
-                    stale_since = now
+                    stale_since, stale_sim_since = self._stale_now(), self._sim_now()
                     self._event(f"holding: {problem}", SEV_WARNING)
-                elif (now - stale_since) * self.vehicle.speedup > self.cfg.stale_give_up_s:
+                elif self._stale_now() - stale_since > self.cfg.stale_give_up_s:
                     raise _Lost("telemetry_lost", f"{problem} for over {self.cfg.stale_give_up_s:g} s")
-            if stale_since is None and (now - start) * self.vehicle.speedup > timeout_s:
+            if stale_since is None and self._sim_now() - start > timeout_s:
                 raise FlightError(f"timed out after {timeout_s:g} s waiting for {what}")
-            time.sleep(poll_wall_s)
+            if self.lockstep is not None:
+                self._advance()
+            else:
+                seen = self.vehicle.wait_update(seen, poll_wall_s)
 
     def preflight(self) -> Telemetry:
         t = self.vehicle.wait_ready(self.cfg.ready_timeout_wall_s)
@@ -226,11 +289,13 @@ class Agent:
                                          self.cfg.setpoint_frame)
         self.streamer.guard = self._guard
         self.streamer.set_target(x, y, self.ground_level_m + self.cfg.agl_m, yaw)
-        self.streamer.start()
+        self._streaming = True
+        if self.lockstep is None:
+            self.streamer.start()
         need = int(math.ceil(self.cfg.offboard_warmup_s * self.cfg.setpoint_rate_hz))
         self._sim_sleep(self.cfg.offboard_warmup_s)
         deadline = time.monotonic() + 5.0
-        while self.streamer.sent < need and time.monotonic() < deadline:
+        while self.lockstep is None and self.streamer.sent < need and time.monotonic() < deadline:
             time.sleep(0.002)
         for attempt in range(3):
             try:
@@ -256,7 +321,7 @@ class Agent:
                 self._event(f"holding: camera {type(exc).__name__}: {exc}"[:120], SEV_WARNING)
                 self._sim_sleep(0.5)
                 continue
-            round_trip_s = (time.monotonic() - sent) * self.vehicle.speedup
+            round_trip_s = 0.0 if self._vehicle_clock else (time.monotonic() - sent) * self.vehicle.speedup
             cap = float(getattr(frame, "capture_time_s", math.nan))
             vt = self.vehicle.telemetry().vehicle_time_s
             age = vt - cap if math.isfinite(vt) and math.isfinite(cap) else round_trip_s
@@ -358,6 +423,9 @@ class Agent:
         wall0 = time.monotonic()
         self._decisions: list[dict] = []
         t = self.preflight()
+        if self.lockstep is not None:
+            self._engage_lockstep()
+            t = self.vehicle.telemetry()
         vt0 = t.vehicle_time_s
         start = self.pose_of(t)
         self._track.append((start[0], start[1]))
@@ -387,6 +455,7 @@ class Agent:
                     pass  # the vehicle's offboard-loss failsafe acts once the stream stops
             raise
         finally:
+            self._streaming = False
             if self.streamer is not None:
                 self.streamer.stop()
         if outcome == "operator_takeover":

@@ -59,6 +59,12 @@ def _positive(text: str) -> float:
     return v
 
 
+def _speedup(text: str) -> float:
+    if text.strip().lower() == "max":
+        return math.inf
+    return _positive(text)
+
+
 class _RefuseKeyOnCommandLine(argparse.Action):
     """`--signing-key VALUE` is refused without echoing VALUE: a key on the command line is visible to every
     user in `ps` and lands in shell history. (Without this, argparse would take it as an abbreviation of
@@ -85,9 +91,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--threads", type=int, default=1, metavar="N",
                         help="CPU threads for the policy (default 1: the other cores stay with the setpoint stream "
                              "and the simulator, whose offboard-loss timeout is K times shorter at speedup K)")
-    parser.add_argument("--speedup", type=_positive, default=None,
-                        help="sim seconds per wall second: passed to the simulator fly starts (default 5), and "
-                             "with --connect the rate the vehicle runs at (default 1)")
+    parser.add_argument("--speedup", type=_speedup, default=None,
+                        help="sim seconds per wall second: passed to the simulator fly starts (default 5; 'max' = "
+                             "as fast as the CPU allows), and with --connect the rate the vehicle runs at (default 1)")
+    parser.add_argument("--lockstep", action=argparse.BooleanOptionalAction, default=None,
+                        help="hold the vehicle's clock while the agent decides, so the flight is the same at any "
+                             "speedup (default: on for the simulator fly starts, off with --connect, where it "
+                             "needs --camera of a vehicle started with --lockstep)")
     parser.add_argument("--connect", default=None, metavar="URL",
                         help="MAVLink URL of a running vehicle, e.g. udpin:127.0.0.1:14540")
     parser.add_argument("--camera", default=None, metavar="URL", help="camera endpoint tcp://127.0.0.1:PORT")
@@ -244,7 +254,7 @@ def parse_camera_url(url: str) -> tuple[str, int]:
     return m.group(1), int(m.group(2))
 
 
-def summarise(plan: FlightPlan, result, policy_label: str, logs, speedup: float) -> dict:
+def summarise(plan: FlightPlan, result, policy_label: str, logs, speedup: float, lockstep: bool = False) -> dict:
     s = {
         "outcome": result.outcome, "detail": result.detail, "policy": policy_label, "map": plan.map_name,
         "instruction": plan.instruction, "episode": plan.episode_label,
@@ -252,7 +262,8 @@ def summarise(plan: FlightPlan, result, policy_label: str, logs, speedup: float)
         "steps": result.steps, "final_xy_map": result.final_xy_map, "final_wgs84": result.final_wgs84,
         "start_xy_map": result.start_xy_map, "path_length_m": round(result.path_length_m, 2),
         "sim_time_s": round(result.sim_time_s, 2) if math.isfinite(result.sim_time_s) else None,
-        "wall_time_s": round(result.wall_time_s, 2), "speedup": speedup, "holds": result.holds,
+        "wall_time_s": round(result.wall_time_s, 2), "speedup": "max" if math.isinf(speedup) else speedup,
+        "lockstep": lockstep, "holds": result.holds,
         "vehicle": result.vehicle_class, "log_dir": str(logs.dir) if logs else None,
     }
     if plan.target_xy is not None and result.final_xy_map is not None:
@@ -295,42 +306,50 @@ def run(args) -> int:
                           policy=policy_label, landmarks=[lm.name for lm in plan.landmarks])
     from hett_uav.onboard.camera import CameraClient
     from hett_uav.onboard.link import MavlinkVehicle
+    from hett_uav.onboard.lockstep import LockstepClient
     from hett_uav.onboard.simproc import SimProcess
 
-    sim = vehicle = camera = None
+    sim = vehicle = camera = lockstep = None
+    use_lockstep = args.lockstep if args.lockstep is not None else not args.connect
     try:
         if args.connect:
             speedup = args.speedup or 1.0
-            vehicle = MavlinkVehicle(args.connect, speedup=speedup, signing_key=key, on_message=logs.tlog.on_message)
-            camera = CameraClient(*parse_camera_url(args.camera))
+            vehicle = MavlinkVehicle(args.connect, speedup=speedup, signing_key=key, on_message=logs.tlog.on_message,
+                                     vehicle_clock=use_lockstep or math.isinf(speedup))
+            camera_at = parse_camera_url(args.camera)
         else:
             speedup = args.speedup or 5.0
             vehicle = MavlinkVehicle("udpin:127.0.0.1:0", speedup=speedup, signing_key=key,
-                                     on_message=logs.tlog.on_message)
+                                     on_message=logs.tlog.on_message, vehicle_clock=use_lockstep or math.isinf(speedup))
             sim = SimProcess(plan.root, plan.map_name, vehicle.local_port, gcs_port=args.gcs_port,
-                             start=plan.start, speedup=speedup, seed=args.seed, log_path=log_dir / "sim.log")
+                             start=plan.start, speedup=speedup, seed=args.seed, log_path=log_dir / "sim.log",
+                             lockstep=use_lockstep)
             for line in sim.lines:
                 say(f"sim: {line}")
             if sim.camera is None:
                 raise HettError("the simulator printed no camera endpoint")
-            camera = CameraClient(*sim.camera)
+            camera_at = sim.camera
+        camera = CameraClient(*camera_at)
+        if use_lockstep:
+            lockstep = LockstepClient(*camera_at)
         geo = MapGeo(plan.anchor)
         limits = SafetyLimits.for_map(plan.bounds, plan.ground_level_m)
         cfg = AgentConfig(on_arrival=args.on_arrival, allow_real_vehicle=args.allow_real_vehicle,
                           setpoint_rate_hz=args.setpoint_rate, setpoint_frame=args.setpoint_frame,
                           policy_name=policy_name, on_link_loss=args.on_link_loss,
                           stale_give_up_s=args.link_loss_s)
-        agent = Agent(vehicle, camera, policy, geo, limits, plan.ground_level_m, logs, cfg, print_fn=say)
+        agent = Agent(vehicle, camera, policy, geo, limits, plan.ground_level_m, logs, cfg, print_fn=say,
+                      lockstep=lockstep)
         nav_frame = NavFrame(plan.bounds.x_min, plan.bounds.y_max, plan.ground_level_m)
         result = agent.fly(plan.instruction, plan.polygons, nav_frame)
     finally:
-        for thing in (camera, vehicle):
+        for thing in (lockstep, camera, vehicle):
             if thing is not None:
                 thing.close()
         if sim is not None:
             sim.close()
         logs.close()
-    summary = summarise(plan, result, policy_label, logs, speedup)
+    summary = summarise(plan, result, policy_label, logs, speedup, lockstep is not None)
     logs.write_summary(summary)
     if not args.no_png:
         from hett_uav.citynav.layout import DataRoot

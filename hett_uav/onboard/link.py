@@ -9,6 +9,13 @@ Sim time. In accelerated runs every timestamp the vehicle sends is sim time, and
 share the vehicle's clock. Ages are therefore measured on *arrival*: `age_s = wall seconds since the last
 message of that kind arrived * speedup`, with `speedup` the ratio the vehicle was started with. When the
 vehicle runs slower than that ratio (a loaded CPU) this overestimates ages, which errs towards holding.
+With `vehicle_clock=True` (lockstep, or an unpaced vehicle: `speedup` inf) ages and `vehicle_time_s` are
+read off the vehicle's own clock instead: the newest `time_boot_ms` received is "now", and a message's
+age is now minus the newest `time_boot_ms` at its arrival.
+
+Waiting. The receive thread notifies a condition on every message the agent waits for (positions,
+heartbeats, acks, parameter values, SYSTEM_TIME), so `wait_update` and the command waits wake on the
+message, not on a polling tick.
 """
 
 from __future__ import annotations
@@ -43,6 +50,11 @@ PX4_MODE_NAMES = {
 }
 
 COMPANION_COMPONENT_ID = 191
+#: Messages whose arrival wakes a waiter (`wait_update`, command and parameter waits).
+WAKE_TYPES = frozenset({"GLOBAL_POSITION_INT", "HEARTBEAT", "COMMAND_ACK", "PARAM_VALUE", "SYSTEM_TIME"})
+#: Wall-time pacing for an unpaced vehicle (speedup inf): our heartbeat and the setpoint stream assume
+#: it runs at most this many times real time (the vehicle reaches 130-140x on one core).
+UNPACED_PACE = 150.0
 #: Position + yaw only: velocity, acceleration and yaw-rate fields ignored (the mask MAVSDK uses).
 POSITION_YAW_TYPE_MASK = 2552
 #: Parameters only simulators have: ours, PX4 SITL's and ArduPilot SITL's.
@@ -125,6 +137,8 @@ class Vehicle(Protocol):
     speedup: float
 
     def telemetry(self) -> Telemetry: ...
+    def updates(self) -> int: ...
+    def wait_update(self, seen: int, timeout_wall_s: float) -> int: ...
     def wait_ready(self, timeout_s: float) -> Telemetry: ...
     def simulator_evidence(self, timeout_s: float) -> str | None: ...
     def set_param(self, name: str, value: float) -> float: ...
@@ -152,11 +166,16 @@ class MavlinkVehicle:
 
     def __init__(self, url: str, speedup: float = 1.0, target_system: int = 1, source_system: int | None = None,
                  signing_key: bytes | None = None, on_message: Callable[[object, bool], None] | None = None,
-                 heartbeat_hz: float = 1.0):
+                 heartbeat_hz: float = 1.0, vehicle_clock: bool | None = None):
         if not speedup > 0:
             raise LinkError(f"speedup must be > 0, got {speedup!r}")
         self.url = url
         self.speedup = float(speedup)
+        #: ages from the vehicle's clock (lockstep or unpaced) instead of wall time * speedup
+        self.vehicle_clock = math.isinf(self.speedup) if vehicle_clock is None else bool(vehicle_clock)
+        #: with vehicle_clock, a message not renewed for this many wall seconds counts as never seen (a
+        #: silent vehicle stops its own clock); None while a lockstep hold stops the clock on purpose
+        self.wall_stale_s: float | None = 2.0
         self.target_system = target_system
         self._on_message = on_message
         try:
@@ -175,6 +194,11 @@ class MavlinkVehicle:
         if on_message is not None:
             self.conn.mav.set_send_callback(self._sent)
         self._lock = threading.Lock()
+        self._changed = threading.Condition(self._lock)
+        self._version = 0
+        self._latest_boot_s = math.nan
+        self._marker_ms = -1
+        self._arrival_vt: dict[str, float] = {}
         self._send_lock = threading.Lock()
         self._state: dict[str, object] = {}
         self._arrival: dict[str, float] = {}
@@ -183,7 +207,7 @@ class MavlinkVehicle:
         self._acks: dict[int, tuple[int, float]] = {}
         self._params: dict[str, tuple[float, float]] = {}
         self._autopilot_version: object | None = None
-        self._heartbeat_period_wall_s = 1.0 / (heartbeat_hz * self.speedup)
+        self._heartbeat_period_wall_s = 1.0 / (heartbeat_hz * min(self.speedup, UNPACED_PACE))
         self._t0 = time.monotonic()
         self._stop = threading.Event()
         self.messages_received = 0
@@ -209,6 +233,10 @@ class MavlinkVehicle:
             fn(*args)
 
     def _time_boot_ms(self) -> int:
+        if self.vehicle_clock:
+            with self._lock:
+                latest = self._latest_boot_s
+            return int(latest * 1000.0) & 0xFFFFFFFF if math.isfinite(latest) else 0
         return int(((time.monotonic() - self._t0) * self.speedup * 1000.0)) & 0xFFFFFFFF
 
     def _run(self) -> None:
@@ -256,10 +284,19 @@ class MavlinkVehicle:
             elif mtype == "AUTOPILOT_VERSION":
                 self._autopilot_version = msg
             tb = getattr(msg, "time_boot_ms", None)
-            if tb is not None and mtype in ("GLOBAL_POSITION_INT", "LOCAL_POSITION_NED", "ATTITUDE"):
-                self._boot_s, self._boot_arrival = tb / 1000.0, now
+            if tb is not None and mtype in ("GLOBAL_POSITION_INT", "LOCAL_POSITION_NED", "ATTITUDE", "SYSTEM_TIME"):
+                if mtype != "SYSTEM_TIME":
+                    self._boot_s, self._boot_arrival = tb / 1000.0, now
+                if not tb / 1000.0 <= self._latest_boot_s:
+                    self._latest_boot_s = tb / 1000.0
+                if mtype == "SYSTEM_TIME":
+                    self._marker_ms = max(self._marker_ms, int(tb))
             self._state[mtype] = msg
             self._arrival[mtype] = now
+            self._arrival_vt[mtype] = self._latest_boot_s if math.isfinite(self._latest_boot_s) else 0.0
+            if mtype in WAKE_TYPES:
+                self._version += 1
+                self._changed.notify_all()
 
     def close(self) -> None:
         self._stop.set()
@@ -271,6 +308,13 @@ class MavlinkVehicle:
 
     # --- telemetry ------------------------------------------------------------------------------
     def _age(self, mtype: str, now: float) -> float:
+        if self.vehicle_clock:
+            t = self._arrival_vt.get(mtype)
+            if t is None or not math.isfinite(self._latest_boot_s):
+                return math.inf
+            if self.wall_stale_s is not None and now - self._arrival[mtype] > self.wall_stale_s:
+                return math.inf
+            return max(0.0, self._latest_boot_s - t)
         t = self._arrival.get(mtype)
         return math.inf if t is None else (now - t) * self.speedup
 
@@ -280,7 +324,10 @@ class MavlinkVehicle:
             s = dict(self._state)
             pos_age = self._age("GLOBAL_POSITION_INT", now)
             hb_age = self._age("HEARTBEAT", now)
-            vt = self._boot_s + (now - self._boot_arrival) * self.speedup
+            if self.vehicle_clock:
+                vt = self._latest_boot_s
+            else:
+                vt = self._boot_s + (now - self._boot_arrival) * self.speedup
         kw: dict[str, object] = {"position_age_s": pos_age, "heartbeat_age_s": hb_age, "vehicle_time_s": vt}
         if (g := s.get("GLOBAL_POSITION_INT")) is not None:
             kw.update(lat_deg=g.lat * 1e-7, lon_deg=g.lon * 1e-7, alt_amsl_m=g.alt * 1e-3,
@@ -302,6 +349,31 @@ class MavlinkVehicle:
             need = st.onboard_control_sensors_present & st.onboard_control_sensors_enabled
             kw["sensors_healthy"] = (st.onboard_control_sensors_health & need) == need
         return Telemetry(**kw)
+
+    def updates(self) -> int:
+        """A counter of received messages the agent waits on (for `wait_update`)."""
+        with self._lock:
+            return self._version
+
+    def wait_update(self, seen: int, timeout_wall_s: float) -> int:
+        """Block until a position, heartbeat, ack, parameter or SYSTEM_TIME newer than `seen` arrives
+        (or the timeout passes); returns the new counter."""
+        with self._changed:
+            self._changed.wait_for(lambda: self._version != seen, timeout_wall_s)
+            return self._version
+
+    def sync_through(self, vehicle_time_s: float, timeout_wall_s: float = 10.0) -> None:
+        """Wait until the vehicle's hold marker (SYSTEM_TIME) for `vehicle_time_s` has arrived: then every
+        message the vehicle sent up to that step has been handled. LinkError if it does not come."""
+        want = int(round(vehicle_time_s * 1000.0)) - 1
+        with self._changed:
+            if not self._changed.wait_for(lambda: self._marker_ms >= want, timeout_wall_s):
+                raise LinkError(f"no SYSTEM_TIME for vehicle time {vehicle_time_s:.3f} s within "
+                                f"{timeout_wall_s:g} s (lockstep hold marker)")
+
+    def _wait_for(self, pred: Callable[[], bool], deadline: float) -> bool:
+        with self._changed:
+            return self._changed.wait_for(pred, max(0.0, deadline - time.monotonic()))
 
     def _request_message(self, msg_id: int) -> None:
         self._send(self.conn.mav.command_long_send, self.target_system, 1, mavlink.MAV_CMD_REQUEST_MESSAGE, 0,
@@ -330,7 +402,7 @@ class MavlinkVehicle:
             if now >= next_request and t.heartbeat_age_s < math.inf:
                 next_request = now + 0.5
                 self._request_message(mavlink.MAVLINK_MSG_ID_HOME_POSITION)
-            time.sleep(0.01)
+            self.wait_update(self.updates(), min(0.1, max(0.0, next_request - now)) or 0.1)
 
     # --- commands -------------------------------------------------------------------------------
     def command(self, cmd: int, *params: float, timeout_s: float = 1.5, retries: int = 3) -> None:
@@ -339,15 +411,13 @@ class MavlinkVehicle:
         for attempt in range(retries):
             sent = time.monotonic()
             self._send(self.conn.mav.command_long_send, self.target_system, 1, cmd, attempt, *p)
-            while time.monotonic() - sent < timeout_s:
+            if self._wait_for(lambda: (a := self._acks.get(cmd)) is not None and a[1] >= sent, sent + timeout_s):
                 with self._lock:
                     ack = self._acks.get(cmd)
-                if ack is not None and ack[1] >= sent:
                     if ack[0] in (mavlink.MAV_RESULT_ACCEPTED, mavlink.MAV_RESULT_IN_PROGRESS):
                         return
                     name = mavlink.enums["MAV_RESULT"][ack[0]].name if ack[0] in mavlink.enums["MAV_RESULT"] else ack[0]
                     raise LinkError(f"vehicle refused command {cmd}: {name}")
-                time.sleep(0.005)
         raise LinkError(f"no COMMAND_ACK for command {cmd} after {retries} tries")
 
     def set_param(self, name: str, value: float, timeout_s: float = 1.5) -> float:
@@ -355,25 +425,20 @@ class MavlinkVehicle:
             sent = time.monotonic()
             self._send(self.conn.mav.param_set_send, self.target_system, 1, name.encode(), float(value),
                        mavlink.MAV_PARAM_TYPE_REAL32)
-            while time.monotonic() - sent < timeout_s:
+            if self._wait_for(lambda: (g := self._params.get(name)) is not None and g[1] >= sent, sent + timeout_s):
                 with self._lock:
-                    got = self._params.get(name)
-                if got is not None and got[1] >= sent:
-                    if abs(got[0] - value) > 1e-3 * max(1.0, abs(value)):
-                        raise LinkError(f"vehicle kept {name} = {got[0]} instead of {value}")
-                    return float(got[0])
-                time.sleep(0.005)
+                    got = self._params[name]
+                if abs(got[0] - value) > 1e-3 * max(1.0, abs(value)):
+                    raise LinkError(f"vehicle kept {name} = {got[0]} instead of {value}")
+                return float(got[0])
         raise LinkError(f"no PARAM_VALUE for {name} after PARAM_SET")
 
     def read_param(self, name: str, timeout_s: float = 0.5) -> float | None:
         sent = time.monotonic()
         self._send(self.conn.mav.param_request_read_send, self.target_system, 1, name.encode(), -1)
-        while time.monotonic() - sent < timeout_s:
+        if self._wait_for(lambda: (g := self._params.get(name)) is not None and g[1] >= sent, sent + timeout_s):
             with self._lock:
-                got = self._params.get(name)
-            if got is not None and got[1] >= sent:
-                return float(got[0])
-            time.sleep(0.005)
+                return float(self._params[name][0])
         return None
 
     def simulator_evidence(self, timeout_s: float = 1.0) -> str | None:
@@ -455,6 +520,8 @@ class FakeVehicle:
         self._frozen: Telemetry | None = None
         self._last_setpoint_sim_s = -math.inf
         self._offboard_ready_since: float | None = None
+        self._updates = 0
+        self.vehicle_clock = False
 
     def _advance(self) -> None:
         now = time.monotonic()
@@ -503,6 +570,15 @@ class FakeVehicle:
                 age = self._sim_s - self._frozen_at
                 return replace(self._frozen, position_age_s=age, heartbeat_age_s=age, vehicle_time_s=self._sim_s)
             return self._snapshot()
+
+    def updates(self) -> int:
+        return self._updates
+
+    def wait_update(self, seen: int, timeout_wall_s: float) -> int:
+        """Time moves on by itself here: wake after a short wall interval, as a new sample would."""
+        time.sleep(min(timeout_wall_s, 0.002))
+        self._updates += 1
+        return self._updates
 
     def freeze_telemetry(self, frozen: bool = True) -> None:
         with self._lock:

@@ -16,7 +16,7 @@ from typing import Callable
 
 from hett_uav.citynav.geo import MapGeo, NedFrame, yaw_to_heading
 from hett_uav.errors import HettError
-from hett_uav.onboard.link import GlobalSetpoint, LocalNedSetpoint, Setpoint, Vehicle
+from hett_uav.onboard.link import UNPACED_PACE, GlobalSetpoint, LocalNedSetpoint, Setpoint, Vehicle
 from hett_uav.onboard.safety import SafetyLimits
 
 MIN_RATE_HZ = 10.0
@@ -51,7 +51,7 @@ class SetpointStreamer:
         self.ned = NedFrame(*home_wgs84)
         self.rate_hz = float(rate_hz)
         self.frame = frame
-        self.period_wall_s = 1.0 / (self.rate_hz * vehicle.speedup)
+        self.period_wall_s = 1.0 / (self.rate_hz * min(vehicle.speedup, UNPACED_PACE))
         self._lock = threading.Lock()
         self._target: Target | None = None
         self._stop = threading.Event()
@@ -115,27 +115,37 @@ class SetpointStreamer:
     def running(self) -> bool:
         return self._thread is not None and self._thread.is_alive()
 
+    def send_once(self) -> bool:
+        """Ask the guard and send one setpoint now (the thread's body; lockstep calls it per sim step).
+
+        False when the guard ended the stream."""
+        if self.stopped_by_guard:
+            return False
+        with self._lock:
+            target = self._target
+        action = self.guard() if self.guard is not None else "send"
+        if action == "stop":
+            self.stopped_by_guard = True
+            return False
+        setpoint = target.setpoint if action == "send" else action
+        if action != "skip":
+            try:
+                self.vehicle.send_setpoint(setpoint)
+                self.sent += 1
+                if len(self.send_times) < self._keep_times:
+                    self.send_times.append(time.monotonic())
+                if self.on_send is not None:
+                    self.on_send(target)
+            except OSError:
+                self.errors += 1
+        return True
+
     def _run(self) -> None:
         next_t = time.monotonic()
         self._wake.clear()
         while not self._stop.is_set():
-            with self._lock:
-                target = self._target
-            action = self.guard() if self.guard is not None else "send"
-            if action == "stop":
-                self.stopped_by_guard = True
+            if not self.send_once():
                 return
-            setpoint = target.setpoint if action == "send" else action
-            if action != "skip":
-                try:
-                    self.vehicle.send_setpoint(setpoint)
-                    self.sent += 1
-                    if len(self.send_times) < self._keep_times:
-                        self.send_times.append(time.monotonic())
-                    if self.on_send is not None:
-                        self.on_send(target)
-                except OSError:
-                    self.errors += 1
             next_t += self.period_wall_s
             delay = next_t - time.monotonic()
             if delay < -5 * self.period_wall_s:

@@ -3,7 +3,7 @@ description: >
   scripted stand-in policy (NOT HETT: it flies to the landmark's centroid).
 instruction: "Fly to {landmark:1} and hold above it"
 policy: scripted
-speedup: 10
+speedup: max
 timeout_s: 180
 expect:
   reach_within_m: 10

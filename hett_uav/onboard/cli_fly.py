@@ -60,7 +60,7 @@ def _positive(text: str) -> float:
 
 
 def _speedup(text: str) -> float:
-    if text.strip().lower() == "max":
+    if text.strip().lower() in ("max", "inf"):
         return math.inf
     return _positive(text)
 

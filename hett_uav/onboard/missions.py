@@ -7,7 +7,9 @@
     episode: val_seen:0               # instead of map/start/instruction: a dataset episode (or "demo");
                                       # reach_within_m then scores against the episode's target
     policy: hett                      # hett (default) or scripted (NOT HETT: tests the loop only)
-    speedup: 10                       # sim seconds per wall second (default 10)
+    speedup: max                      # sim seconds per wall second, or max (default): the agent holds
+                                      # the vehicle's clock while it decides (lockstep), so the flight
+                                      # is the same at any speedup
     on_arrival: hold                  # hold or land
     setpoint_frame: local_ned         # local_ned (default) or global_int
     timeout_s: 240                    # wall seconds before the mission is failed and everything killed
@@ -85,7 +87,7 @@ class Mission:
     start: tuple[float, float, float] | None = None
     policy: str = "hett"
     checkpoint: str | None = None
-    speedup: float = 10.0
+    speedup: float = math.inf
     on_arrival: str = "hold"
     setpoint_frame: str = "local_ned"
     timeout_s: float = 240.0
@@ -161,7 +163,7 @@ def load_mission(path: str | Path) -> Mission:
     if "checkpoint" in raw:
         m.checkpoint = _string(path, "checkpoint", raw["checkpoint"])
     if "speedup" in raw:
-        m.speedup = _number(path, "speedup", raw["speedup"], positive=True)
+        m.speedup = math.inf if raw["speedup"] == "max" else _number(path, "speedup", raw["speedup"], positive=True)
     if "on_arrival" in raw:
         if raw["on_arrival"] not in ("hold", "land"):
             raise MissionError(path, "on_arrival", f"expected hold or land, got {raw['on_arrival']!r}")
@@ -267,7 +269,7 @@ class MissionResult:
     ne_m: float | None = None
     sim_time_s: float | None = None
     wall_time_s: float = 0.0
-    speedup: float | None = None
+    speedup: float | str | None = None
     exit_code: int | None = None
     log_dir: str = ""
 
@@ -405,7 +407,7 @@ def run_mission(m: Mission, data_root: str | Path | None, work_dir: str | Path) 
             mp_log.close()
         else:
             vehicle_gcs_port = obs_port
-        cmd = [sys.executable, "-m", "hett_uav.cli", "fly", "--data", str(root), "--speedup", repr(m.speedup), "--gcs-port", str(vehicle_gcs_port), "--json", "--log-dir", str(work / "logs"),
+        cmd = [sys.executable, "-m", "hett_uav.cli", "fly", "--data", str(root), "--speedup", "max" if math.isinf(m.speedup) else repr(m.speedup), "--gcs-port", str(vehicle_gcs_port), "--json", "--log-dir", str(work / "logs"),
                "--policy", m.policy, "--on-arrival", m.on_arrival, "--setpoint-frame", m.setpoint_frame]
         if m.instruction:
             cmd += ["--instruction", m.instruction]

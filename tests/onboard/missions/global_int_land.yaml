@@ -3,7 +3,7 @@ map: tinytown_block_1
 start: [1120, 2120, 1.0]
 instruction: "the Saint Aldate Church"
 policy: scripted
-speedup: 10
+speedup: max
 on_arrival: land
 setpoint_frame: global_int
 timeout_s: 150

@@ -3,7 +3,7 @@ map: tinytown_block_1
 start: [1120, 2120, 0.0]
 instruction: "the tavern called royal oak"
 policy: scripted
-speedup: 10
+speedup: max
 timeout_s: 120
 expect:
   operator_takeover_at_step: 1

@@ -3,7 +3,7 @@ map: tinytown_block_1
 start: [1120, 2120, 0.0]
 instruction: "Fly over to the merton hal and wait above it"
 policy: scripted
-speedup: 10
+speedup: max
 timeout_s: 120
 expect:
   reach_within_m: 10

@@ -2,7 +2,7 @@ description: no landmark of the map is named; the agent must refuse and never ar
 map: tinytown_block_1
 instruction: "go to the Eiffel Tower"
 policy: scripted
-speedup: 10
+speedup: max
 timeout_s: 60
 expect:
   refuse_to_start: true

@@ -3,7 +3,7 @@ map: tinytown_block_1
 start: [1120, 2120, 0.0]
 instruction: "Saint Aldates church"
 policy: scripted
-speedup: 10
+speedup: max
 timeout_s: 150
 expect:
   reach_within_m: 10

@@ -11,7 +11,7 @@ Time: waits are in sim seconds: wall seconds * vehicle.speedup for a paced vehic
 clock for an unpaced one (see link.py). Waits wake on the telemetry they wait for (`wait_update`).
 
 Lockstep (a `LockstepClient`, hett_uav.onboard.lockstep): the agent owns the vehicle's clock. Sim time
-runs only inside waits, one setpoint period at a time: the agent sends the current setpoint, lets the
+runs only inside waits, `lockstep_period_s` at a time: the agent sends the current setpoint, lets the
 vehicle run one period and stop, and reads everything it sent up to there (`sync_through`) before it
 checks the wait's condition again. Frames are taken, decisions made and commands sent while the vehicle
 stands still, so the flight is the same at any speedup and any load (docs/onboard.md). The setpoint
@@ -65,10 +65,14 @@ class AgentConfig:
     max_decisions: int = 60
     track_period_s: float = 0.5
     policy_name: str = "HETT"
+    #: lockstep: sim seconds the vehicle runs per request; a setpoint goes out with each (>= 2 Hz for PX4)
+    lockstep_period_s: float = 0.1
 
     def __post_init__(self):
         if self.on_arrival not in ("hold", "land"):
             raise HettError(f"on_arrival must be 'hold' or 'land', got {self.on_arrival!r}")
+        if not 0.02 <= self.lockstep_period_s <= 0.4:
+            raise HettError(f"lockstep_period_s must be in [0.02, 0.4] s, got {self.lockstep_period_s!r}")
         if self.on_link_loss not in ("hold", "land"):
             raise HettError(f"on_link_loss must be 'hold' or 'land', got {self.on_link_loss!r}")
 
@@ -138,7 +142,7 @@ class Agent:
             self.streamer.send_once()
         ls = self.lockstep
         try:
-            held = ls.run_until(ls.now_s + 1.0 / self.cfg.setpoint_rate_hz)
+            held = ls.run_until(ls.now_s + self.cfg.lockstep_period_s)
             self.vehicle.sync_through(held)
         except (LockstepError, LinkError) as exc:
             raise _Lost("telemetry_lost", f"lockstep: {exc}") from None

@@ -25,7 +25,9 @@ os.environ["MAVLINK20"] = "1"  # MAVLink 2 (signing, extension fields) before ma
 from pymavlink import mavutil  # noqa: E402
 
 from hett_uav.errors import HettError  # noqa: E402
+from hett_uav.onboard.peer_udp import PeerLockedUdp, open_peer_locked  # noqa: E402
 from hett_uav.wire import parse_signing_key  # noqa: E402,F401 (re-exported for callers of the link)
+from hett_uav.wire_signing import SignatureVerifier, install_verifier  # noqa: E402
 
 mavlink = mavutil.mavlink
 
@@ -143,6 +145,18 @@ def _px4_mode_params(custom_mode: int) -> tuple[float, float, float]:
         (custom_mode >> 24) & 0xFF)
 
 
+def _open_connection(url: str, target_system: int, verifier: SignatureVerifier | None, source_system: int):
+    """The pymavlink connection for `url`: `udpin` ones locked to one peer (peer_udp.py), others mavutil's."""
+    try:
+        conn = open_peer_locked(url, target_system, verifier, source_system, COMPANION_COMPONENT_ID)
+        if conn is None:
+            conn = mavutil.mavlink_connection(url, source_system=source_system,
+                                              source_component=COMPANION_COMPONENT_ID, autoreconnect=True)
+    except Exception as exc:  # mavutil raises bare OSError/ValueError on bad URLs
+        raise LinkError(f"cannot open MAVLink link {url!r}: {exc}") from None
+    return conn
+
+
 class MavlinkVehicle:
     """A vehicle over pymavlink: one receive thread keeps the telemetry snapshot and our heartbeat going.
 
@@ -159,19 +173,16 @@ class MavlinkVehicle:
         self.speedup = float(speedup)
         self.target_system = target_system
         self._on_message = on_message
-        try:
-            self.conn = mavutil.mavlink_connection(
-                url, source_system=source_system or target_system, source_component=COMPANION_COMPONENT_ID,
-                autoreconnect=True)
-        except Exception as exc:  # mavutil raises bare OSError/ValueError on bad URLs
-            raise LinkError(f"cannot open MAVLink link {url!r}: {exc}") from None
+        if signing_key is not None and len(signing_key) != 32:
+            raise LinkError("a MAVLink 2 signing key is 32 bytes")
+        self.verifier = SignatureVerifier(signing_key) if signing_key is not None else None
+        self.conn = _open_connection(url, target_system, self.verifier, source_system or target_system)
         if signing_key is not None:
-            if len(signing_key) != 32:
-                raise LinkError("a MAVLink 2 signing key is 32 bytes")
             self.conn.setup_signing(signing_key, sign_outgoing=True)
+            install_verifier(self.conn.mav, self.verifier)
         #: with a key, packets that are unsigned or signed with another key are dropped and counted here
         self.signed = signing_key is not None
-        self.signature_rejects = 0
+        self._parser_signature_rejects = 0
         if on_message is not None:
             self.conn.mav.set_send_callback(self._sent)
         self._lock = threading.Lock()
@@ -199,6 +210,16 @@ class MavlinkVehicle:
             return port.getsockname()[1]
         except (AttributeError, OSError):
             return None
+
+    @property
+    def signature_rejects(self) -> int:
+        """Packets dropped as unsigned or signed with another key (by the parser or the peer lock)."""
+        return self._parser_signature_rejects + getattr(self.conn, "signature_failures", 0)
+
+    @property
+    def peer_lock(self) -> PeerLockedUdp | None:
+        """The peer-locked UDP connection (udpin URLs), else None."""
+        return self.conn if isinstance(self.conn, PeerLockedUdp) else None
 
     def _sent(self, msg, *args, **kwargs) -> None:
         if self._on_message is not None:
@@ -236,7 +257,7 @@ class MavlinkVehicle:
         mtype = msg.get_type()
         if mtype == "BAD_DATA":
             if self.signed and "signature" in str(getattr(msg, "reason", "")):
-                self.signature_rejects += 1
+                self._parser_signature_rejects += 1
             return
         if self._on_message is not None:
             self._on_message(msg, False)
@@ -325,6 +346,8 @@ class MavlinkVehicle:
                 if self.signature_rejects:
                     why = (f" ({self.signature_rejects} packets dropped as unsigned or signed with another key: "
                            f"does the vehicle sign with the same key?)")
+                elif self.peer_lock is not None and self.peer_lock.describe_rejects():
+                    why = f" ({self.peer_lock.describe_rejects()})"
                 raise LinkError(f"vehicle on {self.url} not ready after {timeout_s:.0f} s: no {', '.join(missing)}"
                                 + why)
             if now >= next_request and t.heartbeat_age_s < math.inf:

@@ -420,6 +420,7 @@ class Rig:
     relay: bool = False
     camera_relay: bool = False
     start: tuple[float, float, float] = START
+    sim_args: list[str] = field(default_factory=list)
 
     def __post_init__(self):
         self._closers = []
@@ -433,7 +434,8 @@ class Rig:
         self._closers.append(self.gcs.close)
         try:
             self.sim = SimProcess(self.root, MAP, api_port, gcs_port=gcs_port, start=self.start, speedup=self.speedup,
-                                  params=self.params, log_path=self.tmp / "sim.log", ready_timeout_s=60.0)
+                                  params=self.params, log_path=self.tmp / "sim.log", ready_timeout_s=60.0,
+                                  extra_args=self.sim_args)
         except BaseException:
             self.close()
             raise

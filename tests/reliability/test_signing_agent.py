@@ -127,17 +127,19 @@ def test_key_file_signs_and_wrong_or_no_key_gets_nothing_through(tmp_path):
                 v.statustext("signed?")
                 more_ok, more_bad = _peer_listen(peer, 0.2)
                 results[label] = (ok + more_ok, bad + more_bad, v.telemetry().heartbeat_age_s,
-                                  getattr(v, "signature_rejects", 0))
+                                  v.signature_rejects, v.peer_lock.peer)
             finally:
                 v.close()
     finally:
         peer.close()
-    ok, bad, hb_age, _ = results["same key"]
+    ok, bad, hb_age, _, _ = results["same key"]
     assert ok >= 5 and bad == 0 and hb_age < 3.0
-    for label in ("no key", "other key"):
-        assert results[label][0] == 0 and results[label][1] >= 5, (label, results[label])
-    # with another key the agent also drops the peer's packets, and counts them
-    assert results["other key"][2] == float("inf") and results["other key"][3] >= 3
+    # without a key the agent takes the peer for the vehicle, but the peer drops all it sends
+    assert results["no key"][0] == 0 and results["no key"][1] >= 5, results["no key"]
+    # with another key the peer never proves itself: the agent drops its packets, counts them, and
+    # sends it nothing at all (it is not locked to any peer)
+    ok, bad, hb_age, rejects, peer = results["other key"]
+    assert ok == 0 and bad == 0 and peer is None and hb_age == float("inf") and rejects >= 3
 
 
 @pytest.mark.mavlink

@@ -1,0 +1,142 @@
+"""Hostile peers on the agent's link, one function each (issue 12): set the attack up on a Rig, make it, and
+measure what happened. The tests assert on the dicts returned; `bench/bench_reliability_agent.py` prints
+them. Every attack is made from 127.0.0.1 with OS-chosen ports, as a hostile process on the same machine
+would make it; nothing needs privileges.
+"""
+
+from __future__ import annotations
+
+import bisect
+import itertools
+import math
+import resource
+import socket
+import time
+
+from harness import FAR_INSTRUCTION, PX4_OFFBOARD, Rig, mode_name, read_tlog
+
+#: A HEARTBEAT claiming system 1, component 1, link 0 and the largest signing timestamp (2^48 - 1),
+#: signed with a key nobody has: the packet that locked a signed agent out of its telemetry.
+FORGED_FUTURE_HEARTBEAT = bytes.fromhex("fd09010000010100000000000000020c000003302600ffffffffffffef1d5964b1c8")
+
+
+def _received(msgs: list, kind: str, since_unix_s: float) -> list[float]:
+    return [m._timestamp for m in msgs if m.get_type() == kind and m.get_srcComponent() == 1
+            and m._timestamp >= since_unix_s]
+
+
+def _sent_setpoints(msgs: list) -> list[float]:
+    return [m._timestamp for m in msgs if m.get_srcComponent() == 191
+            and m.get_type().startswith("SET_POSITION_TARGET")]
+
+
+def max_gap_sim_s(times: list[float], start: float, end: float, speedup: float) -> float:
+    """The longest stretch of `start..end` (unix s) without one of `times`, in sim seconds."""
+    pts = [start] + sorted(t for t in times if start <= t <= end) + [end]
+    return max(b - a for a, b in itertools.pairwise(pts)) * speedup
+
+
+def min_rate_hz(times: list[float], start: float, end: float, speedup: float, window_sim_s: float = 1.0) -> float:
+    """The fewest of `times` in any `window_sim_s` window inside start..end (unix s), per sim second."""
+    pts = sorted(t for t in times if start <= t <= end)
+    w = window_sim_s / speedup
+    if end - start < w:
+        return len(pts) / ((end - start) * speedup) if end > start else math.nan
+    counts = [bisect.bisect_left(pts, t + w) - bisect.bisect_left(pts, t) for t in [start] + pts if t + w <= end]
+    counts.append(len(pts) - bisect.bisect_left(pts, end - w))
+    return min(counts) / window_sim_s
+
+
+def forged_future_packet(rig: Rig, key_file) -> dict:
+    """The signed agent mid-flight gets the forged far-future HEARTBEAT twice: from the vehicle's own address
+    (as a spoofed source would arrive; here sent through the relay that is the agent's peer) and from a
+    stranger. Its telemetry must keep flowing and the flight complete."""
+    agent = rig.start_agent(FAR_INSTRUCTION, extra=["--signing-key-file", str(key_file)])
+    agent.wait_decisions(1)
+    unix0 = time.time()
+    rig.udp_relay.aside.sendto(FORGED_FUTURE_HEARTBEAT, ("127.0.0.1", rig.agent_port))
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as stranger:
+        stranger.bind(("127.0.0.1", 0))
+        stranger.sendto(FORGED_FUTURE_HEARTBEAT, ("127.0.0.1", rig.agent_port))
+    rc = agent.wait(90.0)
+    msgs = read_tlog(agent.log_dir / "flight.tlog")
+    positions = _received(msgs, "GLOBAL_POSITION_INT", unix0)
+    setpoints = _sent_setpoints(msgs)
+    end = max(setpoints) if setpoints else unix0
+    return {"attack": "forged far-future HEARTBEAT (wrong key, timestamp 2^48-1)", "rc": rc,
+            "summary": agent.summary() if rc in (0, 3, 5) else None, "output": agent.output,
+            "positions_after": len(positions),
+            "max_position_age_sim_s": max_gap_sim_s(positions, unix0, end, rig.speedup)}
+
+
+def _raise_fd_limit(want: int) -> int:
+    soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+    target = want if hard == resource.RLIM_INFINITY else min(want, hard)
+    if soft != resource.RLIM_INFINITY and soft < target:
+        resource.setrlimit(resource.RLIMIT_NOFILE, (target, hard))
+        soft = target
+    return soft
+
+
+def flood(port: int, n: int, batch: int = 5000) -> dict:
+    """`n` one-byte datagrams to 127.0.0.1:`port`, sent from `batch` sockets open at once (so every datagram
+    of a batch has its own source port; later batches may reuse ports the OS gives again)."""
+    batch = max(1, min(batch, _raise_fd_limit(batch + 512) - 256))
+    ports: set[int] = set()
+    sent = 0
+    t0 = time.time()
+    while sent < n:
+        socks = []
+        try:
+            for _ in range(min(batch, n - sent)):
+                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                socks.append(s)
+                s.bind(("127.0.0.1", 0))
+            for s in socks:
+                s.sendto(b"\x00", ("127.0.0.1", port))
+                ports.add(s.getsockname()[1])
+            sent += len(socks)
+        finally:
+            for s in socks:
+                s.close()
+    return {"sent": sent, "distinct_ports": len(ports), "start_unix_s": t0, "end_unix_s": time.time()}
+
+
+def datagram_flood(rig: Rig, n: int, listeners: int = 16) -> dict:
+    """Mid-flight, `n` one-byte datagrams from distinct source ports hit the agent's port; `listeners` more
+    strangers each send one byte first and then listen for anything the agent sends them."""
+    agent = rig.start_agent(FAR_INSTRUCTION)
+    agent.wait_decisions(1)
+    offboard_at = rig.gcs.wait_mode(PX4_OFFBOARD, 1.0)[0]
+    ears = []
+    try:
+        for _ in range(listeners):
+            s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            ears.append(s)
+            s.bind(("127.0.0.1", 0))
+            s.setblocking(False)
+            s.sendto(b"\x00", ("127.0.0.1", rig.agent_port))
+        f = flood(rig.agent_port, n)
+        rc = agent.wait(90.0)
+        heard = 0
+        for s in ears:
+            while True:
+                try:
+                    s.recv(65535)
+                except BlockingIOError:
+                    break
+                heard += 1
+    finally:
+        for s in ears:
+            s.close()
+    msgs = read_tlog(agent.log_dir / "flight.tlog")
+    setpoints = _sent_setpoints(msgs)
+    window_end = min(f["end_unix_s"] + 2.0 / rig.speedup, max(setpoints)) if setpoints else f["end_unix_s"]
+    positions = _received(msgs, "GLOBAL_POSITION_INT", f["start_unix_s"])
+    return {"attack": f"{n} one-byte datagrams from {f['distinct_ports']} source ports", "rc": rc,
+            "summary": agent.summary() if rc in (0, 3, 5) else None, "output": agent.output, "flood": f,
+            "flood_wall_s": f["end_unix_s"] - f["start_unix_s"],
+            "setpoint_min_rate_hz": min_rate_hz(setpoints, f["start_unix_s"], window_end, rig.speedup),
+            "max_position_age_sim_s": max_gap_sim_s(positions, f["start_unix_s"], window_end, rig.speedup),
+            "strangers_heard": heard,
+            "modes_in_flight": [mode_name(m[2]) for m in rig.gcs.mode_changes_since(offboard_at)]}

@@ -1,25 +1,27 @@
 """Modes, arming, commands, navigation and failsafes: the PX4-flavoured brain of the vehicle.
 
-The commander owns the true vehicle state and steps it every sim tick: it picks a setpoint for the
-active mode (Hold, Takeoff, Land, RTL, Mission, Offboard, Position), runs the point-mass dynamics,
-the battery and the failsafe checks. Everything it reads from the outside arrives through methods
-(`command`, `set_mode`, `offboard_input`, `gcs_heartbeat`, `manual_input`); everything it announces
-goes to `events` (STATUSTEXT) and `reached` (MISSION_ITEM_REACHED), which the telemetry layer drains.
+The commander owns the true vehicle state and steps it every sim tick: it takes the setpoint of the
+active mode's unit (sim_bridge/modes.py: Hold, Takeoff, Land, RTL, Mission, Offboard, Position), runs the
+point-mass dynamics, the battery and the failsafe checks. Everything it reads from the outside arrives
+through methods (`command`, `set_mode`, `offboard_input`, `gcs_heartbeat`, `manual_input`); everything it
+announces goes to `events` (STATUSTEXT) and `reached` (MISSION_ITEM_REACHED), which the telemetry layer
+drains.
 """
 
 from __future__ import annotations
 
-import enum
 import math
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
 
 import numpy as np
 
 from hett_uav.citynav.geo import MapNed, heading_to_yaw, wrap_pi
+from hett_uav.px4 import MAV_CMD_DO_SET_MODE
 from sim_bridge import mission as M
 from sim_bridge.dynamics import Battery, Disturbances, Limits, PointMass, Setpoint, VehicleState
+from sim_bridge.modes import MODE_UNITS, FlightMode, Mode, NavTarget
+from sim_bridge.modes import finite as _finite
 from sim_bridge.params import ParamStore
 
 MAV_RESULT_ACCEPTED = 0
@@ -31,57 +33,9 @@ MAV_RESULT_FAILED = 4
 SEV_EMERGENCY, SEV_CRITICAL, SEV_WARNING, SEV_NOTICE, SEV_INFO = 0, 2, 4, 5, 6
 FORCE_MAGIC = 21196
 GPS_VALID_AFTER_S = 1.0
-TAKEOFF_ALT_ACCEPT_M = 0.5
-ALT_ACCEPT_M = 0.8
 OFFBOARD_MIN_RATE_HZ = 2.0
 OFFBOARD_STREAM_S = 1.0
-LAND_ALT_SLOW_M = 10.0
 MAX_ALT_M = 1.0e5
-
-
-class Mode(enum.Enum):
-    """PX4 modes this vehicle flies: (main mode, sub mode)."""
-
-    POSITION = (3, 0)
-    HOLD = (4, 3)
-    TAKEOFF = (4, 2)
-    MISSION = (4, 4)
-    RTL = (4, 5)
-    LAND = (4, 6)
-    OFFBOARD = (6, 0)
-
-    @property
-    def custom_mode(self) -> int:
-        main, sub = self.value
-        return (main << 16) | (sub << 24)
-
-    @classmethod
-    def from_main_sub(cls, main: int, sub: int) -> "Mode | None":
-        for m in cls:
-            if m.value == (main, sub):
-                return m
-        if main == 4 and sub == 0:
-            return cls.HOLD
-        return None
-
-    @classmethod
-    def from_custom_mode(cls, custom_mode: int) -> "Mode | None":
-        return cls.from_main_sub((custom_mode >> 16) & 0xFF, (custom_mode >> 24) & 0xFF)
-
-
-@dataclass
-class NavTarget:
-    """A position to fly to and hold (xy_map), with an optional yaw and speed."""
-
-    x_m: float
-    y_m: float
-    z_m: float
-    yaw_rad: float | None = None
-    speed_m_s: float | None = None
-
-
-def _finite(v) -> bool:
-    return v is not None and math.isfinite(v)
 
 
 def _on_globe(lat_deg: float, lon_deg: float) -> bool:
@@ -156,7 +110,12 @@ class Commander:
     @property
     def landing(self) -> bool:
         """Descending to land: Land mode, or the last phase of Return or of a mission's land item."""
-        return self.mode == Mode.LAND or (self.mode in (Mode.RTL, Mode.MISSION) and self._phase == "land")
+        return self.unit.landing(self)
+
+    @property
+    def unit(self) -> FlightMode:
+        """The behaviour of the current mode (sim_bridge/modes.py)."""
+        return MODE_UNITS[self.mode]
 
     def estimated_xyz(self) -> tuple[float, float, float]:
         e = self.dist.gps_err
@@ -202,11 +161,7 @@ class Commander:
             return f"geofence: {why}"
         if self.battery.remaining <= self.params["BAT_CRIT_THR"]:
             return "battery critical"
-        if self.mode == Mode.MISSION and not self.mission.items:
-            return "no mission"
-        if self.mode == Mode.OFFBOARD and not self.offboard_stream_ok():
-            return "no offboard setpoints"
-        return None
+        return self.unit.arm_problem(self)
 
     def offboard_stream_ok(self) -> bool:
         """PX4's rule: setpoints arriving faster than 2 Hz for about a second, the last one fresh."""
@@ -247,7 +202,7 @@ class Commander:
         self._mission_speed = None
         self.failsafe_active = False
         self.say(SEV_INFO, f"Disarmed by {reason}")
-        if self.mode in (Mode.LAND, Mode.RTL, Mode.TAKEOFF) or (self.mode == Mode.MISSION and self.mission_complete):
+        if self.unit.hold_after_disarm(self):
             self._enter(Mode.HOLD)
         return MAV_RESULT_ACCEPTED, ""
 
@@ -259,52 +214,23 @@ class Commander:
     # ---------------------------------------------------------------- modes
     def set_mode(self, mode: Mode, reason: str = "") -> tuple[int, str]:
         """Switch mode if the vehicle can fly it now (a client's mode change ends a failsafe)."""
-        if mode == self.mode and mode != Mode.MISSION:
-            if mode == Mode.HOLD:
-                self._enter(Mode.HOLD)
+        unit = MODE_UNITS[mode]
+        if mode == self.mode and unit.reselect != "enter":
+            if unit.reselect == "reenter":
+                self._enter(mode)
             return MAV_RESULT_ACCEPTED, ""
-        if mode == Mode.OFFBOARD and not self.offboard_stream_ok():
-            self.say(SEV_CRITICAL, "Offboard denied: no setpoint stream")
-            return MAV_RESULT_DENIED, "no offboard setpoint stream"
-        if mode == Mode.MISSION and not self.mission.items:
-            self.say(SEV_CRITICAL, "Mission denied: no mission uploaded")
-            return MAV_RESULT_DENIED, "no mission"
-        if mode in (Mode.TAKEOFF, Mode.LAND, Mode.RTL) and not self.gps_valid:
-            return MAV_RESULT_DENIED, "no valid position"
+        why = unit.entry_problem(self)
+        if why:
+            return MAV_RESULT_DENIED, why
         self._enter(mode)
         self.failsafe_active = False
         return MAV_RESULT_ACCEPTED, ""
 
     def _enter(self, mode: Mode, nav: NavTarget | None = None) -> None:
-        s = self.state
-        ex, ey, ez = self.estimated_xyz()
         self.mode = mode
         self._phase = ""
         self._hold_until = None
-        if mode == Mode.HOLD:
-            if nav is None:  # as PX4's navigator: hold where braking at MPC_ACC_HOR ends, not behind it
-                stop_m = (s.ve_m_s ** 2 + s.vn_m_s ** 2) / (2.0 * self.params["MPC_ACC_HOR"])
-                speed = math.hypot(s.ve_m_s, s.vn_m_s)
-                if speed > 0.1:
-                    ex, ey = ex + stop_m * s.ve_m_s / speed, ey + stop_m * s.vn_m_s / speed
-            self._nav = nav or NavTarget(ex, ey, ez, s.yaw_rad)
-        elif mode == Mode.TAKEOFF:
-            self._nav = nav or NavTarget(ex, ey, self.home_xyz[2] + self.params["MIS_TAKEOFF_ALT"], s.yaw_rad)
-        elif mode == Mode.LAND:
-            self._nav = nav or NavTarget(ex, ey, ez, s.yaw_rad)
-        elif mode == Mode.RTL:
-            self._phase = "climb"
-            self._nav = NavTarget(ex, ey, max(ez, self.home_xyz[2] + self.params["RTL_RETURN_ALT"]), s.yaw_rad)
-        elif mode == Mode.MISSION:
-            if self.mission_complete or self.mission.current_seq >= len(self.mission.items):
-                self.mission.current_seq = 0
-                self.mission_changed = True
-            self.mission_complete = False
-            self._mission_climb = False
-            self._nav = None
-        elif mode == Mode.POSITION:
-            self._nav = NavTarget(ex, ey, ez, s.yaw_rad)
-            self._manual = (0.0, 0.0, 0.5, 0.0)
+        MODE_UNITS[mode].enter(self, nav)
 
     # ---------------------------------------------------------------- commands
     def command(self, cmd: int, p: list[float], frame: int = 0, is_int: bool = False,
@@ -313,7 +239,7 @@ class Commander:
         if cmd == 400:  # COMPONENT_ARM_DISARM
             force = _as_int(p[1]) == FORCE_MAGIC
             return self.arm(force) if _as_int(p[0]) == 1 else self.disarm(force)
-        if cmd == 176:  # DO_SET_MODE
+        if cmd == MAV_CMD_DO_SET_MODE:
             if not _as_int(p[0]) & 1:
                 return MAV_RESULT_UNSUPPORTED, "only custom modes"
             mode = Mode.from_main_sub(_as_int(p[1]), _as_int(p[2]))
@@ -557,92 +483,20 @@ class Commander:
                 self._failsafe("Land", "battery emergency")
 
     # ---------------------------------------------------------------- navigation
-    def _travel_yaw(self, nav: NavTarget) -> float | None:
+    def _travel_yaw(self, nav: NavTarget) -> float:
         if nav.yaw_rad is not None:
             return nav.yaw_rad
         ex, ey, _ = self.estimated_xyz()
         if math.hypot(nav.x_m - ex, nav.y_m - ey) > 2.0:
             return math.atan2(nav.y_m - ey, nav.x_m - ex)
-        return self.state.yaw_rad if self._phase != "keep" else None
+        return self.state.yaw_rad
 
-    def _go(self, nav: NavTarget, speed: float | None = None) -> Setpoint:
-        cruise = speed or nav.speed_m_s or self._mission_speed or self.params["MPC_XY_CRUISE"]
+    def _go(self, nav: NavTarget) -> Setpoint:
+        cruise = nav.speed_m_s or self._mission_speed or self.params["MPC_XY_CRUISE"]
         return Setpoint(nav.x_m, nav.y_m, nav.z_m, yaw_rad=self._travel_yaw(nav), speed_xy_m_s=cruise)
 
     def _setpoint(self) -> Setpoint | None:
-        mode = self.mode
-        nav = self._nav
-        ex, ey, ez = self.estimated_xyz()
-        if mode == Mode.HOLD:
-            if self.landed:
-                return None  # Hold never takes off (PX4: it stays landed until Takeoff/Mission/Offboard)
-            sp = self._go(nav)
-            if nav.yaw_rad is None and math.hypot(nav.x_m - ex, nav.y_m - ey) <= 2.0:
-                nav.yaw_rad = self.state.yaw_rad
-            return sp
-        if mode == Mode.TAKEOFF:
-            if abs(nav.z_m - ez) < TAKEOFF_ALT_ACCEPT_M:
-                self.say(SEV_INFO, "Takeoff complete, holding")
-                self._enter(Mode.HOLD, NavTarget(nav.x_m, nav.y_m, nav.z_m, nav.yaw_rad))
-            return Setpoint(nav.x_m, nav.y_m, nav.z_m, yaw_rad=nav.yaw_rad)
-        if mode == Mode.LAND:
-            return self._land_setpoint(nav.x_m, nav.y_m, nav.yaw_rad)
-        if mode == Mode.RTL:
-            return self._rtl_setpoint()
-        if mode == Mode.MISSION:
-            return self._mission_setpoint()
-        if mode == Mode.OFFBOARD:
-            return self._offboard_sp
-        if mode == Mode.POSITION:
-            return self._position_setpoint()
-        return None
-
-    def _land_setpoint(self, x_m: float, y_m: float, yaw_rad: float | None) -> Setpoint:
-        _, _, ez = self.estimated_xyz()
-        height = ez - self.world.ground_level_m
-        down = self.params["MPC_LAND_SPEED"] if height < LAND_ALT_SLOW_M else self.params["MPC_Z_VEL_MAX_DN"]
-        return Setpoint(x_m, y_m, None, vu_m_s=-down, yaw_rad=yaw_rad)
-
-    def _rtl_setpoint(self) -> Setpoint:
-        nav = self._nav
-        ex, ey, ez = self.estimated_xyz()
-        hx, hy, hz = self.home_xyz
-        if self._phase == "climb":
-            if ez >= nav.z_m - ALT_ACCEPT_M:
-                self._phase = "return"
-                nav.x_m, nav.y_m = hx, hy
-                nav.yaw_rad = None
-            return Setpoint(nav.x_m, nav.y_m, nav.z_m, yaw_rad=nav.yaw_rad)
-        if self._phase == "return":
-            if math.hypot(hx - ex, hy - ey) <= self.params["NAV_ACC_RAD"]:
-                self._phase = "descend"
-                nav.z_m = min(nav.z_m, hz + self.params["RTL_DESCEND_ALT"])
-                nav.yaw_rad = self.state.yaw_rad
-            return self._go(nav)
-        if self._phase == "descend":
-            if ez <= nav.z_m + ALT_ACCEPT_M:
-                self._phase = "land"
-            return Setpoint(hx, hy, nav.z_m, yaw_rad=nav.yaw_rad)
-        return self._land_setpoint(hx, hy, nav.yaw_rad)
-
-    def _position_setpoint(self) -> Setpoint:
-        """Position mode: sticks command velocities; centred sticks hold the position."""
-        nav = self._nav
-        x, y, z, r = self._manual
-        if self.now_s - self._manual_last > 0.5:
-            x, y, z, r = 0.0, 0.0, 0.5, 0.0
-        ex, ey, ez = self.estimated_xyz()
-        if abs(x) < 0.05 and abs(y) < 0.05 and abs(z - 0.5) < 0.05 and abs(r) < 0.05:
-            if nav is None:
-                nav = self._nav = NavTarget(ex, ey, ez, self.state.yaw_rad)
-            return Setpoint(nav.x_m, nav.y_m, nav.z_m, yaw_rad=nav.yaw_rad)
-        self._nav = None
-        yaw = self.state.yaw_rad
-        v = self.params["MPC_XY_CRUISE"]
-        ve = v * (x * math.cos(yaw) + y * math.sin(yaw))
-        vn = v * (x * math.sin(yaw) - y * math.cos(yaw))
-        vu = (z - 0.5) * 2.0 * (self.params["MPC_Z_VEL_MAX_UP"] if z > 0.5 else self.params["MPC_Z_VEL_MAX_DN"])
-        return Setpoint(ve_m_s=ve, vn_m_s=vn, vu_m_s=vu, yaw_rate_rad_s=-r * math.radians(self.params["MPC_YAWRAUTO_MAX"]))
+        return self.unit.setpoint(self)
 
     # ---------------------------------------------------------------- mission
     def _current_item(self) -> M.MissionItem | None:
@@ -660,77 +514,6 @@ class Commander:
         else:
             self.mission.current_seq = seq + 1
         self.mission_changed = True
-
-    def _item_xyz(self, it: M.MissionItem) -> tuple[float, float, float]:
-        ex, ey, ez = self.estimated_xyz()
-        relative = it.frame in M.RELATIVE_FRAMES
-        if math.isfinite(it.lat_deg) and math.isfinite(it.lon_deg):
-            return self.global_to_xy(it.lat_deg, it.lon_deg, it.alt_m, relative)
-        return ex, ey, self.global_to_xy(0.0, 0.0, it.alt_m, relative)[2]
-
-    def _mission_setpoint(self) -> Setpoint | None:
-        ex, ey, ez = self.estimated_xyz()
-        if self.mission_complete:
-            if self.landed:
-                return None
-            if self._nav is None:
-                self._nav = NavTarget(ex, ey, ez, self.state.yaw_rad)
-            return self._go(self._nav)
-        for _ in range(len(self.mission.items) + 1):  # skip DO items instantly
-            it = self._current_item()
-            if it is None:
-                return None
-            if it.command == M.MAV_CMD_DO_CHANGE_SPEED:
-                if _finite(it.param2) and it.param2 > 0:
-                    self._mission_speed = min(it.param2, self.params["MPC_XY_VEL_MAX"])
-                self._item_reached()
-                continue
-            if it.command == M.MAV_CMD_NAV_RETURN_TO_LAUNCH:
-                self._item_reached()
-                self._enter(Mode.RTL)
-                return self._rtl_setpoint()
-            break
-        if self.mission_complete:
-            self._nav = NavTarget(ex, ey, ez, self.state.yaw_rad)
-            return self._go(self._nav)
-        x, y, z = self._item_xyz(it)
-        if it.command == M.MAV_CMD_NAV_TAKEOFF:
-            x, y = (x, y) if math.isfinite(it.lat_deg) else (self.home_xyz[0], self.home_xyz[1])
-            z = max(z, self.home_xyz[2] + 1.0)
-            if abs(z - ez) < TAKEOFF_ALT_ACCEPT_M or ez > z:
-                self._item_reached()
-            return Setpoint(ex, ey, z, yaw_rad=self.state.yaw_rad)
-        if self.landed or self._mission_climb:
-            # PX4 climbs vertically first when a mission starts on the ground
-            climb_z = max(z, self.home_xyz[2] + self.params["MIS_TAKEOFF_ALT"])
-            if not self._mission_climb:
-                self._mission_climb = True
-                self._climb_xy = (ex, ey)
-            if ez >= climb_z - ALT_ACCEPT_M:
-                self._mission_climb = False
-            else:
-                return Setpoint(self._climb_xy[0], self._climb_xy[1], climb_z, yaw_rad=self.state.yaw_rad)
-        if it.command == M.MAV_CMD_NAV_LAND:
-            if math.hypot(x - ex, y - ey) > self.params["NAV_ACC_RAD"] and self._phase != "land":
-                return self._go(NavTarget(x, y, ez, None, self._mission_speed))
-            self._phase = "land"
-            return self._land_setpoint(x, y, self.state.yaw_rad)
-        yaw = heading_to_yaw(math.radians(it.param4)) if _finite(it.param4) else None
-        nav = NavTarget(x, y, z, yaw, self._mission_speed)
-        radius = it.param2 if it.command == M.MAV_CMD_NAV_WAYPOINT and _finite(it.param2) and it.param2 > 0 \
-            else self.params["NAV_ACC_RAD"]
-        close = math.hypot(x - ex, y - ey) <= radius and abs(z - ez) <= ALT_ACCEPT_M
-        if close and it.command != M.MAV_CMD_NAV_LOITER_UNLIM:
-            timed = it.command in (M.MAV_CMD_NAV_WAYPOINT, M.MAV_CMD_NAV_LOITER_TIME) and _finite(it.param1)
-            hold_s = max(it.param1, 0.0) if timed else 0.0
-            if self._hold_until is None:
-                self._hold_until = self.now_s + hold_s
-            if self.now_s >= self._hold_until:
-                self._item_reached()
-        sp = self._go(nav)
-        if yaw is None and close:
-            sp.yaw_rad = self.state.yaw_rad
-        return sp
 
     def mission_changed_by_upload(self) -> None:
         self.mission_complete = False

@@ -19,6 +19,7 @@ import time
 import tracemalloc
 from dataclasses import dataclass, field
 
+from hett_uav import px4
 from sim_bridge import redteam as R
 from sim_bridge.commander import Mode
 from sim_bridge.link import MemoryLink
@@ -100,7 +101,8 @@ def run_soak(sim_s: float = 600.0, sample_every_s: float = 60.0, trace: bool = T
     try:
         n_steps = int(round(sim_s * steps_per_s))
         def offboard():
-            return R.pack(owner, owner.command_long_encode(1, 1, 176, 0, 1, 6, 0, 0, 0, 0, 0))
+            return R.pack(owner, owner.command_long_encode(1, 1, px4.MAV_CMD_DO_SET_MODE, 0,
+                                                            *px4.OFFBOARD.do_set_mode_params(), 0, 0, 0, 0))
 
         def start():
             return R.pack(owner, owner.command_long_encode(1, 1, 300, 0, 0, 0, 0, 0, 0, 0, 0))

@@ -116,13 +116,10 @@ def _euler_to_quat(roll: float, pitch: float, yaw: float) -> list[float]:
             cr * sp * cy + sr * cp * sy, cr * cp * sy - sr * sp * cy]
 
 
-AUTO_MODES = {Mode.HOLD, Mode.TAKEOFF, Mode.MISSION, Mode.RTL, Mode.LAND}
-
-
 def landed_state(cmd: Commander) -> int:
     if cmd.landed:
         return 1
-    if cmd.mode == Mode.TAKEOFF:
+    if cmd.unit.taking_off(cmd):
         return 3
     if cmd.landing:
         return 4
@@ -144,11 +141,7 @@ def build(msg_id: int, mav, cmd: Commander, snap: Snapshot, clock):
     """Build one telemetry message for a link's encoder `mav`; None if the id is not a stream."""
     s = cmd.state
     if msg_id == HEARTBEAT:
-        base = 1 | 16
-        if cmd.mode in AUTO_MODES:
-            base |= 4 | 8
-        if cmd.mode in (Mode.OFFBOARD, Mode.POSITION):
-            base |= 8
+        base = 1 | 16 | cmd.unit.base_mode_flags
         if cmd.armed:
             base |= 128
         status = (5 if cmd.failsafe_active else 4) if cmd.armed else 3  # MAV_STATE CRITICAL / ACTIVE / STANDBY

@@ -24,23 +24,20 @@ from typing import Callable, Protocol
 os.environ["MAVLINK20"] = "1"  # MAVLink 2 (signing, extension fields) before mavutil loads
 from pymavlink import mavutil  # noqa: E402
 
+from hett_uav import px4  # noqa: E402
 from hett_uav.errors import HettError  # noqa: E402
+from hett_uav.px4 import mode_name  # noqa: E402,F401 (re-exported for callers of the link)
 from hett_uav.wire import parse_signing_key  # noqa: E402,F401 (re-exported for callers of the link)
 
 mavlink = mavutil.mavlink
 
-#: PX4 custom modes (`main << 16 | sub << 24`).
-PX4_OFFBOARD = 6 << 16
-PX4_HOLD = (4 << 16) | (3 << 24)
-PX4_TAKEOFF = (4 << 16) | (2 << 24)
-PX4_LAND = (4 << 16) | (6 << 24)
-PX4_RTL = (4 << 16) | (5 << 24)
-PX4_POSITION = 3 << 16
-PX4_MODE_NAMES = {
-    PX4_OFFBOARD: "OFFBOARD", PX4_HOLD: "HOLD", PX4_TAKEOFF: "TAKEOFF", PX4_LAND: "LAND", PX4_RTL: "RTL",
-    PX4_POSITION: "POSITION", (4 << 16) | (4 << 24): "MISSION", 1 << 16: "MANUAL", 2 << 16: "ALTCTL",
-    7 << 16: "STABILIZED",
-}
+#: The custom modes the agent commands and watches for (numbers from the one table, hett_uav/px4.py).
+PX4_OFFBOARD = px4.OFFBOARD.custom_mode
+PX4_HOLD = px4.HOLD.custom_mode
+PX4_TAKEOFF = px4.TAKEOFF.custom_mode
+PX4_LAND = px4.LAND.custom_mode
+PX4_RTL = px4.RTL.custom_mode
+PX4_POSITION = px4.POSITION.custom_mode
 
 COMPANION_COMPONENT_ID = 191
 #: Position + yaw only: velocity, acceleration and yaw-rate fields ignored (the mask MAVSDK uses).
@@ -51,12 +48,6 @@ SIMULATOR_PARAMS = ("SIM_GF_MAP", "SIM_BAT_DRAIN", "SIM_SPEEDUP")
 
 class LinkError(HettError):
     """The vehicle did not answer, refused a command, or the link URL is unusable."""
-
-
-def mode_name(custom_mode: int | None) -> str:
-    if custom_mode is None:
-        return "UNKNOWN"
-    return PX4_MODE_NAMES.get(custom_mode, f"custom {custom_mode}")
 
 
 @dataclass(frozen=True)
@@ -135,12 +126,6 @@ class Vehicle(Protocol):
     def send_setpoint(self, setpoint: Setpoint) -> None: ...
     def statustext(self, text: str, severity: int = mavlink.MAV_SEVERITY_INFO) -> None: ...
     def close(self) -> None: ...
-
-
-def _px4_mode_params(custom_mode: int) -> tuple[float, float, float]:
-    """DO_SET_MODE params 1-3 for a PX4 custom mode."""
-    return float(mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED), float((custom_mode >> 16) & 0xFF), float(
-        (custom_mode >> 24) & 0xFF)
 
 
 class MavlinkVehicle:
@@ -391,7 +376,10 @@ class MavlinkVehicle:
         self.command(mavlink.MAV_CMD_NAV_TAKEOFF, nan, nan, nan, nan, nan, nan, nan)
 
     def set_mode(self, custom_mode: int) -> None:
-        self.command(mavlink.MAV_CMD_DO_SET_MODE, *_px4_mode_params(custom_mode))
+        mode = px4.by_custom_mode(custom_mode)
+        if mode is None:
+            raise LinkError(f"no PX4 mode has custom_mode {custom_mode}")
+        self.command(px4.MAV_CMD_DO_SET_MODE, *mode.do_set_mode_params())
 
     def land(self) -> None:
         nan = math.nan
@@ -546,7 +534,7 @@ class FakeVehicle:
             self._mode = PX4_TAKEOFF
 
     def set_mode(self, custom_mode: int) -> None:
-        self._cmd(f"mode {mode_name(custom_mode)}", mavlink.MAV_CMD_DO_SET_MODE)
+        self._cmd(f"mode {mode_name(custom_mode)}", px4.MAV_CMD_DO_SET_MODE)
         with self._lock:
             self._advance()
             if custom_mode == PX4_OFFBOARD and self._sim_s - self._last_setpoint_sim_s > 0.5:

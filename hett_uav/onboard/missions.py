@@ -45,6 +45,7 @@ from typing import Any
 
 import re
 
+from hett_uav import px4
 from hett_uav.errors import FormatError
 from hett_uav.io import write_bytes
 from hett_uav.onboard.outcomes import OUTCOMES
@@ -324,9 +325,10 @@ class GcsObserver:
                 self.statustexts.append((msg.get_srcSystem(), msg.get_srcComponent(), text.rstrip("\x00")))
 
     def set_hold(self) -> None:
-        mav = self.mavutil.mavlink
+        """The operator's takeover: DO_SET_MODE Hold, sent three times (UDP may drop one)."""
         for _ in range(3):
-            self.conn.mav.command_long_send(1, 1, mav.MAV_CMD_DO_SET_MODE, 0, 1, 4, 3, 0, 0, 0, 0)
+            self.conn.mav.command_long_send(1, 1, px4.MAV_CMD_DO_SET_MODE, 0, *px4.HOLD.do_set_mode_params(),
+                                            0, 0, 0, 0)
             time.sleep(0.02)
 
     def close(self) -> None:
@@ -512,9 +514,9 @@ def _setpoints_after_takeover(tlog: Path, gcs: GcsObserver) -> str | None:
             break
         kind = msg.get_type()
         if kind == "HEARTBEAT" and msg.get_srcComponent() == 1:
-            if msg.custom_mode == 6 << 16:
+            if msg.custom_mode == px4.OFFBOARD.custom_mode:
                 offboard_seen = True
-            elif offboard_seen and msg.custom_mode == (4 << 16 | 3 << 24):
+            elif offboard_seen and msg.custom_mode == px4.HOLD.custom_mode:
                 hold_seen = True
         elif kind.startswith("SET_POSITION_TARGET") and hold_seen:
             after += 1

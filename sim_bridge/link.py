@@ -117,10 +117,6 @@ class Link:
     def write(self, buf: bytes) -> None:  # the encoder's file
         raise NotImplementedError
 
-    @property
-    def has_peer(self) -> bool:
-        return True
-
 
 class MemoryLink(Link):
     """A link without a socket (in-process tests, fuzzing, soaks): frames sent are kept, up to `keep`."""
@@ -130,10 +126,8 @@ class MemoryLink(Link):
         self.parser = _parser()
         self.keep = keep
         self.out: list[bytes] = []
-        self.bytes_out = 0
 
     def write(self, buf: bytes) -> None:
-        self.bytes_out += len(buf)
         if len(self.out) >= self.keep:
             del self.out[: self.keep // 2]
         self.out.append(bytes(buf))

@@ -45,8 +45,9 @@ class Mode(enum.Enum):
 
     @classmethod
     def from_main_sub(cls, main: int, sub: int) -> Mode | None:
+        row = px4.by_main_sub(main, sub)
         for m in cls:
-            if (m.value.main, m.value.sub) == (main, sub):
+            if m.value is row:
                 return m
         if main == px4.MAIN_AUTO and sub == 0:  # AUTO without a sub mode: PX4 loiters
             return cls.HOLD

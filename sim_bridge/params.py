@@ -9,7 +9,6 @@ from __future__ import annotations
 import math
 import struct
 from dataclasses import dataclass
-from typing import Callable
 
 from hett_uav.errors import HettError
 
@@ -114,7 +113,6 @@ class ParamStore:
 
     def __init__(self, overrides: dict[str, float] | None = None):
         self._values = {p.name: p.default for p in PARAM_DEFS}
-        self._listeners: list[Callable[[str, float], None]] = []
         for name, value in (overrides or {}).items():
             self.set(name, value)
 
@@ -163,9 +161,4 @@ class ParamStore:
         if not pdef.min_value <= value <= pdef.max_value:
             raise ParamError(f"parameter {name}: {value} outside [{pdef.min_value}, {pdef.max_value}]")
         self._values[name] = value
-        for listener in self._listeners:
-            listener(name, value)
         return value
-
-    def on_change(self, listener: Callable[[str, float], None]) -> None:
-        self._listeners.append(listener)

@@ -453,6 +453,7 @@ class SimVehicle:
             out = dict(self.rx.counts)
             out.update(dropped=self.rx.dropped, datagrams=self.rx_counters.datagrams, bytes_in=self.rx_counters.bytes,
                        sim_time_s=round(self.clock.now_s, 3),
+                       setpoints_refused=self.commander.setpoints_refused,
                        links={ln.name: {"sent": ln.sent, "received": ln.received, "forwarded": ln.forwarded}
                               for ln in self.links})
             if self.camera is not None:

@@ -127,13 +127,6 @@ class Agent:
         yaw = heading_to_yaw(t.heading_rad) if math.isfinite(t.heading_rad) else 0.0
         return x, y, z, yaw
 
-    def _fresh_telemetry(self) -> Telemetry:
-        t = self.vehicle.telemetry()
-        problem = self.limits.telemetry_problem(t)
-        if problem is not None:
-            raise FlightError(f"cannot fly on this telemetry: {problem}")
-        return t
-
     def _note_track(self, t: Telemetry) -> None:
         if not math.isfinite(t.vehicle_time_s) or t.vehicle_time_s - self._track_t >= self.cfg.track_period_s:
             self._track_t = t.vehicle_time_s if math.isfinite(t.vehicle_time_s) else self._track_t

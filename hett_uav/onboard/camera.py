@@ -49,10 +49,6 @@ class Frame:
     rgb: np.ndarray
     depth_m: np.ndarray
 
-    def age_s(self, now_s: float) -> float:
-        """Sim seconds since capture, given the vehicle's sim time now (e.g. from telemetry)."""
-        return now_s - self.capture_time_s
-
 
 def parse_header(head: bytes) -> tuple:
     """Unpack and check a response header; raises CameraError naming the bad field."""

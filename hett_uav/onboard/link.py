@@ -167,7 +167,6 @@ class MavlinkVehicle:
         self._boot_arrival = math.nan
         self._acks: dict[int, tuple[int, float]] = {}
         self._params: dict[str, tuple[float, float]] = {}
-        self._autopilot_version: object | None = None
         self._heartbeat_period_wall_s = 1.0 / (heartbeat_hz * self.speedup)
         self._t0 = time.monotonic()
         self._stop = threading.Event()
@@ -238,8 +237,6 @@ class MavlinkVehicle:
             elif mtype == "PARAM_VALUE":
                 pid = msg.param_id if isinstance(msg.param_id, str) else msg.param_id.decode(errors="replace")
                 self._params[pid.rstrip("\x00")] = (msg.param_value, now)
-            elif mtype == "AUTOPILOT_VERSION":
-                self._autopilot_version = msg
             tb = getattr(msg, "time_boot_ms", None)
             if tb is not None and mtype in ("GLOBAL_POSITION_INT", "LOCAL_POSITION_NED", "ATTITUDE"):
                 self._boot_s, self._boot_arrival = tb / 1000.0, now
@@ -442,7 +439,6 @@ class FakeVehicle:
         self._frozen_at: float | None = None
         self._frozen: Telemetry | None = None
         self._last_setpoint_sim_s = -math.inf
-        self._offboard_ready_since: float | None = None
 
     def _advance(self) -> None:
         now = time.monotonic()

@@ -287,7 +287,6 @@ class GcsObserver:
         self.ever_armed = False
         self.modes: list[int] = []
         self.statustexts: list[tuple[int, int, str]] = []  # (sysid, compid, text)
-        self.companion_seen = False
         self.heartbeats = 0
         self._stop = threading.Event()
         self._t = threading.Thread(target=self._run, daemon=True, name="gcs-observer")
@@ -312,9 +311,7 @@ class GcsObserver:
                 continue
             kind = msg.get_type()
             if kind == "HEARTBEAT":
-                if msg.get_srcComponent() == 191:
-                    self.companion_seen = True
-                elif msg.get_srcComponent() == 1:
+                if msg.get_srcComponent() == 1:
                     self.heartbeats += 1
                     if msg.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED:
                         self.ever_armed = True

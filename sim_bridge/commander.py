@@ -1,4 +1,4 @@
-"""Modes, arming, commands, navigation and failsafes: the PX4-flavoured brain of the vehicle.
+"""Arming, commands, navigation and failsafes: the PX4-flavoured brain of the vehicle.
 
 The commander owns the true vehicle state and steps it every sim tick: it takes the setpoint of the
 active mode's unit (sim_bridge/modes.py: Hold, Takeoff, Land, RTL, Mission, Offboard, Position), runs the

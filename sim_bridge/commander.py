@@ -33,8 +33,6 @@ FORCE_MAGIC = 21196
 GPS_VALID_AFTER_S = 1.0
 TAKEOFF_ALT_ACCEPT_M = 0.5
 ALT_ACCEPT_M = 0.8
-OFFBOARD_MIN_RATE_HZ = 2.0
-OFFBOARD_STREAM_S = 1.0
 LAND_ALT_SLOW_M = 10.0
 MAX_ALT_M = 1.0e5
 
@@ -126,7 +124,6 @@ class Commander:
         self._hold_until: float | None = None
         self._mission_climb = False
         self._offboard_sp: Setpoint | None = None
-        self._offboard_times: list[float] = []
         self._offboard_last = -math.inf
         self._offboard_last_wall = -math.inf
         self._gcs_last: float | None = None
@@ -204,20 +201,19 @@ class Commander:
             return "battery critical"
         if self.mode == Mode.MISSION and not self.mission.items:
             return "no mission"
-        if self.mode == Mode.OFFBOARD and not self.offboard_stream_ok():
+        if self.mode == Mode.OFFBOARD and not self.offboard_signal_ok():
             return "no offboard setpoints"
         return None
 
-    def offboard_stream_ok(self) -> bool:
-        """PX4's rule: setpoints arriving faster than 2 Hz for about a second, the last one fresh."""
-        t = self._offboard_times
-        if not t or self.now_s - t[-1] > 1.0 / OFFBOARD_MIN_RATE_HZ:
-            return False
-        start = self.now_s - OFFBOARD_STREAM_S
-        if t[0] > start + 0.5 / OFFBOARD_MIN_RATE_HZ:
-            return False
-        gaps = np.diff([x for x in t if x >= start - 1.0 / OFFBOARD_MIN_RATE_HZ] + [self.now_s])
-        return bool(len(gaps)) and float(gaps.max()) <= 1.0 / OFFBOARD_MIN_RATE_HZ
+    def offboard_signal_ok(self) -> bool:
+        """PX4's OffboardChecks: the last setpoint is fresher than COM_OF_LOSS_T (one is enough).
+
+        Entry and loss share the rule; the signal counts as lost only once SIM_OF_LOSS_WALL of wall time
+        has also passed without a setpoint (see docs/sim_bridge.md, Offboard).
+        """
+        p = self.params
+        return (self.now_s - self._offboard_last < p["COM_OF_LOSS_T"]
+                or self.wall_clock() - self._offboard_last_wall < p["SIM_OF_LOSS_WALL"])
 
     # ---------------------------------------------------------------- arming
     def arm(self, force: bool = False) -> tuple[int, str]:
@@ -263,9 +259,9 @@ class Commander:
             if mode == Mode.HOLD:
                 self._enter(Mode.HOLD)
             return MAV_RESULT_ACCEPTED, ""
-        if mode == Mode.OFFBOARD and not self.offboard_stream_ok():
-            self.say(SEV_CRITICAL, "Offboard denied: no setpoint stream")
-            return MAV_RESULT_DENIED, "no offboard setpoint stream"
+        if mode == Mode.OFFBOARD and not self.offboard_signal_ok():
+            self.say(SEV_CRITICAL, "Offboard denied: no fresh setpoint")
+            return MAV_RESULT_DENIED, "no fresh offboard setpoint"
         if mode == Mode.MISSION and not self.mission.items:
             self.say(SEV_CRITICAL, "Mission denied: no mission uploaded")
             return MAV_RESULT_DENIED, "no mission"
@@ -440,16 +436,12 @@ class Commander:
 
     # ---------------------------------------------------------------- inputs
     def offboard_input(self, sp: Setpoint) -> None:
-        """A setpoint from SET_POSITION_TARGET_* (xy_map); counted for PX4's stream rule."""
+        """A setpoint from SET_POSITION_TARGET_* (xy_map); its time is what PX4's offboard rule checks."""
         if not sp.is_finite():
             raise ValueError("setpoint not finite")
         self._offboard_sp = sp
         self._offboard_last = self.now_s
         self._offboard_last_wall = self.wall_clock()
-        self._offboard_times.append(self.now_s)
-        cut = self.now_s - 3.0
-        while self._offboard_times and self._offboard_times[0] < cut:
-            self._offboard_times.pop(0)
 
     def gcs_heartbeat(self) -> None:
         self._gcs_last = self.now_s
@@ -516,8 +508,7 @@ class Commander:
 
     def _check_failsafes(self) -> None:
         p = self.params
-        if (self.mode == Mode.OFFBOARD and self.now_s - self._offboard_last > p["COM_OF_LOSS_T"]
-                and self.wall_clock() - self._offboard_last_wall > p["SIM_OF_LOSS_WALL"]):
+        if self.mode == Mode.OFFBOARD and not self.offboard_signal_ok():
             act = {3: "Return", 4: "Land", 5: "Hold"}[int(p["COM_OBL_RC_ACT"])]
             if self.landed and act == "Return":
                 act = "Hold"

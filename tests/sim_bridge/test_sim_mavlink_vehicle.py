@@ -128,6 +128,31 @@ def test_offboard_loss_needs_sim_and_wall_time_without_setpoints(world):
     assert c.mode == Mode.HOLD and any("offboard signal lost" in t for _, t in c.events)
 
 
+def test_offboard_entry_needs_one_setpoint_fresher_than_com_of_loss_t(world):
+    """PX4's OffboardChecks: one setpoint younger than COM_OF_LOSS_T opens Offboard (MAVSDK's flow:
+    one set_position_ned, then start()); one older than that (in sim and in wall time) does not."""
+    from sim_bridge.commander import MAV_RESULT_DENIED, Commander, Mode
+    from sim_bridge.dynamics import Setpoint
+    from sim_bridge.params import ParamStore
+
+    wall = [100.0]
+    params = ParamStore()
+    c = Commander(world, params, 0.0, 0.0, 0.0, wall_clock=lambda: wall[0])
+    c.step(2.0, 0.02)
+    assert c.set_mode(Mode.OFFBOARD)[0] == MAV_RESULT_DENIED  # never a setpoint
+    assert any("Offboard denied" in t for _, t in c.events)
+    c.offboard_input(Setpoint(0.0, 0.0, world.ground_level_m + 5.0))
+    c.step(2.02, 0.02)
+    wall[0] += 0.01
+    assert c.arm()[0] == 0
+    assert c.set_mode(Mode.OFFBOARD)[0] == 0 and c.mode == Mode.OFFBOARD
+    assert c.set_mode(Mode.HOLD)[0] == 0
+    # the one setpoint ages past COM_OF_LOSS_T of sim time and SIM_OF_LOSS_WALL of wall time
+    c.step(2.02 + params["COM_OF_LOSS_T"] + 0.02, 0.02)
+    wall[0] += params["SIM_OF_LOSS_WALL"] + 0.01
+    assert c.set_mode(Mode.OFFBOARD)[0] == MAV_RESULT_DENIED and c.mode == Mode.HOLD
+
+
 def test_takeoff_nan_uses_mis_takeoff_alt_then_land_disarms(make_vehicle):
     v, g = make_vehicle(speedup=10)
     _fly_up(g, 7.0)

@@ -338,19 +338,19 @@ class Mission(FlightMode):
 
 
 class Offboard(FlightMode):
-    """Fly the client's last SET_POSITION_TARGET_* (the stream rule and loss failsafe are the commander's)."""
+    """Fly the client's last SET_POSITION_TARGET_* (the signal rule and loss failsafe are the commander's)."""
 
     mode = Mode.OFFBOARD
     guided = True
 
     def entry_problem(self, c):
-        if not c.offboard_stream_ok():
-            c.say(SEV_CRITICAL, "Offboard denied: no setpoint stream")
-            return "no offboard setpoint stream"
+        if not c.offboard_signal_ok():
+            c.say(SEV_CRITICAL, "Offboard denied: no fresh setpoint")
+            return "no fresh offboard setpoint"
         return None
 
     def arm_problem(self, c):
-        return None if c.offboard_stream_ok() else "no offboard setpoints"
+        return None if c.offboard_signal_ok() else "no offboard setpoints"
 
     def setpoint(self, c):
         return c._offboard_sp

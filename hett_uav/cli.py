@@ -5,7 +5,9 @@ from __future__ import annotations
 import argparse
 import importlib
 import importlib.util
+import os
 import sys
+from pathlib import Path
 
 # subcommand -> (module, one-line help). Each module has `add_arguments(parser)` and `run(args) -> int`.
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -44,8 +46,24 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
     return parser
 
 
+def write_traceback(command: str | None, argv: list[str]) -> Path:
+    """Write the traceback of the exception being handled to a file in the temp folder; its path."""
+    import tempfile
+    import time
+    import traceback
+
+    from hett_uav.io import atomic_write
+
+    stamp = time.strftime("%Y%m%d-%H%M%S", time.gmtime())
+    path = Path(tempfile.gettempdir()) / f"hett-uav-{command or 'main'}-{stamp}-{os.getpid()}.traceback.txt"
+    with atomic_write(path) as f:
+        f.write(f"hett-uav {' '.join(argv)}\n\n")
+        f.write(traceback.format_exc())
+    return path
+
+
 def main(argv: list[str] | None = None) -> int:
-    from hett_uav.errors import HettError
+    from hett_uav.errors import EXIT_INTERNAL, EXIT_INTERRUPTED, EXIT_OK, EXIT_REFUSED, HettError
 
     argv = list(sys.argv[1:] if argv is None else argv)
     first = next((a for a in argv if not a.startswith("-")), None)
@@ -54,15 +72,23 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if not getattr(args, "_run", None):
         parser.print_help()
-        return 0 if args.command is None else 2
+        return EXIT_OK if args.command is None else EXIT_REFUSED
     try:
-        return int(args._run(args) or 0)
+        return int(args._run(args) or EXIT_OK)
     except HettError as exc:
         print(f"hett-uav {args.command}: error: {exc}", file=sys.stderr)
         return exc.exit_code
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
-        return 130
+        return EXIT_INTERRUPTED
+    except Exception as exc:  # a bug: one line naming it, the traceback in a file
+        try:
+            where = f"traceback in {write_traceback(args.command, argv)}"
+        except OSError as write_exc:
+            where = f"no traceback file ({write_exc})"
+        print(f"hett-uav {args.command}: internal error: {type(exc).__name__}: {exc} ({where})",
+              file=sys.stderr)
+        return EXIT_INTERNAL
 
 
 if __name__ == "__main__":

@@ -1,4 +1,8 @@
-"""`hett-uav mission`: validate or fly scripted missions (YAML files in missions/) closed loop."""
+"""`hett-uav mission`: validate or fly scripted missions (YAML files in missions/) closed loop.
+
+Exit status of `mission run`: 0 every mission passed; 5 (EXIT_FLIGHT_FAILED) at least one failed its
+expectations (the table says why); 2 a mission file is invalid (nothing flew); 1 an internal error.
+"""
 
 from __future__ import annotations
 
@@ -6,6 +10,8 @@ import argparse
 import json
 import time
 from pathlib import Path
+
+from hett_uav.errors import EXIT_FLIGHT_FAILED, EXIT_OK
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -26,7 +32,7 @@ def run(args) -> int:
     if args.mission_command == "check":
         for m in missions:
             print(f"{m.path}: ok ({m.name})")
-        return 0
+        return EXIT_OK
     work = Path(args.work_dir or Path("runs") / time.strftime("missions-%Y%m%d-%H%M%S", time.gmtime()))
     results = []
     t0 = time.monotonic()
@@ -41,4 +47,4 @@ def run(args) -> int:
           f"({60.0 * len(results) / wall:.1f} missions per minute); logs in {work}")
     if args.json:
         print(json.dumps([r.__dict__ for r in results]))
-    return 0 if all(r.passed for r in results) else 1
+    return EXIT_OK if all(r.passed for r in results) else EXIT_FLIGHT_FAILED

@@ -46,7 +46,7 @@ from typing import Any
 import re
 
 from hett_uav import px4
-from hett_uav.errors import FormatError
+from hett_uav.errors import EXIT_REFUSED, FormatError
 from hett_uav.io import write_bytes
 from hett_uav.onboard.outcomes import OUTCOMES
 
@@ -453,12 +453,12 @@ def run_mission(m: Mission, data_root: str | Path | None, work_dir: str | Path) 
             continue
     write_bytes(work / "agent.stdout", b"".join(stdout_lines))
     code = agent.returncode
-    outcome = summary.get("outcome", "refused" if code == 2 else f"exit {code}")
+    outcome = summary.get("outcome", "refused" if code == EXIT_REFUSED else f"exit {code}")
     e = m.expect
     ne = None
     if e.refuse_to_start:
-        if code != 2:
-            reasons.append(f"expected a refusal (exit 2), got exit {code}")
+        if code != EXIT_REFUSED:
+            reasons.append(f"expected a refusal (exit {EXIT_REFUSED}), got exit {code}")
         if gcs.ever_armed:
             reasons.append("the vehicle armed although the mission had to be refused")
     else:

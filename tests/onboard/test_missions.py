@@ -66,3 +66,26 @@ def test_bad_yaml_and_missing_paths(tmp_path):
     (tmp_path / "empty").mkdir()
     with pytest.raises(MissionError, match="no \\*.yaml"):
         collect_missions(tmp_path / "empty")
+
+
+@pytest.mark.parametrize("passed, code", [((True, True), 0), ((True, False), 5)])
+def test_mission_run_exit_codes(tmp_path, monkeypatch, capsys, passed, code):
+    """`mission run`: 0 when every mission passed, EXIT_FLIGHT_FAILED (5) when one failed; 2 on a bad file."""
+    from hett_uav import cli
+    from hett_uav.onboard import missions
+
+    folder = tmp_path / "ms"
+    folder.mkdir()
+    for i in range(2):
+        write(folder, 'instruction: "fly to the merton hall"\npolicy: scripted\n', f"m{i}.yaml")
+    verdicts = iter(passed)
+
+    def fake_run(m, data_root, work_dir):
+        ok = next(verdicts)
+        return missions.MissionResult(m.name, ok, "arrived" if ok else "step_limit", [] if ok else ["why"])
+
+    monkeypatch.setattr(missions, "run_mission", fake_run)
+    assert cli.main(["mission", "run", str(folder), "--work-dir", str(tmp_path / "w")]) == code
+    write(folder, "instruction: 3\n", "m9.yaml")
+    assert cli.main(["mission", "run", str(folder), "--work-dir", str(tmp_path / "w")]) == 2
+    assert "m9.yaml" in capsys.readouterr().err

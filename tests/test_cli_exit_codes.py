@@ -1,0 +1,59 @@
+"""`hett-uav` exit codes: a bug gives one line naming it and where its traceback went, exit 1."""
+
+from __future__ import annotations
+
+import importlib.machinery
+import sys
+import tempfile
+import types
+
+from hett_uav import cli
+from hett_uav.errors import EXIT_INTERNAL, EXIT_INTERRUPTED, EXIT_REFUSED, HettError
+
+
+def _fake_command(monkeypatch, exc: BaseException) -> None:
+    mod = types.ModuleType("hett_uav_fake_cmd")
+    mod.__spec__ = importlib.machinery.ModuleSpec("hett_uav_fake_cmd", None)
+
+    def run(args):
+        raise exc
+
+    mod.add_arguments = lambda parser: None
+    mod.run = run
+    monkeypatch.setitem(sys.modules, "hett_uav_fake_cmd", mod)
+    monkeypatch.setitem(cli.COMMANDS, "boom", ("hett_uav_fake_cmd", "a command with a bug"))
+
+
+def test_unexpected_exception_is_one_line_and_a_traceback_file(monkeypatch, tmp_path, capsys):
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
+    _fake_command(monkeypatch, ZeroDivisionError("division by zero in the planner"))
+    assert cli.main(["boom"]) == EXIT_INTERNAL
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "Traceback" not in err
+    assert err.startswith("hett-uav boom: internal error: ZeroDivisionError: division by zero in the planner")
+    files = list(tmp_path.glob("hett-uav-boom-*.traceback.txt"))
+    assert len(files) == 1 and str(files[0]) in err
+    text = files[0].read_text()
+    assert text.startswith("hett-uav boom\n") and "Traceback" in text and "in run" in text
+
+
+def test_refusal_and_interrupt_keep_their_codes(monkeypatch, capsys):
+    _fake_command(monkeypatch, HettError("no such landmark"))
+    assert cli.main(["boom"]) == EXIT_REFUSED
+    assert capsys.readouterr().err.strip() == "hett-uav boom: error: no such landmark"
+    _fake_command(monkeypatch, KeyboardInterrupt())
+    assert cli.main(["boom"]) == EXIT_INTERRUPTED
+
+
+def test_docs_list_every_exit_code():
+    """docs/onboard.md's table has one row per constant of hett_uav/errors.py, with its number."""
+    from pathlib import Path
+
+    from hett_uav import errors
+
+    doc = (Path(__file__).resolve().parent.parent / "docs" / "onboard.md").read_text(encoding="utf-8")
+    table = doc.split("## Exit codes", 1)[1]
+    codes = {name: value for name, value in vars(errors).items() if name.startswith("EXIT_")}
+    assert len(codes) == 7
+    for name, value in codes.items():
+        assert f"| {value} | `{name}` |" in table, name

@@ -12,7 +12,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "data": ("hett_uav.citynav.cli", "CityNav data: synth, info, render, show, audit"),
     "sim": ("sim_bridge.cli", "run the software vehicle (MAVLink autopilot + CityNav camera)"),
     "train": ("hett_uav.policy.cli_train", "train HETT (DAgger) or a baseline"),
-    "pretrain-visual": ("hett_uav.policy.pretrain", "pretrain the CPU Darknet on training-map views (colour layout)"),
+    "pretrain-visual": ("hett_uav.policy.cli_pretrain", "pretrain the CPU Darknet on training-map views (colour layout)"),
     "eval": ("hett_uav.policy.cli_eval", "evaluate an agent on a split"),
     "plot": ("hett_uav.policy.cli_plot", "draw an evaluated episode on the orthophoto"),
     "fly": ("hett_uav.onboard.cli_fly", "fly a vehicle to a goal described in plain language"),
@@ -21,23 +21,53 @@ COMMANDS: dict[str, tuple[str, str]] = {
 
 
 def _available() -> dict[str, tuple[str, str]]:
+    """The subcommands whose top-level package is installed (found without importing it)."""
     out = {}
     for name, (module, help_text) in COMMANDS.items():
-        if importlib.util.find_spec(module) is not None:
+        if importlib.util.find_spec(module.partition(".")[0]) is not None:
             out[name] = (module, help_text)
     return out
 
 
+class HelpFormatter(argparse.RawDescriptionHelpFormatter):
+    """Every option's help ends with its default, unless the help already names one."""
+
+    def _get_help_string(self, action):
+        text = action.help or ""
+        if ("default" in text.lower() or not action.option_strings or action.default is None
+                or action.default is False or action.default == argparse.SUPPRESS
+                or action.default == [] or action.nargs == 0):
+            return text
+        return text + " (default: %(default)s)"
+
+
+class Parser(argparse.ArgumentParser):
+    """Errors are one line naming the problem and where help is; no usage dump first."""
+
+    def __init__(self, *args, **kwargs):
+        kwargs.setdefault("formatter_class", HelpFormatter)
+        super().__init__(*args, **kwargs)
+
+    def _add_action(self, action):
+        if action.help is None and action.option_strings and action.nargs != 0 and action.default not in (
+                None, False, [], argparse.SUPPRESS):
+            action.help = "(default: %(default)s)"  # an option without help still shows its default
+        return super()._add_action(action)
+
+    def error(self, message):
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
 def build_parser(only: str | None = None) -> argparse.ArgumentParser:
-    """Build the full parser; with `only`, import just that subcommand's module."""
-    parser = argparse.ArgumentParser(prog="hett-uav", description=__doc__)
+    """Build the parser; only the subcommand named by `only` is imported (none for `hett-uav --help`)."""
+    parser = Parser(prog="hett-uav", description=__doc__)
     from hett_uav import __version__
 
     parser.add_argument("--version", action="version", version=f"hett-uav {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name, (module, help_text) in _available().items():
         p = sub.add_parser(name, help=help_text, description=help_text)
-        if only is None or only == name:
+        if only == name:
             mod = importlib.import_module(module)
             mod.add_arguments(p)
             p.set_defaults(_run=mod.run)
@@ -51,7 +81,10 @@ def main(argv: list[str] | None = None) -> int:
     first = next((a for a in argv if not a.startswith("-")), None)
     only = first if first in COMMANDS else None
     parser = build_parser(only)
-    args = parser.parse_args(argv)
+    args, extra = parser.parse_known_args(argv)
+    if extra:
+        prog = f"hett-uav {args.command}" if getattr(args, "command", None) else "hett-uav"
+        Parser(prog=prog).error(f"unrecognized arguments: {' '.join(extra)}")
     if not getattr(args, "_run", None):
         parser.print_help()
         return 0 if args.command is None else 2

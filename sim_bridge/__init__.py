@@ -8,8 +8,15 @@
 `hett-uav sim` runs the same vehicle as its own process. See docs/sim_bridge.md.
 """
 
-from sim_bridge.clock import SimClock
-from sim_bridge.vehicle import SimVehicle, VehicleConfig, VehicleError
-from sim_bridge.world import World
+import importlib
 
 __all__ = ["SimClock", "SimVehicle", "VehicleConfig", "VehicleError", "World"]
+_WHERE = {"SimClock": "clock", "SimVehicle": "vehicle", "VehicleConfig": "vehicle", "VehicleError": "vehicle",
+          "World": "world"}
+
+
+def __getattr__(name: str):
+    """The package's names are imported when first used, so `hett-uav sim --help` stays fast."""
+    if name in _WHERE:
+        return getattr(importlib.import_module(f"sim_bridge.{_WHERE[name]}"), name)
+    raise AttributeError(f"module 'sim_bridge' has no attribute {name!r}")

@@ -89,6 +89,44 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="drop every unsigned or wrongly signed message (telemetry still goes out)")
 
 
+FLY_PREFIX = "to fly it: "
+
+
+def _a_landmark(data: str | None, map_name: str) -> str:
+    """A named landmark of the map (the first by id), for an instruction that grounds as pasted."""
+    try:
+        from hett_uav.citynav.cache import ensure_data
+        from hett_uav.citynav.formats import load_objects
+        from hett_uav.citynav.layout import DataRoot
+
+        objects = load_objects(DataRoot(ensure_data(data)).objects_path).get(map_name, {})
+    except (OSError, ValueError, KeyError):
+        return ""
+    named = sorted((o for o in objects.values() if o.name.strip()), key=lambda o: o.id)
+    return named[0].name if named else ""
+
+
+def fly_line(args: argparse.Namespace, map_name: str, camera: tuple[str, int] | None) -> str:
+    """The `hett-uav fly --connect ...` command that flies this vehicle, ready to paste."""
+    import shlex
+
+    if not args.api_port or camera is None:
+        why = "no --api-port" if not args.api_port else "no camera (--no-camera)"
+        return f"{FLY_PREFIX}(not possible: {why}; fly needs the API port and the camera)"
+    parts = ["hett-uav", "fly", "--connect", f"udpin:127.0.0.1:{args.api_port}",
+             "--camera", f"tcp://{camera[0]}:{camera[1]}"]
+    if args.data:
+        parts += ["--data", str(args.data)]
+    parts += ["--map", map_name]
+    if not math.isinf(args.speedup) and args.speedup != 1.0:
+        parts += ["--speedup", f"{args.speedup:g}"]
+    if args.signing_key_file:
+        parts += ["--signing-key-file", str(args.signing_key_file)]
+    landmark = _a_landmark(args.data, map_name)
+    parts += ["--instruction", f"fly to {landmark}" if landmark else "fly to LANDMARK"]
+    return FLY_PREFIX + shlex.join(parts)
+
+
 def run(args: argparse.Namespace) -> int:
     from sim_bridge.signing import load_signing_key
     from sim_bridge.vehicle import SimVehicle, VehicleConfig, VehicleError
@@ -123,6 +161,7 @@ def run(args: argparse.Namespace) -> int:
               f"sysid {args.sysid} signing {signed}")
         for line in vehicle.endpoint_lines:
             print(line)
+        print(fly_line(args, world.name, vehicle.endpoints.get("camera")))
         print("sim ready", flush=True)
         while not done.wait(0.2):
             if want_stats.is_set():

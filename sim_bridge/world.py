@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -95,11 +97,14 @@ def load_anchors_of(data_root: str | Path) -> dict[str, GeoAnchor] | None:
 
 
 def parse_start(text: str) -> tuple[float, float, float]:
-    """`"x,y,yaw_rad"` -> floats, with an error naming the bad part."""
+    """`"x,y[,yaw_rad]"` -> floats (yaw 0 = east when left out), with an error naming the bad part."""
     parts = [p.strip() for p in text.split(",")]
-    if len(parts) != 3:
-        raise WorldError(f"--start wants x,y,yaw_rad (three numbers), got {text!r}")
+    if len(parts) not in (2, 3):
+        raise WorldError(f"--start wants x,y or x,y,yaw_rad (two or three numbers), got {text!r}")
     try:
-        return tuple(float(p) for p in parts)  # type: ignore[return-value]
+        vals = [float(p) for p in parts]
     except ValueError:
-        raise WorldError(f"--start wants x,y,yaw_rad as numbers, got {text!r}") from None
+        raise WorldError(f"--start wants x,y[,yaw_rad] as numbers, got {text!r}") from None
+    if not all(math.isfinite(v) for v in vals):
+        raise WorldError(f"--start wants finite numbers, got {text!r}")
+    return (vals[0], vals[1], vals[2] if len(vals) == 3 else 0.0)

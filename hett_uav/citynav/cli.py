@@ -1,18 +1,19 @@
 """`hett-uav data`: make, describe, look at and audit CityNav data roots.
 
   hett-uav data synth --out DIR [--seed N] [generator size flags]
-  hett-uav data info [ROOT]
-  hett-uav data render [ROOT] --map NAME --pose x,y,z,yaw_rad --out view.png
-  hett-uav data show [ROOT] --map NAME --out map.png
-  hett-uav data audit [ROOT] [--json OUT]
+  hett-uav data info [--data ROOT]
+  hett-uav data landmarks [--data ROOT] [--map NAME] [--json]
+  hett-uav data render [--data ROOT] --map NAME --pose x,y,z,yaw_rad --out view.png
+  hett-uav data show [--data ROOT] --map NAME --out map.png
+  hett-uav data audit [--data ROOT] [--json OUT]
 
-ROOT defaults to the built-in synthetic city (generated into the cache on first use).
+ROOT defaults to the built-in synthetic city (generated into the cache on first use); it may also be
+given positionally (`hett-uav data info ROOT`), as before.
 """
 
 from __future__ import annotations
 
 import argparse
-import inspect
 import math
 from pathlib import Path
 
@@ -21,24 +22,40 @@ from hett_uav.errors import HettError
 _SYNTH_FIXED = {"out_dir", "out", "seed", "progress"}
 
 
-def _generator_flags() -> dict[str, inspect.Parameter]:
-    """The generator's keyword size flags (int / float / bool / str defaults), read from its signature."""
-    try:
-        from hett_uav.citynav.synth import generate
-    except ImportError:
+def _generator_flags() -> dict[str, bool | int | float | str]:
+    """The generator's keyword size flags and their defaults (bool / int / float / str constants), read
+    from `generate`'s signature in its source: parsing one file is fast, importing the generator (cv2,
+    numpy) is not, and `hett-uav data --help` should not wait for it."""
+    import ast
+    import importlib.util
+
+    spec = importlib.util.find_spec("hett_uav.citynav.synth")
+    if spec is None or not spec.submodule_search_locations:
         return {}
+    src = Path(next(iter(spec.submodule_search_locations))) / "build.py"
+    try:
+        tree = ast.parse(src.read_text(encoding="utf-8"))
+    except (OSError, SyntaxError):
+        return {}
+    fn = next((n for n in tree.body if isinstance(n, ast.FunctionDef) and n.name == "generate"), None)
+    if fn is None:
+        return {}
+    a = fn.args
+    pos = a.posonlyargs + a.args
+    pairs = list(zip(pos[len(pos) - len(a.defaults):], a.defaults)) + list(zip(a.kwonlyargs, a.kw_defaults))
     out = {}
-    for name, p in inspect.signature(generate).parameters.items():
-        if name in _SYNTH_FIXED or p.kind not in (p.KEYWORD_ONLY, p.POSITIONAL_OR_KEYWORD):
+    for arg, default in pairs:
+        if arg.arg in _SYNTH_FIXED or not isinstance(default, ast.Constant):
             continue
-        if isinstance(p.default, (bool, int, float, str)):
-            out[name] = p
+        if isinstance(default.value, (bool, int, float, str)):
+            out[arg.arg] = default.value
     return out
 
 
 def _add_root(p: argparse.ArgumentParser) -> None:
-    p.add_argument("root", nargs="?", default=None,
+    p.add_argument("--data", default=None, metavar="ROOT",
                    help="CityNav data root (default: the built-in synthetic city, generated on first use)")
+    p.add_argument("root", nargs="?", default=None, metavar="ROOT", help="the same as --data (older spelling)")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -49,16 +66,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0, help="random seed (same seed, same bytes)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     flags = p.add_argument_group("generator size flags")
-    for name, prm in _generator_flags().items():
+    for name, default in _generator_flags().items():
         flag = "--" + name.replace("_", "-")
-        if isinstance(prm.default, bool):
-            flags.add_argument(flag, dest=f"gen_{name}", action=argparse.BooleanOptionalAction, default=prm.default)
+        if isinstance(default, bool):
+            flags.add_argument(flag, dest=f"gen_{name}", action=argparse.BooleanOptionalAction, default=default)
         else:
-            flags.add_argument(flag, dest=f"gen_{name}", type=type(prm.default), default=prm.default,
-                               metavar=type(prm.default).__name__.upper(), help=f"(default {prm.default})")
+            flags.add_argument(flag, dest=f"gen_{name}", type=type(default), default=default,
+                               metavar=type(default).__name__.upper(), help=f"(default {default})")
 
     p = sub.add_parser("info", help="maps, splits and episode counts of a data root")
     _add_root(p)
+
+    p = sub.add_parser("landmarks", help="list the landmark database (named objects of objects.json) per map")
+    _add_root(p)
+    p.add_argument("--map", dest="map_name", default=None, help="only this map (default: every map)")
+    p.add_argument("--json", dest="as_json", action="store_true", help="one JSON list on stdout instead of a table")
 
     p = sub.add_parser("render", help="render what the drone sees at a pose (RGB | depth)")
     _add_root(p)
@@ -82,10 +104,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--refined", action="store_true", help="audit the refined set instead of the original")
 
 
-def _root(arg) -> Path:
+def _root(args) -> Path:
+    """The data root of `--data ROOT` or the positional ROOT (both given and different: refused)."""
     from hett_uav.citynav.cache import ensure_data
 
-    return ensure_data(arg)
+    if args.data is not None and args.root is not None and Path(args.data) != Path(args.root):
+        raise HettError(f"two data roots given: --data {args.data} and {args.root}; pass one")
+    return ensure_data(args.data if args.data is not None else args.root)
 
 
 def _map_name(root: Path, name: str | None) -> str:
@@ -123,7 +148,8 @@ def parse_pose(text: str) -> tuple[float, float, float, float]:
 
 
 def run(args: argparse.Namespace) -> int:
-    return {"synth": _synth, "info": _info, "render": _render, "show": _show, "audit": _audit}[args.data_command](args)
+    return {"synth": _synth, "info": _info, "landmarks": _landmarks, "render": _render, "show": _show,
+            "audit": _audit}[args.data_command](args)
 
 
 def _synth(args) -> int:
@@ -135,12 +161,47 @@ def _synth(args) -> int:
     return 0
 
 
+def _landmarks(args) -> int:
+    """The names an instruction can ground on: map, id, name, type, centroid xy_map, size, descriptions."""
+    import json
+
+    from hett_uav.citynav.formats import load_objects
+    from hett_uav.citynav.layout import DataRoot
+
+    root = DataRoot(_root(args))
+    objects = load_objects(root.objects_path)
+    if args.map_name is not None:
+        root.require_map(args.map_name)
+        if args.map_name not in objects:
+            raise HettError(f"map {args.map_name!r} has no entry in {root.objects_path}")
+    maps = [args.map_name] if args.map_name else sorted(objects)
+    rows = []
+    for m in maps:
+        for obj in sorted(objects[m].values(), key=lambda o: o.id):
+            if not obj.name.strip():
+                continue
+            rows.append({"map": m, "id": obj.id, "name": obj.name, "type": obj.object_type,
+                         "x_map": round(float(obj.position[0]), 1), "y_map": round(float(obj.position[1]), 1),
+                         "size_m": [round(float(v), 1) for v in obj.dimension[:2]],
+                         "descriptions": len(obj.descriptions)})
+    if args.as_json:
+        print(json.dumps(rows))
+        return 0
+    width = max([len(r["name"]) for r in rows] + [4])
+    for m in maps:
+        mine = [r for r in rows if r["map"] == m]
+        print(f"{m}: {len(mine)} named landmarks")
+        for r in mine:
+            print(f"  {r['id']:>6}  {r['name']:<{width}}  {r['type']:<14} at ({r['x_map']:.1f}, {r['y_map']:.1f})")
+    return 0
+
+
 def _info(args) -> int:
     from hett_uav.citynav.formats import load_episodes
     from hett_uav.citynav.layout import DIFFICULTIES, SPLITS, DataRoot
     from hett_uav.citynav.raster import map_bounds_for
 
-    root = DataRoot(_root(args.root))
+    root = DataRoot(_root(args))
     maps = root.map_names()
     print(f"data root {root.path}")
     print(f"maps ({len(maps)}):")
@@ -194,7 +255,7 @@ def _render(args) -> int:
     from hett_uav.citynav.raster import load_map
     from hett_uav.citynav.render import RGB_SIZE, Renderer
 
-    root = _root(args.root)
+    root = _root(args)
     name = _map_name(root, args.map_name)
     raster = load_map(root, name)
     x, y, z, yaw = parse_pose(args.pose) if args.pose else _default_pose(raster)
@@ -218,7 +279,7 @@ def _show(args) -> int:
     from hett_uav.citynav.dataset import CityNavDataset
     from hett_uav.citynav.episodes import reference_path
 
-    root = _root(args.root)
+    root = _root(args)
     name = _map_name(root, args.map_name)
     if args.max_px < 64:
         raise HettError(f"--max-px {args.max_px}: must be at least 64")
@@ -275,7 +336,7 @@ def _show(args) -> int:
 def _audit(args) -> int:
     from hett_uav.citynav.audit import audit, write_report
 
-    root = _root(args.root)
+    root = _root(args)
     report = audit(root, refined=args.refined)
     print(f"annotation audit of {root} ({'refined' if args.refined else 'original'} set)")
     print(report.table())

@@ -81,6 +81,8 @@ class FlightResult:
     start_xy_map: tuple[float, float] | None = None
     vehicle_class: str = ""
     holds: int = 0
+    goal_xy_map: tuple[float, float] | None = None  # the policy's last goal estimate
+    goal_distance_m: float | None = None  # from the final position to that goal
 
 
 class Agent:
@@ -106,6 +108,16 @@ class Agent:
         self._holds = 0
         self._stage: str | None = None
         self.result: FlightResult | None = None
+        self.armed_once = False  # the agent has sent arm: from here on the logs are a flight's
+
+    @property
+    def goal_xy_map(self) -> tuple[float, float] | None:
+        """The policy's latest goal estimate (None before its first decision)."""
+        decisions = getattr(self, "_decisions", None)
+        if not decisions:
+            return None
+        goal = tuple(decisions[-1]["goal_xy_map"])
+        return goal if all(map(math.isfinite, goal)) else None
 
     # --- helpers --------------------------------------------------------------------------------
     def _sim_sleep(self, sim_s: float) -> None:
@@ -214,6 +226,7 @@ class Agent:
             raise FlightError(f"the vehicle at ({x:.1f}, {y:.1f}) is outside the map bounds")
         self.vehicle.set_param("MIS_TAKEOFF_ALT", climb_m)
         self._event(f"arming; takeoff to {self.cfg.agl_m:g} m AGL")
+        self.armed_once = True
         self.vehicle.arm()
         self.vehicle.takeoff()
         return self._wait(lambda s: abs(self.pose_of(s)[2] - target_z) < 1.0, self.cfg.takeoff_timeout_s,
@@ -306,7 +319,8 @@ class Agent:
                 self._stage = d.stage
                 self._event(f"stage {d.stage} (step {step})", SEV_NOTICE)
             if d.stop:
-                return "arrived"
+                # a policy that stops because its own step budget ran out has not arrived
+                return "step_limit" if getattr(d, "reason", "") == "max_steps" else "arrived"
             timeout = math.hypot(tx - pose[0], ty - pose[1]) / self.cfg.cruise_speed_m_s + self.cfg.step_timeout_margin_s
             try:
                 got = self._wait(lambda s: self._reached(s, tx, ty, tz, tyaw), timeout, f"step {step}",
@@ -342,14 +356,16 @@ class Agent:
                    f"dist {dist:5.1f} m  goal {goal_dist:6.1f} m  progress {float(d.progress):.2f}"
                    + ("  [clamped]" if rec["clamped"] else ""))
 
-    def arrive(self) -> None:
+    def arrive(self, outcome: str = "arrived") -> None:
+        """Hold (or land) where the flight ended; the event says why it ended there."""
         self._leaving_offboard = True
+        why = "arrived" if outcome == "arrived" else "step limit reached"
         if self.cfg.on_arrival == "land":
-            self._event("arrived: landing")
+            self._event(f"{why}: landing")
             self.vehicle.land()
             self._wait(lambda s: not s.armed, 300.0, "landing and disarm")
         else:
-            self._event("arrived: holding")
+            self._event(f"{why}: holding")
             self.vehicle.set_mode(PX4_HOLD)
             self._wait(lambda s: s.custom_mode == PX4_HOLD, 5.0, "the vehicle to report HOLD")
 
@@ -367,7 +383,7 @@ class Agent:
             self.start_offboard(t)
             outcome = self.navigate(instruction, landmark_polygons, nav_frame)
             if outcome == "arrived" or outcome == "step_limit":
-                self.arrive()
+                self.arrive(outcome)
         except _Lost as lost:
             outcome, detail = lost.outcome, lost.detail
             self._event(f"{outcome}: {detail}"[:120], SEV_WARNING)
@@ -397,13 +413,18 @@ class Agent:
         if end is not None:
             self._track.append((end[0], end[1]))
         path = sum(math.hypot(b[0] - a[0], b[1] - a[1]) for a, b in zip(self._track, self._track[1:]))
+        goal = tuple(self._decisions[-1]["goal_xy_map"]) if self._decisions else None
+        goal_dist = None
+        if goal is not None and end is not None and all(map(math.isfinite, goal)):
+            goal_dist = math.hypot(goal[0] - end[0], goal[1] - end[1])
         self.result = FlightResult(
             outcome=outcome, detail=detail, steps=len(self._decisions),
             final_xy_map=tuple(end[:3]) if end else None,
             final_wgs84=(t.lat_deg, t.lon_deg, t.alt_amsl_m) if end else None, path_length_m=path,
             sim_time_s=(t.vehicle_time_s - vt0) if math.isfinite(vt0) else math.nan,
             wall_time_s=time.monotonic() - wall0, track_xy=list(self._track), decisions=list(self._decisions),
-            start_xy_map=(start[0], start[1]), vehicle_class=self.vehicle_class, holds=self._holds)
+            start_xy_map=(start[0], start[1]), vehicle_class=self.vehicle_class, holds=self._holds,
+            goal_xy_map=goal, goal_distance_m=goal_dist)
         return self.result
 
 

@@ -5,8 +5,9 @@ default map of the built-in city and flies it; `--connect URL --camera URL` fly 
 running. The instruction is grounded on the map's landmarks before anything starts: no landmark found
 -> an error and exit 2, nothing armed.
 
-Exit status: 0 the policy stopped and the vehicle holds / landed; 3 the flight ended otherwise (operator
-takeover, telemetry or camera lost); 2 a refused request (bad input, no landmark, real vehicle).
+Exit status (hett_uav/onboard/outcomes.py): 0 the policy stopped and the vehicle holds / landed; 3 the
+decision limit ran out; 4 an operator took over; 5 telemetry or camera lost; 2 a refused request (bad
+input, no landmark, real vehicle). The summary line and summary.json name the end reason.
 """
 
 from __future__ import annotations
@@ -27,14 +28,14 @@ SUCCESS_RADIUS_M = 20.0
 
 
 def _start(text: str) -> tuple[float, float, float]:
-    parts = text.split(",")
+    """`x,y` or `x,y,yaw_rad` (yaw 0 = facing east when left out)."""
     try:
-        vals = tuple(float(p) for p in parts)
+        vals = tuple(float(p) for p in text.split(","))
     except ValueError:
-        raise argparse.ArgumentTypeError(f"--start wants x,y,yaw_rad as numbers, got {text!r}") from None
-    if len(vals) != 3 or not all(math.isfinite(v) for v in vals):
-        raise argparse.ArgumentTypeError(f"--start wants three finite numbers x,y,yaw_rad, got {text!r}")
-    return vals  # type: ignore[return-value]
+        raise argparse.ArgumentTypeError(f"--start wants x,y[,yaw_rad] as numbers, got {text!r}") from None
+    if len(vals) not in (2, 3) or not all(math.isfinite(v) for v in vals):
+        raise argparse.ArgumentTypeError(f"--start wants two or three finite numbers x,y[,yaw_rad], got {text!r}")
+    return (vals[0], vals[1], vals[2] if len(vals) == 3 else 0.0)
 
 
 def _episode(text: str) -> tuple[str, int]:
@@ -73,8 +74,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--instruction", help="where to go, in plain language (names a landmark of the map)")
     parser.add_argument("--data", default=None, help="CityNav data root (default: the built-in synthetic city)")
     parser.add_argument("--map", default=None, help="map name (default: the data root's default map)")
-    parser.add_argument("--start", type=_start, default=None, metavar="X,Y,YAW_RAD",
-                        help="start pose in xy_map of the simulator fly starts (default: the map centre)")
+    parser.add_argument("--start", type=_start, default=None, metavar="X,Y[,YAW_RAD]",
+                        help="start pose in xy_map of the simulator fly starts (yaw 0 = east if left out; "
+                             "default: the map centre)")
     parser.add_argument("--episode", type=_episode, default=None, metavar="SPLIT:N",
                         help="fly the N-th episode of a split: its map, start and instruction, scored on its "
                              "target; 'demo' = the data root's demo episode (synth.json 'demo_episode', else val_seen:0)")
@@ -90,10 +92,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "with --connect the rate the vehicle runs at (default 1)")
     parser.add_argument("--connect", default=None, metavar="URL",
                         help="MAVLink URL of a running vehicle, e.g. udpin:127.0.0.1:14540")
-    parser.add_argument("--camera", default=None, metavar="URL", help="camera endpoint tcp://127.0.0.1:PORT")
-    parser.add_argument("--gcs-port", type=int, default=14550,
-                        help="UDP port the simulator fly starts sends ground-station telemetry to (0 = none)")
-    parser.add_argument("--json", action="store_true", help="print the summary as JSON on the last stdout line")
+    parser.add_argument("--camera", default=None, metavar="URL",
+                        help="camera endpoint tcp://127.0.0.1:PORT (`hett-uav sim` prints it)")
+    parser.add_argument("--connect-timeout-s", type=_positive, default=60.0, metavar="S",
+                        help="wall seconds to wait for the vehicle's heartbeat, position and home")
+    parser.add_argument("--gcs-port", type=int, default=0,
+                        help="UDP port the simulator fly starts sends ground-station telemetry to (0 = none, so "
+                             "it never mixes with a vehicle a ground station already watches on 14550)")
+    parser.add_argument("--json", action="store_true",
+                        help="stdout carries only the summary JSON (one line); progress lines go to stderr")
     parser.add_argument("--on-arrival", choices=("hold", "land"), default="hold", help="what to do where the policy stops")
     parser.add_argument("--on-link-loss", choices=("hold", "land"), default="hold",
                         help="after --link-loss-s of stale telemetry (the agent holds meanwhile): hold or land")
@@ -245,12 +252,18 @@ def parse_camera_url(url: str) -> tuple[str, int]:
 
 
 def summarise(plan: FlightPlan, result, policy_label: str, logs, speedup: float) -> dict:
+    """The flight's summary.json: why it ended (the outcomes table), where, and how far from the goal."""
+    from hett_uav.onboard.outcomes import END_REASONS
+
     s = {
-        "outcome": result.outcome, "detail": result.detail, "policy": policy_label, "map": plan.map_name,
-        "instruction": plan.instruction, "episode": plan.episode_label,
+        "outcome": result.outcome, "end_reason": END_REASONS.get(result.outcome, (0, "unknown outcome"))[1],
+        "exit_code": exit_code(result.outcome), "detail": result.detail, "policy": policy_label,
+        "map": plan.map_name, "instruction": plan.instruction, "episode": plan.episode_label,
         "landmarks": [{"id": lm.object_id, "name": lm.name, "score": lm.score} for lm in plan.landmarks],
         "steps": result.steps, "final_xy_map": result.final_xy_map, "final_wgs84": result.final_wgs84,
         "start_xy_map": result.start_xy_map, "path_length_m": round(result.path_length_m, 2),
+        "goal_xy_map": getattr(result, "goal_xy_map", None),
+        "goal_distance_m": _round(getattr(result, "goal_distance_m", None)),
         "sim_time_s": round(result.sim_time_s, 2) if math.isfinite(result.sim_time_s) else None,
         "wall_time_s": round(result.wall_time_s, 2), "speedup": speedup, "holds": result.holds,
         "vehicle": result.vehicle_class, "log_dir": str(logs.dir) if logs else None,
@@ -263,22 +276,54 @@ def summarise(plan: FlightPlan, result, policy_label: str, logs, speedup: float)
     return s
 
 
+def _round(v, nd: int = 2):
+    return round(float(v), nd) if v is not None and math.isfinite(float(v)) else None
+
+
+def summary_line(s: dict) -> str:
+    """One line a pilot can trust: the end reason, steps, distance to the agent's goal (and to the target)."""
+    final = s.get("final_xy_map")
+    parts = [f"summary: {s['outcome']} ({s['end_reason']}"
+             + (f": {s['detail']}" if s.get("detail") else "") + f") after {s['steps']} decisions"]
+    parts.append("final " + (f"({final[0]:.1f}, {final[1]:.1f}, {final[2]:.1f})" if final else "unknown"))
+    if s.get("goal_distance_m") is not None:
+        parts.append(f"{s['goal_distance_m']:.1f} m from the agent's goal")
+    if s.get("ne_m") is not None:
+        ok = "success" if s["success"] else f"not a success (> {SUCCESS_RADIUS_M:g} m)"
+        parts.append(f"{s['ne_m']:.1f} m from the episode's target: {ok}")
+    parts.append(f"path {s['path_length_m']:.1f} m; sim {s['sim_time_s']} s, wall {s['wall_time_s']} s")
+    parts.append(f"exit {s['exit_code']}")
+    return "; ".join(parts)
+
+
+def open_flight_logs(args, speedup: float):
+    """The log folder of this flight (--log-dir, else runs/fly-<UTC time>): created here, in one place,
+    after every refusal; `FlightLogs.discard` removes it again if nothing armed."""
+    from hett_uav.onboard.logs import FlightLogs
+
+    log_dir = Path(args.log_dir or Path("runs") / time.strftime("fly-%Y%m%d-%H%M%S", time.gmtime()))
+    return FlightLogs(log_dir, speedup=speedup)
+
+
 def run(args) -> int:
     from hett_uav.citynav.geo import MapGeo
     from hett_uav.onboard.agent import Agent, AgentConfig
-    from hett_uav.onboard.logs import FlightLogs, draw_flight_png
+    from hett_uav.onboard.logs import draw_flight_png
     from hett_uav.onboard.safety import SafetyLimits
     from hett_uav.policy.frame import NavFrame
 
     if args.instruction is None and args.episode is None:
         raise HettError("pass --instruction \"...\" (or --episode SPLIT:N)")
+    if args.instruction is not None and args.episode is not None:
+        raise HettError("--episode and --instruction conflict: an episode brings its own instruction "
+                        "(and is scored on its target); pass one of them")
     if args.connect and not args.camera:
         raise HettError("--connect needs --camera tcp://HOST:PORT (the agent decides from camera frames)")
     if args.camera and not args.connect:
         raise HettError("--camera goes with --connect (without them, fly starts its own simulator)")
     if args.connect and args.start is not None:
         raise HettError("--start sets the pose of the simulator fly starts; it cannot move a running vehicle")
-    out = sys.stdout
+    out = sys.stderr if args.json else sys.stdout  # --json: stdout carries the JSON summary only
     # the setpoint thread must get the GIL within ~1 ms while inference runs (Python's default is 5 ms;
     # at speedup 10 a 50 ms stall is already half of PX4's 1 s offboard-loss timeout)
     sys.setswitchinterval(0.001)
@@ -289,40 +334,55 @@ def run(args) -> int:
     say(f"map {plan.map_name}; instruction: {plan.instruction!r}")
     say("landmarks: " + "; ".join(f"{lm.name} (id {lm.object_id}, {lm.how})" for lm in plan.landmarks))
     say(f"policy: {policy_label}")
-    log_dir = Path(args.log_dir or Path("runs") / time.strftime("fly-%Y%m%d-%H%M%S", time.gmtime()))
-    logs = FlightLogs(log_dir)
+    speedup = args.speedup or (1.0 if args.connect else 5.0)
+    logs = open_flight_logs(args, speedup)
     logs.decisions.record("event", text="plan", map=plan.map_name, instruction=plan.instruction,
                           policy=policy_label, landmarks=[lm.name for lm in plan.landmarks])
     from hett_uav.onboard.camera import CameraClient
     from hett_uav.onboard.link import MavlinkVehicle
-    from hett_uav.onboard.simproc import SimProcess
+    from hett_uav.onboard.simproc import SimProcess, SimProcessError
+    from hett_uav.onboard.status import StatusPrinter
 
-    sim = vehicle = camera = None
+    sim = vehicle = camera = agent = None
     try:
         if args.connect:
-            speedup = args.speedup or 1.0
             vehicle = MavlinkVehicle(args.connect, speedup=speedup, signing_key=key, on_message=logs.tlog.on_message)
             camera = CameraClient(*parse_camera_url(args.camera))
+            where = args.connect
         else:
-            speedup = args.speedup or 5.0
             vehicle = MavlinkVehicle("udpin:127.0.0.1:0", speedup=speedup, signing_key=key,
                                      on_message=logs.tlog.on_message)
+            say("starting the simulator" + (f" (ground stations: udp 127.0.0.1:{args.gcs_port})"
+                                            if args.gcs_port else " (no ground-station port; --gcs-port to add one)"))
             sim = SimProcess(plan.root, plan.map_name, vehicle.local_port, gcs_port=args.gcs_port,
-                             start=plan.start, speedup=speedup, seed=args.seed, log_path=log_dir / "sim.log")
+                             start=plan.start, speedup=speedup, seed=args.seed, log_path=logs.dir / "sim.log")
             for line in sim.lines:
-                say(f"sim: {line}")
+                if not line.startswith("to fly it:"):  # the paste line is for a standalone sim
+                    say(f"sim: {line}")
             if sim.camera is None:
                 raise HettError("the simulator printed no camera endpoint")
             camera = CameraClient(*sim.camera)
+            where = f"udpin:127.0.0.1:{vehicle.local_port} (the simulator fly started)"
         geo = MapGeo(plan.anchor)
         limits = SafetyLimits.for_map(plan.bounds, plan.ground_level_m)
         cfg = AgentConfig(on_arrival=args.on_arrival, allow_real_vehicle=args.allow_real_vehicle,
                           setpoint_rate_hz=args.setpoint_rate, setpoint_frame=args.setpoint_frame,
                           policy_name=policy_name, on_link_loss=args.on_link_loss,
-                          stale_give_up_s=args.link_loss_s)
+                          stale_give_up_s=args.link_loss_s, ready_timeout_wall_s=args.connect_timeout_s)
         agent = Agent(vehicle, camera, policy, geo, limits, plan.ground_level_m, logs, cfg, print_fn=say)
         nav_frame = NavFrame(plan.bounds.x_min, plan.bounds.y_max, plan.ground_level_m)
-        result = agent.fly(plan.instruction, plan.polygons, nav_frame)
+        say(f"waiting for heartbeat on {where} (up to {cfg.ready_timeout_wall_s:g} s)")
+        with StatusPrinter(agent, out=sys.stderr):
+            result = agent.fly(plan.instruction, plan.polygons, nav_frame)
+    except HettError as exc:
+        if agent is None or not agent.armed_once:
+            # nothing flew: no half-written log folder (a simulator that failed keeps its sim.log)
+            if isinstance(exc, SimProcessError):
+                logs.discard()
+                say(f"simulator log: {logs.dir / 'sim.log'}")
+            else:
+                logs.discard(also=("sim.log",))
+        raise
     finally:
         for thing in (camera, vehicle):
             if thing is not None:
@@ -341,13 +401,9 @@ def run(args) -> int:
                             plan.target_xy, title=f"{policy_name}: {plan.instruction}")
         except OSError as exc:
             say(f"no flight.png: {exc}")
-    final = summary["final_xy_map"]
-    say(f"summary: {summary['outcome']} after {summary['steps']} decisions; final "
-        + (f"({final[0]:.1f}, {final[1]:.1f}, {final[2]:.1f})" if final else "unknown")
-        + f"; path {summary['path_length_m']:.1f} m; sim {summary['sim_time_s']} s, wall {summary['wall_time_s']} s"
-        + (f"; NE {summary['ne_m']:.1f} m, success {summary['success']}" if "ne_m" in summary else ""))
+    say(summary_line(summary))
     say(f"logs: {logs.tlog_path}, {logs.decisions_path}, {logs.summary_path}"
         + ("" if args.no_png else f", {logs.png_path}"))
     if args.json:
-        print(json.dumps(summary), flush=True)
-    return exit_code(result.outcome)
+        print(json.dumps(summary), file=sys.stdout, flush=True)
+    return summary["exit_code"]

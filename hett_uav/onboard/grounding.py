@@ -7,7 +7,10 @@ A landmark is mentioned when either
   word of the instruction within `word_threshold` (a partial name: "the Merton" -> "Merton Hall").
 Word matches that a full-name match already explains are not counted again, so "Merton Hall" does not
 also pull in "Merton Road"; a name matched only as part of a longer matched name ("Aldi" in "Aldi car
-park") is dropped. No match at all is a GroundingError naming the nearest known landmarks.
+park") is dropped. Only when nothing matched so far, a generic word that is the last word of exactly one
+landmark's name grounds on it ("near the church" -> "St Mary's Church" when the map has one church);
+one that ends several names is refused, naming them. No match at all is a GroundingError naming the
+nearest known landmarks and the command that lists them all.
 """
 
 from __future__ import annotations
@@ -16,6 +19,7 @@ import re
 from dataclasses import dataclass
 
 from rapidfuzz import fuzz, process
+from rapidfuzz.distance import JaroWinkler
 
 from hett_uav.citynav.formats import CityObject
 from hett_uav.errors import HettError
@@ -124,11 +128,51 @@ def ground_instruction(instruction: str, objects: dict[int, CityObject], map_nam
                 found[obj.id] = _grounded(obj, hit[1] * 0.9, f"word '{hit[0]}' ~ '{w}'")
                 break
     if not found:
-        names = [o.name for o in marks]
-        nearest = process.extract(instruction, names, scorer=fuzz.WRatio, limit=3,
-                                  processor=lambda s: normalise(s))
-        listing = ", ".join(f"'{n}'" for n, _, _ in nearest)
+        found = _by_head_word(words, marks, map_name, word_threshold)
+    if not found:
+        listing = ", ".join(f"'{n}'" for n in nearest_names(text, marks))
         raise GroundingError(
             f"the instruction mentions no landmark of {map_name}; nearest known landmarks: {listing} "
-            f"({len(names)} named landmarks on this map)")
+            f"({len(marks)} named landmarks on this map; all: hett-uav data landmarks --map {map_name})")
     return sorted(found.values(), key=lambda g: (-g.score, -len(g.name)))
+
+
+STOP_WORDS = frozenset({"the", "and", "of", "st", "saint", "north", "south", "east", "west", "new", "old",
+                        "great", "little", "upper", "lower"})
+
+
+def _by_head_word(words: list[str], marks: list[CityObject], map_name: str,
+                  threshold: float) -> dict[int, GroundedLandmark]:
+    """Generic words that end exactly one landmark's name ("church" -> "St Mary's Church")."""
+    heads: dict[str, list[CityObject]] = {}
+    for obj in marks:
+        parts = normalise(obj.name).split()
+        if parts and parts[-1] not in STOP_WORDS and len(parts[-1]) >= 4:
+            heads.setdefault(parts[-1], []).append(obj)
+    found: dict[int, GroundedLandmark] = {}
+    for w in words:
+        if w in STOP_WORDS or len(w) < 4:
+            continue
+        hit = process.extractOne(w, list(heads), scorer=fuzz.ratio)
+        if hit is None or hit[1] < threshold:
+            continue
+        owners = heads[hit[0]]
+        if len(owners) > 1:
+            listing = ", ".join(f"'{o.name}'" for o in owners)
+            raise GroundingError(f"'{w}' could be any of {len(owners)} landmarks of {map_name}: {listing}; "
+                                 f"name the one you mean")
+        found[owners[0].id] = _grounded(owners[0], hit[1] * 0.8, f"only '{hit[0]}' of {map_name}")
+    return found
+
+
+def nearest_names(text: str, marks: list[CityObject], limit: int = 5) -> list[str]:
+    """The landmark names closest to `text`: the best word-to-word (Jaro-Winkler: a shared start counts most) first, then whole text."""
+    words = [w for w in text.split() if w not in STOP_WORDS and len(w) >= 3]
+
+    def score(obj: CityObject) -> tuple[float, float]:
+        name = normalise(obj.name)
+        best_word = max((JaroWinkler.similarity(w, nw) for nw in name.split() for w in words), default=0.0)
+        return best_word, fuzz.WRatio(text, name)
+
+    ranked = sorted(marks, key=lambda o: tuple(-v for v in score(o)) + (o.name,))
+    return [o.name for o in ranked[:limit]]

@@ -105,6 +105,7 @@ class Telemetry:
     position_age_s: float = math.inf
     heartbeat_age_s: float = math.inf
     vehicle_time_s: float = math.nan  # the vehicle's clock (time_boot_ms) extrapolated to now
+    battery_pct: float = math.nan  # SYS_STATUS.battery_remaining (nan = not reported)
 
     @property
     def mode(self) -> str:
@@ -301,6 +302,8 @@ class MavlinkVehicle:
         if (st := s.get("SYS_STATUS")) is not None:
             need = st.onboard_control_sensors_present & st.onboard_control_sensors_enabled
             kw["sensors_healthy"] = (st.onboard_control_sensors_health & need) == need
+            if st.battery_remaining >= 0:
+                kw["battery_pct"] = float(st.battery_remaining)
         return Telemetry(**kw)
 
     def _request_message(self, msg_id: int) -> None:

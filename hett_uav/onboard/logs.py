@@ -5,8 +5,10 @@ descriptor, so a `kill -9` of the agent leaves both readable up to the last reco
 what was written; only power loss could drop it). They cannot be written atomically as whole files;
 `summary.json` and `flight.png` are, after the flight.
 
-The .tlog format is what mavutil writes: for every message an 8-byte big-endian UNIX time in
-microseconds, then the raw MAVLink packet. Both directions are logged (what the agent received and sent),
+The .tlog format is what mavutil writes: for every message an 8-byte big-endian time in microseconds,
+then the raw MAVLink packet. The time is the vehicle's: UNIX time when the vehicle was first heard, plus
+its boot clock (time_boot_ms) since, so at speedup 5 a 100 s flight spans 100 s of the log and
+`mavflighttime.py` / `mavlogdump.py` show sim durations, not the 20 s of wall clock. Both directions are logged (what the agent received and sent),
 so `mavlogdump.py flight.tlog` shows the vehicle's telemetry, the agent's setpoints and its STATUSTEXT.
 
 The PNG is a post-flight report: it is drawn after the flight has ended, from the data root's orthophoto.
@@ -53,13 +55,38 @@ class AppendLog:
 
 
 class TlogWriter(AppendLog):
-    """The link's messages in mavutil's .tlog format; `on_message(msg, outgoing)` is the link's hook."""
+    """The link's messages in mavutil's .tlog format, stamped in vehicle time; `on_message(msg, outgoing)`
+    is the link's hook. Between vehicle messages the clock runs at `speedup` sim seconds per wall second."""
+
+    def __init__(self, path: str | Path, speedup: float = 1.0):
+        super().__init__(path)
+        self.speedup = float(speedup)
+        self._epoch_s: float | None = None  # UNIX time of vehicle boot time 0
+        self._boot_s = 0.0
+        self._boot_at = 0.0
+        self._last_us = 0
+
+    def vehicle_stamp_s(self, msg=None, outgoing: bool = False) -> float:
+        """The log time of a message now: the vehicle's boot clock from UNIX time at first contact."""
+        now = time.monotonic()
+        tb = None if outgoing or msg is None else getattr(msg, "time_boot_ms", None)
+        if isinstance(tb, int) and msg.get_srcComponent() == 1:
+            if self._epoch_s is None:
+                self._epoch_s = time.time() - tb / 1000.0
+            self._boot_s, self._boot_at = tb / 1000.0, now
+            return self._epoch_s + self._boot_s
+        if self._epoch_s is None:
+            return time.time()
+        return self._epoch_s + self._boot_s + (now - self._boot_at) * self.speedup
 
     def on_message(self, msg, outgoing: bool = False) -> None:
         buf = msg.get_msgbuf()
         if not buf:
             return
-        self.write(struct.pack(">Q", int(time.time() * 1e6)) + bytes(buf))
+        with self._lock:
+            us = max(self._last_us, int(self.vehicle_stamp_s(msg, outgoing) * 1e6))
+            self._last_us = us
+        self.write(struct.pack(">Q", us) + bytes(buf))
 
 
 def _jsonable(v: Any) -> Any:
@@ -94,11 +121,27 @@ def read_jsonl(path: str | Path) -> list[dict]:
 class FlightLogs:
     """The log folder of one flight: flight.tlog, decisions.jsonl, summary.json, flight.png."""
 
-    def __init__(self, log_dir: str | Path):
+    def __init__(self, log_dir: str | Path, speedup: float = 1.0):
         self.dir = Path(log_dir)
+        self.created = not self.dir.exists()
         self.dir.mkdir(parents=True, exist_ok=True)
-        self.tlog = TlogWriter(self.dir / "flight.tlog")
+        self.tlog = TlogWriter(self.dir / "flight.tlog", speedup)
         self.decisions = DecisionLog(self.dir / "decisions.jsonl")
+
+    def discard(self, also: tuple[str, ...] = ()) -> bool:
+        """Remove the logs of a flight that never started (nothing armed): the files this object wrote
+        and the named `also` files, then the folder if it made it and nothing else is left.
+        True if the folder is gone."""
+        self.close()
+        for p in (self.tlog.path, self.decisions.path, *(self.dir / name for name in also)):
+            p.unlink(missing_ok=True)
+        if self.created:
+            try:
+                self.dir.rmdir()
+                return True
+            except OSError:
+                return False
+        return False
 
     @property
     def tlog_path(self) -> Path:

@@ -11,8 +11,8 @@ from hett_uav.errors import (EXIT_FLIGHT_FAILED, EXIT_INCOMPLETE, EXIT_INTERRUPT
 
 # outcome -> (exit code, what it means to a pilot)
 END_REASONS: dict[str, tuple[int, str]] = {
-    "arrived": (EXIT_OK, "the policy stopped (its progress head said the goal is reached)"),
-    "step_limit": (EXIT_INCOMPLETE, "the decision limit ran out before the policy stopped"),
+    "arrived": (EXIT_OK, "the policy stopped: it judged the goal reached"),
+    "step_limit": (EXIT_INCOMPLETE, "the decision limit ran out before the policy judged the goal reached"),
     "operator_takeover": (EXIT_OPERATOR, "an operator changed the mode; the agent handed over"),
     "telemetry_lost": (EXIT_FLIGHT_FAILED, "telemetry went stale; the agent held (or landed)"),
     "camera_lost": (EXIT_FLIGHT_FAILED, "no fresh camera frame; the agent held"),

@@ -48,6 +48,17 @@ def test_flies_to_the_goal_and_holds(vehicle, camera, geo, limits):
     assert any("stage coarse" in t for t in vehicle.statustexts)
 
 
+def test_policy_stopping_on_its_step_budget_is_a_step_limit_not_an_arrival(vehicle, camera, geo, limits):
+    """The policy's own stop with reason max_steps (HETT's 20-move cap) ends the flight as step_limit."""
+    policy = ScriptedPolicy(max_step_m=10.0, max_steps=2)
+    agent, lines = make_agent(vehicle, camera, geo, limits, policy=policy)
+    r = agent.fly("to the square", SQUARE, FRAME)
+    assert r.decisions[-1]["stop"] and r.decisions[-1]["reason"] == "max_steps"
+    assert r.outcome == "step_limit"
+    assert r.goal_xy_map == pytest.approx((260.0, 260.0)) and r.goal_distance_m > 100.0
+    assert any("step limit reached: holding" in l for l in lines)
+
+
 def test_lands_on_arrival_when_asked(vehicle, camera, geo, limits):
     agent, _ = make_agent(vehicle, camera, geo, limits, on_arrival="land")
     r = agent.fly("to the square", SQUARE, FRAME)

@@ -28,5 +28,80 @@ def test_refusals(root, tmp_path, capsys, extra, message):
 
 def test_bad_start_syntax(root, capsys):
     with pytest.raises(SystemExit) as info:
-        main(["fly", "--data", root, "--instruction", "Merton Hall", "--start", "1,2"])
-    assert info.value.code == 2 and "x,y,yaw_rad" in capsys.readouterr().err
+        main(["fly", "--data", root, "--instruction", "Merton Hall", "--start", "1"])
+    err = capsys.readouterr().err
+    assert info.value.code == 2 and "x,y[,yaw_rad]" in err
+    assert len(err.strip().splitlines()) == 1 and "usage:" not in err  # one line, no usage dump
+
+
+def test_start_without_yaw_faces_east():
+    from hett_uav.onboard.cli_fly import _start
+
+    assert _start("1120,2130") == (1120.0, 2130.0, 0.0)
+    assert _start("1120,2130,1.5") == (1120.0, 2130.0, 1.5)
+
+
+def test_episode_with_instruction_is_refused(root, tmp_path, capsys):
+    code = main(["fly", "--data", root, "--episode", "val_seen:0", "--instruction", "Merton Hall",
+                 "--log-dir", str(tmp_path / "logs")])
+    assert code == 2 and "conflict" in capsys.readouterr().err
+    assert not (tmp_path / "logs").exists()
+
+
+def _result(**kw):
+    from hett_uav.onboard.agent import FlightResult
+
+    base = dict(outcome="step_limit", steps=21, final_xy_map=(1100.0, 2100.0, 62.0), path_length_m=80.0,
+                sim_time_s=40.0, wall_time_s=8.0, track_xy=[(1120.0, 2120.0), (1100.0, 2100.0)],
+                goal_xy_map=(1175.0, 2175.0), goal_distance_m=106.07)
+    return FlightResult(**{**base, **kw})
+
+
+def _plan(target_xy=None):
+    from hett_uav.onboard.cli_fly import FlightPlan
+
+    return FlightPlan("/r", "tinytown_block_1", "Merton Hall", [], [], None, 12.0, None, None, target_xy,
+                      "val_seen:0 ep" if target_xy else None)
+
+
+def test_summary_says_why_the_flight_ended_and_how_far_from_the_goal():
+    """A step-limit flight is never summarised as 'arrived'; the exit code is the outcomes table's."""
+    from hett_uav.errors import EXIT_INCOMPLETE
+    from hett_uav.onboard.cli_fly import summarise, summary_line
+
+    s = summarise(_plan(target_xy=(1175.0, 2175.0)), _result(), "scripted", None, 5.0)
+    assert s["outcome"] == "step_limit" and s["exit_code"] == EXIT_INCOMPLETE
+    assert "decision limit" in s["end_reason"] and s["goal_distance_m"] == pytest.approx(106.07)
+    line = summary_line(s)
+    assert line.startswith("summary: step_limit (the decision limit ran out") and "arrived" not in line
+    assert "106.1 m from the agent's goal" in line and "from the episode's target: not a success" in line
+    assert line.endswith(f"exit {EXIT_INCOMPLETE}")
+
+
+@pytest.mark.parametrize("outcome, code", [("arrived", 0), ("operator_takeover", 4), ("camera_lost", 5),
+                                           ("telemetry_lost", 5)])
+def test_summary_exit_code_follows_the_outcome_table(outcome, code):
+    from hett_uav.onboard.cli_fly import summarise, summary_line
+
+    s = summarise(_plan(), _result(outcome=outcome), "scripted", None, 5.0)
+    assert s["exit_code"] == code and summary_line(s).startswith(f"summary: {outcome} (")
+
+
+def test_connect_to_nothing_says_what_it_waits_for_and_leaves_no_log_folder(root, tmp_path, capsys):
+    from hett_uav.onboard.simproc import free_udp_port
+
+    logs = tmp_path / "logs"
+    code = main(["fly", "--data", root, "--instruction", "Merton Hall", "--policy", "scripted",
+                 "--connect", f"udpin:127.0.0.1:{free_udp_port()}", "--camera", "tcp://127.0.0.1:9",
+                 "--connect-timeout-s", "0.5", "--log-dir", str(logs)])
+    out = capsys.readouterr()
+    assert code == 2 and "waiting for heartbeat on udpin:127.0.0.1:" in out.out
+    assert "heartbeat" in out.err and not logs.exists()
+
+
+def test_fly_starts_its_simulator_without_a_ground_station_port():
+    """Two vehicles on one ground station: fly's own sim must not send to 14550 unless asked."""
+    from hett_uav.cli import build_parser
+
+    args = build_parser("fly").parse_args(["fly", "--instruction", "x"])
+    assert args.gcs_port == 0

@@ -37,18 +37,34 @@ def test_two_landmarks_in_one_instruction(objects):
     assert sorted(found) == ["Fitzwilliam Museum", "Royal Oak Tavern"]
 
 
-def test_generic_words_alone_do_not_ground(objects):
+def test_generic_words_that_end_no_name_do_not_ground(objects):
     with pytest.raises(GroundingError):
-        ground_instruction("the hall on the road by the church", objects)
+        ground_instruction("the road by the house", objects)
+
+
+def test_a_generic_word_naming_one_landmark_grounds_on_it(objects):
+    """The promise of partial names: "near the church" grounds when the map has exactly one church."""
+    objs = {**objects, 7: _obj(7, "St Mary's Church", 200.0)}
+    del objs[3]  # Saint Aldate Church
+    found = ground_instruction("land near the church", objs)
+    assert names(found) == ["St Mary's Church"] and "church" in found[0].how
+
+
+def test_an_ambiguous_generic_word_is_refused_naming_the_candidates(objects):
+    objs = {**objects, 7: _obj(7, "St Mary's Church", 200.0)}
+    with pytest.raises(GroundingError) as info:
+        ground_instruction("land near the church", objs, "m_block_1")
+    assert "'Saint Aldate Church'" in str(info.value) and "'St Mary's Church'" in str(info.value)
 
 
 def test_refusal_names_the_nearest_landmarks(objects):
     with pytest.raises(GroundingError) as info:
-        ground_instruction("go to the Eiffel Tower", objects, "m_block_1")
+        ground_instruction("go to the Fitzroy Monument", objects, "m_block_1")
     msg = str(info.value)
     assert "m_block_1" in msg and "nearest known landmarks" in msg
-    assert sum(n in msg for n in ["Merton Hall", "Merton Road Garage", "Saint Aldate Church", "Royal Oak Tavern",
-                                  "Fitzwilliam Museum"]) == 3
+    assert "hett-uav data landmarks --map m_block_1" in msg
+    listed = msg.split("nearest known landmarks: ")[1]
+    assert listed.startswith("'Fitzwilliam Museum'") and listed.count("'") == 10  # all five, nearest first
 
 
 def test_no_named_landmarks_is_refused():

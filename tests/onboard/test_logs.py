@@ -65,3 +65,26 @@ def test_tlog_timestamps_are_mavutil_format(tmp_path):
     import time
     assert m is not None and abs(m._timestamp - time.time()) < 60
     log.close()
+
+
+def test_tlog_is_stamped_in_vehicle_time(tmp_path):
+    import pytest
+
+    """At speedup 5, 20 s of vehicle time span 20 s of the .tlog (mavflighttime reads these stamps)."""
+    from pymavlink import mavutil
+    from pymavlink.dialects.v20 import common as mavlink
+
+
+    enc = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+    tlog = TlogWriter(tmp_path / "f.tlog", speedup=5.0)
+    for boot_ms in (1000, 11000, 21000):
+        msg = mavlink.MAVLink_global_position_int_message(boot_ms, 0, 0, 0, 0, 0, 0, 0, 0)
+        msg.pack(enc)
+        tlog.on_message(msg, False)
+    tlog.close()
+    log = mavutil.mavlink_connection(str(tmp_path / "f.tlog"))
+    stamps = []
+    while (m := log.recv_match()) is not None:
+        stamps.append(m._timestamp)
+    log.close()
+    assert len(stamps) == 3 and stamps[2] - stamps[0] == pytest.approx(20.0, abs=0.01)

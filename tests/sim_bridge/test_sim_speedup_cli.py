@@ -95,7 +95,7 @@ def test_cli_prints_endpoints_and_serves_mavlink_and_camera(data_root):
 
 
 @pytest.mark.parametrize("args, problem", [
-    (["--start", "1,2"], "x,y,yaw_rad"),
+    (["--start", "1"], "x,y or x,y,yaw_rad"),
     (["--start", "900,0,0"], "outside map"),
     (["--map", "cambridge_block_77"], "cambridge_block_77"),
 ])

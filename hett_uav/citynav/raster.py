@@ -75,10 +75,6 @@ class MapRaster:
         """xy_map -> fractional (row, col) of pixel centres."""
         return ((self.y_max - np.asarray(y_m)) / self.res_m - 0.5, (np.asarray(x_m) - self.x_min) / self.res_m - 0.5)
 
-    def rc_to_xy(self, row, col):
-        """(row, col) -> xy_map of that pixel's centre."""
-        return (self.x_min + (np.asarray(col) + 0.5) * self.res_m, self.y_max - (np.asarray(row) + 0.5) * self.res_m)
-
     def contains_xy(self, x_m: float, y_m: float, margin_m: float = 0.0) -> bool:
         return (self.x_min - margin_m <= x_m <= self.x_max + margin_m) and (
             self.y_min - margin_m <= y_m <= self.y_max + margin_m

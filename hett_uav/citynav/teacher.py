@@ -183,9 +183,6 @@ class HettLabels:
     goal_v: float
     goal_cell: int
 
-    def as_tuple(self) -> tuple[float, float, float, float, float, int]:
-        return (self.progress, self.heading_sin, self.heading_cos, self.goal_u, self.goal_v, self.goal_cell)
-
 
 def hett_labels(pose: Pose, goal_xy: Sequence[float], frame: NavFrame, cells: int = GRID_CELLS) -> HettLabels:
     """All HETT labels of a pose for a goal; the goal is normalised in the map's 410 m frame (u east, v south)."""

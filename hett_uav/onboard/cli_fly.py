@@ -208,7 +208,6 @@ def load_policy(args):
     import torch
 
     from hett_uav.policy import checkpoint as ck
-    from hett_uav.policy.policy import Policy
 
     if args.threads < 1:
         raise HettError(f"--threads must be >= 1, got {args.threads}")
@@ -223,7 +222,7 @@ def load_policy(args):
                             "(or --policy scripted to test the flight loop without HETT)")
     if not Path(path).exists():
         raise HettError(f"checkpoint {path} does not exist")
-    return Policy.from_checkpoint(path), "HETT", f"HETT ({path})"
+    return ck.load_policy(path), "HETT", f"HETT ({path})"
 
 
 def signing_key(args) -> bytes | None:

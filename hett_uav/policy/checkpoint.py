@@ -29,7 +29,7 @@ import torch
 from hett_uav.errors import HettError
 from hett_uav.io import write_bytes, write_json
 from hett_uav.policy.model import ConfigError, HettConfig, HettModel
-from hett_uav.policy.policy import PolicyConfig, PolicyInputError
+from hett_uav.policy.policy import Policy, PolicyConfig, PolicyInputError
 from hett_uav.policy.text import TextEncoderError, Vocabulary
 
 FORMAT = "hett-policy"
@@ -196,3 +196,10 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
     model.load_state_dict(state, strict=True)
     model.to(map_location).eval()
     return Checkpoint(model, policy_config, dict(sidecar.get("meta") or {}), extra)
+
+
+def load_policy(path: str | Path, device: str | torch.device = "cpu", **overrides: Any) -> Policy:
+    """The onboard `Policy` of a checkpoint; keyword overrides replace its PolicyConfig fields."""
+    ck = load_checkpoint(path, map_location=device)
+    cfg = PolicyConfig.from_dict({**ck.policy_config.to_dict(), **overrides})
+    return Policy(ck.model, cfg, device)

@@ -34,7 +34,6 @@ from hett_uav.io import write_json
 LOG_STEP_M = 5.0
 REPORT_KIND = "hett-eval"
 REPORT_VERSION = 1
-AGENTS = ("hett", "mgp", "seq2seq", "cma", "random", "oracle", "human")
 
 
 class EvalError(HettError):

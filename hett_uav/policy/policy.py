@@ -1,6 +1,6 @@
 """The two-stage HETT policy: the object evaluation and the onboard agent both drive, unchanged.
 
-    policy = Policy.from_checkpoint("runs/hett/best.safetensors")
+    policy = load_policy("runs/hett/best.safetensors")  # hett_uav.policy.checkpoint
     policy.reset(instruction, landmarks, frame=NavFrame(x_min, y_max, ground_level_m))
     while True:
         d = policy.step(observation, (x, y, z, yaw_rad))      # observation.rgb, observation.depth_m
@@ -30,7 +30,6 @@ from __future__ import annotations
 import contextlib
 import math
 from dataclasses import asdict, dataclass, fields
-from pathlib import Path
 from typing import Any, Sequence
 
 import numpy as np
@@ -44,7 +43,6 @@ from hett_uav.policy.model import HettModel, preprocess_view
 
 RGB_SHAPE = (224, 224, 3)
 DEPTH_SHAPE = (256, 256)
-STAGES = ("coarse", "fine", "stop")
 
 
 class PolicyInputError(HettError):
@@ -282,15 +280,6 @@ class Policy:
 
     def __init__(self, model: HettModel, config: PolicyConfig | None = None, device: str | torch.device = "cpu"):
         self._batch = PolicyBatch(model, config, device)
-
-    @classmethod
-    def from_checkpoint(cls, path: str | Path, device: str | torch.device = "cpu", **overrides: Any) -> "Policy":
-        """Load a checkpoint's network and policy config; keyword overrides replace PolicyConfig fields."""
-        from hett_uav.policy.checkpoint import load_checkpoint
-
-        ck = load_checkpoint(path, map_location=device)
-        cfg = PolicyConfig.from_dict({**ck.policy_config.to_dict(), **overrides})
-        return cls(ck.model, cfg, device)
 
     @property
     def model(self) -> HettModel:

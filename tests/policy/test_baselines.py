@@ -24,6 +24,7 @@ def bench():
 def test_human_ends_at_the_end_of_the_reference_path(bench):
     tasks = bench.tasks("val_unseen")
     rep = evaluate(make_agent("human"), bench, tasks, "val_unseen")
+    assert len(tasks) == 4 and [e["episode_id"] for e in rep["episodes"]] == [t.episode_id for t in tasks]
     for t, ep in zip(tasks, rep["episodes"]):
         end = t.reference_path()[-1]
         assert ep["trajectory"][-1][:2] == pytest.approx(end[:2], abs=1e-3)
@@ -34,6 +35,7 @@ def test_human_ends_at_the_end_of_the_reference_path(bench):
 
 def test_oracle_flies_straight_and_stops_on_the_target(bench):
     rep = evaluate(make_agent("oracle"), bench, bench.tasks("val_unseen"), "val_unseen")
+    assert len(rep["episodes"]) == rep["summary"]["all"]["n"] == 4
     assert rep["summary"]["all"]["sr_pct"] == 100.0
     assert rep["summary"]["all"]["spl_pct"] == pytest.approx(100.0)
     assert all(e["ne_m"] < 1e-6 for e in rep["episodes"])
@@ -44,6 +46,7 @@ def test_random_is_seeded_per_episode(bench):
     a = evaluate(make_agent("random", seed=1), bench, tasks, "val_unseen", batch_size=4)["episodes"]
     b = evaluate(make_agent("random", seed=1), bench, tasks, "val_unseen", batch_size=1)["episodes"]
     c = evaluate(make_agent("random", seed=2), bench, tasks, "val_unseen")["episodes"]
+    assert len(a) == len(b) == len(c) == len(tasks) == 4
     assert [e["trajectory"] for e in a] == [e["trajectory"] for e in b]
     assert [e["trajectory"] for e in a] != [e["trajectory"] for e in c]
     for e in a:

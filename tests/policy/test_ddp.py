@@ -95,6 +95,7 @@ def test_two_gloo_ranks_agree(tmp_path):
     bench = make_bench(n_train=4, n_val=5)
     single = evaluate(HettAgent(PolicyBatch(ck.model, PolicyConfig(max_steps=4))), bench, bench.tasks("val_unseen"),
                       "val_unseen")
+    assert len(single["episodes"]) == 5
     assert [e["episode_id"] for e in single["episodes"]] == [e["episode_id"] for e in res[0]["episodes"]]
     for a, b in zip(single["episodes"], res[0]["episodes"]):
         np.testing.assert_allclose(a["trajectory"], b["trajectory"], atol=0.05)  # batch-size float drift

@@ -69,7 +69,7 @@ def test_evaluation_decisions_equal_a_policy_replay(bench, net):
             if d.stop:
                 break
             pose = (d.target_xy_map[0], d.target_xy_map[1], d.target_z, d.target_yaw_rad)
-        assert [d.stage for d in replay] == [p["stage"] for p in ep["predictions"]]
+        assert replay and [d.stage for d in replay] == [p["stage"] for p in ep["predictions"]]
         for d, p in zip(replay, ep["predictions"]):
             assert d.goal_xy_map == pytest.approx(p["goal_xy_map"], abs=2e-3)
             assert d.progress == pytest.approx(p["progress"], abs=1e-4)
@@ -84,6 +84,7 @@ def test_threshold_truncation_equals_a_real_run(bench, net):
     th = float(np.median(progress))  # some episodes stop early, some do not
     real = evaluate(HettAgent(PolicyBatch(net, PolicyConfig(max_steps=6, stop_threshold=th))), bench, tasks,
                     "val_unseen")["episodes"]
+    assert len(free) == len(real) == len(tasks) == 6
     for f, r in zip(free, real):
         t = truncate_at_threshold(f, th)
         assert t["trajectory"] == r["trajectory"]

@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from hett_uav.errors import HettError
-from hett_uav.policy.checkpoint import CheckpointError, load_checkpoint, save_checkpoint, sidecar_path
+from hett_uav.policy.checkpoint import CheckpointError, load_checkpoint, load_policy, save_checkpoint, sidecar_path
 from hett_uav.citynav.navmap import NavFrame
 from hett_uav.policy.model import HettModel
 from hett_uav.policy.policy import Policy, PolicyBatch, PolicyConfig, PolicyInputError
@@ -147,7 +147,7 @@ def test_checkpoint_round_trip_gives_identical_decisions(model, frame, tmp_path)
     assert torch.equal(ck.extra_tensors["adam/step"], torch.tensor([5.0]))
     assert ck.model.text.vocab.words == model.text.vocab.words
     before = _run(Policy(model, cfg), frame, 5)
-    after = _run(Policy.from_checkpoint(path), frame, 5)
+    after = _run(load_policy(path), frame, 5)
     assert before == after
     assert not list(tmp_path.glob(".*.tmp"))  # atomic writes leave no temp files
 
@@ -193,14 +193,14 @@ def test_installing_a_checkpoint_copies_a_verified_pair(model, frame, tmp_path):
     src = save_checkpoint(tmp_path / "run" / "best.safetensors", model, PolicyConfig(stop_threshold=0.9))
     dst = install(src, str(tmp_path / "assets" / "default"))
     assert dst == tmp_path / "assets" / "default.safetensors" and sidecar_path(dst).exists()
-    assert _run(Policy.from_checkpoint(dst), frame, 3) == _run(Policy.from_checkpoint(src), frame, 3)
+    assert _run(load_policy(dst), frame, 3) == _run(load_policy(src), frame, 3)
     assert not list((tmp_path / "assets").glob("*.new"))
     blob = bytearray(src.read_bytes())
     blob[-1] ^= 0xFF
     src.write_bytes(bytes(blob))  # a source that no longer matches its digest is not installed
     with pytest.raises(CheckpointError, match="digest"):
         install(src, str(dst))
-    assert _run(Policy.from_checkpoint(dst), frame, 3)  # the installed pair is untouched
+    assert _run(load_policy(dst), frame, 3)  # the installed pair is untouched
 
 
 def test_policy_restores_train_mode_and_uses_eval_batch_norm(model, frame):

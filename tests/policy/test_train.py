@@ -71,6 +71,7 @@ def test_tiny_training_run_lowers_its_loss(tmp_path):
     tr = Trainer(_config(tmp_path), bench=bench)
     ids = tr.iteration_tasks(0)
     fixed = tr.teacher_rollouts(ids)
+    assert len(fixed) == len(ids) == 4
     assert all(r.feats is not None and r.feats.dtype == torch.float16 for r in fixed)
     before = tr.loss_on(fixed)
     tr.buffer.extend(fixed)

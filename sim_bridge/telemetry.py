@@ -20,6 +20,7 @@ HEARTBEAT, SYS_STATUS, SYSTEM_TIME, GPS_RAW_INT = 0, 1, 2, 24
 ATTITUDE, ATTITUDE_QUATERNION, LOCAL_POSITION_NED, GLOBAL_POSITION_INT = 30, 31, 32, 33
 MISSION_CURRENT, VFR_HUD, POSITION_TARGET_LOCAL_NED, POSITION_TARGET_GLOBAL_INT = 42, 74, 85, 87
 BATTERY_STATUS, AUTOPILOT_VERSION, HOME_POSITION, EXTENDED_SYS_STATE = 147, 148, 242, 245
+GPS_GLOBAL_ORIGIN = 49
 
 #: Default rates (Hz) per link profile, close to PX4's "onboard" and "normal" (GCS) MAVLink modes.
 DEFAULT_RATES_HZ: dict[str, dict[int, float]] = {
@@ -32,7 +33,8 @@ DEFAULT_RATES_HZ: dict[str, dict[int, float]] = {
             BATTERY_STATUS: 0.5, VFR_HUD: 4, SYSTEM_TIME: 1, HOME_POSITION: 0.5, MISSION_CURRENT: 1,
             POSITION_TARGET_LOCAL_NED: 1.5, POSITION_TARGET_GLOBAL_INT: 1.5},
 }
-STREAMABLE = set(DEFAULT_RATES_HZ["onboard"]) | {AUTOPILOT_VERSION}
+#: GPS_GLOBAL_ORIGIN is not streamed by default (PX4 sends it when its origin is set, and on request).
+STREAMABLE = set(DEFAULT_RATES_HZ["onboard"]) | {AUTOPILOT_VERSION, GPS_GLOBAL_ORIGIN}
 
 SENSOR_GYRO, SENSOR_ACCEL, SENSOR_MAG, SENSOR_BARO, SENSOR_GPS = 1, 2, 4, 8, 32
 SENSOR_MOTORS, SENSOR_GEOFENCE, SENSOR_AHRS, SENSOR_BATTERY, SENSOR_PREARM = 0x8000, 0x100000, 0x200000, 0x2000000, 0x10000000
@@ -221,6 +223,10 @@ def build(msg_id: int, mav, cmd: Commander, snap: Snapshot, clock):
         n, e, d = cmd.origin.ned.wgs84_to_ned(lat, lon, alt)
         return mav.home_position_encode(int(round(lat * 1e7)), int(round(lon * 1e7)), int(round(alt * 1000)),
                                         n, e, d, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, clock.time_usec)
+    if msg_id == GPS_GLOBAL_ORIGIN:  # LOCAL_NED's origin: where the estimator started, for the whole run
+        lat, lon, alt = cmd.world.geo.xy_to_wgs84(*cmd.origin.home_xyz)
+        return mav.gps_global_origin_encode(int(round(lat * 1e7)), int(round(lon * 1e7)), int(round(alt * 1000)),
+                                            clock.time_usec)
     if msg_id == EXTENDED_SYS_STATE:
         return mav.extended_sys_state_encode(0, landed_state(cmd))
     if msg_id == AUTOPILOT_VERSION:

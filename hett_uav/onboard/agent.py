@@ -205,8 +205,7 @@ class Agent:
     def takeoff(self, t: Telemetry) -> Telemetry:
         x, y, z, yaw = self.pose_of(t)
         target_z = self.ground_level_m + self.cfg.agl_m
-        home_z = self.geo.wgs84_to_xy(t.home_lat_deg, t.home_lon_deg, t.home_alt_amsl_m)[2]
-        climb_m = target_z - home_z
+        climb_m = target_z - z  # MIS_TAKEOFF_ALT is above home, and PX4 sets home where it arms: here
         if not self.limits.z_min <= target_z <= self.limits.z_max or climb_m <= 0:
             raise FlightError(f"takeoff altitude z={target_z:.1f} m is outside the altitude band "
                               f"[{self.limits.z_min:.1f}, {self.limits.z_max:.1f}] or below home")
@@ -221,9 +220,8 @@ class Agent:
 
     def start_offboard(self, t: Telemetry) -> None:
         x, y, z, yaw = self.pose_of(t)
-        home = (t.home_lat_deg, t.home_lon_deg, t.home_alt_amsl_m)
-        self.streamer = SetpointStreamer(self.vehicle, self.limits, self.geo, home, self.cfg.setpoint_rate_hz,
-                                         self.cfg.setpoint_frame)
+        self.streamer = SetpointStreamer(self.vehicle, self.limits, self.geo, self._local_origin(t),
+                                         self.cfg.setpoint_rate_hz, self.cfg.setpoint_frame)
         self.streamer.guard = self._guard
         self.streamer.set_target(x, y, self.ground_level_m + self.cfg.agl_m, yaw)
         self.streamer.start()
@@ -243,6 +241,18 @@ class Agent:
         self._wait(lambda s: s.custom_mode == PX4_OFFBOARD, 5.0, "the vehicle to report OFFBOARD")
         self._offboard_confirmed = True
         self._event("offboard: agent in control")
+
+    def _local_origin(self, t: Telemetry) -> tuple[float, float, float]:
+        """The estimator's LOCAL_NED origin, which LOCAL_NED setpoints are relative to (not home: PX4
+        moves home at every arm and keeps the origin for the whole boot)."""
+        if not t.has_origin:
+            raise FlightError("the vehicle reports no estimator origin (GPS_GLOBAL_ORIGIN, or HOME_POSITION "
+                              "x/y/z): LOCAL_NED setpoints would have no frame")
+        if self.logs is not None:
+            self.logs.decisions.record("event", text="local origin", origin_wgs84=list(t.origin_wgs84),
+                                       source=t.origin_source,
+                                       home_ned=[t.home_north_m, t.home_east_m, t.home_down_m])
+        return t.origin_wgs84
 
     def _capture(self, not_before_s: float):
         """A frame captured after `not_before_s` (vehicle time) and fresh; None after too many failures."""

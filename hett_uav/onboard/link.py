@@ -47,6 +47,11 @@ COMPANION_COMPONENT_ID = 191
 POSITION_YAW_TYPE_MASK = 2552
 #: Parameters only simulators have: ours, PX4 SITL's and ArduPilot SITL's.
 SIMULATOR_PARAMS = ("SIM_GF_MAP", "SIM_BAT_DRAIN", "SIM_SPEEDUP")
+#: The streams the agent flies on and the rates it asks for (Hz of the vehicle's time).
+AGENT_STREAMS_HZ = {"GLOBAL_POSITION_INT": 50.0, "ATTITUDE": 50.0, "LOCAL_POSITION_NED": 30.0,
+                    "SYS_STATUS": 2.0, "EXTENDED_SYS_STATE": 5.0, "HOME_POSITION": 1.0}
+#: How long to wait for GPS_GLOBAL_ORIGIN before taking the origin from HOME_POSITION's x/y/z.
+ORIGIN_GRACE_WALL_S = 2.0
 
 
 class LinkError(HettError):
@@ -61,7 +66,7 @@ def mode_name(custom_mode: int | None) -> str:
 
 @dataclass(frozen=True)
 class LocalNedSetpoint:
-    """A position + yaw target in the vehicle's local NED frame (origin home)."""
+    """A position + yaw target in the vehicle's LOCAL_NED frame (origin: the estimator's, not home)."""
 
     north_m: float
     east_m: float
@@ -100,7 +105,15 @@ class Telemetry:
     home_lat_deg: float = math.nan
     home_lon_deg: float = math.nan
     home_alt_amsl_m: float = math.nan
+    home_north_m: float = math.nan  # home in LOCAL_NED (HOME_POSITION x, y, z)
+    home_east_m: float = math.nan
+    home_down_m: float = math.nan
+    origin_lat_deg: float = math.nan  # the estimator's LOCAL_NED origin (see estimator_origin)
+    origin_lon_deg: float = math.nan
+    origin_alt_amsl_m: float = math.nan
+    origin_source: str = ""
     sensors_healthy: bool | None = None
+    prearm_ok: bool | None = None  # SYS_STATUS prearm-check health bit; None where the vehicle has none
     autopilot: int | None = None
     position_age_s: float = math.inf
     heartbeat_age_s: float = math.inf
@@ -117,6 +130,46 @@ class Telemetry:
     @property
     def has_home(self) -> bool:
         return math.isfinite(self.home_lat_deg)
+
+    @property
+    def has_origin(self) -> bool:
+        return math.isfinite(self.origin_lat_deg)
+
+    @property
+    def origin_wgs84(self) -> tuple[float, float, float]:
+        """The LOCAL_NED origin (lat_deg, lon_deg, alt_amsl_m): setpoints in LOCAL_NED are relative to it."""
+        return self.origin_lat_deg, self.origin_lon_deg, self.origin_alt_amsl_m
+
+
+def estimator_origin(origin_msg, home_msg) -> tuple[float, float, float, str] | None:
+    """(lat_deg, lon_deg, alt_amsl_m, source) of the LOCAL_NED origin, or None while unknown.
+
+    PX4 keeps LOCAL_NED's origin where its estimator started and moves home at every arm, so home is not
+    the origin from the second flight of a boot on. GPS_GLOBAL_ORIGIN names the origin; without it, the
+    origin follows from HOME_POSITION: home's WGS84 position less its LOCAL_NED x, y, z."""
+    if origin_msg is not None:
+        return (origin_msg.latitude * 1e-7, origin_msg.longitude * 1e-7, origin_msg.altitude * 1e-3,
+                "GPS_GLOBAL_ORIGIN")
+    if home_msg is None or not all(math.isfinite(v) for v in (home_msg.x, home_msg.y, home_msg.z)):
+        return None
+    from hett_uav.citynav.geo import NedFrame
+
+    home = NedFrame(home_msg.latitude * 1e-7, home_msg.longitude * 1e-7, home_msg.altitude * 1e-3)
+    lat, lon, alt = home.ned_to_wgs84(-home_msg.x, -home_msg.y, -home_msg.z)
+    return lat, lon, alt, "HOME_POSITION x/y/z"
+
+
+#: SYS_STATUS bit MAV_SYS_STATUS_PREARM_CHECK: PX4 sets it in `health` when its pre-arm checks pass.
+SENSOR_PREARM_CHECK = 0x10000000
+
+
+def prearm_state(sys_status, autopilot: int | None) -> bool | None:
+    """Whether the vehicle reports its pre-arm checks passed; None where it does not report them (PX4 always
+    does, in the health field only; others only when they list the bit as present)."""
+    bits = sys_status.onboard_control_sensors_present | sys_status.onboard_control_sensors_enabled
+    if not bits & SENSOR_PREARM_CHECK and autopilot != mavlink.MAV_AUTOPILOT_PX4:
+        return None
+    return bool(sys_status.onboard_control_sensors_health & SENSOR_PREARM_CHECK)
 
 
 class Vehicle(Protocol):
@@ -150,18 +203,23 @@ class MavlinkVehicle:
     `on_message(msg, outgoing)` sees every message received and sent (the .tlog writer hooks in here).
     """
 
-    def __init__(self, url: str, speedup: float = 1.0, target_system: int = 1, source_system: int | None = None,
+    def __init__(self, url: str, speedup: float = 1.0, target_system: int | None = None,
+                 source_system: int | None = None,
                  signing_key: bytes | None = None, on_message: Callable[[object, bool], None] | None = None,
                  heartbeat_hz: float = 1.0):
         if not speedup > 0:
             raise LinkError(f"speedup must be > 0, got {speedup!r}")
         self.url = url
         self.speedup = float(speedup)
+        #: None: the system id of the first autopilot heard (PX4 SITL instance N is system N + 1)
         self.target_system = target_system
+        self._own_system_given = source_system is not None
+        #: what each SET_MESSAGE_INTERVAL of `request_streams` got: message name -> "accepted" or why not
+        self.stream_requests: dict[str, str] = {}
         self._on_message = on_message
         try:
             self.conn = mavutil.mavlink_connection(
-                url, source_system=source_system or target_system, source_component=COMPANION_COMPONENT_ID,
+                url, source_system=source_system or target_system or 1, source_component=COMPANION_COMPONENT_ID,
                 autoreconnect=True)
         except Exception as exc:  # mavutil raises bare OSError/ValueError on bad URLs
             raise LinkError(f"cannot open MAVLink link {url!r}: {exc}") from None
@@ -240,6 +298,8 @@ class MavlinkVehicle:
             return
         if self._on_message is not None:
             self._on_message(msg, False)
+        if self.target_system is None and not self._adopt_autopilot(msg):
+            return
         if msg.get_srcSystem() != self.target_system:
             return
         self.messages_received += 1
@@ -260,6 +320,17 @@ class MavlinkVehicle:
                 self._boot_s, self._boot_arrival = tb / 1000.0, now
             self._state[mtype] = msg
             self._arrival[mtype] = now
+
+    def _adopt_autopilot(self, msg) -> bool:
+        """Take the sender of the first autopilot HEARTBEAT as the vehicle (as MAVSDK does); a companion
+        computer shares its vehicle's system id, so ours follows unless one was given."""
+        if msg.get_type() != "HEARTBEAT" or msg.get_srcComponent() != 1 or msg.type == mavlink.MAV_TYPE_GCS \
+                or msg.autopilot == mavlink.MAV_AUTOPILOT_INVALID:
+            return False
+        self.target_system = msg.get_srcSystem()
+        if not self._own_system_given:
+            self.conn.mav.srcSystem = self.target_system
+        return True
 
     def close(self) -> None:
         self._stop.set()
@@ -295,46 +366,111 @@ class MavlinkVehicle:
             kw.update(armed=bool(hb.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED), custom_mode=int(hb.custom_mode),
                       autopilot=int(hb.autopilot))
         if (h := s.get("HOME_POSITION")) is not None:
-            kw.update(home_lat_deg=h.latitude * 1e-7, home_lon_deg=h.longitude * 1e-7, home_alt_amsl_m=h.altitude * 1e-3)
+            kw.update(home_lat_deg=h.latitude * 1e-7, home_lon_deg=h.longitude * 1e-7, home_alt_amsl_m=h.altitude * 1e-3,
+                      home_north_m=h.x, home_east_m=h.y, home_down_m=h.z)
+        origin = estimator_origin(s.get("GPS_GLOBAL_ORIGIN"), h)
+        if origin is not None:
+            kw.update(origin_lat_deg=origin[0], origin_lon_deg=origin[1], origin_alt_amsl_m=origin[2],
+                      origin_source=origin[3])
         if (e := s.get("EXTENDED_SYS_STATE")) is not None:
             kw["landed"] = e.landed_state == mavlink.MAV_LANDED_STATE_ON_GROUND
         if (st := s.get("SYS_STATUS")) is not None:
             need = st.onboard_control_sensors_present & st.onboard_control_sensors_enabled
             kw["sensors_healthy"] = (st.onboard_control_sensors_health & need) == need
+            kw["prearm_ok"] = prearm_state(st, kw.get("autopilot"))
         return Telemetry(**kw)
 
     def _request_message(self, msg_id: int) -> None:
+        """MAV_CMD_REQUEST_MESSAGE, not waiting for its ACK (the message itself is the answer)."""
+        if self.target_system is None:
+            return
         self._send(self.conn.mav.command_long_send, self.target_system, 1, mavlink.MAV_CMD_REQUEST_MESSAGE, 0,
                    float(msg_id), 0, 0, 0, 0, 0, 0)
 
+    def request_streams(self, rates_hz: dict[str, float] | None = None) -> dict[str, str]:
+        """Ask for each stream the agent flies on with MAV_CMD_SET_MESSAGE_INTERVAL (rates in the vehicle's
+        time) instead of assuming its defaults; a refusal is recorded, not fatal (readiness then tells
+        whether the message arrives anyway)."""
+        for name, hz in (rates_hz or AGENT_STREAMS_HZ).items():
+            msg_id = getattr(mavlink, f"MAVLINK_MSG_ID_{name}")
+            try:
+                self.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, float(msg_id), 1e6 / hz, timeout_s=0.5,
+                             retries=2)
+                self.stream_requests[name] = "accepted"
+            except LinkError as exc:
+                self.stream_requests[name] = str(exc)
+        return dict(self.stream_requests)
+
+    def readiness_problems(self, t: Telemetry, origin_grace_over: bool = True) -> list[str]:
+        """What keeps the vehicle from being ready to fly, as it reports itself (empty: ready)."""
+        with self._lock:
+            has_ess = "EXTENDED_SYS_STATE" in self._state
+        checks = (
+            (t.heartbeat_age_s < 3.0, "autopilot heartbeat"),
+            (t.position_age_s < 1.0, "fresh GLOBAL_POSITION_INT"),
+            (t.has_home, "HOME_POSITION (home set)"),
+            (t.has_origin and (t.origin_source == "GPS_GLOBAL_ORIGIN" or origin_grace_over),
+             "estimator origin (GPS_GLOBAL_ORIGIN, or HOME_POSITION x/y/z)"),
+            (t.sensors_healthy is not False, "healthy sensors (SYS_STATUS)"),
+            (t.prearm_ok is not False, "pre-arm checks passed (SYS_STATUS)"),
+            (has_ess, "landed state (EXTENDED_SYS_STATE)"),
+        )
+        return [what for ok, what in checks if not ok]
+
     def wait_ready(self, timeout_s: float = 30.0) -> Telemetry:
-        """Wait (wall seconds) for an autopilot heartbeat, a position, a home position and healthy sensors."""
+        """Wait (wall seconds) until the vehicle reports itself ready: an autopilot heartbeat, the streams the
+        agent needs (requested), a position, home, the estimator origin, healthy sensors, pre-arm checks
+        passed and a landed state. Missing one-shot messages are requested with MAV_CMD_REQUEST_MESSAGE."""
         deadline = time.monotonic() + timeout_s
         next_request = 0.0
+        origin_asked_at = None
+        streams_asked = False
         while True:
             t = self.telemetry()
-            if t.heartbeat_age_s < 3.0 and t.position_age_s < 1.0 and t.has_home and t.sensors_healthy is not False:
-                return t
             now = time.monotonic()
+            if not streams_asked and t.heartbeat_age_s < 3.0:
+                streams_asked = True
+                self.request_streams()
+                continue
+            grace_over = origin_asked_at is not None and now - origin_asked_at > ORIGIN_GRACE_WALL_S
+            missing = self.readiness_problems(t, grace_over)
+            if not missing:
+                return t
             if now > deadline:
-                missing = [name for ok, name in ((t.heartbeat_age_s < 3.0, "heartbeat"),
-                                                 (t.position_age_s < 1.0, "GLOBAL_POSITION_INT"),
-                                                 (t.has_home, "HOME_POSITION"),
-                                                 (t.sensors_healthy is not False, "healthy SYS_STATUS")) if not ok]
-                why = ""
-                if self.signature_rejects:
-                    why = (f" ({self.signature_rejects} packets dropped as unsigned or signed with another key: "
-                           f"does the vehicle sign with the same key?)")
-                raise LinkError(f"vehicle on {self.url} not ready after {timeout_s:.0f} s: no {', '.join(missing)}"
-                                + why)
+                raise LinkError(f"vehicle on {self.url} not ready after {timeout_s:.0f} s: no "
+                                f"{', '.join(missing)}" + self._not_ready_hint())
             if now >= next_request and t.heartbeat_age_s < math.inf:
                 next_request = now + 0.5
-                self._request_message(mavlink.MAVLINK_MSG_ID_HOME_POSITION)
+                with self._lock:
+                    seen = set(self._state)
+                for name in ("HOME_POSITION", "GPS_GLOBAL_ORIGIN", "EXTENDED_SYS_STATE"):
+                    if name not in seen:
+                        self._request_message(getattr(mavlink, f"MAVLINK_MSG_ID_{name}"))
+                if origin_asked_at is None:
+                    origin_asked_at = now
             time.sleep(0.01)
 
+    def _not_ready_hint(self) -> str:
+        why = ""
+        if self.target_system is None:
+            why += " (no autopilot HEARTBEAT heard at all: is the vehicle sending to this address?)"
+        if self.signature_rejects:
+            why += (f" ({self.signature_rejects} packets dropped as unsigned or signed with another key: "
+                    f"does the vehicle sign with the same key?)")
+        with self._lock:
+            text = self._state.get("STATUSTEXT")
+        if text is not None:
+            why += f"; its last STATUSTEXT: {text.text!r}"
+        return why
+
     # --- commands -------------------------------------------------------------------------------
+    def _require_target(self) -> None:
+        if self.target_system is None:
+            raise LinkError(f"no autopilot heard on {self.url} yet: nothing to send commands to")
+
     def command(self, cmd: int, *params: float, timeout_s: float = 1.5, retries: int = 3) -> None:
         """COMMAND_LONG to the autopilot, waiting (wall seconds per try) for its ACK; refusal -> LinkError."""
+        self._require_target()
         p = list(params) + [0.0] * (7 - len(params))
         for attempt in range(retries):
             sent = time.monotonic()
@@ -351,6 +487,7 @@ class MavlinkVehicle:
         raise LinkError(f"no COMMAND_ACK for command {cmd} after {retries} tries")
 
     def set_param(self, name: str, value: float, timeout_s: float = 1.5) -> float:
+        self._require_target()
         for _ in range(3):
             sent = time.monotonic()
             self._send(self.conn.mav.param_set_send, self.target_system, 1, name.encode(), float(value),
@@ -366,6 +503,7 @@ class MavlinkVehicle:
         raise LinkError(f"no PARAM_VALUE for {name} after PARAM_SET")
 
     def read_param(self, name: str, timeout_s: float = 0.5) -> float | None:
+        self._require_target()
         sent = time.monotonic()
         self._send(self.conn.mav.param_request_read_send, self.target_system, 1, name.encode(), -1)
         while time.monotonic() - sent < timeout_s:
@@ -418,8 +556,9 @@ class MavlinkVehicle:
 # ------------------------------------------------------------------------------------------------
 @dataclass
 class FakeVehicle:
-    """An in-memory vehicle in a NED frame about home: flies straight at `speed_m_s` towards the latest
-    setpoint in Offboard, climbs to `takeoff_alt_m` on takeoff. Time runs at `speedup` x wall time.
+    """An in-memory vehicle: flies straight at `speed_m_s` towards the latest setpoint in Offboard, climbs to
+    `takeoff_alt_m` on takeoff. Time runs at `speedup` x wall time. As PX4, its LOCAL_NED origin stays where
+    it started (the `home_*` fields give the first home) and home moves to where it is at each arm.
 
     Offboard is left for Hold when setpoints stop for `offboard_loss_s` (sim time), as PX4 does.
     Test hooks: `freeze_telemetry()` (positions stop arriving), `operator_mode(custom_mode)` (a takeover),
@@ -442,7 +581,9 @@ class FakeVehicle:
     def __post_init__(self):
         from hett_uav.citynav.geo import NedFrame
 
-        self.ned = NedFrame(self.home_lat_deg, self.home_lon_deg, self.home_alt_amsl_m)
+        self.ned = NedFrame(self.home_lat_deg, self.home_lon_deg, self.home_alt_amsl_m)  # the LOCAL_NED origin
+        self.origin_wgs84 = (self.home_lat_deg, self.home_lon_deg, self.home_alt_amsl_m)
+        self._home_ned = (0.0, 0.0, 0.0)
         self._lock = threading.Lock()
         self._ned = [0.0, 0.0, 0.0]
         self._yaw = 0.0
@@ -490,10 +631,14 @@ class FakeVehicle:
     def _snapshot(self) -> Telemetry:
         lat, lon, alt = self.ned.ned_to_wgs84(*self._ned)
         return Telemetry(
-            lat_deg=lat, lon_deg=lon, alt_amsl_m=alt, alt_rel_m=-self._ned[2], heading_rad=self._yaw,
+            lat_deg=lat, lon_deg=lon, alt_amsl_m=alt, alt_rel_m=self._home_ned[2] - self._ned[2],
+            heading_rad=self._yaw,
             north_m=self._ned[0], east_m=self._ned[1], down_m=self._ned[2], armed=self._armed,
             custom_mode=self._mode, landed=self._ned[2] > -0.1, home_lat_deg=self.home_lat_deg,
-            home_lon_deg=self.home_lon_deg, home_alt_amsl_m=self.home_alt_amsl_m, sensors_healthy=True,
+            home_lon_deg=self.home_lon_deg, home_alt_amsl_m=self.home_alt_amsl_m, home_north_m=self._home_ned[0],
+            home_east_m=self._home_ned[1], home_down_m=self._home_ned[2], origin_lat_deg=self.origin_wgs84[0],
+            origin_lon_deg=self.origin_wgs84[1], origin_alt_amsl_m=self.origin_wgs84[2],
+            origin_source="GPS_GLOBAL_ORIGIN", sensors_healthy=True, prearm_ok=True,
             autopilot=mavlink.MAV_AUTOPILOT_PX4, position_age_s=0.0, heartbeat_age_s=0.0, vehicle_time_s=self._sim_s)
 
     def telemetry(self) -> Telemetry:
@@ -536,6 +681,10 @@ class FakeVehicle:
         with self._lock:
             self._advance()
             self._armed = True
+            if self._mode == PX4_LAND:
+                self._mode = PX4_HOLD  # armed again after an auto-disarm on landing
+            self._home_ned = tuple(self._ned)
+            self.home_lat_deg, self.home_lon_deg, self.home_alt_amsl_m = self.ned.ned_to_wgs84(*self._ned)
 
     def takeoff(self) -> None:
         self._cmd("takeoff", mavlink.MAV_CMD_NAV_TAKEOFF)

@@ -39,7 +39,7 @@ class Target:
 class SetpointStreamer:
     """Resend the latest setpoint at `rate_hz` (sim time). `sent`, `send_times` record what went out."""
 
-    def __init__(self, vehicle: Vehicle, limits: SafetyLimits, geo: MapGeo, home_wgs84: tuple[float, float, float],
+    def __init__(self, vehicle: Vehicle, limits: SafetyLimits, geo: MapGeo, origin_wgs84: tuple[float, float, float],
                  rate_hz: float = 20.0, frame: str = "local_ned", keep_times: int = 20000):
         if not rate_hz >= MIN_RATE_HZ:
             raise HettError(f"setpoint rate must be at least {MIN_RATE_HZ:g} Hz, got {rate_hz!r}")
@@ -48,7 +48,7 @@ class SetpointStreamer:
         self.vehicle = vehicle
         self.limits = limits
         self.geo = geo
-        self.ned = NedFrame(*home_wgs84)
+        self.ned = NedFrame(*origin_wgs84)  # the vehicle's LOCAL_NED origin (Telemetry.origin_wgs84)
         self.rate_hz = float(rate_hz)
         self.frame = frame
         self.period_wall_s = 1.0 / (self.rate_hz * vehicle.speedup)

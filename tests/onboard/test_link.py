@@ -18,10 +18,14 @@ KEY = parse_signing_key("correct horse battery staple")
 
 
 class MiniAutopilot:
-    """Sends heartbeat / position / home at 50 Hz to the agent's port, ACKs commands, answers SIM_GF_MAP."""
+    """Sends heartbeat / position / home / landed state / SYS_STATUS at 50 Hz to the agent's port, ACKs
+    commands, answers SIM_GF_MAP, and GPS_GLOBAL_ORIGIN on request (when `origin` is set)."""
 
-    def __init__(self, agent_port, sim_param=True, signing_key=None):
-        self.conn = mavutil.mavlink_connection(f"udpout:127.0.0.1:{agent_port}", source_system=1, source_component=1)
+    def __init__(self, agent_port, sim_param=True, signing_key=None, sysid=1, home_xyz=(0.0, 0.0, 0.0),
+                 origin=(52.4775, -1.902, 10.0), prearm=True):
+        self.conn = mavutil.mavlink_connection(f"udpout:127.0.0.1:{agent_port}", source_system=sysid,
+                                               source_component=1)
+        self.home_xyz, self.origin, self.prearm = home_xyz, origin, prearm
         if signing_key is not None:
             self.conn.setup_signing(signing_key, sign_outgoing=True)
         self.sim_param = sim_param
@@ -40,13 +44,23 @@ class MiniAutopilot:
             m.heartbeat_send(mav.MAV_TYPE_QUADROTOR, mav.MAV_AUTOPILOT_PX4, 1, self.mode, mav.MAV_STATE_STANDBY)
             if self.send_position:
                 m.global_position_int_send(tb, int(52.4775e7), int(-1.902e7), 10000, 0, 0, 0, 0, 9000)
-            m.home_position_send(int(52.4775e7), int(-1.902e7), 10000, 0, 0, 0, [1, 0, 0, 0], 0, 0, 0)
+            m.home_position_send(int(52.4775e7), int(-1.902e7), 10000, *self.home_xyz, [1, 0, 0, 0], 0, 0, 0)
+            m.extended_sys_state_send(0, mav.MAV_LANDED_STATE_ON_GROUND)
+            sensors = 0x300402F  # what PX4 SIH reports present; the prearm bit comes in health only
+            m.sys_status_send(sensors, sensors, sensors | (0x10000000 if self.prearm else 0), 0, 0, 0, 0, 0, 0, 0,
+                              0, 0, 0)
             while (msg := self.conn.recv_match(blocking=False)) is not None:
                 self.received.append(msg)
                 kind = msg.get_type()
                 if kind == "COMMAND_LONG":
                     if msg.command == mav.MAV_CMD_DO_SET_MODE:
                         self.mode = int(msg.param2) << 16 | int(msg.param3) << 24
+                    if msg.command == mav.MAV_CMD_REQUEST_MESSAGE and int(msg.param1) == 49:
+                        if self.origin is None:
+                            m.command_ack_send(msg.command, mav.MAV_RESULT_DENIED)
+                            continue
+                        m.gps_global_origin_send(*(int(round(v * f)) for v, f in zip(self.origin, (1e7, 1e7, 1e3))),
+                                                 0)
                     m.command_ack_send(msg.command, mav.MAV_RESULT_ACCEPTED)
                 elif kind == "PARAM_REQUEST_READ":
                     pid = msg.param_id if isinstance(msg.param_id, str) else msg.param_id.decode()
@@ -126,3 +140,57 @@ def test_signed_link(link):
 def test_bad_signing_key_length():
     with pytest.raises(LinkError, match="32 bytes"):
         MavlinkVehicle("udpin:127.0.0.1:0", signing_key=b"short").close()
+
+
+def _commands(ap, cmd):
+    return [m for m in ap.received if m.get_type() == "COMMAND_LONG" and m.command == cmd]
+
+
+def test_origin_is_gps_global_origin_not_home(link):
+    """Home moved 40 m north, 30 m east of where the estimator started: the origin is where it started."""
+    v, ap = link(home_xyz=(40.0, 30.0, -2.0), origin=(52.47, -1.91, 12.0))
+    t = v.wait_ready(10)
+    assert t.origin_source == "GPS_GLOBAL_ORIGIN"
+    assert t.origin_wgs84 == pytest.approx((52.47, -1.91, 12.0))
+    assert (t.home_north_m, t.home_east_m, t.home_down_m) == (40.0, 30.0, -2.0)
+    asked = {int(m.param1) for m in _commands(ap, mav.MAV_CMD_REQUEST_MESSAGE)}
+    assert 49 in asked  # not streamed: requested
+
+
+def test_origin_from_home_xyz_without_gps_global_origin(link):
+    from hett_uav.citynav.geo import NedFrame
+
+    v, _ap = link(home_xyz=(40.0, 30.0, -2.0), origin=None)
+    t = v.wait_ready(10)
+    assert t.origin_source == "HOME_POSITION x/y/z"
+    # home is at (40, 30, -2) in the origin's frame
+    n, e, d = NedFrame(*t.origin_wgs84).wgs84_to_ned(52.4775, -1.902, 10.0)
+    assert (n, e, d) == pytest.approx((40.0, 30.0, -2.0), abs=0.01)
+
+
+def test_streams_are_requested_with_set_message_interval(link):
+    v, ap = link()
+    v.wait_ready(10)
+    asked = {int(m.param1): m.param2 for m in _commands(ap, mav.MAV_CMD_SET_MESSAGE_INTERVAL)}
+    assert asked[mav.MAVLINK_MSG_ID_GLOBAL_POSITION_INT] == pytest.approx(20000)  # 50 Hz
+    assert {mav.MAVLINK_MSG_ID_ATTITUDE, mav.MAVLINK_MSG_ID_HOME_POSITION,
+            mav.MAVLINK_MSG_ID_EXTENDED_SYS_STATE} <= set(asked)
+    assert v.stream_requests["ATTITUDE"] == "accepted"
+
+
+def test_failing_prearm_checks_mean_not_ready(link):
+    v, ap = link(prearm=False)
+    with pytest.raises(LinkError, match="pre-arm checks passed"):
+        v.wait_ready(3)
+    ap.prearm = True
+    assert v.wait_ready(5).prearm_ok
+
+
+def test_system_id_is_the_first_autopilot_heard(link):
+    """PX4 SITL instance N is system N + 1: commands go to the system that spoke, and ours follows it."""
+    v, ap = link(sysid=8)
+    v.wait_ready(10)
+    v.arm()
+    assert v.target_system == 8
+    arm = _commands(ap, mav.MAV_CMD_COMPONENT_ARM_DISARM)
+    assert arm and arm[0].target_system == 8 and arm[0].get_srcSystem() == 8

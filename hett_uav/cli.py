@@ -5,14 +5,16 @@ from __future__ import annotations
 import argparse
 import importlib
 import importlib.util
+import os
 import sys
+from pathlib import Path
 
 # subcommand -> (module, one-line help). Each module has `add_arguments(parser)` and `run(args) -> int`.
 COMMANDS: dict[str, tuple[str, str]] = {
     "data": ("hett_uav.citynav.cli", "CityNav data: synth, info, render, show, audit"),
     "sim": ("sim_bridge.cli", "run the software vehicle (MAVLink autopilot + CityNav camera)"),
     "train": ("hett_uav.policy.cli_train", "train HETT (DAgger) or a baseline"),
-    "pretrain-visual": ("hett_uav.policy.pretrain", "pretrain the CPU Darknet on training-map views (colour layout)"),
+    "pretrain-visual": ("hett_uav.policy.cli_pretrain", "pretrain the CPU Darknet on training-map views (colour layout)"),
     "eval": ("hett_uav.policy.cli_eval", "evaluate an agent on a split"),
     "plot": ("hett_uav.policy.cli_plot", "draw an evaluated episode on the orthophoto"),
     "fly": ("hett_uav.onboard.cli_fly", "fly a vehicle to a goal described in plain language"),
@@ -21,48 +23,105 @@ COMMANDS: dict[str, tuple[str, str]] = {
 
 
 def _available() -> dict[str, tuple[str, str]]:
+    """The subcommands whose top-level package is installed (found without importing it)."""
     out = {}
     for name, (module, help_text) in COMMANDS.items():
-        if importlib.util.find_spec(module) is not None:
+        if importlib.util.find_spec(module.partition(".")[0]) is not None:
             out[name] = (module, help_text)
     return out
 
 
+class HelpFormatter(argparse.RawDescriptionHelpFormatter):
+    """Every option's help ends with its default, unless the help already names one."""
+
+    def _get_help_string(self, action):
+        text = action.help or ""
+        if ("default" in text.lower() or not action.option_strings or action.default is None
+                or action.default is False or action.default == argparse.SUPPRESS
+                or action.default == [] or action.nargs == 0):
+            return text
+        return text + " (default: %(default)s)"
+
+
+class Parser(argparse.ArgumentParser):
+    """Errors are one line naming the problem and where help is; no usage dump first."""
+
+    def __init__(self, *args, **kwargs):
+        kwargs.setdefault("formatter_class", HelpFormatter)
+        super().__init__(*args, **kwargs)
+
+    def _add_action(self, action):
+        if action.help is None and action.option_strings and action.nargs != 0 and action.default not in (
+                None, False, [], argparse.SUPPRESS):
+            action.help = "(default: %(default)s)"  # an option without help still shows its default
+        return super()._add_action(action)
+
+    def error(self, message):
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
 def build_parser(only: str | None = None) -> argparse.ArgumentParser:
-    """Build the full parser; with `only`, import just that subcommand's module."""
-    parser = argparse.ArgumentParser(prog="hett-uav", description=__doc__)
+    """Build the parser; only the subcommand named by `only` is imported (none for `hett-uav --help`)."""
+    parser = Parser(prog="hett-uav", description=__doc__)
     from hett_uav import __version__
 
     parser.add_argument("--version", action="version", version=f"hett-uav {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name, (module, help_text) in _available().items():
         p = sub.add_parser(name, help=help_text, description=help_text)
-        if only is None or only == name:
+        if only == name:
             mod = importlib.import_module(module)
             mod.add_arguments(p)
             p.set_defaults(_run=mod.run)
     return parser
 
 
+def write_traceback(command: str | None, argv: list[str]) -> Path:
+    """Write the traceback of the exception being handled to a file in the temp folder; its path."""
+    import tempfile
+    import time
+    import traceback
+
+    from hett_uav.io import atomic_write
+
+    stamp = time.strftime("%Y%m%d-%H%M%S", time.gmtime())
+    path = Path(tempfile.gettempdir()) / f"hett-uav-{command or 'main'}-{stamp}-{os.getpid()}.traceback.txt"
+    with atomic_write(path) as f:
+        f.write(f"hett-uav {' '.join(argv)}\n\n")
+        f.write(traceback.format_exc())
+    return path
+
+
 def main(argv: list[str] | None = None) -> int:
-    from hett_uav.errors import HettError
+    from hett_uav.errors import EXIT_INTERNAL, EXIT_INTERRUPTED, EXIT_OK, EXIT_REFUSED, HettError
 
     argv = list(sys.argv[1:] if argv is None else argv)
     first = next((a for a in argv if not a.startswith("-")), None)
     only = first if first in COMMANDS else None
     parser = build_parser(only)
-    args = parser.parse_args(argv)
+    args, extra = parser.parse_known_args(argv)
+    if extra:
+        prog = f"hett-uav {args.command}" if getattr(args, "command", None) else "hett-uav"
+        Parser(prog=prog).error(f"unrecognized arguments: {' '.join(extra)}")
     if not getattr(args, "_run", None):
         parser.print_help()
-        return 0 if args.command is None else 2
+        return EXIT_OK if args.command is None else EXIT_REFUSED
     try:
-        return int(args._run(args) or 0)
+        return int(args._run(args) or EXIT_OK)
     except HettError as exc:
         print(f"hett-uav {args.command}: error: {exc}", file=sys.stderr)
         return exc.exit_code
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
-        return 130
+        return EXIT_INTERRUPTED
+    except Exception as exc:  # a bug: one line naming it, the traceback in a file
+        try:
+            where = f"traceback in {write_traceback(args.command, argv)}"
+        except OSError as write_exc:
+            where = f"no traceback file ({write_exc})"
+        print(f"hett-uav {args.command}: internal error: {type(exc).__name__}: {exc} ({where})",
+              file=sys.stderr)
+        return EXIT_INTERNAL
 
 
 if __name__ == "__main__":

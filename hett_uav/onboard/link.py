@@ -109,6 +109,7 @@ class Telemetry:
     position_age_s: float = math.inf
     heartbeat_age_s: float = math.inf
     vehicle_time_s: float = math.nan  # the vehicle's clock (time_boot_ms) extrapolated to now
+    battery_pct: float = math.nan  # SYS_STATUS.battery_remaining (nan = not reported)
 
     @property
     def mode(self) -> str:
@@ -225,7 +226,6 @@ class MavlinkVehicle:
         self._boot_arrival = math.nan
         self._acks: dict[int, tuple[int, float]] = {}
         self._params: dict[str, tuple[float, float]] = {}
-        self._autopilot_version: object | None = None
         self._heartbeat_period_wall_s = 1.0 / (heartbeat_hz * self.speedup)
         self._t0 = time.monotonic()
         self._stop = threading.Event()
@@ -298,8 +298,6 @@ class MavlinkVehicle:
             elif mtype == "PARAM_VALUE":
                 pid = msg.param_id if isinstance(msg.param_id, str) else msg.param_id.decode(errors="replace")
                 self._params[pid.rstrip("\x00")] = (msg.param_value, now)
-            elif mtype == "AUTOPILOT_VERSION":
-                self._autopilot_version = msg
             tb = getattr(msg, "time_boot_ms", None)
             if tb is not None and mtype in ("GLOBAL_POSITION_INT", "LOCAL_POSITION_NED", "ATTITUDE"):
                 self._boot_s, self._boot_arrival = tb / 1000.0, now
@@ -363,6 +361,8 @@ class MavlinkVehicle:
             need = st.onboard_control_sensors_present & st.onboard_control_sensors_enabled
             kw["sensors_healthy"] = (st.onboard_control_sensors_health & need) == need
             kw["prearm_ok"] = prearm_state(st, kw.get("autopilot"))
+            if st.battery_remaining >= 0:
+                kw["battery_pct"] = float(st.battery_remaining)
         return Telemetry(**kw)
 
     def _request_message(self, msg_id: int) -> None:
@@ -583,7 +583,6 @@ class FakeVehicle:
         self._frozen_at: float | None = None
         self._frozen: Telemetry | None = None
         self._last_setpoint_sim_s = -math.inf
-        self._offboard_ready_since: float | None = None
 
     def _advance(self) -> None:
         now = time.monotonic()

@@ -4,10 +4,10 @@ pymavlink's `udpin` keeps a set of every address that ever sent it a datagram an
 to all of them, forever: any process on the machine that sends one byte then receives the agent's
 setpoints and commands, the set grows without bound, and a burst from many source ports makes the
 sender thread die with "Set changed size during iteration". `PeerLockedUdp` replaces that: it binds
-the same way, but accepts the peer only from a datagram carrying a HEARTBEAT of the expected system
-(component 1, not a ground station), validly signed when signing is on. From then on datagrams from
-any other address are dropped before the parser sees them (and counted), and everything is sent to
-the peer only. Before the lock nothing is sent at all. Nothing here grows with the number of senders.
+the same way, but accepts the peer only from a datagram carrying an autopilot HEARTBEAT (component 1,
+not a ground station) of the expected system (any, when none is given: the first autopilot heard),
+validly signed when signing is on. From then on datagrams from any other address are dropped before
+the parser sees them (and counted), and everything is sent to the peer only. Before the lock nothing is sent at all. Nothing here grows with the number of senders.
 """
 
 from __future__ import annotations
@@ -29,7 +29,7 @@ DROP_BATCH = 512
 class PeerLockedUdp(mavutil.mavudp):
     """`udpin:HOST:PORT` locked to one peer (see module docstring); `peer` is its address once locked."""
 
-    def __init__(self, device: str, target_system: int, verifier: SignatureVerifier | None = None,
+    def __init__(self, device: str, target_system: int | None, verifier: SignatureVerifier | None = None,
                  source_system: int = 255, source_component: int = 0):
         super().__init__(device, input=True, source_system=source_system, source_component=source_component)
         self.target_system = target_system
@@ -60,8 +60,9 @@ class PeerLockedUdp(mavutil.mavudp):
         except Exception:  # noqa: BLE001 - a hostile datagram must never escape the receive loop
             return False
         for m in msgs:
-            if (m.get_type() != "HEARTBEAT" or m.get_srcSystem() != self.target_system
-                    or m.get_srcComponent() != 1 or m.type == mavlink.MAV_TYPE_GCS):
+            if (m.get_type() != "HEARTBEAT" or m.get_srcComponent() != 1 or m.type == mavlink.MAV_TYPE_GCS
+                    or m.autopilot == mavlink.MAV_AUTOPILOT_INVALID
+                    or self.target_system not in (None, m.get_srcSystem())):
                 continue
             if self.verifier is None:
                 return True
@@ -103,16 +104,17 @@ class PeerLockedUdp(mavutil.mavudp):
     def describe_rejects(self) -> str:
         """A short account of what was ignored, for error messages ('' if nothing)."""
         parts = []
+        system = "any system" if self.target_system is None else f"system {self.target_system}"
         if self.peer is None and self.unproven_datagrams:
             parts.append(f"{self.unproven_datagrams} datagrams ignored before any sender proved itself the "
-                         f"vehicle (a HEARTBEAT of system {self.target_system}, component 1"
+                         f"vehicle (an autopilot HEARTBEAT of {system}, component 1"
                          + (", signed with our key)" if self.verifier is not None else ")"))
         if self.stranger_datagrams:
             parts.append(f"{self.stranger_datagrams} datagrams from other senders ignored")
         return "; ".join(parts)
 
 
-def open_peer_locked(url: str, target_system: int, verifier: SignatureVerifier | None,
+def open_peer_locked(url: str, target_system: int | None, verifier: SignatureVerifier | None,
                      source_system: int, source_component: int) -> PeerLockedUdp | None:
     """A PeerLockedUdp for a `udpin:HOST:PORT` (or `udp:`) URL; None for any other kind of URL."""
     for prefix in ("udpin:", "udp:"):

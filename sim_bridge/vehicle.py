@@ -86,6 +86,8 @@ class VehicleConfig:
     require_signing: bool = False
     lockstep: bool = False
     lockstep_timeout_wall_s: float = LOCKSTEP_TIMEOUT_WALL_S
+    #: lockstep: stand still at t=0 until the first run-until request (or the lockstep timeout)
+    lockstep_hold_at_boot: bool = False
 
 
 class SimVehicle:
@@ -106,6 +108,8 @@ class SimVehicle:
         self.params = ParamStore({**config.params, "MAV_SYS_ID": config.sysid})
         self.clock = SimClock(config.speedup, config.dt_s,
                               lockstep_timeout_wall_s=config.lockstep_timeout_wall_s if config.lockstep else None)
+        if config.lockstep and config.lockstep_hold_at_boot:
+            self.clock.hold_until_s = 0.0
         self.commander = Commander(w, self.params, x0, y0, config.start_yaw_rad, seed=config.seed)
         self.sysid = config.sysid
         self.protocol = MissionProtocol(self.commander.mission, self.commander.mission_changed_by_upload,

@@ -161,7 +161,7 @@ class Agent:
 
     def _engage_lockstep(self) -> None:
         """Take the vehicle's clock and stop on an even second, so every flight starts at the same phase
-        of the vehicle's telemetry schedule (rates divide 2 s)."""
+        of the vehicle's telemetry schedule (rates divide 2 s); a vehicle held at boot starts from t=0."""
         if hasattr(self.vehicle, "wall_stale_s"):
             self.vehicle.wall_stale_s = None
         try:
@@ -266,8 +266,24 @@ class Agent:
             else:
                 seen = self.vehicle.wait_update(seen, poll_wall_s)
 
+    def _wait_ready(self) -> Telemetry:
+        if self.lockstep is None:
+            return self.vehicle.wait_ready(self.cfg.ready_timeout_wall_s)
+        # the clock stands still: what the vehicle has not sent by now comes on request or after more sim time
+        deadline = time.monotonic() + self.cfg.ready_timeout_wall_s
+        while True:
+            try:
+                return self.vehicle.wait_ready(min(1.0, max(0.1, deadline - time.monotonic())))
+            except LinkError:
+                if time.monotonic() > deadline:
+                    raise
+            try:
+                self._advance()
+            except _Lost as lost:
+                raise FlightError(f"vehicle not ready: {lost.detail}") from None
+
     def preflight(self) -> Telemetry:
-        t = self.vehicle.wait_ready(self.cfg.ready_timeout_wall_s)
+        t = self._wait_ready()
         self.vehicle_class = check_simulator(self.vehicle, self.cfg.allow_real_vehicle)
         self._event(f"vehicle is a {self.vehicle_class}", statustext=False)
         if t.armed:
@@ -445,10 +461,9 @@ class Agent:
         """Fly one instruction; returns the result (operator takeover and losses are results, not errors)."""
         wall0 = time.monotonic()
         self._decisions: list[dict] = []
-        t = self.preflight()
         if self.lockstep is not None:
             self._engage_lockstep()
-            t = self.vehicle.telemetry()
+        t = self.preflight()
         vt0 = t.vehicle_time_s
         start = self.pose_of(t)
         self._track.append((start[0], start[1]))

@@ -61,7 +61,7 @@ class SimProcess:
                "--speedup", "max" if math.isinf(speedup) else repr(float(speedup)), "--api-port", str(api_port), "--gcs-port", str(gcs_port),
                "--camera-port", "0", "--seed", str(seed)]
         if lockstep:
-            cmd.append("--lockstep")
+            cmd += ["--lockstep", "--lockstep-hold-at-boot"]
         if start is not None:
             cmd += ["--start", ",".join(repr(float(v)) for v in start)]
         for name, value in (params or {}).items():

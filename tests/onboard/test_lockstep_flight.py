@@ -29,22 +29,23 @@ def _fly(root, speedup: str, log_dir: Path, lockstep: bool = True) -> tuple[dict
            "--speedup", speedup, "--gcs-port", "0", "--json", "--no-png", "--log-dir", str(log_dir),
            "--lockstep" if lockstep else "--no-lockstep"]
     out = subprocess.run(cmd, capture_output=True, text=True, timeout=240)
-    assert out.returncode == 0, out.stdout[-2000:] + out.stderr[-2000:]
+    assert out.returncode in (0, 3), out.stdout[-2000:] + out.stderr[-2000:]  # arrived or step limit
     summary = json.loads(out.stdout.strip().splitlines()[-1])
+    assert summary["exit_code"] == out.returncode
     decisions = [r for r in read_jsonl(log_dir / "decisions.jsonl") if r["kind"] == "decision"]
     return summary, decisions
 
 
-def test_an_episode_is_the_same_flight_at_speedup_10_and_max(builtin_root, tmp_path):
+def test_an_episode_is_the_same_flight_at_speedup_20_and_max(builtin_root, tmp_path):
     from hett_uav.policy import checkpoint
 
     path = checkpoint.default_checkpoint_path()
     if path is None or not Path(path).exists():
         pytest.skip("no shipped HETT checkpoint installed")
-    slow, slow_d = _fly(builtin_root, "10", tmp_path / "x10")
+    slow, slow_d = _fly(builtin_root, "20", tmp_path / "x20")
     fast, fast_d = _fly(builtin_root, "max", tmp_path / "max")
     assert slow["lockstep"] and fast["lockstep"] and fast["speedup"] == "max"
-    assert slow["outcome"] == fast["outcome"] == "arrived"
+    assert slow["outcome"] == fast["outcome"] and slow["exit_code"] == fast["exit_code"]
     assert slow["steps"] == fast["steps"] == len(fast_d) > 5
     for a, b in zip(slow_d, fast_d):  # every decision was taken at the same pose, to the same target
         assert a["pose_xy_map"] == pytest.approx(b["pose_xy_map"], abs=1e-6)

@@ -104,6 +104,12 @@ class SimClock:
                 self._ls.wait(left)
             return self._now_s
 
+    def hold_at_boot(self) -> None:
+        """Stand still at t=0 until the first `run_until` (or the lockstep timeout, from now)."""
+        with self._ls:
+            self.hold_until_s = 0.0
+            self._held_since_wall = time.monotonic()
+
     def release(self) -> None:
         """End the hold: the clock runs free (paced at `speedup`)."""
         with self._ls:

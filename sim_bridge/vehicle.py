@@ -109,7 +109,7 @@ class SimVehicle:
         self.clock = SimClock(config.speedup, config.dt_s,
                               lockstep_timeout_wall_s=config.lockstep_timeout_wall_s if config.lockstep else None)
         if config.lockstep and config.lockstep_hold_at_boot:
-            self.clock.hold_until_s = 0.0
+            self.clock.hold_at_boot()
         self.commander = Commander(w, self.params, x0, y0, config.start_yaw_rad, seed=config.seed)
         self.sysid = config.sysid
         self.protocol = MissionProtocol(self.commander.mission, self.commander.mission_changed_by_upload,

@@ -370,7 +370,7 @@ def run(args) -> int:
                                             if args.gcs_port else " (no ground-station port; --gcs-port to add one)"))
             sim = SimProcess(plan.root, plan.map_name, vehicle.local_port, gcs_port=args.gcs_port,
                              start=plan.start, speedup=speedup, seed=args.seed, log_path=logs.dir / "sim.log",
-                             lockstep=use_lockstep)
+                             lockstep=use_lockstep, hold_at_boot=use_lockstep)
             for line in sim.lines:
                 if not line.startswith("to fly it:"):  # the paste line is for a standalone sim
                     say(f"sim: {line}")

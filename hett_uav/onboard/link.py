@@ -731,7 +731,7 @@ class FakeVehicle:
 
     def wait_update(self, seen: int, timeout_wall_s: float) -> int:
         """Time moves on by itself here: wake after a short wall interval, as a new sample would."""
-        time.sleep(min(timeout_wall_s, 0.002))
+        time.sleep(min(timeout_wall_s, 0.01))
         self._updates += 1
         return self._updates
 

@@ -1,7 +1,8 @@
 """sim_bridge as a child process: started with `python -m hett_uav.cli sim ...`, endpoints read from stdout.
 
 It runs with `--lockstep` unless told otherwise: the agent may then hold the vehicle's clock while it
-decides (a client that does not ask still gets a free-running vehicle).
+decides (a client that does not ask still gets a free-running vehicle). With `hold_at_boot` it stands
+still at t=0 until the agent's first request (`fly` asks for that when it will take the clock).
 
 The agent never imports sim_bridge; it only starts the program and reads the lines it prints
 (`camera tcp HOST:PORT ...`, `mavlink-api udp ...`, then `sim ready`).
@@ -56,12 +57,12 @@ class SimProcess:
     def __init__(self, data_root: str | Path, map_name: str, api_port: int, gcs_port: int = 0,
                  start: tuple[float, float, float] | None = None, speedup: float = 1.0, seed: int = 0,
                  params: dict[str, float] | None = None, ready_timeout_s: float = 120.0, log_path: Path | None = None,
-                 extra_args: list[str] | None = None, lockstep: bool = True):
+                 extra_args: list[str] | None = None, lockstep: bool = True, hold_at_boot: bool = False):
         cmd = [sys.executable, "-m", "hett_uav.cli", "sim", "--data", str(data_root), "--map", map_name,
                "--speedup", "max" if math.isinf(speedup) else repr(float(speedup)), "--api-port", str(api_port), "--gcs-port", str(gcs_port),
                "--camera-port", "0", "--seed", str(seed)]
         if lockstep:
-            cmd += ["--lockstep", "--lockstep-hold-at-boot"]
+            cmd += ["--lockstep"] + (["--lockstep-hold-at-boot"] if hold_at_boot else [])
         if start is not None:
             cmd += ["--start", ",".join(repr(float(v)) for v in start)]
         for name, value in (params or {}).items():

@@ -295,6 +295,23 @@ def summary_line(s: dict) -> str:
     return "; ".join(parts)
 
 
+def check_request(args) -> None:
+    """Refuse contradictory flags before anything is read or started."""
+    if args.instruction is None and args.episode is None:
+        raise HettError("pass --instruction \"...\" (or --episode SPLIT:N)")
+    if args.instruction is not None and args.episode is not None:
+        raise HettError("--episode and --instruction conflict: an episode brings its own instruction "
+                        "(and is scored on its target); pass one of them")
+    if args.connect and not args.camera:
+        raise HettError("--connect needs --camera tcp://HOST:PORT (the agent decides from camera frames)")
+    if args.camera and not args.connect:
+        raise HettError("--camera goes with --connect (without them, fly starts its own simulator)")
+    if args.connect and args.start is not None:
+        raise HettError("--start sets the pose of the simulator fly starts; it cannot move a running vehicle")
+    if args.camera:
+        parse_camera_url(args.camera)
+
+
 def open_flight_logs(args, speedup: float):
     """The log folder of this flight (--log-dir, else runs/fly-<UTC time>): created here, in one place,
     after every refusal; `FlightLogs.discard` removes it again if nothing armed."""
@@ -311,17 +328,7 @@ def run(args) -> int:
     from hett_uav.onboard.safety import SafetyLimits
     from hett_uav.citynav.navmap import NavFrame
 
-    if args.instruction is None and args.episode is None:
-        raise HettError("pass --instruction \"...\" (or --episode SPLIT:N)")
-    if args.instruction is not None and args.episode is not None:
-        raise HettError("--episode and --instruction conflict: an episode brings its own instruction "
-                        "(and is scored on its target); pass one of them")
-    if args.connect and not args.camera:
-        raise HettError("--connect needs --camera tcp://HOST:PORT (the agent decides from camera frames)")
-    if args.camera and not args.connect:
-        raise HettError("--camera goes with --connect (without them, fly starts its own simulator)")
-    if args.connect and args.start is not None:
-        raise HettError("--start sets the pose of the simulator fly starts; it cannot move a running vehicle")
+    check_request(args)
     out = sys.stderr if args.json else sys.stdout  # --json: stdout carries the JSON summary only
     # the setpoint thread must get the GIL within ~1 ms while inference runs (Python's default is 5 ms;
     # at speedup 10 a 50 ms stall is already half of PX4's 1 s offboard-loss timeout)

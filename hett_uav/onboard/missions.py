@@ -463,7 +463,9 @@ def run_mission(m: Mission, data_root: str | Path | None, work_dir: str | Path) 
             reasons.append("the vehicle armed although the mission had to be refused")
     else:
         if not summary:
-            reasons.append(f"agent printed no JSON summary (exit {code}); see {work / 'agent.out'}")
+            said = agent_error_line(work / "agent.out")
+            reasons.append(f"agent printed no JSON summary (exit {code})"
+                           + (f": {said}" if said else f"; see {work / 'agent.out'}"))
         want = e.outcome or ("operator_takeover" if e.operator_takeover_at_step is not None else "arrived")
         if summary and outcome != want:
             reasons.append(f"outcome {outcome}, expected {want}")
@@ -492,6 +494,67 @@ def run_mission(m: Mission, data_root: str | Path | None, work_dir: str | Path) 
                 reasons.append("MAVProxy on the GCS port forwarded no vehicle heartbeat")
     return MissionResult(m.name, not reasons, outcome, reasons, summary.get("steps"), ne, summary.get("sim_time_s"),
                          wall, summary.get("speedup"), code, str(work))
+
+
+def agent_error_line(path: Path) -> str | None:
+    """The agent's own error line ("hett-uav fly: error: ...") from its stderr log, else its last line."""
+    try:
+        lines = [ln.strip() for ln in path.read_text(encoding="utf-8", errors="replace").splitlines() if ln.strip()]
+    except OSError:
+        return None
+    errors = [ln for ln in lines if "error:" in ln]
+    return (errors[-1] if errors else lines[-1] if lines else None)
+
+
+def fly_argv(m: Mission, root: str | Path) -> list[str]:
+    """The `hett-uav fly` arguments a mission's flight plan is made of (no ports, logs or speed)."""
+    argv = ["fly", "--data", str(root), "--policy", m.policy, "--on-arrival", m.on_arrival,
+            "--setpoint-frame", m.setpoint_frame]
+    if m.instruction:
+        argv += ["--instruction", m.instruction]
+    if m.episode:
+        argv += ["--episode", m.episode]
+    if m.map:
+        argv += ["--map", m.map]
+    if m.start:
+        argv += ["--start", ",".join(repr(v) for v in m.start)]
+    if m.checkpoint:
+        argv += ["--checkpoint", m.checkpoint]
+    return argv
+
+
+def check_mission(m: Mission, data_root: str | Path | None) -> list[str]:
+    """What would stop `m` on this data root, found without flying: its map, episode, start pose,
+    instruction (grounded on the map's landmarks), target landmark and checkpoint. A mission that
+    expects a refusal must be refused by the same planning."""
+    from hett_uav.cli import build_parser
+    from hett_uav.citynav import cache
+    from hett_uav.errors import HettError
+    from hett_uav.onboard.cli_fly import check_request, plan_flight
+
+    problems: list[str] = []
+    root = cache.ensure_data(data_root)
+    try:
+        m = resolve_landmarks(m, root)
+        _target_of(m, root, m.map)
+    except HettError as exc:
+        return [str(exc)]
+    try:
+        args = build_parser("fly").parse_args(fly_argv(m, root))
+    except SystemExit:
+        return ["its flight flags do not parse (see the error above)"]
+    try:
+        check_request(args)
+        plan_flight(args)
+    except HettError as exc:
+        if not m.expect.refuse_to_start:
+            problems.append(f"fly would refuse it: {exc}")
+    else:
+        if m.expect.refuse_to_start and m.policy == "scripted":
+            problems.append("expects a refusal, but its flight plan is accepted on this data")
+    if m.checkpoint and not Path(m.checkpoint).exists():
+        problems.append(f"checkpoint {m.checkpoint} does not exist")
+    return problems
 
 
 def _setpoints_after_takeover(tlog: Path, gcs: GcsObserver) -> str | None:

@@ -89,3 +89,45 @@ def test_mission_run_exit_codes(tmp_path, monkeypatch, capsys, passed, code):
     write(folder, "instruction: 3\n", "m9.yaml")
     assert cli.main(["mission", "run", str(folder), "--work-dir", str(tmp_path / "w")]) == 2
     assert "m9.yaml" in capsys.readouterr().err
+
+
+@pytest.fixture(scope="module")
+def tiny_root(tmp_path_factory):
+    from tinycity import make_tiny_city
+
+    return make_tiny_city(tmp_path_factory.mktemp("tiny"))
+
+
+@pytest.mark.parametrize("body, problem", [
+    ('map: nowhere_block_3\ninstruction: "Merton Hall"\npolicy: scripted\n', "nowhere_block_3"),
+    ('episode: "val_seen:99"\npolicy: scripted\n', "val_seen"),
+    ('instruction: "Merton Hall"\npolicy: scripted\nexpect:\n  target_landmark: "Nope Tower"\n  reach_within_m: 10\n',
+     "Nope Tower"),
+    ('instruction: "the Eiffel Tower"\npolicy: scripted\n', "nearest known landmarks"),
+    ('instruction: "Merton Hall"\npolicy: scripted\nstart: [5, 5, 0]\n', "outside"),
+    ('instruction: "Merton Hall"\npolicy: scripted\nexpect:\n  refuse_to_start: true\n', "expects a refusal"),
+])
+def test_mission_check_validates_against_the_data(tiny_root, tmp_path, capsys, body, problem):
+    from hett_uav.cli import main
+
+    path = write(tmp_path, body)
+    assert main(["mission", "check", str(path), "--data", str(tiny_root)]) == 2
+    cap = capsys.readouterr()
+    out = cap.out + cap.err
+    assert ("NOT OK" in out or "error:" in out) and problem in out
+
+
+def test_mission_check_passes_a_good_mission(tiny_root, capsys):
+    from hett_uav.cli import main
+
+    assert main(["mission", "check", str(HERE / "missions" / "reach_merton_hall.yaml"),
+                 "--data", str(tiny_root)]) == 0
+
+
+def test_mission_run_reports_the_agents_own_error_line(tiny_root, tmp_path):
+    from hett_uav.onboard.missions import run_mission
+
+    m = load_mission(write(tmp_path, 'map: tinytown_block_1\ninstruction: "the Eiffel Tower"\npolicy: scripted\n'))
+    r = run_mission(m, tiny_root, tmp_path / "work")
+    assert not r.passed
+    assert any("hett-uav fly: error: the instruction mentions no landmark" in x for x in r.reasons), r.reasons

@@ -5,3 +5,6 @@ speedup: 10
 timeout_s: 300
 expect:
   reach_within_m: 20
+  # the shipped checkpoint's progress head stays under its stop threshold here: the flight ends by the
+  # 20-decision limit (step_limit, exit 3), within 20 m of the target (measured 12.6 m on the built-in city)
+  outcome: step_limit

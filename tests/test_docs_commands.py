@@ -5,9 +5,13 @@ line, `#` starts a comment). By default each command runs, as written, with bash
 that links every top-level entry of the repository (so `missions/` resolves and outputs land in the
 scratch folder), and must exit 0.
 
-A block may be marked, on the line just before its fence:
+A block may be marked, on the line just before its fence, with one of
 
     <!-- docs-test: check-only: WHY -->
+    <!-- docs-test: exit 0,3: WHY -->
+
+`exit CODES` runs the block and accepts those exit codes (a HETT flight that ends by its decision limit
+exits 3, and its summary says so); WHY says when each happens.
 
 Its commands are then checked, not run: each `hett-uav ...` command (also `python -m hett_uav.cli`,
 `torchrun ... -m hett_uav.cli`) is parsed by the real parser, so an unknown flag or a bad value fails;
@@ -35,7 +39,8 @@ import pytest
 REPO = Path(__file__).resolve().parents[1]
 DOCS = [REPO / "README.md", *sorted((REPO / "docs").glob("*.md"))]
 SHELL_TAGS = {"bash", "sh", "shell"}
-MARKER = re.compile(r"<!--\s*docs-test:\s*check-only:\s*(?P<why>[^>]*?)\s*-->")
+MARKER = re.compile(r"<!--\s*docs-test:\s*(?:(?P<check>check-only)|exit\s+(?P<codes>[\d,\s]+)):\s*"
+                    r"(?P<why>[^>]*?)\s*-->")
 FENCE = re.compile(r"^```(?P<tag>[\w-]*)\s*$")
 RUN_TIMEOUT_S = 300
 
@@ -46,6 +51,7 @@ class Command:
     line: int
     text: str
     check_only: str | None  # the reason, for a check-only block
+    exit_codes: tuple[int, ...] = (0,)
 
     @property
     def id(self) -> str:
@@ -85,9 +91,11 @@ def collect_commands(paths: list[Path] = DOCS) -> list[Command]:
             if m.group("tag") in SHELL_TAGS:
                 prev = next((lines[k] for k in range(i - 1, -1, -1) if lines[k].strip()), "")
                 marker = MARKER.search(prev)
-                why = marker.group("why") if marker else None
+                why = marker.group("why") if marker and marker.group("check") else None
+                codes = (tuple(int(c) for c in re.split(r"[,\s]+", marker.group("codes").strip()))
+                         if marker and marker.group("codes") else (0,))
                 for n, text in _logical_lines(lines[i + 1:j], i + 2):
-                    commands.append(Command(path.relative_to(REPO).as_posix(), n, text, why))
+                    commands.append(Command(path.relative_to(REPO).as_posix(), n, text, why, codes))
             i = j + 1
     return commands
 
@@ -100,10 +108,18 @@ def hett_argv(text: str) -> list[str] | None:
         return None
     for k, w in enumerate(words):
         if Path(w).name == "hett-uav":
-            return words[k + 1:]
+            return _until_shell_operator(words[k + 1:])
         if w == "-m" and k + 1 < len(words) and words[k + 1] == "hett_uav.cli":
-            return words[k + 2:]
+            return _until_shell_operator(words[k + 2:])
     return None
+
+
+def _until_shell_operator(words: list[str]) -> list[str]:
+    """The words of one command: up to a pipe, a list operator or a redirection."""
+    for k, w in enumerate(words):
+        if w in ("|", "||", "&&", ";", "&") or re.fullmatch(r"\d?>>?.*", w):
+            return words[:k]
+    return words
 
 
 def check_command(argv: list[str]) -> None:
@@ -171,5 +187,5 @@ def test_documented_command_runs_as_written(cmd, scratch):
         _RAN[cmd.text] = subprocess.run(["bash", "-c", cmd.text], cwd=scratch, env=env, capture_output=True,
                                         text=True, timeout=RUN_TIMEOUT_S, check=False)
     out = _RAN[cmd.text]
-    assert out.returncode == 0, (f"{cmd.id}: `{cmd.text}` exited {out.returncode}\n"
+    assert out.returncode in cmd.exit_codes, (f"{cmd.id}: `{cmd.text}` exited {out.returncode}\n"
                                  f"stdout: {out.stdout[-1500:]}\nstderr: {out.stderr[-1500:]}")

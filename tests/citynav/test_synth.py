@@ -46,10 +46,22 @@ def _episodes(root: Path, split: str, refined: bool, difficulty=None):
 
 
 @pytest.mark.slow
-def test_same_seed_same_bytes_other_seed_differs(small, tmp_path):
+def test_same_seed_same_bytes_other_seed_differs(small, tmp_path, monkeypatch):
+    import tqdm
+
+    bars = []
+
+    class Recorder(tqdm.tqdm):
+        def __init__(self, *a, **kw):
+            super().__init__(*a, **kw)
+            bars.append(self)
+
+    monkeypatch.setattr(tqdm, "tqdm", Recorder)
     again = tmp_path / "again"
-    generate(again, seed=0, progress=False, **SMALL)
+    generate(again, seed=0, progress=True, **SMALL)  # the bar does not change a byte
     assert _digests(again) == _digests(small)
+    n_maps = SMALL["n_seen_maps"] + SMALL["n_val_unseen_maps"] + SMALL["n_test_unseen_maps"]
+    assert [(b.total, b.n, b.unit) for b in bars] == [(n_maps, n_maps, "map")]  # counts maps, not maps + 1
     other = tmp_path / "other"
     generate(other, seed=1, progress=False, **SMALL)
     a, b = _digests(small), _digests(other)

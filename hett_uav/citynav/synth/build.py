@@ -263,7 +263,7 @@ def generate(out_dir, *, seed: int = 0, progress: bool = True, n_seen_maps: int 
     bar = None
     if progress:
         from tqdm import tqdm
-        bar = tqdm(total=len(names) + 1, desc="synthetic city", unit="map")
+        bar = tqdm(total=len(names), desc="synthetic city", unit="map")
     objects_all, refs_all, eps_all, lm_names = {}, {}, [], {}
     for name in names:
         if bar is not None:
@@ -276,6 +276,8 @@ def generate(out_dir, *, seed: int = 0, progress: bool = True, n_seen_maps: int 
             bar.update(1)
     write_bounds_csv(root.bounds_path, {n: real_map_table()[n] for n in names})
 
+    if bar is not None:
+        bar.set_postfix_str("descriptions and episodes")
     # errors per split, disjoint kinds, exact counts round(rate * n)
     kind_of: dict[tuple[str, int, int], str] = {}
     for s_index, split in enumerate(SPLITS):
@@ -347,7 +349,6 @@ def generate(out_dir, *, seed: int = 0, progress: bool = True, n_seen_maps: int 
         "counts": {s: sum(1 for e in eps_all if e.split == s) for s in SPLITS},
     }, indent=1)
     if bar is not None:
-        bar.update(1)
         bar.close()
 
 

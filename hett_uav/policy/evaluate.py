@@ -6,8 +6,10 @@
     write_report("eval.json", report)
 
 An agent is a `citynav.tasks.NavAgent` (`reset(tasks)`, `act(observations, poses) -> list[Step]`): it
-is driven over a batch of episodes in lock step, one call per macro-step for the whole batch, so the
-network of a learned agent runs once per step for all of them. The HETT rows are driven by
+is flown by `citynav.env.fly_batch` over a batch of episodes in lock step, one call per macro-step for
+the whole batch (so the network of a learned agent runs once per step for all of them), each episode a
+`citynav.env.Flight`, the same flight logic `CityNavEnv` steps. As in the released evaluators, an episode
+ends when the agent stops or has had its `max_calls`; leaving the map does not end it. The HETT rows are driven by
 `hett_uav.policy.policy.PolicyBatch`, the same object `Policy` (the onboard agent's) wraps, so the
 decisions are the ones the vehicle would take.
 
@@ -25,13 +27,13 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from hett_uav.citynav.geo import Pose, wrap_pi
+from hett_uav.citynav.env import fly_batch
+from hett_uav.citynav.geo import wrap_pi
 from hett_uav.citynav.layout import DIFFICULTIES
 from hett_uav.citynav.tasks import Benchmark, NavAgent, Step, Task
 from hett_uav.errors import HettError
 from hett_uav.io import write_json
 
-LOG_STEP_M = 5.0
 REPORT_KIND = "hett-eval"
 REPORT_VERSION = 1
 
@@ -82,21 +84,6 @@ def episode_metrics(trajectory: Sequence[Sequence[float]], target_xy: Sequence[f
     return {"ne_m": M.navigation_error(xy[-1], target_xy), "success": float(ok),
             "oracle_success": float(M.oracle_success(xy, target_xy)),
             "spl": M.spl(ok, length, M.navigation_error(xy[0], target_xy)), "path_length_m": length}
-
-
-def straight_poses(pose: Sequence[float], target: Sequence[float], step_m: float = LOG_STEP_M) -> list[Pose]:
-    """The logged poses of a move from `pose` to `target` (x, y, z, yaw): one every 5 m of horizontal travel
-    (as `CityNavEnv` logs primitive steps), the last one the target itself; a turn in place logs one pose."""
-    x0, y0, z0, _ = (float(v) for v in pose)
-    x1, y1, z1, yaw1 = (float(v) for v in target)
-    d = math.hypot(x1 - x0, y1 - y0)
-    n = max(1, math.ceil(d / step_m - 1e-9))
-    out = []
-    for k in range(1, n):
-        f = k * step_m / d
-        out.append((x0 + f * (x1 - x0), y0 + f * (y1 - y0), z0 + f * (z1 - z0), yaw1))
-    out.append((x1, y1, z1, yaw1))
-    return out
 
 
 def summarise(episodes: Sequence[dict]) -> dict[str, dict[str, float]]:
@@ -181,41 +168,14 @@ def run_episodes(agent: NavAgent, bench: Benchmark, tasks: Sequence[Task], batch
 
 
 def _run_batch(agent: NavAgent, bench: Benchmark, tasks: list[Task]) -> list[dict]:
-    agent.reset(tasks)
-    n = len(tasks)
-    poses: list[Pose] = [t.start for t in tasks]
-    trajs: list[list[Pose]] = [[p] for p in poses]
-    preds: list[list[dict]] = [[] for _ in tasks]
-    at: list[list[int]] = [[] for _ in tasks]  # trajectory index of the pose each decision was made at
-    done = [False] * n
-    reasons = [""] * n
-    for _ in range(agent.max_calls):
-        active = [i for i in range(n) if not done[i]]
-        if not active:
-            break
-        obs: list[Any] = [None] * n
-        if agent.needs_observation:
-            for i in active:
-                obs[i] = bench.renderer(tasks[i].map_name).render(*poses[i])
-        steps = agent.act(obs, poses)
-        for i in active:
-            st = steps[i]
-            preds[i].append(st.info)
-            at[i].append(len(trajs[i]) - 1)
-            if st.stop:
-                done[i] = True
-                reasons[i] = st.info.get("reason", "stop")
-                continue
-            trajs[i].extend(straight_poses(poses[i], st.pose))
-            poses[i] = trajs[i][-1]
     out = []
-    for i, t in enumerate(tasks):
-        m = episode_metrics(trajs[i], t.target_xy)
+    for t, f in zip(tasks, fly_batch(agent, bench, tasks)):
+        m = episode_metrics(f.trajectory, t.target_xy)
         out.append({
             "episode_id": t.episode_id, "map_name": t.map_name, "difficulty": t.difficulty,
             "instruction": t.instruction, "target_xy": list(t.target_xy),
-            "trajectory": [[round(v, 3) for v in p] for p in trajs[i]], "decision_at": at[i],
-            "predictions": preds[i], "end_reason": reasons[i] or "max_calls", **m,
+            "trajectory": [[round(v, 3) for v in p] for p in f.trajectory], "decision_at": f.decision_at,
+            "predictions": f.decisions, "end_reason": f.end_reason, **m,
         })
     return out
 

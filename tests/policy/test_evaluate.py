@@ -13,7 +13,7 @@ from hett_uav.cli import main
 from hett_uav.policy.checkpoint import save_checkpoint
 from hett_uav.citynav.tasks import TaskError, select
 from hett_uav.policy.evaluate import (HettAgent, better_validation, episode_metrics, evaluate, load_report,
-                                      straight_poses, summarise, truncate_at_threshold, tune_stop_threshold,
+                                      summarise, truncate_at_threshold, tune_stop_threshold,
                                       write_report)
 from hett_uav.policy.model import HettModel
 from hett_uav.policy.policy import Policy, PolicyBatch, PolicyConfig
@@ -126,12 +126,6 @@ def test_model_selection_prefers_sr_then_lower_ne():
     assert not better_validation(0.0, 2500.0, 0.0, 200.0)
     assert not better_validation(5.0, 20.0, 5.0, 20.0)  # a tie keeps the earlier one
     assert better_validation(0.0, 3000.0, -1.0, math.inf)  # the first iteration always counts
-
-
-def test_straight_poses_log_every_5_m():
-    poses = straight_poses((0.0, 0.0, 60.0, 0.0), (12.0, 0.0, 60.0, 0.0))
-    assert [p[0] for p in poses] == pytest.approx([5.0, 10.0, 12.0])
-    assert straight_poses((0.0, 0.0, 60.0, 0.0), (0.0, 0.0, 60.0, 1.0)) == [(0.0, 0.0, 60.0, 1.0)]
 
 
 def test_select_is_seeded_and_ordered(bench):

@@ -20,9 +20,9 @@ from harness import FAR_INSTRUCTION, PX4_OFFBOARD, Rig, mode_name, read_tlog
 FORGED_FUTURE_HEARTBEAT = bytes.fromhex("fd09010000010100000000000000020c000003302600ffffffffffffef1d5964b1c8")
 
 
-def _received(msgs: list, kind: str, since_unix_s: float) -> list[float]:
+def _received(msgs: list, kind: str, since_s: float) -> list[float]:
     return [m._timestamp for m in msgs if m.get_type() == kind and m.get_srcComponent() == 1
-            and m._timestamp >= since_unix_s]
+            and m._timestamp >= since_s]
 
 
 def _sent_setpoints(msgs: list) -> list[float]:
@@ -30,21 +30,30 @@ def _sent_setpoints(msgs: list) -> list[float]:
             and m.get_type().startswith("SET_POSITION_TARGET")]
 
 
-def max_gap_sim_s(times: list[float], start: float, end: float, speedup: float) -> float:
-    """The longest stretch of `start..end` (unix s) without one of `times`, in sim seconds."""
+def tlog_epoch_s(msgs: list) -> float:
+    """The agent's .tlog is stamped in vehicle time (UNIX time of the vehicle's boot + its boot clock): the
+    epoch, from the vehicle's own GLOBAL_POSITION_INT records, so a sim time from the ground station maps
+    onto the log's time base."""
+    offsets = sorted(m._timestamp - m.time_boot_ms / 1000.0 for m in msgs
+                     if m.get_type() == "GLOBAL_POSITION_INT" and m.get_srcComponent() == 1)
+    return offsets[len(offsets) // 2]
+
+
+def max_gap_s(times: list[float], start: float, end: float) -> float:
+    """The longest stretch of `start..end` without one of `times` (same units as the times)."""
     pts = [start] + sorted(t for t in times if start <= t <= end) + [end]
-    return max(b - a for a, b in itertools.pairwise(pts)) * speedup
+    return max(b - a for a, b in itertools.pairwise(pts))
 
 
-def min_rate_hz(times: list[float], start: float, end: float, speedup: float, window_sim_s: float = 1.0) -> float:
-    """The fewest of `times` in any `window_sim_s` window inside start..end (unix s), per sim second."""
+def min_rate_hz(times: list[float], start: float, end: float, window_s: float = 1.0) -> float:
+    """The fewest of `times` in any `window_s` window inside start..end, per second."""
     pts = sorted(t for t in times if start <= t <= end)
-    w = window_sim_s / speedup
-    if end - start < w:
-        return len(pts) / ((end - start) * speedup) if end > start else math.nan
-    counts = [bisect.bisect_left(pts, t + w) - bisect.bisect_left(pts, t) for t in [start] + pts if t + w <= end]
-    counts.append(len(pts) - bisect.bisect_left(pts, end - w))
-    return min(counts) / window_sim_s
+    if end - start < window_s:
+        return len(pts) / (end - start) if end > start else math.nan
+    counts = [bisect.bisect_left(pts, t + window_s) - bisect.bisect_left(pts, t)
+              for t in [start, *pts] if t + window_s <= end]
+    counts.append(len(pts) - bisect.bisect_left(pts, end - window_s))
+    return min(counts) / window_s
 
 
 def forged_future_packet(rig: Rig, key_file) -> dict:
@@ -53,20 +62,20 @@ def forged_future_packet(rig: Rig, key_file) -> dict:
     stranger. Its telemetry must keep flowing and the flight complete."""
     agent = rig.start_agent(FAR_INSTRUCTION, extra=["--signing-key-file", str(key_file)])
     agent.wait_decisions(1)
-    unix0 = time.time()
+    sim0 = rig.gcs.sim_now()
     rig.udp_relay.aside.sendto(FORGED_FUTURE_HEARTBEAT, ("127.0.0.1", rig.agent_port))
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as stranger:
         stranger.bind(("127.0.0.1", 0))
         stranger.sendto(FORGED_FUTURE_HEARTBEAT, ("127.0.0.1", rig.agent_port))
     rc = agent.wait(90.0)
     msgs = read_tlog(agent.log_dir / "flight.tlog")
-    positions = _received(msgs, "GLOBAL_POSITION_INT", unix0)
+    t0 = tlog_epoch_s(msgs) + sim0
+    positions = _received(msgs, "GLOBAL_POSITION_INT", t0)
     setpoints = _sent_setpoints(msgs)
-    end = max(setpoints) if setpoints else unix0
+    end = max(setpoints) if setpoints else t0
     return {"attack": "forged far-future HEARTBEAT (wrong key, timestamp 2^48-1)", "rc": rc,
             "summary": agent.summary() if rc in (0, 3, 5) else None, "output": agent.output,
-            "positions_after": len(positions),
-            "max_position_age_sim_s": max_gap_sim_s(positions, unix0, end, rig.speedup)}
+            "positions_after": len(positions), "max_position_age_sim_s": max_gap_s(positions, t0, end)}
 
 
 def _raise_fd_limit(want: int) -> int:
@@ -116,7 +125,9 @@ def datagram_flood(rig: Rig, n: int, listeners: int = 16) -> dict:
             s.bind(("127.0.0.1", 0))
             s.setblocking(False)
             s.sendto(b"\x00", ("127.0.0.1", rig.agent_port))
+        sim0 = rig.gcs.sim_now()
         f = flood(rig.agent_port, n)
+        sim1 = rig.gcs.sim_now()
         rc = agent.wait(90.0)
         heard = 0
         for s in ears:
@@ -130,13 +141,15 @@ def datagram_flood(rig: Rig, n: int, listeners: int = 16) -> dict:
         for s in ears:
             s.close()
     msgs = read_tlog(agent.log_dir / "flight.tlog")
+    epoch = tlog_epoch_s(msgs)
     setpoints = _sent_setpoints(msgs)
-    window_end = min(f["end_unix_s"] + 2.0 / rig.speedup, max(setpoints)) if setpoints else f["end_unix_s"]
-    positions = _received(msgs, "GLOBAL_POSITION_INT", f["start_unix_s"])
+    start = epoch + sim0
+    end = min(epoch + sim1 + 2.0, max(setpoints)) if setpoints else epoch + sim1
+    positions = _received(msgs, "GLOBAL_POSITION_INT", start)
     return {"attack": f"{n} one-byte datagrams from {f['distinct_ports']} source ports", "rc": rc,
             "summary": agent.summary() if rc in (0, 3, 5) else None, "output": agent.output, "flood": f,
-            "flood_wall_s": f["end_unix_s"] - f["start_unix_s"],
-            "setpoint_min_rate_hz": min_rate_hz(setpoints, f["start_unix_s"], window_end, rig.speedup),
-            "max_position_age_sim_s": max_gap_sim_s(positions, f["start_unix_s"], window_end, rig.speedup),
+            "flood_wall_s": f["end_unix_s"] - f["start_unix_s"], "flood_sim_s": sim1 - sim0,
+            "setpoint_min_rate_hz": min_rate_hz(setpoints, start, end),
+            "max_position_age_sim_s": max_gap_s(positions, start, end),
             "strangers_heard": heard,
             "modes_in_flight": [mode_name(m[2]) for m in rig.gcs.mode_changes_since(offboard_at)]}

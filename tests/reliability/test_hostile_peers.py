@@ -33,8 +33,8 @@ def test_datagram_flood_from_many_ports(rig, n):
 
 
 def test_min_rate_and_gap_helpers():
-    times = [i * 0.01 for i in range(101)]  # 100 Hz wall for 1 s
-    assert H.min_rate_hz(times, 0.0, 1.0, speedup=1.0, window_sim_s=0.5) == pytest.approx(100.0, rel=0.05)
+    times = [i * 0.01 for i in range(101)]  # 100 Hz for 1 s
+    assert H.min_rate_hz(times, 0.0, 1.0, window_s=0.5) == pytest.approx(100.0, rel=0.05)
     holed = [t for t in times if not 0.4 < t < 0.7]
-    assert H.min_rate_hz(holed, 0.0, 1.0, speedup=1.0, window_sim_s=0.5) < 50.0
-    assert H.max_gap_sim_s(holed, 0.0, 1.0, speedup=10.0) == pytest.approx(3.0, abs=0.05)
+    assert H.min_rate_hz(holed, 0.0, 1.0, window_s=0.5) < 50.0
+    assert H.max_gap_s(holed, 0.0, 1.0) == pytest.approx(0.3, abs=0.005)

@@ -19,7 +19,7 @@ from typing import Any, Callable
 
 from hett_uav.citynav.geo import MapGeo, heading_to_yaw, wrap_pi
 from hett_uav.errors import HettError
-from hett_uav.onboard.link import PX4_HOLD, PX4_OFFBOARD, LinkError, Setpoint, Telemetry, Vehicle, mode_name
+from hett_uav.onboard.link import PX4_HOLD, PX4_OFFBOARD, PX4_TAKEOFF, LinkError, Setpoint, Telemetry, Vehicle, mode_name
 from hett_uav.onboard.logs import FlightLogs
 from hett_uav.onboard.safety import FIXED_AGL_M, SafetyLimits, check_simulator
 from hett_uav.onboard.setpoints import SetpointStreamer
@@ -221,8 +221,24 @@ class Agent:
         self.armed_once = True
         self.vehicle.arm()
         self.vehicle.takeoff()
-        return self._wait(lambda s: abs(self.pose_of(s)[2] - target_z) < 1.0, self.cfg.takeoff_timeout_s,
-                          f"the climb to z={target_z:.1f} m")
+        seen_takeoff = False
+
+        def climbed(s: Telemetry) -> bool:
+            nonlocal seen_takeoff
+            seen_takeoff = seen_takeoff or s.custom_mode == PX4_TAKEOFF
+            if seen_takeoff:
+                self._check_not_taken_over(s, "during takeoff")
+            return abs(self.pose_of(s)[2] - target_z) < 1.0
+
+        return self._wait(climbed, self.cfg.takeoff_timeout_s, f"the climb to z={target_z:.1f} m")
+
+    def _check_not_taken_over(self, t: Telemetry, when: str) -> None:
+        """Before Offboard the vehicle flies TAKEOFF, then holds; any other mode, or a disarm, is an
+        operator (or a failsafe) taking over: the agent must not take the vehicle back."""
+        if not t.armed:
+            raise _Takeover(f"vehicle disarmed {when}")
+        if t.custom_mode not in (PX4_TAKEOFF, PX4_HOLD):
+            raise _Takeover(f"vehicle switched to {mode_name(t.custom_mode)} {when}")
 
     def start_offboard(self, t: Telemetry) -> None:
         x, y, z, yaw = self.pose_of(t)
@@ -236,6 +252,7 @@ class Agent:
         deadline = time.monotonic() + 5.0
         while self.streamer.sent < need and time.monotonic() < deadline:
             time.sleep(0.002)
+        self._check_not_taken_over(self.vehicle.telemetry(), "before offboard")
         for attempt in range(3):
             try:
                 self.vehicle.set_mode(PX4_OFFBOARD)
@@ -387,6 +404,8 @@ class Agent:
             outcome = self.navigate(instruction, landmark_polygons, nav_frame)
             if outcome == "arrived" or outcome == "step_limit":
                 self.arrive(outcome)
+        except _Takeover as tk:
+            outcome, self._takeover = "operator_takeover", tk.detail
         except _Lost as lost:
             outcome, detail = lost.outcome, lost.detail
             self._event(f"{outcome}: {detail}"[:120], SEV_WARNING)
@@ -429,6 +448,12 @@ class Agent:
             start_xy_map=(start[0], start[1]), vehicle_class=self.vehicle_class, holds=self._holds,
             goal_xy_map=goal, goal_distance_m=goal_dist)
         return self.result
+
+
+class _Takeover(Exception):
+    def __init__(self, detail: str):
+        super().__init__(detail)
+        self.detail = detail
 
 
 class _Lost(Exception):

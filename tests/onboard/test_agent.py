@@ -59,6 +59,17 @@ def test_policy_stopping_on_its_step_budget_is_a_step_limit_not_an_arrival(vehic
     assert any("step limit reached: holding" in l for l in lines)
 
 
+def test_operator_mode_change_during_takeoff_is_a_takeover(vehicle, camera, geo, limits):
+    """An operator who switches to Position while the vehicle climbs keeps it: no Offboard afterwards."""
+    from hett_uav.onboard.link import PX4_POSITION
+
+    agent, lines = make_agent(vehicle, camera, geo, limits)
+    threading.Timer(0.05, lambda: vehicle.operator_mode(PX4_POSITION)).start()
+    r = agent.fly("to the square", SQUARE, FRAME)
+    assert r.outcome == "operator_takeover" and "during takeoff" in r.detail
+    assert "mode OFFBOARD" not in vehicle.commands and r.steps == 0
+
+
 def test_lands_on_arrival_when_asked(vehicle, camera, geo, limits):
     agent, _ = make_agent(vehicle, camera, geo, limits, on_arrival="land")
     r = agent.fly("to the square", SQUARE, FRAME)

@@ -222,9 +222,8 @@ def load_policy(args):
 
     path = args.checkpoint
     if path is None:
-        finder = getattr(ck, "default_checkpoint_path", None)
-        path = finder() if finder is not None else None
-        if path is None or not Path(path).exists():
+        path = ck.default_checkpoint_path()
+        if path is None:
             raise HettError("no shipped HETT checkpoint is installed; pass --checkpoint PATH "
                             "(or --policy scripted to test the flight loop without HETT)")
     if not Path(path).exists():

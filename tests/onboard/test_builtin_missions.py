@@ -1,6 +1,6 @@
 """The built-in missions (missions/*.yaml) flown closed loop on the built-in city, as in CI.
 
-HETT missions need the shipped checkpoint; they are skipped (with the reason) until one is installed.
+HETT missions fly the shipped checkpoint (hett_uav/assets): a missing or renamed one fails them.
 """
 
 from pathlib import Path
@@ -8,17 +8,12 @@ from pathlib import Path
 import pytest
 
 from hett_uav.onboard.missions import collect_missions, run_mission
+from hett_uav.policy.checkpoint import default_checkpoint_path
 
 pytestmark = [pytest.mark.mavlink, pytest.mark.slow]
 MISSIONS = collect_missions(Path(__file__).parents[2] / "missions")
 
 
-def _shipped_checkpoint():
-    from hett_uav.policy import checkpoint
-
-    finder = getattr(checkpoint, "default_checkpoint_path", None)
-    path = finder() if finder is not None else None
-    return path if path is not None and Path(path).exists() else None
 
 
 @pytest.fixture(scope="module")
@@ -30,7 +25,7 @@ def builtin_root():
 
 @pytest.mark.parametrize("mission", MISSIONS, ids=[m.name for m in MISSIONS])
 def test_builtin_mission(mission, builtin_root, tmp_path):
-    if mission.policy == "hett" and mission.checkpoint is None and _shipped_checkpoint() is None:
-        pytest.skip("no shipped HETT checkpoint installed (hett_uav.policy.checkpoint.default_checkpoint_path)")
+    if mission.policy == "hett" and mission.checkpoint is None:
+        assert default_checkpoint_path() is not None, "the shipped HETT checkpoint (hett_uav/assets) is missing"
     r = run_mission(mission, builtin_root, tmp_path)
     assert r.passed, r.reasons

@@ -6,6 +6,7 @@ from pathlib import Path
 import pytest
 from pymavlink import mavutil
 
+from hett_uav import px4
 from hett_uav.onboard.logs import read_jsonl
 from hett_uav.onboard.missions import load_mission, run_mission
 from tinycity import make_tiny_city
@@ -41,9 +42,34 @@ def test_successful_flight(tiny_root, tmp_path):
     assert decisions[-1]["stop"] and decisions[0]["stage"] == "coarse"
 
 
+def _tlog(path):
+    """Every message of a .tlog, in order."""
+    log = mavutil.mavlink_connection(str(path))
+    out = []
+    while (m := log.recv_match()) is not None:
+        out.append(m)
+    log.close()
+    return out
+
+
 def test_global_int_setpoints_and_landing(tiny_root, tmp_path):
     r = fly("global_int_land", tiny_root, tmp_path)
     assert r.outcome == "arrived"
+    msgs = _tlog(Path(r.log_dir) / "logs" / "flight.tlog")
+    sent = [m for m in msgs if m.get_type().startswith("SET_POSITION_TARGET")]
+    # the agent flew on GLOBAL_INT setpoints only (frame 5, position + yaw), none in LOCAL_NED
+    assert len(sent) > 20 and {m.get_type() for m in sent} == {"SET_POSITION_TARGET_GLOBAL_INT"}
+    assert {m.coordinate_frame for m in sent} == {mavutil.mavlink.MAV_FRAME_GLOBAL_INT}
+    assert all(abs(m.lat_int) > 0 and abs(m.lon_int) > 0 for m in sent)
+    # ... and the vehicle followed them: its position target echoed them back in the global frame
+    echoed = [m for m in msgs if m.get_type() == "POSITION_TARGET_GLOBAL_INT" and m.get_srcComponent() == 1]
+    assert echoed and any(abs(e.lat_int - sent[-1].lat_int) < 50 for e in echoed)
+    # landing: the vehicle reported Land, then on the ground and disarmed
+    hb = [m for m in msgs if m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 1]
+    assert any(m.custom_mode == px4.LAND.custom_mode for m in hb)
+    landed = [m for m in msgs if m.get_type() == "EXTENDED_SYS_STATE"]
+    assert landed and landed[-1].landed_state == mavutil.mavlink.MAV_LANDED_STATE_ON_GROUND
+    assert not hb[-1].base_mode & mavutil.mavlink.MAV_MODE_FLAG_SAFETY_ARMED
 
 
 def test_refused_instruction_never_arms(tiny_root, tmp_path):

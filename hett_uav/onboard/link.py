@@ -26,8 +26,10 @@ from pymavlink import mavutil  # noqa: E402
 
 from hett_uav import px4  # noqa: E402
 from hett_uav.errors import HettError  # noqa: E402
+from hett_uav.onboard.peer_udp import PeerLockedUdp, open_peer_locked  # noqa: E402
 from hett_uav.px4 import mode_name  # noqa: E402,F401 (re-exported for callers of the link)
 from hett_uav.wire import parse_signing_key  # noqa: E402,F401 (re-exported for callers of the link)
+from hett_uav.wire_signing import SignatureVerifier, install_verifier  # noqa: E402
 
 mavlink = mavutil.mavlink
 
@@ -182,6 +184,18 @@ class Vehicle(Protocol):
     def close(self) -> None: ...
 
 
+def _open_connection(url: str, target_system: int | None, verifier: SignatureVerifier | None, source_system: int):
+    """The pymavlink connection for `url`: `udpin` ones locked to one peer (peer_udp.py), others mavutil's."""
+    try:
+        conn = open_peer_locked(url, target_system, verifier, source_system, COMPANION_COMPONENT_ID)
+        if conn is None:
+            conn = mavutil.mavlink_connection(url, source_system=source_system,
+                                              source_component=COMPANION_COMPONENT_ID, autoreconnect=True)
+    except Exception as exc:  # mavutil raises bare OSError/ValueError on bad URLs
+        raise LinkError(f"cannot open MAVLink link {url!r}: {exc}") from None
+    return conn
+
+
 class MavlinkVehicle:
     """A vehicle over pymavlink: one receive thread keeps the telemetry snapshot and our heartbeat going.
 
@@ -203,19 +217,16 @@ class MavlinkVehicle:
         #: what each SET_MESSAGE_INTERVAL of `request_streams` got: message name -> "accepted" or why not
         self.stream_requests: dict[str, str] = {}
         self._on_message = on_message
-        try:
-            self.conn = mavutil.mavlink_connection(
-                url, source_system=source_system or target_system or 1, source_component=COMPANION_COMPONENT_ID,
-                autoreconnect=True)
-        except Exception as exc:  # mavutil raises bare OSError/ValueError on bad URLs
-            raise LinkError(f"cannot open MAVLink link {url!r}: {exc}") from None
+        if signing_key is not None and len(signing_key) != 32:
+            raise LinkError("a MAVLink 2 signing key is 32 bytes")
+        self.verifier = SignatureVerifier(signing_key) if signing_key is not None else None
+        self.conn = _open_connection(url, target_system, self.verifier, source_system or target_system or 1)
         if signing_key is not None:
-            if len(signing_key) != 32:
-                raise LinkError("a MAVLink 2 signing key is 32 bytes")
             self.conn.setup_signing(signing_key, sign_outgoing=True)
+            install_verifier(self.conn.mav, self.verifier)
         #: with a key, packets that are unsigned or signed with another key are dropped and counted here
         self.signed = signing_key is not None
-        self.signature_rejects = 0
+        self._parser_signature_rejects = 0
         if on_message is not None:
             self.conn.mav.set_send_callback(self._sent)
         self._lock = threading.Lock()
@@ -242,6 +253,16 @@ class MavlinkVehicle:
             return port.getsockname()[1]
         except (AttributeError, OSError):
             return None
+
+    @property
+    def signature_rejects(self) -> int:
+        """Packets dropped as unsigned or signed with another key (by the parser or the peer lock)."""
+        return self._parser_signature_rejects + getattr(self.conn, "signature_failures", 0)
+
+    @property
+    def peer_lock(self) -> PeerLockedUdp | None:
+        """The peer-locked UDP connection (udpin URLs), else None."""
+        return self.conn if isinstance(self.conn, PeerLockedUdp) else None
 
     def _sent(self, msg, *args, **kwargs) -> None:
         if self._on_message is not None:
@@ -279,7 +300,7 @@ class MavlinkVehicle:
         mtype = msg.get_type()
         if mtype == "BAD_DATA":
             if self.signed and "signature" in str(getattr(msg, "reason", "")):
-                self.signature_rejects += 1
+                self._parser_signature_rejects += 1
             return
         if self._on_message is not None:
             self._on_message(msg, False)
@@ -442,6 +463,8 @@ class MavlinkVehicle:
         if self.signature_rejects:
             why += (f" ({self.signature_rejects} packets dropped as unsigned or signed with another key: "
                     f"does the vehicle sign with the same key?)")
+        elif self.peer_lock is not None and self.peer_lock.describe_rejects():
+            why += f" ({self.peer_lock.describe_rejects()})"
         with self._lock:
             text = self._state.get("STATUSTEXT")
         if text is not None:

@@ -29,10 +29,11 @@ class ParamDef:
     is_int: bool
     description: str
     choices: tuple[int, ...] | None = None
+    read_only: bool = False  # fixed at boot (ParamStore's `fixed`); PARAM_SET is refused
 
 
-def _f(name, default, lo, hi, desc):
-    return ParamDef(name, float(default), float(lo), float(hi), False, desc)
+def _f(name, default, lo, hi, desc, read_only=False):
+    return ParamDef(name, float(default), float(lo), float(hi), False, desc, None, read_only)
 
 
 def _i(name, default, lo, hi, desc, choices=None):
@@ -76,6 +77,8 @@ PARAM_DEFS: tuple[ParamDef, ...] = (
     _f("SIM_WIND_DIR", 0.0, -180.0, 180.0, "wind direction it blows towards, compass (deg)"),
     _f("SIM_GPS_NOISE", 0.0, 0.0, 10.0, "position estimate noise, 1-sigma (m), seeded"),
     _i("MAV_SYS_ID", 1, 1, 250, "MAVLink system id (applies at the next boot)"),
+    _f("SIM_SPEEDUP", 1.0, 0.0, 1.0e6, "sim seconds per wall second the vehicle runs at (0 = unpaced, as fast "
+       "as the CPU allows); read-only, set by `--speedup` at boot (ArduPilot SITL's name)", read_only=True),
 )
 
 _BY_NAME = {p.name: p for p in PARAM_DEFS}
@@ -109,10 +112,15 @@ def decode_value(pdef: ParamDef, wire_value: float, wire_type: int) -> float:
 
 
 class ParamStore:
-    """Named values with ranges; `set` validates and notifies listeners."""
+    """Named values with ranges; `set` validates. `fixed` gives read-only parameters their boot value."""
 
-    def __init__(self, overrides: dict[str, float] | None = None):
+    def __init__(self, overrides: dict[str, float] | None = None, fixed: dict[str, float] | None = None):
         self._values = {p.name: p.default for p in PARAM_DEFS}
+        for name, value in (fixed or {}).items():
+            pdef = self.definition(name)
+            if not pdef.read_only or not pdef.min_value <= float(value) <= pdef.max_value:
+                raise ParamError(f"parameter {name}: cannot be fixed at {value}")
+            self._values[name] = float(value)
         for name, value in (overrides or {}).items():
             self.set(name, value)
 
@@ -150,6 +158,8 @@ class ParamStore:
     def set(self, name: str, value: float) -> float:
         """Set a parameter (validated); returns the value stored."""
         pdef = self.definition(name)
+        if pdef.read_only:
+            raise ParamError(f"parameter {name} is read-only (set at boot)")
         value = float(value)
         if math.isnan(value):
             raise ParamError(f"parameter {name}: NaN is not a value")

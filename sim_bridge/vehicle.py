@@ -88,6 +88,11 @@ class VehicleConfig:
     lockstep_timeout_wall_s: float = LOCKSTEP_TIMEOUT_WALL_S
 
 
+def _announced_speedup(speedup: float | None) -> float:
+    """SIM_SPEEDUP of a vehicle run at `speedup` (None or inf: unpaced, announced as 0)."""
+    return 0.0 if speedup is None or math.isinf(speedup) else float(speedup)
+
+
 class SimVehicle:
     """A PX4-flavoured quadrotor over MAVLink with a CityNav camera."""
 
@@ -103,7 +108,8 @@ class SimVehicle:
             raise VehicleError("require_signing needs a signing key (--signing-key-file or $HETT_UAV_SIGNING_KEY)")
         if not 1 <= config.sysid <= 250:
             raise VehicleError(f"sysid must be in 1..250, got {config.sysid}")
-        self.params = ParamStore({**config.params, "MAV_SYS_ID": config.sysid})
+        self.params = ParamStore({**config.params, "MAV_SYS_ID": config.sysid},
+                                 fixed={"SIM_SPEEDUP": _announced_speedup(config.speedup)})
         self.clock = SimClock(config.speedup, config.dt_s,
                               lockstep_timeout_wall_s=config.lockstep_timeout_wall_s if config.lockstep else None)
         self.commander = Commander(w, self.params, x0, y0, config.start_yaw_rad, seed=config.seed)

@@ -201,6 +201,11 @@ class Agent:
 
     def preflight(self) -> Telemetry:
         t = self.vehicle.wait_ready(self.cfg.ready_timeout_wall_s)
+        announced = self.vehicle.adopt_announced_speedup()
+        if announced is not None:
+            self._event(f"vehicle runs at speedup {announced:g} (SIM_SPEEDUP)", statustext=False)
+            if self.logs is not None:
+                self.logs.tlog.speedup = announced
         self.vehicle_class = check_simulator(self.vehicle, self.cfg.allow_real_vehicle)
         self._event(f"vehicle is a {self.vehicle_class}", statustext=False)
         if t.armed:

@@ -46,6 +46,8 @@ COMPANION_COMPONENT_ID = 191
 POSITION_YAW_TYPE_MASK = 2552
 #: Parameters only simulators have: ours, PX4 SITL's and ArduPilot SITL's.
 SIMULATOR_PARAMS = ("SIM_GF_MAP", "SIM_BAT_DRAIN", "SIM_SPEEDUP")
+#: The parameter a simulator announces its speedup in (sim seconds per wall second).
+SPEEDUP_PARAM = "SIM_SPEEDUP"
 #: The streams the agent flies on and the rates it asks for (Hz of the vehicle's time).
 AGENT_STREAMS_HZ = {"GLOBAL_POSITION_INT": 50.0, "ATTITUDE": 50.0, "LOCAL_POSITION_NED": 30.0,
                     "SYS_STATUS": 2.0, "EXTENDED_SYS_STATE": 5.0, "HOME_POSITION": 1.0}
@@ -174,6 +176,7 @@ class Vehicle(Protocol):
     def telemetry(self) -> Telemetry: ...
     def wait_ready(self, timeout_s: float) -> Telemetry: ...
     def simulator_evidence(self, timeout_s: float) -> str | None: ...
+    def adopt_announced_speedup(self) -> float | None: ...
     def set_param(self, name: str, value: float) -> float: ...
     def arm(self) -> None: ...
     def takeoff(self) -> None: ...
@@ -237,6 +240,7 @@ class MavlinkVehicle:
         self._boot_arrival = math.nan
         self._acks: dict[int, tuple[int, float]] = {}
         self._params: dict[str, tuple[float, float]] = {}
+        self._heartbeat_hz = heartbeat_hz
         self._heartbeat_period_wall_s = 1.0 / (heartbeat_hz * self.speedup)
         self._t0 = time.monotonic()
         self._stop = threading.Event()
@@ -522,6 +526,22 @@ class MavlinkVehicle:
             time.sleep(0.005)
         return None
 
+    def adopt_announced_speedup(self, timeout_s: float = 1.0) -> float | None:
+        """Run this link's sim-time arithmetic at the speedup the vehicle announces, and return it.
+
+        A simulator announces it as the parameter SIM_SPEEDUP (sim_bridge; ArduPilot SITL's name), read
+        with PARAM_REQUEST_READ like any parameter. A vehicle without it (PX4, a real aircraft) keeps
+        the speedup this link was opened with, and None is returned."""
+        value = self.read_param(SPEEDUP_PARAM, timeout_s=timeout_s)
+        if value is None or not math.isfinite(value) or value < 0:
+            return None
+        if value == 0:
+            raise LinkError(f"the vehicle runs unpaced ({SPEEDUP_PARAM} = 0): the agent needs a paced "
+                            "vehicle; start it with a finite --speedup")
+        self.speedup = float(value)
+        self._heartbeat_period_wall_s = 1.0 / (self._heartbeat_hz * self.speedup)
+        return self.speedup
+
     def simulator_evidence(self, timeout_s: float = 1.0) -> str | None:
         """Why we believe this is a simulator (a SIM_* parameter it answers for), or None."""
         for name in SIMULATOR_PARAMS:
@@ -674,6 +694,9 @@ class FakeVehicle:
 
     def simulator_evidence(self, timeout_s: float = 1.0) -> str | None:
         return "fake vehicle" if self.is_simulator else None
+
+    def adopt_announced_speedup(self) -> float | None:
+        return self.speedup if self.is_simulator else None
 
     def _cmd(self, name: str, cmd_id: int) -> None:
         self.commands.append(name)

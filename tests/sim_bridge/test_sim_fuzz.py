@@ -122,7 +122,7 @@ def flyer():
 def _get_flying(v: SimVehicle, link: MemoryLink) -> None:
     cmd = v.commander
     for p in PARAM_DEFS:
-        if v.params[p.name] != p.default and p.name not in ("MAV_SYS_ID",):
+        if v.params[p.name] != p.default and p.name != "MAV_SYS_ID" and not p.read_only:
             v.params.set(p.name, p.default)
     if not cmd.armed:
         cmd.arm(force=True)

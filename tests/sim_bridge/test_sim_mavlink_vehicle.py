@@ -467,3 +467,29 @@ def test_mission_set_current_skips_items(make_vehicle):
     # MISSION_SET_CURRENT (the message) works as well
     g.conn.mav.mission_set_current_send(1, 1, 0)
     g.wait("MISSION_CURRENT", lambda m: m.seq == 0)
+
+
+def test_speedup_announced_as_read_only_sim_speedup(make_vehicle):
+    """The vehicle announces its speedup as SIM_SPEEDUP (PARAM_REQUEST_READ); a PARAM_SET cannot change it."""
+    from sim_bridge.params import ParamError, ParamStore
+
+    v, g = make_vehicle(speedup=7.5)
+    g.conn.mav.param_request_read_send(1, 1, b"SIM_SPEEDUP", -1)
+    assert g.wait("PARAM_VALUE", lambda m: m.param_id == "SIM_SPEEDUP").param_value == pytest.approx(7.5)
+    pv = g.set_param("SIM_SPEEDUP", 2.0)
+    assert pv.param_value == pytest.approx(7.5) and v.params["SIM_SPEEDUP"] == 7.5
+    g.wait_text("read-only")
+    with pytest.raises(ParamError, match="read-only"):
+        ParamStore({"SIM_SPEEDUP": 3.0})  # `--param SIM_SPEEDUP=3` is refused at boot: --speedup sets it
+
+
+def test_agent_link_adopts_the_announced_speedup(make_vehicle):
+    from hett_uav.onboard.link import MavlinkVehicle
+
+    v, _ = make_vehicle(speedup=6.0, gcs=False)
+    link = MavlinkVehicle(f"udpin:127.0.0.1:{v.config.api_port}", speedup=1.0)
+    try:
+        link.wait_ready(10.0)
+        assert link.adopt_announced_speedup() == pytest.approx(6.0) and link.speedup == pytest.approx(6.0)
+    finally:
+        link.close()

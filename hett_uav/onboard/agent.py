@@ -56,6 +56,8 @@ class AgentConfig:
     max_decisions: int = 60
     track_period_s: float = 0.5
     policy_name: str = "HETT"
+    #: the vehicle must announce its speedup (SIM_SPEEDUP): true for the simulator fly starts itself
+    require_announced_speedup: bool = False
 
     def __post_init__(self):
         if self.on_arrival not in ("hold", "land"):
@@ -202,6 +204,9 @@ class Agent:
     def preflight(self) -> Telemetry:
         t = self.vehicle.wait_ready(self.cfg.ready_timeout_wall_s)
         announced = self.vehicle.adopt_announced_speedup()
+        if announced is None and self.cfg.require_announced_speedup:
+            raise FlightError("the simulator announced no speedup (parameter SIM_SPEEDUP): cannot tell "
+                              "its sim time from wall time")
         if announced is not None:
             self._event(f"vehicle runs at speedup {announced:g} (SIM_SPEEDUP)", statustext=False)
             if self.logs is not None:

@@ -13,6 +13,7 @@ input, no landmark, real vehicle). The summary line and summary.json name the en
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import sys
@@ -88,8 +89,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="CPU threads for the policy (default 1: the other cores stay with the setpoint stream "
                              "and the simulator, whose offboard-loss timeout is K times shorter at speedup K)")
     parser.add_argument("--speedup", type=_positive, default=None,
-                        help="sim seconds per wall second: passed to the simulator fly starts (default 5), and "
-                             "with --connect the rate the vehicle runs at (default 1)")
+                        help="sim seconds per wall second of the simulator fly starts (default 5); with --connect, "
+                             "the rate of a vehicle that does not announce its own (SIM_SPEEDUP; default 1)")
     parser.add_argument("--connect", default=None, metavar="URL",
                         help="MAVLink URL of a running vehicle, e.g. udpin:127.0.0.1:14540")
     parser.add_argument("--camera", default=None, metavar="URL",
@@ -332,28 +333,31 @@ def run(args) -> int:
     say(f"map {plan.map_name}; instruction: {plan.instruction!r}")
     say("landmarks: " + "; ".join(f"{lm.name} (id {lm.object_id}, {lm.how})" for lm in plan.landmarks))
     say(f"policy: {policy_label}")
-    speedup = args.speedup or (1.0 if args.connect else 5.0)
+    from hett_uav.onboard.simproc import SimLaunch, SimProcess, SimProcessError
+
+    # the simulator fly starts, as one launch description; its speedup reaches the link from the vehicle
+    launch = None if args.connect else dataclasses.replace(
+        SimLaunch.from_fly_args(args), data_root=plan.root, map_name=plan.map_name, start=plan.start)
+    speedup = launch.speedup if launch is not None else (args.speedup or 1.0)
     logs = open_flight_logs(args, speedup)
     logs.decisions.record("event", text="plan", map=plan.map_name, instruction=plan.instruction,
                           policy=policy_label, landmarks=[lm.name for lm in plan.landmarks])
     from hett_uav.onboard.camera import CameraClient
     from hett_uav.onboard.link import MavlinkVehicle
-    from hett_uav.onboard.simproc import SimProcess, SimProcessError
     from hett_uav.onboard.status import StatusPrinter
 
     sim = vehicle = camera = agent = None
     try:
         if args.connect:
+            # the speedup of a vehicle that does not announce one (SIM_SPEEDUP): --speedup, else 1
             vehicle = MavlinkVehicle(args.connect, speedup=speedup, signing_key=key, on_message=logs.tlog.on_message)
             camera = CameraClient(*parse_camera_url(args.camera))
             where = args.connect
         else:
-            vehicle = MavlinkVehicle("udpin:127.0.0.1:0", speedup=speedup, signing_key=key,
-                                     on_message=logs.tlog.on_message)
+            vehicle = MavlinkVehicle("udpin:127.0.0.1:0", signing_key=key, on_message=logs.tlog.on_message)
             say("starting the simulator" + (f" (ground stations: udp 127.0.0.1:{args.gcs_port})"
                                             if args.gcs_port else " (no ground-station port; --gcs-port to add one)"))
-            sim = SimProcess(plan.root, plan.map_name, vehicle.local_port, gcs_port=args.gcs_port,
-                             start=plan.start, speedup=speedup, seed=args.seed, log_path=logs.dir / "sim.log")
+            sim = SimProcess(dataclasses.replace(launch, api_port=vehicle.local_port), log_path=logs.dir / "sim.log")
             for line in sim.lines:
                 if not line.startswith("to fly it:"):  # the paste line is for a standalone sim
                     say(f"sim: {line}")
@@ -366,6 +370,7 @@ def run(args) -> int:
         cfg = AgentConfig(on_arrival=args.on_arrival, allow_real_vehicle=args.allow_real_vehicle,
                           setpoint_rate_hz=args.setpoint_rate, setpoint_frame=args.setpoint_frame,
                           policy_name=policy_name, on_link_loss=args.on_link_loss,
+                          require_announced_speedup=launch is not None,
                           stale_give_up_s=args.link_loss_s, ready_timeout_wall_s=args.connect_timeout_s)
         agent = Agent(vehicle, camera, policy, geo, limits, plan.ground_level_m, logs, cfg, print_fn=say)
         nav_frame = NavFrame(plan.bounds.x_min, plan.bounds.y_max, plan.ground_level_m)
@@ -388,7 +393,7 @@ def run(args) -> int:
         if sim is not None:
             sim.close()
         logs.close()
-    summary = summarise(plan, result, policy_label, logs, speedup)
+    summary = summarise(plan, result, policy_label, logs, vehicle.speedup)
     logs.write_summary(summary)
     if not args.no_png:
         from hett_uav.citynav.layout import DataRoot

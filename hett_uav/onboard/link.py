@@ -526,13 +526,17 @@ class MavlinkVehicle:
             time.sleep(0.005)
         return None
 
-    def adopt_announced_speedup(self, timeout_s: float = 1.0) -> float | None:
+    def adopt_announced_speedup(self, timeout_s: float = 1.0, tries: int = 3) -> float | None:
         """Run this link's sim-time arithmetic at the speedup the vehicle announces, and return it.
 
         A simulator announces it as the parameter SIM_SPEEDUP (sim_bridge; ArduPilot SITL's name), read
         with PARAM_REQUEST_READ like any parameter. A vehicle without it (PX4, a real aircraft) keeps
         the speedup this link was opened with, and None is returned."""
-        value = self.read_param(SPEEDUP_PARAM, timeout_s=timeout_s)
+        value = None
+        for _ in range(tries):  # UDP may drop a request or its answer
+            value = self.read_param(SPEEDUP_PARAM, timeout_s=timeout_s)
+            if value is not None:
+                break
         if value is None or not math.isfinite(value) or value < 0:
             return None
         if value == 0:

@@ -49,6 +49,7 @@ from hett_uav import px4
 from hett_uav.errors import EXIT_REFUSED, FormatError
 from hett_uav.io import write_bytes
 from hett_uav.onboard.outcomes import OUTCOMES
+from hett_uav.onboard.simproc import SimLaunch
 
 _PLACEHOLDER = re.compile(r"\{landmark:(\d+)\}")
 
@@ -404,16 +405,15 @@ def run_mission(m: Mission, data_root: str | Path | None, work_dir: str | Path) 
             mp_log.close()
         else:
             vehicle_gcs_port = obs_port
-        cmd = [sys.executable, "-m", "hett_uav.cli", "fly", "--data", str(root), "--speedup", repr(m.speedup), "--gcs-port", str(vehicle_gcs_port), "--json", "--log-dir", str(work / "logs"),
-               "--policy", m.policy, "--on-arrival", m.on_arrival, "--setpoint-frame", m.setpoint_frame]
+        launch = SimLaunch(data_root=Path(root), map_name=m.map, start=m.start, speedup=m.speedup,
+                           gcs_port=vehicle_gcs_port)
+        cmd = [sys.executable, "-m", "hett_uav.cli", "fly", *launch.fly_args(), "--json",
+               "--log-dir", str(work / "logs"), "--policy", m.policy, "--on-arrival", m.on_arrival,
+               "--setpoint-frame", m.setpoint_frame]
         if m.instruction:
             cmd += ["--instruction", m.instruction]
         if m.episode:
             cmd += ["--episode", m.episode]
-        if m.map:
-            cmd += ["--map", m.map]
-        if m.start:
-            cmd += ["--start", ",".join(repr(v) for v in m.start)]
         if m.checkpoint:
             cmd += ["--checkpoint", m.checkpoint]
         agent_out = open(work / "agent.out", "wb")

@@ -18,6 +18,7 @@ import subprocess
 import sys
 import threading
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 from hett_uav.errors import HettError
@@ -50,23 +51,74 @@ def free_udp_port() -> int:
         return s.getsockname()[1]
 
 
-class SimProcess:
-    """`hett-uav sim` in a child process; `camera` and `mavlink` hold the endpoints it printed."""
+#: The speedup of the simulator `fly` starts when it is given none.
+DEFAULT_SPEEDUP = 5.0
 
-    def __init__(self, data_root: str | Path, map_name: str, api_port: int, gcs_port: int = 0,
-                 start: tuple[float, float, float] | None = None, speedup: float = 1.0, seed: int = 0,
-                 params: dict[str, float] | None = None, ready_timeout_s: float = 120.0, log_path: Path | None = None,
-                 extra_args: list[str] | None = None, lockstep: bool = True):
-        cmd = [sys.executable, "-m", "hett_uav.cli", "sim", "--data", str(data_root), "--map", map_name,
-               "--speedup", "max" if math.isinf(speedup) else repr(float(speedup)), "--api-port", str(api_port), "--gcs-port", str(gcs_port),
-               "--camera-port", "0", "--seed", str(seed)]
-        if lockstep:
-            cmd.append("--lockstep")
-        if start is not None:
-            cmd += ["--start", ",".join(repr(float(v)) for v in start)]
-        for name, value in (params or {}).items():
-            cmd += ["--param", f"{name}={value}"]
-        cmd += list(extra_args or [])
+
+def _number(v: float) -> str:
+    return "max" if math.isinf(v) else repr(float(v))
+
+
+@dataclass(frozen=True)
+class SimLaunch:
+    """Everything the simulator child is started with, in one object.
+
+    `fly` builds one from its options and the flight plan; the mission runner builds one from a mission
+    file and hands it to `fly` as `fly_args()`, which `from_fly_args` reads back, so the simulator's
+    options are spelled in one place. The vehicle announces its speedup (SIM_SPEEDUP) and the agent's
+    link reads it there: nobody tells the link again."""
+
+    data_root: Path | None = None  # None: the built-in synthetic city
+    map_name: str | None = None  # None: the data root's default map (or the episode's)
+    start: tuple[float, ...] | None = None  # x, y[, yaw_rad] in xy_map; None: the map centre (or the episode's)
+    speedup: float = DEFAULT_SPEEDUP  # sim seconds per wall second; inf: as fast as the CPU allows
+    seed: int = 0  # wind gusts and GPS noise
+    gcs_port: int = 0  # UDP port ground-station telemetry goes to (0: none)
+    api_port: int = 0  # UDP port the agent listens on (fly sets it once its link is open)
+    lockstep: bool = True  # the agent may hold the vehicle's clock (camera endpoint, run-until)
+    params: tuple[tuple[str, float], ...] = ()  # vehicle parameters at boot
+
+    def sim_argv(self) -> list[str]:
+        """The `hett-uav sim` arguments (data root and map must be resolved)."""
+        if self.data_root is None or self.map_name is None:
+            raise SimProcessError("a simulator launch needs a data root and a map")
+        argv = ["--data", str(self.data_root), "--map", self.map_name, "--speedup", _number(self.speedup),
+                "--api-port", str(self.api_port), "--gcs-port", str(self.gcs_port), "--camera-port", "0",
+                "--seed", str(self.seed)]
+        if self.lockstep:
+            argv.append("--lockstep")
+        if self.start is not None:
+            argv += ["--start", ",".join(repr(float(v)) for v in self.start)]
+        for name, value in self.params:
+            argv += ["--param", f"{name}={value!r}"]
+        return argv
+
+    def fly_args(self) -> list[str]:
+        """The `hett-uav fly` options that describe this simulator (`from_fly_args` reads them back)."""
+        argv = [] if self.data_root is None else ["--data", str(self.data_root)]
+        if self.map_name is not None:
+            argv += ["--map", self.map_name]
+        if self.start is not None:
+            argv += ["--start", ",".join(repr(float(v)) for v in self.start)]
+        return argv + ["--speedup", _number(self.speedup), "--seed", str(self.seed), "--gcs-port",
+                       str(self.gcs_port)]
+
+    @classmethod
+    def from_fly_args(cls, args) -> SimLaunch:
+        """The launch `fly`'s parsed options describe (defaults where they give none)."""
+        return cls(data_root=None if args.data is None else Path(args.data), map_name=args.map,
+                   start=None if args.start is None else tuple(args.start),
+                   speedup=args.speedup or DEFAULT_SPEEDUP, seed=args.seed, gcs_port=args.gcs_port)
+
+
+class SimProcess:
+    """`hett-uav sim` in a child process, started as `launch` says; `camera` and `mavlink` hold the
+    endpoints it printed."""
+
+    def __init__(self, launch: SimLaunch, ready_timeout_s: float = 120.0, log_path: Path | None = None,
+                 extra_args: list[str] | None = None):
+        self.launch = launch
+        cmd = [sys.executable, "-m", "hett_uav.cli", "sim", *launch.sim_argv(), *(extra_args or [])]
         self.cmd = cmd
         self.lines: list[str] = []
         self.camera: tuple[str, int] | None = None
@@ -74,8 +126,8 @@ class SimProcess:
         self._stderr_path = log_path
         self._stderr = open(log_path, "ab") if log_path is not None else subprocess.DEVNULL
         env = dict(os.environ, PYTHONUNBUFFERED="1")
-        launch = [sys.executable, "-c", _LAUNCHER, str(os.getpid()), *cmd[1:]]
-        self.proc = subprocess.Popen(launch, stdout=subprocess.PIPE, stderr=self._stderr, text=True, env=env,
+        guarded = [sys.executable, "-c", _LAUNCHER, str(os.getpid()), *cmd[1:]]
+        self.proc = subprocess.Popen(guarded, stdout=subprocess.PIPE, stderr=self._stderr, text=True, env=env,
                                      start_new_session=True)
         self._ready = threading.Event()
         self._reader = threading.Thread(target=self._read, name="sim-stdout", daemon=True)

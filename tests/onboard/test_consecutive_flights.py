@@ -12,7 +12,7 @@ from tinycity import MAP, START, make_tiny_city
 
 from hett_uav.onboard.agent import Agent, AgentConfig
 from hett_uav.onboard.scripted import ScriptedPolicy
-from hett_uav.onboard.simproc import SimProcess, free_udp_port
+from hett_uav.onboard.simproc import SimLaunch, SimProcess, free_udp_port
 
 MAX_STEP_ERROR_M = 2.0
 
@@ -43,12 +43,13 @@ def tiny_root(tmp_path_factory):
 def test_three_flights_in_one_sim_bridge_session(tiny_root, tmp_path):
     """`hett-uav fly --connect` three times to one `hett-uav sim`: each flight lands where the next starts."""
     port = free_udp_port()
-    with SimProcess(tiny_root, MAP, port, start=START, speedup=10.0, log_path=tmp_path / "sim.log") as sim:
+    launch = SimLaunch(data_root=tiny_root, map_name=MAP, start=START, speedup=10.0, api_port=port)
+    with SimProcess(launch, log_path=tmp_path / "sim.log") as sim:
         origins = []
         for i, name in enumerate(("Merton Hall", "Royal Oak Tavern", "Saint Aldate Church")):
             logs = tmp_path / f"flight{i}"
             done = fly_cli(["--data", str(tiny_root), "--map", MAP, "--instruction", f"fly to the {name}",
-                            "--policy", "scripted", "--connect", f"udpin:127.0.0.1:{port}", "--speedup", "10",
+                            "--policy", "scripted", "--connect", f"udpin:127.0.0.1:{port}",
                             "--camera", f"tcp://{sim.camera[0]}:{sim.camera[1]}", "--on-arrival", "land",
                             "--log-dir", str(logs), "--no-png"])
             assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]

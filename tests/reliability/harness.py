@@ -29,7 +29,7 @@ from pymavlink import mavutil  # noqa: E402
 
 from hett_uav.citynav.geo import MapGeo, default_anchor  # noqa: E402
 from hett_uav.onboard.link import PX4_HOLD, PX4_LAND, PX4_OFFBOARD, PX4_RTL, mode_name  # noqa: E402
-from hett_uav.onboard.simproc import SimProcess, free_udp_port  # noqa: E402
+from hett_uav.onboard.simproc import SimLaunch, SimProcess, free_udp_port  # noqa: E402
 
 mavlink = mavutil.mavlink
 REPO = Path(__file__).resolve().parents[2]
@@ -433,8 +433,9 @@ class Rig:
         self.gcs = GroundStation(gcs_port, self.speedup)
         self._closers.append(self.gcs.close)
         try:
-            self.sim = SimProcess(self.root, MAP, api_port, gcs_port=gcs_port, start=self.start, speedup=self.speedup,
-                                  params=self.params, log_path=self.tmp / "sim.log", ready_timeout_s=60.0,
+            launch = SimLaunch(data_root=self.root, map_name=MAP, start=self.start, speedup=self.speedup,
+                               api_port=api_port, gcs_port=gcs_port, params=tuple((self.params or {}).items()))
+            self.sim = SimProcess(launch, log_path=self.tmp / "sim.log", ready_timeout_s=60.0,
                                   extra_args=self.sim_args)
         except BaseException:
             self.close()

@@ -1,0 +1,45 @@
+"""SimLaunch: the one description of the simulator fly starts, carried from missions to fly and to `sim`."""
+
+from __future__ import annotations
+
+import argparse
+import math
+from pathlib import Path
+
+import pytest
+
+from hett_uav.onboard import cli_fly
+from hett_uav.onboard.simproc import DEFAULT_SPEEDUP, SimLaunch, SimProcessError
+
+
+def _fly_args(argv: list[str]) -> argparse.Namespace:
+    parser = argparse.ArgumentParser()
+    cli_fly.add_arguments(parser)
+    return parser.parse_args(argv + ["--instruction", "x"])
+
+
+def test_fly_args_round_trip():
+    launch = SimLaunch(data_root=Path("/data/city"), map_name="tinytown_block_1", start=(1.0, 2.5, -0.5),
+                       speedup=7.5, seed=3, gcs_port=14551)
+    assert SimLaunch.from_fly_args(_fly_args(launch.fly_args())) == launch
+    bare = SimLaunch()
+    assert bare.fly_args() == ["--speedup", repr(DEFAULT_SPEEDUP), "--seed", "0", "--gcs-port", "0"]
+    assert SimLaunch.from_fly_args(_fly_args([])) == bare  # fly's defaults are the launch's defaults
+
+
+def test_sim_argv_matches_the_sim_command():
+    from sim_bridge import cli as sim_cli
+
+    launch = SimLaunch(data_root=Path("/d"), map_name="m", start=(5.0, 6.0), speedup=2.0, api_port=40001,
+                       gcs_port=40002, params=(("SIM_WIND_SPD", 3.0),))
+    parser = argparse.ArgumentParser()
+    sim_cli.add_arguments(parser)
+    args = parser.parse_args(launch.sim_argv())
+    assert (args.data, args.map, args.start, args.speedup) == ("/d", "m", "5.0,6.0", 2.0)
+    assert (args.api_port, args.gcs_port, args.camera_port, args.lockstep) == (40001, 40002, 0, True)
+    assert args.param == [("SIM_WIND_SPD", 3.0)]
+    unpaced = parser.parse_args(SimLaunch(data_root=Path("/d"), map_name="m", speedup=math.inf,
+                                          lockstep=False).sim_argv())
+    assert math.isinf(unpaced.speedup) and not unpaced.lockstep
+    with pytest.raises(SimProcessError, match="data root and a map"):
+        SimLaunch(map_name="m").sim_argv()

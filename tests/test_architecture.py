@@ -25,7 +25,6 @@ def test_generated_module_map_matches_the_code():
 #: Circles being broken by issue 14's policy half (h14p); this list only shrinks, and goes when empty.
 KNOWN_CIRCLES = [
     ["hett_uav.citynav.cache", "hett_uav.citynav.synth", "hett_uav.citynav.synth.build"],
-    ["hett_uav.policy.checkpoint", "hett_uav.policy.policy"],
 ]
 
 

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import ast
+import functools
 import sys
 from pathlib import Path
 
@@ -81,7 +82,12 @@ def _imported_names(tree: ast.AST, module: str, is_package: bool) -> list[str]:
 
 
 def import_graph(repo: Path = REPO) -> dict[str, set[str]]:
-    """Module -> the project modules it imports (the longest known module each import names)."""
+    """Module -> the project modules it imports (the longest known module each import names; cached)."""
+    return _import_graph(Path(repo).resolve())
+
+
+@functools.lru_cache(maxsize=8)
+def _import_graph(repo: Path) -> dict[str, set[str]]:
     files = module_files(repo)
     graph: dict[str, set[str]] = {}
     for module, path in files.items():

@@ -27,6 +27,7 @@ from pathlib import Path
 os.environ["MAVLINK20"] = "1"
 from pymavlink import mavutil  # noqa: E402
 
+from hett_uav import px4  # noqa: E402
 from hett_uav.citynav.geo import MapGeo, default_anchor  # noqa: E402
 from hett_uav.onboard.link import PX4_HOLD, PX4_LAND, PX4_OFFBOARD, PX4_RTL, mode_name  # noqa: E402
 from hett_uav.onboard.simproc import SimLaunch, SimProcess, free_udp_port  # noqa: E402
@@ -157,8 +158,8 @@ class GroundStation:
 
     # --- what the operator sends ------------------------------------------------------------------
     def set_mode(self, custom_mode: int) -> None:
-        self.conn.mav.command_long_send(1, 1, mavlink.MAV_CMD_DO_SET_MODE, 0, 1.0, float((custom_mode >> 16) & 0xFF),
-                                        float((custom_mode >> 24) & 0xFF), 0, 0, 0, 0)
+        mode = px4.by_custom_mode(custom_mode)
+        self.conn.mav.command_long_send(1, 1, px4.MAV_CMD_DO_SET_MODE, 0, *mode.do_set_mode_params(), 0, 0, 0, 0)
 
     def set_param(self, name: str, value: float) -> None:
         self.conn.mav.param_set_send(1, 1, name.encode(), float(value), mavlink.MAV_PARAM_TYPE_REAL32)

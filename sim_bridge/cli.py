@@ -145,6 +145,7 @@ def fly_line(args: argparse.Namespace, map_name: str, camera: tuple[str, int] | 
 
 
 def run(args: argparse.Namespace) -> int:
+    from hett_uav.errors import EXIT_INTERNAL, EXIT_OK
     from sim_bridge.signing import load_signing_key
     from sim_bridge.vehicle import LOCKSTEP_TIMEOUT_WALL_S, SimVehicle, VehicleConfig, VehicleError
     from sim_bridge.world import World, parse_start
@@ -187,8 +188,8 @@ def run(args: argparse.Namespace) -> int:
                 print("sim stats " + json.dumps(vehicle.stats(), sort_keys=True), flush=True)
             if vehicle.error is not None:
                 print(f"hett-uav sim: error: vehicle loop failed: {vehicle.error}", file=sys.stderr)
-                return 1
+                return EXIT_INTERNAL
         print("sim stats " + json.dumps(vehicle.stats(), sort_keys=True), flush=True)
     finally:
         vehicle.stop()
-    return 0
+    return EXIT_OK

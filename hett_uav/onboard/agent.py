@@ -68,6 +68,8 @@ class AgentConfig:
     policy_name: str = "HETT"
     #: lockstep: sim seconds the vehicle runs per request; a setpoint goes out with each (>= 2 Hz for PX4)
     lockstep_period_s: float = 0.1
+    #: the vehicle must announce its speedup (SIM_SPEEDUP): true for the simulator fly starts itself
+    require_announced_speedup: bool = False
 
     def __post_init__(self):
         if self.on_arrival not in ("hold", "land"):
@@ -285,6 +287,15 @@ class Agent:
 
     def preflight(self) -> Telemetry:
         t = self._wait_ready()
+        announced = self.vehicle.adopt_announced_speedup()
+        if announced is None and self.cfg.require_announced_speedup:
+            raise FlightError("the simulator announced no speedup (parameter SIM_SPEEDUP): cannot tell "
+                              "its sim time from wall time")
+        if announced is not None:
+            self._event(f"vehicle runs at speedup {'max' if math.isinf(announced) else f'{announced:g}'} "
+                        "(SIM_SPEEDUP)", statustext=False)
+            if self.logs is not None and not self._vehicle_clock:
+                self.logs.tlog.speedup = announced
         self.vehicle_class = check_simulator(self.vehicle, self.cfg.allow_real_vehicle)
         self._event(f"vehicle is a {self.vehicle_class}", statustext=False)
         if t.armed:

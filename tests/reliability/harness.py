@@ -27,9 +27,10 @@ from pathlib import Path
 os.environ["MAVLINK20"] = "1"
 from pymavlink import mavutil  # noqa: E402
 
+from hett_uav import px4  # noqa: E402
 from hett_uav.citynav.geo import MapGeo, default_anchor  # noqa: E402
 from hett_uav.onboard.link import PX4_HOLD, PX4_LAND, PX4_OFFBOARD, PX4_RTL, mode_name  # noqa: E402
-from hett_uav.onboard.simproc import SimProcess, free_udp_port  # noqa: E402
+from hett_uav.onboard.simproc import SimLaunch, SimProcess, free_udp_port  # noqa: E402
 
 mavlink = mavutil.mavlink
 REPO = Path(__file__).resolve().parents[2]
@@ -157,8 +158,8 @@ class GroundStation:
 
     # --- what the operator sends ------------------------------------------------------------------
     def set_mode(self, custom_mode: int) -> None:
-        self.conn.mav.command_long_send(1, 1, mavlink.MAV_CMD_DO_SET_MODE, 0, 1.0, float((custom_mode >> 16) & 0xFF),
-                                        float((custom_mode >> 24) & 0xFF), 0, 0, 0, 0)
+        mode = px4.by_custom_mode(custom_mode)
+        self.conn.mav.command_long_send(1, 1, px4.MAV_CMD_DO_SET_MODE, 0, *mode.do_set_mode_params(), 0, 0, 0, 0)
 
     def set_param(self, name: str, value: float) -> None:
         self.conn.mav.param_set_send(1, 1, name.encode(), float(value), mavlink.MAV_PARAM_TYPE_REAL32)
@@ -433,8 +434,9 @@ class Rig:
         self.gcs = GroundStation(gcs_port, self.speedup)
         self._closers.append(self.gcs.close)
         try:
-            self.sim = SimProcess(self.root, MAP, api_port, gcs_port=gcs_port, start=self.start, speedup=self.speedup,
-                                  params=self.params, log_path=self.tmp / "sim.log", ready_timeout_s=60.0,
+            launch = SimLaunch(data_root=self.root, map_name=MAP, start=self.start, speedup=self.speedup,
+                               api_port=api_port, gcs_port=gcs_port, params=tuple((self.params or {}).items()))
+            self.sim = SimProcess(launch, log_path=self.tmp / "sim.log", ready_timeout_s=60.0,
                                   extra_args=self.sim_args)
         except BaseException:
             self.close()

@@ -59,7 +59,6 @@ class Commander:
         self.dist = Disturbances(np.random.default_rng(seed))
         self.origin = MapNed(world.geo, start_x_m, start_y_m, world.ground_level_m)
         self.home_xyz = (start_x_m, start_y_m, world.ground_level_m)
-        self.home_ned = MapNed(world.geo, *self.home_xyz)
         self.home_version = 0
         self.armed = False
         self.mode = Mode.HOLD
@@ -204,7 +203,6 @@ class Commander:
 
     def set_home(self, x_m: float, y_m: float, z_m: float) -> None:
         self.home_xyz = (x_m, y_m, z_m)
-        self.home_ned = MapNed(self.world.geo, x_m, y_m, z_m)
         self.home_version += 1
 
     # ---------------------------------------------------------------- modes

@@ -162,9 +162,6 @@ class SimProcess:
             elif line.startswith("sim ready"):
                 self._ready.set()
 
-    def alive(self) -> bool:
-        return self.proc.poll() is None
-
     def close(self, timeout_s: float = 5.0) -> None:
         """SIGTERM, then SIGKILL if it has not exited; closes its pipes."""
         if self.proc.poll() is None:

@@ -279,6 +279,17 @@ def _round(v, nd: int = 2):
     return round(float(v), nd) if v is not None and math.isfinite(float(v)) else None
 
 
+def png_caption(s: dict) -> list[str]:
+    """The summary as short lines for the flight picture's side panel."""
+    lines = [f"{s['map']}; ended: {s['outcome']} ({s['end_reason']})",
+             f"{s['steps']} decisions, path {s['path_length_m']:.0f} m, sim {s['sim_time_s']} s"]
+    if s.get("goal_distance_m") is not None:
+        lines.append(f"{s['goal_distance_m']:.1f} m from the agent's goal")
+    if s.get("ne_m") is not None:
+        lines.append(f"{s['ne_m']:.1f} m from the target: " + ("success" if s["success"] else "not a success"))
+    return lines
+
+
 def summary_line(s: dict) -> str:
     """One line a pilot can trust: the end reason, steps, distance to the agent's goal (and to the target)."""
     final = s.get("final_xy_map")
@@ -404,7 +415,9 @@ def run(args) -> int:
         rgb = DataRoot(plan.root).rgb_path(plan.map_name)
         try:  # post-flight report: the flight is over, reading the orthophoto is allowed now
             draw_flight_png(logs.png_path, rgb, plan.bounds, result.track_xy, result.decisions, result.start_xy_map,
-                            plan.target_xy, title=f"{policy_name}: {plan.instruction}")
+                            plan.target_xy, title=f"{policy_name}: {plan.instruction}",
+                            landmarks=[(lm.name, list(lm.contour_xy)) for lm in plan.landmarks],
+                            caption=png_caption(summary))
         except OSError as exc:
             say(f"no flight.png: {exc}")
     say(summary_line(summary))

@@ -168,12 +168,32 @@ class FlightLogs:
         self.decisions.close()
 
 
+#: the flight picture's marks (BGR) and what the legend calls them
+FLIGHT_MARKS = {
+    "track": (255, 255, 255), "start": (0, 200, 0), "end": (255, 255, 255), "grounded landmark": (255, 160, 60),
+    "coarse goal (policy)": (0, 165, 255), "fine goal (policy)": (255, 255, 0), "setpoint step": (0, 255, 255),
+    "coarse -> fine switch": (255, 0, 255), "target, 20 m radius": (0, 0, 255),
+}
+
+
+def nice_scale_m(span_m: float) -> float:
+    """A round scale-bar length near a fifth of `span_m` (1, 2 or 5 times a power of ten)."""
+    want = max(span_m / 5.0, 1e-3)
+    base = 10.0 ** math.floor(math.log10(want))
+    return max(m * base for m in (1.0, 2.0, 5.0) if m * base <= want) if want >= base else base
+
+
 def draw_flight_png(path: str | Path, rgb_png: str | Path, bounds, track_xy: list[tuple[float, float]],
                     decisions: list[dict], start_xy: tuple[float, float] | None = None,
                     target_xy: tuple[float, float] | None = None, max_px: int = 1200,
-                    title: str = "") -> None:
-    """Post-flight: the track (white), predicted goals (coarse orange, fine cyan), the stage switch (magenta
-    ring), start (green), the known target (red ring, 20 m success radius) on the orthophoto."""
+                    title: str = "", landmarks: list[tuple[str, list]] | None = None,
+                    caption: list[str] | None = None) -> None:
+    """Post-flight: the flight on the orthophoto, with a scale bar and a north arrow on the map and,
+    beside it, the title, `caption` lines (the summary) and the legend, so nothing covers the map.
+    Marks: track, start, end, the grounded landmarks' outlines (`landmarks`: name, contour xy_map),
+    predicted goals (coarse, fine), setpoint steps, the coarse -> fine switch, the known target."""
+    import textwrap
+
     import cv2
     import numpy as np
 
@@ -186,44 +206,93 @@ def draw_flight_png(path: str | Path, rgb_png: str | Path, bounds, track_xy: lis
         img = cv2.resize(img, (int(round(w0 * scale)), int(round(h0 * scale))), interpolation=cv2.INTER_AREA)
     img = (img.astype(np.float32) * 0.8).astype(np.uint8)
     px_per_m = img.shape[1] / (bounds.x_max - bounds.x_min)
+    font, aa = cv2.FONT_HERSHEY_SIMPLEX, cv2.LINE_AA
+    c = FLIGHT_MARKS
 
     def px(x, y, *_):
         return (int(round((x - bounds.x_min) * px_per_m)), int(round((bounds.y_max - y) * px_per_m)))
 
+    def label(at, text, colour, size=0.5):
+        """White text on a box of `colour`, kept inside the image."""
+        (tw, th), _ = cv2.getTextSize(text, font, size, 1)
+        x = min(max(2, at[0]), img.shape[1] - tw - 6)
+        y = min(max(th + 6, at[1]), img.shape[0] - 6)
+        cv2.rectangle(img, (x - 3, y - th - 4), (x + tw + 3, y + 4), colour, -1)
+        cv2.putText(img, text, (x, y), font, size, (0, 0, 0), 1, aa)
+
+    for name, contour in landmarks or []:
+        pts = np.array([px(*p[:2]) for p in contour], np.int32)
+        if len(pts) >= 2:
+            cv2.polylines(img, [pts], True, c["grounded landmark"], 3, aa)
+            label((int(pts[:, 0].min()), int(pts[:, 1].min()) - 6), name, c["grounded landmark"])
     if len(track_xy) >= 2:
-        cv2.polylines(img, [np.array([px(*p) for p in track_xy], np.int32)], False, (255, 255, 255), 2, cv2.LINE_AA)
+        cv2.polylines(img, [np.array([px(*p) for p in track_xy], np.int32)], False, c["track"], 2, aa)
     prev_stage = None
     for d in decisions:
         goal = d.get("goal_xy_map")
         stage = d.get("stage")
         if goal and None not in goal:
-            colour = (0, 165, 255) if stage == "coarse" else (255, 255, 0) if stage == "fine" else (200, 200, 200)
+            colour = c["coarse goal (policy)"] if stage == "coarse" else c["fine goal (policy)"]
             cv2.drawMarker(img, px(*goal), colour, cv2.MARKER_CROSS, 14, 2)
         tgt = d.get("target_xy_map")
         if tgt and None not in tgt:
-            cv2.circle(img, px(*tgt), 3, (0, 255, 255), -1)
+            cv2.circle(img, px(*tgt), 3, c["setpoint step"], -1)
         if prev_stage == "coarse" and stage in ("fine", "stop") and d.get("pose_xy_map"):
-            cv2.circle(img, px(*d["pose_xy_map"]), 12, (255, 0, 255), 2, cv2.LINE_AA)
+            cv2.circle(img, px(*d["pose_xy_map"]), 12, c["coarse -> fine switch"], 2, aa)
         prev_stage = stage
     if start_xy is not None:
-        cv2.circle(img, px(*start_xy), 7, (0, 200, 0), -1)
+        cv2.circle(img, px(*start_xy), 7, c["start"], -1)
     if target_xy is not None:
-        cv2.circle(img, px(*target_xy), max(3, int(20 * px_per_m)), (0, 0, 255), 2, cv2.LINE_AA)
+        cv2.circle(img, px(*target_xy), max(3, int(20 * px_per_m)), c["target, 20 m radius"], 2, aa)
     if track_xy:
-        cv2.circle(img, px(*track_xy[-1]), 6, (255, 255, 255), -1)
-    if title:
-        cv2.putText(img, title[:90], (8, 22), cv2.FONT_HERSHEY_SIMPLEX, 0.55, (255, 255, 255), 1, cv2.LINE_AA)
-    legend = [("track", (255, 255, 255)), ("coarse goal", (0, 165, 255)), ("fine goal", (255, 255, 0)),
-              ("setpoint step", (0, 255, 255)), ("stage switch", (255, 0, 255)), ("start", (0, 200, 0))]
-    if target_xy is not None:
-        legend.append(("target, 20 m", (0, 0, 255)))
-    y0 = img.shape[0] - 10 - 18 * len(legend)
-    cv2.rectangle(img, (4, y0 - 14), (150, img.shape[0] - 4), (0, 0, 0), -1)
-    for i, (label, colour) in enumerate(legend):
-        y = y0 + 18 * i
-        cv2.circle(img, (14, y - 4), 5, colour, -1)
-        cv2.putText(img, label, (26, y), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1, cv2.LINE_AA)
-    ok, buf = cv2.imencode(".png", img)
+        cv2.circle(img, px(*track_xy[-1]), 6, c["end"], -1)
+        cv2.circle(img, px(*track_xy[-1]), 6, (0, 0, 0), 1, aa)
+    # scale bar (bottom left) and north arrow (top right): +y of xy_map is north
+    bar_m = nice_scale_m(bounds.x_max - bounds.x_min)
+    bar_px = int(round(bar_m * px_per_m))
+    x0, y0 = 14, img.shape[0] - 18
+    cv2.rectangle(img, (x0 - 6, y0 - 26), (x0 + bar_px + 8, y0 + 10), (0, 0, 0), -1)
+    cv2.line(img, (x0, y0), (x0 + bar_px, y0), (255, 255, 255), 3)
+    for xt in (x0, x0 + bar_px):
+        cv2.line(img, (xt, y0 - 6), (xt, y0 + 4), (255, 255, 255), 2)
+    cv2.putText(img, f"{bar_m:g} m", (x0 + 2, y0 - 10), font, 0.5, (255, 255, 255), 1, aa)
+    nx, ny = img.shape[1] - 30, 8
+    cv2.rectangle(img, (nx - 18, ny), (nx + 18, ny + 70), (0, 0, 0), -1)
+    cv2.putText(img, "N", (nx - 8, ny + 22), font, 0.7, (255, 255, 255), 2, aa)
+    cv2.arrowedLine(img, (nx, ny + 64), (nx, ny + 30), (255, 255, 255), 3, aa, tipLength=0.4)
+    # the panel beside the map: title, caption, legend
+    panel_w = 340
+    panel = np.full((img.shape[0], panel_w, 3), 30, np.uint8)
+    y = 24
+    for line in textwrap.wrap(title, 34)[:6]:
+        cv2.putText(panel, line, (12, y), font, 0.55, (255, 255, 255), 1, aa)
+        y += 22
+    y += 6
+    for text in caption or []:
+        for line in textwrap.wrap(text, 40)[:4]:
+            cv2.putText(panel, line, (12, y), font, 0.47, (210, 210, 210), 1, aa)
+            y += 19
+    y += 14
+    cv2.putText(panel, "legend", (12, y), font, 0.5, (255, 255, 255), 1, aa)
+    y += 22
+    shown = [k for k in c if (k != "target, 20 m radius" or target_xy is not None)
+             and (k != "grounded landmark" or landmarks)]
+    for key in shown:
+        colour = c[key]
+        if key == "grounded landmark":
+            cv2.rectangle(panel, (14, y - 11), (28, y + 1), colour, 2)
+        elif key in ("coarse goal (policy)", "fine goal (policy)"):
+            cv2.drawMarker(panel, (21, y - 5), colour, cv2.MARKER_CROSS, 12, 2)
+        elif key in ("coarse -> fine switch", "target, 20 m radius"):
+            cv2.circle(panel, (21, y - 5), 6, colour, 2, aa)
+        elif key == "track":
+            cv2.line(panel, (13, y - 5), (29, y - 5), colour, 2)
+        else:
+            cv2.circle(panel, (21, y - 5), 5, colour, -1)
+        cv2.putText(panel, key, (38, y), font, 0.47, (255, 255, 255), 1, aa)
+        y += 21
+    out = np.concatenate([img, panel], axis=1)
+    ok, buf = cv2.imencode(".png", out)
     if not ok:
         raise OSError("PNG encoding failed")
     write_bytes(path, buf.tobytes())

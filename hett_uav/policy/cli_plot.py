@@ -84,9 +84,51 @@ def draw_episode(raster, ep: dict, title: str = "") -> np.ndarray:
     cv2.drawMarker(img, px(target), (255, 40, 40), cv2.MARKER_STAR, 14, 2)
     cv2.drawMarker(img, px(traj[-1]), (255, 255, 255), cv2.MARKER_TILTED_CROSS, 14, 2)
     text = title or f"{ep['episode_id']}  NE {ep['ne_m']:.1f} m  {'success' if ep['success'] else 'failure'}"
-    cv2.putText(img, text, (8, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 3, cv2.LINE_AA)
-    cv2.putText(img, text, (8, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1, cv2.LINE_AA)
-    return img
+    return _with_bands(img, text)
+
+
+#: what each mark of the episode picture is (RGB colours as drawn)
+PLOT_LEGEND = [("trajectory", (255, 220, 0)), ("predicted goals: first", (60, 60, 255)),
+               ("... last", (255, 60, 200)), ("coarse -> fine", (0, 255, 255)), ("start", (0, 200, 0)),
+               ("target, 20 m", (255, 40, 40)), ("end", (255, 255, 255))]
+
+
+def _with_bands(img: np.ndarray, title: str) -> np.ndarray:
+    """The picture with a dark title band above and a legend band below, so no text sits on the map."""
+    import textwrap
+
+    import cv2
+
+    font, aa = cv2.FONT_HERSHEY_SIMPLEX, cv2.LINE_AA
+    w = max(img.shape[1], 520)
+    lines = textwrap.wrap(title, max(20, w // 9)) or [""]
+    top = np.full((12 + 20 * len(lines), w, 3), 25, np.uint8)
+    for k, line in enumerate(lines):
+        cv2.putText(top, line, (8, 22 + 20 * k), font, 0.55, (255, 255, 255), 1, aa)
+    per_row = max(1, w // 170)
+    rows = (len(PLOT_LEGEND) + per_row - 1) // per_row
+    bottom = np.full((10 + 22 * rows, w, 3), 25, np.uint8)
+    for k, (name, colour) in enumerate(PLOT_LEGEND):
+        x, y = 10 + 170 * (k % per_row), 20 + 22 * (k // per_row)
+        cv2.circle(bottom, (x + 6, y - 5), 6, colour, -1, aa)
+        cv2.putText(bottom, name, (x + 18, y), font, 0.45, (235, 235, 235), 1, aa)
+    body = np.full((img.shape[0], w, 3), 25, np.uint8)
+    body[:, :img.shape[1]] = img
+    return np.concatenate([top, body, bottom], axis=0)
+
+
+def report_data_root(report: dict, data: str | None) -> str | None:
+    """The data root to draw on: --data, else the report's. `hett-uav eval` on the built-in city records
+    a label ("built-in synthetic city (...)"), not a path: that means the built-in city (None)."""
+    if data:
+        return data
+    meta = report.get("meta", {})
+    recorded = meta.get("data_root")
+    if recorded is None or meta.get("builtin_city") or str(recorded).startswith("built-in synthetic city"):
+        return None
+    if not Path(recorded).exists():
+        raise HettError(f"the report's data root {recorded} does not exist here; pass --data ROOT")
+    return str(recorded)
 
 
 def run(args) -> int:
@@ -99,8 +141,7 @@ def run(args) -> int:
 
     report = load_report(args.report)
     ep = pick_episode(report, args.episode, args.index)
-    root = args.data or report.get("meta", {}).get("data_root")
-    raster = load_map(ensure_data(root), ep["map_name"])
+    raster = load_map(ensure_data(report_data_root(report, args.data)), ep["map_name"])
     img = draw_episode(raster, ep, f"{report['agent']} {report['split']} {ep['episode_id']}  NE {ep['ne_m']:.1f} m")
     ok, png = cv2.imencode(".png", cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
     if not ok:

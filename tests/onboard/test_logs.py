@@ -88,3 +88,29 @@ def test_tlog_is_stamped_in_vehicle_time(tmp_path):
         stamps.append(m._timestamp)
     log.close()
     assert len(stamps) == 3 and stamps[2] - stamps[0] == pytest.approx(20.0, abs=0.01)
+
+
+def test_flight_png_has_scale_bar_north_arrow_landmark_outline_and_legend_beside_the_map(tmp_path):
+    import cv2
+    import numpy as np
+
+    from hett_uav.citynav.mapinfo import MapBounds
+    from hett_uav.citynav.raster import write_rgb_png
+    from hett_uav.onboard.logs import FLIGHT_MARKS, draw_flight_png, nice_scale_m
+
+    write_rgb_png(tmp_path / "m.png", np.full((400, 400, 3), 120, np.uint8))
+    bounds = MapBounds("m", 0.0, 0.0, 200.0, 200.0, 400, 400, 0.0)
+    outline = [[40.0, 40.0], [80.0, 40.0], [80.0, 80.0], [40.0, 80.0]]
+    decisions = [{"stage": "coarse", "goal_xy_map": [150.0, 150.0], "target_xy_map": [120.0, 120.0, 50.0]}]
+    draw_flight_png(tmp_path / "f.png", tmp_path / "m.png", bounds, [(100.0, 100.0), (120.0, 120.0)], decisions,
+                    (100.0, 100.0), (150.0, 150.0), title="HETT: to the hall",
+                    landmarks=[("Merton Hall", outline)], caption=["ended: arrived"])
+    img = cv2.imread(str(tmp_path / "f.png"))
+    assert img.shape[0] == 400 and img.shape[1] > 400 + 200  # the legend is a panel beside the map
+    blue = np.array(FLIGHT_MARKS["grounded landmark"], np.uint8)
+    assert (img[:, :400] == blue).all(axis=2).sum() > 100  # the landmark's outline on the map
+    assert (img[360:, :60] == 255).all(axis=2).sum() > 20  # the white scale bar at the bottom left
+    assert (img[:80, 340:400] == 255).all(axis=2).sum() > 20  # the white north arrow at the top right
+    red = np.array(FLIGHT_MARKS["target, 20 m radius"], np.uint8)
+    assert (img[:, 400:] == red).all(axis=2).sum() > 10  # the target's legend entry, in the panel
+    assert nice_scale_m(200.0) == 20.0 and nice_scale_m(400.0) == 50.0 and nice_scale_m(1000.0) == 200.0

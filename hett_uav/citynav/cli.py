@@ -249,6 +249,24 @@ def depth_colour(depth_m, size: int):
     return img
 
 
+def depth_colour_bar(depth_m, width: int, height: int = 46):
+    """The key of `depth_colour`: the colour ramp from the nearest to the farthest depth, in metres."""
+    import cv2
+    import numpy as np
+
+    valid = depth_m > 0
+    lo, hi = (float(depth_m[valid].min()), float(depth_m[valid].max())) if valid.any() else (0.0, 1.0)
+    ramp = np.linspace(255, 0, width).astype(np.uint8)[None, :].repeat(14, axis=0)
+    bar = np.full((height, width, 3), 255, np.uint8)
+    bar[4:18] = cv2.applyColorMap(ramp, cv2.COLORMAP_VIRIDIS)[..., ::-1]
+    font, aa = cv2.FONT_HERSHEY_SIMPLEX, cv2.LINE_AA
+    cv2.putText(bar, f"{lo:.0f} m (near)", (2, 36), font, 0.42, (0, 0, 0), 1, aa)
+    far = f"(far) {hi:.0f} m"
+    (tw, _), _ = cv2.getTextSize(far, font, 0.42, 1)
+    cv2.putText(bar, far, (width - tw - 2, 36), font, 0.42, (0, 0, 0), 1, aa)
+    return bar
+
+
 def _render(args) -> int:
     import numpy as np
 
@@ -267,7 +285,11 @@ def _render(args) -> int:
         raise HettError(f"--pose z = {z:.1f} m is not above the ground level {raster.ground_level_m:.1f} m of {name}")
     obs = Renderer(raster).render(x, y, z, yaw)
     gap = np.full((RGB_SIZE, 8, 3), 255, np.uint8)
-    _write_png(args.out, np.concatenate([obs.rgb, gap, depth_colour(obs.depth_m, RGB_SIZE)], axis=1))
+    views = np.concatenate([obs.rgb, gap, depth_colour(obs.depth_m, RGB_SIZE)], axis=1)
+    bar = depth_colour_bar(obs.depth_m, RGB_SIZE)
+    key = np.full((bar.shape[0], views.shape[1], 3), 255, np.uint8)
+    key[:, RGB_SIZE + 8:] = bar
+    _write_png(args.out, np.concatenate([views, key], axis=0))
     print(f"wrote {args.out} (map {name}, pose {x:.1f},{y:.1f},{z:.1f},{yaw:.3f}; left RGB, right depth)")
     return 0
 
@@ -304,7 +326,9 @@ def _show(args) -> int:
         if obj.contour:
             cx, cy = px(obj.contour).mean(axis=0)
             (tw, th), _ = cv2.getTextSize(obj.name, font, fs, 1)
-            org = (int(cx - tw / 2), int(cy + th / 2))
+            # centred on the landmark, but kept inside the picture (a name at the edge is not cut off)
+            org = (int(min(max(2, cx - tw / 2), img.shape[1] - tw - 2)), int(min(max(th + 2, cy + th / 2),
+                                                                                 img.shape[0] - 4)))
             for colour, thick in (((0, 0, 0), 3), ((255, 255, 255), 1)):
                 cv2.putText(img, obj.name, org, font, fs, colour, thick, cv2.LINE_AA)
 
@@ -327,10 +351,40 @@ def _show(args) -> int:
             cv2.circle(img, tuple(int(v) for v in t), max(2, int(round(20.0 / raster.res_m * scale))), col, 1,
                        cv2.LINE_AA)
             drawn += 1
-    _write_png(args.out, img)
+    _write_png(args.out, np.concatenate([img, _show_legend(img.shape[1], colours[:max(1, drawn)])], axis=0))
     print(f"wrote {args.out} (map {name}: {len(landmarks)} landmarks, {drawn} episodes; "
           f"dot = start, star = target with its 20 m success circle)")
     return 0
+
+
+def _show_legend(width: int, colours: list):
+    """The key of `data show`, as a band under the map: what the outlines, lines and marks are."""
+    import cv2
+    import numpy as np
+
+    font, aa = cv2.FONT_HERSHEY_SIMPLEX, cv2.LINE_AA
+    band = np.full((58, width, 3), 25, np.uint8)
+    cv2.rectangle(band, (10, 10), (28, 24), (255, 230, 0), 2)
+    cv2.putText(band, "landmark (name inside)", (36, 23), font, 0.45, (235, 235, 235), 1, aa)
+    x = 230
+    for k, col in enumerate(colours):
+        cv2.line(band, (x + 14 * k, 17), (x + 14 * k + 10, 17), col, 3)
+    x += 14 * len(colours) + 6
+    cv2.putText(band, "one colour per episode:", (x, 23), font, 0.45, (235, 235, 235), 1, aa)
+    items = [("thick = recorded path", None), ("thin = reference path", None), ("dot = start", "dot"),
+             ("star + ring = target, 20 m", "star")]
+    x, y = 10, 48
+    for text, mark in items:
+        if mark == "dot":
+            cv2.circle(band, (x + 5, y - 5), 5, colours[0], -1, aa)
+            x += 14
+        elif mark == "star":
+            cv2.drawMarker(band, (x + 6, y - 5), colours[0], cv2.MARKER_STAR, 12, 2, aa)
+            x += 16
+        cv2.putText(band, text, (x, y), font, 0.45, (235, 235, 235), 1, aa)
+        (tw, _), _ = cv2.getTextSize(text, font, 0.45, 1)
+        x += tw + 22
+    return band
 
 
 def _audit(args) -> int:

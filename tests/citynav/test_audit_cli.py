@@ -53,10 +53,15 @@ def test_cli_info_render_show_audit(tiny_root, tmp_path, capsys):
     assert main(["data", "render", str(tiny_root), "--map", MAP_A, "--pose", "1040,2040,60,0.5",
                  "--out", str(view)]) == 0
     img = cv2.imread(str(view))
-    assert img.shape == (224, 224 * 2 + 8, 3)
+    assert img.shape == (224 + 46, 224 * 2 + 8, 3)  # RGB | depth, and the depth colour bar under the depth
+    bar = img[224 + 4:224 + 18, 232:]
+    assert (bar[:, 0, 1].astype(int) > bar[:, -1, 1].astype(int) + 100).all()  # near yellow .. far purple
+    assert (img[224:, :224] == 255).all()  # no bar under the RGB view
     shown = tmp_path / "map.png"
     assert main(["data", "show", str(tiny_root), "--map", MAP_A, "--out", str(shown), "--max-px", "400"]) == 0
-    assert cv2.imread(str(shown)).shape == (400, 400, 3)
+    legend = cv2.imread(str(shown))
+    assert legend.shape == (400 + 58, 400, 3)  # the map and its legend band
+    assert ((legend[400:] == (0, 230, 255)).all(axis=2)).any()  # the landmark outline's key (BGR)
     rep = tmp_path / "audit.json"
     assert main(["data", "audit", str(tiny_root), "--json", str(rep)]) == 0
     doc = json.loads(rep.read_text())

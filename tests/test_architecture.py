@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import functools
 import importlib.util
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parent.parent
 
 
+@functools.lru_cache(maxsize=1)
 def _gen():
     spec = importlib.util.spec_from_file_location("gen_architecture", REPO / "scripts" / "gen_architecture.py")
     mod = importlib.util.module_from_spec(spec)
@@ -25,7 +27,6 @@ def test_generated_module_map_matches_the_code():
 #: Circles being broken by issue 14's policy half (h14p); this list only shrinks, and goes when empty.
 KNOWN_CIRCLES = [
     ["hett_uav.citynav.cache", "hett_uav.citynav.synth", "hett_uav.citynav.synth.build"],
-    ["hett_uav.policy.checkpoint", "hett_uav.policy.policy"],
 ]
 
 

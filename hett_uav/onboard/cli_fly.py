@@ -13,6 +13,7 @@ input, no landmark, real vehicle). The summary line and summary.json name the en
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import sys
@@ -60,6 +61,12 @@ def _positive(text: str) -> float:
     return v
 
 
+def _speedup(text: str) -> float:
+    if text.strip().lower() in ("max", "inf"):
+        return math.inf
+    return _positive(text)
+
+
 class _RefuseKeyOnCommandLine(argparse.Action):
     """`--signing-key VALUE` is refused without echoing VALUE: a key on the command line is visible to every
     user in `ps` and lands in shell history. (Without this, argparse would take it as an abbreviation of
@@ -87,9 +94,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--threads", type=int, default=1, metavar="N",
                         help="CPU threads for the policy (default 1: the other cores stay with the setpoint stream "
                              "and the simulator, whose offboard-loss timeout is K times shorter at speedup K)")
-    parser.add_argument("--speedup", type=_positive, default=None,
-                        help="sim seconds per wall second: passed to the simulator fly starts (default 5), and "
-                             "with --connect the rate the vehicle runs at (default 1)")
+    parser.add_argument("--speedup", type=_speedup, default=None,
+                        help="sim seconds per wall second of the simulator fly starts (default 5; 'max' = as fast "
+                             "as the CPU allows); with --connect, the rate of a vehicle that does not announce its "
+                             "own (SIM_SPEEDUP; default 1)")
+    parser.add_argument("--lockstep", action=argparse.BooleanOptionalAction, default=None,
+                        help="hold the vehicle's clock while the agent decides, so the flight is the same at any "
+                             "speedup (default: on for the simulator fly starts, off with --connect, where it "
+                             "needs --camera of a vehicle started with --lockstep)")
     parser.add_argument("--connect", default=None, metavar="URL",
                         help="MAVLink URL of a running vehicle, e.g. udpin:127.0.0.1:14540")
     parser.add_argument("--camera", default=None, metavar="URL",
@@ -222,9 +234,8 @@ def load_policy(args):
 
     path = args.checkpoint
     if path is None:
-        finder = getattr(ck, "default_checkpoint_path", None)
-        path = finder() if finder is not None else None
-        if path is None or not Path(path).exists():
+        path = ck.default_checkpoint_path()
+        if path is None:
             raise HettError("no shipped HETT checkpoint is installed; pass --checkpoint PATH "
                             "(or --policy scripted to test the flight loop without HETT)")
     if not Path(path).exists():
@@ -250,7 +261,7 @@ def parse_camera_url(url: str) -> tuple[str, int]:
     return m.group(1), int(m.group(2))
 
 
-def summarise(plan: FlightPlan, result, policy_label: str, logs, speedup: float) -> dict:
+def summarise(plan: FlightPlan, result, policy_label: str, logs, speedup: float, lockstep: bool = False) -> dict:
     """The flight's summary.json: why it ended (the outcomes table), where, and how far from the goal."""
     from hett_uav.onboard.outcomes import END_REASONS
 
@@ -264,7 +275,8 @@ def summarise(plan: FlightPlan, result, policy_label: str, logs, speedup: float)
         "goal_xy_map": getattr(result, "goal_xy_map", None),
         "goal_distance_m": _round(getattr(result, "goal_distance_m", None)),
         "sim_time_s": round(result.sim_time_s, 2) if math.isfinite(result.sim_time_s) else None,
-        "wall_time_s": round(result.wall_time_s, 2), "speedup": speedup, "holds": result.holds,
+        "wall_time_s": round(result.wall_time_s, 2), "speedup": "max" if math.isinf(speedup) else speedup,
+        "lockstep": lockstep, "holds": result.holds,
         "vehicle": result.vehicle_class, "log_dir": str(logs.dir) if logs else None,
     }
     if plan.target_xy is not None and result.final_xy_map is not None:
@@ -351,42 +363,57 @@ def run(args) -> int:
     say(f"map {plan.map_name}; instruction: {plan.instruction!r}")
     say("landmarks: " + "; ".join(f"{lm.name} (id {lm.object_id}, {lm.how})" for lm in plan.landmarks))
     say(f"policy: {policy_label}")
-    speedup = args.speedup or (1.0 if args.connect else 5.0)
-    logs = open_flight_logs(args, speedup)
+    from hett_uav.onboard.simproc import SimLaunch, SimProcess, SimProcessError
+
+    # the simulator fly starts, as one launch description; its speedup reaches the link from the vehicle
+    use_lockstep = args.lockstep if args.lockstep is not None else not args.connect
+    launch = None if args.connect else dataclasses.replace(
+        SimLaunch.from_fly_args(args), data_root=plan.root, map_name=plan.map_name, start=plan.start,
+        lockstep=use_lockstep, hold_at_boot=use_lockstep)
+    speedup = launch.speedup if launch is not None else (args.speedup or 1.0)
+    # lockstep or unpaced: the agent reads sim time off the vehicle's own clock (link.py)
+    vehicle_clock = use_lockstep or math.isinf(speedup)
+    logs = open_flight_logs(args, math.inf if vehicle_clock else speedup)
     logs.decisions.record("event", text="plan", map=plan.map_name, instruction=plan.instruction,
                           policy=policy_label, landmarks=[lm.name for lm in plan.landmarks])
     from hett_uav.onboard.camera import CameraClient
     from hett_uav.onboard.link import MavlinkVehicle
-    from hett_uav.onboard.simproc import SimProcess, SimProcessError
+    from hett_uav.onboard.lockstep import LockstepClient
     from hett_uav.onboard.status import StatusPrinter
 
-    sim = vehicle = camera = agent = None
+    sim = vehicle = camera = agent = lockstep = None
     try:
         if args.connect:
-            vehicle = MavlinkVehicle(args.connect, speedup=speedup, signing_key=key, on_message=logs.tlog.on_message)
-            camera = CameraClient(*parse_camera_url(args.camera))
+            # the speedup of a vehicle that does not announce one (SIM_SPEEDUP): --speedup, else 1
+            vehicle = MavlinkVehicle(args.connect, speedup=speedup, signing_key=key, on_message=logs.tlog.on_message,
+                                     vehicle_clock=vehicle_clock)
+            camera_at = parse_camera_url(args.camera)
             where = args.connect
         else:
-            vehicle = MavlinkVehicle("udpin:127.0.0.1:0", speedup=speedup, signing_key=key,
-                                     on_message=logs.tlog.on_message)
+            vehicle = MavlinkVehicle("udpin:127.0.0.1:0", signing_key=key, on_message=logs.tlog.on_message,
+                                     vehicle_clock=vehicle_clock)
             say("starting the simulator" + (f" (ground stations: udp 127.0.0.1:{args.gcs_port})"
                                             if args.gcs_port else " (no ground-station port; --gcs-port to add one)"))
-            sim = SimProcess(plan.root, plan.map_name, vehicle.local_port, gcs_port=args.gcs_port,
-                             start=plan.start, speedup=speedup, seed=args.seed, log_path=logs.dir / "sim.log")
+            sim = SimProcess(dataclasses.replace(launch, api_port=vehicle.local_port), log_path=logs.dir / "sim.log")
             for line in sim.lines:
                 if not line.startswith("to fly it:"):  # the paste line is for a standalone sim
                     say(f"sim: {line}")
             if sim.camera is None:
                 raise HettError("the simulator printed no camera endpoint")
-            camera = CameraClient(*sim.camera)
+            camera_at = sim.camera
             where = f"udpin:127.0.0.1:{vehicle.local_port} (the simulator fly started)"
+        camera = CameraClient(*camera_at)
+        if use_lockstep:
+            lockstep = LockstepClient(*camera_at)
         geo = MapGeo(plan.anchor)
         limits = SafetyLimits.for_map(plan.bounds, plan.ground_level_m)
         cfg = AgentConfig(on_arrival=args.on_arrival, allow_real_vehicle=args.allow_real_vehicle,
                           setpoint_rate_hz=args.setpoint_rate, setpoint_frame=args.setpoint_frame,
                           policy_name=policy_name, on_link_loss=args.on_link_loss,
+                          require_announced_speedup=launch is not None,
                           stale_give_up_s=args.link_loss_s, ready_timeout_wall_s=args.connect_timeout_s)
-        agent = Agent(vehicle, camera, policy, geo, limits, plan.ground_level_m, logs, cfg, print_fn=say)
+        agent = Agent(vehicle, camera, policy, geo, limits, plan.ground_level_m, logs, cfg, print_fn=say,
+                      lockstep=lockstep)
         nav_frame = NavFrame(plan.bounds.x_min, plan.bounds.y_max, plan.ground_level_m)
         say(f"waiting for heartbeat on {where} (up to {cfg.ready_timeout_wall_s:g} s)")
         with StatusPrinter(agent, out=sys.stderr):
@@ -401,13 +428,13 @@ def run(args) -> int:
                 logs.discard(also=("sim.log",))
         raise
     finally:
-        for thing in (camera, vehicle):
+        for thing in (lockstep, camera, vehicle):
             if thing is not None:
                 thing.close()
         if sim is not None:
             sim.close()
         logs.close()
-    summary = summarise(plan, result, policy_label, logs, speedup)
+    summary = summarise(plan, result, policy_label, logs, vehicle.speedup, lockstep is not None)
     logs.write_summary(summary)
     if not args.no_png:
         from hett_uav.citynav.layout import DataRoot

@@ -76,6 +76,7 @@ class SimLaunch:
     gcs_port: int = 0  # UDP port ground-station telemetry goes to (0: none)
     api_port: int = 0  # UDP port the agent listens on (fly sets it once its link is open)
     lockstep: bool = True  # the agent may hold the vehicle's clock (camera endpoint, run-until)
+    hold_at_boot: bool = False  # with lockstep: stand still at t=0 until the agent's first request
     params: tuple[tuple[str, float], ...] = ()  # vehicle parameters at boot
 
     def sim_argv(self) -> list[str]:
@@ -86,7 +87,7 @@ class SimLaunch:
                 "--api-port", str(self.api_port), "--gcs-port", str(self.gcs_port), "--camera-port", "0",
                 "--seed", str(self.seed)]
         if self.lockstep:
-            argv.append("--lockstep")
+            argv += ["--lockstep"] + (["--lockstep-hold-at-boot"] if self.hold_at_boot else [])
         if self.start is not None:
             argv += ["--start", ",".join(repr(float(v)) for v in self.start)]
         for name, value in self.params:

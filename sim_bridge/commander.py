@@ -411,9 +411,7 @@ class Commander:
             self._landed_since = self.now_s
             if self._took_off:
                 self.say(SEV_INFO, "Landing detected")
-                if self.mode == Mode.MISSION and self._current_item() is not None and \
-                        self._current_item().command == M.MAV_CMD_NAV_LAND:
-                    self._item_reached()
+                self.unit.on_landed(self)
         t_land, t_pre = self.params["COM_DISARM_LAND"], self.params["COM_DISARM_PRFLT"]
         if self._took_off and t_land >= 0 and self.now_s - self._landed_since >= t_land:
             self.disarm(reason="auto disarm on land")

@@ -125,6 +125,9 @@ class FlightMode:
         """Whether a disarm drops the vehicle back to Hold (the mode has finished its job)."""
         return False
 
+    def on_landed(self, c: Commander) -> None:
+        """The vehicle touched down after a flight (before the auto-disarm)."""
+
 
 class Hold(FlightMode):
     mode = Mode.HOLD
@@ -263,6 +266,11 @@ class Mission(FlightMode):
 
     def hold_after_disarm(self, c):
         return c.mission_complete
+
+    def on_landed(self, c):
+        it = c._current_item()
+        if it is not None and it.command == M.MAV_CMD_NAV_LAND:
+            c._item_reached()
 
     @staticmethod
     def _item_xyz(c: Commander, it: M.MissionItem) -> tuple[float, float, float]:

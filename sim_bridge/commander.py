@@ -34,6 +34,8 @@ SEV_EMERGENCY, SEV_CRITICAL, SEV_WARNING, SEV_NOTICE, SEV_INFO = 0, 2, 4, 5, 6
 FORCE_MAGIC = 21196
 GPS_VALID_AFTER_S = 1.0
 MAX_ALT_M = 1.0e5
+#: what PX4's navigator says when these modes start
+ENTRY_TEXTS = {Mode.LAND: "Landing at current position", Mode.RTL: "Returning to launch"}
 
 
 def _on_globe(lat_deg: float, lon_deg: float) -> bool:
@@ -63,6 +65,7 @@ class Commander:
         self.home_version = 0
         self.armed = False
         self.mode = Mode.HOLD
+        self._user_mode = Mode.HOLD  # the mode a client chose; a failsafe overrides it until disarm
         self.now_s = 0.0
         self.mission = M.MissionStore()
         self.events: list[tuple[int, str]] = []
@@ -177,7 +180,7 @@ class Commander:
         why = None if force else self.prearm_problem()
         if why:
             self.say(SEV_CRITICAL, f"Preflight Fail: {why}")
-            return MAV_RESULT_DENIED, why
+            return MAV_RESULT_TEMPORARILY_REJECTED, why  # as PX4's commander answers a failed arm
         self.armed = True
         self._armed_at = self.now_s
         self._took_off = not self.landed
@@ -196,8 +199,11 @@ class Commander:
         self.armed = False
         self._offboard_sp = None
         self._mission_speed = None
+        ended_failsafe = self.failsafe_active
         self.failsafe_active = False
         self.say(SEV_INFO, f"Disarmed by {reason}")
+        if ended_failsafe and self._user_mode != self.mode:
+            self._enter(self._user_mode)  # PX4: with the failsafe over, the mode the user chose is back
         if self.unit.hold_after_disarm(self):
             self._enter(Mode.HOLD)
         return MAV_RESULT_ACCEPTED, ""
@@ -209,16 +215,20 @@ class Commander:
 
     # ---------------------------------------------------------------- modes
     def set_mode(self, mode: Mode, reason: str = "") -> tuple[int, str]:
-        """Switch mode if the vehicle can fly it now (a client's mode change ends a failsafe)."""
+        """Switch mode if the vehicle can fly it now (a client's mode change ends a failsafe).
+
+        Disarmed, every mode is accepted, as PX4 keeps it as the user's intention; arming checks it.
+        """
         unit = MODE_UNITS[mode]
         if mode == self.mode and unit.reselect != "enter":
             if unit.reselect == "reenter":
                 self._enter(mode)
             return MAV_RESULT_ACCEPTED, ""
-        why = unit.entry_problem(self)
+        why = unit.entry_problem(self) if self.armed else None
         if why:
             return MAV_RESULT_DENIED, why
         self._enter(mode)
+        self._user_mode = mode
         self.failsafe_active = False
         return MAV_RESULT_ACCEPTED, ""
 
@@ -226,7 +236,11 @@ class Commander:
         self.mode = mode
         self._phase = ""
         self._hold_until = None
+        if not self.failsafe_active:
+            self._user_mode = mode
         MODE_UNITS[mode].enter(self, nav)
+        if mode in ENTRY_TEXTS:
+            self.say(SEV_INFO, ENTRY_TEXTS[mode])
 
     # ---------------------------------------------------------------- commands
     def command(self, cmd: int, p: list[float], frame: int = 0, is_int: bool = False,
@@ -245,12 +259,10 @@ class Commander:
             return self.set_mode(mode)
         if cmd == 22:  # NAV_TAKEOFF
             return self._cmd_takeoff(p, is_int, x_int, y_int)
-        if cmd == 21:  # NAV_LAND
-            if self.landed:
-                return MAV_RESULT_DENIED, "already landed" if self.armed else "not armed"
+        if cmd == 21:  # NAV_LAND (PX4 accepts it on the ground too: the mode changes)
             return self.set_mode(Mode.LAND)
         if cmd == 20:  # NAV_RETURN_TO_LAUNCH
-            if not self.armed or self.landed:
+            if self.armed and self.landed:
                 return MAV_RESULT_DENIED, "not flying"
             return self.set_mode(Mode.RTL)
         if cmd == 192:  # DO_REPOSITION
@@ -273,6 +285,7 @@ class Commander:
             return MAV_RESULT_DENIED, "unknown speed type"
         if cmd == 300:  # MISSION_START
             if not self.mission.items:
+                self.say(SEV_CRITICAL, "Mission start denied: no valid mission")
                 return MAV_RESULT_DENIED, "no mission"
             first = _as_int(p[0])
             if 0 < first < len(self.mission.items):
@@ -424,6 +437,8 @@ class Commander:
 
     def _failsafe(self, action: str, why: str) -> None:
         self.say(SEV_CRITICAL, f"Failsafe: {why}, {action}")
+        if not self.failsafe_active:
+            self._user_mode = self.mode
         self.failsafe_active = True
         if action == "Land":
             self._enter(Mode.LAND)

@@ -1,8 +1,10 @@
 """Missions: the stored plan, the MAVLink mission protocol (upload/download/clear) and its items.
 
 The protocol follows the MAVLink mission microservice as MAVSDK, QGroundControl and MAVProxy use it:
-MISSION_COUNT, then MISSION_REQUEST_INT for every item, MISSION_ACK at the end; MISSION_ITEM (float
-lat/lon) is accepted as well as MISSION_ITEM_INT. Only mission type 0 holds items; fence and rally
+MISSION_COUNT, then a request for every item, MISSION_ACK at the end. As PX4, a link is asked with
+MISSION_REQUEST until its client has sent a MISSION_ITEM_INT / MISSION_REQUEST_INT, then with
+MISSION_REQUEST_INT (a client that ACKs a request kind as UNSUPPORTED is asked in the other, as
+MAVSDK needs); MISSION_ITEM (float lat/lon) is accepted as well as MISSION_ITEM_INT. Only mission type 0 holds items; fence and rally
 plans read back as empty and their uploads are refused. Retransmissions of a lost item request are
 timed on the wall clock (they concern the link, not the vehicle: a client's own timeouts are wall time).
 """
@@ -123,6 +125,9 @@ class MissionStore:
         self.replace([])
 
 
+_INT_KINDS = {"MISSION_ITEM_INT": True, "MISSION_REQUEST_INT": True, "MISSION_ITEM": False, "MISSION_REQUEST": False}
+
+
 class _Upload:
     def __init__(self, link, sysid: int, compid: int, count: int, mission_type: int):
         self.link, self.sysid, self.compid = link, sysid, compid
@@ -153,10 +158,12 @@ class MissionProtocol:
             "MISSION_REQUEST_INT": self._request,
             "MISSION_REQUEST": self._request,
             "MISSION_CLEAR_ALL": self._clear,
-            "MISSION_ACK": lambda m, l: None,
+            "MISSION_ACK": self._client_ack,
         }.get(kind)
         if handler is None:
             return False
+        if kind in _INT_KINDS:  # PX4: a link speaks MISSION_*_INT once its client has used it
+            link.mission_int_mode = _INT_KINDS[kind]
         handler(msg, link)
         return True
 
@@ -178,7 +185,9 @@ class MissionProtocol:
 
     def _send_request(self, up: _Upload):
         up.last_request_wall = time.monotonic()
-        up.link.send(up.link.mav.mission_request_int_encode(up.sysid, up.compid, len(up.items), up.mission_type))
+        encode = up.link.mav.mission_request_int_encode if getattr(up.link, "mission_int_mode", False) \
+            else up.link.mav.mission_request_encode
+        up.link.send(encode(up.sysid, up.compid, len(up.items), up.mission_type))
 
     def _count(self, msg, link):
         mission_type = getattr(msg, "mission_type", 0)
@@ -234,6 +243,13 @@ class MissionProtocol:
         self.store.replace(up.items)
         self._on_changed()
         self._ack(link, up.sysid, up.compid, MAV_MISSION_ACCEPTED, up.mission_type)
+
+    def _client_ack(self, msg, link):
+        """A client that cannot read this request kind ACKs UNSUPPORTED: ask again in the other (PX4)."""
+        up = self._upload
+        if up is not None and link is up.link and msg.type == MAV_MISSION_UNSUPPORTED:
+            link.mission_int_mode = not getattr(link, "mission_int_mode", False)
+            self._send_request(up)
 
     def _request_list(self, msg, link):
         mission_type = getattr(msg, "mission_type", 0)

@@ -25,6 +25,7 @@ SEV_CRITICAL, SEV_INFO = 2, 6
 TAKEOFF_ALT_ACCEPT_M = 0.5
 ALT_ACCEPT_M = 0.8
 LAND_ALT_SLOW_M = 10.0
+MANUAL_TIMEOUT_S = 0.5  # sticks older than this count as centred (and as absent for arming)
 MAV_MODE_FLAG_AUTO_ENABLED, MAV_MODE_FLAG_GUIDED_ENABLED = 4, 8
 
 
@@ -361,6 +362,10 @@ class Position(FlightMode):
     mode = Mode.POSITION
     guided = True
 
+    def arm_problem(self, c):
+        """PX4 arms in Position only with stick input (MANUAL_CONTROL) present."""
+        return None if c.now_s - c._manual_last <= MANUAL_TIMEOUT_S else "no manual control input"
+
     def enter(self, c, nav):
         ex, ey, ez = c.estimated_xyz()
         c._nav = NavTarget(ex, ey, ez, c.state.yaw_rad)
@@ -369,7 +374,7 @@ class Position(FlightMode):
     def setpoint(self, c):
         nav = c._nav
         x, y, z, r = c._manual
-        if c.now_s - c._manual_last > 0.5:
+        if c.now_s - c._manual_last > MANUAL_TIMEOUT_S:
             x, y, z, r = 0.0, 0.0, 0.5, 0.0
         ex, ey, ez = c.estimated_xyz()
         if abs(x) < 0.05 and abs(y) < 0.05 and abs(z - 0.5) < 0.05 and abs(r) < 0.05:

@@ -28,7 +28,9 @@ def test_agent_killed_vehicle_fails_safe_and_logs_survive(rig, obl_action):
     v_max, a_max = defaults["MPC_XY_VEL_MAX"], defaults["MPC_ACC_HOR"]
     drift_m = v_max * (want_s + 0.5) + v_max ** 2 / (2 * a_max)
     assert "offboard signal lost" in r["failsafe_text"]
-    assert "OFFBOARD" not in r["modes_after"]
+    # the failsafe leaves Offboard; once it ends by a disarm (after landing), PX4 and sim_bridge give
+    # back the mode the user had chosen, so Offboard may come back last, with the vehicle on the ground
+    assert r["modes_after"] and r["modes_after"][0] != "OFFBOARD" and "OFFBOARD" not in r["modes_after"][:-1]
     if obl_action == 5:  # holds where it was: stopped, near the kill point, at altitude
         after = r["samples_after"]
         assert r["max_from_kill_m"] < drift_m, (r["max_from_kill_m"], drift_m)

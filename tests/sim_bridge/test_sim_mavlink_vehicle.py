@@ -13,7 +13,7 @@ pytestmark = pytest.mark.mavlink
 
 HOLD, TAKEOFF, LAND, MISSION, RTL, OFFBOARD, POSITION = (50593792, 33816576, 100925440, 67371008, 84148224,
                                                          393216, 196608)
-ACCEPTED, DENIED, UNSUPPORTED = 0, 2, 3
+ACCEPTED, TEMPORARILY_REJECTED, DENIED, UNSUPPORTED = 0, 1, 2, 3
 
 
 def _fly_up(g, alt_m: float | None = None):
@@ -89,11 +89,11 @@ def test_set_message_interval_changes_rate_in_sim_time(make_vehicle):
 
 
 def test_prearm_refuses_before_position_is_valid(world):
-    from sim_bridge.commander import MAV_RESULT_DENIED, Commander
+    from sim_bridge.commander import MAV_RESULT_TEMPORARILY_REJECTED, Commander
     from sim_bridge.params import ParamStore
 
     c = Commander(world, ParamStore(), 0.0, 0.0, 0.0)
-    assert c.arm()[0] == MAV_RESULT_DENIED
+    assert c.arm()[0] == MAV_RESULT_TEMPORARILY_REJECTED  # PX4's answer to a failed pre-arm check
     assert any("Preflight Fail" in t for _, t in c.events)
     c.step(2.0, 0.02)
     assert c.arm()[0] == 0 and c.armed
@@ -130,8 +130,9 @@ def test_offboard_loss_needs_sim_and_wall_time_without_setpoints(world):
 
 def test_offboard_entry_needs_one_setpoint_fresher_than_com_of_loss_t(world):
     """PX4's OffboardChecks: one setpoint younger than COM_OF_LOSS_T opens Offboard (MAVSDK's flow:
-    one set_position_ned, then start()); one older than that (in sim and in wall time) does not."""
-    from sim_bridge.commander import MAV_RESULT_DENIED, Commander, Mode
+    one set_position_ned, then start()); one older than that (in sim and in wall time) does not.
+    Disarmed, Offboard is taken as the user's choice and arming checks the signal (PX4 too)."""
+    from sim_bridge.commander import MAV_RESULT_DENIED, MAV_RESULT_TEMPORARILY_REJECTED, Commander, Mode
     from sim_bridge.dynamics import Setpoint
     from sim_bridge.params import ParamStore
 
@@ -139,12 +140,14 @@ def test_offboard_entry_needs_one_setpoint_fresher_than_com_of_loss_t(world):
     params = ParamStore()
     c = Commander(world, params, 0.0, 0.0, 0.0, wall_clock=lambda: wall[0])
     c.step(2.0, 0.02)
-    assert c.set_mode(Mode.OFFBOARD)[0] == MAV_RESULT_DENIED  # never a setpoint
+    assert c.set_mode(Mode.OFFBOARD)[0] == 0 and c.mode == Mode.OFFBOARD
+    assert c.arm()[0] == MAV_RESULT_TEMPORARILY_REJECTED  # never a setpoint
+    assert c.set_mode(Mode.HOLD)[0] == 0 and c.arm()[0] == 0
+    assert c.set_mode(Mode.OFFBOARD)[0] == MAV_RESULT_DENIED  # armed, never a setpoint
     assert any("Offboard denied" in t for _, t in c.events)
     c.offboard_input(Setpoint(0.0, 0.0, world.ground_level_m + 5.0))
     c.step(2.02, 0.02)
     wall[0] += 0.01
-    assert c.arm()[0] == 0
     assert c.set_mode(Mode.OFFBOARD)[0] == 0 and c.mode == Mode.OFFBOARD
     assert c.set_mode(Mode.HOLD)[0] == 0
     # the one setpoint ages past COM_OF_LOSS_T of sim time and SIM_OF_LOSS_WALL of wall time
@@ -222,7 +225,7 @@ def test_params_list_read_set_and_validation(make_vehicle):
     assert abs(pv.param_value - 3.5) < 1e-6
     g.wait_text("MPC_XY_CRUISE")
     g.conn.mav.param_request_read_send(1, 1, b"RTL_RETURN_ALT", -1)
-    assert g.wait("PARAM_VALUE", lambda m: m.param_id == "RTL_RETURN_ALT").param_value == 60.0
+    assert g.wait("PARAM_VALUE", lambda m: m.param_id == "RTL_RETURN_ALT").param_value == 30.0  # PX4 default
 
 
 def _upload(g, items, mission_type=0):
@@ -244,7 +247,10 @@ def test_mission_upload_download_clear_and_fly(make_vehicle):
     geo, (cx, cy) = v.config.world.geo, v.config.world.centre_xy
     items = [_wp(geo, cx, cy, 6, cmd=22), _wp(geo, cx + 15, cy, 8), (2, 178, 0, 1, 1, 3.0, -1, 0, 0, 0, 0),
              _wp(geo, cx + 15, cy + 15, 8, hold_s=1.0), _wp(geo, cx, cy + 15, 8, cmd=21)]
-    assert g.set_mode(4, 4) == DENIED  # no mission yet
+    # disarmed, PX4 takes Mission without a mission as the user's choice; arming then refuses
+    assert g.set_mode(4, 4) == ACCEPTED
+    assert g.command(400, 1) == TEMPORARILY_REJECTED
+    assert g.set_mode(4, 3) == ACCEPTED
     assert _upload(g, items) == 0
     # download
     g.conn.mav.mission_request_list_send(1, 1, 0)

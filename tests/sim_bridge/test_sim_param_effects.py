@@ -139,7 +139,7 @@ def test_map_fence_refuses_arming_outside_and_start_outside_map(world):
     v.commander.disarm()
     v.params.set("GF_MAX_VER_DIST", 0.0)
     v.commander.state.x_m = world.x_max + 0.5  # pushed just outside (no margin)
-    assert v.commander.arm()[0] == 2
+    assert v.commander.arm()[0] == 1  # TEMPORARILY_REJECTED, as PX4
     assert any("geofence" in t for _, t in v.commander.events)
 
 

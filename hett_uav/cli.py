@@ -13,6 +13,7 @@ from pathlib import Path
 COMMANDS: dict[str, tuple[str, str]] = {
     "data": ("hett_uav.citynav.cli", "CityNav data: synth, info, render, show, audit"),
     "sim": ("sim_bridge.cli", "run the software vehicle (MAVLink autopilot + CityNav camera)"),
+    "camera": ("sim_bridge.cli_camera", "CityNav camera riding an external autopilot (PX4 SITL): --follow URL"),
     "train": ("hett_uav.policy.cli_train", "train HETT (DAgger) or a baseline"),
     "pretrain-visual": ("hett_uav.policy.cli_pretrain", "pretrain the CPU Darknet on training-map views (colour layout)"),
     "eval": ("hett_uav.policy.cli_eval", "evaluate an agent on a split"),

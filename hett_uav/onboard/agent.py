@@ -200,12 +200,22 @@ class Agent:
             time.sleep(poll_wall_s)
 
     def preflight(self) -> Telemetry:
-        t = self.vehicle.wait_ready(self.cfg.ready_timeout_wall_s)
+        t = self.vehicle.wait_ready(self.cfg.ready_timeout_wall_s, require_prearm=False)
         self.vehicle_class = check_simulator(self.vehicle, self.cfg.allow_real_vehicle)
         self._event(f"vehicle is a {self.vehicle_class}", statustext=False)
         if t.armed:
             raise FlightError("the vehicle is already armed: the agent only starts from the ground, disarmed")
-        return t
+        return self._ready_to_arm(t)
+
+    def _ready_to_arm(self, t: Telemetry) -> Telemetry:
+        """PX4 runs its pre-arm checks for the mode it is in: after a flight that landed it is back in the
+        mode the user last chose (Offboard, for the agent), where it cannot arm without a setpoint stream.
+        A vehicle failing its checks in any mode but Hold is switched to Hold; then the full readiness."""
+        if t.prearm_ok is False and t.custom_mode != PX4_HOLD:
+            self._event(f"vehicle fails its pre-arm checks in {mode_name(t.custom_mode)}: switching to HOLD",
+                        statustext=False)
+            self.vehicle.set_mode(PX4_HOLD)
+        return self.vehicle.wait_ready(self.cfg.ready_timeout_wall_s)
 
     def takeoff(self, t: Telemetry) -> Telemetry:
         x, y, z, yaw = self.pose_of(t)

@@ -45,7 +45,8 @@ POSITION_YAW_TYPE_MASK = 2552
 #: Parameters only simulators have: ours, PX4 SITL's and ArduPilot SITL's.
 SIMULATOR_PARAMS = ("SIM_GF_MAP", "SIM_BAT_DRAIN", "SIM_SPEEDUP")
 #: The streams the agent flies on and the rates it asks for (Hz of the vehicle's time).
-AGENT_STREAMS_HZ = {"GLOBAL_POSITION_INT": 50.0, "ATTITUDE": 50.0, "LOCAL_POSITION_NED": 30.0,
+#: 20 Hz is 25 cm at 5 m/s; more only costs the receive thread (K times more per wall second at speedup K).
+AGENT_STREAMS_HZ = {"GLOBAL_POSITION_INT": 20.0, "ATTITUDE": 20.0, "LOCAL_POSITION_NED": 10.0,
                     "SYS_STATUS": 2.0, "EXTENDED_SYS_STATE": 5.0, "HOME_POSITION": 1.0}
 #: How long to wait for GPS_GLOBAL_ORIGIN before taking the origin from HOME_POSITION's x/y/z.
 ORIGIN_GRACE_WALL_S = 2.0
@@ -170,7 +171,7 @@ class Vehicle(Protocol):
     speedup: float
 
     def telemetry(self) -> Telemetry: ...
-    def wait_ready(self, timeout_s: float) -> Telemetry: ...
+    def wait_ready(self, timeout_s: float, require_prearm: bool = True) -> Telemetry: ...
     def simulator_evidence(self, timeout_s: float) -> str | None: ...
     def set_param(self, name: str, value: float) -> float: ...
     def arm(self) -> None: ...
@@ -386,7 +387,8 @@ class MavlinkVehicle:
                 self.stream_requests[name] = str(exc)
         return dict(self.stream_requests)
 
-    def readiness_problems(self, t: Telemetry, origin_grace_over: bool = True) -> list[str]:
+    def readiness_problems(self, t: Telemetry, origin_grace_over: bool = True,
+                           require_prearm: bool = True) -> list[str]:
         """What keeps the vehicle from being ready to fly, as it reports itself (empty: ready)."""
         with self._lock:
             has_ess = "EXTENDED_SYS_STATE" in self._state
@@ -397,15 +399,16 @@ class MavlinkVehicle:
             (t.has_origin and (t.origin_source == "GPS_GLOBAL_ORIGIN" or origin_grace_over),
              "estimator origin (GPS_GLOBAL_ORIGIN, or HOME_POSITION x/y/z)"),
             (t.sensors_healthy is not False, "healthy sensors (SYS_STATUS)"),
-            (t.prearm_ok is not False, "pre-arm checks passed (SYS_STATUS)"),
+            (t.prearm_ok is not False or not require_prearm, "pre-arm checks passed (SYS_STATUS)"),
             (has_ess, "landed state (EXTENDED_SYS_STATE)"),
         )
         return [what for ok, what in checks if not ok]
 
-    def wait_ready(self, timeout_s: float = 30.0) -> Telemetry:
+    def wait_ready(self, timeout_s: float = 30.0, require_prearm: bool = True) -> Telemetry:
         """Wait (wall seconds) until the vehicle reports itself ready: an autopilot heartbeat, the streams the
         agent needs (requested), a position, home, the estimator origin, healthy sensors, pre-arm checks
-        passed and a landed state. Missing one-shot messages are requested with MAV_CMD_REQUEST_MESSAGE."""
+        passed (PX4 checks them for its current mode: unless `require_prearm`, that one is left to the
+        caller) and a landed state. Missing one-shot messages are requested with MAV_CMD_REQUEST_MESSAGE."""
         deadline = time.monotonic() + timeout_s
         next_request = 0.0
         origin_asked_at = None
@@ -418,7 +421,7 @@ class MavlinkVehicle:
                 self.request_streams()
                 continue
             grace_over = origin_asked_at is not None and now - origin_asked_at > ORIGIN_GRACE_WALL_S
-            missing = self.readiness_problems(t, grace_over)
+            missing = self.readiness_problems(t, grace_over, require_prearm)
             if not missing:
                 return t
             if now > deadline:
@@ -500,10 +503,12 @@ class MavlinkVehicle:
         return None
 
     def simulator_evidence(self, timeout_s: float = 1.0) -> str | None:
-        """Why we believe this is a simulator (a SIM_* parameter it answers for), or None."""
-        for name in SIMULATOR_PARAMS:
-            if self.read_param(name, timeout_s=timeout_s / len(SIMULATOR_PARAMS)) is not None:
-                return f"answers for simulator parameter {name}"
+        """Why we believe this is a simulator (a SIM_* parameter it answers for), or None. Two rounds: an
+        autopilot that has just booted (PX4 SITL under load) may let the first request go unanswered."""
+        for _ in range(2):
+            for name in SIMULATOR_PARAMS:
+                if self.read_param(name, timeout_s=timeout_s / len(SIMULATOR_PARAMS)) is not None:
+                    return f"answers for simulator parameter {name}"
         return None
 
     def arm(self) -> None:
@@ -646,7 +651,7 @@ class FakeVehicle:
             self._advance()
             self._mode = custom_mode
 
-    def wait_ready(self, timeout_s: float = 30.0) -> Telemetry:
+    def wait_ready(self, timeout_s: float = 30.0, require_prearm: bool = True) -> Telemetry:
         return self.telemetry()
 
     def simulator_evidence(self, timeout_s: float = 1.0) -> str | None:

@@ -172,7 +172,7 @@ def test_streams_are_requested_with_set_message_interval(link):
     v, ap = link()
     v.wait_ready(10)
     asked = {int(m.param1): m.param2 for m in _commands(ap, mav.MAV_CMD_SET_MESSAGE_INTERVAL)}
-    assert asked[mav.MAVLINK_MSG_ID_GLOBAL_POSITION_INT] == pytest.approx(20000)  # 50 Hz
+    assert asked[mav.MAVLINK_MSG_ID_GLOBAL_POSITION_INT] == pytest.approx(50000)  # 20 Hz
     assert {mav.MAVLINK_MSG_ID_ATTITUDE, mav.MAVLINK_MSG_ID_HOME_POSITION,
             mav.MAVLINK_MSG_ID_EXTENDED_SYS_STATE} <= set(asked)
     assert v.stream_requests["ATTITUDE"] == "accepted"

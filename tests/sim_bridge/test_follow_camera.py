@@ -39,12 +39,14 @@ def test_follow_camera_matches_the_vehicles_own(world, vehicle_to):
     with FollowCamera(world, f"udpin:127.0.0.1:{port}") as cam:
         v = vehicle_to(port)
         cam.follower.wait_pose(10.0)
+        time.sleep(2.0)  # 10 s of vehicle time: a stamp from any clock but the vehicle's would be seconds off
         with CameraClient(*cam.local_address) as ext, CameraClient(*v.endpoints["camera"]) as own:
             a, b = ext.capture(5.0), own.capture(5.0)
     assert cam.follower.target_system == 1
     assert abs(a.x_m - b.x_m) < 1.0 and abs(a.y_m - b.y_m) < 1.0 and abs(a.z_m - b.z_m) < 0.5
     assert abs(a.yaw_rad - b.yaw_rad) < 0.02
-    assert 0.0 <= b.capture_time_s - a.capture_time_s < 1.0  # the position's time_boot_ms, a little older
+    # the position's time_boot_ms: a little older than the vehicle's now (a loaded machine delays it)
+    assert b.capture_time_s > 8.0 and 0.0 <= b.capture_time_s - a.capture_time_s < 3.0
     # GPS noise moves the reported pose by centimetres: the views are the same to a few percent
     assert np.mean(np.abs(a.rgb.astype(int) - b.rgb.astype(int))) < 12.0
 

@@ -19,7 +19,7 @@ from typing import Any, Callable
 
 from hett_uav.citynav.geo import MapGeo, heading_to_yaw, wrap_pi
 from hett_uav.errors import HettError
-from hett_uav.onboard.link import PX4_HOLD, PX4_OFFBOARD, LinkError, Setpoint, Telemetry, Vehicle, mode_name
+from hett_uav.onboard.link import PX4_HOLD, PX4_OFFBOARD, PX4_TAKEOFF, LinkError, Setpoint, Telemetry, Vehicle, mode_name
 from hett_uav.onboard.logs import FlightLogs
 from hett_uav.onboard.safety import FIXED_AGL_M, SafetyLimits, check_simulator
 from hett_uav.onboard.setpoints import SetpointStreamer
@@ -56,6 +56,8 @@ class AgentConfig:
     max_decisions: int = 60
     track_period_s: float = 0.5
     policy_name: str = "HETT"
+    #: the vehicle must announce its speedup (SIM_SPEEDUP): true for the simulator fly starts itself
+    require_announced_speedup: bool = False
 
     def __post_init__(self):
         if self.on_arrival not in ("hold", "land"):
@@ -201,6 +203,14 @@ class Agent:
 
     def preflight(self) -> Telemetry:
         t = self.vehicle.wait_ready(self.cfg.ready_timeout_wall_s, require_prearm=False)
+        announced = self.vehicle.adopt_announced_speedup()
+        if announced is None and self.cfg.require_announced_speedup:
+            raise FlightError("the simulator announced no speedup (parameter SIM_SPEEDUP): cannot tell "
+                              "its sim time from wall time")
+        if announced is not None:
+            self._event(f"vehicle runs at speedup {announced:g} (SIM_SPEEDUP)", statustext=False)
+            if self.logs is not None:
+                self.logs.tlog.speedup = announced
         self.vehicle_class = check_simulator(self.vehicle, self.cfg.allow_real_vehicle)
         self._event(f"vehicle is a {self.vehicle_class}", statustext=False)
         if t.armed:
@@ -231,8 +241,24 @@ class Agent:
         self.armed_once = True
         self.vehicle.arm()
         self.vehicle.takeoff()
-        return self._wait(lambda s: abs(self.pose_of(s)[2] - target_z) < 1.0, self.cfg.takeoff_timeout_s,
-                          f"the climb to z={target_z:.1f} m")
+        seen_takeoff = False
+
+        def climbed(s: Telemetry) -> bool:
+            nonlocal seen_takeoff
+            seen_takeoff = seen_takeoff or s.custom_mode == PX4_TAKEOFF
+            if seen_takeoff:
+                self._check_not_taken_over(s, "during takeoff")
+            return abs(self.pose_of(s)[2] - target_z) < 1.0
+
+        return self._wait(climbed, self.cfg.takeoff_timeout_s, f"the climb to z={target_z:.1f} m")
+
+    def _check_not_taken_over(self, t: Telemetry, when: str) -> None:
+        """Before Offboard the vehicle flies TAKEOFF, then holds; any other mode, or a disarm, is an
+        operator (or a failsafe) taking over: the agent must not take the vehicle back."""
+        if not t.armed:
+            raise _Takeover(f"vehicle disarmed {when}")
+        if t.custom_mode not in (PX4_TAKEOFF, PX4_HOLD):
+            raise _Takeover(f"vehicle switched to {mode_name(t.custom_mode)} {when}")
 
     def start_offboard(self, t: Telemetry) -> None:
         x, y, z, yaw = self.pose_of(t)
@@ -246,6 +272,7 @@ class Agent:
         deadline = time.monotonic() + 5.0
         while self.streamer.sent < need and time.monotonic() < deadline:
             time.sleep(0.002)
+        self._check_not_taken_over(self.vehicle.telemetry(), "before offboard")
         for attempt in range(3):
             try:
                 self.vehicle.set_mode(PX4_OFFBOARD)
@@ -397,6 +424,8 @@ class Agent:
             outcome = self.navigate(instruction, landmark_polygons, nav_frame)
             if outcome == "arrived" or outcome == "step_limit":
                 self.arrive(outcome)
+        except _Takeover as tk:
+            outcome, self._takeover = "operator_takeover", tk.detail
         except _Lost as lost:
             outcome, detail = lost.outcome, lost.detail
             self._event(f"{outcome}: {detail}"[:120], SEV_WARNING)
@@ -439,6 +468,12 @@ class Agent:
             start_xy_map=(start[0], start[1]), vehicle_class=self.vehicle_class, holds=self._holds,
             goal_xy_map=goal, goal_distance_m=goal_dist)
         return self.result
+
+
+class _Takeover(Exception):
+    def __init__(self, detail: str):
+        super().__init__(detail)
+        self.detail = detail
 
 
 class _Lost(Exception):

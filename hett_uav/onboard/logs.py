@@ -56,7 +56,8 @@ class AppendLog:
 
 class TlogWriter(AppendLog):
     """The link's messages in mavutil's .tlog format, stamped in vehicle time; `on_message(msg, outgoing)`
-    is the link's hook. Between vehicle messages the clock runs at `speedup` sim seconds per wall second."""
+    is the link's hook. Between vehicle messages the clock runs at `speedup` sim seconds per wall second
+    (inf: it stands still, for an unpaced or lockstepped vehicle whose clock only its messages tell)."""
 
     def __init__(self, path: str | Path, speedup: float = 1.0):
         super().__init__(path)
@@ -77,6 +78,8 @@ class TlogWriter(AppendLog):
             return self._epoch_s + self._boot_s
         if self._epoch_s is None:
             return time.time()
+        if math.isinf(self.speedup):  # unpaced or lockstep: the vehicle's clock is only what it says
+            return self._epoch_s + self._boot_s
         return self._epoch_s + self._boot_s + (now - self._boot_at) * self.speedup
 
     def on_message(self, msg, outgoing: bool = False) -> None:

@@ -1,4 +1,4 @@
-"""Modes, arming, commands, navigation and failsafes: the PX4-flavoured brain of the vehicle.
+"""Arming, commands, navigation and failsafes: the PX4-flavoured brain of the vehicle.
 
 The commander owns the true vehicle state and steps it every sim tick: it takes the setpoint of the
 active mode's unit (sim_bridge/modes.py: Hold, Takeoff, Land, RTL, Mission, Offboard, Position), runs the
@@ -61,7 +61,6 @@ class Commander:
         self.dist = Disturbances(np.random.default_rng(seed))
         self.origin = MapNed(world.geo, start_x_m, start_y_m, world.ground_level_m)
         self.home_xyz = (start_x_m, start_y_m, world.ground_level_m)
-        self.home_ned = MapNed(world.geo, *self.home_xyz)
         self.home_version = 0
         self.armed = False
         self.mode = Mode.HOLD
@@ -210,7 +209,6 @@ class Commander:
 
     def set_home(self, x_m: float, y_m: float, z_m: float) -> None:
         self.home_xyz = (x_m, y_m, z_m)
-        self.home_ned = MapNed(self.world.geo, x_m, y_m, z_m)
         self.home_version += 1
 
     # ---------------------------------------------------------------- modes

@@ -7,7 +7,15 @@ vehicle has reached the step, and only a fresh frame is decided on. Before every
 asks `_guard`: stale telemetry -> hold the last fresh position; the vehicle out of Offboard (or disarmed)
 when the agent did not ask for it -> the operator (or a failsafe) has taken over: stop sending at once.
 
-Time: waits are in sim seconds, measured as wall seconds * vehicle.speedup (see link.py).
+Time: waits are in sim seconds: wall seconds * vehicle.speedup for a paced vehicle, the vehicle's own
+clock for an unpaced one (see link.py). Waits wake on the telemetry they wait for (`wait_update`).
+
+Lockstep (a `LockstepClient`, hett_uav.onboard.lockstep): the agent owns the vehicle's clock. Sim time
+runs only inside waits, `lockstep_period_s` at a time: the agent sends the current setpoint, lets the
+vehicle run one period and stop, and reads everything it sent up to there (`sync_through`) before it
+checks the wait's condition again. Frames are taken, decisions made and commands sent while the vehicle
+stands still, so the flight is the same at any speedup and any load (docs/onboard.md). The setpoint
+thread does not run then: setpoints go out once per period of sim time, from the waits.
 """
 
 from __future__ import annotations
@@ -19,7 +27,9 @@ from typing import Any, Callable
 
 from hett_uav.citynav.geo import MapGeo, heading_to_yaw, wrap_pi
 from hett_uav.errors import HettError
-from hett_uav.onboard.link import PX4_HOLD, PX4_OFFBOARD, LinkError, Setpoint, Telemetry, Vehicle, mode_name
+from hett_uav.onboard.link import (PX4_HOLD, PX4_OFFBOARD, PX4_TAKEOFF, LinkError, Setpoint, Telemetry, Vehicle,
+                                   mode_name)
+from hett_uav.onboard.lockstep import LockstepError
 from hett_uav.onboard.logs import FlightLogs
 from hett_uav.onboard.safety import FIXED_AGL_M, SafetyLimits, check_simulator
 from hett_uav.onboard.setpoints import SetpointStreamer
@@ -56,10 +66,16 @@ class AgentConfig:
     max_decisions: int = 60
     track_period_s: float = 0.5
     policy_name: str = "HETT"
+    #: lockstep: sim seconds the vehicle runs per request; a setpoint goes out with each (>= 2 Hz for PX4)
+    lockstep_period_s: float = 0.1
+    #: the vehicle must announce its speedup (SIM_SPEEDUP): true for the simulator fly starts itself
+    require_announced_speedup: bool = False
 
     def __post_init__(self):
         if self.on_arrival not in ("hold", "land"):
             raise HettError(f"on_arrival must be 'hold' or 'land', got {self.on_arrival!r}")
+        if not 0.02 <= self.lockstep_period_s <= 0.4:
+            raise HettError(f"lockstep_period_s must be in [0.02, 0.4] s, got {self.lockstep_period_s!r}")
         if self.on_link_loss not in ("hold", "land"):
             raise HettError(f"on_link_loss must be 'hold' or 'land', got {self.on_link_loss!r}")
 
@@ -81,6 +97,8 @@ class FlightResult:
     start_xy_map: tuple[float, float] | None = None
     vehicle_class: str = ""
     holds: int = 0
+    goal_xy_map: tuple[float, float] | None = None  # the policy's last goal estimate
+    goal_distance_m: float | None = None  # from the final position to that goal
 
 
 class Agent:
@@ -89,8 +107,12 @@ class Agent:
 
     def __init__(self, vehicle: Vehicle, camera: Any, policy: Any, geo: MapGeo, limits: SafetyLimits,
                  ground_level_m: float, logs: FlightLogs | None = None, config: AgentConfig | None = None,
-                 print_fn: Callable[[str], None] = print):
+                 print_fn: Callable[[str], None] = print, lockstep: Any = None):
         self.vehicle, self.camera, self.policy, self.geo = vehicle, camera, policy, geo
+        #: a LockstepClient: the agent then advances the vehicle's clock itself (None: it runs free)
+        self.lockstep = lockstep
+        self._vehicle_clock = bool(getattr(vehicle, "vehicle_clock", False)) or lockstep is not None
+        self._streaming = False
         self.limits, self.ground_level_m, self.logs = limits, ground_level_m, logs
         self.cfg = config or AgentConfig()
         self.print = print_fn
@@ -106,10 +128,66 @@ class Agent:
         self._holds = 0
         self._stage: str | None = None
         self.result: FlightResult | None = None
+        self.armed_once = False  # the agent has sent arm: from here on the logs are a flight's
+
+    @property
+    def goal_xy_map(self) -> tuple[float, float] | None:
+        """The policy's latest goal estimate (None before its first decision)."""
+        decisions = getattr(self, "_decisions", None)
+        if not decisions:
+            return None
+        goal = tuple(decisions[-1]["goal_xy_map"])
+        return goal if all(map(math.isfinite, goal)) else None
 
     # --- helpers --------------------------------------------------------------------------------
+    def _sim_now(self) -> float:
+        """Sim seconds on the clock the waits measure by (any origin)."""
+        if self._vehicle_clock:
+            return self.vehicle.telemetry().vehicle_time_s
+        return time.monotonic() * self.vehicle.speedup
+
+    def _stale_now(self) -> float:
+        """The clock stale telemetry is timed by: sim seconds when paced, else wall (a silent unpaced
+        vehicle's own clock stops)."""
+        return time.monotonic() * (1.0 if self._vehicle_clock else self.vehicle.speedup)
+
+    def _advance(self) -> None:
+        """Lockstep: send the current setpoint, let the vehicle run one setpoint period, read it all."""
+        if self._streaming and self.streamer is not None:
+            self.streamer.send_once()
+        ls = self.lockstep
+        try:
+            held = ls.run_until(ls.now_s + self.cfg.lockstep_period_s)
+            self.vehicle.sync_through(held)
+        except (LockstepError, LinkError) as exc:
+            raise _Lost("telemetry_lost", f"lockstep: {exc}") from None
+
+    def _engage_lockstep(self) -> None:
+        """Take the vehicle's clock and stop on an even second, so every flight starts at the same phase
+        of the vehicle's telemetry schedule (rates divide 2 s); a vehicle held at boot starts from t=0."""
+        if hasattr(self.vehicle, "wall_stale_s"):
+            self.vehicle.wall_stale_s = None
+        try:
+            t0 = self.lockstep.run_until(0.0)
+            self.vehicle.sync_through(self.lockstep.run_until(2.0 * math.floor(t0 / 2.0) + 2.0))
+        except (LockstepError, LinkError) as exc:
+            raise FlightError(f"cannot take the vehicle's clock (lockstep): {exc}") from None
+        self._event(f"lockstep: the vehicle's clock runs only while the agent waits (from "
+                    f"t={self.lockstep.now_s:.2f} s)", statustext=False)
+
     def _sim_sleep(self, sim_s: float) -> None:
-        time.sleep(max(0.0, sim_s / self.vehicle.speedup))
+        if self.lockstep is not None:
+            end = self.lockstep.now_s + sim_s - 1e-6
+            while self.lockstep.now_s < end:
+                self._advance()
+        elif self._vehicle_clock:
+            end = self._sim_now() + sim_s
+            seen = self.vehicle.updates()
+            deadline = time.monotonic() + max(5.0, sim_s)
+            while self._sim_now() < end and time.monotonic() < deadline:
+                seen = self.vehicle.wait_update(seen, 0.1)
+        else:
+            time.sleep(max(0.0, sim_s / self.vehicle.speedup))
 
     def _event(self, text: str, severity: int = SEV_INFO, statustext: bool = True, **fields) -> None:
         self.print(f"[agent] {text}")
@@ -126,13 +204,6 @@ class Agent:
         x, y, z = self.geo.wgs84_to_xy(t.lat_deg, t.lon_deg, t.alt_amsl_m)
         yaw = heading_to_yaw(t.heading_rad) if math.isfinite(t.heading_rad) else 0.0
         return x, y, z, yaw
-
-    def _fresh_telemetry(self) -> Telemetry:
-        t = self.vehicle.telemetry()
-        problem = self.limits.telemetry_problem(t)
-        if problem is not None:
-            raise FlightError(f"cannot fly on this telemetry: {problem}")
-        return t
 
     def _note_track(self, t: Telemetry) -> None:
         if not math.isfinite(t.vehicle_time_s) or t.vehicle_time_s - self._track_t >= self.cfg.track_period_s:
@@ -164,21 +235,22 @@ class Agent:
         return "send"
 
     # --- phases ---------------------------------------------------------------------------------
-    def _wait(self, cond: Callable[[Telemetry], bool], timeout_s: float, what: str, poll_wall_s: float = 0.01,
+    def _wait(self, cond: Callable[[Telemetry], bool], timeout_s: float, what: str, poll_wall_s: float = 0.1,
               watch_takeover: bool = False) -> Telemetry | None:
-        """Poll telemetry until `cond`; holds (stale) do not count towards the timeout beyond stale_give_up_s.
+        """Wait until telemetry satisfies `cond`, waking on each new sample (lockstep: running the clock one
+        setpoint period at a time); holds (stale) do not count towards the timeout beyond stale_give_up_s.
         Returns None if a takeover happened while waiting (with watch_takeover)."""
-        start = time.monotonic()
-        stale_since = None
+        start = self._sim_now()
+        stale_since = stale_sim_since = None
+        seen = self.vehicle.updates()
         while True:
             if watch_takeover and self._takeover is not None:
                 return None
             t = self.vehicle.telemetry()
             problem = self.limits.telemetry_problem(t)
-            now = time.monotonic()
             if problem is None:
                 if stale_since is not None:
-                    start += now - stale_since
+                    start += self._sim_now() - stale_sim_since
                     self._event("telemetry fresh again, resuming", SEV_NOTICE)
                     stale_since = None
                 self._note_track(t)
@@ -186,27 +258,64 @@ class Agent:
                     return t
             else:
                 if stale_since is None:
-                    stale_since = now
+                    stale_since, stale_sim_since = self._stale_now(), self._sim_now()
                     self._event(f"holding: {problem}", SEV_WARNING)
-                elif (now - stale_since) * self.vehicle.speedup > self.cfg.stale_give_up_s:
+                elif self._stale_now() - stale_since > self.cfg.stale_give_up_s:
                     raise _Lost("telemetry_lost", f"{problem} for over {self.cfg.stale_give_up_s:g} s")
-            if stale_since is None and (now - start) * self.vehicle.speedup > timeout_s:
+            if stale_since is None and self._sim_now() - start > timeout_s:
                 raise FlightError(f"timed out after {timeout_s:g} s waiting for {what}")
-            time.sleep(poll_wall_s)
+            if self.lockstep is not None:
+                self._advance()
+            else:
+                seen = self.vehicle.wait_update(seen, poll_wall_s)
+
+    def _wait_ready(self, require_prearm: bool = True) -> Telemetry:
+        if self.lockstep is None:
+            return self.vehicle.wait_ready(self.cfg.ready_timeout_wall_s, require_prearm)
+        # the clock stands still: what the vehicle has not sent by now comes on request or after more sim time
+        deadline = time.monotonic() + self.cfg.ready_timeout_wall_s
+        while True:
+            try:
+                return self.vehicle.wait_ready(min(1.0, max(0.1, deadline - time.monotonic())), require_prearm)
+            except LinkError:
+                if time.monotonic() > deadline:
+                    raise
+            try:
+                self._advance()
+            except _Lost as lost:
+                raise FlightError(f"vehicle not ready: {lost.detail}") from None
 
     def preflight(self) -> Telemetry:
-        t = self.vehicle.wait_ready(self.cfg.ready_timeout_wall_s)
+        t = self._wait_ready(require_prearm=False)
+        announced = self.vehicle.adopt_announced_speedup()
+        if announced is None and self.cfg.require_announced_speedup:
+            raise FlightError("the simulator announced no speedup (parameter SIM_SPEEDUP): cannot tell "
+                              "its sim time from wall time")
+        if announced is not None:
+            self._event(f"vehicle runs at speedup {'max' if math.isinf(announced) else f'{announced:g}'} "
+                        "(SIM_SPEEDUP)", statustext=False)
+            if self.logs is not None and not self._vehicle_clock:
+                self.logs.tlog.speedup = announced
         self.vehicle_class = check_simulator(self.vehicle, self.cfg.allow_real_vehicle)
         self._event(f"vehicle is a {self.vehicle_class}", statustext=False)
         if t.armed:
             raise FlightError("the vehicle is already armed: the agent only starts from the ground, disarmed")
-        return t
+        return self._ready_to_arm(t)
+
+    def _ready_to_arm(self, t: Telemetry) -> Telemetry:
+        """PX4 runs its pre-arm checks for the mode it is in: after a flight that landed it is back in the
+        mode the user last chose (Offboard, for the agent), where it cannot arm without a setpoint stream.
+        A vehicle failing its checks in any mode but Hold is switched to Hold; then the full readiness."""
+        if t.prearm_ok is False and t.custom_mode != PX4_HOLD:
+            self._event(f"vehicle fails its pre-arm checks in {mode_name(t.custom_mode)}: switching to HOLD",
+                        statustext=False)
+            self.vehicle.set_mode(PX4_HOLD)
+        return self._wait_ready()
 
     def takeoff(self, t: Telemetry) -> Telemetry:
         x, y, z, yaw = self.pose_of(t)
         target_z = self.ground_level_m + self.cfg.agl_m
-        home_z = self.geo.wgs84_to_xy(t.home_lat_deg, t.home_lon_deg, t.home_alt_amsl_m)[2]
-        climb_m = target_z - home_z
+        climb_m = target_z - z  # MIS_TAKEOFF_ALT is above home, and PX4 sets home where it arms: here
         if not self.limits.z_min <= target_z <= self.limits.z_max or climb_m <= 0:
             raise FlightError(f"takeoff altitude z={target_z:.1f} m is outside the altitude band "
                               f"[{self.limits.z_min:.1f}, {self.limits.z_max:.1f}] or below home")
@@ -214,24 +323,43 @@ class Agent:
             raise FlightError(f"the vehicle at ({x:.1f}, {y:.1f}) is outside the map bounds")
         self.vehicle.set_param("MIS_TAKEOFF_ALT", climb_m)
         self._event(f"arming; takeoff to {self.cfg.agl_m:g} m AGL")
+        self.armed_once = True
         self.vehicle.arm()
         self.vehicle.takeoff()
-        return self._wait(lambda s: abs(self.pose_of(s)[2] - target_z) < 1.0, self.cfg.takeoff_timeout_s,
-                          f"the climb to z={target_z:.1f} m")
+        seen_takeoff = False
+
+        def climbed(s: Telemetry) -> bool:
+            nonlocal seen_takeoff
+            seen_takeoff = seen_takeoff or s.custom_mode == PX4_TAKEOFF
+            if seen_takeoff:
+                self._check_not_taken_over(s, "during takeoff")
+            return abs(self.pose_of(s)[2] - target_z) < 1.0
+
+        return self._wait(climbed, self.cfg.takeoff_timeout_s, f"the climb to z={target_z:.1f} m")
+
+    def _check_not_taken_over(self, t: Telemetry, when: str) -> None:
+        """Before Offboard the vehicle flies TAKEOFF, then holds; any other mode, or a disarm, is an
+        operator (or a failsafe) taking over: the agent must not take the vehicle back."""
+        if not t.armed:
+            raise _Takeover(f"vehicle disarmed {when}")
+        if t.custom_mode not in (PX4_TAKEOFF, PX4_HOLD):
+            raise _Takeover(f"vehicle switched to {mode_name(t.custom_mode)} {when}")
 
     def start_offboard(self, t: Telemetry) -> None:
         x, y, z, yaw = self.pose_of(t)
-        home = (t.home_lat_deg, t.home_lon_deg, t.home_alt_amsl_m)
-        self.streamer = SetpointStreamer(self.vehicle, self.limits, self.geo, home, self.cfg.setpoint_rate_hz,
-                                         self.cfg.setpoint_frame)
+        self.streamer = SetpointStreamer(self.vehicle, self.limits, self.geo, self._local_origin(t),
+                                         self.cfg.setpoint_rate_hz, self.cfg.setpoint_frame)
         self.streamer.guard = self._guard
         self.streamer.set_target(x, y, self.ground_level_m + self.cfg.agl_m, yaw)
-        self.streamer.start()
+        self._streaming = True
+        if self.lockstep is None:
+            self.streamer.start()
         need = int(math.ceil(self.cfg.offboard_warmup_s * self.cfg.setpoint_rate_hz))
         self._sim_sleep(self.cfg.offboard_warmup_s)
         deadline = time.monotonic() + 5.0
-        while self.streamer.sent < need and time.monotonic() < deadline:
+        while self.lockstep is None and self.streamer.sent < need and time.monotonic() < deadline:
             time.sleep(0.002)
+        self._check_not_taken_over(self.vehicle.telemetry(), "before offboard")
         for attempt in range(3):
             try:
                 self.vehicle.set_mode(PX4_OFFBOARD)
@@ -243,6 +371,18 @@ class Agent:
         self._wait(lambda s: s.custom_mode == PX4_OFFBOARD, 5.0, "the vehicle to report OFFBOARD")
         self._offboard_confirmed = True
         self._event("offboard: agent in control")
+
+    def _local_origin(self, t: Telemetry) -> tuple[float, float, float]:
+        """The estimator's LOCAL_NED origin, which LOCAL_NED setpoints are relative to (not home: PX4
+        moves home at every arm and keeps the origin for the whole boot)."""
+        if not t.has_origin:
+            raise FlightError("the vehicle reports no estimator origin (GPS_GLOBAL_ORIGIN, or HOME_POSITION "
+                              "x/y/z): LOCAL_NED setpoints would have no frame")
+        if self.logs is not None:
+            self.logs.decisions.record("event", text="local origin", origin_wgs84=list(t.origin_wgs84),
+                                       source=t.origin_source,
+                                       home_ned=[t.home_north_m, t.home_east_m, t.home_down_m])
+        return t.origin_wgs84
 
     def _capture(self, not_before_s: float):
         """A frame captured after `not_before_s` (vehicle time) and fresh; None after too many failures."""
@@ -256,7 +396,7 @@ class Agent:
                 self._event(f"holding: camera {type(exc).__name__}: {exc}"[:120], SEV_WARNING)
                 self._sim_sleep(0.5)
                 continue
-            round_trip_s = (time.monotonic() - sent) * self.vehicle.speedup
+            round_trip_s = 0.0 if self._vehicle_clock else (time.monotonic() - sent) * self.vehicle.speedup
             cap = float(getattr(frame, "capture_time_s", math.nan))
             vt = self.vehicle.telemetry().vehicle_time_s
             age = vt - cap if math.isfinite(vt) and math.isfinite(cap) else round_trip_s
@@ -306,7 +446,8 @@ class Agent:
                 self._stage = d.stage
                 self._event(f"stage {d.stage} (step {step})", SEV_NOTICE)
             if d.stop:
-                return "arrived"
+                # a policy that stops because its own step budget ran out has not arrived
+                return "step_limit" if getattr(d, "reason", "") == "max_steps" else "arrived"
             timeout = math.hypot(tx - pose[0], ty - pose[1]) / self.cfg.cruise_speed_m_s + self.cfg.step_timeout_margin_s
             try:
                 got = self._wait(lambda s: self._reached(s, tx, ty, tz, tyaw), timeout, f"step {step}",
@@ -342,14 +483,16 @@ class Agent:
                    f"dist {dist:5.1f} m  goal {goal_dist:6.1f} m  progress {float(d.progress):.2f}"
                    + ("  [clamped]" if rec["clamped"] else ""))
 
-    def arrive(self) -> None:
+    def arrive(self, outcome: str = "arrived") -> None:
+        """Hold (or land) where the flight ended; the event says why it ended there."""
         self._leaving_offboard = True
+        why = "arrived" if outcome == "arrived" else "step limit reached"
         if self.cfg.on_arrival == "land":
-            self._event("arrived: landing")
+            self._event(f"{why}: landing")
             self.vehicle.land()
             self._wait(lambda s: not s.armed, 300.0, "landing and disarm")
         else:
-            self._event("arrived: holding")
+            self._event(f"{why}: holding")
             self.vehicle.set_mode(PX4_HOLD)
             self._wait(lambda s: s.custom_mode == PX4_HOLD, 5.0, "the vehicle to report HOLD")
 
@@ -357,6 +500,8 @@ class Agent:
         """Fly one instruction; returns the result (operator takeover and losses are results, not errors)."""
         wall0 = time.monotonic()
         self._decisions: list[dict] = []
+        if self.lockstep is not None:
+            self._engage_lockstep()
         t = self.preflight()
         vt0 = t.vehicle_time_s
         start = self.pose_of(t)
@@ -367,7 +512,9 @@ class Agent:
             self.start_offboard(t)
             outcome = self.navigate(instruction, landmark_polygons, nav_frame)
             if outcome == "arrived" or outcome == "step_limit":
-                self.arrive()
+                self.arrive(outcome)
+        except _Takeover as tk:
+            outcome, self._takeover = "operator_takeover", tk.detail
         except _Lost as lost:
             outcome, detail = lost.outcome, lost.detail
             self._event(f"{outcome}: {detail}"[:120], SEV_WARNING)
@@ -387,6 +534,7 @@ class Agent:
                     pass  # the vehicle's offboard-loss failsafe acts once the stream stops
             raise
         finally:
+            self._streaming = False
             if self.streamer is not None:
                 self.streamer.stop()
         if outcome == "operator_takeover":
@@ -397,14 +545,25 @@ class Agent:
         if end is not None:
             self._track.append((end[0], end[1]))
         path = sum(math.hypot(b[0] - a[0], b[1] - a[1]) for a, b in zip(self._track, self._track[1:]))
+        goal = tuple(self._decisions[-1]["goal_xy_map"]) if self._decisions else None
+        goal_dist = None
+        if goal is not None and end is not None and all(map(math.isfinite, goal)):
+            goal_dist = math.hypot(goal[0] - end[0], goal[1] - end[1])
         self.result = FlightResult(
             outcome=outcome, detail=detail, steps=len(self._decisions),
             final_xy_map=tuple(end[:3]) if end else None,
             final_wgs84=(t.lat_deg, t.lon_deg, t.alt_amsl_m) if end else None, path_length_m=path,
             sim_time_s=(t.vehicle_time_s - vt0) if math.isfinite(vt0) else math.nan,
             wall_time_s=time.monotonic() - wall0, track_xy=list(self._track), decisions=list(self._decisions),
-            start_xy_map=(start[0], start[1]), vehicle_class=self.vehicle_class, holds=self._holds)
+            start_xy_map=(start[0], start[1]), vehicle_class=self.vehicle_class, holds=self._holds,
+            goal_xy_map=goal, goal_distance_m=goal_dist)
         return self.result
+
+
+class _Takeover(Exception):
+    def __init__(self, detail: str):
+        super().__init__(detail)
+        self.detail = detail
 
 
 class _Lost(Exception):

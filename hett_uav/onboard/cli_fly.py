@@ -5,13 +5,15 @@ default map of the built-in city and flies it; `--connect URL --camera URL` fly 
 running. The instruction is grounded on the map's landmarks before anything starts: no landmark found
 -> an error and exit 2, nothing armed.
 
-Exit status: 0 the policy stopped and the vehicle holds / landed; 3 the flight ended otherwise (operator
-takeover, telemetry or camera lost); 2 a refused request (bad input, no landmark, real vehicle).
+Exit status (hett_uav/onboard/outcomes.py): 0 the policy stopped and the vehicle holds / landed; 3 the
+decision limit ran out; 4 an operator took over; 5 telemetry or camera lost; 2 a refused request (bad
+input, no landmark, real vehicle). The summary line and summary.json name the end reason.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import sys
@@ -27,14 +29,14 @@ SUCCESS_RADIUS_M = 20.0
 
 
 def _start(text: str) -> tuple[float, float, float]:
-    parts = text.split(",")
+    """`x,y` or `x,y,yaw_rad` (yaw 0 = facing east when left out)."""
     try:
-        vals = tuple(float(p) for p in parts)
+        vals = tuple(float(p) for p in text.split(","))
     except ValueError:
-        raise argparse.ArgumentTypeError(f"--start wants x,y,yaw_rad as numbers, got {text!r}") from None
-    if len(vals) != 3 or not all(math.isfinite(v) for v in vals):
-        raise argparse.ArgumentTypeError(f"--start wants three finite numbers x,y,yaw_rad, got {text!r}")
-    return vals  # type: ignore[return-value]
+        raise argparse.ArgumentTypeError(f"--start wants x,y[,yaw_rad] as numbers, got {text!r}") from None
+    if len(vals) not in (2, 3) or not all(math.isfinite(v) for v in vals):
+        raise argparse.ArgumentTypeError(f"--start wants two or three finite numbers x,y[,yaw_rad], got {text!r}")
+    return (vals[0], vals[1], vals[2] if len(vals) == 3 else 0.0)
 
 
 def _episode(text: str) -> tuple[str, int]:
@@ -59,6 +61,12 @@ def _positive(text: str) -> float:
     return v
 
 
+def _speedup(text: str) -> float:
+    if text.strip().lower() in ("max", "inf"):
+        return math.inf
+    return _positive(text)
+
+
 class _RefuseKeyOnCommandLine(argparse.Action):
     """`--signing-key VALUE` is refused without echoing VALUE: a key on the command line is visible to every
     user in `ps` and lands in shell history. (Without this, argparse would take it as an abbreviation of
@@ -73,8 +81,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--instruction", help="where to go, in plain language (names a landmark of the map)")
     parser.add_argument("--data", default=None, help="CityNav data root (default: the built-in synthetic city)")
     parser.add_argument("--map", default=None, help="map name (default: the data root's default map)")
-    parser.add_argument("--start", type=_start, default=None, metavar="X,Y,YAW_RAD",
-                        help="start pose in xy_map of the simulator fly starts (default: the map centre)")
+    parser.add_argument("--start", type=_start, default=None, metavar="X,Y[,YAW_RAD]",
+                        help="start pose in xy_map of the simulator fly starts (yaw 0 = east if left out; "
+                             "default: the map centre)")
     parser.add_argument("--episode", type=_episode, default=None, metavar="SPLIT:N",
                         help="fly the N-th episode of a split: its map, start and instruction, scored on its "
                              "target; 'demo' = the data root's demo episode (synth.json 'demo_episode', else val_seen:0)")
@@ -85,15 +94,25 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--threads", type=int, default=1, metavar="N",
                         help="CPU threads for the policy (default 1: the other cores stay with the setpoint stream "
                              "and the simulator, whose offboard-loss timeout is K times shorter at speedup K)")
-    parser.add_argument("--speedup", type=_positive, default=None,
-                        help="sim seconds per wall second: passed to the simulator fly starts (default 5), and "
-                             "with --connect the rate the vehicle runs at (default 1)")
+    parser.add_argument("--speedup", type=_speedup, default=None,
+                        help="sim seconds per wall second of the simulator fly starts (default 5; 'max' = as fast "
+                             "as the CPU allows); with --connect, the rate of a vehicle that does not announce its "
+                             "own (SIM_SPEEDUP; default 1)")
+    parser.add_argument("--lockstep", action=argparse.BooleanOptionalAction, default=None,
+                        help="hold the vehicle's clock while the agent decides, so the flight is the same at any "
+                             "speedup (default: on for the simulator fly starts, off with --connect, where it "
+                             "needs --camera of a vehicle started with --lockstep)")
     parser.add_argument("--connect", default=None, metavar="URL",
                         help="MAVLink URL of a running vehicle, e.g. udpin:127.0.0.1:14540")
-    parser.add_argument("--camera", default=None, metavar="URL", help="camera endpoint tcp://127.0.0.1:PORT")
-    parser.add_argument("--gcs-port", type=int, default=14550,
-                        help="UDP port the simulator fly starts sends ground-station telemetry to (0 = none)")
-    parser.add_argument("--json", action="store_true", help="print the summary as JSON on the last stdout line")
+    parser.add_argument("--camera", default=None, metavar="URL",
+                        help="camera endpoint tcp://127.0.0.1:PORT (`hett-uav sim` prints it)")
+    parser.add_argument("--connect-timeout-s", type=_positive, default=60.0, metavar="S",
+                        help="wall seconds to wait for the vehicle's heartbeat, position and home")
+    parser.add_argument("--gcs-port", type=int, default=0,
+                        help="UDP port the simulator fly starts sends ground-station telemetry to (0 = none, so "
+                             "it never mixes with a vehicle a ground station already watches on 14550)")
+    parser.add_argument("--json", action="store_true",
+                        help="stdout carries only the summary JSON (one line); progress lines go to stderr")
     parser.add_argument("--on-arrival", choices=("hold", "land"), default="hold", help="what to do where the policy stops")
     parser.add_argument("--on-link-loss", choices=("hold", "land"), default="hold",
                         help="after --link-loss-s of stale telemetry (the agent holds meanwhile): hold or land")
@@ -208,7 +227,6 @@ def load_policy(args):
     import torch
 
     from hett_uav.policy import checkpoint as ck
-    from hett_uav.policy.policy import Policy
 
     if args.threads < 1:
         raise HettError(f"--threads must be >= 1, got {args.threads}")
@@ -216,14 +234,13 @@ def load_policy(args):
 
     path = args.checkpoint
     if path is None:
-        finder = getattr(ck, "default_checkpoint_path", None)
-        path = finder() if finder is not None else None
-        if path is None or not Path(path).exists():
+        path = ck.default_checkpoint_path()
+        if path is None:
             raise HettError("no shipped HETT checkpoint is installed; pass --checkpoint PATH "
                             "(or --policy scripted to test the flight loop without HETT)")
     if not Path(path).exists():
         raise HettError(f"checkpoint {path} does not exist")
-    return Policy.from_checkpoint(path), "HETT", f"HETT ({path})"
+    return ck.load_policy(path), "HETT", f"HETT ({path})"
 
 
 def signing_key(args) -> bytes | None:
@@ -244,15 +261,22 @@ def parse_camera_url(url: str) -> tuple[str, int]:
     return m.group(1), int(m.group(2))
 
 
-def summarise(plan: FlightPlan, result, policy_label: str, logs, speedup: float) -> dict:
+def summarise(plan: FlightPlan, result, policy_label: str, logs, speedup: float, lockstep: bool = False) -> dict:
+    """The flight's summary.json: why it ended (the outcomes table), where, and how far from the goal."""
+    from hett_uav.onboard.outcomes import END_REASONS
+
     s = {
-        "outcome": result.outcome, "detail": result.detail, "policy": policy_label, "map": plan.map_name,
-        "instruction": plan.instruction, "episode": plan.episode_label,
+        "outcome": result.outcome, "end_reason": END_REASONS.get(result.outcome, (0, "unknown outcome"))[1],
+        "exit_code": exit_code(result.outcome), "detail": result.detail, "policy": policy_label,
+        "map": plan.map_name, "instruction": plan.instruction, "episode": plan.episode_label,
         "landmarks": [{"id": lm.object_id, "name": lm.name, "score": lm.score} for lm in plan.landmarks],
         "steps": result.steps, "final_xy_map": result.final_xy_map, "final_wgs84": result.final_wgs84,
         "start_xy_map": result.start_xy_map, "path_length_m": round(result.path_length_m, 2),
+        "goal_xy_map": getattr(result, "goal_xy_map", None),
+        "goal_distance_m": _round(getattr(result, "goal_distance_m", None)),
         "sim_time_s": round(result.sim_time_s, 2) if math.isfinite(result.sim_time_s) else None,
-        "wall_time_s": round(result.wall_time_s, 2), "speedup": speedup, "holds": result.holds,
+        "wall_time_s": round(result.wall_time_s, 2), "speedup": "max" if math.isinf(speedup) else speedup,
+        "lockstep": lockstep, "holds": result.holds,
         "vehicle": result.vehicle_class, "log_dir": str(logs.dir) if logs else None,
     }
     if plan.target_xy is not None and result.final_xy_map is not None:
@@ -263,22 +287,72 @@ def summarise(plan: FlightPlan, result, policy_label: str, logs, speedup: float)
     return s
 
 
-def run(args) -> int:
-    from hett_uav.citynav.geo import MapGeo
-    from hett_uav.onboard.agent import Agent, AgentConfig
-    from hett_uav.onboard.logs import FlightLogs, draw_flight_png
-    from hett_uav.onboard.safety import SafetyLimits
-    from hett_uav.citynav.navmap import NavFrame
+def _round(v, nd: int = 2):
+    return round(float(v), nd) if v is not None and math.isfinite(float(v)) else None
 
+
+def png_caption(s: dict) -> list[str]:
+    """The summary as short lines for the flight picture's side panel."""
+    lines = [f"{s['map']}; ended: {s['outcome']} ({s['end_reason']})",
+             f"{s['steps']} decisions, path {s['path_length_m']:.0f} m, sim {s['sim_time_s']} s"]
+    if s.get("goal_distance_m") is not None:
+        lines.append(f"{s['goal_distance_m']:.1f} m from the agent's goal")
+    if s.get("ne_m") is not None:
+        lines.append(f"{s['ne_m']:.1f} m from the target: " + ("success" if s["success"] else "not a success"))
+    return lines
+
+
+def summary_line(s: dict) -> str:
+    """One line a pilot can trust: the end reason, steps, distance to the agent's goal (and to the target)."""
+    final = s.get("final_xy_map")
+    parts = [f"summary: {s['outcome']} ({s['end_reason']}"
+             + (f": {s['detail']}" if s.get("detail") else "") + f") after {s['steps']} decisions"]
+    parts.append("final " + (f"({final[0]:.1f}, {final[1]:.1f}, {final[2]:.1f})" if final else "unknown"))
+    if s.get("goal_distance_m") is not None:
+        parts.append(f"{s['goal_distance_m']:.1f} m from the agent's goal")
+    if s.get("ne_m") is not None:
+        ok = "success" if s["success"] else f"not a success (> {SUCCESS_RADIUS_M:g} m)"
+        parts.append(f"{s['ne_m']:.1f} m from the episode's target: {ok}")
+    parts.append(f"path {s['path_length_m']:.1f} m; sim {s['sim_time_s']} s, wall {s['wall_time_s']} s")
+    parts.append(f"exit {s['exit_code']}")
+    return "; ".join(parts)
+
+
+def check_request(args) -> None:
+    """Refuse contradictory flags before anything is read or started."""
     if args.instruction is None and args.episode is None:
         raise HettError("pass --instruction \"...\" (or --episode SPLIT:N)")
+    if args.instruction is not None and args.episode is not None:
+        raise HettError("--episode and --instruction conflict: an episode brings its own instruction "
+                        "(and is scored on its target); pass one of them")
     if args.connect and not args.camera:
         raise HettError("--connect needs --camera tcp://HOST:PORT (the agent decides from camera frames)")
     if args.camera and not args.connect:
         raise HettError("--camera goes with --connect (without them, fly starts its own simulator)")
     if args.connect and args.start is not None:
         raise HettError("--start sets the pose of the simulator fly starts; it cannot move a running vehicle")
-    out = sys.stdout
+    if args.camera:
+        parse_camera_url(args.camera)
+
+
+def open_flight_logs(args, speedup: float):
+    """The log folder of this flight (--log-dir, else runs/fly-<UTC time>): created here, in one place,
+    after every refusal; `FlightLogs.discard` removes it again if nothing armed."""
+    from hett_uav.onboard.logs import FlightLogs
+
+    log_dir = Path(args.log_dir or Path("runs") / time.strftime("fly-%Y%m%d-%H%M%S", time.gmtime()))
+    return FlightLogs(log_dir, speedup=speedup)
+
+
+def run(args) -> int:
+    from hett_uav.citynav.geo import MapGeo
+    from hett_uav.onboard.agent import Agent, AgentConfig
+    from hett_uav.onboard.logs import draw_flight_png
+    from hett_uav.onboard.safety import SafetyLimits
+    from hett_uav.citynav.navmap import NavFrame
+
+    check_request(args)
+    out = sys.stderr if args.json else sys.stdout  # --json: stdout carries the JSON summary only
     # the setpoint thread must get the GIL within ~1 ms while inference runs (Python's default is 5 ms;
     # at speedup 10 a 50 ms stall is already half of PX4's 1 s offboard-loss timeout)
     sys.setswitchinterval(0.001)
@@ -289,48 +363,78 @@ def run(args) -> int:
     say(f"map {plan.map_name}; instruction: {plan.instruction!r}")
     say("landmarks: " + "; ".join(f"{lm.name} (id {lm.object_id}, {lm.how})" for lm in plan.landmarks))
     say(f"policy: {policy_label}")
-    log_dir = Path(args.log_dir or Path("runs") / time.strftime("fly-%Y%m%d-%H%M%S", time.gmtime()))
-    logs = FlightLogs(log_dir)
+    from hett_uav.onboard.simproc import SimLaunch, SimProcess, SimProcessError
+
+    # the simulator fly starts, as one launch description; its speedup reaches the link from the vehicle
+    use_lockstep = args.lockstep if args.lockstep is not None else not args.connect
+    launch = None if args.connect else dataclasses.replace(
+        SimLaunch.from_fly_args(args), data_root=plan.root, map_name=plan.map_name, start=plan.start,
+        lockstep=use_lockstep, hold_at_boot=use_lockstep)
+    speedup = launch.speedup if launch is not None else (args.speedup or 1.0)
+    # lockstep or unpaced: the agent reads sim time off the vehicle's own clock (link.py)
+    vehicle_clock = use_lockstep or math.isinf(speedup)
+    logs = open_flight_logs(args, math.inf if vehicle_clock else speedup)
     logs.decisions.record("event", text="plan", map=plan.map_name, instruction=plan.instruction,
                           policy=policy_label, landmarks=[lm.name for lm in plan.landmarks])
     from hett_uav.onboard.camera import CameraClient
     from hett_uav.onboard.link import MavlinkVehicle
-    from hett_uav.onboard.simproc import SimProcess
+    from hett_uav.onboard.lockstep import LockstepClient
+    from hett_uav.onboard.status import StatusPrinter
 
-    sim = vehicle = camera = None
+    sim = vehicle = camera = agent = lockstep = None
     try:
         if args.connect:
-            speedup = args.speedup or 1.0
-            vehicle = MavlinkVehicle(args.connect, speedup=speedup, signing_key=key, on_message=logs.tlog.on_message)
-            camera = CameraClient(*parse_camera_url(args.camera))
+            # the speedup of a vehicle that does not announce one (SIM_SPEEDUP): --speedup, else 1
+            vehicle = MavlinkVehicle(args.connect, speedup=speedup, signing_key=key, on_message=logs.tlog.on_message,
+                                     vehicle_clock=vehicle_clock)
+            camera_at = parse_camera_url(args.camera)
+            where = args.connect
         else:
-            speedup = args.speedup or 5.0
-            vehicle = MavlinkVehicle("udpin:127.0.0.1:0", speedup=speedup, signing_key=key,
-                                     on_message=logs.tlog.on_message)
-            sim = SimProcess(plan.root, plan.map_name, vehicle.local_port, gcs_port=args.gcs_port,
-                             start=plan.start, speedup=speedup, seed=args.seed, log_path=log_dir / "sim.log")
+            vehicle = MavlinkVehicle("udpin:127.0.0.1:0", signing_key=key, on_message=logs.tlog.on_message,
+                                     vehicle_clock=vehicle_clock)
+            say("starting the simulator" + (f" (ground stations: udp 127.0.0.1:{args.gcs_port})"
+                                            if args.gcs_port else " (no ground-station port; --gcs-port to add one)"))
+            sim = SimProcess(dataclasses.replace(launch, api_port=vehicle.local_port), log_path=logs.dir / "sim.log")
             for line in sim.lines:
-                say(f"sim: {line}")
+                if not line.startswith("to fly it:"):  # the paste line is for a standalone sim
+                    say(f"sim: {line}")
             if sim.camera is None:
                 raise HettError("the simulator printed no camera endpoint")
-            camera = CameraClient(*sim.camera)
+            camera_at = sim.camera
+            where = f"udpin:127.0.0.1:{vehicle.local_port} (the simulator fly started)"
+        camera = CameraClient(*camera_at)
+        if use_lockstep:
+            lockstep = LockstepClient(*camera_at)
         geo = MapGeo(plan.anchor)
         limits = SafetyLimits.for_map(plan.bounds, plan.ground_level_m)
         cfg = AgentConfig(on_arrival=args.on_arrival, allow_real_vehicle=args.allow_real_vehicle,
                           setpoint_rate_hz=args.setpoint_rate, setpoint_frame=args.setpoint_frame,
                           policy_name=policy_name, on_link_loss=args.on_link_loss,
-                          stale_give_up_s=args.link_loss_s)
-        agent = Agent(vehicle, camera, policy, geo, limits, plan.ground_level_m, logs, cfg, print_fn=say)
+                          require_announced_speedup=launch is not None,
+                          stale_give_up_s=args.link_loss_s, ready_timeout_wall_s=args.connect_timeout_s)
+        agent = Agent(vehicle, camera, policy, geo, limits, plan.ground_level_m, logs, cfg, print_fn=say,
+                      lockstep=lockstep)
         nav_frame = NavFrame(plan.bounds.x_min, plan.bounds.y_max, plan.ground_level_m)
-        result = agent.fly(plan.instruction, plan.polygons, nav_frame)
+        say(f"waiting for heartbeat on {where} (up to {cfg.ready_timeout_wall_s:g} s)")
+        with StatusPrinter(agent, out=sys.stderr):
+            result = agent.fly(plan.instruction, plan.polygons, nav_frame)
+    except HettError as exc:
+        if agent is None or not agent.armed_once:
+            # nothing flew: no half-written log folder (a simulator that failed keeps its sim.log)
+            if isinstance(exc, SimProcessError):
+                logs.discard()
+                say(f"simulator log: {logs.dir / 'sim.log'}")
+            else:
+                logs.discard(also=("sim.log",))
+        raise
     finally:
-        for thing in (camera, vehicle):
+        for thing in (lockstep, camera, vehicle):
             if thing is not None:
                 thing.close()
         if sim is not None:
             sim.close()
         logs.close()
-    summary = summarise(plan, result, policy_label, logs, speedup)
+    summary = summarise(plan, result, policy_label, logs, vehicle.speedup, lockstep is not None)
     logs.write_summary(summary)
     if not args.no_png:
         from hett_uav.citynav.layout import DataRoot
@@ -338,16 +442,14 @@ def run(args) -> int:
         rgb = DataRoot(plan.root).rgb_path(plan.map_name)
         try:  # post-flight report: the flight is over, reading the orthophoto is allowed now
             draw_flight_png(logs.png_path, rgb, plan.bounds, result.track_xy, result.decisions, result.start_xy_map,
-                            plan.target_xy, title=f"{policy_name}: {plan.instruction}")
+                            plan.target_xy, title=f"{policy_name}: {plan.instruction}",
+                            landmarks=[(lm.name, list(lm.contour_xy)) for lm in plan.landmarks],
+                            caption=png_caption(summary))
         except OSError as exc:
             say(f"no flight.png: {exc}")
-    final = summary["final_xy_map"]
-    say(f"summary: {summary['outcome']} after {summary['steps']} decisions; final "
-        + (f"({final[0]:.1f}, {final[1]:.1f}, {final[2]:.1f})" if final else "unknown")
-        + f"; path {summary['path_length_m']:.1f} m; sim {summary['sim_time_s']} s, wall {summary['wall_time_s']} s"
-        + (f"; NE {summary['ne_m']:.1f} m, success {summary['success']}" if "ne_m" in summary else ""))
+    say(summary_line(summary))
     say(f"logs: {logs.tlog_path}, {logs.decisions_path}, {logs.summary_path}"
         + ("" if args.no_png else f", {logs.png_path}"))
     if args.json:
-        print(json.dumps(summary), flush=True)
-    return exit_code(result.outcome)
+        print(json.dumps(summary), file=sys.stdout, flush=True)
+    return summary["exit_code"]

@@ -7,7 +7,9 @@
     episode: val_seen:0               # instead of map/start/instruction: a dataset episode (or "demo");
                                       # reach_within_m then scores against the episode's target
     policy: hett                      # hett (default) or scripted (NOT HETT: tests the loop only)
-    speedup: 10                       # sim seconds per wall second (default 10)
+    speedup: max                      # sim seconds per wall second, or max (default): the agent holds
+                                      # the vehicle's clock while it decides (lockstep), so the flight
+                                      # is the same at any speedup
     on_arrival: hold                  # hold or land
     setpoint_frame: local_ned         # local_ned (default) or global_int
     timeout_s: 240                    # wall seconds before the mission is failed and everything killed
@@ -46,9 +48,10 @@ from typing import Any
 import re
 
 from hett_uav import px4
-from hett_uav.errors import FormatError
+from hett_uav.errors import EXIT_REFUSED, FormatError
 from hett_uav.io import write_bytes
 from hett_uav.onboard.outcomes import OUTCOMES
+from hett_uav.onboard.simproc import SimLaunch
 
 _PLACEHOLDER = re.compile(r"\{landmark:(\d+)\}")
 
@@ -86,7 +89,7 @@ class Mission:
     start: tuple[float, float, float] | None = None
     policy: str = "hett"
     checkpoint: str | None = None
-    speedup: float = 10.0
+    speedup: float = math.inf
     on_arrival: str = "hold"
     setpoint_frame: str = "local_ned"
     timeout_s: float = 240.0
@@ -162,7 +165,7 @@ def load_mission(path: str | Path) -> Mission:
     if "checkpoint" in raw:
         m.checkpoint = _string(path, "checkpoint", raw["checkpoint"])
     if "speedup" in raw:
-        m.speedup = _number(path, "speedup", raw["speedup"], positive=True)
+        m.speedup = math.inf if raw["speedup"] == "max" else _number(path, "speedup", raw["speedup"], positive=True)
     if "on_arrival" in raw:
         if raw["on_arrival"] not in ("hold", "land"):
             raise MissionError(path, "on_arrival", f"expected hold or land, got {raw['on_arrival']!r}")
@@ -268,7 +271,7 @@ class MissionResult:
     ne_m: float | None = None
     sim_time_s: float | None = None
     wall_time_s: float = 0.0
-    speedup: float | None = None
+    speedup: float | str | None = None
     exit_code: int | None = None
     log_dir: str = ""
 
@@ -287,7 +290,6 @@ class GcsObserver:
         self.ever_armed = False
         self.modes: list[int] = []
         self.statustexts: list[tuple[int, int, str]] = []  # (sysid, compid, text)
-        self.companion_seen = False
         self.heartbeats = 0
         self._stop = threading.Event()
         self._t = threading.Thread(target=self._run, daemon=True, name="gcs-observer")
@@ -312,9 +314,7 @@ class GcsObserver:
                 continue
             kind = msg.get_type()
             if kind == "HEARTBEAT":
-                if msg.get_srcComponent() == 191:
-                    self.companion_seen = True
-                elif msg.get_srcComponent() == 1:
+                if msg.get_srcComponent() == 1:
                     self.heartbeats += 1
                     if msg.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED:
                         self.ever_armed = True
@@ -407,16 +407,15 @@ def run_mission(m: Mission, data_root: str | Path | None, work_dir: str | Path) 
             mp_log.close()
         else:
             vehicle_gcs_port = obs_port
-        cmd = [sys.executable, "-m", "hett_uav.cli", "fly", "--data", str(root), "--speedup", repr(m.speedup), "--gcs-port", str(vehicle_gcs_port), "--json", "--log-dir", str(work / "logs"),
-               "--policy", m.policy, "--on-arrival", m.on_arrival, "--setpoint-frame", m.setpoint_frame]
+        launch = SimLaunch(data_root=Path(root), map_name=m.map, start=m.start, speedup=m.speedup,
+                           gcs_port=vehicle_gcs_port)
+        cmd = [sys.executable, "-m", "hett_uav.cli", "fly", *launch.fly_args(), "--json",
+               "--log-dir", str(work / "logs"), "--policy", m.policy, "--on-arrival", m.on_arrival,
+               "--setpoint-frame", m.setpoint_frame]
         if m.instruction:
             cmd += ["--instruction", m.instruction]
         if m.episode:
             cmd += ["--episode", m.episode]
-        if m.map:
-            cmd += ["--map", m.map]
-        if m.start:
-            cmd += ["--start", ",".join(repr(v) for v in m.start)]
         if m.checkpoint:
             cmd += ["--checkpoint", m.checkpoint]
         agent_out = open(work / "agent.out", "wb")
@@ -456,17 +455,19 @@ def run_mission(m: Mission, data_root: str | Path | None, work_dir: str | Path) 
             continue
     write_bytes(work / "agent.stdout", b"".join(stdout_lines))
     code = agent.returncode
-    outcome = summary.get("outcome", "refused" if code == 2 else f"exit {code}")
+    outcome = summary.get("outcome", "refused" if code == EXIT_REFUSED else f"exit {code}")
     e = m.expect
     ne = None
     if e.refuse_to_start:
-        if code != 2:
-            reasons.append(f"expected a refusal (exit 2), got exit {code}")
+        if code != EXIT_REFUSED:
+            reasons.append(f"expected a refusal (exit {EXIT_REFUSED}), got exit {code}")
         if gcs.ever_armed:
             reasons.append("the vehicle armed although the mission had to be refused")
     else:
         if not summary:
-            reasons.append(f"agent printed no JSON summary (exit {code}); see {work / 'agent.out'}")
+            said = agent_error_line(work / "agent.out")
+            reasons.append(f"agent printed no JSON summary (exit {code})"
+                           + (f": {said}" if said else f"; see {work / 'agent.out'}"))
         want = e.outcome or ("operator_takeover" if e.operator_takeover_at_step is not None else "arrived")
         if summary and outcome != want:
             reasons.append(f"outcome {outcome}, expected {want}")
@@ -495,6 +496,67 @@ def run_mission(m: Mission, data_root: str | Path | None, work_dir: str | Path) 
                 reasons.append("MAVProxy on the GCS port forwarded no vehicle heartbeat")
     return MissionResult(m.name, not reasons, outcome, reasons, summary.get("steps"), ne, summary.get("sim_time_s"),
                          wall, summary.get("speedup"), code, str(work))
+
+
+def agent_error_line(path: Path) -> str | None:
+    """The agent's own error line ("hett-uav fly: error: ...") from its stderr log, else its last line."""
+    try:
+        lines = [ln.strip() for ln in path.read_text(encoding="utf-8", errors="replace").splitlines() if ln.strip()]
+    except OSError:
+        return None
+    errors = [ln for ln in lines if "error:" in ln]
+    return (errors[-1] if errors else lines[-1] if lines else None)
+
+
+def fly_argv(m: Mission, root: str | Path) -> list[str]:
+    """The `hett-uav fly` arguments a mission's flight plan is made of (no ports, logs or speed)."""
+    argv = ["fly", "--data", str(root), "--policy", m.policy, "--on-arrival", m.on_arrival,
+            "--setpoint-frame", m.setpoint_frame]
+    if m.instruction:
+        argv += ["--instruction", m.instruction]
+    if m.episode:
+        argv += ["--episode", m.episode]
+    if m.map:
+        argv += ["--map", m.map]
+    if m.start:
+        argv += ["--start", ",".join(repr(v) for v in m.start)]
+    if m.checkpoint:
+        argv += ["--checkpoint", m.checkpoint]
+    return argv
+
+
+def check_mission(m: Mission, data_root: str | Path | None) -> list[str]:
+    """What would stop `m` on this data root, found without flying: its map, episode, start pose,
+    instruction (grounded on the map's landmarks), target landmark and checkpoint. A mission that
+    expects a refusal must be refused by the same planning."""
+    from hett_uav.cli import build_parser
+    from hett_uav.citynav import cache
+    from hett_uav.errors import HettError
+    from hett_uav.onboard.cli_fly import check_request, plan_flight
+
+    problems: list[str] = []
+    root = cache.ensure_data(data_root)
+    try:
+        m = resolve_landmarks(m, root)
+        _target_of(m, root, m.map)
+    except HettError as exc:
+        return [str(exc)]
+    try:
+        args = build_parser("fly").parse_args(fly_argv(m, root))
+    except SystemExit:
+        return ["its flight flags do not parse (see the error above)"]
+    try:
+        check_request(args)
+        plan_flight(args)
+    except HettError as exc:
+        if not m.expect.refuse_to_start:
+            problems.append(f"fly would refuse it: {exc}")
+    else:
+        if m.expect.refuse_to_start and m.policy == "scripted":
+            problems.append("expects a refusal, but its flight plan is accepted on this data")
+    if m.checkpoint and not Path(m.checkpoint).exists():
+        problems.append(f"checkpoint {m.checkpoint} does not exist")
+    return problems
 
 
 def _setpoints_after_takeover(tlog: Path, gcs: GcsObserver) -> str | None:

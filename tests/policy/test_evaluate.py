@@ -13,7 +13,7 @@ from hett_uav.cli import main
 from hett_uav.policy.checkpoint import save_checkpoint
 from hett_uav.citynav.tasks import TaskError, select
 from hett_uav.policy.evaluate import (HettAgent, better_validation, episode_metrics, evaluate, load_report,
-                                      straight_poses, summarise, truncate_at_threshold, tune_stop_threshold,
+                                      summarise, truncate_at_threshold, tune_stop_threshold,
                                       write_report)
 from hett_uav.policy.model import HettModel
 from hett_uav.policy.policy import Policy, PolicyBatch, PolicyConfig
@@ -69,7 +69,7 @@ def test_evaluation_decisions_equal_a_policy_replay(bench, net):
             if d.stop:
                 break
             pose = (d.target_xy_map[0], d.target_xy_map[1], d.target_z, d.target_yaw_rad)
-        assert [d.stage for d in replay] == [p["stage"] for p in ep["predictions"]]
+        assert replay and [d.stage for d in replay] == [p["stage"] for p in ep["predictions"]]
         for d, p in zip(replay, ep["predictions"]):
             assert d.goal_xy_map == pytest.approx(p["goal_xy_map"], abs=2e-3)
             assert d.progress == pytest.approx(p["progress"], abs=1e-4)
@@ -84,6 +84,7 @@ def test_threshold_truncation_equals_a_real_run(bench, net):
     th = float(np.median(progress))  # some episodes stop early, some do not
     real = evaluate(HettAgent(PolicyBatch(net, PolicyConfig(max_steps=6, stop_threshold=th))), bench, tasks,
                     "val_unseen")["episodes"]
+    assert len(free) == len(real) == len(tasks) == 6
     for f, r in zip(free, real):
         t = truncate_at_threshold(f, th)
         assert t["trajectory"] == r["trajectory"]
@@ -125,12 +126,6 @@ def test_model_selection_prefers_sr_then_lower_ne():
     assert not better_validation(0.0, 2500.0, 0.0, 200.0)
     assert not better_validation(5.0, 20.0, 5.0, 20.0)  # a tie keeps the earlier one
     assert better_validation(0.0, 3000.0, -1.0, math.inf)  # the first iteration always counts
-
-
-def test_straight_poses_log_every_5_m():
-    poses = straight_poses((0.0, 0.0, 60.0, 0.0), (12.0, 0.0, 60.0, 0.0))
-    assert [p[0] for p in poses] == pytest.approx([5.0, 10.0, 12.0])
-    assert straight_poses((0.0, 0.0, 60.0, 0.0), (0.0, 0.0, 60.0, 1.0)) == [(0.0, 0.0, 60.0, 1.0)]
 
 
 def test_select_is_seeded_and_ordered(bench):

@@ -34,8 +34,6 @@ SEV_EMERGENCY, SEV_CRITICAL, SEV_WARNING, SEV_NOTICE, SEV_INFO = 0, 2, 4, 5, 6
 FORCE_MAGIC = 21196
 GPS_VALID_AFTER_S = 1.0
 MAX_ALT_M = 1.0e5
-#: what PX4's navigator says when these modes start
-ENTRY_TEXTS = {Mode.LAND: "Landing at current position", Mode.RTL: "Returning to launch"}
 
 
 def _on_globe(lat_deg: float, lon_deg: float) -> bool:
@@ -236,9 +234,10 @@ class Commander:
         self._hold_until = None
         if not self.failsafe_active:
             self._user_mode = mode
-        MODE_UNITS[mode].enter(self, nav)
-        if mode in ENTRY_TEXTS:
-            self.say(SEV_INFO, ENTRY_TEXTS[mode])
+        unit = MODE_UNITS[mode]
+        unit.enter(self, nav)
+        if unit.entry_text:
+            self.say(SEV_INFO, unit.entry_text)
 
     # ---------------------------------------------------------------- commands
     def command(self, cmd: int, p: list[float], frame: int = 0, is_int: bool = False,

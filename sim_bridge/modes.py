@@ -90,6 +90,8 @@ class FlightMode:
     reselect = "accept"
     #: HEARTBEAT base_mode GUIDED flag outside the AUTO modes (PX4 sets it for Offboard and Position)
     guided = False
+    #: the STATUSTEXT PX4's navigator sends when the mode starts, if any
+    entry_text: str | None = None
 
     @property
     def auto(self) -> bool:
@@ -184,6 +186,7 @@ class Takeoff(_NeedsPosition):
 
 class Land(_NeedsPosition):
     mode = Mode.LAND
+    entry_text = "Landing at current position"
 
     def enter(self, c, nav):
         ex, ey, ez = c.estimated_xyz()
@@ -204,6 +207,7 @@ class Return(_NeedsPosition):
     """Climb to RTL_RETURN_ALT, fly home, descend to RTL_DESCEND_ALT, land (phases in `c._phase`)."""
 
     mode = Mode.RTL
+    entry_text = "Returning to launch"
 
     def enter(self, c, nav):
         ex, ey, ez = c.estimated_xyz()

@@ -82,7 +82,7 @@ class AgentConfig:
 
 @dataclass
 class FlightResult:
-    """What happened: `outcome` is arrived | operator_takeover | telemetry_lost | camera_lost | step_limit."""
+    """What happened: `outcome` is one of hett_uav/onboard/outcomes.py (arrived, step_limit, ...)."""
 
     outcome: str
     detail: str = ""
@@ -327,6 +327,15 @@ class Agent:
 
         return self._wait(climbed, self.cfg.takeoff_timeout_s, f"the climb to z={target_z:.1f} m")
 
+    def _failsafe_notice(self) -> str | None:
+        """The autopilot's failsafe STATUSTEXT around the takeover ("Failsafe: ...", PX4's "Failsafe
+        activated ..."): the mode change was the vehicle's own, not an operator's."""
+        recent = getattr(self.vehicle, "recent_texts", None)
+        if recent is None:
+            return None
+        window = max(3.0, 5.0 / self.vehicle.speedup)
+        return next((t for t in reversed(recent(window)) if "failsafe" in t.lower()), None)
+
     def _check_not_taken_over(self, t: Telemetry, when: str) -> None:
         """Before Offboard the vehicle flies TAKEOFF, then holds; any other mode, or a disarm, is an
         operator (or a failsafe) taking over: the agent must not take the vehicle back."""
@@ -529,6 +538,9 @@ class Agent:
                 self.streamer.stop()
         if outcome == "operator_takeover":
             detail = self._takeover or ""
+            notice = self._failsafe_notice()
+            if notice is not None:
+                outcome, detail = "failsafe", f"{detail}; the vehicle said: {notice}"
             self._event(f"operator took control ({detail}); agent stopped commanding", SEV_WARNING)
         t = self.vehicle.telemetry()
         end = self.pose_of(t) if t.has_position else None

@@ -259,6 +259,7 @@ class MavlinkVehicle:
         self._arrival_vt: dict[str, float] = {}
         self._send_lock = threading.Lock()
         self._state: dict[str, object] = {}
+        self._texts: list[tuple[float, int, str]] = []  # the autopilot's STATUSTEXT: (monotonic, severity, text)
         self._arrival: dict[str, float] = {}
         self._boot_s = math.nan
         self._boot_arrival = math.nan
@@ -351,6 +352,10 @@ class MavlinkVehicle:
             elif mtype == "PARAM_VALUE":
                 pid = msg.param_id if isinstance(msg.param_id, str) else msg.param_id.decode(errors="replace")
                 self._params[pid.rstrip("\x00")] = (msg.param_value, now)
+            elif mtype == "STATUSTEXT" and msg.get_srcComponent() == 1:
+                text = msg.text if isinstance(msg.text, str) else msg.text.decode(errors="replace")
+                self._texts.append((now, int(msg.severity), text.rstrip("\x00")))
+                del self._texts[:-20]
             tb = getattr(msg, "time_boot_ms", None)
             if tb is not None and mtype in ("GLOBAL_POSITION_INT", "LOCAL_POSITION_NED", "ATTITUDE", "SYSTEM_TIME"):
                 if mtype != "SYSTEM_TIME":
@@ -365,6 +370,12 @@ class MavlinkVehicle:
             if mtype in WAKE_TYPES:
                 self._version += 1
                 self._changed.notify_all()
+
+    def recent_texts(self, within_wall_s: float) -> list[str]:
+        """The autopilot's STATUSTEXT of the last `within_wall_s` wall seconds (failsafe notices, ...)."""
+        now = time.monotonic()
+        with self._lock:
+            return [text for t, _, text in self._texts if now - t <= within_wall_s]
 
     def _adopt_autopilot(self, msg) -> bool:
         """Take the sender of the first autopilot HEARTBEAT as the vehicle (as MAVSDK does); a companion
@@ -677,6 +688,7 @@ class FakeVehicle:
     setpoints: list[tuple[float, Setpoint]] = field(default_factory=list)
     statustexts: list[str] = field(default_factory=list)
     commands: list[str] = field(default_factory=list)
+    autopilot_texts: list[str] = field(default_factory=list)  # what the "autopilot" announced
 
     def __post_init__(self):
         from hett_uav.citynav.geo import NedFrame
@@ -768,6 +780,14 @@ class FakeVehicle:
         with self._lock:
             self._advance()
             self._mode = custom_mode
+
+    def failsafe(self, custom_mode: int, text: str) -> None:
+        """The autopilot's own mode change, announced as PX4 does (a STATUSTEXT)."""
+        self.autopilot_texts.append(text)
+        self.operator_mode(custom_mode)
+
+    def recent_texts(self, within_wall_s: float) -> list[str]:
+        return list(self.autopilot_texts)
 
     def wait_ready(self, timeout_s: float = 30.0) -> Telemetry:
         return self.telemetry()

@@ -14,6 +14,7 @@ END_REASONS: dict[str, tuple[int, str]] = {
     "arrived": (EXIT_OK, "the policy stopped: it judged the goal reached"),
     "step_limit": (EXIT_INCOMPLETE, "the decision limit ran out before the policy judged the goal reached"),
     "operator_takeover": (EXIT_OPERATOR, "an operator changed the mode; the agent handed over"),
+    "failsafe": (EXIT_FLIGHT_FAILED, "the autopilot's failsafe changed the mode; the agent handed over"),
     "telemetry_lost": (EXIT_FLIGHT_FAILED, "telemetry went stale; the agent held (or landed)"),
     "camera_lost": (EXIT_FLIGHT_FAILED, "no fresh camera frame; the agent held"),
 }

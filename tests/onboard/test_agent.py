@@ -70,6 +70,19 @@ def test_operator_mode_change_during_takeoff_is_a_takeover(vehicle, camera, geo,
     assert "mode OFFBOARD" not in vehicle.commands and r.steps == 0
 
 
+def test_a_failsafe_mode_change_is_a_failsafe_not_an_operator(vehicle, camera, geo, limits):
+    from hett_uav.onboard.link import PX4_RTL
+    from hett_uav.onboard.outcomes import exit_code
+
+    def on_step(i):
+        if i == 1:
+            vehicle.failsafe(PX4_RTL, "Failsafe: offboard lost, RTL")
+
+    agent, _ = make_agent(vehicle, camera, geo, limits, policy=SlowPolicy(0.02, on_step, max_step_m=10.0))
+    r = agent.fly("to the square", SQUARE, FRAME)
+    assert r.outcome == "failsafe" and "Failsafe: offboard lost" in r.detail and exit_code(r.outcome) == 5
+
+
 def test_lands_on_arrival_when_asked(vehicle, camera, geo, limits):
     agent, _ = make_agent(vehicle, camera, geo, limits, on_arrival="land")
     r = agent.fly("to the square", SQUARE, FRAME)

@@ -194,3 +194,19 @@ def test_system_id_is_the_first_autopilot_heard(link):
     assert v.target_system == 8
     arm = _commands(ap, mav.MAV_CMD_COMPONENT_ARM_DISARM)
     assert arm and arm[0].target_system == 8 and arm[0].get_srcSystem() == 8
+
+
+def test_the_autopilots_statustext_is_kept_and_a_companions_is_not(link):
+    """The agent tells a failsafe from an operator by what the autopilot (component 1) announced."""
+    v, ap = link()
+    v.wait_ready(10)
+    ap.conn.mav.statustext_send(mav.MAV_SEVERITY_CRITICAL, b"Failsafe: offboard lost, RTL")
+    other = mavutil.mavlink_connection(f"udpout:127.0.0.1:{v.local_port}", source_system=1, source_component=191)
+    other.mav.statustext_send(mav.MAV_SEVERITY_INFO, b"not the autopilot")
+    deadline = time.monotonic() + 5
+    while time.monotonic() < deadline and not v.recent_texts(10.0):
+        time.sleep(0.02)
+    time.sleep(0.2)
+    other.close()
+    assert v.recent_texts(10.0) == ["Failsafe: offboard lost, RTL"]
+    assert v.recent_texts(0.0) == []

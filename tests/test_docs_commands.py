@@ -184,8 +184,12 @@ _RAN: dict[str, subprocess.CompletedProcess] = {}
 def test_documented_command_runs_as_written(cmd, scratch):
     if cmd.text not in _RAN:
         env = dict(os.environ, PATH=f"{Path(sys.executable).parent}{os.pathsep}{os.environ.get('PATH', '')}")
-        _RAN[cmd.text] = subprocess.run(["bash", "-c", cmd.text], cwd=scratch, env=env, capture_output=True,
-                                        text=True, timeout=RUN_TIMEOUT_S, check=False)
+        try:
+            _RAN[cmd.text] = subprocess.run(["bash", "-c", cmd.text], cwd=scratch, env=env, capture_output=True,
+                                            text=True, timeout=RUN_TIMEOUT_S, check=False, start_new_session=True)
+        except subprocess.TimeoutExpired:
+            pytest.fail(f"{cmd.id}: `{cmd.text}` ran past {RUN_TIMEOUT_S} s; a command that does not end by "
+                        f"itself (a vehicle, a ground station) belongs in a check-only block")
     out = _RAN[cmd.text]
     assert out.returncode in cmd.exit_codes, (f"{cmd.id}: `{cmd.text}` exited {out.returncode}\n"
                                  f"stdout: {out.stdout[-1500:]}\nstderr: {out.stderr[-1500:]}")

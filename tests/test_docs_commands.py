@@ -179,17 +179,34 @@ def scratch(tmp_path_factory):
 _RAN: dict[str, subprocess.CompletedProcess] = {}
 
 
+def _run(cmd: Command, cwd: Path, env: dict) -> subprocess.CompletedProcess:
+    """Run one documented command in its own process group; past the time limit the whole group is
+    killed (a documented command may start children) and the test fails naming the rule."""
+    import signal
+
+    proc = subprocess.Popen(["bash", "-c", cmd.text], cwd=cwd, env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, start_new_session=True)
+    try:
+        out, err = proc.communicate(timeout=RUN_TIMEOUT_S)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.communicate()
+        pytest.fail(f"{cmd.id}: `{cmd.text}` ran past {RUN_TIMEOUT_S} s; a command that does not end by "
+                    f"itself (a vehicle, a ground station) belongs in a check-only block")
+    finally:
+        try:
+            os.killpg(proc.pid, signal.SIGKILL)  # whatever it left running in the background
+        except ProcessLookupError:
+            pass
+    return subprocess.CompletedProcess(proc.args, proc.returncode, out, err)
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("cmd", [c for c in COMMANDS if c.check_only is None], ids=lambda c: c.id)
 def test_documented_command_runs_as_written(cmd, scratch):
     if cmd.text not in _RAN:
         env = dict(os.environ, PATH=f"{Path(sys.executable).parent}{os.pathsep}{os.environ.get('PATH', '')}")
-        try:
-            _RAN[cmd.text] = subprocess.run(["bash", "-c", cmd.text], cwd=scratch, env=env, capture_output=True,
-                                            text=True, timeout=RUN_TIMEOUT_S, check=False, start_new_session=True)
-        except subprocess.TimeoutExpired:
-            pytest.fail(f"{cmd.id}: `{cmd.text}` ran past {RUN_TIMEOUT_S} s; a command that does not end by "
-                        f"itself (a vehicle, a ground station) belongs in a check-only block")
+        _RAN[cmd.text] = _run(cmd, scratch, env)
     out = _RAN[cmd.text]
     assert out.returncode in cmd.exit_codes, (f"{cmd.id}: `{cmd.text}` exited {out.returncode}\n"
                                  f"stdout: {out.stdout[-1500:]}\nstderr: {out.stderr[-1500:]}")

@@ -82,7 +82,7 @@ class AgentConfig:
 
 @dataclass
 class FlightResult:
-    """What happened: `outcome` is arrived | operator_takeover | telemetry_lost | camera_lost | step_limit."""
+    """What happened: `outcome` is one of hett_uav/onboard/outcomes.py (arrived, step_limit, ...)."""
 
     outcome: str
     detail: str = ""
@@ -269,14 +269,14 @@ class Agent:
             else:
                 seen = self.vehicle.wait_update(seen, poll_wall_s)
 
-    def _wait_ready(self) -> Telemetry:
+    def _wait_ready(self, require_prearm: bool = True) -> Telemetry:
         if self.lockstep is None:
-            return self.vehicle.wait_ready(self.cfg.ready_timeout_wall_s)
+            return self.vehicle.wait_ready(self.cfg.ready_timeout_wall_s, require_prearm)
         # the clock stands still: what the vehicle has not sent by now comes on request or after more sim time
         deadline = time.monotonic() + self.cfg.ready_timeout_wall_s
         while True:
             try:
-                return self.vehicle.wait_ready(min(1.0, max(0.1, deadline - time.monotonic())))
+                return self.vehicle.wait_ready(min(1.0, max(0.1, deadline - time.monotonic())), require_prearm)
             except LinkError:
                 if time.monotonic() > deadline:
                     raise
@@ -286,7 +286,7 @@ class Agent:
                 raise FlightError(f"vehicle not ready: {lost.detail}") from None
 
     def preflight(self) -> Telemetry:
-        t = self._wait_ready()
+        t = self._wait_ready(require_prearm=False)
         announced = self.vehicle.adopt_announced_speedup()
         if announced is None and self.cfg.require_announced_speedup:
             raise FlightError("the simulator announced no speedup (parameter SIM_SPEEDUP): cannot tell "
@@ -300,7 +300,17 @@ class Agent:
         self._event(f"vehicle is a {self.vehicle_class}", statustext=False)
         if t.armed:
             raise FlightError("the vehicle is already armed: the agent only starts from the ground, disarmed")
-        return t
+        return self._ready_to_arm(t)
+
+    def _ready_to_arm(self, t: Telemetry) -> Telemetry:
+        """PX4 runs its pre-arm checks for the mode it is in: after a flight that landed it is back in the
+        mode the user last chose (Offboard, for the agent), where it cannot arm without a setpoint stream.
+        A vehicle failing its checks in any mode but Hold is switched to Hold; then the full readiness."""
+        if t.prearm_ok is False and t.custom_mode != PX4_HOLD:
+            self._event(f"vehicle fails its pre-arm checks in {mode_name(t.custom_mode)}: switching to HOLD",
+                        statustext=False)
+            self.vehicle.set_mode(PX4_HOLD)
+        return self._wait_ready()
 
     def takeoff(self, t: Telemetry) -> Telemetry:
         x, y, z, yaw = self.pose_of(t)
@@ -326,6 +336,15 @@ class Agent:
             return abs(self.pose_of(s)[2] - target_z) < 1.0
 
         return self._wait(climbed, self.cfg.takeoff_timeout_s, f"the climb to z={target_z:.1f} m")
+
+    def _failsafe_notice(self) -> str | None:
+        """The autopilot's failsafe STATUSTEXT around the takeover ("Failsafe: ...", PX4's "Failsafe
+        activated ..."): the mode change was the vehicle's own, not an operator's."""
+        recent = getattr(self.vehicle, "recent_texts", None)
+        if recent is None:
+            return None
+        window = max(3.0, 5.0 / self.vehicle.speedup)
+        return next((t for t in reversed(recent(window)) if "failsafe" in t.lower()), None)
 
     def _check_not_taken_over(self, t: Telemetry, when: str) -> None:
         """Before Offboard the vehicle flies TAKEOFF, then holds; any other mode, or a disarm, is an
@@ -529,6 +548,9 @@ class Agent:
                 self.streamer.stop()
         if outcome == "operator_takeover":
             detail = self._takeover or ""
+            notice = self._failsafe_notice()
+            if notice is not None:
+                outcome, detail = "failsafe", f"{detail}; the vehicle said: {notice}"
             self._event(f"operator took control ({detail}); agent stopped commanding", SEV_WARNING)
         t = self.vehicle.telemetry()
         end = self.pose_of(t) if t.has_position else None

@@ -61,7 +61,8 @@ SIMULATOR_PARAMS = ("SIM_GF_MAP", "SIM_BAT_DRAIN", "SIM_SPEEDUP")
 #: The parameter a simulator announces its speedup in (sim seconds per wall second).
 SPEEDUP_PARAM = "SIM_SPEEDUP"
 #: The streams the agent flies on and the rates it asks for (Hz of the vehicle's time).
-AGENT_STREAMS_HZ = {"GLOBAL_POSITION_INT": 50.0, "ATTITUDE": 50.0, "LOCAL_POSITION_NED": 30.0,
+#: 20 Hz is 25 cm at 5 m/s; more only costs the receive thread (K times more per wall second at speedup K).
+AGENT_STREAMS_HZ = {"GLOBAL_POSITION_INT": 20.0, "ATTITUDE": 20.0, "LOCAL_POSITION_NED": 10.0,
                     "SYS_STATUS": 2.0, "EXTENDED_SYS_STATE": 5.0, "HOME_POSITION": 1.0}
 #: How long to wait for GPS_GLOBAL_ORIGIN before taking the origin from HOME_POSITION's x/y/z.
 ORIGIN_GRACE_WALL_S = 2.0
@@ -188,7 +189,7 @@ class Vehicle(Protocol):
     def telemetry(self) -> Telemetry: ...
     def updates(self) -> int: ...
     def wait_update(self, seen: int, timeout_wall_s: float) -> int: ...
-    def wait_ready(self, timeout_s: float) -> Telemetry: ...
+    def wait_ready(self, timeout_s: float, require_prearm: bool = True) -> Telemetry: ...
     def simulator_evidence(self, timeout_s: float) -> str | None: ...
     def adopt_announced_speedup(self) -> float | None: ...
     def set_param(self, name: str, value: float) -> float: ...
@@ -259,6 +260,7 @@ class MavlinkVehicle:
         self._arrival_vt: dict[str, float] = {}
         self._send_lock = threading.Lock()
         self._state: dict[str, object] = {}
+        self._texts: list[tuple[float, int, str]] = []  # the autopilot's STATUSTEXT: (monotonic, severity, text)
         self._arrival: dict[str, float] = {}
         self._boot_s = math.nan
         self._boot_arrival = math.nan
@@ -351,6 +353,10 @@ class MavlinkVehicle:
             elif mtype == "PARAM_VALUE":
                 pid = msg.param_id if isinstance(msg.param_id, str) else msg.param_id.decode(errors="replace")
                 self._params[pid.rstrip("\x00")] = (msg.param_value, now)
+            elif mtype == "STATUSTEXT" and msg.get_srcComponent() == 1:
+                text = msg.text if isinstance(msg.text, str) else msg.text.decode(errors="replace")
+                self._texts.append((now, int(msg.severity), text.rstrip("\x00")))
+                del self._texts[:-20]
             tb = getattr(msg, "time_boot_ms", None)
             if tb is not None and mtype in ("GLOBAL_POSITION_INT", "LOCAL_POSITION_NED", "ATTITUDE", "SYSTEM_TIME"):
                 if mtype != "SYSTEM_TIME":
@@ -365,6 +371,12 @@ class MavlinkVehicle:
             if mtype in WAKE_TYPES:
                 self._version += 1
                 self._changed.notify_all()
+
+    def recent_texts(self, within_wall_s: float) -> list[str]:
+        """The autopilot's STATUSTEXT of the last `within_wall_s` wall seconds (failsafe notices, ...)."""
+        now = time.monotonic()
+        with self._lock:
+            return [text for t, _, text in self._texts if now - t <= within_wall_s]
 
     def _adopt_autopilot(self, msg) -> bool:
         """Take the sender of the first autopilot HEARTBEAT as the vehicle (as MAVSDK does); a companion
@@ -483,7 +495,8 @@ class MavlinkVehicle:
                 self.stream_requests[name] = str(exc)
         return dict(self.stream_requests)
 
-    def readiness_problems(self, t: Telemetry, origin_grace_over: bool = True) -> list[str]:
+    def readiness_problems(self, t: Telemetry, origin_grace_over: bool = True,
+                           require_prearm: bool = True) -> list[str]:
         """What keeps the vehicle from being ready to fly, as it reports itself (empty: ready)."""
         with self._lock:
             has_ess = "EXTENDED_SYS_STATE" in self._state
@@ -494,15 +507,16 @@ class MavlinkVehicle:
             (t.has_origin and (t.origin_source == "GPS_GLOBAL_ORIGIN" or origin_grace_over),
              "estimator origin (GPS_GLOBAL_ORIGIN, or HOME_POSITION x/y/z)"),
             (t.sensors_healthy is not False, "healthy sensors (SYS_STATUS)"),
-            (t.prearm_ok is not False, "pre-arm checks passed (SYS_STATUS)"),
+            (t.prearm_ok is not False or not require_prearm, "pre-arm checks passed (SYS_STATUS)"),
             (has_ess, "landed state (EXTENDED_SYS_STATE)"),
         )
         return [what for ok, what in checks if not ok]
 
-    def wait_ready(self, timeout_s: float = 30.0) -> Telemetry:
+    def wait_ready(self, timeout_s: float = 30.0, require_prearm: bool = True) -> Telemetry:
         """Wait (wall seconds) until the vehicle reports itself ready: an autopilot heartbeat, the streams the
         agent needs (requested), a position, home, the estimator origin, healthy sensors, pre-arm checks
-        passed and a landed state. Missing one-shot messages are requested with MAV_CMD_REQUEST_MESSAGE."""
+        passed (PX4 checks them for its current mode: unless `require_prearm`, that one is left to the
+        caller) and a landed state. Missing one-shot messages are requested with MAV_CMD_REQUEST_MESSAGE."""
         deadline = time.monotonic() + timeout_s
         next_request = 0.0
         origin_asked_at = None
@@ -515,7 +529,7 @@ class MavlinkVehicle:
                 self.request_streams()
                 continue
             grace_over = origin_asked_at is not None and now - origin_asked_at > ORIGIN_GRACE_WALL_S
-            missing = self.readiness_problems(t, grace_over)
+            missing = self.readiness_problems(t, grace_over, require_prearm)
             if not missing:
                 return t
             if now > deadline:
@@ -612,10 +626,12 @@ class MavlinkVehicle:
         return self.speedup
 
     def simulator_evidence(self, timeout_s: float = 1.0) -> str | None:
-        """Why we believe this is a simulator (a SIM_* parameter it answers for), or None."""
-        for name in SIMULATOR_PARAMS:
-            if self.read_param(name, timeout_s=timeout_s / len(SIMULATOR_PARAMS)) is not None:
-                return f"answers for simulator parameter {name}"
+        """Why we believe this is a simulator (a SIM_* parameter it answers for), or None. Two rounds: an
+        autopilot that has just booted (PX4 SITL under load) may let the first request go unanswered."""
+        for _ in range(2):
+            for name in SIMULATOR_PARAMS:
+                if self.read_param(name, timeout_s=timeout_s / len(SIMULATOR_PARAMS)) is not None:
+                    return f"answers for simulator parameter {name}"
         return None
 
     def arm(self) -> None:
@@ -677,6 +693,7 @@ class FakeVehicle:
     setpoints: list[tuple[float, Setpoint]] = field(default_factory=list)
     statustexts: list[str] = field(default_factory=list)
     commands: list[str] = field(default_factory=list)
+    autopilot_texts: list[str] = field(default_factory=list)  # what the "autopilot" announced
 
     def __post_init__(self):
         from hett_uav.citynav.geo import NedFrame
@@ -769,7 +786,15 @@ class FakeVehicle:
             self._advance()
             self._mode = custom_mode
 
-    def wait_ready(self, timeout_s: float = 30.0) -> Telemetry:
+    def failsafe(self, custom_mode: int, text: str) -> None:
+        """The autopilot's own mode change, announced as PX4 does (a STATUSTEXT)."""
+        self.autopilot_texts.append(text)
+        self.operator_mode(custom_mode)
+
+    def recent_texts(self, within_wall_s: float) -> list[str]:
+        return list(self.autopilot_texts)
+
+    def wait_ready(self, timeout_s: float = 30.0, require_prearm: bool = True) -> Telemetry:
         return self.telemetry()
 
     def simulator_evidence(self, timeout_s: float = 1.0) -> str | None:

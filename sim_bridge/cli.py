@@ -101,7 +101,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "free-running vehicle")
     parser.add_argument("--lockstep-timeout", type=_positive_s, default=None, metavar="WALL_S",
                         help="wall seconds a lockstep hold lasts without a request before the clock runs "
-                             "free again (default 5)")
+                             "free again (default 30)")
     parser.add_argument("--lockstep-hold-at-boot", action="store_true",
                         help="with --lockstep: stand still at t=0 until the first lockstep request (or the "
                              "lockstep timeout), so a flight starts from the same vehicle state every time")

@@ -50,7 +50,7 @@ MAX_FRAMES_PER_STEP = 256
 MAX_COORD_LOCAL_M = 1.0e5
 MAX_SPEED_M_S = 100.0
 #: Wall seconds a lockstep hold lasts without a word from its client before the clock runs free.
-LOCKSTEP_TIMEOUT_WALL_S = 5.0
+LOCKSTEP_TIMEOUT_WALL_S = 30.0
 _WAKE = object()
 
 

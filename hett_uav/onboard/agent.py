@@ -14,8 +14,9 @@ Lockstep (a `LockstepClient`, hett_uav.onboard.lockstep): the agent owns the veh
 runs only inside waits, `lockstep_period_s` at a time: the agent sends the current setpoint, lets the
 vehicle run one period and stop, and reads everything it sent up to there (`sync_through`) before it
 checks the wait's condition again. Frames are taken, decisions made and commands sent while the vehicle
-stands still, so the flight is the same at any speedup and any load (docs/onboard.md). The setpoint
-thread does not run then: setpoints go out once per period of sim time, from the waits.
+stands still, so the flight is the same at any speedup and any load (docs/onboard.md). Setpoints go
+out once per period of sim time, from the waits; the setpoint thread only keeps the stream alive
+(10 Hz of wall time) for when the vehicle frees its clock because the agent stalled.
 """
 
 from __future__ import annotations
@@ -35,6 +36,9 @@ from hett_uav.onboard.safety import FIXED_AGL_M, SafetyLimits, check_simulator
 from hett_uav.onboard.setpoints import SetpointStreamer
 
 SEV_NOTICE, SEV_WARNING, SEV_INFO = 5, 4, 6
+#: Lockstep: wall seconds between the setpoint thread's keep-alive setpoints (the waits send the real
+#: stream, one per lockstep period of sim time); under sim_bridge's SIM_OF_LOSS_WALL (0.3 s).
+LOCKSTEP_KEEPALIVE_WALL_S = 0.1
 
 
 class FlightError(HettError):
@@ -155,12 +159,24 @@ class Agent:
         """Lockstep: send the current setpoint, let the vehicle run one setpoint period, read it all."""
         if self._streaming and self.streamer is not None:
             self.streamer.send_once()
-        ls = self.lockstep
         try:
-            held = ls.run_until(ls.now_s + self.cfg.lockstep_period_s)
-            self.vehicle.sync_through(held)
+            self._run_to(self.lockstep.now_s + self.cfg.lockstep_period_s)
         except (LockstepError, LinkError) as exc:
             raise _Lost("telemetry_lost", f"lockstep: {exc}") from None
+
+    def _run_to(self, until_s: float) -> float:
+        """Run the vehicle to `until_s` and wait for its hold marker. A marker lost on UDP (a burst that
+        overflowed the socket) is asked for again: a request for the time already held repeats it."""
+        held = self.lockstep.run_until(until_s)
+        for wait_wall_s in (1.0, 5.0, 10.0):
+            try:
+                self.vehicle.sync_through(held, wait_wall_s)
+                return held
+            except LinkError:
+                if wait_wall_s == 10.0:
+                    raise
+                held = self.lockstep.run_until(held)
+        return held
 
     def _engage_lockstep(self) -> None:
         """Take the vehicle's clock and stop on an even second, so every flight starts at the same phase
@@ -169,7 +185,9 @@ class Agent:
             self.vehicle.wall_stale_s = None
         try:
             t0 = self.lockstep.run_until(0.0)
-            self.vehicle.sync_through(self.lockstep.run_until(2.0 * math.floor(t0 / 2.0) + 2.0))
+            start = 2.0 * math.floor(t0 / 2.0) + 2.0
+            while self.lockstep.now_s < start - 1e-6:  # in small runs: a 2 s burst would overflow UDP
+                self._run_to(min(start, self.lockstep.now_s + self.cfg.lockstep_period_s))
         except (LockstepError, LinkError) as exc:
             raise FlightError(f"cannot take the vehicle's clock (lockstep): {exc}") from None
         self._event(f"lockstep: the vehicle's clock runs only while the agent waits (from "
@@ -361,8 +379,12 @@ class Agent:
         self.streamer.guard = self._guard
         self.streamer.set_target(x, y, self.ground_level_m + self.cfg.agl_m, yaw)
         self._streaming = True
-        if self.lockstep is None:
-            self.streamer.start()
+        if self.lockstep is not None:
+            # a slow keep-alive only: should the vehicle free its clock (the agent stalled past its
+            # lockstep timeout), setpoints keep coming and it stays in Offboard; a held vehicle's clock
+            # stands still, so what this thread sends lands at the held time and changes nothing
+            self.streamer.period_wall_s = LOCKSTEP_KEEPALIVE_WALL_S
+        self.streamer.start()
         need = int(math.ceil(self.cfg.offboard_warmup_s * self.cfg.setpoint_rate_hz))
         self._sim_sleep(self.cfg.offboard_warmup_s)
         deadline = time.monotonic() + 5.0

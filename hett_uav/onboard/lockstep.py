@@ -4,7 +4,7 @@ A vehicle started with `--lockstep` lets one client decide how far its sim time 
 returns once the vehicle stands still at the last step <= t, with the true pose it holds. While the
 agent thinks, nothing asks, so the vehicle waits; the flight is then the same at any speedup and on any
 load. The vehicle frees its clock when this connection closes or stays silent for its lockstep timeout
-(5 s wall by default), so a dead agent cannot freeze it. Wire format: docs/camera-protocol.md.
+(30 s wall by default), so a dead or hung agent cannot freeze it. Wire format: docs/camera-protocol.md.
 """
 
 from __future__ import annotations

@@ -101,10 +101,10 @@ def test_a_stock_client_sees_a_free_running_lockstep_vehicle(make_vehicle):
 
 def test_a_vehicle_held_at_boot_waits_for_its_client_then_runs_free_without_one(make_vehicle):
     v, _g = make_vehicle(speedup=None, camera=True, lockstep=True, lockstep_hold_at_boot=True,
-                         lockstep_timeout_wall_s=1.0, gcs=False)
+                         lockstep_timeout_wall_s=3.0, gcs=False)
     time.sleep(0.2)
     assert v.clock.now_s == 0.0
-    _wait_sim_time(v, 5.0)  # nobody asked within 1 s wall: it runs free
+    _wait_sim_time(v, 5.0, timeout_s=10.0)  # nobody asked within 3 s wall: it runs free
 
 
 def test_a_client_takes_a_vehicle_held_at_boot_from_t0(make_vehicle):

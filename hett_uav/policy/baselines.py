@@ -23,7 +23,6 @@ Learned baselines are saved as `NAME.safetensors` + `NAME.json` (kind, config, v
 from __future__ import annotations
 
 import hashlib
-import json
 import math
 import random
 import time
@@ -40,9 +39,10 @@ import torch.nn.functional as F
 from hett_uav.citynav.navmap import NavigationMap, landmark_map
 from hett_uav.citynav.teacher import Action, apply_action, teacher_action, teacher_rollout
 from hett_uav.errors import HettError
-from hett_uav.io import write_bytes, write_json
+from hett_uav.policy.checkpoint import CheckpointError, read_pair, sidecar_path, write_pair
 from hett_uav.citynav.tasks import Benchmark, Step, Task, select
-from hett_uav.policy.evaluate import better_validation, evaluate
+from hett_uav.policy.dagger import BestKeeper, fly_students, shifted_goal_sample, teacher_forced_poses
+from hett_uav.policy.evaluate import evaluate
 from hett_uav.citynav.geo import wrap_pi
 from hett_uav.policy.text import HashedTextEncoder, Vocabulary
 
@@ -293,8 +293,7 @@ def save_baseline(path: str | Path, model: nn.Module, meta: dict | None = None) 
     side = {"format": BASELINE_FORMAT, "version": 1, "config": asdict(model.cfg),
             "vocab": model.instruction.vocab.to_json(), "tensors_sha256": hashlib.sha256(blob).hexdigest(),
             "meta": meta or {}}
-    write_bytes(path, blob)
-    write_json(path.with_suffix(".json"), side, indent=1)
+    write_pair(path, blob, side)
     return path
 
 
@@ -303,17 +302,11 @@ def load_baseline(path: str | Path, kind: str | None = None) -> tuple[nn.Module,
     from safetensors.torch import load
 
     path = Path(path)
-    side_path = path.with_suffix(".json")
-    for p in (path, side_path):
-        if not p.is_file():
-            raise BaselineError(f"baseline checkpoint file {p} does not exist")
+    side_path = sidecar_path(path)
     try:
-        side = json.loads(side_path.read_text(encoding="utf-8"))
-    except (OSError, json.JSONDecodeError) as e:
-        raise BaselineError(f"{side_path}: not a readable baseline sidecar: {e}") from e
-    if not isinstance(side, dict) or side.get("format") != BASELINE_FORMAT:
-        raise BaselineError(f"{side_path}: not a baseline checkpoint (format != {BASELINE_FORMAT!r})")
-    blob = path.read_bytes()
+        blob, side = read_pair(path, BASELINE_FORMAT)
+    except CheckpointError as e:
+        raise BaselineError(f"baseline {e}") from e
     if hashlib.sha256(blob).hexdigest() != side.get("tensors_sha256"):
         raise BaselineError(f"{path}: tensors do not match {side_path.name} (sha256 differs)")
     try:
@@ -514,8 +507,6 @@ class BaselineTrainer:
     def teacher_seq(self, ti: int) -> _Seq:
         task = self.train_tasks[ti]
         if self.cfg.kind == "mgp":
-            from hett_uav.policy.train import teacher_forced_poses
-
             poses = teacher_forced_poses(task)
             return _Seq(ti, nav_maps_along(task, poses), self._goal_labels(task, len(poses)))
         actions, poses = teacher_rollout(task.start, task.reference_path(), max_actions=self.cfg.max_train_actions)
@@ -532,16 +523,14 @@ class BaselineTrainer:
         """The model's own rollouts; every visited pose relabelled by the teacher (actions) or the target (goal)."""
         tasks = [self.train_tasks[i] for i in ids]
         agent = make_agent(self.cfg.kind, self.model)
-        from hett_uav.policy.evaluate import run_episodes
-
         limit = self.cfg.max_train_actions
         if self.cfg.kind != "mgp":
             agent.max_calls = limit
-        results = run_episodes(agent, self.bench, tasks, batch_size=16)
+        flights = fly_students(agent, self.bench, tasks, batch_size=16)
         self.model.train()
         out = []
-        for ti, task, res in zip(ids, tasks, results):
-            poses = [tuple(res["trajectory"][k]) for k in res["decision_at"]]
+        for ti, task, f in zip(ids, tasks, flights):
+            poses = [f.trajectory[k] for k in f.decision_at]
             if not poses:
                 continue
             if self.cfg.kind == "mgp":
@@ -552,7 +541,7 @@ class BaselineTrainer:
             for p in poses:
                 a, idx = teacher_action(p, path, idx)
                 labels.append(int(a))
-            acts = [int(pr.get("action", 0)) for pr in res["predictions"]][: len(poses)]
+            acts = [int(pr.get("action", 0)) for pr in f.decisions][: len(poses)]
             prev = np.array([N_ACTIONS] + acts[:-1])
             out.append(_Seq(ti, self._views(task, poses), np.array(labels), prev))
         return out
@@ -603,8 +592,6 @@ class BaselineTrainer:
     def goal_warmup(self, n_steps: int, rng: np.random.Generator) -> list[float]:
         """MGP: the goal from the landmark channel alone (view and explored empty, as before the first
         step) on translated copies of the training problems, the same augmentation HETT's warm-up uses."""
-        from hett_uav.policy.train import shifted_goal_sample
-
         self.model.train()
         losses = []
         for _ in range(n_steps):
@@ -633,7 +620,7 @@ class BaselineTrainer:
         return rep["summary"]["all"]
 
     def fit(self, log=print) -> dict:
-        best, best_ne = -1.0, math.inf
+        best = BestKeeper()
         for it in range(self.cfg.iterations):
             t0 = time.perf_counter()
             random.seed(self.cfg.seed * 1000 + it)
@@ -652,11 +639,10 @@ class BaselineTrainer:
             row = {"iteration": it, "loss_first": losses[0], "loss_last": float(np.mean(losses[-10:])),
                    "val": val, "seconds": time.perf_counter() - t0}
             self.history.append(row)
-            if better_validation(val["sr_pct"], val["ne_m"], best, best_ne):
-                best, best_ne = val["sr_pct"], val["ne_m"]
+            if best.offer(val["sr_pct"], val["ne_m"]):
                 save_baseline(self.out / "best.safetensors", self.model, {"train_config": asdict(self.cfg),
                                                                           "iteration": it, "history": self.history})
             if log is not None:
                 log(f"{self.cfg.kind} iter {it}: loss {row['loss_first']:.4f} -> {row['loss_last']:.4f}, "
                     f"{self.cfg.val_split} SR {val['sr_pct']:.1f}% NE {val['ne_m']:.1f} m, {row['seconds']:.0f} s")
-        return {"best_sr_pct": best, "history": self.history, "best": str(self.out / "best.safetensors")}
+        return {"best_sr_pct": best.sr_pct, "history": self.history, "best": str(self.out / "best.safetensors")}

@@ -90,12 +90,13 @@ def save_checkpoint(path: str | Path, model: HettModel, policy_config: PolicyCon
         json.dumps(sidecar)
     except (TypeError, ValueError) as e:
         raise CheckpointError(f"checkpoint meta must be JSON-serialisable: {e}") from e
-    _write_pair(path, blob, sidecar)
+    write_pair(path, blob, sidecar)
     return path
 
 
-def _write_pair(path: Path, blob: bytes, sidecar: dict[str, Any]) -> None:
-    """Stage both files completely, then rename tensors first (the module docstring's protocol)."""
+def write_pair(path: Path, blob: bytes, sidecar: dict[str, Any]) -> None:
+    """Write a tensors + sidecar pair: stage both files completely, then rename tensors first (the module
+    docstring's protocol). The baselines' checkpoints are written the same way."""
     side = sidecar_path(path)
     write_bytes(_staged(path), blob)
     write_json(_staged(side), sidecar, indent=1)
@@ -117,7 +118,7 @@ def copy_checkpoint(src: str | Path, dst: str | Path) -> Path:
     if digest != hashlib.sha256(blob).hexdigest():
         raise CheckpointError(f"{src} does not match the digest in {sidecar_path(src)}")
     dst.parent.mkdir(parents=True, exist_ok=True)
-    _write_pair(dst, blob, sidecar)
+    write_pair(dst, blob, sidecar)
     return dst
 
 
@@ -137,6 +138,28 @@ def _roll_forward(path: Path, side: Path, digest: str) -> bool:
     return True
 
 
+def read_pair(path: str | Path, fmt: str) -> tuple[bytes, dict[str, Any]]:
+    """The tensors bytes and the parsed sidecar of a pair whose sidecar says `format: fmt`, finishing a
+    save that crashed between its renames. CheckpointError when a file is missing or not that format;
+    the digest is the caller's to check (after its version check)."""
+    path = Path(path)
+    side = sidecar_path(path)
+    if not path.is_file():
+        raise CheckpointError(f"checkpoint file {path} does not exist")
+    blob = path.read_bytes()
+    if _staged(side).is_file() and not _staged(path).is_file():
+        _roll_forward(path, side, hashlib.sha256(blob).hexdigest())
+    if not side.is_file():
+        raise CheckpointError(f"checkpoint file {side} does not exist")
+    try:
+        sidecar = json.loads(side.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise CheckpointError(f"{side}: not a readable JSON checkpoint sidecar: {e}") from e
+    if not isinstance(sidecar, dict) or sidecar.get("format") != fmt:
+        raise CheckpointError(f"{side}: 'format' is not {fmt!r}")
+    return blob, sidecar
+
+
 def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> Checkpoint:
     """Read a checkpoint pair, verify it and build the network in eval mode. Raises CheckpointError."""
     from safetensors import SafetensorError
@@ -144,20 +167,8 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
 
     path = Path(path)
     side = sidecar_path(path)
-    if not path.is_file():
-        raise CheckpointError(f"checkpoint file {path} does not exist")
-    blob = path.read_bytes()
+    blob, sidecar = read_pair(path, FORMAT)
     digest = hashlib.sha256(blob).hexdigest()
-    if _staged(side).is_file() and not _staged(path).is_file():
-        _roll_forward(path, side, digest)
-    if not side.is_file():
-        raise CheckpointError(f"checkpoint file {side} does not exist")
-    try:
-        sidecar = json.loads(side.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise CheckpointError(f"{side}: not a readable JSON checkpoint sidecar: {e}") from e
-    if not isinstance(sidecar, dict) or sidecar.get("format") != FORMAT:
-        raise CheckpointError(f"{side}: 'format' is not {FORMAT!r}")
     if sidecar.get("version") != VERSION:
         raise CheckpointError(f"{side}: checkpoint version {sidecar.get('version')!r}, this code reads {VERSION}")
     if digest != sidecar.get("tensors_sha256"):

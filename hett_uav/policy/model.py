@@ -150,16 +150,19 @@ class HettBatch:
 
     tokens:       from `model.text.tokenize(instructions)` (B rows)
     landmark_map: (B, 1, S_L, S_L) float, `NavFrame.landmark_map`
-    view:         (B, T, 4, 224, 224) float, `preprocess_view`
+    view:         (B, T, 4, 224, 224) float, `preprocess_view`; None when view_features are given
     pose:         (B, T, 5) float, `NavFrame.pose_features` (the first two are (u, v))
     step_mask:    (B, T) bool
+    view_features: (B, T, C, 7, 7) float, the views already through `HettModel.encode_views` (a frozen
+                  encoder's cached feature maps); the Darknet is then not run
     """
 
     tokens: dict[str, torch.Tensor]
     landmark_map: torch.Tensor
-    view: torch.Tensor
+    view: torch.Tensor | None
     pose: torch.Tensor
     step_mask: torch.Tensor
+    view_features: torch.Tensor | None = None
 
 
 def make_batch(model: "HettModel", instructions, landmark_maps, rgb, depth_m, pose, step_mask) -> HettBatch:
@@ -392,8 +395,15 @@ class HettModel(nn.Module):
     def encode_landmarks(self, landmark_map: torch.Tensor) -> torch.Tensor:
         return self.landmark(landmark_map)  # (B, 1, S_L, S_L) -> (B, D)
 
-    def encode_view(self, view: torch.Tensor, e: torch.Tensor, e_mask: torch.Tensor) -> torch.Tensor:
-        o = self.darknet(view)  # (B, 4, 224, 224) -> (B, C, 7, 7)
+    def encode_views(self, view: torch.Tensor) -> torch.Tensor:
+        """The Darknet feature maps of preprocessed views: (B, 4, 224, 224) -> (B, C, 7, 7)."""
+        return self.darknet(view)
+
+    def encode_view(self, view: torch.Tensor | None, e: torch.Tensor, e_mask: torch.Tensor,
+                    features: torch.Tensor | None = None) -> torch.Tensor:
+        """V_t (B, D): the instruction-aware attention over the view's feature maps, computed from the view
+        or given as `features` (B, C, 7, 7) from `encode_views`."""
+        o = self.encode_views(view) if features is None else features
         return self.view_attn(o, e, e_mask)  # (B, D)
 
     def encode_pose(self, pose: torch.Tensor) -> torch.Tensor:
@@ -437,14 +447,18 @@ class HettModel(nn.Module):
 
     def forward(self, batch: HettBatch, targets: HettTargets | None = None) -> HettOutput:
         """Predictions for every step of every episode prefix (B, T, ...), history causal in t."""
-        view, pose, step_mask = batch.view, batch.pose, batch.step_mask
+        pose, step_mask = batch.pose, batch.step_mask
         b, t = step_mask.shape
         e, e_mask = self.encode_instruction(batch.tokens)  # (B, N, D), (B, N)
         l = self.encode_landmarks(batch.landmark_map)  # (B, D)
         n = e.shape[1]
         e_bt = e.unsqueeze(1).expand(b, t, n, -1).reshape(b * t, n, -1)  # (B*T, N, D)
         em_bt = e_mask.unsqueeze(1).expand(b, t, n).reshape(b * t, n)
-        v = self.encode_view(view.reshape(b * t, *view.shape[2:]), e_bt, em_bt)  # (B*T, D)
+        if batch.view_features is not None:
+            feats = batch.view_features
+            v = self.encode_view(None, e_bt, em_bt, feats.reshape(b * t, *feats.shape[2:]))  # (B*T, D)
+        else:
+            v = self.encode_view(batch.view.reshape(b * t, *batch.view.shape[2:]), e_bt, em_bt)
         p = self.encode_pose(pose.reshape(b * t, -1))  # (B*T, D)
         causal = torch.tril(torch.ones(t, t, dtype=torch.bool, device=step_mask.device))  # (T, T)
         hist_mask = (causal.unsqueeze(0) & step_mask.unsqueeze(1)).reshape(b * t, t)  # (B*T, T') t' <= t

@@ -3,21 +3,25 @@
 Per iteration, for a fresh draw of training episodes:
   1. teacher-forced rollout: the states of the demonstration (the reference path sampled every
      `teacher_spacing_m`, at most `max_states` of them, facing the direction of travel);
-  2. student rollout: the current network flies the episode through `PolicyBatch` (the control rule
-     the evaluator and the onboard agent use);
+  2. student rollout: the current network flies the episode as `HettAgent` through `dagger.fly_students`
+     (`citynav.env.fly_batch`, the flight logic of the evaluator and `CityNavEnv`; `PolicyBatch`, the control
+     rule the evaluator and the onboard agent use);
   3. the teacher relabels every visited state of both (`citynav.teacher.hett_labels`: the goal
      normalised in the 410 m frame, the relative heading as (sin, cos), progress = clip(1 - d / 100 m,
      0, 1)), the rollouts join the aggregated buffer, and the network takes `steps_per_iter` AdamW
      steps on episode prefixes drawn from it (loss 2.0 goal + 1.5 heading + 0.1 progress);
   4. validation on `val_split` with the stop threshold tuned from one run (`evaluate.tune_stop_threshold`);
      the best validation SR is kept as `best.safetensors` with that threshold in its policy config.
+The parts HETT and the baselines share (rollout collection, batch draws, the weights' moving average,
+model selection, checkpoint files) are in `dagger.py`.
 With `ema_decay` the student rollouts, the validation and `best` use a moving average of the weights
 over the DAgger steps; with `goal_aux_batch` every DAgger step also keeps the warm-up's goal loss.
 
 Speed on CPUs: with `freeze_visual` (the default) the Darknet encoder keeps its initial (or loaded
 Darknet) weights, its batch-norm statistics calibrated once on training views, so each visited state is
 encoded once (teacher states once per episode, student states by a hook during the rollout itself) and
-training only runs the rest of the network on the cached 7 x 7 feature maps. `freeze_visual=False` trains
+training only runs the rest of the network on the cached 7 x 7 feature maps, which it hands to the model
+as `HettBatch.view_features`. `freeze_visual=False` trains
 end to end, re-rendering every view (for GPUs).
 
 `last.safetensors` (checkpoint.py: tensors + JSON sidecar, no pickle) also holds the optimizer state and
@@ -31,7 +35,6 @@ DistributedDataParallel, and validation shards episodes across ranks and gathers
 
 from __future__ import annotations
 
-import contextlib
 import json
 import math
 import os
@@ -42,14 +45,15 @@ from typing import Any, Sequence
 
 import numpy as np
 import torch
-import torch.nn as nn
 
 from hett_uav.citynav.geo import Pose, wrap_pi
 from hett_uav.citynav.tasks import Benchmark, Task, select
 from hett_uav.citynav.teacher import hett_labels
 from hett_uav.errors import HettError
 from hett_uav.policy.darknet import calibrate_batch_norm
-from hett_uav.policy.evaluate import DEFAULT_THRESHOLDS, HettAgent, better_validation, evaluate, tune_stop_threshold
+from hett_uav.policy.dagger import (BestKeeper, WeightAverage, draw_batch, fly_students, shifted_goal_sample,
+                                    teacher_forced_poses)
+from hett_uav.policy.evaluate import DEFAULT_THRESHOLDS, HettAgent, evaluate, tune_stop_threshold
 from hett_uav.policy.model import HettBatch, HettConfig, HettModel, HettTargets, preprocess_view
 from hett_uav.policy.policy import PolicyBatch, PolicyConfig
 from hett_uav.policy.text import Vocabulary
@@ -128,28 +132,6 @@ class TrainConfig:
 # the teacher
 
 
-def teacher_forced_poses(task: Task, spacing_m: float = 50.0, max_states: int = 20) -> list[Pose]:
-    """The demonstration's states: the start, then the reference path every `spacing_m` of arc length
-    and its end, facing the direction of travel; at most `max_states` (evenly thinned, ends kept)."""
-    path = np.asarray(task.reference_path(), dtype=np.float64)
-    z = task.start[2]
-    seg = np.linalg.norm(np.diff(path[:, :2], axis=0), axis=1)
-    arc = np.concatenate([[0.0], np.cumsum(seg)])
-    total = float(arc[-1])
-    marks = list(np.arange(spacing_m, total, spacing_m)) + ([total] if total > 1e-6 else [])
-    poses: list[Pose] = [task.start]
-    for s in marks:
-        x = float(np.interp(s, arc, path[:, 0]))
-        y = float(np.interp(s, arc, path[:, 1]))
-        px, py = poses[-1][0], poses[-1][1]
-        yaw = math.atan2(y - py, x - px) if math.hypot(x - px, y - py) > 1e-6 else poses[-1][3]
-        poses.append((x, y, z, wrap_pi(yaw)))
-    if len(poses) > max_states:
-        keep = np.unique(np.round(np.linspace(0, len(poses) - 1, max_states)).astype(int))
-        poses = [poses[i] for i in keep]
-    return poses
-
-
 def teacher_labels(task: Task, poses: Sequence[Sequence[float]]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The labels of visited poses: goal (T, 2) unit (u, v) in [0, 1], heading (T, 2) = (sin, cos) of
     the turn to the target, progress (T,) = clip(1 - dist_xy / 100 m, 0, 1)."""
@@ -163,20 +145,6 @@ def teacher_labels(task: Task, poses: Sequence[Sequence[float]]) -> tuple[np.nda
         heading[k] = (lab.heading_sin, lab.heading_cos)
         prog[k] = lab.progress
     return goal, heading, prog
-
-
-def shifted_goal_sample(task: Task, rng: np.random.Generator, margin: float = 0.02):
-    """Translation augmentation of the goal problem: the named landmarks and the target moved together by
-    one random offset that keeps them inside the frame. Returns (landmark polygons, goal (u, v))."""
-    fr = task.frame
-    pts = [fr.xy_to_unit(x, y) for poly in task.landmarks for (x, y) in poly] + [fr.xy_to_unit(*task.target_xy)]
-    uv = np.clip(np.array(pts, dtype=np.float64), -1.0, 2.0)
-    lo, hi = margin - uv.min(0), (1.0 - margin) - uv.max(0)
-    off = np.where(hi > lo, rng.uniform(np.minimum(lo, hi), np.maximum(lo, hi)), 0.0)
-    dx, dy = off[0] * fr.size_m, -off[1] * fr.size_m
-    polys = [[(x + dx, y + dy) for (x, y) in poly] for poly in task.landmarks]
-    goal = np.clip(np.array(fr.xy_to_unit(task.target_xy[0] + dx, task.target_xy[1] + dy)), 0.0, 1.0)
-    return polys, goal.astype(np.float32)
 
 
 def near_target_walk(task: Task, rng: np.random.Generator, n_states: int = 8, spread_m: float = 30.0,
@@ -211,6 +179,37 @@ class Rollout:
     feats: torch.Tensor | None = None  # (T, C, 7, 7) float16 when the visual encoder is frozen
 
 
+class _FeatureRecorder:
+    """A `HettAgent` whose network calls are recorded: per episode, the Darknet feature map of every view
+    the network encoded (`captured` is filled by a forward hook on the encoder, one tensor per act())."""
+
+    def __init__(self, agent: HettAgent, max_steps: int, record: bool = True):
+        self.agent, self.max_steps, self.record = agent, max_steps, record
+        self.name, self.needs_observation, self.max_calls = agent.name, agent.needs_observation, agent.max_calls
+        self.captured: list[torch.Tensor] = []
+        self.feats: list[list[torch.Tensor]] = []
+
+    def reset(self, tasks: Sequence[Task]) -> None:
+        self.agent.reset(tasks)
+        self._base = len(self.feats)
+        self.feats.extend([] for _ in tasks)
+        self._calls = [0] * len(tasks)
+
+    def act(self, observations, poses):
+        ran = [i for i, o in enumerate(observations) if o is not None and self._calls[i] < self.max_steps]
+        for i, o in enumerate(observations):
+            self._calls[i] += o is not None
+        self.captured.clear()
+        steps = self.agent.act(observations, poses)
+        if ran and self.record:
+            f = self.captured[0].clone().to(torch.float16).cpu()
+            if f.shape[0] != len(ran):
+                raise TrainError(f"feature hook saw {f.shape[0]} views for {len(ran)} episodes")
+            for k, i in enumerate(ran):
+                self.feats[self._base + i].append(f[k])
+        return steps
+
+
 # ---------------------------------------------------------------------------------------------------
 # distributed helpers
 
@@ -234,13 +233,6 @@ def init_distributed(device: str = "auto") -> tuple[int, int, torch.device]:
         dist.init_process_group("nccl" if dev.type == "cuda" else "gloo")
     rank = dist.get_rank() if dist.is_initialized() else 0
     return rank, (dist.get_world_size() if dist.is_initialized() else 1), dev
-
-
-class _Passthrough(nn.Module):
-    """Stands in for the frozen Darknet while training on cached feature maps."""
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return x
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -316,11 +308,10 @@ class Trainer:
         self._teacher_cache: dict[int, Rollout] = {}
         self._landmark_cache: dict[int, torch.Tensor] = {}
         self.history: list[dict] = []
-        self.best_sr = -1.0
-        self.best_ne_m = math.inf
+        self.best = BestKeeper()
         self.start_iteration = 0
         self.stop_threshold = PolicyConfig(**config.policy).stop_threshold
-        self.ema: dict[str, torch.Tensor] | None = None
+        self.ema = WeightAverage(config.ema_decay)
         self._build()
 
     # -- setup ------------------------------------------------------------------------------------------
@@ -367,13 +358,11 @@ class Trainer:
             meta = resume_ck.meta
             optimizer_from_tensors(self.opt, resume_ck.extra_tensors, meta["optimizer_groups"])
             self.start_iteration = int(meta["iteration"]) + 1
-            self.best_sr = float(meta["best_sr"])
             best_ne = meta.get("best_ne_m")  # None before any validation (JSON has no inf)
-            self.best_ne_m = math.inf if best_ne is None else float(best_ne)
+            self.best = BestKeeper(float(meta["best_sr"]), math.inf if best_ne is None else float(best_ne))
             self.history = list(meta["history"])
             self.stop_threshold = float(meta["stop_threshold"])
-            ema = {k[len("ema/"):]: v.to(self.device) for k, v in resume_ck.extra_tensors.items() if k.startswith("ema/")}
-            self.ema = ema or None
+            self.ema.load(resume_ck.extra_tensors, self.device)
             everything = buffer_from_tensors(resume_ck.extra_tensors)
             self.buffer = everything[self.rank::self.world_size]
             self._calibrated = True
@@ -383,11 +372,10 @@ class Trainer:
             from torch.nn.parallel import DistributedDataParallel as DDP
 
             ids = [self.device.index] if self.device.type == "cuda" else None
-            with self._visual_swapped():
-                try:  # newer torch: buffers synced at init only
-                    self.ddp = DDP(self.model, device_ids=ids, forward_sync_buffers=False)
-                except TypeError:
-                    self.ddp = DDP(self.model, device_ids=ids, broadcast_buffers=False)
+            try:  # newer torch: buffers synced at init only
+                self.ddp = DDP(self.model, device_ids=ids, forward_sync_buffers=False)
+            except TypeError:
+                self.ddp = DDP(self.model, device_ids=ids, broadcast_buffers=False)
             self._broadcast_darknet()
 
     def _broadcast_darknet(self) -> None:
@@ -395,51 +383,6 @@ class Trainer:
 
         for t in self.darknet.state_dict().values():
             dist.broadcast(t, 0)
-
-    @contextlib.contextmanager
-    def _visual_swapped(self):
-        """With a frozen encoder, the model reads cached feature maps: Darknet is a passthrough inside."""
-        if not self.cfg.freeze_visual:
-            yield
-            return
-        self.model.darknet = _Passthrough()
-        try:
-            yield
-        finally:
-            self.model.darknet = self.darknet
-
-    def _ema_update(self) -> None:
-        """Fold the weights after an optimizer step into the moving average (started at the first DAgger
-        step, so the warm-up's end is where it begins)."""
-        if not self.cfg.ema_decay:
-            return
-        trained = {n: p.detach() for n, p in self.model.named_parameters() if p.requires_grad}
-        if self.ema is None:
-            self.ema = {n: t.clone() for n, t in trained.items()}
-            return
-        with torch.no_grad():
-            for n, t in trained.items():
-                self.ema[n].lerp_(t, 1.0 - self.cfg.ema_decay)
-
-    @contextlib.contextmanager
-    def _ema_applied(self):
-        """The averaged weights in the model for the duration (student rollouts, validation, `best`): the
-        policy DAgger rolls out and keeps is the average, whose SR swings far less between iterations than
-        the raw weights' do on a few rollouts per step."""
-        if self.ema is None:
-            yield
-            return
-        params = dict(self.model.named_parameters())
-        saved = {n: params[n].detach().clone() for n in self.ema}
-        with torch.no_grad():
-            for n, t in self.ema.items():
-                params[n].copy_(t)
-        try:
-            yield
-        finally:
-            with torch.no_grad():
-                for n, t in saved.items():
-                    params[n].copy_(t)
 
     def _calibrate(self, views: torch.Tensor) -> None:
         """Batch-norm statistics of the frozen random Darknet from training views (cumulative average)."""
@@ -458,7 +401,7 @@ class Trainer:
 
     def _features(self, views: torch.Tensor) -> torch.Tensor:
         with torch.no_grad():
-            out = [self.darknet(views[lo: lo + 16].to(self.device)) for lo in range(0, len(views), 16)]
+            out = [self.model.encode_views(views[lo: lo + 16].to(self.device)) for lo in range(0, len(views), 16)]
         return torch.cat(out).to(torch.float16).cpu()
 
     def landmark_map(self, ti: int, task_list: Sequence[Task] | None = None) -> torch.Tensor:
@@ -501,60 +444,30 @@ class Trainer:
         return [self._teacher_cache[ti] for ti in task_ids]
 
     def student_rollouts(self, task_ids: Sequence[int], batch: int = 16) -> list[Rollout]:
-        """Fly the current network on the tasks through PolicyBatch; record the pose (and, frozen, the
-        Darknet features, by a hook) of every network decision."""
-        out = []
-        with self._ema_applied():
-            for lo in range(0, len(task_ids), batch):
-                out.extend(self._student_batch(list(task_ids[lo: lo + batch])))
-        return out
-
-    def _student_batch(self, task_ids: list[int]) -> list[Rollout]:
+        """Fly the current network (the moving average when on) on the tasks through `HettAgent` and
+        `dagger.fly_students`; record the pose (and, frozen, the Darknet features, by a forward hook on
+        the encoder) of every decision the network took."""
         tasks = [self.train_tasks[ti] for ti in task_ids]
         pcfg = PolicyConfig(**{**self.policy_config.to_dict(), "stop_threshold": self.stop_threshold})
+        agent = _FeatureRecorder(HettAgent(PolicyBatch(self.model, pcfg, self.device)), pcfg.max_steps,
+                                 record=self.cfg.freeze_visual)
         was_training = self.model.training
-        pb = PolicyBatch(self.model, pcfg, self.device)
-        pb.reset([t.instruction for t in tasks], [t.landmarks for t in tasks], [t.frame for t in tasks])
-        n = len(tasks)
-        poses = [t.start for t in tasks]
-        visited: list[list[Pose]] = [[] for _ in range(n)]
-        feats: list[list[torch.Tensor]] = [[] for _ in range(n)]
-        done, moves = [False] * n, [0] * n
-        captured: list[torch.Tensor] = []
-        hook = self.darknet.register_forward_hook(lambda m, i, o: captured.append(o))
+        hook = self.darknet.register_forward_hook(lambda m, i, o: agent.captured.append(o))
         try:
-            for _ in range(pcfg.max_steps + 1):
-                active = [i for i in range(n) if not done[i]]
-                if not active:
-                    break
-                ran = [i for i in active if moves[i] < pcfg.max_steps]
-                obs = [None] * n
-                for i in ran:
-                    obs[i] = self.bench.renderer(tasks[i].map_name).render(*poses[i])
-                captured.clear()
-                decisions = pb.step(obs, poses)
-                if ran and self.cfg.freeze_visual:
-                    f = captured[0].clone().to(torch.float16).cpu()
-                    if f.shape[0] != len(ran):
-                        raise TrainError(f"feature hook saw {f.shape[0]} views for {len(ran)} episodes")
-                    for k, i in enumerate(ran):
-                        feats[i].append(f[k])
-                for i in ran:
-                    visited[i].append(poses[i])
-                for i in active:
-                    d = decisions[i]
-                    if d.stop:
-                        done[i] = True
-                    else:
-                        moves[i] += 1
-                        poses[i] = (d.target_xy_map[0], d.target_xy_map[1], d.target_z, d.target_yaw_rad)
+            with self.ema.applied(self.model):
+                flights = fly_students(agent, self.bench, tasks, batch)
         finally:
             hook.remove()
             self.model.train(was_training)
             if self.cfg.freeze_visual:
                 self.darknet.eval()
-        return [Rollout(ti, np.array(visited[i]), "student", torch.stack(feats[i]) if feats[i] else None)
-                for i, ti in enumerate(task_ids) if visited[i]]
+        out = []
+        for ti, f, feats in zip(task_ids, flights, agent.feats):
+            poses = [f.trajectory[k] for k in f.decision_at[: pcfg.max_steps]]  # the network's decisions
+            if poses:
+                stacked = torch.stack(feats) if self.cfg.freeze_visual and feats else None
+                out.append(Rollout(ti, np.array(poses), "student", stacked))
+        return out
 
     def ensure_features(self, rollouts: Sequence[Rollout], task_list: Sequence[Task] | None = None) -> None:
         """Encode rollouts restored without features (after a resume)."""
@@ -591,7 +504,11 @@ class Trainer:
             pad = torch.zeros((t - n,) + tuple(v.shape[1:]))
             views.append(torch.cat([v, pad]))
         d = self.device
-        batch = HettBatch(tokens, lm.to(d), torch.stack(views).to(d), pose.to(d), mask.to(d))
+        views_t = torch.stack(views).to(d)
+        if self.cfg.freeze_visual:  # cached feature maps through the model's own interface
+            batch = HettBatch(tokens, lm.to(d), None, pose.to(d), mask.to(d), view_features=views_t)
+        else:
+            batch = HettBatch(tokens, lm.to(d), views_t, pose.to(d), mask.to(d))
         return batch, HettTargets(goal.to(d), heading.to(d), prog.to(d))
 
     def loss_on(self, rollouts: Sequence[Rollout]) -> float:
@@ -599,7 +516,7 @@ class Trainer:
         self.ensure_features(rollouts)
         was = self.model.training
         self.model.eval()
-        with torch.no_grad(), self._visual_swapped():
+        with torch.no_grad():
             out = self.model(*self.make_batch(rollouts))
         self.model.train(was)
         return float(out.loss)
@@ -613,7 +530,7 @@ class Trainer:
         was = self.model.training
         self.model.eval()
         errs = []
-        with torch.no_grad(), self._visual_swapped():
+        with torch.no_grad():
             for lo in range(0, len(rollouts), batch):
                 b, tg = self.make_batch(rollouts[lo: lo + batch], task_list)
                 out = self.model(b)
@@ -639,23 +556,22 @@ class Trainer:
 
             it = pbar = tqdm(it, desc="train", unit="step", leave=False)
         params = [p for p in self.model.parameters() if p.requires_grad]
-        with self._visual_swapped():
-            for _ in it:
-                idx = rng.choice(len(self.buffer), size=min(self.cfg.batch_size, len(self.buffer)), replace=False)
-                batch, targets = self.make_batch([self.buffer[i] for i in idx])
-                out = net(batch, targets)
-                loss = out.loss
-                if self.cfg.goal_aux_batch:
-                    loss = loss + self._translated_goal_loss(rng, self.cfg.goal_aux_batch)
-                self.opt.zero_grad(set_to_none=True)
-                loss.backward()
-                if self.cfg.grad_clip > 0:
-                    torch.nn.utils.clip_grad_norm_(params, self.cfg.grad_clip)
-                self.opt.step()
-                self._ema_update()
-                losses.append(loss.item())
-                if pbar is not None:
-                    pbar.set_postfix(loss=f"{losses[-1]:.4f}")
+        for _ in it:
+            idx = draw_batch(len(self.buffer), self.cfg.batch_size, rng)
+            batch, targets = self.make_batch([self.buffer[i] for i in idx])
+            out = net(batch, targets)
+            loss = out.loss
+            if self.cfg.goal_aux_batch:
+                loss = loss + self._translated_goal_loss(rng, self.cfg.goal_aux_batch)
+            self.opt.zero_grad(set_to_none=True)
+            loss.backward()
+            if self.cfg.grad_clip > 0:
+                torch.nn.utils.clip_grad_norm_(params, self.cfg.grad_clip)
+            self.opt.step()
+            self.ema.update(self.model)
+            losses.append(loss.item())
+            if pbar is not None:
+                pbar.set_postfix(loss=f"{losses[-1]:.4f}")
         return losses
 
     def goal_loss(self, tasks: Sequence[Task], samples) -> torch.Tensor:
@@ -720,7 +636,7 @@ class Trainer:
         """Validation SR with the stop threshold tuned on the same run (never stopping on progress)."""
         pcfg = PolicyConfig(**{**self.policy_config.to_dict(), "stop_threshold": 1.0})
         agent = HettAgent(PolicyBatch(self.model, pcfg, self.device))
-        with self._ema_applied():
+        with self.ema.applied(self.model):
             report = evaluate(agent, self.bench, self.val_tasks, self.cfg.val_split, self.cfg.eval_batch,
                               progress=self.cfg.progress and self.rank == 0, rank=self.rank,
                               world_size=self.world_size)
@@ -748,15 +664,15 @@ class Trainer:
         extra, groups = optimizer_to_tensors(self.opt) if with_state else ({}, [])
         if with_state:
             extra.update(buffer_to_tensors(everything))
-            extra.update({f"ema/{n}": t for n, t in (self.ema or {}).items()})
-        meta = {"train_config": self.cfg.to_dict(), "iteration": iteration, "best_sr": self.best_sr,
-                "best_ne_m": self.best_ne_m if math.isfinite(self.best_ne_m) else None,
+            extra.update(self.ema.state())
+        meta = {"train_config": self.cfg.to_dict(), "iteration": iteration, "best_sr": self.best.sr_pct,
+                "best_ne_m": self.best.ne_m if math.isfinite(self.best.ne_m) else None,
                 "stop_threshold": self.stop_threshold, "history": self.history, "optimizer_groups": groups,
                 "world_size": self.world_size}
         pcfg = PolicyConfig(**{**self.policy_config.to_dict(), "stop_threshold": self.stop_threshold})
         if with_state:  # the raw weights, to continue training; the average rides along in `extra`
             return save_checkpoint(self.out / f"{name}.safetensors", self.model, pcfg, meta, extra)
-        with self._ema_applied():
+        with self.ema.applied(self.model):
             return save_checkpoint(self.out / f"{name}.safetensors", self.model, pcfg, meta, extra)
 
     # -- the loop -------------------------------------------------------------------------------------------------
@@ -796,9 +712,7 @@ class Trainer:
                "seconds": {"rollouts": t1 - t0, "train": t2 - t1, "validate": t3 - t2},
                "train_samples_per_s": (len(losses) * self.cfg.batch_size) / (t2 - t1) if losses else 0.0}
         self.history.append(row)
-        improved = better_validation(val["sr_pct"], val["ne_m"], self.best_sr, self.best_ne_m)
-        if improved:
-            self.best_sr, self.best_ne_m = val["sr_pct"], val["ne_m"]
+        if self.best.offer(val["sr_pct"], val["ne_m"]):
             self.stop_threshold = val["stop_threshold"]
             self.save("best", iteration, with_state=False)
         self.save("last", iteration, with_state=True)
@@ -817,7 +731,7 @@ class Trainer:
                 log(f"iter {it}: loss {row['loss_first']:.4f} -> {row['loss_last']:.4f}, "
                     f"{self.cfg.val_split} SR {v['sr_pct']:.1f}% NE {v['ne_m']:.1f} m "
                     f"(stop > {v['stop_threshold']:.2f}), {sum(row['seconds'].values()):.0f} s")
-        return {"best_sr_pct": self.best_sr, "stop_threshold": self.stop_threshold, "history": self.history,
+        return {"best_sr_pct": self.best.sr_pct, "stop_threshold": self.stop_threshold, "history": self.history,
                 "best": str(self.out / "best.safetensors")}
 
 

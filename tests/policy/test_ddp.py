@@ -47,19 +47,18 @@ def _worker(rank: int, port: int, out_dir: str) -> None:
         # gradients: DDP's gradient equals the mean of the ranks' local gradients
         batch = tr.make_batch(tr.buffer[:2])
         params = [p for p in tr.model.parameters() if p.requires_grad]
-        with tr._visual_swapped():
-            tr.model.zero_grad()
-            tr.model(*batch).loss.backward()
-            local = [p.grad.clone() for p in params]
-            for g in local:
-                dist.all_reduce(g)
-                g /= w
-            tr.model.zero_grad()
-            tr.ddp(*batch).loss.backward()
+        tr.model.zero_grad()
+        tr.model(*batch).loss.backward()
+        local = [p.grad.clone() for p in params]
+        for g in local:
+            dist.all_reduce(g)
+            g /= w
+        tr.model.zero_grad()
+        tr.ddp(*batch).loss.backward()
         grad_err = max(float((p.grad - g).abs().max()) for p, g in zip(params, local))
         tr.train_steps(2, np.random.default_rng([0, r]))  # the aux goal draws differ per rank
         flat = torch.cat([p.detach().flatten() for p in tr.model.parameters()]
-                         + [t.flatten() for _, t in sorted(tr.ema.items())])
+                         + [t.flatten() for _, t in sorted(tr.ema.tensors.items())])
         gathered = [torch.zeros_like(flat) for _ in range(w)]
         dist.all_gather(gathered, flat)
         param_diff = float((gathered[0] - gathered[1]).abs().max())

@@ -191,17 +191,17 @@ def test_ema_weights_are_applied_for_rollouts_and_kept_through_a_resume(tmp_path
     tr.buffer.extend(tr.teacher_rollouts(tr.iteration_tasks(0)))
     tr.train_steps(6, np.random.default_rng(0))
     name, live = next((n, p.detach().clone()) for n, p in tr.model.named_parameters() if p.requires_grad)
-    assert tr.ema is not None and not torch.equal(tr.ema[name], live)  # the average lags the raw weights
-    with tr._ema_applied():
-        assert torch.equal(dict(tr.model.named_parameters())[name], tr.ema[name])
+    assert tr.ema.started and not torch.equal(tr.ema.tensors[name], live)  # the average lags the raw weights
+    with tr.ema.applied(tr.model):
+        assert torch.equal(dict(tr.model.named_parameters())[name], tr.ema.tensors[name])
     assert torch.equal(dict(tr.model.named_parameters())[name], live)  # restored afterwards
     tr.save("best", 0, with_state=False)
     tr.save("last", 0, with_state=True)
     assert torch.equal(dict(load_checkpoint(tmp_path / "run" / "best.safetensors").model.named_parameters())[name],
-                       tr.ema[name])
+                       tr.ema.tensors[name])
     back = Trainer(TrainConfig(**{**cfg.to_dict(), "resume": True}), bench=make_bench())
     assert torch.equal(dict(back.model.named_parameters())[name], live)
-    assert torch.equal(back.ema[name], tr.ema[name])
+    assert torch.equal(back.ema.tensors[name], tr.ema.tensors[name])
     with pytest.raises(TrainError, match="ema_decay"):
         TrainConfig(ema_decay=1.0)
 

@@ -48,7 +48,9 @@ class EnvError(HettError):
     """An env call that cannot be served (no episodes, an unknown episode, a step after the end)."""
 
 
-def straight_poses(pose: Sequence[float], target: Sequence[float], step_m: float = LOG_STEP_M) -> list[Pose]:
+def straight_poses(
+    pose: Sequence[float], target: Sequence[float], step_m: float = LOG_STEP_M
+) -> list[Pose]:
     """The logged poses of a move from `pose` to `target` (x, y, z, yaw): one every 5 m of horizontal travel
     (the primitive steps it counts as), the last one the target itself; a turn in place logs one pose."""
     x0, y0, z0, _ = (float(v) for v in pose)
@@ -70,8 +72,13 @@ class Flight:
     end the episode) are the two truncations; `nav_map` keeps the episode's navigation map up to date.
     """
 
-    def __init__(self, task: Task, max_steps: int | None = MAX_STEPS,
-                 bounds: tuple[float, float, float, float] | None = None, nav_map: bool = False):
+    def __init__(
+        self,
+        task: Task,
+        max_steps: int | None = MAX_STEPS,
+        bounds: tuple[float, float, float, float] | None = None,
+        nav_map: bool = False,
+    ):
         if max_steps is not None and max_steps < 1:
             raise ValueError(f"max_steps must be at least 1, got {max_steps}")
         self.task = task
@@ -147,8 +154,13 @@ class Flight:
         return 0.0
 
 
-def fly_batch(agent: NavAgent, bench: Benchmark, tasks: Sequence[Task], max_steps: int | None = None,
-              end_off_map: bool = False) -> list[Flight]:
+def fly_batch(
+    agent: NavAgent,
+    bench: Benchmark,
+    tasks: Sequence[Task],
+    max_steps: int | None = None,
+    end_off_map: bool = False,
+) -> list[Flight]:
     """Fly `agent` over `tasks` in lock step: one act() per macro-step for the whole batch, each Step a
     straight move (`Flight.move_to`) or the stop. Episodes end when the agent stops, when it has had
     `agent.max_calls` calls (end_reason "max_calls"), or by the flights' truncations (off by default, as the
@@ -189,18 +201,32 @@ class CityNavEnv(gym.Env):
     metadata = {"render_modes": []}
     n_actions = len(Action)
 
-    def __init__(self, bench: Benchmark | str | Path, split: str = "train_seen", *, refined: bool = True,
-                 tasks: Sequence[Task] | None = None, difficulty: str | None = None, max_steps: int = MAX_STEPS,
-                 render: bool = True, nav_map: bool = True, filter_episodes: bool = True):
+    def __init__(
+        self,
+        bench: Benchmark | str | Path,
+        split: str = "train_seen",
+        *,
+        refined: bool = True,
+        tasks: Sequence[Task] | None = None,
+        difficulty: str | None = None,
+        max_steps: int = MAX_STEPS,
+        render: bool = True,
+        nav_map: bool = True,
+        filter_episodes: bool = True,
+    ):
         self.bench = bench if isinstance(bench, Benchmark) else Benchmark(bench, refined=refined)
         self.split = split
         chosen = list(tasks) if tasks is not None else list(self.bench.tasks(split))
         if difficulty is not None:
             chosen = [t for t in chosen if t.difficulty == difficulty]
         if filter_episodes:
-            chosen = [t for t in chosen if t.episode.dist_marker_to_target <= MAX_DIST_MARKER_TO_TARGET_M]
+            chosen = [
+                t for t in chosen if t.episode.dist_marker_to_target <= MAX_DIST_MARKER_TO_TARGET_M
+            ]
         if not chosen:
-            raise EnvError(f"split {split!r} of {self.bench.root or 'this benchmark'} has no episodes")
+            raise EnvError(
+                f"split {split!r} of {self.bench.root or 'this benchmark'} has no episodes"
+            )
         if max_steps < 1:
             raise ValueError(f"max_steps must be at least 1, got {max_steps}")
         self.tasks = chosen
@@ -213,7 +239,9 @@ class CityNavEnv(gym.Env):
             obs["rgb"] = spaces.Box(0, 255, (RGB_SIZE, RGB_SIZE, 3), np.uint8)
             obs["depth_m"] = spaces.Box(-np.inf, np.inf, (DEPTH_SIZE, DEPTH_SIZE), np.float32)
         if nav_map:
-            obs["nav_map"] = spaces.Box(0.0, 1.0, (len(CHANNELS), NAV_SIZE_PX, NAV_SIZE_PX), np.float32)
+            obs["nav_map"] = spaces.Box(
+                0.0, 1.0, (len(CHANNELS), NAV_SIZE_PX, NAV_SIZE_PX), np.float32
+            )
         self.observation_space = spaces.Dict(obs)
         self.flight: Flight | None = None
 
@@ -244,7 +272,9 @@ class CityNavEnv(gym.Env):
         """Start an episode; the same seed picks the same episode and so gives the same rollout."""
         super().reset(seed=seed)
         task = self._choose(options)
-        self.flight = Flight(task, self.max_steps, _bounds(self.bench, task), nav_map=self.use_nav_map)
+        self.flight = Flight(
+            task, self.max_steps, _bounds(self.bench, task), nav_map=self.use_nav_map
+        )
         info = self._info()
         info.update(instruction=task.instruction, landmarks=task.landmarks, task=task)
         return self._obs(), info
@@ -262,9 +292,16 @@ class CityNavEnv(gym.Env):
 
     def _info(self) -> dict:
         f = self.flight
-        return {"episode_id": f.task.episode_id, "map_name": f.task.map_name, "steps": f.steps,
-                "trajectory": list(f.trajectory), "distance_to_target_m": f.distance_to_target_m(),
-                "target_xy": f.task.target_xy, "left_map": f.left_map, "end_reason": f.end_reason}
+        return {
+            "episode_id": f.task.episode_id,
+            "map_name": f.task.map_name,
+            "steps": f.steps,
+            "trajectory": list(f.trajectory),
+            "distance_to_target_m": f.distance_to_target_m(),
+            "target_xy": f.task.target_xy,
+            "left_map": f.left_map,
+            "end_reason": f.end_reason,
+        }
 
     # -- stepping -------------------------------------------------------------------------------------
     def _result(self, reward: float):

@@ -57,14 +57,27 @@ class Task:
         return reference_path(self.episode, ground_level_m=self.ground_level_m)
 
 
-def make_task(episode: Episode, landmarks: Sequence[Sequence[Sequence[float]]], x_min: float, y_max: float,
-              ground_level_m: float, difficulty: str | None = None) -> Task:
+def make_task(
+    episode: Episode,
+    landmarks: Sequence[Sequence[Sequence[float]]],
+    x_min: float,
+    y_max: float,
+    ground_level_m: float,
+    difficulty: str | None = None,
+) -> Task:
     """A Task from an episode, its landmark polygons (xy_map) and the map's anchor and ground level."""
     x, y, _, yaw = episode.start_pose()
     polys = [[(float(p[0]), float(p[1])) for p in poly] for poly in landmarks if len(poly) >= 3]
-    return Task(episode, episode.map_name, episode.instruction, polys,
-                NavFrame(float(x_min), float(y_max), float(ground_level_m)),
-                (x, y, fly_altitude(ground_level_m), yaw), episode.target_xy, difficulty)
+    return Task(
+        episode,
+        episode.map_name,
+        episode.instruction,
+        polys,
+        NavFrame(float(x_min), float(y_max), float(ground_level_m)),
+        (x, y, fly_altitude(ground_level_m), yaw),
+        episode.target_xy,
+        difficulty,
+    )
 
 
 def _polygon_of(obj: Any) -> list:
@@ -105,7 +118,9 @@ class Benchmark:
         if self.dataset is not None:
             return self.dataset.raster(map_name)
         if map_name not in self._rasters:
-            raise TaskError(f"map {map_name!r} is not in this benchmark (maps: {', '.join(sorted(self._rasters))})")
+            raise TaskError(
+                f"map {map_name!r} is not in this benchmark (maps: {', '.join(sorted(self._rasters))})"
+            )
         return self._rasters[map_name]
 
     def renderer(self, map_name: str):
@@ -124,7 +139,9 @@ class Benchmark:
         if split in self._tasks:
             return self._tasks[split]
         if self.dataset is None:
-            raise TaskError(f"split {split!r} is not in this in-memory benchmark (splits: {', '.join(self._tasks)})")
+            raise TaskError(
+                f"split {split!r} is not in this in-memory benchmark (splits: {', '.join(self._tasks)})"
+            )
         ds = self.dataset
         if not ds.has_split(split):
             raise DataRootError(f"split {split!r} has no episode file {ds.episodes_path(split)}")
@@ -135,8 +152,16 @@ class Benchmark:
             polys = [_polygon_of(o) for o in ds.landmarks_for(ep)]
             if not ep.instruction:
                 ep.descriptions = [ds.instruction(ep)]
-            tasks.append(make_task(ep, polys, fr.x_min, fr.y_max, ds.ground_level(ep.map_name),
-                                   ds.difficulty_of(ep)))
+            tasks.append(
+                make_task(
+                    ep,
+                    polys,
+                    fr.x_min,
+                    fr.y_max,
+                    ds.ground_level(ep.map_name),
+                    ds.difficulty_of(ep),
+                )
+            )
         self._tasks[split] = tasks
         return tasks
 

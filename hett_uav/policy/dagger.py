@@ -52,22 +52,28 @@ def shifted_goal_sample(task: Task, rng: np.random.Generator, margin: float = 0.
     """Translation augmentation of the goal problem: the named landmarks and the target moved together by
     one random offset that keeps them inside the frame. Returns (landmark polygons, goal (u, v))."""
     fr = task.frame
-    pts = [fr.xy_to_unit(x, y) for poly in task.landmarks for (x, y) in poly] + [fr.xy_to_unit(*task.target_xy)]
+    pts = [fr.xy_to_unit(x, y) for poly in task.landmarks for (x, y) in poly] + [
+        fr.xy_to_unit(*task.target_xy)
+    ]
     uv = np.clip(np.array(pts, dtype=np.float64), -1.0, 2.0)
     lo, hi = margin - uv.min(0), (1.0 - margin) - uv.max(0)
     off = np.where(hi > lo, rng.uniform(np.minimum(lo, hi), np.maximum(lo, hi)), 0.0)
     dx, dy = off[0] * fr.size_m, -off[1] * fr.size_m
     polys = [[(x + dx, y + dy) for (x, y) in poly] for poly in task.landmarks]
-    goal = np.clip(np.array(fr.xy_to_unit(task.target_xy[0] + dx, task.target_xy[1] + dy)), 0.0, 1.0)
+    goal = np.clip(
+        np.array(fr.xy_to_unit(task.target_xy[0] + dx, task.target_xy[1] + dy)), 0.0, 1.0
+    )
     return polys, goal.astype(np.float32)
 
 
-def fly_students(agent: NavAgent, bench: Benchmark, tasks: Sequence[Task], batch_size: int = 16) -> list[Flight]:
+def fly_students(
+    agent: NavAgent, bench: Benchmark, tasks: Sequence[Task], batch_size: int = 16
+) -> list[Flight]:
     """The learner's own rollouts of `tasks`, `batch_size` episodes in lock step, in task order."""
     tasks = list(tasks)
     out: list[Flight] = []
     for lo in range(0, len(tasks), batch_size):
-        out.extend(fly_batch(agent, bench, tasks[lo: lo + batch_size]))
+        out.extend(fly_batch(agent, bench, tasks[lo : lo + batch_size]))
     return out
 
 
@@ -124,9 +130,11 @@ class WeightAverage:
         """The average as checkpoint extra tensors (empty before the first update)."""
         return {f"{prefix}{n}": t for n, t in (self.tensors or {}).items()}
 
-    def load(self, tensors: dict[str, torch.Tensor], device: torch.device | str, prefix: str = "ema/") -> None:
+    def load(
+        self, tensors: dict[str, torch.Tensor], device: torch.device | str, prefix: str = "ema/"
+    ) -> None:
         """Restore from checkpoint extra tensors written by `state`."""
-        found = {k[len(prefix):]: v.to(device) for k, v in tensors.items() if k.startswith(prefix)}
+        found = {k[len(prefix) :]: v.to(device) for k, v in tensors.items() if k.startswith(prefix)}
         self.tensors = found or None
 
 

@@ -66,7 +66,9 @@ def test_observation_and_start(ds):
     env = CityNavEnv(ds, "train_seen")
     obs, info = env.reset(options={"episode_index": 1})
     assert obs["rgb"].shape == (224, 224, 3) and obs["depth_m"].shape == (256, 256)
-    assert obs["pose"].tolist() == pytest.approx([1005.0, 2075.0, GROUND + 50.0, 0.0])  # fixed altitude
+    assert obs["pose"].tolist() == pytest.approx(
+        [1005.0, 2075.0, GROUND + 50.0, 0.0]
+    )  # fixed altitude
     assert obs["depth_m"].max() == pytest.approx(50.0, abs=0.01)
     assert "Merton Hall" in info["instruction"] and info["task"].instruction == info["instruction"]
     assert len(info["landmarks"]) == 2 and len(info["landmarks"][0][0]) == 2
@@ -82,7 +84,9 @@ def test_terminated_vs_truncated(ds):
     env = CityNavEnv(ds, "train_seen", max_steps=4)
     _, info0 = env.reset(seed=0)
     obs, r, term, trunc, info = env.step(Action.FORWARD)
-    assert r == pytest.approx(info0["distance_to_target_m"] - info["distance_to_target_m"])  # metres gained
+    assert r == pytest.approx(
+        info0["distance_to_target_m"] - info["distance_to_target_m"]
+    )  # metres gained
     assert not term and not trunc
     obs, r, term, trunc, info = env.step(Action.STOP)
     assert term and not trunc and info["steps"] == 2
@@ -114,7 +118,9 @@ def test_continuous_moves_log_every_five_metres(ds):
     obs, _ = env.reset(options={"episode_index": 0})
     assert "rgb" not in obs
     x0, y0, z0, _ = obs["pose"]
-    obs, r, term, trunc, info = env.fly_towards(x0 + 30.0, y0 - 40.0, max_m=22.0)  # 50 m away, capped at 22 m
+    obs, r, term, trunc, info = env.fly_towards(
+        x0 + 30.0, y0 - 40.0, max_m=22.0
+    )  # 50 m away, capped at 22 m
     assert not term and not trunc
     x, y, z, yaw = obs["pose"]
     assert math.hypot(x - x0, y - y0) == pytest.approx(22.0)
@@ -122,7 +128,7 @@ def test_continuous_moves_log_every_five_metres(ds):
     assert info["steps"] == 5 and len(info["trajectory"]) == 6  # 5 + 5 + 5 + 5 + 2
     steps = [math.dist(a[:2], b[:2]) for a, b in zip(info["trajectory"], info["trajectory"][1:])]
     assert steps == pytest.approx([5, 5, 5, 5, 2])
-    obs, *_ , info = env.fly_towards(x0 + 30.0, y0 - 40.0, max_m=50.0)
+    obs, *_, info = env.fly_towards(x0 + 30.0, y0 - 40.0, max_m=50.0)
     assert obs["pose"][:2] == pytest.approx((x0 + 30.0, y0 - 40.0))
     obs, *_, info = env.rotate(-math.pi / 2)
     assert obs["pose"][3] == pytest.approx(math.atan2(-40.0, 30.0) - math.pi / 2)
@@ -141,10 +147,15 @@ def test_teacher_actions_reach_the_goal_in_the_env(ds):
 
 def test_far_markers_are_left_out(ds):
     tasks = list(ds.tasks("train_seen"))
-    far = dataclasses.replace(tasks[0], episode=dataclasses.replace(tasks[0].episode, dist_marker_to_target=31.0))
+    far = dataclasses.replace(
+        tasks[0], episode=dataclasses.replace(tasks[0].episode, dist_marker_to_target=31.0)
+    )
     env = CityNavEnv(ds, "train_seen", tasks=tasks + [far])
     assert len(env.tasks) == len(tasks)
-    assert len(CityNavEnv(ds, "train_seen", tasks=tasks + [far], filter_episodes=False).tasks) == len(tasks) + 1
+    assert (
+        len(CityNavEnv(ds, "train_seen", tasks=tasks + [far], filter_episodes=False).tasks)
+        == len(tasks) + 1
+    )
 
 
 class _Scripted:
@@ -164,9 +175,15 @@ class _Scripted:
             dx, dyaw = self.moves[min(self.k[i], len(self.moves) - 1)]
             self.k[i] += 1
             x, y, z, yaw = pose
-            out.append(Step(tuple(pose), True, {"reason": "done"}) if dx is None else
-                        Step((x + dx * math.cos(yaw + dyaw), y + dx * math.sin(yaw + dyaw), z, yaw + dyaw), False,
-                             {"k": self.k[i]}))
+            out.append(
+                Step(tuple(pose), True, {"reason": "done"})
+                if dx is None
+                else Step(
+                    (x + dx * math.cos(yaw + dyaw), y + dx * math.sin(yaw + dyaw), z, yaw + dyaw),
+                    False,
+                    {"k": self.k[i]},
+                )
+            )
         return out
 
 
@@ -177,15 +194,23 @@ def test_fly_batch_flies_what_the_env_flies(ds):
     flights = fly_batch(_Scripted(moves), ds, tasks)
     assert len(flights) == 2 and all(f.end_reason == "done" and f.terminated for f in flights)
     for i, f in enumerate(flights):
-        env = CityNavEnv(ds, "train_seen", tasks=tasks, render=False, nav_map=False, filter_episodes=False)
+        env = CityNavEnv(
+            ds, "train_seen", tasks=tasks, render=False, nav_map=False, filter_episodes=False
+        )
         obs, info = env.reset(options={"episode_index": i})
         for dx, dyaw in moves[:-1]:
             x, y, z, yaw = obs["pose"]
-            obs, _, term, trunc, info = env.move_to((x + dx * math.cos(yaw + dyaw), y + dx * math.sin(yaw + dyaw),
-                                                     z, yaw + dyaw))
+            obs, _, term, trunc, info = env.move_to(
+                (x + dx * math.cos(yaw + dyaw), y + dx * math.sin(yaw + dyaw), z, yaw + dyaw)
+            )
             assert not term and not trunc
         np.testing.assert_allclose(f.trajectory, info["trajectory"], atol=1e-9)
-        assert f.decision_at == [0, 3, 4, 9] and [d.get("k") for d in f.decisions] == [1, 2, 3, None]
+        assert f.decision_at == [0, 3, 4, 9] and [d.get("k") for d in f.decisions] == [
+            1,
+            2,
+            3,
+            None,
+        ]
         assert env.stop()[2]
     capped = fly_batch(_Scripted(moves[:1], max_calls=3), ds, tasks[:1])[0]
     assert capped.end_reason == "max_calls" and len(capped.decisions) == 3 and capped.steps == 9

@@ -12,7 +12,9 @@ Time: waits are in sim seconds, measured as wall seconds * vehicle.speedup (see 
 
 from __future__ import annotations
 
+import contextlib
 import math
+import threading
 import time
 from dataclasses import dataclass, field
 from typing import Any, Callable
@@ -23,8 +25,11 @@ from hett_uav.onboard.link import PX4_HOLD, PX4_OFFBOARD, LinkError, Setpoint, T
 from hett_uav.onboard.logs import FlightLogs
 from hett_uav.onboard.safety import FIXED_AGL_M, SafetyLimits, check_simulator
 from hett_uav.onboard.setpoints import SetpointStreamer
+from hett_uav.onboard.supervise import Abort, Supervisor
 
 SEV_NOTICE, SEV_WARNING, SEV_INFO = 5, 4, 6
+#: wall seconds an abort waits for the Hold command's ACK (the whole abort must end within 2 s)
+HOLD_BUDGET_WALL_S = 1.0
 
 
 class FlightError(HettError):
@@ -51,6 +56,8 @@ class AgentConfig:
     frame_timeout_wall_s: float = 5.0
     max_frame_age_s: float = 1.0
     max_frame_attempts: int = 10
+    prearm_frame_attempts: int = 3
+    require_landmarks: bool = True  # pre-arm: the instruction must be grounded on at least one landmark
     stale_give_up_s: float = 30.0
     on_link_loss: str = "hold"  # after stale_give_up_s of stale telemetry: "hold" or "land"
     max_decisions: int = 60
@@ -66,7 +73,7 @@ class AgentConfig:
 
 @dataclass
 class FlightResult:
-    """What happened: `outcome` is arrived | operator_takeover | telemetry_lost | camera_lost | step_limit."""
+    """What happened: `outcome` is one of hett_uav.onboard.outcomes.OUTCOMES."""
 
     outcome: str
     detail: str = ""
@@ -91,8 +98,9 @@ class Agent:
 
     def __init__(self, vehicle: Vehicle, camera: Any, policy: Any, geo: MapGeo, limits: SafetyLimits,
                  ground_level_m: float, logs: FlightLogs | None = None, config: AgentConfig | None = None,
-                 print_fn: Callable[[str], None] = print):
+                 print_fn: Callable[[str], None] = print, supervisor: Supervisor | None = None):
         self.vehicle, self.camera, self.policy, self.geo = vehicle, camera, policy, geo
+        self.supervisor = supervisor
         self.limits, self.ground_level_m, self.logs = limits, ground_level_m, logs
         self.cfg = config or AgentConfig()
         self.print = print_fn
@@ -207,6 +215,46 @@ class Agent:
             raise FlightError("the vehicle is already armed: the agent only starts from the ground, disarmed")
         return t
 
+    # --- pre-arm checks: everything the flight needs, before anything arms ---------------------------
+    def prearm_checks(self, instruction: str, landmark_polygons: list, nav_frame: Any) -> Telemetry:
+        """Refuse (FlightError, nothing armed) unless telemetry is fresh, the instruction is grounded and
+        the policy takes it, and the camera delivers a fresh frame."""
+        t = self.vehicle.telemetry()
+        problem = self.limits.telemetry_problem(t)
+        if problem is not None:
+            raise FlightError(f"pre-arm check failed: {problem}; nothing armed")
+        if self.cfg.require_landmarks and not landmark_polygons:
+            raise FlightError("pre-arm check failed: the instruction is grounded on no landmark; nothing armed")
+        try:
+            self.policy.reset(instruction, landmark_polygons, frame=nav_frame)
+        except (ValueError, HettError) as exc:
+            raise FlightError(f"pre-arm check failed: the policy refused the instruction: {exc}; "
+                              f"nothing armed") from None
+        self._prearm_frame()
+        self._event("pre-arm checks passed: fresh telemetry, grounded instruction, fresh camera frame",
+                    statustext=False)
+        return self.vehicle.telemetry()
+
+    def _prearm_frame(self) -> None:
+        why = ""
+        for _ in range(self.cfg.prearm_frame_attempts):
+            sent = time.monotonic()
+            try:
+                frame = self.camera.capture(self.cfg.frame_timeout_wall_s)
+            except (OSError, TimeoutError, HettError) as exc:
+                why = f"{type(exc).__name__}: {exc}"
+                self._sim_sleep(0.5)
+                continue
+            round_trip_s = (time.monotonic() - sent) * self.vehicle.speedup
+            cap = float(getattr(frame, "capture_time_s", math.nan))
+            vt = self.vehicle.telemetry().vehicle_time_s
+            age = vt - cap if math.isfinite(vt) and math.isfinite(cap) else round_trip_s
+            if round_trip_s <= self.cfg.max_frame_age_s and age <= self.cfg.max_frame_age_s + 0.5:
+                return
+            why = f"stale frame (age {max(age, round_trip_s):.2f} s)"
+        raise FlightError(f"pre-arm check failed: no fresh camera frame after {self.cfg.prearm_frame_attempts} "
+                          f"tries ({why}); nothing armed")
+
     def takeoff(self, t: Telemetry) -> Telemetry:
         x, y, z, yaw = self.pose_of(t)
         target_z = self.ground_level_m + self.cfg.agl_m
@@ -289,7 +337,7 @@ class Agent:
                 and abs(wrap_pi(tyaw - yaw)) <= self.cfg.accept_yaw_rad)
 
     def navigate(self, instruction: str, landmark_polygons: list, nav_frame: Any) -> str:
-        self.policy.reset(instruction, landmark_polygons, frame=nav_frame)
+        """Decide and step until the policy stops (the policy was reset by the pre-arm checks)."""
         reached_at = -math.inf
         for step in range(self.cfg.max_decisions):
             if self._takeover is not None:
@@ -377,6 +425,7 @@ class Agent:
         wall0 = time.monotonic()
         self._decisions: list[dict] = []
         t = self.preflight()
+        t = self.prearm_checks(instruction, landmark_polygons, nav_frame)
         vt0 = t.vehicle_time_s
         start = self.pose_of(t)
         self._track.append((start[0], start[1]))
@@ -387,27 +436,35 @@ class Agent:
             outcome = self.navigate(instruction, landmark_polygons, nav_frame)
             if outcome == "arrived" or outcome == "step_limit":
                 self.arrive(outcome)
+        except Abort as abort:
+            outcome, detail = abort.outcome, abort.detail
+            with self._no_abort():
+                self._end_on_abort(abort)
         except _Lost as lost:
             outcome, detail = lost.outcome, lost.detail
-            self._event(f"{outcome}: {detail}"[:120], SEV_WARNING)
-            self._leaving_offboard = True
-            land = outcome == "telemetry_lost" and self.cfg.on_link_loss == "land"
-            try:
-                self.vehicle.land() if land else self.vehicle.set_mode(PX4_HOLD)
-            except LinkError as exc:  # the vehicle's own failsafe (COM_OBL_RC_ACT) takes over
-                self._event(f"{'land' if land else 'hold'} command failed: {exc}", SEV_WARNING, statustext=False)
-        except BaseException:
-            # an error mid-flight (a refused command, a timeout, Ctrl-C): leave the vehicle holding
-            if self.streamer is not None and self._takeover is None:
+            with self._no_abort():
+                self._event(f"{outcome}: {detail}"[:120], SEV_WARNING)
                 self._leaving_offboard = True
+                land = outcome == "telemetry_lost" and self.cfg.on_link_loss == "land"
                 try:
-                    self.vehicle.set_mode(PX4_HOLD)
-                except (LinkError, OSError):
-                    pass  # the vehicle's offboard-loss failsafe acts once the stream stops
+                    self.vehicle.land() if land else self.vehicle.set_mode(PX4_HOLD)
+                except LinkError as exc:  # the vehicle's own failsafe (COM_OBL_RC_ACT) takes over
+                    self._event(f"{'land' if land else 'hold'} command failed: {exc}", SEV_WARNING,
+                                statustext=False)
+        except BaseException:
+            # an error mid-flight (a refused command, a timeout): leave the vehicle holding
+            with self._no_abort():
+                if self.streamer is not None and self._takeover is None:
+                    self._leaving_offboard = True
+                    try:
+                        self.vehicle.set_mode(PX4_HOLD)
+                    except (LinkError, OSError):
+                        pass  # the vehicle's offboard-loss failsafe acts once the stream stops
             raise
         finally:
             if self.streamer is not None:
-                self.streamer.stop()
+                with self._no_abort():
+                    self.streamer.stop()
         if outcome == "operator_takeover":
             detail = self._takeover or ""
             self._event(f"operator took control ({detail}); agent stopped commanding", SEV_WARNING)
@@ -429,6 +486,41 @@ class Agent:
             start_xy_map=(start[0], start[1]), vehicle_class=self.vehicle_class, holds=self._holds,
             goal_xy_map=goal, goal_distance_m=goal_dist)
         return self.result
+
+
+    # --- the supervisor's aborts (a dead thread, the simulator gone, SIGINT / SIGTERM) --------------
+    def _no_abort(self):
+        """While the flight is being ended, the supervisor raises nothing in this thread."""
+        return self.supervisor.deferred() if self.supervisor is not None else contextlib.nullcontext()
+
+    def _end_on_abort(self, abort: Abort) -> None:
+        """Hold (unless an operator has the vehicle, or the simulator that was the vehicle is gone), within
+        `hold_budget_wall_s`: a dead receive thread means no ACK will ever come."""
+        tb = self.supervisor.traceback if self.supervisor is not None else ""
+        self._event(f"{abort.outcome}: {abort.detail}"[:200], SEV_WARNING, **({"traceback": tb} if tb else {}))
+        self._leaving_offboard = True
+        if self.streamer is not None:
+            self.streamer.stop()
+        if self._takeover is not None or abort.outcome == "simulator_died" or not self.armed_once:
+            return
+        done: list[BaseException | None] = []
+
+        def hold() -> None:
+            try:
+                self.vehicle.set_mode(PX4_HOLD)
+                done.append(None)
+            except (LinkError, OSError) as exc:
+                done.append(exc)
+
+        worker = threading.Thread(target=hold, name="abort-hold", daemon=True)
+        worker.start()
+        worker.join(HOLD_BUDGET_WALL_S)
+        if done and done[0] is None:
+            self._event("hold commanded and acknowledged", SEV_WARNING)
+        else:
+            why = f"{done[0]}" if done else f"no ACK within {HOLD_BUDGET_WALL_S:g} s"
+            self._event(f"hold commanded ({why}); the vehicle's offboard-loss failsafe acts once setpoints "
+                        f"stop", SEV_WARNING, statustext=False)
 
 
 class _Lost(Exception):

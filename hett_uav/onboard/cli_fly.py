@@ -341,8 +341,10 @@ def run(args) -> int:
     from hett_uav.onboard.link import MavlinkVehicle
     from hett_uav.onboard.simproc import SimProcess, SimProcessError
     from hett_uav.onboard.status import StatusPrinter
+    from hett_uav.onboard.supervise import Abort, Supervisor
 
     sim = vehicle = camera = agent = None
+    supervisor = Supervisor().__enter__()  # threads, the simulator, SIGINT/SIGTERM (supervise.py)
     try:
         if args.connect:
             vehicle = MavlinkVehicle(args.connect, speedup=speedup, signing_key=key, on_message=logs.tlog.on_message)
@@ -358,6 +360,7 @@ def run(args) -> int:
             for line in sim.lines:
                 if not line.startswith("to fly it:"):  # the paste line is for a standalone sim
                     say(f"sim: {line}")
+            supervisor.watch_process("simulator", sim.proc)
             if sim.camera is None:
                 raise HettError("the simulator printed no camera endpoint")
             camera = CameraClient(*sim.camera)
@@ -368,7 +371,8 @@ def run(args) -> int:
                           setpoint_rate_hz=args.setpoint_rate, setpoint_frame=args.setpoint_frame,
                           policy_name=policy_name, on_link_loss=args.on_link_loss,
                           stale_give_up_s=args.link_loss_s, ready_timeout_wall_s=args.connect_timeout_s)
-        agent = Agent(vehicle, camera, policy, geo, limits, plan.ground_level_m, logs, cfg, print_fn=say)
+        agent = Agent(vehicle, camera, policy, geo, limits, plan.ground_level_m, logs, cfg, print_fn=say,
+                      supervisor=supervisor)
         nav_frame = NavFrame(plan.bounds.x_min, plan.bounds.y_max, plan.ground_level_m)
         say(f"waiting for heartbeat on {where} (up to {cfg.ready_timeout_wall_s:g} s)")
         with StatusPrinter(agent, out=sys.stderr):
@@ -382,13 +386,21 @@ def run(args) -> int:
             else:
                 logs.discard(also=("sim.log",))
         raise
+    except Abort as abort:  # before the flight began (mid-flight, Agent.fly returns it as the outcome)
+        say(f"{abort.outcome}: {abort.detail}; nothing armed")
+        if agent is None or not agent.armed_once:
+            logs.discard(also=("sim.log",))
+        return exit_code(abort.outcome)
     finally:
-        for thing in (camera, vehicle):
-            if thing is not None:
-                thing.close()
-        if sim is not None:
-            sim.close()
-        logs.close()
+        supervisor.unwatch_process("simulator")
+        with supervisor.deferred():
+            for thing in (camera, vehicle):
+                if thing is not None:
+                    thing.close()
+            if sim is not None:
+                sim.close()
+            logs.close()
+        supervisor.__exit__(None, None, None)
     summary = summarise(plan, result, policy_label, logs, speedup)
     logs.write_summary(summary)
     if not args.no_png:

@@ -16,6 +16,9 @@ END_REASONS: dict[str, tuple[int, str]] = {
     "operator_takeover": (EXIT_OPERATOR, "an operator changed the mode; the agent handed over"),
     "telemetry_lost": (EXIT_FLIGHT_FAILED, "telemetry went stale; the agent held (or landed)"),
     "camera_lost": (EXIT_FLIGHT_FAILED, "no fresh camera frame; the agent held"),
+    "thread_died": (EXIT_FLIGHT_FAILED, "one of the agent's threads died; the agent commanded Hold and stopped"),
+    "simulator_died": (EXIT_FLIGHT_FAILED, "the simulator fly started exited mid-flight; the agent stopped"),
+    "interrupted": (EXIT_INTERRUPTED, "SIGINT or SIGTERM; the agent commanded Hold, then wrote its logs"),
 }
 
 OUTCOMES = tuple(END_REASONS)

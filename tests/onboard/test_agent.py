@@ -3,7 +3,7 @@ import time
 
 import pytest
 
-from hett_uav.onboard.agent import Agent, AgentConfig
+from hett_uav.onboard.agent import Agent, AgentConfig, FlightError
 from hett_uav.onboard.link import PX4_HOLD
 from hett_uav.onboard.safety import RealVehicleError
 from hett_uav.onboard.scripted import ScriptedPolicy
@@ -126,23 +126,63 @@ def test_stale_telemetry_holds_then_resumes(vehicle, camera, geo, limits):
 
 
 def test_stale_frames_are_retaken_not_decided_on(vehicle, camera, geo, limits):
-    camera.stale_for = 2
+    arm = vehicle.arm
+
+    def arm_then_stale():  # stale frames in flight, after the pre-arm frame (which was fresh)
+        arm()
+        camera.stale_for = 2
+
+    vehicle.arm = arm_then_stale
     agent, lines = make_agent(vehicle, camera, geo, limits)
     r = agent.fly("to the square", SQUARE, FRAME)
     assert r.outcome == "arrived"
-    assert camera.captures == len(r.decisions) + 2
+    assert camera.captures == 1 + len(r.decisions) + 2
     assert sum("stale frame" in l for l in lines) == 2
 
 
-def test_camera_that_never_answers_ends_in_hold(vehicle, camera, geo, limits):
+def test_camera_that_stops_answering_in_flight_ends_in_hold(vehicle, camera, geo, limits):
     def broken(timeout_s=5.0):
         raise TimeoutError("no frame")
 
-    camera.capture = broken
+    arm = vehicle.arm
+
+    def arm_then_break():
+        arm()
+        camera.capture = broken
+
+    vehicle.arm = arm_then_break
     agent, _ = make_agent(vehicle, camera, geo, limits, max_frame_attempts=3)
     r = agent.fly("to the square", SQUARE, FRAME)
     assert r.outcome == "camera_lost" and r.steps == 0
     assert vehicle.commands[-1] == "mode HOLD"
+
+
+def test_no_camera_frame_refuses_before_arming(vehicle, camera, geo, limits):
+    def broken(timeout_s=5.0):
+        raise ConnectionRefusedError("connection refused")
+
+    camera.capture = broken
+    agent, _ = make_agent(vehicle, camera, geo, limits)
+    with pytest.raises(FlightError, match="pre-arm check failed: no fresh camera frame.*refused.*nothing armed"):
+        agent.fly("to the square", SQUARE, FRAME)
+    assert "arm" not in vehicle.commands and not vehicle.setpoints and not agent.armed_once
+
+
+def test_stale_camera_or_telemetry_or_no_landmark_refuses_before_arming(vehicle, camera, geo, limits):
+    camera.stale_for = 10
+    agent, _ = make_agent(vehicle, camera, geo, limits)
+    with pytest.raises(FlightError, match="no fresh camera frame after 3 tries .stale frame"):
+        agent.fly("to the square", SQUARE, FRAME)
+    camera.stale_for = 0
+    agent, _ = make_agent(vehicle, camera, geo, limits)
+    with pytest.raises(FlightError, match="grounded on no landmark"):
+        agent.fly("to the square", [], FRAME)
+    vehicle.freeze_telemetry(True)
+    time.sleep(0.1)  # 2 s sim at 20x: older than the 1 s freshness limit
+    agent, _ = make_agent(vehicle, camera, geo, limits)
+    with pytest.raises(FlightError, match="pre-arm check failed: position telemetry"):
+        agent.prearm_checks("to the square", SQUARE, FRAME)
+    assert "arm" not in vehicle.commands
 
 
 def test_real_vehicle_is_never_armed(vehicle, camera, geo, limits):

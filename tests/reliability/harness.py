@@ -336,12 +336,12 @@ class AgentProcess:
 
     def __init__(self, root: Path, api_port: int, camera: tuple[str, int], log_dir: Path,
                  instruction: str = FAR_INSTRUCTION, speedup: float = SPEEDUP, extra: list[str] | None = None,
-                 env: dict[str, str] | None = None):
+                 env: dict[str, str] | None = None, png: bool = False):
         self.log_dir = Path(log_dir)
         self.cmd = [sys.executable, "-m", "hett_uav.cli", "fly", "--data", str(root), "--map", MAP,
                     "--connect", f"udpin:127.0.0.1:{api_port}", "--camera", f"tcp://{camera[0]}:{camera[1]}",
                     "--speedup", repr(speedup), "--policy", "scripted", "--instruction", instruction,
-                    "--log-dir", str(self.log_dir), "--no-png", "--json", *(extra or [])]
+                    "--log-dir", str(self.log_dir), *([] if png else ["--no-png"]), "--json", *(extra or [])]
         self.lines: list[str] = []
         self.proc = subprocess.Popen(self.cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                                      env=dict(os.environ, PYTHONUNBUFFERED="1", **(env or {})),
@@ -449,9 +449,9 @@ class Rig:
         self.agent: AgentProcess | None = None
 
     def start_agent(self, instruction: str = FAR_INSTRUCTION, extra: list[str] | None = None,
-                    env: dict[str, str] | None = None) -> AgentProcess:
+                    env: dict[str, str] | None = None, png: bool = False) -> AgentProcess:
         self.agent = AgentProcess(self.root, self.agent_port, self.camera, self.tmp / "logs", instruction,
-                                  self.speedup, extra, env)
+                                  self.speedup, extra, env, png)
         self._closers.insert(0, self.agent.close)
         return self.agent
 

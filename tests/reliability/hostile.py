@@ -8,12 +8,19 @@ from __future__ import annotations
 
 import bisect
 import itertools
+import json
 import math
+import os
 import resource
+import signal
 import socket
+import subprocess
+import sys
+import threading
 import time
+from pathlib import Path
 
-from harness import FAR_INSTRUCTION, PX4_OFFBOARD, Rig, mode_name, read_tlog
+from harness import MAP, FAR_INSTRUCTION, PX4_HOLD, PX4_OFFBOARD, Rig, mode_name, read_tlog, wait_until
 
 #: A HEARTBEAT claiming system 1, component 1, link 0 and the largest signing timestamp (2^48 - 1),
 #: signed with a key nobody has: the packet that locked a signed agent out of its telemetry.
@@ -153,3 +160,74 @@ def datagram_flood(rig: Rig, n: int, listeners: int = 16) -> dict:
             "max_position_age_sim_s": max_gap_s(positions, start, end),
             "strangers_heard": heard,
             "modes_in_flight": [mode_name(m[2]) for m in rig.gcs.mode_changes_since(offboard_at)]}
+
+
+# --- the agent's own process: signals, its child simulator, a wrong camera ----------------------------
+def interrupted(rig: Rig, signum: int = signal.SIGINT) -> dict:
+    """SIGINT (Ctrl-C) or SIGTERM to the agent mid-step: Hold commanded, then summary, picture and logs."""
+    agent = rig.start_agent(FAR_INSTRUCTION, png=True)
+    agent.wait_decisions(1)
+    t0, sim0 = time.monotonic(), rig.gcs.sim_now()
+    os.kill(agent.proc.pid, signum)
+    change = rig.gcs.wait_mode(PX4_HOLD, 10.0, since_wall_s=t0)
+    rc = agent.wait(30.0)
+    exited_wall_s = time.monotonic() - t0
+    logs = agent.log_dir
+    return {"attack": f"{signal.Signals(signum).name} mid-flight", "rc": rc, "output": agent.output,
+            "summary": json.loads((logs / "summary.json").read_text()) if (logs / "summary.json").exists()
+            else None, "png": (logs / "flight.png").exists(), "hold_reaction_sim_s": change[1] - sim0,
+            "exit_wall_s": exited_wall_s, "modes_after": [mode_name(m[2]) for m in rig.gcs.mode_changes_since(t0)]}
+
+
+def _children(pid: int) -> list[int]:
+    try:
+        text = Path(f"/proc/{pid}/task/{pid}/children").read_text()
+    except OSError:
+        return []
+    return [int(p) for p in text.split()]
+
+
+def simulator_killed(root: Path, tmp: Path, speedup: float = 10.0) -> dict:
+    """`hett-uav fly` with its own simulator; kill -9 of that simulator mid-flight: the agent must say so
+    within 2 s and exit with the outcome simulator_died."""
+    log_dir = tmp / "fly-logs"
+    cmd = [sys.executable, "-m", "hett_uav.cli", "fly", "--data", str(root), "--map", MAP, "--policy", "scripted",
+           "--instruction", FAR_INSTRUCTION, "--speedup", repr(speedup), "--gcs-port", "0", "--log-dir",
+           str(log_dir), "--no-png"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            env=dict(os.environ, PYTHONUNBUFFERED="1"), start_new_session=True)
+    lines: list[tuple[float, str]] = []
+    reader = threading.Thread(target=lambda: [lines.append((time.monotonic(), ln.rstrip("\n")))
+                                              for ln in proc.stdout], daemon=True)
+    reader.start()
+    try:
+        wait_until(lambda: any(ln.startswith("step ") for _, ln in lines) or proc.poll() is not None, 90.0,
+                   "the first decision of fly")
+        sims = _children(proc.pid)
+        assert len(sims) == 1, (sims, [ln for _, ln in lines])
+        killed = time.monotonic()
+        os.kill(sims[0], signal.SIGKILL)
+        rc = proc.wait(30.0)
+        reader.join(2.0)
+        said = next((t for t, ln in lines if "simulator_died" in ln and t >= killed), math.nan)
+        return {"attack": "kill -9 of the simulator fly started", "rc": rc, "output": "\n".join(ln for _, ln in lines),
+                "said_after_wall_s": said - killed, "exit_after_wall_s": time.monotonic() - killed,
+                "summary": json.loads((log_dir / "summary.json").read_text())
+                if (log_dir / "summary.json").exists() else None}
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait(10)
+        proc.stdout.close()
+
+
+def wrong_camera_port(rig: Rig) -> dict:
+    """`--camera` names a port nobody serves: the agent must refuse before arming (exit 2), no log folder."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        dead_port = s.getsockname()[1]  # closed again: connecting is refused
+    rig.camera = ("127.0.0.1", dead_port)
+    agent = rig.start_agent(FAR_INSTRUCTION)
+    rc = agent.wait(60.0)
+    return {"attack": "--camera on a port nobody serves", "rc": rc, "output": agent.output,
+            "armed_ever": any(m[3] for m in rig.gcs.modes), "log_dir_exists": agent.log_dir.exists()}

@@ -57,7 +57,7 @@ class AgentConfig:
     max_frame_age_s: float = 1.0
     max_frame_attempts: int = 10
     prearm_frame_attempts: int = 3
-    require_landmarks: bool = True  # pre-arm: the instruction must be grounded on at least one landmark
+    require_landmarks: bool = False  # pre-arm: the instruction must be grounded on a landmark (fly: on)
     stale_give_up_s: float = 30.0
     on_link_loss: str = "hold"  # after stale_give_up_s of stale telemetry: "hold" or "land"
     max_decisions: int = 60

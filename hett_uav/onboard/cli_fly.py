@@ -370,7 +370,8 @@ def run(args) -> int:
         cfg = AgentConfig(on_arrival=args.on_arrival, allow_real_vehicle=args.allow_real_vehicle,
                           setpoint_rate_hz=args.setpoint_rate, setpoint_frame=args.setpoint_frame,
                           policy_name=policy_name, on_link_loss=args.on_link_loss,
-                          stale_give_up_s=args.link_loss_s, ready_timeout_wall_s=args.connect_timeout_s)
+                          stale_give_up_s=args.link_loss_s, ready_timeout_wall_s=args.connect_timeout_s,
+                          require_landmarks=True)
         agent = Agent(vehicle, camera, policy, geo, limits, plan.ground_level_m, logs, cfg, print_fn=say,
                       supervisor=supervisor)
         nav_frame = NavFrame(plan.bounds.x_min, plan.bounds.y_max, plan.ground_level_m)

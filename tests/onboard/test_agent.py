@@ -174,7 +174,7 @@ def test_stale_camera_or_telemetry_or_no_landmark_refuses_before_arming(vehicle,
     with pytest.raises(FlightError, match="no fresh camera frame after 3 tries .stale frame"):
         agent.fly("to the square", SQUARE, FRAME)
     camera.stale_for = 0
-    agent, _ = make_agent(vehicle, camera, geo, limits)
+    agent, _ = make_agent(vehicle, camera, geo, limits, require_landmarks=True)
     with pytest.raises(FlightError, match="grounded on no landmark"):
         agent.fly("to the square", [], FRAME)
     vehicle.freeze_telemetry(True)

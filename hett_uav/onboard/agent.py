@@ -278,14 +278,14 @@ class Agent:
             else:
                 seen = self.vehicle.wait_update(seen, poll_wall_s)
 
-    def _wait_ready(self) -> Telemetry:
+    def _wait_ready(self, require_prearm: bool = True) -> Telemetry:
         if self.lockstep is None:
-            return self.vehicle.wait_ready(self.cfg.ready_timeout_wall_s)
+            return self.vehicle.wait_ready(self.cfg.ready_timeout_wall_s, require_prearm)
         # the clock stands still: what the vehicle has not sent by now comes on request or after more sim time
         deadline = time.monotonic() + self.cfg.ready_timeout_wall_s
         while True:
             try:
-                return self.vehicle.wait_ready(min(1.0, max(0.1, deadline - time.monotonic())))
+                return self.vehicle.wait_ready(min(1.0, max(0.1, deadline - time.monotonic())), require_prearm)
             except LinkError:
                 if time.monotonic() > deadline:
                     raise
@@ -295,7 +295,7 @@ class Agent:
                 raise FlightError(f"vehicle not ready: {lost.detail}") from None
 
     def preflight(self) -> Telemetry:
-        t = self._wait_ready()
+        t = self._wait_ready(require_prearm=False)
         announced = self.vehicle.adopt_announced_speedup()
         if announced is None and self.cfg.require_announced_speedup:
             raise FlightError("the simulator announced no speedup (parameter SIM_SPEEDUP): cannot tell "
@@ -309,7 +309,17 @@ class Agent:
         self._event(f"vehicle is a {self.vehicle_class}", statustext=False)
         if t.armed:
             raise FlightError("the vehicle is already armed: the agent only starts from the ground, disarmed")
-        return t
+        return self._ready_to_arm(t)
+
+    def _ready_to_arm(self, t: Telemetry) -> Telemetry:
+        """PX4 runs its pre-arm checks for the mode it is in: after a flight that landed it is back in the
+        mode the user last chose (Offboard, for the agent), where it cannot arm without a setpoint stream.
+        A vehicle failing its checks in any mode but Hold is switched to Hold; then the full readiness."""
+        if t.prearm_ok is False and t.custom_mode != PX4_HOLD:
+            self._event(f"vehicle fails its pre-arm checks in {mode_name(t.custom_mode)}: switching to HOLD",
+                        statustext=False)
+            self.vehicle.set_mode(PX4_HOLD)
+        return self._wait_ready()
 
     # --- pre-arm checks: everything the flight needs, before anything arms ---------------------------
     def prearm_checks(self, instruction: str, landmark_polygons: list, nav_frame: Any) -> Telemetry:

@@ -572,14 +572,19 @@ class Agent:
         except _Lost as lost:
             outcome, detail = lost.outcome, lost.detail
             with self._no_abort():
-                self._event(f"{outcome}: {detail}"[:120], SEV_WARNING)
-                self._leaving_offboard = True
-                land = outcome == "telemetry_lost" and self.cfg.on_link_loss == "land"
-                try:
-                    self.vehicle.land() if land else self.vehicle.set_mode(PX4_HOLD)
-                except LinkError as exc:  # the vehicle's own failsafe (COM_OBL_RC_ACT) takes over
-                    self._event(f"{'land' if land else 'hold'} command failed: {exc}", SEV_WARNING,
-                                statustext=False)
+                died = self.supervisor.child_died() if self.supervisor is not None else None
+                if died is not None:  # the link or camera went because the simulator did
+                    outcome, detail = died.outcome, died.detail
+                    self._end_on_abort(died)
+                else:
+                    self._event(f"{outcome}: {detail}"[:120], SEV_WARNING)
+                    self._leaving_offboard = True
+                    land = outcome == "telemetry_lost" and self.cfg.on_link_loss == "land"
+                    try:
+                        self.vehicle.land() if land else self.vehicle.set_mode(PX4_HOLD)
+                    except LinkError as exc:  # the vehicle's own failsafe (COM_OBL_RC_ACT) takes over
+                        self._event(f"{'land' if land else 'hold'} command failed: {exc}", SEV_WARNING,
+                                    statustext=False)
         except BaseException:
             # an error mid-flight (a refused command, a timeout): leave the vehicle holding
             with self._no_abort():

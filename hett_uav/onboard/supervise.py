@@ -103,6 +103,21 @@ class Supervisor:
             abort = self.tripped
         raise abort
 
+    def child_died(self, grace_s: float = 0.3) -> Abort | None:
+        """The Abort of a watched child process that has exited (waiting up to `grace_s` for one to become
+        reapable), else None: a lost link or camera right after the simulator died is that death."""
+        deadline = time.monotonic() + grace_s
+        while True:
+            self._poll_processes()
+            if self.tripped is not None and self.tripped.outcome.endswith("_died") \
+                    and self.tripped.outcome != "thread_died":
+                return self.tripped
+            with self._lock:
+                watching = bool(self._processes)
+            if not watching or time.monotonic() >= deadline:
+                return None
+            time.sleep(0.02)
+
     @contextlib.contextmanager
     def deferred(self) -> Iterator[None]:
         """No Abort is raised inside this block (the caller is ending the flight already)."""
@@ -142,15 +157,18 @@ class Supervisor:
         self.trip("interrupted", f"{name} received")
         self.check()
 
+    def _poll_processes(self) -> None:
+        with self._lock:
+            procs = list(self._processes.items())
+        for name, proc in procs:
+            rc = proc.poll()
+            if rc is not None:
+                self.unwatch_process(name)
+                self.trip(f"{name}_died", f"the {name} (pid {proc.pid}) {_describe_exit(rc)}")
+
     def _watch(self) -> None:
         while not self._stop.wait(POLL_S):
-            with self._lock:
-                procs = list(self._processes.items())
-            for name, proc in procs:
-                rc = proc.poll()
-                if rc is not None:
-                    self.unwatch_process(name)
-                    self.trip(f"{name}_died", f"the {name} (pid {proc.pid}) {_describe_exit(rc)}")
+            self._poll_processes()
 
     def __enter__(self) -> Supervisor:
         self._old_hook = threading.excepthook

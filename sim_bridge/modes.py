@@ -90,6 +90,8 @@ class FlightMode:
     reselect = "accept"
     #: HEARTBEAT base_mode GUIDED flag outside the AUTO modes (PX4 sets it for Offboard and Position)
     guided = False
+    #: the STATUSTEXT PX4's navigator sends when the mode starts, if any
+    entry_text: str | None = None
 
     @property
     def auto(self) -> bool:
@@ -125,6 +127,9 @@ class FlightMode:
     def hold_after_disarm(self, c: Commander) -> bool:
         """Whether a disarm drops the vehicle back to Hold (the mode has finished its job)."""
         return False
+
+    def on_landed(self, c: Commander) -> None:
+        """The vehicle touched down after a flight (before the auto-disarm)."""
 
 
 class Hold(FlightMode):
@@ -181,6 +186,7 @@ class Takeoff(_NeedsPosition):
 
 class Land(_NeedsPosition):
     mode = Mode.LAND
+    entry_text = "Landing at current position"
 
     def enter(self, c, nav):
         ex, ey, ez = c.estimated_xyz()
@@ -201,6 +207,7 @@ class Return(_NeedsPosition):
     """Climb to RTL_RETURN_ALT, fly home, descend to RTL_DESCEND_ALT, land (phases in `c._phase`)."""
 
     mode = Mode.RTL
+    entry_text = "Returning to launch"
 
     def enter(self, c, nav):
         ex, ey, ez = c.estimated_xyz()
@@ -264,6 +271,11 @@ class Mission(FlightMode):
 
     def hold_after_disarm(self, c):
         return c.mission_complete
+
+    def on_landed(self, c):
+        it = c._current_item()
+        if it is not None and it.command == M.MAV_CMD_NAV_LAND:
+            c._item_reached()
 
     @staticmethod
     def _item_xyz(c: Commander, it: M.MissionItem) -> tuple[float, float, float]:

@@ -25,6 +25,7 @@ SEV_CRITICAL, SEV_INFO = 2, 6
 TAKEOFF_ALT_ACCEPT_M = 0.5
 ALT_ACCEPT_M = 0.8
 LAND_ALT_SLOW_M = 10.0
+MANUAL_TIMEOUT_S = 0.5  # sticks older than this count as centred (and as absent for arming)
 MAV_MODE_FLAG_AUTO_ENABLED, MAV_MODE_FLAG_GUIDED_ENABLED = 4, 8
 
 
@@ -89,6 +90,8 @@ class FlightMode:
     reselect = "accept"
     #: HEARTBEAT base_mode GUIDED flag outside the AUTO modes (PX4 sets it for Offboard and Position)
     guided = False
+    #: the STATUSTEXT PX4's navigator sends when the mode starts, if any
+    entry_text: str | None = None
 
     @property
     def auto(self) -> bool:
@@ -124,6 +127,9 @@ class FlightMode:
     def hold_after_disarm(self, c: Commander) -> bool:
         """Whether a disarm drops the vehicle back to Hold (the mode has finished its job)."""
         return False
+
+    def on_landed(self, c: Commander) -> None:
+        """The vehicle touched down after a flight (before the auto-disarm)."""
 
 
 class Hold(FlightMode):
@@ -180,6 +186,7 @@ class Takeoff(_NeedsPosition):
 
 class Land(_NeedsPosition):
     mode = Mode.LAND
+    entry_text = "Landing at current position"
 
     def enter(self, c, nav):
         ex, ey, ez = c.estimated_xyz()
@@ -200,6 +207,7 @@ class Return(_NeedsPosition):
     """Climb to RTL_RETURN_ALT, fly home, descend to RTL_DESCEND_ALT, land (phases in `c._phase`)."""
 
     mode = Mode.RTL
+    entry_text = "Returning to launch"
 
     def enter(self, c, nav):
         ex, ey, ez = c.estimated_xyz()
@@ -263,6 +271,11 @@ class Mission(FlightMode):
 
     def hold_after_disarm(self, c):
         return c.mission_complete
+
+    def on_landed(self, c):
+        it = c._current_item()
+        if it is not None and it.command == M.MAV_CMD_NAV_LAND:
+            c._item_reached()
 
     @staticmethod
     def _item_xyz(c: Commander, it: M.MissionItem) -> tuple[float, float, float]:
@@ -362,6 +375,10 @@ class Position(FlightMode):
     mode = Mode.POSITION
     guided = True
 
+    def arm_problem(self, c):
+        """PX4 arms in Position only with stick input (MANUAL_CONTROL) present."""
+        return None if c.now_s - c._manual_last <= MANUAL_TIMEOUT_S else "no manual control input"
+
     def enter(self, c, nav):
         ex, ey, ez = c.estimated_xyz()
         c._nav = NavTarget(ex, ey, ez, c.state.yaw_rad)
@@ -370,7 +387,7 @@ class Position(FlightMode):
     def setpoint(self, c):
         nav = c._nav
         x, y, z, r = c._manual
-        if c.now_s - c._manual_last > 0.5:
+        if c.now_s - c._manual_last > MANUAL_TIMEOUT_S:
             x, y, z, r = 0.0, 0.0, 0.5, 0.0
         ex, ey, ez = c.estimated_xyz()
         if abs(x) < 0.05 and abs(y) < 0.05 and abs(z - 0.5) < 0.05 and abs(r) < 0.05:

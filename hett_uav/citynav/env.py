@@ -1,24 +1,28 @@
-"""The CityNav environment on the task world: one episode's flight logic, a Gymnasium env, a batched runner.
+"""The CityNav environment on the task world: one flight's logic, a Gymnasium env, a batch runner.
 
-`Flight` is one episode being flown: the pose, the trajectory logged one pose per primitive step (5 m of
-horizontal travel, or one turn / climb), and the end of the episode. Everything that flies an episode
-goes through it: `CityNavEnv` (one episode, the Gymnasium API) and `fly_batch` (a `NavAgent` over a batch
-of Tasks in lock step, one act() per macro-step; the evaluator and DAgger's student rollouts).
+`Flight` is one episode being flown: the pose, the trajectory logged one pose per primitive step
+(5 m of horizontal travel, or one turn / climb), and the end of the episode. Everything that flies an
+episode goes through it: `CityNavEnv` (one episode, the Gymnasium API) and `fly_batch` (a `NavAgent`
+over a batch of Tasks in lock step, one act() per macro-step; the evaluator and DAgger's student
+rollouts).
 
 `CityNavEnv(bench, split)` is a `gymnasium.Env`:
 * `reset(*, seed=None, options=None) -> (obs, info)` picks a Task with the env's seeded generator
-  (`options` may name one by `episode_index` or `episode_id`) and starts at its start pose, at ground + 50 m;
-* `step(action) -> (obs, reward, terminated, truncated, info)` applies one of the six CityNav actions;
-  terminated = the agent chose STOP, truncated = the step limit was reached or the agent left the map;
-* `move_to(pose)`, `fly_towards`, `rotate`, `forward`: the continuous moves map-based agents use, returning
-  the same five values, every 5 m of travel counted (and logged) as one primitive step.
+  (`options` may name one by `episode_index` or `episode_id`) and starts at its start pose, at
+  ground + 50 m;
+* `step(action) -> (obs, reward, terminated, truncated, info)` applies one of the six CityNav
+  actions; terminated = the agent chose STOP, truncated = the step limit was reached or the agent
+  left the map;
+* `move_to(pose)`, `fly_towards`, `rotate`, `forward`: the continuous moves map-based agents use,
+  returning the same five values, every 5 m of travel counted (and logged) as one primitive step.
 
 obs = {pose (x, y, z, yaw_rad) float64, rgb (224, 224, 3) uint8, depth_m (256, 256) float32,
-       nav_map (3, 240, 240) float32 (view, explored, landmark)}; rgb/depth_m and nav_map can be turned off.
-What an agent knows from the start is in reset's info: instruction, landmarks (polygons in xy_map), task.
-reward = the decrease of the 2-D distance to the target over the step (metres).
-By default episodes with dist_marker_to_target > 30 m are left out, as the released loader does; the
-other released filter (more than 500 teacher actions) costs a teacher rollout per episode, so it is
+       nav_map (3, 240, 240) float32 (view, explored, landmark)}; rgb/depth_m and nav_map can be
+       turned off.
+What an agent knows from the start is in reset's info: instruction, landmarks (polygons in xy_map),
+task. reward = the decrease of the 2-D distance to the target over the step (metres). By default
+episodes with dist_marker_to_target > 30 m are left out, as the released loader does; the other
+released filter (more than 500 teacher actions) costs a teacher rollout per episode, so it is
 `episodes.keep_episodes`' job (pass the kept Tasks as `tasks=`).
 """
 
@@ -51,8 +55,9 @@ class EnvError(HettError):
 def straight_poses(
     pose: Sequence[float], target: Sequence[float], step_m: float = LOG_STEP_M
 ) -> list[Pose]:
-    """The logged poses of a move from `pose` to `target` (x, y, z, yaw): one every 5 m of horizontal travel
-    (the primitive steps it counts as), the last one the target itself; a turn in place logs one pose."""
+    """The logged poses of a move from `pose` to `target` (x, y, z, yaw): one every 5 m of
+    horizontal travel (the primitive steps it counts as), the last one the target itself; a turn in
+    place logs one pose."""
     x0, y0, z0, _ = (float(v) for v in pose)
     x1, y1, z1, yaw1 = (float(v) for v in target)
     d = math.hypot(x1 - x0, y1 - y0)
@@ -66,10 +71,11 @@ def straight_poses(
 
 
 class Flight:
-    """One episode being flown: pose, trajectory (one pose per primitive step), decisions and the end.
+    """One episode being flown: pose, trajectory (one pose per primitive step), decisions, end.
 
-    `max_steps` (None = no limit) and `bounds` (x_min, y_min, x_max, y_max; None = leaving the map does not
-    end the episode) are the two truncations; `nav_map` keeps the episode's navigation map up to date.
+    `max_steps` (None = no limit) and `bounds` (x_min, y_min, x_max, y_max; None = leaving the map
+    does not end the episode) are the two truncations; `nav_map` keeps the episode's navigation map
+    up to date.
     """
 
     def __init__(
@@ -115,7 +121,7 @@ class Flight:
             raise EnvError("the episode has ended; call reset()")
 
     def _advance(self, poses: Sequence[Pose]) -> float:
-        """Log poses (one per primitive step) up to the step limit, then check the truncations; the reward."""
+        """Log poses (one per primitive step) up to the step limit, check the truncations; the reward."""
         before = self.distance_to_target_m()
         for p in poses:
             if self.max_steps is not None and self.steps >= self.max_steps:
@@ -161,10 +167,11 @@ def fly_batch(
     max_steps: int | None = None,
     end_off_map: bool = False,
 ) -> list[Flight]:
-    """Fly `agent` over `tasks` in lock step: one act() per macro-step for the whole batch, each Step a
-    straight move (`Flight.move_to`) or the stop. Episodes end when the agent stops, when it has had
-    `agent.max_calls` calls (end_reason "max_calls"), or by the flights' truncations (off by default, as the
-    released evaluators neither cap primitive steps nor end an episode that leaves the map)."""
+    """Fly `agent` over `tasks` in lock step: one act() per macro-step for the whole batch, each
+    Step a straight move (`Flight.move_to`) or the stop. Episodes end when the agent stops, when it
+    has had `agent.max_calls` calls (end_reason "max_calls"), or by the flights' truncations (off by
+    default, as the released evaluators neither cap primitive steps nor end an episode that leaves
+    the map)."""
     tasks = list(tasks)
     agent.reset(tasks)
     flights = [Flight(t, max_steps, _bounds(bench, t) if end_off_map else None) for t in tasks]

@@ -1,10 +1,10 @@
 """The CityNav environment on the task world: one flight's logic, a Gymnasium env, a batch runner.
 
 `Flight` is one episode being flown: the pose, the trajectory logged one pose per primitive step
-(5 m of horizontal travel, or one turn / climb), and the end of the episode. Everything that flies an
-episode goes through it: `CityNavEnv` (one episode, the Gymnasium API) and `fly_batch` (a `NavAgent`
-over a batch of Tasks in lock step, one act() per macro-step; the evaluator and DAgger's student
-rollouts).
+(5 m of horizontal travel, or one turn / climb), and the end of the episode. Everything that flies
+an episode goes through it: `CityNavEnv` (one episode, the Gymnasium API) and `fly_batch` (a
+`NavAgent` over a batch of Tasks in lock step, one act() per macro-step; the evaluator and DAgger's
+student rollouts).
 
 `CityNavEnv(bench, split)` is a `gymnasium.Env`:
 * `reset(*, seed=None, options=None) -> (obs, info)` picks a Task with the env's seeded generator
@@ -121,7 +121,7 @@ class Flight:
             raise EnvError("the episode has ended; call reset()")
 
     def _advance(self, poses: Sequence[Pose]) -> float:
-        """Log poses (one per primitive step) up to the step limit, check the truncations; the reward."""
+        """Log poses (one per primitive step) up to the step limit, check truncations; reward."""
         before = self.distance_to_target_m()
         for p in poses:
             if self.max_steps is not None and self.steps >= self.max_steps:
@@ -252,7 +252,7 @@ class CityNavEnv(gym.Env):
         self.observation_space = spaces.Dict(obs)
         self.flight: Flight | None = None
 
-    # -- episode selection -----------------------------------------------------------------------------
+    # -- episode selection ------------------------------------------------------------------------
     def _choose(self, options: dict | None) -> Task:
         options = options or {}
         if "episode_index" in options:
@@ -286,7 +286,7 @@ class CityNavEnv(gym.Env):
         info.update(instruction=task.instruction, landmarks=task.landmarks, task=task)
         return self._obs(), info
 
-    # -- observations ---------------------------------------------------------------------------------
+    # -- observations -----------------------------------------------------------------------------
     def _obs(self) -> dict:
         f = self.flight
         obs = {"pose": np.array(f.pose, dtype=np.float64)}
@@ -310,7 +310,7 @@ class CityNavEnv(gym.Env):
             "end_reason": f.end_reason,
         }
 
-    # -- stepping -------------------------------------------------------------------------------------
+    # -- stepping ---------------------------------------------------------------------------------
     def _result(self, reward: float):
         f = self.flight
         return self._obs(), float(reward), bool(f.terminated), bool(f.truncated), self._info()
@@ -321,7 +321,7 @@ class CityNavEnv(gym.Env):
         return self.flight
 
     def step(self, action: int):
-        """One discrete CityNav action (0 STOP, 1 FORWARD, 2 TURN_RIGHT, 3 TURN_LEFT, 4 UP, 5 DOWN)."""
+        """One CityNav action: 0 STOP, 1 FORWARD, 2 TURN_RIGHT, 3 TURN_LEFT, 4 UP, 5 DOWN."""
         return self._result(self._running().act(int(action)))
 
     def move_to(self, pose: Sequence[float]):

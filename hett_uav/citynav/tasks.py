@@ -1,12 +1,12 @@
-"""The benchmark's task world: episodes as Tasks, the data root that serves them, and the agent protocol.
+"""The benchmark's task world: episodes as Tasks, the data root serving them, the agent protocol.
 
     bench = Benchmark(root, refined=True)
     tasks = select(bench.tasks("val_unseen"), limit=64, seed=0)
 
-A `Task` is one episode with what an agent may know at its start (instruction, named landmark polygons,
-navigation frame, start pose at ground + 50 m). A `NavAgent` is the batched agent interface that
-`CityNavEnv` rollouts, the evaluator and DAgger training drive: `reset(tasks)`, then one
-`act(observations, poses) -> list[Step]` per macro-step for the whole batch.
+A `Task` is one episode with what an agent may know at its start (instruction, named landmark
+polygons, navigation frame, start pose at ground + 50 m). A `NavAgent` is the batched agent
+interface that `CityNavEnv` rollouts, the evaluator and DAgger training drive: `reset(tasks)`, then
+one `act(observations, poses) -> list[Step]` per macro-step for the whole batch.
 """
 
 from __future__ import annotations
@@ -53,7 +53,7 @@ class Task:
         return self.frame.ground_level_m
 
     def reference_path(self) -> list[tuple[float, float, float]]:
-        """The demonstration as the teacher follows it (start, 5 m strides, final marker) at ground + 50 m."""
+        """The demonstration the teacher follows (start, 5 m strides, marker), at ground + 50 m."""
         return reference_path(self.episode, ground_level_m=self.ground_level_m)
 
 
@@ -65,7 +65,7 @@ def make_task(
     ground_level_m: float,
     difficulty: str | None = None,
 ) -> Task:
-    """A Task from an episode, its landmark polygons (xy_map) and the map's anchor and ground level."""
+    """A Task from an episode, its landmark polygons (xy_map), the map's anchor and ground level."""
     x, y, _, yaw = episode.start_pose()
     polys = [[(float(p[0]), float(p[1])) for p in poly] for poly in landmarks if len(poly) >= 3]
     return Task(
@@ -86,9 +86,9 @@ def _polygon_of(obj: Any) -> list:
 
 
 class Benchmark:
-    """A data root's episodes as Tasks (landmarks matched as the released code does) and a renderer per map.
+    """A data root's episodes as Tasks (landmarks matched as released) and a renderer per map.
 
-    Backed by `hett_uav.citynav.dataset.CityNavDataset`; `from_parts` builds an in-memory one for tests.
+    Backed by `citynav.dataset.CityNavDataset`; `from_parts` builds an in-memory one for tests.
     """
 
     def __init__(self, root: str | Path | None, refined: bool = True, max_cached_maps: int = 16):
@@ -119,7 +119,8 @@ class Benchmark:
             return self.dataset.raster(map_name)
         if map_name not in self._rasters:
             raise TaskError(
-                f"map {map_name!r} is not in this benchmark (maps: {', '.join(sorted(self._rasters))})"
+                f"map {map_name!r} is not in this benchmark "
+                f"(maps: {', '.join(sorted(self._rasters))})"
             )
         return self._rasters[map_name]
 
@@ -133,14 +134,15 @@ class Benchmark:
         return self._renderers[map_name]
 
     def tasks(self, split: str) -> list[Task]:
-        """Every episode of `split` as a Task, grouped by map (the renderer cache then rarely misses)."""
+        """Every episode of `split` as a Task, grouped by map (the renderer cache rarely misses)."""
         if split not in SPLITS:
             raise TaskError(f"unknown split {split!r}; expected one of {', '.join(SPLITS)}")
         if split in self._tasks:
             return self._tasks[split]
         if self.dataset is None:
             raise TaskError(
-                f"split {split!r} is not in this in-memory benchmark (splits: {', '.join(self._tasks)})"
+                f"split {split!r} is not in this in-memory benchmark "
+                f"(splits: {', '.join(self._tasks)})"
             )
         ds = self.dataset
         if not ds.has_split(split):
@@ -167,7 +169,8 @@ class Benchmark:
 
 
 def select(tasks: Sequence[Task], limit: int | None = None, seed: int = 0) -> list[Task]:
-    """A reproducible subset: all tasks, or `limit` of them drawn without replacement with `seed`, in order."""
+    """A reproducible subset: all tasks, or `limit` of them drawn without replacement with `seed`,
+    in task order."""
     tasks = list(tasks)
     if limit is None or limit >= len(tasks):
         return tasks
@@ -179,7 +182,8 @@ def select(tasks: Sequence[Task], limit: int | None = None, seed: int = 0) -> li
 
 @dataclass
 class Step:
-    """An agent's answer for one episode: the pose to move to (x, y, z, yaw_rad), stop, and what it predicted."""
+    """An agent's answer for an episode: the pose to move to (x, y, z, yaw_rad) or stop, and its
+    predictions."""
 
     pose: Pose
     stop: bool
@@ -187,7 +191,7 @@ class Step:
 
 
 class NavAgent(Protocol):
-    """The batched navigation agent that rollouts and the evaluator drive, one act() per macro-step."""
+    """The batched navigation agent rollouts and the evaluator drive, one act() per macro-step."""
 
     name: str
     max_calls: int  # act() calls per episode after which the rollout ends it

@@ -1,7 +1,8 @@
 """The parts of DAgger training that HETT's `Trainer` and the baselines' `BaselineTrainer` share.
 
-* rollout collection: `teacher_forced_poses` (the demonstration's states) and `fly_students`, which flies the learner (a `NavAgent`) over training Tasks through
-  `citynav.env.fly_batch`, the flight logic evaluation and `CityNavEnv` use, in batches;
+* rollout collection: `teacher_forced_poses` (the demonstration's states) and `fly_students`,
+  which flies the learner (a `NavAgent`) over training Tasks through `citynav.env.fly_batch`, the
+  flight logic evaluation and `CityNavEnv` use, in batches;
 * batching: `draw_batch`, the buffer rows a training step uses (seeded, without replacement);
 * `shifted_goal_sample`: the translation augmentation of the goal problem (both goal warm-ups);
 * `WeightAverage`: an exponential moving average of the trained weights, applied for rollouts,
@@ -27,8 +28,9 @@ from hett_uav.policy.evaluate import better_validation
 
 
 def teacher_forced_poses(task: Task, spacing_m: float = 50.0, max_states: int = 20) -> list[Pose]:
-    """The demonstration's states: the start, then the reference path every `spacing_m` of arc length
-    and its end, facing the direction of travel; at most `max_states` (evenly thinned, ends kept)."""
+    """The demonstration's states: the start, then the reference path every `spacing_m` of arc
+    length and its end, facing the direction of travel; at most `max_states` (evenly thinned, ends
+    kept)."""
     path = np.asarray(task.reference_path(), dtype=np.float64)
     z = task.start[2]
     seg = np.linalg.norm(np.diff(path[:, :2], axis=0), axis=1)
@@ -49,8 +51,9 @@ def teacher_forced_poses(task: Task, spacing_m: float = 50.0, max_states: int = 
 
 
 def shifted_goal_sample(task: Task, rng: np.random.Generator, margin: float = 0.02):
-    """Translation augmentation of the goal problem: the named landmarks and the target moved together by
-    one random offset that keeps them inside the frame. Returns (landmark polygons, goal (u, v))."""
+    """Translation augmentation of the goal problem: the named landmarks and the target moved
+    together by one random offset that keeps them inside the frame. Returns (landmark polygons,
+    goal (u, v))."""
     fr = task.frame
     pts = [fr.xy_to_unit(x, y) for poly in task.landmarks for (x, y) in poly] + [
         fr.xy_to_unit(*task.target_xy)
@@ -78,14 +81,14 @@ def fly_students(
 
 
 def draw_batch(n_buffer: int, batch_size: int, rng: np.random.Generator) -> np.ndarray:
-    """Indices of the buffer rows one training step uses: min(batch_size, n_buffer) distinct rows."""
+    """The buffer rows one training step uses: min(batch_size, n_buffer) distinct indices."""
     return rng.choice(n_buffer, size=min(batch_size, n_buffer), replace=False)
 
 
 class WeightAverage:
     """Exponential moving average of a model's trained (requires_grad) weights; decay 0 = off.
 
-    Started by the first `update` (so the average begins where the weights are then); `applied(model)`
+    Started by the first `update` (the average begins where the weights are then); `applied(model)`
     swaps the average in for a block and restores the raw weights after it."""
 
     def __init__(self, decay: float):

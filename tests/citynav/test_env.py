@@ -1,4 +1,4 @@
-"""CityNavEnv: a Gymnasium env (check_env), seeding determinism, terminated vs truncated, continuous moves,
+"""CityNavEnv: a Gymnasium env (check_env), seeding, terminated vs truncated, continuous moves,
 observations; fly_batch drives the same flight logic."""
 
 import dataclasses
@@ -159,7 +159,7 @@ def test_far_markers_are_left_out(ds):
 
 
 class _Scripted:
-    """A NavAgent that replays fixed moves (the last one a stop), for comparing fly_batch with the env."""
+    """A NavAgent replaying fixed moves (the last one a stop), to compare fly_batch with the env."""
 
     name, needs_observation = "scripted", False
 
@@ -188,7 +188,7 @@ class _Scripted:
 
 
 def test_fly_batch_flies_what_the_env_flies(ds):
-    """A batch flown by fly_batch logs the poses one CityNavEnv logs for the same moves, one by one."""
+    """fly_batch logs the poses a CityNavEnv logs for the same moves, one by one."""
     tasks = ds.tasks("train_seen")[:2]
     moves = [(12.0, 0.3), (0.0, -1.0), (23.0, 0.0), (None, 0.0)]
     flights = fly_batch(_Scripted(moves), ds, tasks)

@@ -129,8 +129,10 @@ def read_height_tif(path: str | Path) -> tuple[np.ndarray, GridTransform | None]
             transform = _transform_from_tags(tags)
             nodata = tags.get(_NODATA)
             nodata_value = _parse_nodata(nodata.value) if nodata is not None else None
-    except (tifffile.TiffFileError, OSError, ValueError, IndexError) as exc:
+    except OSError as exc:
         raise FormatError(path, None, None, f"unreadable GeoTIFF: {exc}") from None
+    except Exception as exc:  # noqa: BLE001 - a corrupt file fails inside any codec (zlib.error, ...)
+        raise FormatError(path, None, None, f"corrupt GeoTIFF ({type(exc).__name__}: {exc})") from None
     if arr.ndim == 3 and arr.shape[-1] == 1:
         arr = arr[..., 0]
     if arr.ndim != 2:

@@ -35,6 +35,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -44,8 +45,6 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
-
-import re
 
 from hett_uav import px4
 from hett_uav.errors import EXIT_REFUSED, FormatError
@@ -97,9 +96,21 @@ class Mission:
     expect: Expect = field(default_factory=Expect)
 
 
-def _number(path, fld, v, positive=False, integer=False):
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+#: A number YAML 1.1 (PyYAML) reads as text: an exponent without a sign, as in `1.0e308` or `5e1`.
+_YAML12_FLOAT = re.compile(r"[-+]?(\d+\.?\d*|\.\d+)[eE]\d+")
+#: sim seconds per wall second a mission may ask for (`max` = as fast as the machine goes)
+MAX_SPEEDUP = 1000.0
+
+
+def _number(path, fld, v, positive=False, integer=False, hi=None):
+    if isinstance(v, str) and _YAML12_FLOAT.fullmatch(v.strip()):
+        v = float(v)  # a number to a reader; PyYAML's YAML 1.1 wants `1.0e+308`
+    if isinstance(v, float) and not math.isfinite(v):
+        raise MissionError(path, fld, f"{v!r} is out of range (a finite number)")
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
         raise MissionError(path, fld, f"expected a number, got {v!r}")
+    if hi is not None and v > hi:
+        raise MissionError(path, fld, f"{v:g} is out of range (at most {hi:g})")
     if integer and int(v) != v:
         raise MissionError(path, fld, f"expected an integer, got {v!r}")
     if positive and not v > 0:
@@ -165,7 +176,8 @@ def load_mission(path: str | Path) -> Mission:
     if "checkpoint" in raw:
         m.checkpoint = _string(path, "checkpoint", raw["checkpoint"])
     if "speedup" in raw:
-        m.speedup = math.inf if raw["speedup"] == "max" else _number(path, "speedup", raw["speedup"], positive=True)
+        m.speedup = math.inf if raw["speedup"] == "max" else _number(path, "speedup", raw["speedup"], positive=True,
+                                                                                   hi=MAX_SPEEDUP)
     if "on_arrival" in raw:
         if raw["on_arrival"] not in ("hold", "land"):
             raise MissionError(path, "on_arrival", f"expected hold or land, got {raw['on_arrival']!r}")

@@ -6,6 +6,10 @@ Sidecar (JSON):
      "vocab": Vocabulary.to_json() | null,
      "tensors_sha256": hex digest of the .safetensors file, "meta": {...caller's JSON...}}
 
+The tensors file's own metadata holds `config_sha256` (`config_digest`: model and policy config and the
+vocabulary), so the digest covers the sidecar's config too; every config value is range-checked
+(`model.CONFIG_LIMITS`) before a network is built.
+
 A save stages both files completely (`NAME.safetensors.new`, `NAME.json.new`, each written atomically)
 before it renames either into place, tensors first. A crash before the renames leaves the old pair; a crash
 between them leaves new tensors beside the staged new sidecar, which `load_checkpoint` then renames into
@@ -75,7 +79,6 @@ def save_checkpoint(path: str | Path, model: HettModel, policy_config: PolicyCon
     tensors = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
     for k, v in (extra_tensors or {}).items():
         tensors[EXTRA + k] = v.detach().cpu().contiguous()
-    blob = save(tensors, metadata={"format": FORMAT, "version": str(VERSION)})
     vocab = getattr(model.text, "vocab", None)
     sidecar = {
         "format": FORMAT,
@@ -83,15 +86,36 @@ def save_checkpoint(path: str | Path, model: HettModel, policy_config: PolicyCon
         "model_config": model.config.to_dict(),
         "policy_config": (policy_config or PolicyConfig()).to_dict(),
         "vocab": vocab.to_json() if vocab is not None else None,
-        "tensors_sha256": hashlib.sha256(blob).hexdigest(),
         "meta": meta or {},
     }
     try:
         json.dumps(sidecar)
     except (TypeError, ValueError) as e:
         raise CheckpointError(f"checkpoint meta must be JSON-serialisable: {e}") from e
+    blob = save(tensors, metadata={"format": FORMAT, "version": str(VERSION),
+                                   "config_sha256": config_digest(sidecar)})
+    sidecar["tensors_sha256"] = hashlib.sha256(blob).hexdigest()
     _write_pair(path, blob, sidecar)
     return path
+
+
+def config_digest(sidecar: dict[str, Any]) -> str:
+    """SHA-256 of what the sidecar says the network is (model and policy config, vocabulary). Saves store it
+    in the tensors file's own metadata, which `tensors_sha256` covers: neither file can then be edited
+    without the other (a sidecar whose config was changed no longer matches)."""
+    part = {k: sidecar.get(k) for k in ("model_config", "policy_config", "vocab")}
+    return hashlib.sha256(json.dumps(part, sort_keys=True, separators=(",", ":")).encode("utf-8")).hexdigest()
+
+
+def _tensors_metadata(blob: bytes) -> dict[str, str]:
+    """The `__metadata__` of a safetensors blob (its JSON header), {} if it has none."""
+    try:
+        n = int.from_bytes(blob[:8], "little")
+        header = json.loads(blob[8:8 + n]) if 0 < n <= len(blob) - 8 else {}
+    except (ValueError, UnicodeDecodeError):
+        return {}
+    meta = header.get("__metadata__") if isinstance(header, dict) else None
+    return meta if isinstance(meta, dict) else {}
 
 
 def _write_pair(path: Path, blob: bytes, sidecar: dict[str, Any]) -> None:
@@ -169,6 +193,10 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
         tensors = load(blob)
     except (SafetensorError, ValueError, RuntimeError) as e:
         raise CheckpointError(f"{path}: not a readable safetensors file: {e}") from e
+    want = _tensors_metadata(blob).get("config_sha256")
+    if want is not None and want != config_digest(sidecar):  # older saves have none: bounds still apply
+        raise CheckpointError(f"{side}: its model/policy config or vocabulary was changed after the save "
+                              f"(it no longer matches the config digest in {path.name})")
     try:
         config = HettConfig.from_dict(sidecar.get("model_config"))
         policy_config = PolicyConfig.from_dict(sidecar.get("policy_config"))

@@ -56,6 +56,16 @@ class ConfigError(HettError):
     """A HettConfig with a missing, unknown or out-of-range field."""
 
 
+#: Sizes a config may ask for: far above any model this project trains, far below what would make building
+#: the network exhaust memory (a sidecar with max_tokens 10^12 must be an error, not an allocation).
+CONFIG_LIMITS: dict[str, tuple[float, float]] = {
+    "text_dim": (1, 8192), "text_buckets": (1, 1 << 22), "max_tokens": (1, 4096), "d_model": (1, 8192),
+    "n_head": (1, 256), "n_layer": (1, 128), "mlp_ratio": (1, 64), "dropout": (0.0, 0.99),
+    "landmark_px": (16, 2048), "darknet_width": (0.01, 8.0), "darknet_depth": (0, 64),
+    "visual_channels": (1, 8192), "history_grid": (0, 16),
+}
+
+
 @dataclass
 class HettConfig:
     """Architecture and loss weights. Defaults are the CPU model; `HettConfig.paper()` the full one."""
@@ -88,6 +98,11 @@ class HettConfig:
 
     def __post_init__(self) -> None:
         self.darknet_depth = tuple(int(d) for d in self.darknet_depth)
+        for name, (lo, hi) in CONFIG_LIMITS.items():
+            v = getattr(self, name)
+            values = v if isinstance(v, tuple) else (v,)
+            if not all(isinstance(x, (int, float)) and not isinstance(x, bool) and lo <= x <= hi for x in values):
+                raise ConfigError(f"{name} = {v!r} is out of range (allowed {lo:g}..{hi:g})")
         if self.text_encoder not in ("hashed", "bert"):
             raise ConfigError(f"text_encoder must be 'hashed' or 'bert', got {self.text_encoder!r}")
         if self.d_model % self.n_head:

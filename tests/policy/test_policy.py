@@ -174,7 +174,7 @@ def test_corrupt_or_mismatched_checkpoints_raise(model, vocab, tmp_path):
     save_checkpoint(path, model)
     fake = {**json.loads(sidecar_path(path).read_text()), "model_config": good["model_config"]}
     sidecar_path(path).write_text(json.dumps(fake))
-    with pytest.raises(CheckpointError, match="shape mismatches"):
+    with pytest.raises(CheckpointError, match="was changed after the save"):
         load_checkpoint(path)
 
     sidecar_path(path).write_text("{ truncated")

@@ -92,11 +92,10 @@ def save_checkpoint(path: str | Path, model: HettModel, policy_config: PolicyCon
         json.dumps(sidecar)
     except (TypeError, ValueError) as e:
         raise CheckpointError(f"checkpoint meta must be JSON-serialisable: {e}") from e
-<<<<<<< HEAD
     blob = save(tensors, metadata={"format": FORMAT, "version": str(VERSION),
                                    "config_sha256": config_digest(sidecar)})
     sidecar["tensors_sha256"] = hashlib.sha256(blob).hexdigest()
-    _write_pair(path, blob, sidecar)
+    write_pair(path, blob, sidecar)
     return path
 
 
@@ -119,17 +118,9 @@ def _tensors_metadata(blob: bytes) -> dict[str, str]:
     return meta if isinstance(meta, dict) else {}
 
 
-def _write_pair(path: Path, blob: bytes, sidecar: dict[str, Any]) -> None:
-    """Stage both files completely, then rename tensors first (the module docstring's protocol)."""
-=======
-    write_pair(path, blob, sidecar)
-    return path
-
-
 def write_pair(path: Path, blob: bytes, sidecar: dict[str, Any]) -> None:
     """Write a tensors + sidecar pair: stage both files completely, then rename tensors first (the module
     docstring's protocol). The baselines' checkpoints are written the same way."""
->>>>>>> main
     side = sidecar_path(path)
     write_bytes(_staged(path), blob)
     write_json(_staged(side), sidecar, indent=1)

@@ -1,0 +1,242 @@
+"""The two vehicles of the differential suite, started the same way: `hett-uav sim` and real PX4 SIH.
+
+Each `Vehicle` gives its two MAVLink links (onboard API, ground station) as UDP ports on 127.0.0.1 that a
+client reaches with `udpout:` (pymavlink) / `udpout://` (MAVSDK) / `--master=udpout:` (MAVProxy). The
+vehicle answers whoever sends to that port.
+
+PX4 answers only the first address that writes to a UDP link (`mavlink_receiver`: the client source is
+latched once), and its ports are fixed by `--instance`. So each PX4 link gets a small relay here whose
+vehicle side is that first writer, and whose client side (a port the OS chose) forwards to every client
+heard; clients can then come and go, as they can with sim_bridge, which answers every peer itself.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import select
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+REPO_ROOT = Path(__file__).resolve().parents[2]
+PX4_ENV = "HETT_UAV_PX4_SIH"
+SPEED = 4.0  # sim seconds per wall second on both vehicles: MAVSDK's 20 Hz setpoints stay 5 Hz in sim time
+
+
+def px4_run_script() -> Path | None:
+    """PX4 SIH's run script: $HETT_UAV_PX4_SIH, else ../shared/autopilots/px4-sih/run beside the repo."""
+    if os.environ.get(PX4_ENV):
+        return Path(os.environ[PX4_ENV])
+    for base in (REPO_ROOT.parent / "shared", REPO_ROOT / "shared"):
+        p = base / "autopilots" / "px4-sih" / "run"
+        if p.exists():
+            return p
+    return None
+
+
+def _port_free(port: int) -> bool:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        try:
+            s.bind(("0.0.0.0", port))
+        except OSError:
+            return False
+    return True
+
+
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class UdpRelay:
+    """Forwards datagrams between one vehicle UDP port and any number of clients on an OS-chosen port."""
+
+    def __init__(self, vehicle_port: int):
+        self.vehicle_addr = ("127.0.0.1", vehicle_port)
+        self.to_vehicle = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.to_vehicle.bind(("127.0.0.1", 0))
+        self.for_clients = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.for_clients.bind(("127.0.0.1", 0))
+        self.port = self.for_clients.getsockname()[1]
+        self.clients: dict[tuple[str, int], float] = {}
+        self.heard_vehicle = threading.Event()
+        self._first = b""
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name=f"relay-{vehicle_port}", daemon=True)
+
+    def start(self, first_datagram: bytes) -> None:
+        """Latch the vehicle onto this relay (a MAVLink heartbeat, resent until it answers), then forward."""
+        self._first = first_datagram
+        self._thread.start()
+
+    def _run(self) -> None:
+        socks = [self.to_vehicle, self.for_clients]
+        last_hello = 0.0
+        while not self._stop.is_set():
+            if not self.heard_vehicle.is_set() and time.monotonic() - last_hello > 0.5:
+                last_hello = time.monotonic()
+                try:
+                    self.to_vehicle.sendto(self._first, self.vehicle_addr)
+                except OSError:
+                    pass
+            ready, _, _ = select.select(socks, [], [], 0.1)
+            for s in ready:
+                try:
+                    data, addr = s.recvfrom(65535)
+                except OSError:
+                    continue
+                if s is self.for_clients:
+                    self.clients[addr] = time.monotonic()
+                    self.to_vehicle.sendto(data, self.vehicle_addr)
+                    continue
+                self.heard_vehicle.set()
+                for c in list(self.clients):
+                    try:
+                        self.for_clients.sendto(data, c)
+                    except OSError:
+                        self.clients.pop(c, None)
+
+    def close(self) -> None:
+        self._stop.set()
+        if self._thread.is_alive():
+            self._thread.join(2)
+        self.to_vehicle.close()
+        self.for_clients.close()
+
+
+def _heartbeat_bytes() -> bytes:
+    os.environ.setdefault("MAVLINK20", "1")
+    from pymavlink.dialects.v20 import common
+
+    mav = common.MAVLink(None, srcSystem=255, srcComponent=190)
+    return mav.heartbeat_encode(6, 8, 0, 0, 0).pack(mav)
+
+
+@dataclass
+class Vehicle:
+    """A started vehicle: its name, MAVLink system id and the UDP ports its links answer on."""
+
+    name: str
+    sysid: int
+    api_port: int
+    gcs_port: int
+    speed: float
+    proc: subprocess.Popen
+    raw_api_port: int = 0  # the vehicle's own API port (no relay in between)
+    log: list[str] = field(default_factory=list)
+    _closers: list = field(default_factory=list)
+
+    def url(self, link: str = "api", client: str = "pymavlink") -> str:
+        """The connection string a client uses for a link ("api" or "gcs")."""
+        port = self.api_port if link == "api" else self.gcs_port
+        return {"pymavlink": f"udpout:127.0.0.1:{port}", "mavsdk": f"udpout://127.0.0.1:{port}",
+                "mavproxy": f"udpout:127.0.0.1:{port}"}[client]
+
+    def alive(self) -> bool:
+        return self.proc.poll() is None
+
+    def stop(self) -> None:
+        if self.proc.poll() is None:
+            try:
+                os.killpg(self.proc.pid, signal.SIGTERM)
+            except ProcessLookupError:
+                pass
+            try:
+                self.proc.wait(10)
+            except subprocess.TimeoutExpired:
+                os.killpg(self.proc.pid, signal.SIGKILL)
+                self.proc.wait(5)
+        for close in self._closers:
+            close()
+        self._closers.clear()
+
+
+def _reader(proc: subprocess.Popen, log: list[str]) -> None:
+    for line in iter(proc.stdout.readline, ""):
+        log.append(line.rstrip("\n"))
+
+
+def _wait_line(v: Vehicle, pattern: str, timeout_s: float) -> re.Match:
+    deadline = time.monotonic() + timeout_s
+    seen = 0
+    while time.monotonic() < deadline:
+        lines = list(v.log)
+        for ln in lines[seen:]:
+            m = re.search(pattern, ln)
+            if m:
+                return m
+        seen = len(lines)
+        if not v.alive() and seen == len(v.log):
+            break
+        time.sleep(0.05)
+    v.stop()
+    tail = "\n".join(v.log[-15:])
+    raise RuntimeError(f"{v.name}: no line matching {pattern!r} within {timeout_s} s; output:\n{tail}")
+
+
+def start_sim_bridge(speed: float = SPEED, params: dict[str, float] | None = None) -> Vehicle:
+    """`hett-uav sim` on the built-in city's default map (PX4 SIH's default home is its centre)."""
+    cmd = [sys.executable, "-m", "hett_uav.cli", "sim", "--speedup", repr(speed), "--no-camera",
+           "--api-port", str(free_udp_port()), "--gcs-port", str(free_udp_port())]
+    for k, val in (params or {}).items():
+        cmd += ["--param", f"{k}={val}"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            env=dict(os.environ, PYTHONUNBUFFERED="1"), start_new_session=True)
+    v = Vehicle("sim_bridge", 1, 0, 0, speed, proc)
+    threading.Thread(target=_reader, args=(proc, v.log), daemon=True).start()
+    _wait_line(v, r"^sim ready", 120)
+    for ln in v.log:
+        m = re.match(r"^mavlink-(api|gcs) udp 127\.0\.0\.1:(\d+)", ln)
+        if m:
+            setattr(v, f"{m.group(1)}_port", int(m.group(2)))
+        m = re.search(r" sysid (\d+)", ln)
+        if m:
+            v.sysid = int(m.group(1))
+    v.raw_api_port = v.api_port
+    return v
+
+
+def start_px4(speed: float = SPEED, instances=range(1, 10)) -> Vehicle:
+    """PX4 SIH on the first instance whose ports are free, both links behind relays."""
+    script = px4_run_script()
+    if script is None or not script.exists():
+        raise FileNotFoundError(f"PX4 SIH run script not found (set {PX4_ENV} or put shared/ beside the repo)")
+    last = ""
+    for n in instances:
+        ports = [14580 + n, 18570 + n, 14540 + n, 14280 + n, 13030 + n, 19450 + n]
+        if not all(_port_free(p) for p in ports):
+            continue
+        work = Path(tempfile.mkdtemp(prefix=f"px4-sih-{n}-"))
+        proc = subprocess.Popen([str(script), "--speed", repr(speed), "--instance", str(n), "--workdir", str(work)],
+                                stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                                start_new_session=True, stdin=subprocess.DEVNULL)
+        v = Vehicle("px4", n + 1, 0, 0, speed, proc, raw_api_port=14580 + n)
+        v._closers.append(lambda w=work: shutil.rmtree(w, ignore_errors=True))
+        threading.Thread(target=_reader, args=(proc, v.log), daemon=True).start()
+        try:
+            _wait_line(v, r"Ready for takeoff", 60)
+        except RuntimeError as e:
+            last = str(e)
+            continue
+        hb = _heartbeat_bytes()
+        relays = []
+        for attr, port in (("api_port", 14580 + n), ("gcs_port", 18570 + n)):
+            relay = UdpRelay(port)
+            relay.start(hb)
+            relays.append(relay)
+            setattr(v, attr, relay.port)
+            v._closers.append(relay.close)
+        if all(r.heard_vehicle.wait(15) for r in relays):
+            return v
+        last = f"instance {n}: a link never answered its relay (another client latched it first?)"
+        v.stop()
+    raise RuntimeError(f"PX4 SIH did not start on any instance of {list(instances)}: {last}")

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import os
+import socket
 import struct
 import time
 
@@ -36,6 +37,7 @@ class Client:
         self.target = vehicle.sysid
         self.speed = vehicle.speed
         self.conn = mavutil.mavlink_connection(vehicle.url(link), source_system=sysid, source_component=190)
+        self.conn.port.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4 << 20)  # see vehicles.RCVBUF_BYTES
         self.heartbeat = heartbeat
         self._last_hb = -1.0
         self.log: list = []  # (wall monotonic, message) in arrival order
@@ -136,9 +138,14 @@ class Client:
         self.conn.mav.set_position_target_local_ned_send(0, self.target, 1, 1, 2552, north_m, east_m, down_m,
                                                          0, 0, 0, 0, 0, 0, yaw_rad, 0.0)
 
-    def param_read(self, name: str, timeout_s: float = 3.0):
-        self.conn.mav.param_request_read_send(self.target, 1, name.encode(), -1)
-        return self.wait("PARAM_VALUE", lambda m: m.param_id == name, timeout_s)
+    def param_read(self, name: str, timeout_s: float = 4.0, tries: int = 2):
+        """PARAM_REQUEST_READ (asked again if unanswered); the PARAM_VALUE, or None."""
+        for _ in range(tries):
+            self.conn.mav.param_request_read_send(self.target, 1, name.encode(), -1)
+            m = self.wait("PARAM_VALUE", lambda m: m.param_id == name, timeout_s)
+            if m is not None:
+                return m
+        return None
 
     def param_set(self, name: str, value: float, int32: bool, timeout_s: float = 3.0):
         """PARAM_SET; an INT32 goes bytewise in the float field (PX4's encoding)."""

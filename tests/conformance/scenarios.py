@@ -283,7 +283,7 @@ def params(v) -> dict:
         m = c.param_set("MIS_TAKEOFF_ALT", 3.5, int32=False)
         obs["set_real32.echo"] = None if m is None else (m.param_type, round(m.param_value, 3))
         c.param_set("MIS_TAKEOFF_ALT", old, int32=False)
-        obs["read_unknown_name"] = "no reply" if c.param_read("NO_SUCH_PARAM", 2.0) is None else "answered"
+        obs["read_unknown_name"] = "no reply" if c.param_read("NO_SUCH_PARAM", 2.0, 1) is None else "answered"
         m = c.param_set("COM_DISARM_PRFLT", 1000.0, int32=False)
         obs["set_out_of_range"] = "kept old value" if m is not None and m.param_value != 1000.0 else "stored"
         c.param_set("COM_DISARM_PRFLT", 10.0, int32=False)
@@ -304,10 +304,11 @@ def commands(v) -> dict:
         c.wait_armable(30)
 
         def then_mode(label: str, *args, settle_s: float = 1.5) -> None:
-            t0 = time.monotonic()
+            t0, n0 = time.monotonic(), len(c.modes)
             obs[label] = c.command(*args)
             c.pump(c.wall_s(settle_s))
-            obs[f"{label}.mode"] = c.modes[-1] if c.modes else "?"
+            # the mode the command led to (PX4 may move on at once, e.g. Return on the ground -> Hold)
+            obs[f"{label}.mode"] = c.modes[n0] if len(c.modes) > n0 else c.modes[-1] if c.modes else "?"
             if label in _TEXT_EXPECTED:
                 obs[f"{label}.text"] = _most_severe(c.texts_since(t0))
 
@@ -385,16 +386,22 @@ def offboard(v) -> dict:
         lp = c.must("LOCAL_POSITION_NED")
         c.setpoint_local(lp.x, lp.y, lp.z)
         t_sp = c.boot_s
+        c.pump(c.wall_s(0.1))  # PX4's commander sees the setpoint at its next check (a few ms of sim)
         obs["one_setpoint_then_offboard"] = c.set_mode(px4.OFFBOARD)
         obs["heartbeat_shows_offboard"] = c.wait_mode("OFFBOARD", 3)
         obs["offboard_within_1.5s_sim_of_the_setpoint"] = c.boot_s - t_sp < 1.5
-        # stream at 20 Hz wall (MAVSDK's rate) to 6 m north
-        end = time.monotonic() + c.wall_s(8.0)
-        while time.monotonic() < end:
+        # stream at 20 Hz wall (MAVSDK's rate) to 6 m north, until there (at most 12 s sim)
+        end = time.monotonic() + c.wall_s(12.0)
+        there = False
+        while time.monotonic() < end and not there:
+            c.setpoint_local(lp.x + 6.0, lp.y, lp.z)
+            q = c.wait("LOCAL_POSITION_NED", timeout_s=0.0, sim=False)
+            there = q is not None and math.hypot(q.x - lp.x - 6.0, q.y - lp.y) < 1.0 and abs(q.z - lp.z) < 1.0
+            c.pump(0.05)
+        obs["flew_setpoint_within_1m"] = there
+        for _ in range(int(c.wall_s(1.0) / 0.05)):  # a second more of stream: still Offboard
             c.setpoint_local(lp.x + 6.0, lp.y, lp.z)
             c.pump(0.05)
-        q = c.must("LOCAL_POSITION_NED")
-        obs["flew_setpoint_within_1m"] = math.hypot(q.x - lp.x - 6.0, q.y - lp.y) < 1.0 and abs(q.z - lp.z) < 1.0
         obs["still_offboard_while_streaming"] = c.modes[-1] == "OFFBOARD"
         t_stop, w_stop = c.boot_s, time.monotonic()
         m0 = len(c.modes)
@@ -428,13 +435,16 @@ def mission_protocol(v) -> dict:
         obs["clear_all.ack"] = None if ack is None else ack.type
         items = [(22, 0, 0, 10.0), (16, 200, 0, 10.0), (16, 200, 200, 12.0), (21, 0, 200, 0.0)]
         mav.mission_count_send(v.sysid, 1, len(items), 0)
-        asked = []
-        for _ in range(len(items) + 2):
+        obs["upload.ack"] = "none within 20 s"
+        asked = []  # (kind, seq) in order; a request repeated by a retry timer counts once
+        deadline = time.monotonic() + 20.0  # PX4 re-asks every 250 ms of sim time; answer each until the ACK
+        while time.monotonic() < deadline:
             r = c.wait(["MISSION_REQUEST_INT", "MISSION_REQUEST", "MISSION_ACK"], timeout_s=8)
             if r is None or r.get_type() == "MISSION_ACK":
                 obs["upload.ack"] = None if r is None else r.type
                 break
-            asked.append((r.get_type(), r.seq))
+            if not asked or asked[-1] != (r.get_type(), r.seq):
+                asked.append((r.get_type(), r.seq))
             cmd, dn, de, alt = items[r.seq]
             mav.mission_item_int_send(v.sysid, 1, r.seq, 6, cmd, int(r.seq == 0), 1, 0, 0, 0, math.nan,
                                       lat + dn, lon + de, alt, 0)
@@ -496,69 +506,96 @@ def udp_peers(v) -> dict:
 MAVPROXY = str(Path(sys.executable).parent / "mavproxy.py")
 
 
-@scenario("mavproxy", "MAVProxy", "MAVProxy on the GCS link: param show/set, arm, mode change, disarm")
+@scenario("mavproxy", "MAVProxy", "MAVProxy on the GCS link: param fetch/set, mode change, arm, disarm")
 def mavproxy(v) -> dict:
+    obs: dict = {}
+    _gcs_rates(v, 200000)  # MAVProxy (pure Python) cannot keep up with PX4 SITL's 50 Hz GCS streams at 4x
+    try:
+        with tempfile.TemporaryDirectory() as work:
+            obs = _mavproxy(v, work)
+    finally:
+        _gcs_rates(v, 0)
+    return obs
+
+
+#: the streams PX4 SITL's startup script raises to 50 Hz on its GCS link (ATTITUDE_TARGET,
+#: SERVO_OUTPUT_RAW: PX4 only; sim_bridge answers UNSUPPORTED, which changes nothing)
+_GCS_FAST = (30, 31, 32, 33, 36, 83, 85)
+
+
+def _gcs_rates(v, interval_us: int) -> None:
+    """SET_MESSAGE_INTERVAL for the fast GCS streams (0 = back to the vehicle's default)."""
+    c = Client(v, "gcs")
+    try:
+        c.wait_heartbeat()
+        for msg_id in _GCS_FAST:
+            c.command(511, msg_id, interval_us, timeout_s=2.0)
+    finally:
+        c.close()
+
+
+def _mavproxy(v, work: str) -> dict:
     import threading
 
     obs: dict = {}
-    with tempfile.TemporaryDirectory() as work:
-        proc = subprocess.Popen(
-            [MAVPROXY, f"--master={v.url('gcs', 'mavproxy')}", "--cmd=set param_ftp false", "--nowait",
-             f"--state-basedir={work}", f"--target-system={v.sysid}"],
-            stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=work)
-        lines: list[str] = []
-        threading.Thread(target=lambda: lines.extend(iter(proc.stdout.readline, "")), daemon=True).start()
+    proc = subprocess.Popen(
+        [MAVPROXY, f"--master={v.url('gcs', 'mavproxy')}", "--cmd=set param_ftp false", "--nowait",
+         f"--state-basedir={work}", f"--target-system={v.sysid}"],
+        stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=work)
+    lines: list[str] = []
+    threading.Thread(target=lambda: lines.extend(iter(proc.stdout.readline, "")), daemon=True).start()
 
-        mark = [0]
+    mark = [0]
 
-        def send(cmd: str) -> None:
-            mark[0] = len(lines)
-            proc.stdin.write(cmd + "\n")
-            proc.stdin.flush()
+    def send(cmd: str) -> None:
+        mark[0] = len(lines)
+        proc.stdin.write(cmd + "\n")
+        proc.stdin.flush()
 
-        def until(pattern: str, timeout_s: float) -> str | None:
-            """The first output line since the last command that matches."""
-            deadline = time.monotonic() + timeout_s
-            while time.monotonic() < deadline:
-                for ln in list(lines)[mark[0]:]:
-                    if re.search(pattern, ln):
-                        return ln
-                time.sleep(0.05)
-            return None
+    def until(pattern: str, timeout_s: float) -> str | None:
+        """The first output line since the last command that matches."""
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            for ln in list(lines)[mark[0]:]:
+                if re.search(pattern, ln):
+                    return ln
+            time.sleep(0.05)
+        return None
 
+    try:
+        obs["detected_vehicle"] = until(r"Detected vehicle", 20) is not None
+        send("param fetch MIS_TAKEOFF_ALT")
+        ln = until(r"MIS_TAKEOFF_ALT = [0-9.]+", 15)
+        obs["param_fetch_shows"] = float(ln.split("=")[1]) if ln else None
+        send("param set MIS_TAKEOFF_ALT 3.5")
+        time.sleep(0.5)
+        send("param fetch MIS_TAKEOFF_ALT")
+        obs["param_set_read_back"] = until(r"MIS_TAKEOFF_ALT = 3\.5", 15) is not None
+        send("param set MIS_TAKEOFF_ALT 2.5")
+        send("long DO_SET_MODE 1 3 0")
+        ln = until(r"DO_SET_MODE: \w+", 15)
+        obs["long DO_SET_MODE 1 3 0 (Position)"] = ln.split(":")[-1].strip() if ln else None
+        obs["mode_shown_after_position"] = bool(until(r"POSCTL", 15))
+        send("long DO_SET_MODE 1 4 3")
+        ln = until(r"DO_SET_MODE: \w+", 15)
+        obs["long DO_SET_MODE 1 4 3 (Hold)"] = ln.split(":")[-1].strip() if ln else None
+        send("arm throttle")
+        obs["arm throttle"] = bool(until(r"(^|> )ARMED", 15))
+        time.sleep(0.5)
+        send("disarm")
+        obs["disarm"] = bool(until(r"(^|> )DISARMED", 15))
+        obs["fence_breach_warning"] = any("fence breach" in ln.lower() for ln in lines)
+        v.log.append("mavproxy: " + " | ".join(ln.strip() for ln in lines[-40:]))
+    finally:
         try:
-            obs["detected_vehicle"] = until(r"Detected vehicle", 20) is not None
-            send("param fetch MIS_TAKEOFF_ALT")
-            ln = until(r"MIS_TAKEOFF_ALT\s+[0-9.]+", 25)
-            obs["param_fetch_show"] = ln.split("MIS_TAKEOFF_ALT")[1].split()[0] if ln else None
-            send("param set MIS_TAKEOFF_ALT 3.5")
-            time.sleep(0.5)
-            send("param fetch MIS_TAKEOFF_ALT")
-            obs["param_set_read_back"] = until(r"MIS_TAKEOFF_ALT\s+3\.5", 25) is not None
-            send("param set MIS_TAKEOFF_ALT 2.5")
-            send("long DO_SET_MODE 1 3 0")
-            ln = until(r"DO_SET_MODE: \w+", 25)
-            obs["long DO_SET_MODE 1 3 0 (Position)"] = ln.split(":")[-1].strip() if ln else None
-            obs["mode_shown_after_position"] = bool(until(r"POSCTL", 25))
-            send("long DO_SET_MODE 1 4 3")
-            obs["mode_shown_after_hold"] = bool(until(r"LOITER", 25))
-            send("arm throttle")
-            obs["arm throttle"] = bool(until(r"(^|> )ARMED", 25))
-            time.sleep(0.5)
-            send("disarm")
-            obs["disarm"] = bool(until(r"(^|> )DISARMED", 25))
-            obs["fence_breach_warning"] = any("fence breach" in ln.lower() for ln in lines)
-            v.log.append("mavproxy: " + " | ".join(ln.strip() for ln in lines[-40:]))
-        finally:
-            try:
-                send("exit")
-            except (BrokenPipeError, OSError):
-                pass
-            try:
-                proc.wait(3)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait(5)
+            send("exit")
+        except (BrokenPipeError, OSError):
+            pass
+        try:
+            proc.wait(3)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(5)
     return obs
 
 

@@ -28,6 +28,9 @@ from pathlib import Path
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 PX4_ENV = "HETT_UAV_PX4_SIH"
+#: PX4 SITL sends ~1500 datagrams/s on a link at 4x; the default 208 KiB socket buffer holds ~0.15 s of
+#: them, less than a loaded 2-core machine may keep a test process off the CPU
+RCVBUF_BYTES = 4 << 20
 SPEED = 4.0  # sim seconds per wall second on both vehicles: MAVSDK's 20 Hz setpoints stay 5 Hz in sim time
 
 
@@ -63,6 +66,7 @@ class UdpRelay:
     def __init__(self, vehicle_port: int):
         self.vehicle_addr = ("127.0.0.1", vehicle_port)
         self.to_vehicle = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.to_vehicle.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RCVBUF_BYTES)
         self.to_vehicle.bind(("127.0.0.1", 0))
         self.for_clients = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.for_clients.bind(("127.0.0.1", 0))

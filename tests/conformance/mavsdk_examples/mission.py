@@ -1,6 +1,6 @@
 """MAVSDK example: upload a four-waypoint mission around home, return to launch after it, fly it.
 
-Prints the mission progress, and ends when the vehicle has landed back home after being in the air.
+Prints the mission progress, and ends when the vehicle has landed at its launch point after being in the air.
 """
 
 import asyncio
@@ -44,6 +44,7 @@ async def run(url: str) -> None:
         await mission.set_return_to_launch_after_mission(True)
         print(f"-- Uploading {len(SQUARE_M)} waypoints")
         await mission.upload_mission(plan)
+        launch = await telemetry.position()  # RTL returns here: home is set again at arming
         print("-- Arming and starting the mission")
         await action.arm()
         await mission.start_mission()
@@ -67,11 +68,11 @@ async def run(url: str) -> None:
         if not await mission.is_mission_finished():
             raise RuntimeError("landed before the mission finished")
         p = await telemetry.position()
-        dn = math.radians(p.latitude_deg - home.latitude_deg) * EARTH_RADIUS_M
-        de = math.radians(p.longitude_deg - home.longitude_deg) * EARTH_RADIUS_M * math.cos(math.radians(p.latitude_deg))
-        print(f"-- Mission finished; landed {math.hypot(dn, de):.1f} m from home")
+        dn = math.radians(p.latitude_deg - launch.latitude_deg) * EARTH_RADIUS_M
+        de = math.radians(p.longitude_deg - launch.longitude_deg) * EARTH_RADIUS_M * math.cos(math.radians(p.latitude_deg))
+        print(f"-- Mission finished; landed {math.hypot(dn, de):.1f} m from the launch point")
         if math.hypot(dn, de) > 5.0:
-            raise RuntimeError("did not return home")
+            raise RuntimeError("did not return to the launch point")
 
 
 def main() -> int:

@@ -380,8 +380,10 @@ def run(args) -> int:
     from hett_uav.onboard.link import MavlinkVehicle
     from hett_uav.onboard.lockstep import LockstepClient
     from hett_uav.onboard.status import StatusPrinter
+    from hett_uav.onboard.supervise import Abort, Supervisor
 
     sim = vehicle = camera = agent = lockstep = None
+    supervisor = Supervisor().__enter__()  # threads, the simulator, SIGINT/SIGTERM (supervise.py)
     try:
         if args.connect:
             # the speedup of a vehicle that does not announce one (SIM_SPEEDUP): --speedup, else 1
@@ -398,6 +400,7 @@ def run(args) -> int:
             for line in sim.lines:
                 if not line.startswith("to fly it:"):  # the paste line is for a standalone sim
                     say(f"sim: {line}")
+            supervisor.watch_process("simulator", sim.proc)
             if sim.camera is None:
                 raise HettError("the simulator printed no camera endpoint")
             camera_at = sim.camera
@@ -411,9 +414,10 @@ def run(args) -> int:
                           setpoint_rate_hz=args.setpoint_rate, setpoint_frame=args.setpoint_frame,
                           policy_name=policy_name, on_link_loss=args.on_link_loss,
                           require_announced_speedup=launch is not None,
-                          stale_give_up_s=args.link_loss_s, ready_timeout_wall_s=args.connect_timeout_s)
+                          stale_give_up_s=args.link_loss_s, ready_timeout_wall_s=args.connect_timeout_s,
+                          require_landmarks=True)
         agent = Agent(vehicle, camera, policy, geo, limits, plan.ground_level_m, logs, cfg, print_fn=say,
-                      lockstep=lockstep)
+                      lockstep=lockstep, supervisor=supervisor)
         nav_frame = NavFrame(plan.bounds.x_min, plan.bounds.y_max, plan.ground_level_m)
         say(f"waiting for heartbeat on {where} (up to {cfg.ready_timeout_wall_s:g} s)")
         with StatusPrinter(agent, out=sys.stderr):
@@ -427,13 +431,21 @@ def run(args) -> int:
             else:
                 logs.discard(also=("sim.log",))
         raise
+    except Abort as abort:  # before the flight began (mid-flight, Agent.fly returns it as the outcome)
+        say(f"{abort.outcome}: {abort.detail}; nothing armed")
+        if agent is None or not agent.armed_once:
+            logs.discard(also=("sim.log",))
+        return exit_code(abort.outcome)
     finally:
-        for thing in (lockstep, camera, vehicle):
-            if thing is not None:
-                thing.close()
-        if sim is not None:
-            sim.close()
-        logs.close()
+        supervisor.unwatch_process("simulator")
+        with supervisor.deferred():
+            for thing in (lockstep, camera, vehicle):
+                if thing is not None:
+                    thing.close()
+            if sim is not None:
+                sim.close()
+            logs.close()
+        supervisor.__exit__(None, None, None)
     summary = summarise(plan, result, policy_label, logs, vehicle.speedup, lockstep is not None)
     logs.write_summary(summary)
     if not args.no_png:

@@ -359,6 +359,12 @@ class Agent:
                     statustext=False)
         return self.vehicle.telemetry()
 
+    def _frame_round_trip_s(self, sent_wall_s: float) -> float:
+        """Sim seconds a capture took; on the vehicle's clock the frame's own time says it (0 here)."""
+        if self._vehicle_clock:
+            return 0.0
+        return (time.monotonic() - sent_wall_s) * self.vehicle.speedup
+
     def _prearm_frame(self) -> None:
         why = ""
         for _ in range(self.cfg.prearm_frame_attempts):
@@ -369,7 +375,7 @@ class Agent:
                 why = f"{type(exc).__name__}: {exc}"
                 self._sim_sleep(0.5)
                 continue
-            round_trip_s = (time.monotonic() - sent) * self.vehicle.speedup
+            round_trip_s = self._frame_round_trip_s(sent)
             cap = float(getattr(frame, "capture_time_s", math.nan))
             vt = self.vehicle.telemetry().vehicle_time_s
             age = vt - cap if math.isfinite(vt) and math.isfinite(cap) else round_trip_s
@@ -476,7 +482,7 @@ class Agent:
                 self._event(f"holding: camera {type(exc).__name__}: {exc}"[:120], SEV_WARNING)
                 self._sim_sleep(0.5)
                 continue
-            round_trip_s = 0.0 if self._vehicle_clock else (time.monotonic() - sent) * self.vehicle.speedup
+            round_trip_s = self._frame_round_trip_s(sent)
             cap = float(getattr(frame, "capture_time_s", math.nan))
             vt = self.vehicle.telemetry().vehicle_time_s
             age = vt - cap if math.isfinite(vt) and math.isfinite(cap) else round_trip_s

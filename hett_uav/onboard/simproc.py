@@ -101,15 +101,16 @@ class SimLaunch:
             argv += ["--map", self.map_name]
         if self.start is not None:
             argv += ["--start", ",".join(repr(float(v)) for v in self.start)]
-        return argv + ["--speedup", _number(self.speedup), "--seed", str(self.seed), "--gcs-port",
-                       str(self.gcs_port)]
+        argv += ["--speedup", _number(self.speedup), "--seed", str(self.seed), "--gcs-port", str(self.gcs_port)]
+        return argv if self.lockstep else argv + ["--no-lockstep"]
 
     @classmethod
     def from_fly_args(cls, args) -> SimLaunch:
         """The launch `fly`'s parsed options describe (defaults where they give none)."""
         return cls(data_root=None if args.data is None else Path(args.data), map_name=args.map,
                    start=None if args.start is None else tuple(args.start),
-                   speedup=args.speedup or DEFAULT_SPEEDUP, seed=args.seed, gcs_port=args.gcs_port)
+                   speedup=args.speedup or DEFAULT_SPEEDUP, seed=args.seed, gcs_port=args.gcs_port,
+                   lockstep=args.lockstep is None or bool(args.lockstep))
 
 
 class SimProcess:

@@ -25,6 +25,8 @@ def test_fly_args_round_trip():
     bare = SimLaunch()
     assert bare.fly_args() == ["--speedup", repr(DEFAULT_SPEEDUP), "--seed", "0", "--gcs-port", "0"]
     assert SimLaunch.from_fly_args(_fly_args([])) == bare  # fly's defaults are the launch's defaults
+    free = SimLaunch(speedup=math.inf, lockstep=False)
+    assert free.fly_args()[-1] == "--no-lockstep" and SimLaunch.from_fly_args(_fly_args(free.fly_args())) == free
 
 
 def test_sim_argv_matches_the_sim_command():

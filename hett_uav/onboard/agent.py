@@ -306,6 +306,7 @@ class Agent:
         """PX4 runs its pre-arm checks for the mode it is in: after a flight that landed it is back in the
         mode the user last chose (Offboard, for the agent), where it cannot arm without a setpoint stream.
         A vehicle failing its checks in any mode but Hold is switched to Hold; then the full readiness."""
+        t = self.vehicle.telemetry()
         if t.prearm_ok is False and t.custom_mode != PX4_HOLD:
             self._event(f"vehicle fails its pre-arm checks in {mode_name(t.custom_mode)}: switching to HOLD",
                         statustext=False)

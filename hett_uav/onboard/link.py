@@ -489,13 +489,14 @@ class MavlinkVehicle:
         """What keeps the vehicle from being ready to fly, as it reports itself (empty: ready)."""
         with self._lock:
             has_ess = "EXTENDED_SYS_STATE" in self._state
+            has_status = "SYS_STATUS" in self._state
         checks = (
             (t.heartbeat_age_s < 3.0, "autopilot heartbeat"),
             (t.position_age_s < 1.0, "fresh GLOBAL_POSITION_INT"),
             (t.has_home, "HOME_POSITION (home set)"),
             (t.has_origin and (t.origin_source == "GPS_GLOBAL_ORIGIN" or origin_grace_over),
              "estimator origin (GPS_GLOBAL_ORIGIN, or HOME_POSITION x/y/z)"),
-            (t.sensors_healthy is not False, "healthy sensors (SYS_STATUS)"),
+            (has_status and t.sensors_healthy is not False, "healthy sensors (SYS_STATUS)"),
             (t.prearm_ok is not False or not require_prearm, "pre-arm checks passed (SYS_STATUS)"),
             (has_ess, "landed state (EXTENDED_SYS_STATE)"),
         )

@@ -64,6 +64,11 @@ SPEEDUP_PARAM = "SIM_SPEEDUP"
 #: 20 Hz is 25 cm at 5 m/s; more only costs the receive thread (K times more per wall second at speedup K).
 AGENT_STREAMS_HZ = {"GLOBAL_POSITION_INT": 20.0, "ATTITUDE": 20.0, "LOCAL_POSITION_NED": 10.0,
                     "SYS_STATUS": 2.0, "EXTENDED_SYS_STATE": 5.0, "HOME_POSITION": 1.0}
+#: Streams PX4 sends on its onboard link by default that the agent never reads, switched off on its own
+#: link (SET_MESSAGE_INTERVAL -1): at 5x they are ~1400 of PX4's ~1700 messages per wall second, enough to
+#: starve the receive thread on a loaded machine. PX4's own .ulg log keeps them all.
+AGENT_STREAMS_OFF = ("HIGHRES_IMU", "ATTITUDE_QUATERNION", "ODOMETRY", "ATTITUDE_TARGET", "SERVO_OUTPUT_RAW",
+                     "DISTANCE_SENSOR", "ALTITUDE", "VFR_HUD", "SCALED_PRESSURE")
 #: How long to wait for GPS_GLOBAL_ORIGIN before taking the origin from HOME_POSITION's x/y/z.
 ORIGIN_GRACE_WALL_S = 2.0
 
@@ -472,16 +477,21 @@ class MavlinkVehicle:
 
     def request_streams(self, rates_hz: dict[str, float] | None = None) -> dict[str, str]:
         """Ask for each stream the agent flies on with MAV_CMD_SET_MESSAGE_INTERVAL (rates in the vehicle's
-        time) instead of assuming its defaults; a refusal is recorded, not fatal (readiness then tells
-        whether the message arrives anyway)."""
-        for name, hz in (rates_hz or AGENT_STREAMS_HZ).items():
+        time) instead of assuming its defaults, and switch off `AGENT_STREAMS_OFF`; a refusal is recorded,
+        not fatal (readiness then tells whether the message arrives anyway)."""
+        wanted = {name: 1e6 / hz for name, hz in (rates_hz or AGENT_STREAMS_HZ).items()}
+        if rates_hz is None:
+            wanted.update({name: -1.0 for name in AGENT_STREAMS_OFF})
+        for name, interval_us in wanted.items():
             msg_id = getattr(mavlink, f"MAVLINK_MSG_ID_{name}")
             try:
-                self.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, float(msg_id), 1e6 / hz, timeout_s=0.5,
+                self.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, float(msg_id), interval_us, timeout_s=0.5,
                              retries=2)
-                self.stream_requests[name] = "accepted"
+                self.stream_requests[name] = "accepted" if interval_us > 0 else "off"
             except LinkError as exc:
                 self.stream_requests[name] = str(exc)
+                if "no COMMAND_ACK" in str(exc):
+                    break  # a vehicle that does not answer this command: do not wait for each of the rest
         return dict(self.stream_requests)
 
     def readiness_problems(self, t: Telemetry, origin_grace_over: bool = True,

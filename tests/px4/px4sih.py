@@ -138,10 +138,12 @@ class Px4Sih:
         self.close()
 
 
-#: PX4 parameters the tests set so that take-off and landing take seconds, not a minute, of sim time
-#: (defaults: 1.5 m/s climb, 1.5 m/s descent, 0.7 m/s below 5 m). The agent's behaviour does not change.
-FAST_CLIMB_PARAMS = {"MPC_TKO_SPEED": 4.0, "MPC_Z_VEL_MAX_UP": 4.0, "MPC_Z_VEL_MAX_DN": 4.0,
-                     "MPC_Z_V_AUTO_DN": 4.0, "MPC_LAND_ALT1": 6.0, "MPC_LAND_ALT2": 3.0, "MPC_LAND_SPEED": 1.2}
+#: PX4 parameters the tests set. Take-off and landing take seconds, not a minute, of sim time (defaults:
+#: 1.5 m/s climb, 1.5 m/s descent, 0.7 m/s below 5 m). COM_OF_LOSS_T 1 s -> 5 s: at 5x the default is
+#: 0.2 s of wall time without a setpoint, and on a loaded shared 2-core machine the agent's process is
+#: descheduled that long while HETT runs (seen: PX4 left Offboard mid-episode); 5 s of sim is 1 s of wall.
+RIG_PARAMS = {"MPC_TKO_SPEED": 4.0, "MPC_Z_VEL_MAX_UP": 4.0, "MPC_Z_VEL_MAX_DN": 4.0, "MPC_Z_V_AUTO_DN": 4.0,
+              "MPC_LAND_ALT1": 6.0, "MPC_LAND_ALT2": 3.0, "MPC_LAND_SPEED": 1.2, "COM_OF_LOSS_T": 5.0}
 
 
 class Gcs:
@@ -245,7 +247,7 @@ class CameraProcess:
 
 
 class Rig:
-    """PX4 SIH at `home` + a ground station on its GCS link (fast climb params set) + the external camera on
+    """PX4 SIH at `home` + a ground station on its GCS link (RIG_PARAMS set) + the external camera on
     its camera link. Close it to stop them all."""
 
     def __init__(self, workdir: Path, data_root: Path | str, map_name: str, home: str, speed: float):
@@ -254,7 +256,7 @@ class Rig:
         try:
             self.gcs = Gcs(self.px4)
             self.gcs.wait("HEARTBEAT", timeout_s=20.0)
-            for name, value in FAST_CLIMB_PARAMS.items():
+            for name, value in RIG_PARAMS.items():
                 self.gcs.set_param(name, value)
             self.camera = CameraProcess(f"udpin:127.0.0.1:{self.px4.ports['camera']}", data_root, map_name)
         except BaseException:

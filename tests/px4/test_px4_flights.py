@@ -75,7 +75,7 @@ def test_agent_killed_mid_flight_px4_fails_safe(tiny_rig, tiny_root, tmp_path):
         gcs.wait("HEARTBEAT", lambda m: m.get_srcComponent() == 1 and m.custom_mode == OFFBOARD, 5.0)
         fly.kill()
         hb = gcs.wait("HEARTBEAT", lambda m: m.get_srcComponent() == 1 and m.custom_mode != OFFBOARD,
-                      3.0 * 5 / SPEED + 2.0)  # COM_OF_LOSS_T is 1 s of PX4 time
+                      (5.0 + 2.0) / SPEED + 3.0)  # COM_OF_LOSS_T 5 s of PX4 time (RIG_PARAMS)
         assert hb.base_mode & 128  # armed: it failed safe in the air, not by cutting motors
         for _ in range(40):
             gcs.recv(0.05)

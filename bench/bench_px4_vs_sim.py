@@ -43,6 +43,13 @@ def fly(args: list[str], timeout_s: float = 900.0) -> dict:
         return {"outcome": f"no summary (exit {done.returncode}): {done.stderr.strip()[-200:]}"}
 
 
+def _outcome(summary: dict) -> str:
+    """The outcome, with its detail where the flight did not end by the policy (e.g. who took over)."""
+    if summary["outcome"] in ("arrived", "step_limit") or not summary.get("detail"):
+        return summary["outcome"]
+    return f"{summary['outcome']} ({summary['detail']})"
+
+
 def on_sim(root: Path, episode: str, map_name: str, start_xy, speed: float, work: Path) -> dict:
     from hett_uav.onboard.simproc import SimLaunch, SimProcess, free_udp_port
 
@@ -100,8 +107,8 @@ def main() -> int:
             apart = math.dist(p["final_xy_map"][:2], s["final_xy_map"][:2])
             diffs.append(diff)
             aparts.append(apart)
-        print(f"| {episode} | {ep.map_name} | {s['outcome']}, {s.get('ne_m', 'n/a')} | "
-              f"{p['outcome']}, {p.get('ne_m', 'n/a')} | {diff:.1f} | {apart:.1f} |", flush=True)
+        print(f"| {episode} | {ep.map_name} | {_outcome(s)}, {s.get('ne_m', 'n/a')} | "
+              f"{_outcome(p)}, {p.get('ne_m', 'n/a')} | {diff:.1f} | {apart:.1f} |", flush=True)
     if diffs:
         print(f"median abs NE difference: {statistics.median(diffs):.1f} m over {len(diffs)} episodes; "
               f"median distance between final positions: {statistics.median(aparts):.1f} m; "

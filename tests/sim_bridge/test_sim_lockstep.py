@@ -31,13 +31,19 @@ def test_run_until_holds_the_clock_and_the_frame_is_taken_there(make_vehicle):
         assert v.clock.now_s == t0
         t1 = ls.run_until(t0 + 1.0)
         assert t1 == pytest.approx(t0 + 1.0, abs=1e-6) and v.clock.now_s == t1
-        assert ls.run_until(t1 + 0.03) == pytest.approx(t1 + 0.02, abs=1e-6)  # the last step <= the request
+        while g.recv(0.2) is not None:  # drain the 1 s burst (more than a UDP buffer holds)
+            pass
+        t2 = ls.run_until(t1 + 0.03)
+        assert t2 == pytest.approx(t1 + 0.02, abs=1e-6)  # the last step <= the request
         with CameraClient(*v.endpoints["camera"]) as cam:
             f1, f2 = cam.capture(5.0), cam.capture(5.0)
         assert f1.capture_time_s == f2.capture_time_s == v.clock.now_s
         # the vehicle marks every hold with a SYSTEM_TIME sent after that step's telemetry
-        m = g.wait("SYSTEM_TIME", lambda m: m.time_boot_ms >= int(t1 * 1000) - 1, 5)
-        assert m is not None
+        kinds = []
+        while (m := g.recv(0.5)) is not None and m.get_type() != "SYSTEM_TIME":
+            kinds.append(m.get_type())
+        assert m is not None and m.time_boot_ms >= int(t2 * 1000) - 1
+        assert "GLOBAL_POSITION_INT" in kinds  # that step's telemetry came first
     finally:
         ls.close()
     _wait_sim_time(v, v.clock.now_s + 5.0)  # the connection closed: the clock runs free again

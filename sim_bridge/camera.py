@@ -5,8 +5,12 @@ true pose and sim time at that instant, renders, and replies with one frame. The
 docs/camera-protocol.md; the agent-side client is hett_uav.onboard.camera. Both take the format's
 constants from hett_uav.wire (the agent must not import sim_bridge).
 
-Hostile clients are bounded: at most MAX_CLIENTS connections at once (a new client evicts the one
-idle longest, so idle connections cannot lock the agent out), a request must complete within
+Hostile clients are bounded: at most MAX_CLIENTS connections at once, admitted fairly. When the table is
+full a new connection evicts, first, the oldest newcomer that has not completed a valid request yet; else
+an established client idle for over ESTABLISHED_GRACE_S; else the new connection itself is refused. So
+connection churn (connect, say nothing, repeat) only ever pushes out other idle newcomers, never the
+client that is fetching frames (the agent), and idle connections cannot lock anyone out for long
+(`clients_refused` counts refusals). A request must complete within
 PARTIAL_REQUEST_S of its first byte, a connection idle for CLIENT_IDLE_S is closed, and a bad request
 is answered with status 1 and the connection closed; all are counted (`stats()`).
 
@@ -43,6 +47,7 @@ from hett_uav.wire import (  # the wire format, shared with the other end
 )
 
 MAX_CLIENTS = 8
+ESTABLISHED_GRACE_S = 60.0  # an established client idle this long may be evicted for a newcomer
 CLIENT_IDLE_S = 300.0
 PARTIAL_REQUEST_S = 5.0
 
@@ -84,17 +89,19 @@ class CameraServer:
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
         self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         self.sock.bind((host, port))
-        self.sock.listen(4)
+        self.sock.listen(64)  # a burst of connects waits to be admitted (or refused) instead of failing
         self._seq = 0
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
         self._conns: dict[socket.socket, float] = {}  # connection -> wall time of its last request
+        self._accepted: dict[socket.socket, float] = {}  # newcomers (no valid request yet) -> accept time
         self._conns_lock = threading.Lock()
         self.frames_served = 0
         self.bad_requests = 0
         self.clients_evicted = 0
         self.clients_timed_out = 0
+        self.clients_refused = 0
         self.max_clients = max_clients
         self.idle_s = idle_s
         self.lockstep = lockstep  # the vehicle's SimClock when lockstep is on, else None
@@ -133,21 +140,40 @@ class CameraServer:
                 break
             self._threads = [t for t in self._threads if t.is_alive()]
             if len(self._conns) >= self.max_clients:
-                with self._conns_lock:
-                    idlest = min(self._conns, key=self._conns.get, default=None)
-                    self._conns.pop(idlest, None)
-                if idlest is not None:
-                    self.clients_evicted += 1
+                victim = self._pick_victim(time.monotonic())
+                if victim is None:
+                    self.clients_refused += 1
                     try:
-                        idlest.shutdown(socket.SHUT_RDWR)
+                        conn.close()
                     except OSError:
                         pass
+                    continue
+                self.clients_evicted += 1
+                try:
+                    victim.shutdown(socket.SHUT_RDWR)
+                except OSError:
+                    pass
             conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
             with self._conns_lock:
-                self._conns[conn] = time.monotonic()
+                now = time.monotonic()
+                self._conns[conn] = now
+                self._accepted[conn] = now
             t = threading.Thread(target=self._serve, args=(conn,), name="sim-camera-client", daemon=True)
             self._threads.append(t)
             t.start()
+
+    def _pick_victim(self, now: float) -> socket.socket | None:
+        """Whom a new connection may push out (fair admission, module docstring), removed from the table."""
+        with self._conns_lock:
+            victim = min(self._accepted, key=self._accepted.get, default=None)
+            if victim is None:
+                idle = {c: t for c, t in self._conns.items()
+                        if now - t > ESTABLISHED_GRACE_S and c is not self._controller}
+                victim = min(idle, key=idle.get, default=None)
+            if victim is not None:
+                self._conns.pop(victim, None)
+                self._accepted.pop(victim, None)
+            return victim
 
     def _serve(self, conn: socket.socket) -> None:
         try:
@@ -165,9 +191,12 @@ class CameraServer:
                 if rest is None:
                     return
                 req = first + rest
-                with self._conns_lock:
-                    self._conns[conn] = time.monotonic()
                 magic, version, op = struct.unpack(REQUEST_FMT, req)
+                if magic == REQUEST_MAGIC and version == VERSION:
+                    with self._conns_lock:
+                        if conn in self._conns:
+                            self._conns[conn] = time.monotonic()
+                        self._accepted.pop(conn, None)  # a valid request: established
                 if magic == REQUEST_MAGIC and version == VERSION and op == OP_RUN_UNTIL:
                     if not self._run_until(conn):
                         return
@@ -193,6 +222,7 @@ class CameraServer:
                 self.lockstep.release()
             with self._conns_lock:
                 self._conns.pop(conn, None)
+                self._accepted.pop(conn, None)
             try:
                 conn.close()
             except OSError:
@@ -230,6 +260,7 @@ class CameraServer:
     def stats(self) -> dict:
         return {"frames_served": self.frames_served, "bad_requests": self.bad_requests,
                 "clients_evicted": self.clients_evicted, "clients_timed_out": self.clients_timed_out,
+                "clients_refused": self.clients_refused,
                 "clients": len(self._conns), "lockstep_requests": self.lockstep_requests}
 
     def stop(self) -> None:

@@ -231,3 +231,65 @@ def wrong_camera_port(rig: Rig) -> dict:
     rc = agent.wait(60.0)
     return {"attack": "--camera on a port nobody serves", "rc": rc, "output": agent.output,
             "armed_ever": any(m[3] for m in rig.gcs.modes), "log_dir_exists": agent.log_dir.exists()}
+
+
+# --- the camera endpoint under connection churn ------------------------------------------------------
+def camera_churn(rig: Rig, rate_hz: float = 100.0, seconds: float = 10.0, hold: int = 32) -> dict:
+    """While the agent flies, a stranger opens `rate_hz` camera connections a second for `seconds` (each
+    says nothing; the newest `hold` stay open). A second client in this process captures a frame every
+    0.1 s meanwhile. Every frame either of them asks for must come."""
+    from hett_uav.onboard.camera import CameraClient
+
+    agent = rig.start_agent(FAR_INSTRUCTION)
+    stop = threading.Event()
+    counts = {"connects": 0, "connect_failures": 0, "captures": 0, "capture_failures": 0}
+    errors: list[str] = []
+
+    def churn() -> None:
+        open_socks: list[socket.socket] = []
+        t0 = time.monotonic()
+        try:
+            while not stop.is_set() and time.monotonic() - t0 < seconds:
+                try:
+                    open_socks.append(socket.create_connection(rig.camera, timeout=1.0))
+                    counts["connects"] += 1
+                except OSError:
+                    counts["connect_failures"] += 1
+                while len(open_socks) > hold:
+                    open_socks.pop(0).close()
+                time.sleep(max(0.0, t0 + counts["connects"] / rate_hz - time.monotonic()))
+        finally:
+            for s in open_socks:
+                s.close()
+
+    def watch() -> None:
+        cam = CameraClient(*rig.camera)
+        try:
+            while not stop.is_set():
+                try:
+                    cam.capture(5.0)
+                    counts["captures"] += 1
+                except Exception as exc:  # noqa: BLE001 - every failure is counted and shown
+                    counts["capture_failures"] += 1
+                    errors.append(f"{type(exc).__name__}: {exc}")
+                time.sleep(0.1)
+        finally:
+            cam.close()
+
+    threads = [threading.Thread(target=churn, daemon=True), threading.Thread(target=watch, daemon=True)]
+    t0 = time.monotonic()
+    for t in threads:
+        t.start()
+    try:
+        rc = agent.wait(90.0)
+    finally:
+        stop.set()
+        for t in threads:
+            t.join(10.0)
+    churn_s = min(time.monotonic() - t0, seconds)
+    records = agent.records()
+    camera_holds = [r["text"] for r in records if r["kind"] == "event" and r["text"].startswith("holding: camera")]
+    return {"attack": f"{rate_hz:g} camera connects/s for {churn_s:.0f} s", "rc": rc, "output": agent.output,
+            "summary": agent.summary() if rc in (0, 3, 5) else None, "connect_rate_hz": counts["connects"] / churn_s,
+            **counts, "camera_holds": camera_holds, "errors": errors[:5],
+            "decisions": sum(1 for r in records if r["kind"] == "decision")}

@@ -38,3 +38,11 @@ def test_min_rate_and_gap_helpers():
     holed = [t for t in times if not 0.4 < t < 0.7]
     assert H.min_rate_hz(holed, 0.0, 1.0, window_s=0.5) < 50.0
     assert H.max_gap_s(holed, 0.0, 1.0) == pytest.approx(0.3, abs=0.005)
+
+
+def test_camera_connection_churn_does_not_starve_the_agent(rig):
+    r = H.camera_churn(rig(), rate_hz=100.0, seconds=10.0)
+    assert r["rc"] == 0 and r["summary"]["outcome"] == "arrived", r["output"]
+    assert r["connects"] >= 200, r  # the churn really ran (a loaded box falls short of 100/s)
+    assert r["camera_holds"] == [] and r["capture_failures"] == 0, (r["camera_holds"], r["errors"])
+    assert r["captures"] >= 10

@@ -11,7 +11,7 @@ from pathlib import Path
 from hett_uav.citynav.layout import DataRoot
 from hett_uav.errors import DataRootError
 
-SYNTH_VERSION = "v1"
+SYNTH_VERSION = "v2"  # v2: 3 + 3 unseen maps of 96 targets (>= 1,000 episodes per unseen split)
 DEFAULT_SEED = 0
 MANIFEST = "synth.json"
 _COMPLETE = ".complete"

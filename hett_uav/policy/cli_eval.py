@@ -115,8 +115,18 @@ def run(args) -> int:
 
 
 def format_summary(report: dict) -> str:
+    """The report's table: SR, OSR and SPL with their standard errors, then how the episodes ended."""
     lines = [f"{report['agent']} on {report['split']} ({report['episodes_per_s']:.2f} episodes/s)",
-             f"{'subset':<8}{'n':>6}{'NE m':>9}{'SR %':>8}{'OSR %':>8}{'SPL %':>8}"]
+             f"{'subset':<8}{'n':>6}{'NE m':>9}{'SR % +- SE':>14}{'OSR % +- SE':>14}{'SPL % +- SE':>14}"
+             f"   ends: stop / step limit / left map"]
     for name, m in report["summary"].items():
-        lines.append(f"{name:<8}{m['n']:>6}{m['ne_m']:>9.1f}{m['sr_pct']:>8.2f}{m['osr_pct']:>8.2f}{m['spl_pct']:>8.2f}")
+        ends = m.get("end_reasons", {})
+        lines.append(f"{name:<8}{m['n']:>6}{m['ne_m']:>9.1f}"
+                     f"{_pm(m['sr_pct'], m.get('sr_se_pct')):>14}{_pm(m['osr_pct'], m.get('osr_se_pct')):>14}"
+                     f"{_pm(m['spl_pct'], m.get('spl_se_pct')):>14}   "
+                     f"{ends.get('stop', 0)} / {ends.get('step_limit', 0)} / {ends.get('left_map', 0)}")
     return "\n".join(lines)
+
+
+def _pm(value: float, se: float | None) -> str:
+    return f"{value:.2f}" if se is None else f"{value:.2f} +- {se:.2f}"

@@ -105,6 +105,7 @@ class World:
         self._tasks: dict[str, list[Task]] = {}
         self._rasters: dict[str, Any] = {}
         self._renderers: dict[str, Any] = {}
+        self._bounds: dict[str, tuple[float, float, float, float]] = {}
         self.dataset = None
         if root is not None:
             from hett_uav.citynav.dataset import CityNavDataset
@@ -138,6 +139,12 @@ class World:
 
             self._renderers[map_name] = Renderer(self.raster(map_name))
         return self._renderers[map_name]
+
+    def map_bounds(self, map_name: str) -> tuple[float, float, float, float]:
+        """(x_min, y_min, x_max, y_max) of a map in xy_map: leaving it ends an evaluated episode."""
+        if map_name not in self._bounds:
+            self._bounds[map_name] = tuple(float(v) for v in self.raster(map_name).bounds)
+        return self._bounds[map_name]
 
     def tasks(self, split: str) -> list[Task]:
         """Every episode of `split` as a Task, grouped by map (the renderer cache then rarely misses)."""
@@ -253,8 +260,29 @@ def straight_poses(pose: Sequence[float], target: Sequence[float], step_m: float
     return out
 
 
+#: How an episode ended, by the `end_reason` its record carries: the agent's own stop, the step limit,
+#: or leaving the map (the evaluator ends the episode, as `CityNavEnv` truncates it).
+END_KINDS = {"progress": "stop", "goal": "stop", "stop": "stop", "arrived": "stop", "at_target": "stop",
+             "end_of_path": "stop", "max_steps": "step_limit", "max_calls": "step_limit", "left_map": "left_map"}
+
+
+def end_kind(reason: str) -> str:
+    """'stop', 'step_limit' or 'left_map' for a record's end_reason (unknown reasons count as 'stop')."""
+    return END_KINDS.get(reason, "stop")
+
+
+def standard_error_pct(values: Sequence[float]) -> float:
+    """The standard error of a mean of per-episode values in [0, 1], in points (%): 100 sd / sqrt(n),
+    which for a success rate p is 100 sqrt(p (1 - p) / n) (population sd; 0 for n < 2)."""
+    n = len(values)
+    if n < 2:
+        return 0.0
+    return 100.0 * float(np.std(np.asarray(values, dtype=np.float64))) / math.sqrt(n)
+
+
 def summarise(episodes: Sequence[dict]) -> dict[str, dict[str, float]]:
-    """Rows "all" and one per difficulty present: n, NE (m), SR, OSR, SPL (%)."""
+    """Rows "all" and one per difficulty present: n, NE (m), SR, OSR, SPL (%), the standard error of each
+    (`*_se_pct`, `ne_se_m`) and how the episodes ended (`end_reasons`: stop / step_limit / left_map)."""
     groups: dict[str, list[dict]] = {"all": list(episodes)}
     for d in DIFFICULTIES:
         sel = [e for e in episodes if e.get("difficulty") == d]
@@ -272,8 +300,20 @@ def summarise(episodes: Sequence[dict]) -> dict[str, dict[str, float]]:
             "sr_pct": 100.0 * sum(e["success"] for e in eps) / n,
             "osr_pct": 100.0 * sum(e["oracle_success"] for e in eps) / n,
             "spl_pct": 100.0 * sum(e["spl"] for e in eps) / n,
+            "sr_se_pct": standard_error_pct([e["success"] for e in eps]),
+            "osr_se_pct": standard_error_pct([e["oracle_success"] for e in eps]),
+            "spl_se_pct": standard_error_pct([e["spl"] for e in eps]),
+            "ne_se_m": standard_error_pct([e["ne_m"] for e in eps]) / 100.0,
+            "end_reasons": _end_reasons(eps),
             **_diagnostics(eps),
         }
+    return out
+
+
+def _end_reasons(episodes: Sequence[dict]) -> dict[str, int]:
+    out = {"stop": 0, "step_limit": 0, "left_map": 0}
+    for e in episodes:
+        out[end_kind(e.get("end_reason", "stop"))] += 1
     return out
 
 
@@ -343,13 +383,14 @@ def _run_batch(agent: Agent, world: World, tasks: list[Task]) -> list[dict]:
     at: list[list[int]] = [[] for _ in tasks]  # trajectory index of the pose each decision was made at
     done = [False] * n
     reasons = [""] * n
+    bounds = {m: world.map_bounds(m) for m in {t.map_name for t in tasks}}
     for _ in range(agent.max_calls):
         active = [i for i in range(n) if not done[i]]
         if not active:
             break
         obs: list[Any] = [None] * n
-        if agent.needs_observation:
-            for i in active:
+        if agent.needs_observation:  # an episode the evaluator ended is still shown to its agent
+            for i in active + [i for i in range(n) if reasons[i] == "left_map"]:
                 obs[i] = world.renderer(tasks[i].map_name).render(*poses[i])
         steps = agent.act(obs, poses)
         for i in active:
@@ -362,6 +403,10 @@ def _run_batch(agent: Agent, world: World, tasks: list[Task]) -> list[dict]:
                 continue
             trajs[i].extend(straight_poses(poses[i], st.pose))
             poses[i] = trajs[i][-1]
+            x0, y0, x1, y1 = bounds[tasks[i].map_name]
+            if not (x0 <= poses[i][0] <= x1 and y0 <= poses[i][1] <= y1):
+                done[i] = True
+                reasons[i] = "left_map"
     out = []
     for i, t in enumerate(tasks):
         m = episode_metrics(trajs[i], t.target_xy)

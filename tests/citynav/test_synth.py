@@ -221,3 +221,37 @@ def test_a_view_over_a_parking_lot_shows_cars(city):
     assert car_px.mean() > 0.05
     rgb = obs.rgb.reshape(-1, 3).astype(int)
     assert rgb.std(axis=0).mean() > 20
+
+
+def test_default_city_has_1000_episodes_per_unseen_split():
+    """The built-in city's unseen splits are large enough for SR to tell (SE <= 1.6 points): counted
+    from the plans the generator's defaults make, without painting."""
+    import inspect
+
+    from hett_uav.citynav.synth.build import _annotate_lots, _map_key, _pick_targets, _rng, map_targets
+    from hett_uav.citynav.synth.plan import make_plan
+
+    d = {k: p.default for k, p in inspect.signature(generate).parameters.items()}
+    roles = select_maps(d["n_seen_maps"], d["n_val_unseen_maps"], d["n_test_unseen_maps"])
+    counts = {"val_unseen": 0, "test_unseen": 0}
+    for name, role in roles.items():
+        if role == "seen":
+            continue
+        plan = make_plan(real_map_table()[name], _rng(d["seed"], _map_key(name), 1))
+        _annotate_lots(plan)
+        n = map_targets(role, d["targets_per_map"], d["unseen_target_factor"])
+        counts[role] += len(_pick_targets(plan, _rng(d["seed"], _map_key(name), 3), n)) * d["descriptions_per_target"]
+    assert counts["val_unseen"] >= 1000 and counts["test_unseen"] >= 1000, counts
+    assert sum(r == "seen" for r in roles.values()) == 4
+
+
+@pytest.mark.slow
+def test_unseen_target_factor_leaves_seen_splits_byte_identical(small, tmp_path):
+    """Enlarging the unseen splits does not touch train_seen / val_seen (the shipped checkpoint's data)."""
+    one = tmp_path / "one"
+    generate(one, seed=0, progress=False, **{**SMALL, "unseen_target_factor": 1})
+    a, b = _digests(small), _digests(one)
+    for split in ("train_seen", "val_seen"):
+        for sub in ("citynav", "processed_citynav"):
+            assert a[f"{sub}/citynav_{split}.json"] == b[f"{sub}/citynav_{split}.json"]
+    assert len(_episodes(small, "test_unseen", False)) > len(_episodes(one, "test_unseen", False))

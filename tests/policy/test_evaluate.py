@@ -62,12 +62,16 @@ def test_evaluation_decisions_equal_a_policy_replay(world, net):
         policy.reset(task.instruction, task.landmarks, frame=task.frame)
         pose = task.start
         replay = []
+        x0, y0, x1, y1 = world.map_bounds(task.map_name)
         for _ in range(10):
             d = policy.step(world.renderer(task.map_name).render(*pose), pose)
             replay.append(d)
             if d.stop:
                 break
             pose = (d.target_xy_map[0], d.target_xy_map[1], d.target_z, d.target_yaw_rad)
+            if not (x0 <= pose[0] <= x1 and y0 <= pose[1] <= y1):
+                assert ep["end_reason"] == "left_map"  # the evaluator ends the episode off the map
+                break
         assert [d.stage for d in replay] == [p["stage"] for p in ep["predictions"]]
         for d, p in zip(replay, ep["predictions"]):
             assert d.goal_xy_map == pytest.approx(p["goal_xy_map"], abs=2e-3)
@@ -80,7 +84,9 @@ def test_threshold_truncation_equals_a_real_run(world, net):
     free = evaluate(HettAgent(PolicyBatch(net, PolicyConfig(max_steps=6, stop_threshold=1.0))), world, tasks,
                     "val_unseen")["episodes"]
     progress = sorted(p["progress"] for e in free for p in e["predictions"] if "progress" in p and p["stage"] != "stop")
-    th = float(np.median(progress))  # some episodes stop early, some do not
+    values = sorted(set(progress))
+    k = len(values) // 2
+    th = (values[k - 1] + values[k]) / 2  # some episodes stop early, some do not (no ties with th)
     real = evaluate(HettAgent(PolicyBatch(net, PolicyConfig(max_steps=6, stop_threshold=th))), world, tasks,
                     "val_unseen")["episodes"]
     for f, r in zip(free, real):
@@ -100,6 +106,40 @@ def test_metrics_hand_made():
     rows = summarise([dict(m, difficulty="easy"), dict(episode_metrics(traj, (300.0, 0.0)), difficulty="hard")])
     assert rows["all"]["sr_pct"] == 50.0 and rows["easy"]["sr_pct"] == 100.0 and rows["hard"]["sr_pct"] == 0.0
     assert "medium" not in rows
+
+
+def test_summary_standard_errors_and_end_reasons():
+    """SR's standard error is 100 sqrt(p (1 - p) / n); end reasons fall into stop / step limit / left map."""
+    ok = {"ne_m": 5.0, "success": 1.0, "oracle_success": 1.0, "spl": 0.5}
+    bad = {"ne_m": 95.0, "success": 0.0, "oracle_success": 1.0, "spl": 0.0}
+    eps = ([dict(ok, end_reason="progress")] * 3 + [dict(bad, end_reason="max_steps")] * 4
+           + [dict(bad, end_reason="left_map"), dict(ok, end_reason="max_calls")])
+    row = summarise(eps)["all"]
+    p, n = 4 / 9, 9
+    assert row["sr_pct"] == pytest.approx(100 * p)
+    assert row["sr_se_pct"] == pytest.approx(100 * math.sqrt(p * (1 - p) / n))
+    assert row["osr_se_pct"] == 0.0 and row["ne_se_m"] == pytest.approx(np.std([5.0] * 4 + [95.0] * 5) / 3)
+    assert row["end_reasons"] == {"stop": 3, "step_limit": 5, "left_map": 1}
+
+
+def test_an_episode_that_leaves_the_map_ends_there(world):
+    """The evaluator ends an episode whose agent flies off the map (as CityNavEnv truncates it)."""
+    from hett_uav.policy.evaluate import Step, run_episodes
+
+    class East:
+        name, max_calls, needs_observation = "east", 50, False
+
+        def reset(self, tasks):
+            pass
+
+        def act(self, observations, poses):
+            return [Step((p[0] + 30.0, p[1], p[2], 0.0), False, {}) for p in poses]
+
+    res = run_episodes(East(), world, world.tasks("val_unseen")[:2], batch_size=2)
+    x_max = world.map_bounds(res[0]["map_name"])[2]
+    for r in res:
+        assert r["end_reason"] == "left_map" and r["trajectory"][-1][0] > x_max
+        assert r["trajectory"][r["decision_at"][-1]][0] <= x_max and len(r["predictions"]) < 10
 
 
 def test_summary_diagnostics_hand_made():

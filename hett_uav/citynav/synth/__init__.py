@@ -4,8 +4,9 @@
 
 * `rgbd/{map}.png` / `.tif` for real CityNav map names, at their real bounds, raster sizes (0.1 m) and
   ground levels (`mapinfo.real_map_table()`); heights are absolute (ground level + object height).
-  Default: 4 seen maps (smaller real blocks, for 2 CPU cores), 1 val-unseen map (one of
-  `mapinfo.VAL_UNSEEN_MAPS`), 2 test-unseen maps; `select_maps` scales to all 40. Also `rgbd/bounds.csv`.
+  Default: 4 seen maps (smaller real blocks, for 2 CPU cores) with 48 targets each, 3 val-unseen maps (of
+  `mapinfo.VAL_UNSEEN_MAPS`) and 3 test-unseen maps with 96 targets each (`unseen_target_factor` 2), so
+  that each unseen split has >= 1,000 episodes; `select_maps` scales to all 40. Also `rgbd/bounds.csv`.
 * `cityrefer/objects.json`: every building, car, ground and parking lot, with position (centre, z = top),
   dimension (length, width, height), footprint contour; landmarks carry OpenStreetMap-like names.
 * One episode per (target, description index): a human-like demonstration (`humans.human_flight`) whose

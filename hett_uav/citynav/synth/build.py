@@ -188,7 +188,9 @@ def _surface_z(height_abs: np.ndarray, b: MapBounds, xy) -> float:
 
 def build_map(root: DataRoot, name: str, role: str, seed: int, targets_per_map: int, descriptions_per_target: int,
               val_seen_fraction: float):
-    """Plan, paint and save one map; returns (objects, referrals, episodes-by-split, plan)."""
+    """Plan, paint and save one map; returns (objects, referrals, episodes-by-split, plan).
+
+    `targets_per_map` is the number of targets this map is asked for (`map_targets` of its role)."""
     b = real_map_table()[name]
     key = _map_key(name)
     plan = make_plan(b, _rng(seed, key, 1))
@@ -241,15 +243,26 @@ def _difficulty(e: Episode, th: tuple[float, float]) -> str:
     return "medium" if e.dist_start_to_target < th[1] else "hard"
 
 
-def generate(out_dir, *, seed: int = 0, progress: bool = True, n_seen_maps: int = 4, n_val_unseen_maps: int = 1,
-             n_test_unseen_maps: int = 2, targets_per_map: int = 48, descriptions_per_target: int = 4,
-             val_seen_fraction: float = 0.12, error_rates: dict[str, dict[str, float]] | None = None) -> None:
-    """Write a complete CityNav data root (both annotation sets, rasters, objects, manifest) into out_dir."""
+def map_targets(role: str, targets_per_map: int, unseen_target_factor: int) -> int:
+    """Targets asked of one map: `targets_per_map` on a seen map, `unseen_target_factor` times that on an
+    unseen one (the unseen splits are only scored, so they are made large enough for SR to tell)."""
+    return targets_per_map if role == "seen" else targets_per_map * unseen_target_factor
+
+
+def generate(out_dir, *, seed: int = 0, progress: bool = True, n_seen_maps: int = 4, n_val_unseen_maps: int = 3,
+             n_test_unseen_maps: int = 3, targets_per_map: int = 48, unseen_target_factor: int = 2,
+             descriptions_per_target: int = 4, val_seen_fraction: float = 0.12,
+             error_rates: dict[str, dict[str, float]] | None = None) -> None:
+    """Write a complete CityNav data root (both annotation sets, rasters, objects, manifest) into out_dir.
+
+    The defaults give >= 1,000 refined episodes in each unseen split (SR standard error <= 1.6 points)
+    while train_seen / val_seen are the ones of the 4-seen-map city the shipped checkpoint was trained on
+    (a seen map's draws depend only on the seed, its name and `targets_per_map`)."""
     from hett_uav.citynav.cache import MANIFEST, SYNTH_VERSION
 
-    if targets_per_map < 1 or descriptions_per_target < 1:
-        raise SynthError(f"targets_per_map and descriptions_per_target must be >= 1, got {targets_per_map}, "
-                         f"{descriptions_per_target}")
+    if targets_per_map < 1 or descriptions_per_target < 1 or unseen_target_factor < 1:
+        raise SynthError(f"targets_per_map, unseen_target_factor and descriptions_per_target must be >= 1, got "
+                         f"{targets_per_map}, {unseen_target_factor}, {descriptions_per_target}")
     if not 0.0 <= val_seen_fraction < 1.0:
         raise SynthError(f"val_seen_fraction must be in [0, 1), got {val_seen_fraction}")
     rates = table1_rates() if error_rates is None else error_rates
@@ -268,8 +281,9 @@ def generate(out_dir, *, seed: int = 0, progress: bool = True, n_seen_maps: int 
     for name in names:
         if bar is not None:
             bar.set_postfix_str(name)
-        objs, refs, eps, lms, _ = build_map(root, name, roles[name], seed, targets_per_map, descriptions_per_target,
-                                            val_seen_fraction)
+        objs, refs, eps, lms, _ = build_map(root, name, roles[name], seed,
+                                            map_targets(roles[name], targets_per_map, unseen_target_factor),
+                                            descriptions_per_target, val_seen_fraction)
         objects_all[name], refs_all[name], lm_names[name] = objs, refs, lms
         eps_all.extend(eps)
         if bar is not None:
@@ -341,7 +355,7 @@ def generate(out_dir, *, seed: int = 0, progress: bool = True, n_seen_maps: int 
         "maps": {n: ("train_seen+val_seen" if roles[n] == "seen" else roles[n]) for n in names},
         "params": {"n_seen_maps": n_seen_maps, "n_val_unseen_maps": n_val_unseen_maps,
                    "n_test_unseen_maps": n_test_unseen_maps, "targets_per_map": targets_per_map,
-                   "descriptions_per_target": descriptions_per_target, "val_seen_fraction": val_seen_fraction},
+                   "unseen_target_factor": unseen_target_factor, "descriptions_per_target": descriptions_per_target, "val_seen_fraction": val_seen_fraction},
         "difficulty": {"by": "dist_start_to_target tertiles of the original split", **thresholds},
         "error_rates": {s: {k: rates.get(s, {}).get(k, 0.0) for k in ERROR_KINDS} for s in SPLITS},
         "counts": {s: sum(1 for e in eps_all if e.split == s) for s in SPLITS},

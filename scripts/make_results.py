@@ -11,6 +11,11 @@ Files are named `{row}.{split}.json`; rows:
                   abl_s1 (one stage, history), hett (both)
   grid size       abl_g0, abl_g3, hett (5 x 5), abl_g7
   annotations     abl_original / hett (trained and evaluated on original / refined), mgp_original / mgp
+  rule            the training-free colour + height rule agent (`--agent rule`), in the main table
+Every SR is printed with its standard error (100 sqrt(p (1 - p) / n)); an ordering check passes only when
+the difference is beyond 2 standard errors of the difference. `--earlier DIR` adds the reports of rows that
+were not rerun on the current splits (e.g. the ablations on the v1 city), in their own, labelled sections;
+`--probe JSON` adds the view path's heading probe (`scripts/probe_fine_heading.py --encoder viewpath --json`).
 The paper's numbers (real CityNav, `hett-paper.tex` tables) are printed beside ours for reference only:
 the built-in city is a different, smaller world, so only the orderings are comparable.
 """
@@ -25,7 +30,12 @@ from pathlib import Path
 SPLITS = ("val_seen", "val_unseen", "test_unseen")
 SPLIT_TITLES = {"val_seen": "Val seen", "val_unseen": "Val unseen", "test_unseen": "Test unseen"}
 MAIN_ROWS = (("random", "Random"), ("human", "Human"), ("seq2seq", "Seq2Seq"), ("cma", "CMA"), ("mgp", "MGP"),
-             ("hett", "HETT* (shipped default)"), ("oracle", "Oracle"))
+             ("rule", "Rule (colour + height, no training)"), ("hett", "HETT* (shipped default)"), ("oracle", "Oracle"))
+#: which view encoder each row's agent uses
+ENCODERS = {"random": "none", "human": "none (demonstrations)", "oracle": "none (the target's position)",
+            "seq2seq": "CNN of the baseline", "cma": "CNN of the baseline", "mgp": "MGP's map encoder",
+            "rule": "colour + height-above-ground detector (no network)",
+            "hett": "random frozen Darknet-53 at 0.25 width (7 x 7), the CPU recipe"}
 
 # Paper: Table "Quantitative results" (NE, SR, OSR, SPL per split); HETT = original annotations, HETT* = refined.
 PAPER_MAIN = {
@@ -92,14 +102,35 @@ def sr(evals, row, split):
     return ours(evals, row, split, ("sr_pct",))[0]
 
 
+def sr_se(evals, row, split):
+    """(SR %, its standard error in points); the SE from SR and n for reports that predate it."""
+    rep = evals.get((row, split))
+    if rep is None:
+        return None, None
+    s = rep["summary"]["all"]
+    se = s.get("sr_se_pct")
+    if se is None and s.get("n"):
+        p = s["sr_pct"] / 100.0
+        se = 100.0 * (p * (1 - p) / s["n"]) ** 0.5
+    return s["sr_pct"], se
+
+
+def _sr_cell(evals, row, split) -> str:
+    v, se = sr_se(evals, row, split)
+    return "–" if v is None else f"{v:.2f} ± {se:.2f}"
+
+
 def main_table(evals) -> list[str]:
-    head = "| agent | " + " | ".join(f"{SPLIT_TITLES[s]} NE / SR / OSR / SPL" for s in SPLITS) + " |"
+    head = "| agent | " + " | ".join(f"{SPLIT_TITLES[s]} NE / SR ± SE / OSR / SPL (n)" for s in SPLITS) + " |"
     lines = [head, "|---|" + "---|" * len(SPLITS)]
     for row, title in MAIN_ROWS:
+        if not any((row, s) in evals for s in SPLITS):
+            continue
         cells = []
         for i, s in enumerate(SPLITS):
-            v = ours(evals, row, s)
-            cell = " / ".join([_fmt(v[0])] + [_fmt(x, 2) for x in v[1:]])
+            v = ours(evals, row, s, ("ne_m", "osr_pct", "spl_pct", "n"))
+            cell = (f"{_fmt(v[0])} / {_sr_cell(evals, row, s)} / {_fmt(v[1], 2)} / {_fmt(v[2], 2)}"
+                    + (f" ({v[3]})" if v[3] else ""))
             p = PAPER_MAIN.get(row)
             if p is not None:
                 cell += f" <br><sub>paper {p[i][0]:.1f} / {p[i][1]:.2f} / {p[i][2]:.2f} / {p[i][3]:.2f}</sub>"
@@ -108,23 +139,50 @@ def main_table(evals) -> list[str]:
     return lines
 
 
+def encoder_table(evals) -> list[str]:
+    lines = ["| row | view encoder |", "|---|---|"]
+    for row, title in MAIN_ROWS:
+        if any((row, s) in evals for s in SPLITS):
+            lines.append(f"| {title} | {ENCODERS.get(row, '?')} |")
+    return lines
+
+
+def end_table(evals) -> list[str]:
+    """How the episodes ended: the agent's stop / the step limit / leaving the map, and the share of the
+    successful episodes that ended by the agent's stop (needs per-episode records: `*_stop_of_success`)."""
+    lines = ["| agent | " + " | ".join(f"{SPLIT_TITLES[s]} stop / step limit / left map" for s in SPLITS) + " |",
+             "|---|" + "---|" * len(SPLITS)]
+    for row, title in MAIN_ROWS:
+        cells, any_row = [], False
+        for s in SPLITS:
+            ends = ours(evals, row, s, ("end_reasons",))[0]
+            if ends:
+                any_row = True
+                cells.append(f"{ends['stop']} / {ends['step_limit']} / {ends['left_map']}")
+            else:
+                cells.append("–")
+        if any_row:
+            lines.append(f"| {title} | " + " | ".join(cells) + " |")
+    return lines
+
+
 def small_table(evals, rows, paper, first_cols: list[str], label_of) -> list[str]:
-    head = ("| " + " | ".join(first_cols) + " | " + " | ".join(f"{SPLIT_TITLES[s]} NE / SR / OSR" for s in SPLITS)
+    head = ("| " + " | ".join(first_cols) + " | " + " | ".join(f"{SPLIT_TITLES[s]} NE / SR ± SE / OSR" for s in SPLITS)
             + " | paper (val seen; val unseen) |")
     lines = [head, "|" + "---|" * (len(first_cols) + len(SPLITS) + 1)]
     for r in rows:
         row = r[0]
         cells = []
         for s in SPLITS:
-            v = ours(evals, row, s, ("ne_m", "sr_pct", "osr_pct"))
-            cells.append(" / ".join([_fmt(v[0])] + [_fmt(x, 2) for x in v[1:]]))
+            v = ours(evals, row, s, ("ne_m", "osr_pct"))
+            cells.append(f"{_fmt(v[0])} / {_sr_cell(evals, row, s)} / {_fmt(v[1], 2)}")
         p = paper.get(row)
         ptxt = "; ".join(" / ".join(f"{x:.2f}" for x in sp) for sp in p) if p else "–"
         lines.append("| " + " | ".join(label_of(r)) + " | " + " | ".join(cells) + f" | {ptxt} |")
     return lines
 
 
-DIAG_ROWS = (("hett", "HETT (default)"), ("abl_g0", "no history"), ("abl_g3", "3 x 3 grid"), ("abl_g7", "7 x 7 grid"),
+DIAG_ROWS = (("hett", "HETT (default)"), ("rule", "rule agent"), ("abl_g0", "no history"), ("abl_g3", "3 x 3 grid"), ("abl_g7", "7 x 7 grid"),
              ("abl_s1", "one stage"), ("abl_s1_g0", "one stage, no history"), ("abl_original", "original annotations"),
              ("mgp", "MGP"))
 
@@ -144,53 +202,152 @@ def diag_table(evals) -> list[str]:
     return lines
 
 
+def beyond_2se(evals, hi_row, lo_row, split, hi_factor: float = 1.0):
+    """True when SR(hi_row) - hi_factor x SR(lo_row) exceeds 2 standard errors of that difference (the two
+    splits' episodes are independent samples); None when a report is missing."""
+    a, sa = sr_se(evals, hi_row, split)
+    b, sb = sr_se(evals, lo_row, split)
+    if a is None or b is None:
+        return None
+    return a - hi_factor * b > 2.0 * (sa ** 2 + (hi_factor * sb) ** 2) ** 0.5
+
+
+def _claim(out, text, ok):
+    out.append(f"- {'MISSING' if ok is None else ('PASS' if ok else 'FAIL')}: {text}")
+
+
 def checks(evals) -> list[str]:
-    """The claims issue 4 asks to show, each with PASS / FAIL / MISSING from the numbers above."""
+    """The orderings the paper reports, each PASS only beyond 2 standard errors (MISSING: no report)."""
     out = []
 
     def claim(text, ok):
-        out.append(f"- {'MISSING' if ok is None else ('PASS' if ok else 'FAIL')}: {text}")
+        _claim(out, text, ok)
 
     for s in ("val_unseen", "test_unseen"):
-        h, m = sr(evals, "hett", s), sr(evals, "mgp", s)
-        claim(f"{SPLIT_TITLES[s]}: HETT SR ({_fmt(h, 2)}) >= 2 x MGP SR ({_fmt(m, 2)})",
-              None if h is None or m is None else (h >= 2 * m and h > 0))
-        others = {b: sr(evals, b, s) for b in ("seq2seq", "cma", "mgp")}
-        claim(f"{SPLIT_TITLES[s]}: HETT SR above every other learned baseline "
-              f"({', '.join(f'{k} {_fmt(v, 2)}' for k, v in others.items())})",
-              None if h is None or any(v is None for v in others.values()) else all(h > v for v in others.values()))
+        claim(f"{SPLIT_TITLES[s]}: HETT SR ({_sr_cell(evals, 'hett', s)}) >= 2 x MGP SR ({_sr_cell(evals, 'mgp', s)}) "
+              "beyond 2 SE", beyond_2se(evals, "hett", "mgp", s, 2.0))
+        for b in ("seq2seq", "cma", "mgp"):
+            claim(f"{SPLIT_TITLES[s]}: HETT SR above {b} ({_sr_cell(evals, 'hett', s)} vs {_sr_cell(evals, b, s)})",
+                  beyond_2se(evals, "hett", b, s))
     for s in SPLITS:
-        full = sr(evals, "hett", s)
         for row, what in (("abl_g0", "without the history grid"), ("abl_s1", "without the two-stage policy"),
                           ("abl_s1_g0", "without both"), ("abl_g3", "with a 3 x 3 grid"), ("abl_g7", "with a 7 x 7 grid")):
-            v = sr(evals, row, s)
-            claim(f"{SPLIT_TITLES[s]}: HETT {what} has lower SR ({_fmt(v, 2)} < {_fmt(full, 2)})",
-                  None if v is None or full is None else v < full)
+            claim(f"{SPLIT_TITLES[s]}: HETT {what} has lower SR ({_sr_cell(evals, row, s)} vs "
+                  f"{_sr_cell(evals, 'hett', s)})", beyond_2se(evals, "hett", row, s))
         for a, ref_row, orig_row in (("HETT", "hett", "abl_original"), ("MGP", "mgp", "mgp_original")):
-            ref, orig = sr(evals, ref_row, s), sr(evals, orig_row, s)
-            claim(f"{SPLIT_TITLES[s]}: {a} refined beats original annotations ({_fmt(ref, 2)} > {_fmt(orig, 2)})",
-                  None if ref is None or orig is None else ref > orig)
+            claim(f"{SPLIT_TITLES[s]}: {a} refined beats original annotations ({_sr_cell(evals, ref_row, s)} vs "
+                  f"{_sr_cell(evals, orig_row, s)})", beyond_2se(evals, ref_row, orig_row, s))
     return out
 
 
-def provenance(evals) -> list[str]:
-    lines = ["| file | agent | split | episodes | checkpoint | episodes/s |", "|---|---|---|---|---|---|"]
+def issue10_checks(evals, earlier, probe) -> list[str]:
+    """Issue 10's Show items that these reports can decide, with the measured numbers."""
+    out = []
+    for s in ("val_unseen", "test_unseen"):
+        ns = [rep["summary"]["all"]["n"] for (r, sp), rep in evals.items() if sp == s]
+        n = max(ns) if ns else None
+        _claim(out, f"{SPLIT_TITLES[s]} has >= 1,000 episodes ({n})", None if n is None else n >= 1000)
+    h, _ = sr_se(evals, "hett", "test_unseen")
+    _claim(out, f"Test unseen: shipped HETT SR >= 44 % ({_sr_cell(evals, 'hett', 'test_unseen')})",
+           None if h is None else h >= 44.0)
+    _claim(out, f"Test unseen: shipped HETT above the rule agent ({_sr_cell(evals, 'hett', 'test_unseen')} vs "
+                f"{_sr_cell(evals, 'rule', 'test_unseen')})", beyond_2se(evals, "hett", "rule", "test_unseen"))
+    m = sr(evals, "mgp", "test_unseen")
+    _claim(out, "Test unseen: shipped HETT >= 2.65 x MGP" + ("" if m is not None else
+                " (MGP not rerun on these splits)"), None if m is None or h is None else h >= 2.65 * m)
+    for row, title in (("hett", "shipped HETT"), ("rule", "rule agent")):
+        for s in ("val_unseen", "test_unseen"):
+            rep = evals.get((row, s))
+            ends = rep["summary"]["all"].get("end_reasons") if rep else None
+            srp = rep["summary"]["all"].get("sr_pct") if rep else None
+            if ends is None or srp is None:
+                _claim(out, f"{SPLIT_TITLES[s]}: most episodes of the {title} end by its stop", None)
+                continue
+            n = rep["summary"]["all"]["n"]
+            _claim(out, f"{SPLIT_TITLES[s]}: most episodes of the {title} end by its stop ({ends['stop']} of {n}; "
+                        f"step limit {ends['step_limit']}, left the map {ends['left_map']})", ends["stop"] > n / 2)
+    if probe:
+        last = probe["rounds"][-1]
+        for s in ("val_unseen", "test_unseen"):
+            v = last.get(f"{s}_deg")
+            _claim(out, f"View path probe, {s} walks: mean heading error <= 45 deg ({_fmt(v)} deg; >= 8 m from the "
+                        f"target {_fmt(last.get(s + '_far_deg'))})", None if v is None else v <= 45.0)
+            seen = last.get("val_seen_deg")
+            _claim(out, f"View path probe, {s} within 10 deg of seen maps ({_fmt(v)} vs val_seen {_fmt(seen)} deg)",
+                   None if v is None or seen is None else v - seen <= 10.0)
+    return out
+
+
+def probe_table(probe) -> list[str]:
+    cols = [k[:-4] for k in probe["rounds"][0] if k.endswith("_deg") and not k.endswith("_far_deg")]
+    lines = ["| steps | " + " | ".join(f"{c} (>= 8 m)" for c in cols) + " | seconds |",
+             "|---|" + "---|" * (len(cols) + 1)]
+    for r in probe["rounds"]:
+        lines.append(f"| {r['steps']} | " + " | ".join(f"{r[c + '_deg']:.1f} ({r[c + '_far_deg']:.1f})" for c in cols)
+                     + f" | {r.get('seconds', 0):.0f} |")
+    return lines
+
+
+def provenance(evals, folder: str = "", header: bool = True) -> list[str]:
+    lines = ["| file | agent | split | episodes | checkpoint | episodes/s |", "|---|---|---|---|---|---|"] if header else []
     for (row, split), rep in sorted(evals.items()):
         meta = rep.get("meta", {})
         ck = meta.get("checkpoint") or "–"
-        lines.append(f"| `{row}.{split}.json` | {rep['agent']} | {split} | {rep['summary']['all']['n']} | "
+        lines.append(f"| `{folder}{row}.{split}.json` | {rep['agent']} | {split} | {rep['summary']['all']['n']} | "
                      f"`{ck}` | {rep.get('episodes_per_s', 0):.2f} |")
     return lines
 
 
-def render(evals, source: str) -> str:
-    roots = sorted({rep.get("meta", {}).get("data_root", "?") for rep in evals.values()})
+def _roots(evals) -> str:
+    return ", ".join(f"`{r}`" for r in sorted({rep.get("meta", {}).get("data_root", "?") for rep in evals.values()}))
+
+
+def _counts(evals) -> str:
+    n = {s: sorted({rep["summary"]["all"]["n"] for (r, sp), rep in evals.items() if sp == s}) for s in SPLITS}
+    return ", ".join(f"{SPLIT_TITLES[s]} {'/'.join(str(v) for v in n[s]) or '–'}" for s in SPLITS)
+
+
+def ablation_sections(evals) -> list[str]:
+    return [
+        "### Component ablation (two-stage policy x historical grid map)",
+        "",
+        *small_table(evals, COMPONENT_ROWS, PAPER_COMPONENTS, ["two-stage", "history"], lambda r: [r[1], r[2]]),
+        "",
+        "### Grid size of the historical grid map",
+        "",
+        *small_table(evals, GRID_ROWS, PAPER_GRID, ["S x S"], lambda r: [r[1]]),
+        "",
+        "### Annotations: original (noisy) vs refined",
+        "",
+        *small_table(evals, ANNOT_ROWS, PAPER_ANNOT, ["agent", "annotations"], lambda r: [r[1], r[2]]),
+        "",
+        "### Diagnostics: what the learned parts predict",
+        "",
+        "Goal err: the median distance from the first predicted goal (landmarks and instruction only) to the "
+        "target. Fine heading err: the mean angle between the heading the fine stage commands and the bearing "
+        "to the target; 90 degrees is chance. Both come from the per-episode records "
+        "(`hett_uav/policy/evaluate.py`, `_diagnostics`).",
+        "",
+        *diag_table(evals),
+        "",
+        "### Checks (each ordering must hold beyond 2 standard errors)",
+        "",
+        *checks(evals),
+        "",
+    ]
+
+
+def render(evals, source: str, earlier: dict | None = None, earlier_source: str = "",
+           probe: dict | None = None, notes: str = "") -> str:
+    earlier = earlier or {}
     parts = [
         "# Results",
         "",
         f"Generated by `scripts/make_results.py` from the evaluation reports in `{source}` "
-        "(do not edit by hand; rerun the script). Metrics are the released CityNav ones: 2-D, success "
-        "within 20 m; NE in metres, SR / OSR / SPL in %. Data: " + ", ".join(f"`{r}`" for r in roots) + ".",
+        + (f"and `{earlier_source}` " if earlier else "")
+        + "(do not edit by hand; rerun the script). Metrics are the released CityNav ones: 2-D, success "
+        "within 20 m; NE in metres, SR / OSR / SPL in %; every SR with its standard error "
+        "(100 sqrt(p (1 - p) / n)). Data: " + _roots(evals) + f" (episodes: {_counts(evals)}).",
         "",
         "Our numbers are on the built-in synthetic city (small models trained on 2 CPU cores, see "
         "`scripts/train_default.sh` and `scripts/run_ablations.sh`); the paper's (in small print) are on the "
@@ -204,36 +361,48 @@ def render(evals, source: str) -> str:
         "",
         *main_table(evals),
         "",
-        "## Component ablation (two-stage policy x historical grid map)",
+        "View encoder of each row:",
         "",
-        *small_table(evals, COMPONENT_ROWS, PAPER_COMPONENTS, ["two-stage", "history"], lambda r: [r[1], r[2]]),
+        *encoder_table(evals),
         "",
-        "## Grid size of the historical grid map",
+        "## How the episodes ended",
         "",
-        *small_table(evals, GRID_ROWS, PAPER_GRID, ["S x S"], lambda r: [r[1]]),
+        "The agent's own stop (HETT: progress head above its threshold; rule: after its detection), the step "
+        "limit (20 moves for HETT and the rule agent), or leaving the map (the evaluator ends the episode, as "
+        "`CityNavEnv` truncates it).",
         "",
-        "## Annotations: original (noisy) vs refined",
-        "",
-        *small_table(evals, ANNOT_ROWS, PAPER_ANNOT, ["agent", "annotations"], lambda r: [r[1], r[2]]),
-        "",
-        "## Diagnostics: what the learned parts predict",
-        "",
-        "Goal err: the median distance from the first predicted goal (landmarks and instruction only) to the "
-        "target. Fine heading err: the mean angle between the heading the fine stage commands and the bearing "
-        "to the target; 90 degrees is chance. Both come from the per-episode records "
-        "(`hett_uav/policy/evaluate.py`, `_diagnostics`).",
-        "",
-        *diag_table(evals),
-        "",
-        "## Checks",
-        "",
-        *checks(evals),
-        "",
-        "## Reports used",
-        "",
-        *provenance(evals),
+        *end_table(evals),
         "",
     ]
+    if any(r.startswith("abl_") for r, _ in evals):
+        parts += ["## Ablations", "", *ablation_sections(evals)]
+    if probe:
+        parts += ["## The view path's heading probe", "",
+                  "`scripts/probe_fine_heading.py --encoder viewpath` (`hett_uav/policy/viewpath.py`): mean "
+                  "heading error (degrees; 90 = chance) of the turn to the heatmap's best cell on near-target "
+                  "walks (`train.near_target_walk`), trained on walks of train_seen; val_seen walks are seen maps "
+                  "with held-out targets. In brackets: states >= 8 m from the target. Args: "
+                  + ", ".join(f"{k}={v}" for k, v in probe.get("args", {}).items()
+                              if k in ("walks", "steps", "batch", "lr", "heldout", "seed")) + ".", "",
+                  *probe_table(probe), ""]
+    parts += ["## Issue 10: what is shown", "", *issue10_checks(evals, earlier, probe), ""]
+    if notes:
+        parts += [notes.strip(), ""]
+    if earlier:
+        parts += [
+            "## Earlier evaluations (rows not rerun on the current splits)",
+            "",
+            "These reports are on " + _roots(earlier) + f" (episodes: {_counts(earlier)}), whose val/test unseen "
+            "splits were 183 / 322 episodes (SR standard error about 3 / 2.5 points): their checkpoints were not "
+            "kept, and retraining them by the recipe did not fit this session. Compare them with the main table "
+            "only loosely: the unseen splits differ.",
+            "",
+            *main_table(earlier),
+            "",
+            *ablation_sections(earlier),
+        ]
+    parts += ["## Reports used", "", *provenance(evals, f"{source}/"),
+              *provenance(earlier, f"{earlier_source}/", header=False), ""]
     return "\n".join(parts)
 
 
@@ -241,6 +410,9 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--evals", required=True, help="folder of {row}.{split}.json evaluation reports")
     ap.add_argument("--out", default="docs/results.md")
+    ap.add_argument("--earlier", metavar="DIR", help="reports of rows not rerun on the current splits")
+    ap.add_argument("--probe", metavar="JSON", help="the view path probe's --json output")
+    ap.add_argument("--notes", metavar="MD", help="a markdown file appended after the issue 10 checks")
     ap.add_argument("--summaries-to", metavar="DIR",
                     help="also write each report without its per-episode records into DIR (what docs/results/evals keeps)")
     args = ap.parse_args(argv)
@@ -267,8 +439,11 @@ def main(argv=None) -> int:
                 slim["episodes_stripped"] = len(rep["episodes"])
             write_json(out_dir / f"{row}.{split}.json", slim, indent=1)
         source = args.summaries_to
+    earlier = load_evals(Path(args.earlier)) if args.earlier else {}
+    probe = json.loads(Path(args.probe).read_text(encoding="utf-8")) if args.probe else None
+    notes = Path(args.notes).read_text(encoding="utf-8") if args.notes else ""
     with atomic_write(args.out) as f:
-        f.write(render(evals, source))
+        f.write(render(evals, source, earlier, args.earlier or "", probe, notes))
     print(f"wrote {args.out} from {len(evals)} reports")
     return 0
 

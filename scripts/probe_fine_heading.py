@@ -9,6 +9,13 @@ below the untrained one (about 80-85 degrees) is what the refinement stage and t
 need before `scripts/run_ablations.sh` can show their effect.
 
     python scripts/probe_fine_heading.py [--data ROOT] [--walks 600] [--steps 800] [--json OUT]
+    python scripts/probe_fine_heading.py --encoder viewpath [--walks 1500] [--steps 3000] [--save VP]
+
+`--encoder viewpath` trains the view path instead (`hett_uav/policy/viewpath.py`: 112 px RGB + height
+above ground, token-level FiLM, heatmap; its heading is the turn to the heatmap's best cell) on walks of
+train_seen and reports it on walks of val_seen (seen maps, held-out targets), val_unseen and test_unseen.
+Every row also gives the error at states >= 8 m from the target (nearer ones are inside the 20 m
+success radius whatever the heading).
 """
 
 from __future__ import annotations
@@ -24,11 +31,97 @@ from hett_uav.errors import HettError
 from hett_uav.io import write_json
 from hett_uav.policy.train import TrainConfig, Trainer, near_target_walk
 
+FAR_M = 8.0
+
 
 def report(row: dict) -> None:
     loss = f" (loss {row['loss']:.4f})" if "loss" in row else ""
-    print(f"step {row['steps']:5d}: heading error train {row['train_deg']:5.1f} deg, held-out "
-          f"{row['heldout_deg']:5.1f} deg{loss}")
+    far = {k[: -len("_far_deg")]: v for k, v in row.items() if k.endswith("_far_deg")}
+    parts = [f"{k[: -len('_deg')]} {v:5.1f} (>= {FAR_M:.0f} m: {far.get(k[: -len('_deg')], float('nan')):5.1f})"
+             for k, v in row.items() if k.endswith("_deg") and not k.endswith("_far_deg")]
+    print(f"step {row['steps']:5d}: heading error (deg) " + ", ".join(parts) + loss, flush=True)
+
+
+def _errors_deg(tr, rollouts, task_list) -> tuple[np.ndarray, np.ndarray]:
+    """Per-state heading error (deg) of the HETT network on rollouts, and each state's distance (m)."""
+    tr.ensure_features(rollouts, task_list)
+    was = tr.model.training
+    tr.model.eval()
+    errs, dists = [], []
+    with torch.no_grad(), tr._visual_swapped():
+        for lo in range(0, len(rollouts), 32):
+            chunk = rollouts[lo: lo + 32]
+            b, tg = tr.make_batch(chunk, task_list)
+            out = tr.model(b)
+            e = torch.atan2(tg.heading[..., 0], tg.heading[..., 1]) - out.turn_rad
+            errs.append(torch.rad2deg(torch.atan2(torch.sin(e), torch.cos(e)).abs())[b.step_mask].numpy())
+            for r in chunk:
+                t = (task_list if task_list is not None else tr.train_tasks)[r.task]
+                tx, ty = t.target_xy
+                dists.append(np.hypot(r.poses[:, 0] - tx, r.poses[:, 1] - ty))
+    tr.model.train(was)
+    return np.concatenate(errs), np.concatenate(dists)
+
+
+def _row(name: str, errs: np.ndarray, dists: np.ndarray) -> dict:
+    return {f"{name}_deg": float(errs.mean()), f"{name}_far_deg": float(errs[dists >= FAR_M].mean())}
+
+
+def probe_darknet_rows(tr, seen, held, held_tasks) -> dict:
+    return {**_row("train", *_errors_deg(tr, seen, None)), **_row("heldout", *_errors_deg(tr, held, held_tasks))}
+
+
+def probe_viewpath(a) -> list[dict]:
+    """Train the view path on train_seen walks; rows of heading errors on seen and unseen walks."""
+    from hett_uav.citynav.cache import ensure_data
+    from hett_uav.policy import viewpath as vp
+    from hett_uav.policy.evaluate import World, select
+    from hett_uav.policy.text import Vocabulary
+
+    t0 = time.perf_counter()
+    world = World(ensure_data(a.data))
+    train_tasks = world.tasks("train_seen")
+    cfg = vp.ViewPathConfig()
+    rng = np.random.default_rng(a.seed)
+    train = vp.render_walks(world, train_tasks, a.walks, rng, cfg)
+    sets = {}
+    for split in ("val_seen", "val_unseen", "test_unseen"):
+        tasks = select(world.tasks(split), a.heldout, seed=a.seed)
+        sets[split] = (vp.render_walks(world, tasks, len(tasks), np.random.default_rng(a.seed + 1), cfg,
+                                       pick_random=False), [t.instruction for t in tasks])
+    sub = np.arange(min(len(train.views), 8 * a.heldout))
+    train_sub = vp.WalkViews(*(getattr(train, f)[sub] for f in ("views", "task", "turn_rad", "cell", "dist_m")))
+    instr = [t.instruction for t in train_tasks]
+    print(f"{len(train.views)} training views ({a.walks} walks of train_seen), held-out "
+          + ", ".join(f"{k} {len(v[0].views)}" for k, v in sets.items()) + f"; rendered in {vp.elapsed(t0)}",
+          flush=True)
+    torch.manual_seed(a.seed)
+    net = vp.ViewPath(cfg, Vocabulary.build(instr))
+    opt = torch.optim.AdamW(net.parameters(), lr=a.lr, weight_decay=1e-4)
+    gen = torch.Generator().manual_seed(a.seed)
+
+    def rows_now(steps, loss=None):
+        row = {"steps": steps, **_row("train", vp.heading_errors_deg(net, train_sub, instr), train_sub.dist_m)}
+        for k, (d, ins) in sets.items():
+            row.update(_row(k, vp.heading_errors_deg(net, d, ins), d.dist_m))
+        if loss is not None:
+            row["loss"] = loss
+        row["seconds"] = time.perf_counter() - t0
+        return row
+
+    rows = [rows_now(0)]
+    report(rows[0])
+    done = 0
+    for r in range(a.rounds):
+        n = a.steps * (r + 1) // a.rounds - done
+        losses = vp.train_steps(net, opt, train, instr, n, a.batch, gen)
+        done += n
+        rows.append(rows_now(done, float(np.mean(losses[-50:]))))
+        report(rows[-1])
+        if a.save:
+            vp.save_viewpath(a.save, net, {"steps": done, "walks": a.walks, "rows": rows})
+    print(f"view path: {net.num_params()} parameters, {vp.elapsed(t0)} in all")
+    return rows
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -45,11 +138,26 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--json", dest="json_out", default=None, help="write the figures here")
+    ap.add_argument("--encoder", choices=("darknet", "viewpath"), default="darknet",
+                    help="darknet: HETT's network as the recipe builds it; viewpath: the view path heatmap")
+    ap.add_argument("--batch", type=int, default=32, help="viewpath: views per AdamW step")
+    ap.add_argument("--save", default="", help="viewpath: write the trained view path here (.safetensors)")
     a = ap.parse_args(argv)
     if a.walks < 1 or a.steps < 1 or a.rounds < 1 or a.heldout < 1:
         ap.error("--walks, --steps, --rounds and --heldout must be positive")
     if a.rounds > a.steps:
         ap.error(f"--rounds ({a.rounds}) cannot exceed --steps ({a.steps})")
+    if a.encoder == "viewpath":
+        torch.set_num_threads(a.threads)
+        t0 = time.perf_counter()
+        try:
+            rows = probe_viewpath(a)
+        except HettError as e:
+            print(f"probe_fine_heading: {e}", file=sys.stderr)
+            return 2
+        if a.json_out:
+            write_json(a.json_out, {"args": vars(a), "rounds": rows, "seconds": time.perf_counter() - t0}, indent=1)
+        return 0
     try:
         torch.set_num_threads(a.threads)
         cfg = TrainConfig(data=a.data, progress=False, lr=a.lr, batch_size=16, seed=a.seed, val_split=a.heldout_split,
@@ -64,7 +172,7 @@ def main(argv: list[str] | None = None) -> int:
         held_tasks = tr.val_tasks  # a.heldout episodes of a.heldout_split, chosen as training validation is
         held = [tr.encode_rollout(t, k, near_target_walk(t, rng), "walk") for k, t in enumerate(held_tasks)]
         seen = tr.buffer[: len(held)]
-        rows = [{"steps": 0, "train_deg": tr.heading_error_deg(seen), "heldout_deg": tr.heading_error_deg(held, held_tasks)}]
+        rows = [{"steps": 0, **probe_darknet_rows(tr, seen, held, held_tasks)}]
         print(f"{len(tr.buffer)} training walks, {len(held)} held-out ({a.heldout_split}); encoded in "
               f"{time.perf_counter() - t0:.0f} s")
         report(rows[0])
@@ -73,8 +181,8 @@ def main(argv: list[str] | None = None) -> int:
             n = a.steps * (r + 1) // a.rounds - done
             losses = tr.train_steps(n, rng)
             done += n
-            row = {"steps": done, "loss": float(np.mean(losses[-50:])), "train_deg": tr.heading_error_deg(seen),
-                   "heldout_deg": tr.heading_error_deg(held, held_tasks)}
+            row = {"steps": done, "loss": float(np.mean(losses[-50:])),
+                   **probe_darknet_rows(tr, seen, held, held_tasks)}
             rows.append(row)
             report(row)
     except HettError as e:

@@ -78,9 +78,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--episode", type=_episode, default=None, metavar="SPLIT:N",
                         help="fly the N-th episode of a split: its map, start and instruction, scored on its "
                              "target; 'demo' = the data root's demo episode (synth.json 'demo_episode', else val_seen:0)")
-    parser.add_argument("--policy", choices=("hett", "scripted"), default="hett",
-                        help="hett (the checkpoint) or scripted: fly to the first grounded landmark (NOT HETT; "
-                             "for testing the flight loop without a checkpoint)")
+    parser.add_argument("--policy", choices=("hett", "rule", "scripted"), default="hett",
+                        help="hett (the checkpoint); rule: the training-free colour + height detector "
+                             "(NOT HETT; the bar HETT must beat); or scripted: fly to the first grounded "
+                             "landmark (NOT HETT; for testing the flight loop without a checkpoint)")
     parser.add_argument("--checkpoint", default=None, help="HETT checkpoint (default: the shipped one)")
     parser.add_argument("--threads", type=int, default=1, metavar="N",
                         help="CPU threads for the policy (default 1: the other cores stay with the setpoint stream "
@@ -205,6 +206,11 @@ def load_policy(args):
         from hett_uav.onboard.scripted import NAME, ScriptedPolicy
 
         return ScriptedPolicy(), "scripted", NAME
+    if args.policy == "rule":
+        from hett_uav.policy.rule import NAME as RULE_NAME
+        from hett_uav.policy.rule import RulePolicy
+
+        return RulePolicy(), "rule", RULE_NAME
     import torch
 
     from hett_uav.policy import checkpoint as ck

@@ -15,7 +15,7 @@ from pathlib import Path
 from hett_uav.errors import HettError
 
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parent.parent / "assets" / "hett_default.safetensors"
-AGENTS = ("hett", "mgp", "seq2seq", "cma", "random", "oracle", "human")
+AGENTS = ("hett", "mgp", "seq2seq", "cma", "rule", "random", "oracle", "human")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -67,6 +67,13 @@ def load_agent(kind: str, checkpoint: str | None, device: str = "cpu", seed: int
             "train_config": side.get("meta", {}).get("train_config")}
     if checkpoint:
         raise HettError(f"--agent {kind} takes no checkpoint")
+    if kind == "rule":
+        from dataclasses import asdict
+
+        from hett_uav.policy.rule import RuleAgent
+
+        agent = RuleAgent()
+        return agent, {"rule_config": asdict(agent.config)}
     return baselines.make_agent(kind, seed=seed), {}
 
 
@@ -117,13 +124,13 @@ def run(args) -> int:
 def format_summary(report: dict) -> str:
     """The report's table: SR, OSR and SPL with their standard errors, then how the episodes ended."""
     lines = [f"{report['agent']} on {report['split']} ({report['episodes_per_s']:.2f} episodes/s)",
-             f"{'subset':<8}{'n':>6}{'NE m':>9}{'SR % +- SE':>14}{'OSR % +- SE':>14}{'SPL % +- SE':>14}"
+             f"{'subset':<8}{'n':>6}{'NE m':>9}{'SR % +- SE':>16}{'OSR % +- SE':>16}{'SPL % +- SE':>16}"
              f"   ends: stop / step limit / left map"]
     for name, m in report["summary"].items():
         ends = m.get("end_reasons", {})
         lines.append(f"{name:<8}{m['n']:>6}{m['ne_m']:>9.1f}"
-                     f"{_pm(m['sr_pct'], m.get('sr_se_pct')):>14}{_pm(m['osr_pct'], m.get('osr_se_pct')):>14}"
-                     f"{_pm(m['spl_pct'], m.get('spl_se_pct')):>14}   "
+                     f"{_pm(m['sr_pct'], m.get('sr_se_pct')):>16}{_pm(m['osr_pct'], m.get('osr_se_pct')):>16}"
+                     f"{_pm(m['spl_pct'], m.get('spl_se_pct')):>16}   "
                      f"{ends.get('stop', 0)} / {ends.get('step_limit', 0)} / {ends.get('left_map', 0)}")
     return "\n".join(lines)
 

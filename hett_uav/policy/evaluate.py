@@ -38,7 +38,7 @@ from hett_uav.policy.frame import NavFrame
 LOG_STEP_M = 5.0
 REPORT_KIND = "hett-eval"
 REPORT_VERSION = 1
-AGENTS = ("hett", "mgp", "seq2seq", "cma", "random", "oracle", "human")
+AGENTS = ("hett", "mgp", "seq2seq", "cma", "rule", "random", "oracle", "human")
 
 Pose = tuple[float, float, float, float]
 Polygon = list[tuple[float, float]]

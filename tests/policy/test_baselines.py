@@ -48,7 +48,8 @@ def test_random_is_seeded_per_episode(world):
     assert [e["trajectory"] for e in a] != [e["trajectory"] for e in c]
     for e in a:
         assert all(p["action"] in range(6) for p in e["predictions"])
-        assert e["predictions"][-1]["action"] == int(Action.STOP) or len(e["predictions"]) == 501
+        assert (e["predictions"][-1]["action"] == int(Action.STOP) or len(e["predictions"]) == 501
+                or e["end_reason"] == "left_map")
 
 
 @pytest.mark.parametrize("kind", ["seq2seq", "cma"])

@@ -264,7 +264,7 @@ def test_make_results_builds_the_tables_and_checks(tmp_path):
     evals = tmp_path / "evals"
 
     def report(agent, sr):
-        row = {"n": 10, "ne_m": 30.0, "sr_pct": sr, "osr_pct": sr + 5, "spl_pct": sr / 2}
+        row = {"n": 1000, "ne_m": 30.0, "sr_pct": sr, "osr_pct": sr + 5, "spl_pct": sr / 2}
         return {"kind": "hett-eval", "agent": agent, "split": "x", "summary": {"all": row}, "meta": {}, "episodes": []}
 
     for row, agent, sr_pct in (("hett", "hett", 30.0), ("mgp", "mgp", 10.0), ("seq2seq", "seq2seq", 1.0),
@@ -274,12 +274,18 @@ def test_make_results_builds_the_tables_and_checks(tmp_path):
     out = tmp_path / "results.md"
     assert mr.main(["--evals", str(evals), "--out", str(out)]) == 0
     text = out.read_text()
-    assert "| HETT* (shipped default) | 30.0 / 30.00 / 35.00 / 15.00" in text
-    assert "- PASS: Val unseen: HETT SR (30.00) >= 2 x MGP SR (10.00)" in text
-    assert "- FAIL: Val seen: HETT without the history grid has lower SR (35.00 < 30.00)" in text
-    assert "- FAIL: Test unseen: HETT without the history grid has lower SR (35.00 < 30.00)" in text
-    assert "| 0 x 0 | 30.0 / 35.00 / 40.00 | 30.0 / 35.00 / 40.00 | 30.0 / 35.00 / 40.00 |" in text
+    assert "| HETT* (shipped default) | 30.0 / 30.00 ± 1.45 / 35.00 / 15.00 (1000)" in text  # SE from SR and n
+    assert "- PASS: Val unseen: HETT SR (30.00 ± 1.45) >= 2 x MGP SR (10.00 ± 0.95) beyond 2 SE" in text
+    assert "- FAIL: Val seen: HETT without the history grid has lower SR (35.00 ± 1.51 vs 30.00 ± 1.45)" in text
+    assert "- FAIL: Test unseen: HETT without the history grid has lower SR (35.00 ± 1.51 vs 30.00 ± 1.45)" in text
+    assert "| 0 x 0 | 30.0 / 35.00 ± 1.51 / 40.00 | 30.0 / 35.00 ± 1.51 / 40.00 | 30.0 / 35.00 ± 1.51 / 40.00 |" in text
     assert "- MISSING: Val seen: HETT with a 7 x 7 grid" in text
+    assert "- PASS: Val unseen has >= 1,000 episodes (1000)" in text
+    assert "- FAIL: Test unseen: shipped HETT SR >= 44 % (30.00 ± 1.45)" in text
+    # 2 SE decide: 31 % vs 30 % on 1,000 episodes each is within noise
+    write_report(evals / "abl_g3.val_seen.json", report("hett", 29.0))
+    assert mr.main(["--evals", str(evals), "--out", str(out)]) == 0
+    assert "- FAIL: Val seen: HETT with a 3 x 3 grid has lower SR (29.00 ± 1.43 vs 30.00 ± 1.45)" in out.read_text()
     assert mr.main(["--evals", str(tmp_path / "none"), "--out", str(out)]) == 2
     slim = tmp_path / "slim"
     assert mr.main(["--evals", str(evals), "--out", str(out), "--summaries-to", str(slim)]) == 0

@@ -75,11 +75,11 @@ def probe_viewpath(a) -> list[dict]:
     """Train the view path on train_seen walks; rows of heading errors on seen and unseen walks."""
     from hett_uav.citynav.cache import ensure_data
     from hett_uav.policy import viewpath as vp
-    from hett_uav.policy.evaluate import World, select
+    from hett_uav.citynav.tasks import Benchmark, select
     from hett_uav.policy.text import Vocabulary
 
     t0 = time.perf_counter()
-    world = World(ensure_data(a.data))
+    world = Benchmark(ensure_data(a.data))
     train_tasks = world.tasks("train_seen")
     cfg = vp.ViewPathConfig()
     rng = np.random.default_rng(a.seed)

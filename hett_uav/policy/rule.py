@@ -37,7 +37,7 @@ import numpy as np
 
 from hett_uav.citynav.geo import wrap_pi
 from hett_uav.policy.decision import Decision
-from hett_uav.policy.frame import NavFrame, Polygon
+from hett_uav.citynav.navmap import NavFrame, Polygon
 
 NAME = "rule (colour + height detector, training-free)"
 VEHICLE_NOUNS = ("car", "hatchback", "suv", "van", "vehicle")
@@ -274,7 +274,7 @@ class RuleAgent:
         self._done = [None] * len(tasks)
 
     def act(self, observations, poses):
-        from hett_uav.policy.evaluate import Step
+        from hett_uav.citynav.tasks import Step
 
         out = []
         for i, (p, obs, pose) in enumerate(zip(self._policies, observations, poses)):

@@ -10,8 +10,9 @@ import pytest
 from hett_uav.citynav.formats import Episode
 from hett_uav.citynav.raster import MapRaster
 from hett_uav.citynav.synth.plan import CAR_COLOURS, ROOF_COLOURS
-from hett_uav.policy.evaluate import World, make_task, run_episodes
-from hett_uav.policy.frame import NavFrame
+from hett_uav.citynav.tasks import Benchmark, make_task
+from hett_uav.policy.evaluate import run_episodes
+from hett_uav.citynav.navmap import NavFrame
 from hett_uav.policy.rule import RuleAgent, RulePolicy, detect, look_point, parse_target
 
 GROUND_M, RES_M, SIZE_M = 20.0, 0.1, 200.0
@@ -67,7 +68,7 @@ def _world(instructions_targets):
         ep = Episode("cambridge", 99, [k], [0], [text], traj, [[*target, GROUND_M]], [[*target, GROUND_M + 1.5]],
                      1.0, 1.0, "val_unseen")
         tasks.append(make_task(ep, [HALL], 0.0, SIZE_M, GROUND_M))
-    return World.from_parts({"cambridge_block_99": _city()}, {"val_unseen": tasks}), tasks
+    return Benchmark.from_parts({"cambridge_block_99": _city()}, {"val_unseen": tasks}), tasks
 
 
 def test_detector_needs_colour_and_height():

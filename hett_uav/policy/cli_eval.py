@@ -15,7 +15,7 @@ from pathlib import Path
 from hett_uav.errors import HettError
 
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parent.parent / "assets" / "hett_default.safetensors"
-AGENTS = ("hett", "mgp", "seq2seq", "cma", "rule", "random", "oracle", "human")
+AGENTS = ("hett", "mgp", "seq2seq", "cma", "rule", "viewpath", "random", "oracle", "human")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -58,6 +58,17 @@ def load_agent(kind: str, checkpoint: str | None, device: str = "cpu", seed: int
             "train_config": ck.meta.get("train_config")}
     if stop_threshold is not None:
         raise HettError("--stop-threshold applies to --agent hett only")
+    if kind == "viewpath":
+        from dataclasses import asdict
+
+        from hett_uav.policy.rule import RuleAgent, ViewPathDetector
+        from hett_uav.policy.viewpath import load_viewpath
+
+        if not checkpoint:
+            raise HettError("--agent viewpath needs --checkpoint (a view path from "
+                            "`scripts/probe_fine_heading.py --encoder viewpath --save VP`)")
+        agent = RuleAgent(detector=ViewPathDetector(load_viewpath(checkpoint)), name="viewpath")
+        return agent, {"checkpoint": str(checkpoint), "rule_config": asdict(agent.config)}
     if kind in baselines.LEARNED:
         if not checkpoint:
             raise HettError(f"--agent {kind} needs --checkpoint (train one with `hett-uav train --agent {kind}`)")

@@ -20,7 +20,8 @@ pose and the camera frame (RGB + depth). Nothing is trained.
   view centre (in steps of <= 50 m, looking again after each); look once more from above it and re-centre on the blob nearest the centre (if within
   `recentre_max_m`); stop. No blob (or no cue): stop at the look point.
 
-The colour prototypes are the built-in city's palettes (`citynav.synth.plan`): on real CityNav imagery
+`RuleAgent(detector=ViewPathDetector(net))` (`hett-uav eval --agent viewpath --checkpoint VP`) runs the
+same rule with a trained view path's heatmap as the detector. The colour prototypes are the built-in city's palettes (`citynav.synth.plan`): on real CityNav imagery
 they would have to be calibrated. Episodes end by the rule's stop (reason "stop") or `max_steps`.
 """
 
@@ -171,18 +172,58 @@ class RuleConfig:
     max_steps: int = 20
 
 
+class ColourDetector:
+    """The rule's detector: `detect` with the instruction's parsed cue."""
+
+    def __init__(self, car_rgb_tol: float = 28.0):
+        self.car_rgb_tol = car_rgb_tol
+
+    def for_instruction(self, instruction: str):
+        cue = parse_target(instruction)
+
+        def score(observation, alt_agl_m: float) -> np.ndarray | None:
+            return detect(observation.rgb, observation.depth_m, alt_agl_m, cue, self.car_rgb_tol)
+
+        return cue, score
+
+
+class ViewPathDetector:
+    """A trained view path (`policy.viewpath`) in the detector's place: its heatmap (softmax over the
+    view's cells) is the blob score, so the same look / fly / re-centre rule tests what it learned."""
+
+    def __init__(self, net):
+        self.net = net.eval()
+
+    def for_instruction(self, instruction: str):
+        import torch
+
+        from hett_uav.policy.viewpath import view_input
+
+        tokens = self.net.tokenize([instruction])
+        g = self.net.config.grid
+
+        def score(observation, alt_agl_m: float) -> np.ndarray:
+            v = view_input(observation.rgb, observation.depth_m, alt_agl_m, self.net.config.image_px)
+            with torch.no_grad():
+                logits = self.net(torch.from_numpy(v).permute(2, 0, 1)[None], tokens)
+            return logits.softmax(-1).view(g, g).numpy()
+
+        return TargetCue("heatmap", None), score
+
+
 class RulePolicy:
     """One episode at a time, with HETT `Policy`'s interface (reset / step -> Decision)."""
 
     name = "rule"
 
-    def __init__(self, config: RuleConfig | None = None):
+    def __init__(self, config: RuleConfig | None = None, detector=None):
         self.config = config or RuleConfig()
+        self.detector = detector or ColourDetector(self.config.car_rgb_tol)
         self._frame: NavFrame | None = None
 
     def reset(self, instruction: str, landmarks: Sequence[Polygon], *, frame: NavFrame) -> None:
         self._frame = frame
-        self.cue = parse_target(instruction)
+        self.cue, self._score = self.detector.for_instruction(instruction)
         self._look = look_point(instruction, landmarks, self.config.compass_offset_m)
         self._phase = "coarse"
         self._calls = 0
@@ -209,7 +250,7 @@ class RulePolicy:
                 return self._move("coarse", x + step * math.cos(b), y + step * math.sin(b), z, wrap_pi(b))
             self._phase = "look"
         half_m = max(z - self._frame.ground_level_m, 1.0)
-        score = detect(observation.rgb, observation.depth_m, half_m, self.cue, cfg.car_rgb_tol)
+        score = self._score(observation, half_m)
         if self._phase == "look":
             blob = pick_blob(score, half_m, cfg.prior_sigma_m)
             if blob is None:
@@ -256,11 +297,12 @@ class RulePolicy:
 class RuleAgent:
     """The rule row of the evaluation tables: one `RulePolicy` per episode of the batch."""
 
-    name = "rule"
     needs_observation = True
 
-    def __init__(self, config: RuleConfig | None = None):
+    def __init__(self, config: RuleConfig | None = None, detector=None, name: str = "rule"):
         self.config = config or RuleConfig()
+        self.detector = detector
+        self.name = name
         self.max_calls = self.config.max_steps + 1
         self._policies: list[RulePolicy] = []
         self._done: list[Any] = []
@@ -268,7 +310,7 @@ class RuleAgent:
     def reset(self, tasks) -> None:
         self._policies = []
         for t in tasks:
-            p = RulePolicy(self.config)
+            p = RulePolicy(self.config, self.detector)
             p.reset(t.instruction, t.landmarks, frame=t.frame)
             self._policies.append(p)
         self._done = [None] * len(tasks)

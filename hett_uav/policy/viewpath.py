@@ -305,9 +305,10 @@ def save_viewpath(path, net: ViewPath, meta: dict | None = None) -> None:
 
 
 def load_viewpath(path) -> ViewPath:
+    """A view path saved by `save_viewpath`, in eval mode; ViewPathError when the file is not one."""
     import json
 
-    from safetensors import safe_open
+    from safetensors import SafetensorError, safe_open
 
     try:
         with safe_open(str(path), "pt") as f:
@@ -315,7 +316,7 @@ def load_viewpath(path) -> ViewPath:
             if md.get("kind") != "hett-viewpath":
                 raise ViewPathError(f"{path} is not a view path checkpoint")
             state = {k: f.get_tensor(k) for k in f.keys()}  # noqa: SIM118 (safe_open has no __iter__)
-    except (OSError, ValueError) as e:
+    except (OSError, ValueError, SafetensorError) as e:
         raise ViewPathError(f"cannot read view path checkpoint {path}: {e}") from e
     net = ViewPath(ViewPathConfig.from_dict(json.loads(md["config"])), Vocabulary.from_json(json.loads(md["vocab"])))
     net.load_state_dict(state)

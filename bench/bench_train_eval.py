@@ -2,10 +2,13 @@
 """Training and evaluation throughput of HETT (and the MGP baseline) on the built-in city; prints figures.
 
     python bench/bench_train_eval.py [--data ROOT] [--threads 2] [--episodes 32] [--steps 20]
+    python bench/bench_train_eval.py --eval-only [--episodes 64]    # the shipped default and the rule agent
 
 Figures: rollout states/s (teacher-forced and student, incl. rendering and the frozen Darknet),
 training samples/s (episode prefixes per second in AdamW steps, and states per second), evaluation
-episodes/s batched (16 episodes a step) vs one at a time, for the default CPU network.
+episodes/s batched (16 episodes a step) vs one at a time, for the default CPU network. `--eval-only`:
+evaluation episodes/s of the shipped default checkpoint (batch 16 and 64; issue 10 asks for 20) with the
+share of time in its Darknet and what 20 episodes/s would need in Darknet GFLOP/s, and of the rule agent.
 """
 
 from __future__ import annotations
@@ -24,7 +27,10 @@ def main() -> int:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--episodes", type=int, default=32, help="episodes for the rollout and evaluation figures")
     ap.add_argument("--steps", type=int, default=20, help="training steps timed")
+    ap.add_argument("--eval-only", action="store_true", help="only the evaluation figures of the shipped agents")
     args = ap.parse_args()
+    if args.eval_only:
+        return eval_only(args)
 
     import numpy as np
     import torch
@@ -85,6 +91,54 @@ def main() -> int:
     run_episodes(MGPAgent(mgp), bench, tasks, batch_size=16)
     dt = time.perf_counter() - t
     print(f"MGP evaluation, batch 16: {len(tasks) / dt:.2f} episodes/s")
+    return 0
+
+
+def eval_only(args) -> int:
+    """Episodes/s of the shipped HETT default and of the rule agent on val_unseen episodes."""
+    import torch
+
+    from hett_uav.citynav.cache import ensure_data
+    from hett_uav.citynav.tasks import Benchmark, select
+    from hett_uav.policy.cli_eval import load_agent
+    from hett_uav.policy.evaluate import run_episodes
+    from hett_uav.policy.rule import RuleAgent
+
+    torch.set_num_threads(args.threads)
+    bench = Benchmark(ensure_data(args.data))
+    tasks = select(bench.tasks("val_unseen"), args.episodes, seed=0)
+    print(f"torch threads {torch.get_num_threads()}, {len(tasks)} val_unseen episodes")
+    agent, _ = load_agent("hett", None)
+    model = agent.policy.model
+    darknet = model.darknet
+    spent = [0.0]
+    started = {}
+
+    def before(module, inputs):
+        started["t0"] = time.perf_counter()
+
+    def after(module, inputs, output):
+        spent[0] += time.perf_counter() - started.pop("t0")
+
+    darknet.register_forward_pre_hook(before)
+    darknet.register_forward_hook(after)
+    run_episodes(agent, bench, tasks[:4], batch_size=4)  # warm-up
+    gflop = model.estimate_flops()["darknet"] / 1e9
+    for batch in (16, 64):
+        spent[0] = 0.0
+        t = time.perf_counter()
+        res = run_episodes(agent, bench, tasks, batch_size=batch)
+        dt = time.perf_counter() - t
+        calls = sum(len(r["predictions"]) for r in res)
+        eps = len(tasks) / dt
+        print(f"shipped HETT evaluation, batch {batch:>2}: {eps:.2f} episodes/s ({eps / 20:.2f} x the 20 asked), "
+              f"{calls / len(res):.1f} decisions an episode, {calls / dt:.1f} decisions/s, Darknet "
+              f"{100 * spent[0] / dt:.0f} % of the time ({gflop:.2f} GFLOP a decision: 20 episodes/s needs "
+              f"{20 * calls / len(res) * gflop:.0f} GFLOP/s; it ran at {calls * gflop / max(spent[0], 1e-9):.0f})")
+    t = time.perf_counter()
+    run_episodes(RuleAgent(), bench, tasks, batch_size=16)
+    dt = time.perf_counter() - t
+    print(f"rule agent evaluation: {len(tasks) / dt:.2f} episodes/s")
     return 0
 
 

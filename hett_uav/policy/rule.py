@@ -163,7 +163,7 @@ def look_point(instruction: str, landmarks: Sequence[Polygon], offset_m: float) 
 @dataclass
 class RuleConfig:
     coarse_max_step_m: float = 50.0
-    arrive_m: float = 1.0
+    arrive_m: float = 5.0  # as HETT's coarse_arrive_m: the vehicle reaches a setpoint within its accept radius
     compass_offset_m: float = 25.0  # tuned on train_seen (15 / 25 / 35 m: SR 51 / 54 / 53 %)
     prior_sigma_m: float = 25.0
     recentre_sigma_m: float = 8.0

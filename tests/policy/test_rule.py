@@ -110,3 +110,9 @@ def test_rule_policy_has_the_onboard_policy_interface():
         pytest.approx(50.0)
     with pytest.raises(RuntimeError):
         RulePolicy().step(None, (0.0, 0.0, 70.0, 0.0))
+    # a vehicle that stops within its accept radius (3 m off the look point) is there: it looks, not re-steps
+    from hett_uav.citynav.render import Renderer
+
+    pose = (137.0, 102.0, GROUND_M + 50.0, 0.0)
+    d = p.step(Renderer(_city()).render(*pose), pose)
+    assert d.stage in ("fine", "stop") and math.hypot(d.goal_xy_map[0] - 135.0, d.goal_xy_map[1] - 100.0) < 1.5

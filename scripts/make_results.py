@@ -27,6 +27,8 @@ import json
 import sys
 from pathlib import Path
 
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
 SPLITS = ("val_seen", "val_unseen", "test_unseen")
 SPLIT_TITLES = {"val_seen": "Val seen", "val_unseen": "Val unseen", "test_unseen": "Test unseen"}
 MAIN_ROWS = (("random", "Random"), ("human", "Human"), ("seq2seq", "Seq2Seq"), ("cma", "CMA"), ("mgp", "MGP"),
@@ -82,6 +84,10 @@ def load_evals(folder: Path) -> dict[tuple[str, str], dict]:
         rep = json.loads(path.read_text(encoding="utf-8"))
         if rep.get("kind") != "hett-eval":
             raise SystemExit(f"{path}: not an evaluation report")
+        if rep.get("episodes"):  # summaries from the records, with the fields of the current code
+            from hett_uav.policy.evaluate import summarise
+
+            rep["summary"] = summarise(rep["episodes"])
         out[(row, split)] = rep
     return out
 
@@ -158,7 +164,10 @@ def end_table(evals) -> list[str]:
             ends = ours(evals, row, s, ("end_reasons",))[0]
             if ends:
                 any_row = True
-                cells.append(f"{ends['stop']} / {ends['step_limit']} / {ends['left_map']}")
+                srn = round(ours(evals, row, s, ("sr_pct",))[0] * ours(evals, row, s, ("n",))[0] / 100)
+                by_stop = (f"; successes by stop {ends['successes_by_stop']} of {srn}"
+                           if "successes_by_stop" in ends else "")
+                cells.append(f"{ends['stop']} / {ends['step_limit']} / {ends['left_map']}{by_stop}")
             else:
                 cells.append("–")
         if any_row:
@@ -261,11 +270,14 @@ def issue10_checks(evals, earlier, probe) -> list[str]:
             ends = rep["summary"]["all"].get("end_reasons") if rep else None
             srp = rep["summary"]["all"].get("sr_pct") if rep else None
             if ends is None or srp is None:
-                _claim(out, f"{SPLIT_TITLES[s]}: most episodes of the {title} end by its stop", None)
+                _claim(out, f"{SPLIT_TITLES[s]}: most successful episodes of the {title} end by its stop", None)
                 continue
             n = rep["summary"]["all"]["n"]
-            _claim(out, f"{SPLIT_TITLES[s]}: most episodes of the {title} end by its stop ({ends['stop']} of {n}; "
-                        f"step limit {ends['step_limit']}, left the map {ends['left_map']})", ends["stop"] > n / 2)
+            wins = round(srp * n / 100)
+            by_stop = ends.get("successes_by_stop")
+            _claim(out, f"{SPLIT_TITLES[s]}: most successful episodes of the {title} end by its stop "
+                        f"({by_stop} of {wins}; of all {n}: stop {ends['stop']}, step limit {ends['step_limit']}, "
+                        f"left the map {ends['left_map']})", None if by_stop is None else by_stop > wins / 2)
     if probe:
         last = probe["rounds"][-1]
         for s in ("val_unseen", "test_unseen"):

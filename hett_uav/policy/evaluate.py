@@ -150,9 +150,12 @@ def summarise(episodes: Sequence[dict]) -> dict[str, dict[str, float]]:
 
 
 def _end_reasons(episodes: Sequence[dict]) -> dict[str, int]:
-    out = {"stop": 0, "step_limit": 0, "left_map": 0}
+    """Counts of each end kind, and `successes_by_stop`: successful episodes that ended by the agent's stop."""
+    out = {"stop": 0, "step_limit": 0, "left_map": 0, "successes_by_stop": 0}
     for e in episodes:
-        out[end_kind(e.get("end_reason", "stop"))] += 1
+        kind = end_kind(e.get("end_reason", "stop"))
+        out[kind] += 1
+        out["successes_by_stop"] += int(kind == "stop" and bool(e.get("success")))
     return out
 
 

@@ -121,7 +121,7 @@ def test_summary_standard_errors_and_end_reasons():
     assert row["sr_pct"] == pytest.approx(100 * p)
     assert row["sr_se_pct"] == pytest.approx(100 * math.sqrt(p * (1 - p) / n))
     assert row["osr_se_pct"] == 0.0 and row["ne_se_m"] == pytest.approx(np.std([5.0] * 4 + [95.0] * 5) / 3)
-    assert row["end_reasons"] == {"stop": 3, "step_limit": 5, "left_map": 1}
+    assert row["end_reasons"] == {"stop": 3, "step_limit": 5, "left_map": 1, "successes_by_stop": 3}
 
 
 def test_an_episode_that_leaves_the_map_ends_there(bench):

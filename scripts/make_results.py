@@ -156,7 +156,8 @@ def encoder_table(evals) -> list[str]:
 def end_table(evals) -> list[str]:
     """How the episodes ended: the agent's stop / the step limit / leaving the map, and the share of the
     successful episodes that ended by the agent's stop (needs per-episode records: `*_stop_of_success`)."""
-    lines = ["| agent | " + " | ".join(f"{SPLIT_TITLES[s]} stop / step limit / left map" for s in SPLITS) + " |",
+    lines = ["| agent | " + " | ".join(f"{SPLIT_TITLES[s]} stop / step limit (off the map at the end)" for s in SPLITS)
+             + " |",
              "|---|" + "---|" * len(SPLITS)]
     for row, title in MAIN_ROWS:
         cells, any_row = [], False
@@ -167,7 +168,8 @@ def end_table(evals) -> list[str]:
                 srn = round(ours(evals, row, s, ("sr_pct",))[0] * ours(evals, row, s, ("n",))[0] / 100)
                 by_stop = (f"; successes by stop {ends['successes_by_stop']} of {srn}"
                            if "successes_by_stop" in ends else "")
-                cells.append(f"{ends['stop']} / {ends['step_limit']} / {ends['left_map']}{by_stop}")
+                off = ends.get("off_map_at_end", ends.get("left_map", 0))
+                cells.append(f"{ends['stop']} / {ends['step_limit']} ({off}){by_stop}")
             else:
                 cells.append("–")
         if any_row:
@@ -277,7 +279,8 @@ def issue10_checks(evals, earlier, probe) -> list[str]:
             by_stop = ends.get("successes_by_stop")
             _claim(out, f"{SPLIT_TITLES[s]}: most successful episodes of the {title} end by its stop "
                         f"({by_stop} of {wins}; of all {n}: stop {ends['stop']}, step limit {ends['step_limit']}, "
-                        f"left the map {ends['left_map']})", None if by_stop is None else by_stop > wins / 2)
+                        f"off the map at the end {ends.get('off_map_at_end', '?')})",
+                   None if by_stop is None else by_stop > wins / 2)
     if probe:
         last = probe["rounds"][-1]
         for s in ("val_unseen", "test_unseen"):
@@ -379,9 +382,10 @@ def render(evals, source: str, earlier: dict | None = None, earlier_source: str 
         "",
         "## How the episodes ended",
         "",
-        "The agent's own stop (HETT: progress head above its threshold; rule: after its detection), the step "
-        "limit (20 moves for HETT and the rule agent), or leaving the map (the evaluator ends the episode, as "
-        "`CityNavEnv` truncates it).",
+        "The agent's own stop (HETT: progress head above its threshold; rule: after its detection) or the step "
+        "limit (20 moves for HETT and the rule agent); in brackets the episodes whose last pose is off the map "
+        "(the released evaluators, and `hett-uav eval`, do not end an episode there; `CityNavEnv` can), and "
+        "how many of the successful episodes ended by the agent's stop.",
         "",
         *end_table(evals),
         "",

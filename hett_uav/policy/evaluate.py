@@ -6,8 +6,10 @@
     write_report("eval.json", report)
 
 An agent is a `citynav.tasks.NavAgent` (`reset(tasks)`, `act(observations, poses) -> list[Step]`): it
-is driven over a batch of episodes in lock step, one call per macro-step for the whole batch, so the
-network of a learned agent runs once per step for all of them. The HETT rows are driven by
+is flown by `citynav.env.fly_batch` over a batch of episodes in lock step, one call per macro-step for
+the whole batch (so the network of a learned agent runs once per step for all of them), each episode a
+`citynav.env.Flight`, the same flight logic `CityNavEnv` steps. As in the released evaluators, an episode
+ends when the agent stops or has had its `max_calls`; leaving the map does not end it. The HETT rows are driven by
 `hett_uav.policy.policy.PolicyBatch`, the same object `Policy` (the onboard agent's) wraps, so the
 decisions are the ones the vehicle would take.
 
@@ -25,13 +27,13 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from hett_uav.citynav.geo import Pose, wrap_pi
+from hett_uav.citynav.env import fly_batch
+from hett_uav.citynav.geo import wrap_pi
 from hett_uav.citynav.layout import DIFFICULTIES
 from hett_uav.citynav.tasks import Benchmark, NavAgent, Step, Task
 from hett_uav.errors import HettError
 from hett_uav.io import write_json
 
-LOG_STEP_M = 5.0
 REPORT_KIND = "hett-eval"
 REPORT_VERSION = 1
 
@@ -84,23 +86,8 @@ def episode_metrics(trajectory: Sequence[Sequence[float]], target_xy: Sequence[f
             "spl": M.spl(ok, length, M.navigation_error(xy[0], target_xy)), "path_length_m": length}
 
 
-def straight_poses(pose: Sequence[float], target: Sequence[float], step_m: float = LOG_STEP_M) -> list[Pose]:
-    """The logged poses of a move from `pose` to `target` (x, y, z, yaw): one every 5 m of horizontal travel
-    (as `CityNavEnv` logs primitive steps), the last one the target itself; a turn in place logs one pose."""
-    x0, y0, z0, _ = (float(v) for v in pose)
-    x1, y1, z1, yaw1 = (float(v) for v in target)
-    d = math.hypot(x1 - x0, y1 - y0)
-    n = max(1, math.ceil(d / step_m - 1e-9))
-    out = []
-    for k in range(1, n):
-        f = k * step_m / d
-        out.append((x0 + f * (x1 - x0), y0 + f * (y1 - y0), z0 + f * (z1 - z0), yaw1))
-    out.append((x1, y1, z1, yaw1))
-    return out
-
-
-#: How an episode ended, by the `end_reason` its record carries: the agent's own stop, the step limit,
-#: or leaving the map (the evaluator ends the episode, as `CityNavEnv` truncates it).
+#: How an episode ended, by the `end_reason` its record carries: the agent's own stop or the step limit
+#: (or leaving the map, where the flight is truncated there: `fly_batch(end_off_map=True)`, `CityNavEnv`).
 END_KINDS = {"progress": "stop", "goal": "stop", "stop": "stop", "arrived": "stop", "at_target": "stop",
              "end_of_path": "stop", "max_steps": "step_limit", "max_calls": "step_limit", "left_map": "left_map"}
 
@@ -121,7 +108,7 @@ def standard_error_pct(values: Sequence[float]) -> float:
 
 def summarise(episodes: Sequence[dict]) -> dict[str, dict[str, float]]:
     """Rows "all" and one per difficulty present: n, NE (m), SR, OSR, SPL (%), the standard error of each
-    (`*_se_pct`, `ne_se_m`) and how the episodes ended (`end_reasons`: stop / step_limit / left_map)."""
+    (`*_se_pct`, `ne_se_m`) and how the episodes ended (`end_reasons`, see `_end_reasons`)."""
     groups: dict[str, list[dict]] = {"all": list(episodes)}
     for d in DIFFICULTIES:
         sel = [e for e in episodes if e.get("difficulty") == d]
@@ -150,11 +137,15 @@ def summarise(episodes: Sequence[dict]) -> dict[str, dict[str, float]]:
 
 
 def _end_reasons(episodes: Sequence[dict]) -> dict[str, int]:
-    """Counts of each end kind, and `successes_by_stop`: successful episodes that ended by the agent's stop."""
-    out = {"stop": 0, "step_limit": 0, "left_map": 0, "successes_by_stop": 0}
+    """Episodes ended by the agent's stop, by the step limit, by leaving the map (truncated flights only);
+    `off_map_at_end`: episodes whose last pose is off the map, whatever ended them (the released
+    evaluators, and so `evaluate`, do not end an episode there); `successes_by_stop`: successful
+    episodes that ended by the agent's stop."""
+    out = {"stop": 0, "step_limit": 0, "left_map": 0, "off_map_at_end": 0, "successes_by_stop": 0}
     for e in episodes:
         kind = end_kind(e.get("end_reason", "stop"))
         out[kind] += 1
+        out["off_map_at_end"] += int(bool(e.get("off_map_at_end")))
         out["successes_by_stop"] += int(kind == "stop" and bool(e.get("success")))
     return out
 
@@ -217,46 +208,16 @@ def run_episodes(agent: NavAgent, bench: Benchmark, tasks: Sequence[Task], batch
 
 
 def _run_batch(agent: NavAgent, bench: Benchmark, tasks: list[Task]) -> list[dict]:
-    agent.reset(tasks)
-    n = len(tasks)
-    poses: list[Pose] = [t.start for t in tasks]
-    trajs: list[list[Pose]] = [[p] for p in poses]
-    preds: list[list[dict]] = [[] for _ in tasks]
-    at: list[list[int]] = [[] for _ in tasks]  # trajectory index of the pose each decision was made at
-    done = [False] * n
-    reasons = [""] * n
-    bounds = {m: bench.map_bounds(m) for m in {t.map_name for t in tasks}}
-    for _ in range(agent.max_calls):
-        active = [i for i in range(n) if not done[i]]
-        if not active:
-            break
-        obs: list[Any] = [None] * n
-        if agent.needs_observation:  # an episode the evaluator ended is still shown to its agent
-            for i in active + [i for i in range(n) if reasons[i] == "left_map"]:
-                obs[i] = bench.renderer(tasks[i].map_name).render(*poses[i])
-        steps = agent.act(obs, poses)
-        for i in active:
-            st = steps[i]
-            preds[i].append(st.info)
-            at[i].append(len(trajs[i]) - 1)
-            if st.stop:
-                done[i] = True
-                reasons[i] = st.info.get("reason", "stop")
-                continue
-            trajs[i].extend(straight_poses(poses[i], st.pose))
-            poses[i] = trajs[i][-1]
-            x0, y0, x1, y1 = bounds[tasks[i].map_name]
-            if not (x0 <= poses[i][0] <= x1 and y0 <= poses[i][1] <= y1):
-                done[i] = True
-                reasons[i] = "left_map"
     out = []
-    for i, t in enumerate(tasks):
-        m = episode_metrics(trajs[i], t.target_xy)
+    for t, f in zip(tasks, fly_batch(agent, bench, tasks)):
+        m = episode_metrics(f.trajectory, t.target_xy)
+        x0, y0, x1, y1 = bench.map_bounds(t.map_name)
+        m["off_map_at_end"] = not (x0 <= f.pose[0] <= x1 and y0 <= f.pose[1] <= y1)
         out.append({
             "episode_id": t.episode_id, "map_name": t.map_name, "difficulty": t.difficulty,
             "instruction": t.instruction, "target_xy": list(t.target_xy),
-            "trajectory": [[round(v, 3) for v in p] for p in trajs[i]], "decision_at": at[i],
-            "predictions": preds[i], "end_reason": reasons[i] or "max_calls", **m,
+            "trajectory": [[round(v, 3) for v in p] for p in f.trajectory], "decision_at": f.decision_at,
+            "predictions": f.decisions, "end_reason": f.end_reason, **m,
         })
     return out
 

@@ -13,7 +13,7 @@ from hett_uav.cli import main
 from hett_uav.policy.checkpoint import save_checkpoint
 from hett_uav.citynav.tasks import TaskError, select
 from hett_uav.policy.evaluate import (HettAgent, better_validation, episode_metrics, evaluate, load_report,
-                                      straight_poses, summarise, truncate_at_threshold, tune_stop_threshold,
+                                      summarise, truncate_at_threshold, tune_stop_threshold,
                                       write_report)
 from hett_uav.policy.model import HettModel
 from hett_uav.policy.policy import Policy, PolicyBatch, PolicyConfig
@@ -63,16 +63,12 @@ def test_evaluation_decisions_equal_a_policy_replay(bench, net):
         policy.reset(task.instruction, task.landmarks, frame=task.frame)
         pose = task.start
         replay = []
-        x0, y0, x1, y1 = bench.map_bounds(task.map_name)
         for _ in range(10):
             d = policy.step(bench.renderer(task.map_name).render(*pose), pose)
             replay.append(d)
             if d.stop:
                 break
             pose = (d.target_xy_map[0], d.target_xy_map[1], d.target_z, d.target_yaw_rad)
-            if not (x0 <= pose[0] <= x1 and y0 <= pose[1] <= y1):
-                assert ep["end_reason"] == "left_map"  # the evaluator ends the episode off the map
-                break
         assert replay and [d.stage for d in replay] == [p["stage"] for p in ep["predictions"]]
         for d, p in zip(replay, ep["predictions"]):
             assert d.goal_xy_map == pytest.approx(p["goal_xy_map"], abs=2e-3)
@@ -121,16 +117,17 @@ def test_summary_standard_errors_and_end_reasons():
     assert row["sr_pct"] == pytest.approx(100 * p)
     assert row["sr_se_pct"] == pytest.approx(100 * math.sqrt(p * (1 - p) / n))
     assert row["osr_se_pct"] == 0.0 and row["ne_se_m"] == pytest.approx(np.std([5.0] * 4 + [95.0] * 5) / 3)
-    assert row["end_reasons"] == {"stop": 3, "step_limit": 5, "left_map": 1, "successes_by_stop": 3}
+    assert row["end_reasons"] == {"stop": 3, "step_limit": 5, "left_map": 1, "off_map_at_end": 0,
+                                  "successes_by_stop": 3}
 
 
-def test_an_episode_that_leaves_the_map_ends_there(bench):
-    """The evaluator ends an episode whose agent flies off the map (as CityNavEnv truncates it)."""
+def test_an_episode_that_leaves_the_map_is_counted_not_ended(bench):
+    """As the released evaluators, `evaluate` flies on off the map; the summary counts such episodes."""
     from hett_uav.citynav.tasks import Step
     from hett_uav.policy.evaluate import run_episodes
 
     class East:
-        name, max_calls, needs_observation = "east", 50, False
+        name, max_calls, needs_observation = "east", 6, False
 
         def reset(self, tasks):
             pass
@@ -141,8 +138,10 @@ def test_an_episode_that_leaves_the_map_ends_there(bench):
     res = run_episodes(East(), bench, bench.tasks("val_unseen")[:2], batch_size=2)
     x_max = bench.map_bounds(res[0]["map_name"])[2]
     for r in res:
-        assert r["end_reason"] == "left_map" and r["trajectory"][-1][0] > x_max
-        assert r["trajectory"][r["decision_at"][-1]][0] <= x_max and len(r["predictions"]) < 10
+        assert r["end_reason"] == "max_calls" and r["off_map_at_end"] and r["trajectory"][-1][0] > x_max
+        assert len(r["predictions"]) == 6
+    ends = summarise(res)["all"]["end_reasons"]
+    assert ends["step_limit"] == 2 and ends["off_map_at_end"] == 2 and ends["left_map"] == 0
 
 
 def test_summary_diagnostics_hand_made():
@@ -167,12 +166,6 @@ def test_model_selection_prefers_sr_then_lower_ne():
     assert not better_validation(0.0, 2500.0, 0.0, 200.0)
     assert not better_validation(5.0, 20.0, 5.0, 20.0)  # a tie keeps the earlier one
     assert better_validation(0.0, 3000.0, -1.0, math.inf)  # the first iteration always counts
-
-
-def test_straight_poses_log_every_5_m():
-    poses = straight_poses((0.0, 0.0, 60.0, 0.0), (12.0, 0.0, 60.0, 0.0))
-    assert [p[0] for p in poses] == pytest.approx([5.0, 10.0, 12.0])
-    assert straight_poses((0.0, 0.0, 60.0, 0.0), (0.0, 0.0, 60.0, 1.0)) == [(0.0, 0.0, 60.0, 1.0)]
 
 
 def test_select_is_seeded_and_ordered(bench):

@@ -32,11 +32,14 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 SPLITS = ("val_seen", "val_unseen", "test_unseen")
 SPLIT_TITLES = {"val_seen": "Val seen", "val_unseen": "Val unseen", "test_unseen": "Test unseen"}
 MAIN_ROWS = (("random", "Random"), ("human", "Human"), ("seq2seq", "Seq2Seq"), ("cma", "CMA"), ("mgp", "MGP"),
-             ("rule", "Rule (colour + height, no training)"), ("hett", "HETT* (shipped default)"), ("oracle", "Oracle"))
+             ("rule", "Rule (colour + height, no training)"), ("viewpath", "View path + the rule's flight (learned)"),
+             ("hett", "HETT* (shipped default)"), ("oracle", "Oracle"))
 #: which view encoder each row's agent uses
 ENCODERS = {"random": "none", "human": "none (demonstrations)", "oracle": "none (the target's position)",
             "seq2seq": "CNN of the baseline", "cma": "CNN of the baseline", "mgp": "MGP's map encoder",
             "rule": "colour + height-above-ground detector (no network)",
+            "viewpath": "view path (`policy/viewpath.py`: 112 px RGB + height above ground, token-level FiLM, "
+                        "heatmap), trained on CPU by `scripts/probe_fine_heading.py --encoder viewpath`",
             "hett": "random frozen Darknet-53 at 0.25 width (7 x 7), the CPU recipe"}
 
 # Paper: Table "Quantitative results" (NE, SR, OSR, SPL per split); HETT = original annotations, HETT* = refined.
@@ -193,7 +196,7 @@ def small_table(evals, rows, paper, first_cols: list[str], label_of) -> list[str
     return lines
 
 
-DIAG_ROWS = (("hett", "HETT (default)"), ("rule", "rule agent"), ("abl_g0", "no history"), ("abl_g3", "3 x 3 grid"), ("abl_g7", "7 x 7 grid"),
+DIAG_ROWS = (("hett", "HETT (default)"), ("rule", "rule agent"), ("viewpath", "view path agent"), ("abl_g0", "no history"), ("abl_g3", "3 x 3 grid"), ("abl_g7", "7 x 7 grid"),
              ("abl_s1", "one stage"), ("abl_s1_g0", "one stage, no history"), ("abl_original", "original annotations"),
              ("mgp", "MGP"))
 

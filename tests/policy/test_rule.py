@@ -116,3 +116,12 @@ def test_rule_policy_has_the_onboard_policy_interface():
     pose = (137.0, 102.0, GROUND_M + 50.0, 0.0)
     d = p.step(Renderer(_city()).render(*pose), pose)
     assert d.stage in ("fine", "stop") and math.hypot(d.goal_xy_map[0] - 135.0, d.goal_xy_map[1] - 100.0) < 1.5
+
+
+def test_fly_loads_the_rule_policy_without_a_checkpoint():
+    from types import SimpleNamespace
+
+    from hett_uav.onboard.cli_fly import load_policy
+
+    policy, name, label = load_policy(SimpleNamespace(policy="rule", threads=1, checkpoint=None))
+    assert isinstance(policy, RulePolicy) and name == "rule" and "training-free" in label

@@ -1,28 +1,34 @@
-"""A training-free rule agent: fly to the named landmark, find the described colour in the view, fly there.
+"""A training-free rule agent: fly to the named landmark, find the described colour in the view, fly
+there.
 
     policy = RulePolicy()
     policy.reset(instruction, landmarks, frame=NavFrame(x_min, y_max, ground_level_m))
     d = policy.step(observation, (x, y, z, yaw_rad))      # a `Decision`, as HETT's `Policy` returns
 
 It is the bar a learned view path must beat (issue 10). What it uses is what the onboard agent has:
-the instruction, the landmark polygons the landmark database matched, the map frame's ground level, the
-pose and the camera frame (RGB + depth). Nothing is trained.
+the instruction, the landmark polygons the landmark database matched, the map frame's ground level,
+the pose and the camera frame (RGB + depth). Nothing is trained.
 
-* Parse: the target's kind and colour from the instruction (`parse_target`): "<colour> <car|van|SUV|...>"
-  for a car, "<colour> [<type>] roof" / "roof is <colour>" for a building; other targets have no cue.
-* Coarse: fly (<= 50 m a step, facing the direction of travel) to the look point: the first landmark's
-  centroid, moved past the landmark's edge by `compass_offset_m` when the text gives a compass relation
-  ("north-east of X"). This stands in for HETT's coarse stage (its first goal guess).
-* Detect (`detect`): pixels within `car_rgb_tol` (28) RGB units of the described car colour whose height
-  above ground is 0.8-2.8 m, or (roofs, shaded by their pitch) of the same chromaticity and 0.6-1.35 x its
-  brightness higher than 3 m; height above ground = (z - ground level) - depth. Box-filtered into blobs.
-* Fine: fly to the blob maximising score x a Gaussian prior (sigma `prior_sigma_m` = 25 m) around the
-  view centre (in steps of <= 50 m, looking again after each); look once more from above it and re-centre on the blob nearest the centre (if within
+* Parse: the target's kind and colour from the instruction (`parse_target`): "<colour>
+  <car|van|SUV|...>" for a car, "<colour> [<type>] roof" / "roof is <colour>" for a building; other
+  targets have no cue.
+* Coarse: fly (<= 50 m a step, facing the direction of travel) to the look point: the first
+  landmark's centroid, moved past the landmark's edge by `compass_offset_m` when the text gives a
+  compass relation ("north-east of X"). This stands in for HETT's coarse stage (its first goal
+  guess).
+* Detect (`detect`): pixels within `car_rgb_tol` (28) RGB units of the described car colour whose
+  height above ground is 0.8-2.8 m, or (roofs, shaded by their pitch) of the same chromaticity and
+  0.6-1.35 x its brightness higher than 3 m; height above ground = (z - ground level) - depth.
+  Box-filtered into blobs.
+* Fine: fly to the blob maximising score x a Gaussian prior (sigma `prior_sigma_m` = 25 m) around
+  the view centre (in steps of <= 50 m, looking again after each); look once more from above it and
+  re-centre on the blob nearest the centre (if within
   `recentre_max_m`); stop. No blob (or no cue): stop at the look point.
 
-`RuleAgent(detector=ViewPathDetector(net))` (`hett-uav eval --agent viewpath --checkpoint VP`) runs the
-same rule with a trained view path's heatmap as the detector. The colour prototypes are the built-in city's palettes (`citynav.synth.plan`): on real CityNav imagery
-they would have to be calibrated. Episodes end by the rule's stop (reason "stop") or `max_steps`.
+`RuleAgent(detector=ViewPathDetector(net))` (`hett-uav eval --agent viewpath --checkpoint VP`) runs
+the same rule with a trained view path's heatmap as the detector. The colour prototypes are the
+built-in city's palettes (`citynav.synth.plan`): on real CityNav imagery they would have to be
+calibrated. Episodes end by the rule's stop (reason "stop") or `max_steps`.
 """
 
 from __future__ import annotations
@@ -42,8 +48,16 @@ from hett_uav.citynav.navmap import NavFrame, Polygon
 
 NAME = "rule (colour + height detector, training-free)"
 VEHICLE_NOUNS = ("car", "hatchback", "suv", "van", "vehicle")
-COMPASS_DEG = {"east": 0, "north-east": 45, "north": 90, "north-west": 135, "west": 180,
-               "south-west": 225, "south": 270, "south-east": 315}
+COMPASS_DEG = {
+    "east": 0,
+    "north-east": 45,
+    "north": 90,
+    "north-west": 135,
+    "west": 180,
+    "south-west": 225,
+    "south": 270,
+    "south-east": 315,
+}
 
 
 def car_palette() -> dict[str, tuple[int, int, int]]:
@@ -60,7 +74,8 @@ def roof_palette() -> dict[str, tuple[int, int, int]]:
 
 @dataclass(frozen=True)
 class TargetCue:
-    """What the instruction says the target looks like: kind ("Car" / "Building") and colour, or none."""
+    """What the instruction says the target looks like: kind ("Car" / "Building") and colour, or
+    none."""
 
     kind: str | None
     colour: str | None
@@ -72,8 +87,11 @@ def _colour_alternation(names: Sequence[str]) -> str:
 
 
 def parse_target(instruction: str) -> TargetCue:
-    """The described target's kind and colour (longest colour names first: "dark blue" before "blue")."""
-    text = " ".join(instruction.lower().replace(",", " , ").replace(".", " . ").replace(";", " ; ").split())
+    """The described target's kind and colour (longest colour names first: "dark blue" before
+    "blue")."""
+    text = " ".join(
+        instruction.lower().replace(",", " , ").replace(".", " . ").replace(";", " ; ").split()
+    )
     roofs = roof_palette()
     rc = _colour_alternation(roofs)
     m = re.search(rf"\b({rc}) (?:[a-z-]+ )?roof\b", text) or re.search(rf"\broof is ({rc})\b", text)
@@ -82,21 +100,28 @@ def parse_target(instruction: str) -> TargetCue:
     cars = car_palette()
     cc = _colour_alternation(cars)
     nouns = "|".join(VEHICLE_NOUNS)
-    m = (re.search(rf"\btarget is [^.;]*?\b({cc}) (?:{nouns})\b", text)
-         or re.search(rf"\b({cc}) (?:{nouns})\b", text))
+    m = re.search(rf"\btarget is [^.;]*?\b({cc}) (?:{nouns})\b", text) or re.search(
+        rf"\b({cc}) (?:{nouns})\b", text
+    )
     if m:
         return TargetCue("Car", m.group(1), cars[m.group(1)])
     return TargetCue(None, None)
 
 
 def height_above_ground(depth_m: np.ndarray, alt_agl_m: float, size: int) -> np.ndarray:
-    """(size, size) metres above the ground level: alt_agl - depth, 0 where the depth is unknown (0)."""
+    """(size, size) metres above the ground level: alt_agl - depth, 0 where the depth is unknown
+    (0)."""
     d = cv2.resize(np.asarray(depth_m, np.float32), (size, size), interpolation=cv2.INTER_NEAREST)
     return np.where(d > 0, np.float32(alt_agl_m) - d, np.float32(0.0))
 
 
-def detect(rgb: np.ndarray, depth_m: np.ndarray, alt_agl_m: float, cue: TargetCue,
-           car_rgb_tol: float = 28.0) -> np.ndarray | None:
+def detect(
+    rgb: np.ndarray,
+    depth_m: np.ndarray,
+    alt_agl_m: float,
+    cue: TargetCue,
+    car_rgb_tol: float = 28.0,
+) -> np.ndarray | None:
     """Blob score in [0, 1] per RGB pixel for the cue, None when the cue has no colour."""
     if cue.kind is None or cue.rgb is None:
         return None
@@ -107,7 +132,9 @@ def detect(rgb: np.ndarray, depth_m: np.ndarray, alt_agl_m: float, cue: TargetCu
         m = (np.linalg.norm(x - proto, axis=-1) < car_rgb_tol) & (hgt > 0.8) & (hgt < 2.8)
         k = 7
     else:
-        chrom = np.linalg.norm(x / (x.sum(-1, keepdims=True) + 1.0) - proto / (proto.sum() + 1.0), axis=-1)
+        chrom = np.linalg.norm(
+            x / (x.sum(-1, keepdims=True) + 1.0) - proto / (proto.sum() + 1.0), axis=-1
+        )
         bright = x.mean(-1) / max(float(proto.mean()), 1.0)
         m = (chrom < 0.03) & (bright > 0.6) & (bright < 1.35) & (hgt > 3.0)
         k = 15
@@ -115,18 +142,22 @@ def detect(rgb: np.ndarray, depth_m: np.ndarray, alt_agl_m: float, cue: TargetCu
 
 
 def pixel_offsets_m(size: int, half_m: float) -> tuple[np.ndarray, np.ndarray]:
-    """(forward_m, left_m) of every pixel centre of a nadir view of half-side half_m (image top = forward)."""
+    """(forward_m, left_m) of every pixel centre of a nadir view of half-side half_m (image top =
+    forward)."""
     s = 2.0 * half_m / size
     c = half_m - (np.arange(size, dtype=np.float32) + 0.5) * s
     return np.repeat(c[:, None], size, 1), np.repeat(c[None, :], size, 0)
 
 
-def pick_blob(score: np.ndarray | None, half_m: float, prior_sigma_m: float) -> tuple[float, float] | None:
-    """(forward_m, left_m) of the best blob under a Gaussian prior around the view centre, or None."""
+def pick_blob(
+    score: np.ndarray | None, half_m: float, prior_sigma_m: float
+) -> tuple[float, float] | None:
+    """(forward_m, left_m) of the best blob under a Gaussian prior around the view centre, or
+    None."""
     if score is None or float(score.max()) <= 0.0:
         return None
     fwd, left = pixel_offsets_m(score.shape[0], half_m)
-    w = score * np.exp(-0.5 * (fwd ** 2 + left ** 2) / prior_sigma_m ** 2)
+    w = score * np.exp(-0.5 * (fwd**2 + left**2) / prior_sigma_m**2)
     i = np.unravel_index(int(np.argmax(w)), w.shape)
     if w[i] <= 0.0:
         return None
@@ -145,13 +176,18 @@ def polygon_centroid(poly: Polygon) -> tuple[float, float]:
     return float(((x + xs) * cross).sum() / (6 * a)), float(((y + ys) * cross).sum() / (6 * a))
 
 
-def look_point(instruction: str, landmarks: Sequence[Polygon], offset_m: float) -> tuple[float, float] | None:
-    """Where to look first: the first landmark's centroid, moved past its edge along a compass relation."""
+def look_point(
+    instruction: str, landmarks: Sequence[Polygon], offset_m: float
+) -> tuple[float, float] | None:
+    """Where to look first: the first landmark's centroid, moved past its edge along a compass
+    relation."""
     if not landmarks:
         return None
     cx, cy = polygon_centroid(landmarks[0])
     text = instruction.lower()
-    m = re.search(r"\b(north-east|north-west|south-east|south-west|north|south|east|west) of\b", text)
+    m = re.search(
+        r"\b(north-east|north-west|south-east|south-west|north|south|east|west) of\b", text
+    )
     if m is None or offset_m <= 0:
         return cx, cy
     a = math.radians(COMPASS_DEG[m.group(1)])
@@ -163,7 +199,9 @@ def look_point(instruction: str, landmarks: Sequence[Polygon], offset_m: float) 
 @dataclass
 class RuleConfig:
     coarse_max_step_m: float = 50.0
-    arrive_m: float = 5.0  # as HETT's coarse_arrive_m: the vehicle reaches a setpoint within its accept radius
+    arrive_m: float = (
+        5.0  # as HETT's coarse_arrive_m: the vehicle reaches a setpoint within its accept radius
+    )
     compass_offset_m: float = 25.0  # tuned on train_seen (15 / 25 / 35 m: SR 51 / 54 / 53 %)
     prior_sigma_m: float = 25.0
     recentre_sigma_m: float = 8.0
@@ -188,8 +226,9 @@ class ColourDetector:
 
 
 class ViewPathDetector:
-    """A trained view path (`policy.viewpath`) in the detector's place: its heatmap (softmax over the
-    view's cells) is the blob score, so the same look / fly / re-centre rule tests what it learned."""
+    """A trained view path (`policy.viewpath`) in the detector's place: its heatmap (softmax over
+    the view's cells) is the blob score, so the same look / fly / re-centre rule tests what it
+    learned."""
 
     def __init__(self, net):
         self.net = net.eval()
@@ -203,7 +242,9 @@ class ViewPathDetector:
         g = self.net.config.grid
 
         def score(observation, alt_agl_m: float) -> np.ndarray:
-            v = view_input(observation.rgb, observation.depth_m, alt_agl_m, self.net.config.image_px)
+            v = view_input(
+                observation.rgb, observation.depth_m, alt_agl_m, self.net.config.image_px
+            )
             with torch.no_grad():
                 logits = self.net(torch.from_numpy(v).permute(2, 0, 1)[None], tokens)
             return logits.softmax(-1).view(g, g).numpy()
@@ -247,7 +288,9 @@ class RulePolicy:
             if dist > cfg.arrive_m:
                 step = min(cfg.coarse_max_step_m, dist)
                 b = math.atan2(gy - y, gx - x)
-                return self._move("coarse", x + step * math.cos(b), y + step * math.sin(b), z, wrap_pi(b))
+                return self._move(
+                    "coarse", x + step * math.cos(b), y + step * math.sin(b), z, wrap_pi(b)
+                )
             self._phase = "look"
         half_m = max(z - self._frame.ground_level_m, 1.0)
         score = self._score(observation, half_m)
@@ -263,7 +306,11 @@ class RulePolicy:
             return self._move_to_blob(pose, blob)
         blob = pick_blob(score, half_m, cfg.recentre_sigma_m)
         self._phase = "done"
-        if blob is None or math.hypot(*blob) > cfg.recentre_max_m or math.hypot(*blob) < cfg.arrive_m:
+        if (
+            blob is None
+            or math.hypot(*blob) > cfg.recentre_max_m
+            or math.hypot(*blob) < cfg.arrive_m
+        ):
             return self._stop(pose, "stop")
         return self._move_to_blob(pose, blob)
 
@@ -275,7 +322,9 @@ class RulePolicy:
         self._goal = (bx, by)
         return self._move("fine", bx, by, z, yaw, turn_rad=math.atan2(l, f))
 
-    def _move(self, stage: str, tx: float, ty: float, z: float, yaw: float, turn_rad: float = 0.0) -> Decision:
+    def _move(
+        self, stage: str, tx: float, ty: float, z: float, yaw: float, turn_rad: float = 0.0
+    ) -> Decision:
         d = self._decision(stage, (tx, ty), z, yaw, turn_rad, False, "")
         self._moves += 1
         return d
@@ -287,9 +336,19 @@ class RulePolicy:
 
     def _decision(self, stage, target_xy, z, yaw, turn_rad, stop, reason) -> Decision:
         goal = self._goal if self._goal is not None else target_xy
-        d = Decision(stage=stage, goal_xy_map=goal, goal_unit=self._frame.xy_to_unit(*goal),
-                     target_xy_map=target_xy, target_z=z, target_yaw_rad=yaw, turn_rad=turn_rad,
-                     progress=1.0 if stop else 0.0, stop=stop, reason=reason, step_index=self._calls)
+        d = Decision(
+            stage=stage,
+            goal_xy_map=goal,
+            goal_unit=self._frame.xy_to_unit(*goal),
+            target_xy_map=target_xy,
+            target_z=z,
+            target_yaw_rad=yaw,
+            turn_rad=turn_rad,
+            progress=1.0 if stop else 0.0,
+            stop=stop,
+            reason=reason,
+            step_index=self._calls,
+        )
         self._calls += 1
         return d
 
@@ -324,13 +383,18 @@ class RuleAgent:
                 out.append(self._done[i])
                 continue
             d = p.step(obs, pose)
-            info = {"stage": d.stage, "goal_xy_map": [round(v, 3) for v in d.goal_xy_map],
-                    "cue": f"{p.cue.colour} {p.cue.kind}" if p.cue.kind else "none"}
+            info = {
+                "stage": d.stage,
+                "goal_xy_map": [round(v, 3) for v in d.goal_xy_map],
+                "cue": f"{p.cue.colour} {p.cue.kind}" if p.cue.kind else "none",
+            }
             if d.stage == "fine":
                 info["turn_rad"] = round(d.turn_rad, 5)
             if d.stop:
                 info["reason"] = d.reason
-            st = Step((d.target_xy_map[0], d.target_xy_map[1], d.target_z, d.target_yaw_rad), d.stop, info)
+            st = Step(
+                (d.target_xy_map[0], d.target_xy_map[1], d.target_z, d.target_yaw_rad), d.stop, info
+            )
             if d.stop:
                 self._done[i] = st
             out.append(st)

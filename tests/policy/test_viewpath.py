@@ -1,4 +1,5 @@
-"""The view path: heatmap geometry, rotation augmentation, token masking, save / load, the probe's agent."""
+"""The view path: heatmap geometry, rotation augmentation, token masking, save / load, the probe's
+agent."""
 
 from __future__ import annotations
 
@@ -9,8 +10,18 @@ import pytest
 import torch
 
 from hett_uav.policy.text import Vocabulary
-from hett_uav.policy.viewpath import (ViewPath, ViewPathConfig, ViewPathError, cell_offsets, heading_of,
-                                      load_viewpath, rotate90, save_viewpath, target_cell, view_input)
+from hett_uav.policy.viewpath import (
+    ViewPath,
+    ViewPathConfig,
+    ViewPathError,
+    cell_offsets,
+    heading_of,
+    load_viewpath,
+    rotate90,
+    save_viewpath,
+    target_cell,
+    view_input,
+)
 
 TEXTS = ["the red car east of the hall", "a blue van parked beside a white one"]
 
@@ -29,19 +40,21 @@ def test_cells_and_headings_agree():
     assert math.degrees(float(heading_of(logits, g)[0])) == pytest.approx(45.0, abs=2.0)
     assert target_cell(60.0, 0.0, 50.0, g) == -1  # out of view
     fwd, left = cell_offsets(g)
-    assert float(fwd[0]) > 0.98 and float(left[0]) > 0.98  # cell 0 is the image's top-left: ahead, left
+    assert (
+        float(fwd[0]) > 0.98 and float(left[0]) > 0.98
+    )  # cell 0 is the image's top-left: ahead, left
 
 
 def test_rotation_moves_the_label_with_the_image():
     g = 56
     view = torch.zeros(1, 1, 2 * g, 2 * g)
     r, c = 10, 40
-    view[0, 0, 2 * r: 2 * r + 2, 2 * c: 2 * c + 2] = 1.0
+    view[0, 0, 2 * r : 2 * r + 2, 2 * c : 2 * c + 2] = 1.0
     cells = torch.tensor([r * g + c])
     for k in range(4):
         v, cl = rotate90(view, cells, k, g)
         rr, cc = divmod(int(cl[0]), g)
-        assert float(v[0, 0, 2 * rr: 2 * rr + 2, 2 * cc: 2 * cc + 2].mean()) == 1.0
+        assert float(v[0, 0, 2 * rr : 2 * rr + 2, 2 * cc : 2 * cc + 2].mean()) == 1.0
     assert int(rotate90(view, torch.tensor([-1]), 1, g)[1][0]) == -1
 
 

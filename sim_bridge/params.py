@@ -29,10 +29,11 @@ class ParamDef:
     is_int: bool
     description: str
     choices: tuple[int, ...] | None = None
+    read_only: bool = False  # fixed at boot (ParamStore's `fixed`); PARAM_SET is refused
 
 
-def _f(name, default, lo, hi, desc):
-    return ParamDef(name, float(default), float(lo), float(hi), False, desc)
+def _f(name, default, lo, hi, desc, read_only=False):
+    return ParamDef(name, float(default), float(lo), float(hi), False, desc, None, read_only)
 
 
 def _i(name, default, lo, hi, desc, choices=None):
@@ -55,7 +56,7 @@ PARAM_DEFS: tuple[ParamDef, ...] = (
     _f("SIM_OF_LOSS_WALL", 0.3, 0.0, 10.0, "offboard loss also needs this long without a setpoint in wall time "
        "(s): at a speedup K a client cannot be K times as punctual"),
     _i("COM_OBL_RC_ACT", 5, 3, 5, "offboard loss action: 3 Return, 4 Land, 5 Hold", (3, 4, 5)),
-    _f("COM_DL_LOSS_T", 10.0, 1.0, 300.0, "datalink (GCS heartbeat) loss timeout (s, sim time)"),
+    _i("COM_DL_LOSS_T", 10, 1, 300, "datalink (GCS heartbeat) loss timeout (s, sim time)"),
     _i("NAV_DLL_ACT", 0, 0, 3, "datalink loss action: 0 off, 1 Hold, 2 Return, 3 Land", (0, 1, 2, 3)),
     _f("COM_DISARM_LAND", 2.0, -1.0, 20.0, "auto-disarm this long after landing (s; <0 off)"),
     _f("COM_DISARM_PRFLT", 10.0, -1.0, 60.0, "auto-disarm if armed on the ground without takeoff (s; <0 off)"),
@@ -68,14 +69,16 @@ PARAM_DEFS: tuple[ParamDef, ...] = (
     _f("BAT_CRIT_THR", 0.07, 0.04, 0.5, "battery critical: COM_LOW_BAT_ACT runs (fraction)"),
     _f("BAT_EMERGEN_THR", 0.05, 0.02, 0.5, "battery emergency: land now (fraction)"),
     _i("COM_LOW_BAT_ACT", 3, 0, 3, "critical battery action: 0 warn, 2 Land, 3 Return", (0, 2, 3)),
-    _f("RTL_RETURN_ALT", 60.0, 0.0, 500.0, "return altitude above home (m)"),
-    _f("RTL_DESCEND_ALT", 30.0, 2.0, 500.0, "fast descent ends this high above home, then land speed (m)"),
+    _f("RTL_RETURN_ALT", 30.0, 0.0, 500.0, "return altitude above home (m)"),
+    _f("RTL_DESCEND_ALT", 10.0, 2.0, 500.0, "fast descent ends this high above home, then land speed (m)"),
     _f("SIM_BAT_FLIGHT_S", 1800.0, 10.0, 36000.0, "flight time from full to empty while armed (s)"),
     _f("SIM_BAT_START", 1.0, 0.0, 1.0, "battery fraction at boot"),
     _f("SIM_WIND_SPD", 0.0, 0.0, 15.0, "mean wind speed (m/s), seeded gusts"),
     _f("SIM_WIND_DIR", 0.0, -180.0, 180.0, "wind direction it blows towards, compass (deg)"),
     _f("SIM_GPS_NOISE", 0.0, 0.0, 10.0, "position estimate noise, 1-sigma (m), seeded"),
     _i("MAV_SYS_ID", 1, 1, 250, "MAVLink system id (applies at the next boot)"),
+    _f("SIM_SPEEDUP", 1.0, 0.0, 1.0e6, "sim seconds per wall second the vehicle runs at (0 = unpaced, as fast "
+       "as the CPU allows); read-only, set by `--speedup` at boot (ArduPilot SITL's name)", read_only=True),
 )
 
 _BY_NAME = {p.name: p for p in PARAM_DEFS}
@@ -109,10 +112,15 @@ def decode_value(pdef: ParamDef, wire_value: float, wire_type: int) -> float:
 
 
 class ParamStore:
-    """Named values with ranges; `set` validates and notifies listeners."""
+    """Named values with ranges; `set` validates. `fixed` gives read-only parameters their boot value."""
 
-    def __init__(self, overrides: dict[str, float] | None = None):
+    def __init__(self, overrides: dict[str, float] | None = None, fixed: dict[str, float] | None = None):
         self._values = {p.name: p.default for p in PARAM_DEFS}
+        for name, value in (fixed or {}).items():
+            pdef = self.definition(name)
+            if not pdef.read_only or not pdef.min_value <= float(value) <= pdef.max_value:
+                raise ParamError(f"parameter {name}: cannot be fixed at {value}")
+            self._values[name] = float(value)
         for name, value in (overrides or {}).items():
             self.set(name, value)
 
@@ -150,6 +158,8 @@ class ParamStore:
     def set(self, name: str, value: float) -> float:
         """Set a parameter (validated); returns the value stored."""
         pdef = self.definition(name)
+        if pdef.read_only:
+            raise ParamError(f"parameter {name} is read-only (set at boot)")
         value = float(value)
         if math.isnan(value):
             raise ParamError(f"parameter {name}: NaN is not a value")

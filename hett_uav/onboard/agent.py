@@ -7,24 +7,39 @@ vehicle has reached the step, and only a fresh frame is decided on. Before every
 asks `_guard`: stale telemetry -> hold the last fresh position; the vehicle out of Offboard (or disarmed)
 when the agent did not ask for it -> the operator (or a failsafe) has taken over: stop sending at once.
 
-Time: waits are in sim seconds, measured as wall seconds * vehicle.speedup (see link.py).
+Time: waits are in sim seconds: wall seconds * vehicle.speedup for a paced vehicle, the vehicle's own
+clock for an unpaced one (see link.py). Waits wake on the telemetry they wait for (`wait_update`).
+
+Lockstep (a `LockstepClient`, hett_uav.onboard.lockstep): the agent owns the vehicle's clock. Sim time
+runs only inside waits, `lockstep_period_s` at a time: the agent sends the current setpoint, lets the
+vehicle run one period and stop, and reads everything it sent up to there (`sync_through`) before it
+checks the wait's condition again. Frames are taken, decisions made and commands sent while the vehicle
+stands still, so the flight is the same at any speedup and any load (docs/onboard.md). The setpoint
+thread does not run then: setpoints go out once per period of sim time, from the waits.
 """
 
 from __future__ import annotations
 
+import contextlib
 import math
+import threading
 import time
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
 from hett_uav.citynav.geo import MapGeo, heading_to_yaw, wrap_pi
 from hett_uav.errors import HettError
-from hett_uav.onboard.link import PX4_HOLD, PX4_OFFBOARD, PX4_TAKEOFF, LinkError, Setpoint, Telemetry, Vehicle, mode_name
+from hett_uav.onboard.link import (PX4_HOLD, PX4_OFFBOARD, PX4_TAKEOFF, LinkError, Setpoint, Telemetry, Vehicle,
+                                   mode_name)
+from hett_uav.onboard.lockstep import LockstepError
 from hett_uav.onboard.logs import FlightLogs
 from hett_uav.onboard.safety import FIXED_AGL_M, SafetyLimits, check_simulator
 from hett_uav.onboard.setpoints import SetpointStreamer
+from hett_uav.onboard.supervise import Abort, Supervisor
 
 SEV_NOTICE, SEV_WARNING, SEV_INFO = 5, 4, 6
+#: wall seconds an abort waits for the Hold command's ACK (the whole abort must end within 2 s)
+HOLD_BUDGET_WALL_S = 1.0
 
 
 class FlightError(HettError):
@@ -51,22 +66,30 @@ class AgentConfig:
     frame_timeout_wall_s: float = 5.0
     max_frame_age_s: float = 1.0
     max_frame_attempts: int = 10
+    prearm_frame_attempts: int = 3
+    require_landmarks: bool = False  # pre-arm: the instruction must be grounded on a landmark (fly: on)
     stale_give_up_s: float = 30.0
     on_link_loss: str = "hold"  # after stale_give_up_s of stale telemetry: "hold" or "land"
     max_decisions: int = 60
     track_period_s: float = 0.5
     policy_name: str = "HETT"
+    #: lockstep: sim seconds the vehicle runs per request; a setpoint goes out with each (>= 2 Hz for PX4)
+    lockstep_period_s: float = 0.1
+    #: the vehicle must announce its speedup (SIM_SPEEDUP): true for the simulator fly starts itself
+    require_announced_speedup: bool = False
 
     def __post_init__(self):
         if self.on_arrival not in ("hold", "land"):
             raise HettError(f"on_arrival must be 'hold' or 'land', got {self.on_arrival!r}")
+        if not 0.02 <= self.lockstep_period_s <= 0.4:
+            raise HettError(f"lockstep_period_s must be in [0.02, 0.4] s, got {self.lockstep_period_s!r}")
         if self.on_link_loss not in ("hold", "land"):
             raise HettError(f"on_link_loss must be 'hold' or 'land', got {self.on_link_loss!r}")
 
 
 @dataclass
 class FlightResult:
-    """What happened: `outcome` is arrived | operator_takeover | telemetry_lost | camera_lost | step_limit."""
+    """What happened: `outcome` is one of hett_uav/onboard/outcomes.py (arrived, step_limit, ...)."""
 
     outcome: str
     detail: str = ""
@@ -91,8 +114,14 @@ class Agent:
 
     def __init__(self, vehicle: Vehicle, camera: Any, policy: Any, geo: MapGeo, limits: SafetyLimits,
                  ground_level_m: float, logs: FlightLogs | None = None, config: AgentConfig | None = None,
-                 print_fn: Callable[[str], None] = print):
+                 print_fn: Callable[[str], None] = print, lockstep: Any = None,
+                 supervisor: Supervisor | None = None):
         self.vehicle, self.camera, self.policy, self.geo = vehicle, camera, policy, geo
+        self.supervisor = supervisor
+        #: a LockstepClient: the agent then advances the vehicle's clock itself (None: it runs free)
+        self.lockstep = lockstep
+        self._vehicle_clock = bool(getattr(vehicle, "vehicle_clock", False)) or lockstep is not None
+        self._streaming = False
         self.limits, self.ground_level_m, self.logs = limits, ground_level_m, logs
         self.cfg = config or AgentConfig()
         self.print = print_fn
@@ -120,8 +149,54 @@ class Agent:
         return goal if all(map(math.isfinite, goal)) else None
 
     # --- helpers --------------------------------------------------------------------------------
+    def _sim_now(self) -> float:
+        """Sim seconds on the clock the waits measure by (any origin)."""
+        if self._vehicle_clock:
+            return self.vehicle.telemetry().vehicle_time_s
+        return time.monotonic() * self.vehicle.speedup
+
+    def _stale_now(self) -> float:
+        """The clock stale telemetry is timed by: sim seconds when paced, else wall (a silent unpaced
+        vehicle's own clock stops)."""
+        return time.monotonic() * (1.0 if self._vehicle_clock else self.vehicle.speedup)
+
+    def _advance(self) -> None:
+        """Lockstep: send the current setpoint, let the vehicle run one setpoint period, read it all."""
+        if self._streaming and self.streamer is not None:
+            self.streamer.send_once()
+        ls = self.lockstep
+        try:
+            held = ls.run_until(ls.now_s + self.cfg.lockstep_period_s)
+            self.vehicle.sync_through(held)
+        except (LockstepError, LinkError) as exc:
+            raise _Lost("telemetry_lost", f"lockstep: {exc}") from None
+
+    def _engage_lockstep(self) -> None:
+        """Take the vehicle's clock and stop on an even second, so every flight starts at the same phase
+        of the vehicle's telemetry schedule (rates divide 2 s); a vehicle held at boot starts from t=0."""
+        if hasattr(self.vehicle, "wall_stale_s"):
+            self.vehicle.wall_stale_s = None
+        try:
+            t0 = self.lockstep.run_until(0.0)
+            self.vehicle.sync_through(self.lockstep.run_until(2.0 * math.floor(t0 / 2.0) + 2.0))
+        except (LockstepError, LinkError) as exc:
+            raise FlightError(f"cannot take the vehicle's clock (lockstep): {exc}") from None
+        self._event(f"lockstep: the vehicle's clock runs only while the agent waits (from "
+                    f"t={self.lockstep.now_s:.2f} s)", statustext=False)
+
     def _sim_sleep(self, sim_s: float) -> None:
-        time.sleep(max(0.0, sim_s / self.vehicle.speedup))
+        if self.lockstep is not None:
+            end = self.lockstep.now_s + sim_s - 1e-6
+            while self.lockstep.now_s < end:
+                self._advance()
+        elif self._vehicle_clock:
+            end = self._sim_now() + sim_s
+            seen = self.vehicle.updates()
+            deadline = time.monotonic() + max(5.0, sim_s)
+            while self._sim_now() < end and time.monotonic() < deadline:
+                seen = self.vehicle.wait_update(seen, 0.1)
+        else:
+            time.sleep(max(0.0, sim_s / self.vehicle.speedup))
 
     def _event(self, text: str, severity: int = SEV_INFO, statustext: bool = True, **fields) -> None:
         self.print(f"[agent] {text}")
@@ -169,21 +244,22 @@ class Agent:
         return "send"
 
     # --- phases ---------------------------------------------------------------------------------
-    def _wait(self, cond: Callable[[Telemetry], bool], timeout_s: float, what: str, poll_wall_s: float = 0.01,
+    def _wait(self, cond: Callable[[Telemetry], bool], timeout_s: float, what: str, poll_wall_s: float = 0.1,
               watch_takeover: bool = False) -> Telemetry | None:
-        """Poll telemetry until `cond`; holds (stale) do not count towards the timeout beyond stale_give_up_s.
+        """Wait until telemetry satisfies `cond`, waking on each new sample (lockstep: running the clock one
+        setpoint period at a time); holds (stale) do not count towards the timeout beyond stale_give_up_s.
         Returns None if a takeover happened while waiting (with watch_takeover)."""
-        start = time.monotonic()
-        stale_since = None
+        start = self._sim_now()
+        stale_since = stale_sim_since = None
+        seen = self.vehicle.updates()
         while True:
             if watch_takeover and self._takeover is not None:
                 return None
             t = self.vehicle.telemetry()
             problem = self.limits.telemetry_problem(t)
-            now = time.monotonic()
             if problem is None:
                 if stale_since is not None:
-                    start += now - stale_since
+                    start += self._sim_now() - stale_sim_since
                     self._event("telemetry fresh again, resuming", SEV_NOTICE)
                     stale_since = None
                 self._note_track(t)
@@ -191,21 +267,99 @@ class Agent:
                     return t
             else:
                 if stale_since is None:
-                    stale_since = now
+                    stale_since, stale_sim_since = self._stale_now(), self._sim_now()
                     self._event(f"holding: {problem}", SEV_WARNING)
-                elif (now - stale_since) * self.vehicle.speedup > self.cfg.stale_give_up_s:
+                elif self._stale_now() - stale_since > self.cfg.stale_give_up_s:
                     raise _Lost("telemetry_lost", f"{problem} for over {self.cfg.stale_give_up_s:g} s")
-            if stale_since is None and (now - start) * self.vehicle.speedup > timeout_s:
+            if stale_since is None and self._sim_now() - start > timeout_s:
                 raise FlightError(f"timed out after {timeout_s:g} s waiting for {what}")
-            time.sleep(poll_wall_s)
+            if self.lockstep is not None:
+                self._advance()
+            else:
+                seen = self.vehicle.wait_update(seen, poll_wall_s)
+
+    def _wait_ready(self, require_prearm: bool = True) -> Telemetry:
+        if self.lockstep is None:
+            return self.vehicle.wait_ready(self.cfg.ready_timeout_wall_s, require_prearm)
+        # the clock stands still: what the vehicle has not sent by now comes on request or after more sim time
+        deadline = time.monotonic() + self.cfg.ready_timeout_wall_s
+        while True:
+            try:
+                return self.vehicle.wait_ready(min(1.0, max(0.1, deadline - time.monotonic())), require_prearm)
+            except LinkError:
+                if time.monotonic() > deadline:
+                    raise
+            try:
+                self._advance()
+            except _Lost as lost:
+                raise FlightError(f"vehicle not ready: {lost.detail}") from None
 
     def preflight(self) -> Telemetry:
-        t = self.vehicle.wait_ready(self.cfg.ready_timeout_wall_s)
+        t = self._wait_ready(require_prearm=False)
+        announced = self.vehicle.adopt_announced_speedup()
+        if announced is None and self.cfg.require_announced_speedup:
+            raise FlightError("the simulator announced no speedup (parameter SIM_SPEEDUP): cannot tell "
+                              "its sim time from wall time")
+        if announced is not None:
+            self._event(f"vehicle runs at speedup {'max' if math.isinf(announced) else f'{announced:g}'} "
+                        "(SIM_SPEEDUP)", statustext=False)
+            if self.logs is not None and not self._vehicle_clock:
+                self.logs.tlog.speedup = announced
         self.vehicle_class = check_simulator(self.vehicle, self.cfg.allow_real_vehicle)
         self._event(f"vehicle is a {self.vehicle_class}", statustext=False)
         if t.armed:
             raise FlightError("the vehicle is already armed: the agent only starts from the ground, disarmed")
-        return t
+        return self._ready_to_arm(t)
+
+    def _ready_to_arm(self, t: Telemetry) -> Telemetry:
+        """PX4 runs its pre-arm checks for the mode it is in: after a flight that landed it is back in the
+        mode the user last chose (Offboard, for the agent), where it cannot arm without a setpoint stream.
+        A vehicle failing its checks in any mode but Hold is switched to Hold; then the full readiness."""
+        if t.prearm_ok is False and t.custom_mode != PX4_HOLD:
+            self._event(f"vehicle fails its pre-arm checks in {mode_name(t.custom_mode)}: switching to HOLD",
+                        statustext=False)
+            self.vehicle.set_mode(PX4_HOLD)
+        return self._wait_ready()
+
+    # --- pre-arm checks: everything the flight needs, before anything arms ---------------------------
+    def prearm_checks(self, instruction: str, landmark_polygons: list, nav_frame: Any) -> Telemetry:
+        """Refuse (FlightError, nothing armed) unless telemetry is fresh, the instruction is grounded and
+        the policy takes it, and the camera delivers a fresh frame."""
+        t = self.vehicle.telemetry()
+        problem = self.limits.telemetry_problem(t)
+        if problem is not None:
+            raise FlightError(f"pre-arm check failed: {problem}; nothing armed")
+        if self.cfg.require_landmarks and not landmark_polygons:
+            raise FlightError("pre-arm check failed: the instruction is grounded on no landmark; nothing armed")
+        try:
+            self.policy.reset(instruction, landmark_polygons, frame=nav_frame)
+        except (ValueError, HettError) as exc:
+            raise FlightError(f"pre-arm check failed: the policy refused the instruction: {exc}; "
+                              f"nothing armed") from None
+        self._prearm_frame()
+        self._event("pre-arm checks passed: fresh telemetry, grounded instruction, fresh camera frame",
+                    statustext=False)
+        return self.vehicle.telemetry()
+
+    def _prearm_frame(self) -> None:
+        why = ""
+        for _ in range(self.cfg.prearm_frame_attempts):
+            sent = time.monotonic()
+            try:
+                frame = self.camera.capture(self.cfg.frame_timeout_wall_s)
+            except (OSError, TimeoutError, HettError) as exc:
+                why = f"{type(exc).__name__}: {exc}"
+                self._sim_sleep(0.5)
+                continue
+            round_trip_s = (time.monotonic() - sent) * self.vehicle.speedup
+            cap = float(getattr(frame, "capture_time_s", math.nan))
+            vt = self.vehicle.telemetry().vehicle_time_s
+            age = vt - cap if math.isfinite(vt) and math.isfinite(cap) else round_trip_s
+            if round_trip_s <= self.cfg.max_frame_age_s and age <= self.cfg.max_frame_age_s + 0.5:
+                return
+            why = f"stale frame (age {max(age, round_trip_s):.2f} s)"
+        raise FlightError(f"pre-arm check failed: no fresh camera frame after {self.cfg.prearm_frame_attempts} "
+                          f"tries ({why}); nothing armed")
 
     def takeoff(self, t: Telemetry) -> Telemetry:
         x, y, z, yaw = self.pose_of(t)
@@ -232,6 +386,15 @@ class Agent:
 
         return self._wait(climbed, self.cfg.takeoff_timeout_s, f"the climb to z={target_z:.1f} m")
 
+    def _failsafe_notice(self) -> str | None:
+        """The autopilot's failsafe STATUSTEXT around the takeover ("Failsafe: ...", PX4's "Failsafe
+        activated ..."): the mode change was the vehicle's own, not an operator's."""
+        recent = getattr(self.vehicle, "recent_texts", None)
+        if recent is None:
+            return None
+        window = max(3.0, 5.0 / self.vehicle.speedup)
+        return next((t for t in reversed(recent(window)) if "failsafe" in t.lower()), None)
+
     def _check_not_taken_over(self, t: Telemetry, when: str) -> None:
         """Before Offboard the vehicle flies TAKEOFF, then holds; any other mode, or a disarm, is an
         operator (or a failsafe) taking over: the agent must not take the vehicle back."""
@@ -246,11 +409,13 @@ class Agent:
                                          self.cfg.setpoint_rate_hz, self.cfg.setpoint_frame)
         self.streamer.guard = self._guard
         self.streamer.set_target(x, y, self.ground_level_m + self.cfg.agl_m, yaw)
-        self.streamer.start()
+        self._streaming = True
+        if self.lockstep is None:
+            self.streamer.start()
         need = int(math.ceil(self.cfg.offboard_warmup_s * self.cfg.setpoint_rate_hz))
         self._sim_sleep(self.cfg.offboard_warmup_s)
         deadline = time.monotonic() + 5.0
-        while self.streamer.sent < need and time.monotonic() < deadline:
+        while self.lockstep is None and self.streamer.sent < need and time.monotonic() < deadline:
             time.sleep(0.002)
         self._check_not_taken_over(self.vehicle.telemetry(), "before offboard")
         for attempt in range(3):
@@ -289,7 +454,7 @@ class Agent:
                 self._event(f"holding: camera {type(exc).__name__}: {exc}"[:120], SEV_WARNING)
                 self._sim_sleep(0.5)
                 continue
-            round_trip_s = (time.monotonic() - sent) * self.vehicle.speedup
+            round_trip_s = 0.0 if self._vehicle_clock else (time.monotonic() - sent) * self.vehicle.speedup
             cap = float(getattr(frame, "capture_time_s", math.nan))
             vt = self.vehicle.telemetry().vehicle_time_s
             age = vt - cap if math.isfinite(vt) and math.isfinite(cap) else round_trip_s
@@ -306,7 +471,7 @@ class Agent:
                 and abs(wrap_pi(tyaw - yaw)) <= self.cfg.accept_yaw_rad)
 
     def navigate(self, instruction: str, landmark_polygons: list, nav_frame: Any) -> str:
-        self.policy.reset(instruction, landmark_polygons, frame=nav_frame)
+        """Decide and step until the policy stops (the policy was reset by the pre-arm checks)."""
         reached_at = -math.inf
         for step in range(self.cfg.max_decisions):
             if self._takeover is not None:
@@ -393,7 +558,10 @@ class Agent:
         """Fly one instruction; returns the result (operator takeover and losses are results, not errors)."""
         wall0 = time.monotonic()
         self._decisions: list[dict] = []
+        if self.lockstep is not None:
+            self._engage_lockstep()
         t = self.preflight()
+        t = self.prearm_checks(instruction, landmark_polygons, nav_frame)
         vt0 = t.vehicle_time_s
         start = self.pose_of(t)
         self._track.append((start[0], start[1]))
@@ -406,29 +574,46 @@ class Agent:
                 self.arrive(outcome)
         except _Takeover as tk:
             outcome, self._takeover = "operator_takeover", tk.detail
+        except Abort as abort:
+            outcome, detail = abort.outcome, abort.detail
+            with self._no_abort():
+                self._end_on_abort(abort)
         except _Lost as lost:
             outcome, detail = lost.outcome, lost.detail
-            self._event(f"{outcome}: {detail}"[:120], SEV_WARNING)
-            self._leaving_offboard = True
-            land = outcome == "telemetry_lost" and self.cfg.on_link_loss == "land"
-            try:
-                self.vehicle.land() if land else self.vehicle.set_mode(PX4_HOLD)
-            except LinkError as exc:  # the vehicle's own failsafe (COM_OBL_RC_ACT) takes over
-                self._event(f"{'land' if land else 'hold'} command failed: {exc}", SEV_WARNING, statustext=False)
+            with self._no_abort():
+                died = self.supervisor.child_died() if self.supervisor is not None else None
+                if died is not None:  # the link or camera went because the simulator did
+                    outcome, detail = died.outcome, died.detail
+                    self._end_on_abort(died)
+                else:
+                    self._event(f"{outcome}: {detail}"[:120], SEV_WARNING)
+                    self._leaving_offboard = True
+                    land = outcome == "telemetry_lost" and self.cfg.on_link_loss == "land"
+                    try:
+                        self.vehicle.land() if land else self.vehicle.set_mode(PX4_HOLD)
+                    except LinkError as exc:  # the vehicle's own failsafe (COM_OBL_RC_ACT) takes over
+                        self._event(f"{'land' if land else 'hold'} command failed: {exc}", SEV_WARNING,
+                                    statustext=False)
         except BaseException:
-            # an error mid-flight (a refused command, a timeout, Ctrl-C): leave the vehicle holding
-            if self.streamer is not None and self._takeover is None:
-                self._leaving_offboard = True
-                try:
-                    self.vehicle.set_mode(PX4_HOLD)
-                except (LinkError, OSError):
-                    pass  # the vehicle's offboard-loss failsafe acts once the stream stops
+            # an error mid-flight (a refused command, a timeout): leave the vehicle holding
+            with self._no_abort():
+                if self.streamer is not None and self._takeover is None:
+                    self._leaving_offboard = True
+                    try:
+                        self.vehicle.set_mode(PX4_HOLD)
+                    except (LinkError, OSError):
+                        pass  # the vehicle's offboard-loss failsafe acts once the stream stops
             raise
         finally:
+            self._streaming = False
             if self.streamer is not None:
-                self.streamer.stop()
+                with self._no_abort():
+                    self.streamer.stop()
         if outcome == "operator_takeover":
             detail = self._takeover or ""
+            notice = self._failsafe_notice()
+            if notice is not None:
+                outcome, detail = "failsafe", f"{detail}; the vehicle said: {notice}"
             self._event(f"operator took control ({detail}); agent stopped commanding", SEV_WARNING)
         t = self.vehicle.telemetry()
         end = self.pose_of(t) if t.has_position else None
@@ -448,6 +633,41 @@ class Agent:
             start_xy_map=(start[0], start[1]), vehicle_class=self.vehicle_class, holds=self._holds,
             goal_xy_map=goal, goal_distance_m=goal_dist)
         return self.result
+
+
+    # --- the supervisor's aborts (a dead thread, the simulator gone, SIGINT / SIGTERM) --------------
+    def _no_abort(self):
+        """While the flight is being ended, the supervisor raises nothing in this thread."""
+        return self.supervisor.deferred() if self.supervisor is not None else contextlib.nullcontext()
+
+    def _end_on_abort(self, abort: Abort) -> None:
+        """Hold (unless an operator has the vehicle, or the simulator that was the vehicle is gone), within
+        `hold_budget_wall_s`: a dead receive thread means no ACK will ever come."""
+        tb = self.supervisor.traceback if self.supervisor is not None else ""
+        self._event(f"{abort.outcome}: {abort.detail}"[:200], SEV_WARNING, **({"traceback": tb} if tb else {}))
+        self._leaving_offboard = True
+        if self.streamer is not None:
+            self.streamer.stop()
+        if self._takeover is not None or abort.outcome == "simulator_died" or not self.armed_once:
+            return
+        done: list[BaseException | None] = []
+
+        def hold() -> None:
+            try:
+                self.vehicle.set_mode(PX4_HOLD)
+                done.append(None)
+            except (LinkError, OSError) as exc:
+                done.append(exc)
+
+        worker = threading.Thread(target=hold, name="abort-hold", daemon=True)
+        worker.start()
+        worker.join(HOLD_BUDGET_WALL_S)
+        if done and done[0] is None:
+            self._event("hold commanded and acknowledged", SEV_WARNING)
+        else:
+            why = f"{done[0]}" if done else f"no ACK within {HOLD_BUDGET_WALL_S:g} s"
+            self._event(f"hold commanded ({why}); the vehicle's offboard-loss failsafe acts once setpoints "
+                        f"stop", SEV_WARNING, statustext=False)
 
 
 class _Takeover(Exception):

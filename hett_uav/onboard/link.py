@@ -9,6 +9,13 @@ Sim time. In accelerated runs every timestamp the vehicle sends is sim time, and
 share the vehicle's clock. Ages are therefore measured on *arrival*: `age_s = wall seconds since the last
 message of that kind arrived * speedup`, with `speedup` the ratio the vehicle was started with. When the
 vehicle runs slower than that ratio (a loaded CPU) this overestimates ages, which errs towards holding.
+With `vehicle_clock=True` (lockstep, or an unpaced vehicle: `speedup` inf) ages and `vehicle_time_s` are
+read off the vehicle's own clock instead: the newest `time_boot_ms` received is "now", and a message's
+age is now minus the newest `time_boot_ms` at its arrival.
+
+Waiting. The receive thread notifies a condition on every message the agent waits for (positions,
+heartbeats, acks, parameter values, SYSTEM_TIME), so `wait_update` and the command waits wake on the
+message, not on a polling tick.
 """
 
 from __future__ import annotations
@@ -42,12 +49,20 @@ PX4_RTL = px4.RTL.custom_mode
 PX4_POSITION = px4.POSITION.custom_mode
 
 COMPANION_COMPONENT_ID = 191
+#: Messages whose arrival wakes a waiter (`wait_update`, command and parameter waits).
+WAKE_TYPES = frozenset({"GLOBAL_POSITION_INT", "HEARTBEAT", "COMMAND_ACK", "PARAM_VALUE", "SYSTEM_TIME"})
+#: Wall-time pacing for an unpaced vehicle (speedup inf): our heartbeat and the setpoint stream assume
+#: it runs at most this many times real time (the vehicle reaches 130-140x on one core).
+UNPACED_PACE = 150.0
 #: Position + yaw only: velocity, acceleration and yaw-rate fields ignored (the mask MAVSDK uses).
 POSITION_YAW_TYPE_MASK = 2552
 #: Parameters only simulators have: ours, PX4 SITL's and ArduPilot SITL's.
 SIMULATOR_PARAMS = ("SIM_GF_MAP", "SIM_BAT_DRAIN", "SIM_SPEEDUP")
+#: The parameter a simulator announces its speedup in (sim seconds per wall second).
+SPEEDUP_PARAM = "SIM_SPEEDUP"
 #: The streams the agent flies on and the rates it asks for (Hz of the vehicle's time).
-AGENT_STREAMS_HZ = {"GLOBAL_POSITION_INT": 50.0, "ATTITUDE": 50.0, "LOCAL_POSITION_NED": 30.0,
+#: 20 Hz is 25 cm at 5 m/s; more only costs the receive thread (K times more per wall second at speedup K).
+AGENT_STREAMS_HZ = {"GLOBAL_POSITION_INT": 20.0, "ATTITUDE": 20.0, "LOCAL_POSITION_NED": 10.0,
                     "SYS_STATUS": 2.0, "EXTENDED_SYS_STATE": 5.0, "HOME_POSITION": 1.0}
 #: How long to wait for GPS_GLOBAL_ORIGIN before taking the origin from HOME_POSITION's x/y/z.
 ORIGIN_GRACE_WALL_S = 2.0
@@ -172,8 +187,11 @@ class Vehicle(Protocol):
     speedup: float
 
     def telemetry(self) -> Telemetry: ...
-    def wait_ready(self, timeout_s: float) -> Telemetry: ...
+    def updates(self) -> int: ...
+    def wait_update(self, seen: int, timeout_wall_s: float) -> int: ...
+    def wait_ready(self, timeout_s: float, require_prearm: bool = True) -> Telemetry: ...
     def simulator_evidence(self, timeout_s: float) -> str | None: ...
+    def adopt_announced_speedup(self) -> float | None: ...
     def set_param(self, name: str, value: float) -> float: ...
     def arm(self) -> None: ...
     def takeoff(self) -> None: ...
@@ -206,11 +224,16 @@ class MavlinkVehicle:
     def __init__(self, url: str, speedup: float = 1.0, target_system: int | None = None,
                  source_system: int | None = None,
                  signing_key: bytes | None = None, on_message: Callable[[object, bool], None] | None = None,
-                 heartbeat_hz: float = 1.0):
+                 heartbeat_hz: float = 1.0, vehicle_clock: bool | None = None):
         if not speedup > 0:
             raise LinkError(f"speedup must be > 0, got {speedup!r}")
         self.url = url
         self.speedup = float(speedup)
+        #: ages from the vehicle's clock (lockstep or unpaced) instead of wall time * speedup
+        self.vehicle_clock = math.isinf(self.speedup) if vehicle_clock is None else bool(vehicle_clock)
+        #: with vehicle_clock, a message not renewed for this many wall seconds counts as never seen (a
+        #: silent vehicle stops its own clock); None while a lockstep hold stops the clock on purpose
+        self.wall_stale_s: float | None = 2.0
         #: None: the system id of the first autopilot heard (PX4 SITL instance N is system N + 1)
         self.target_system = target_system
         self._own_system_given = source_system is not None
@@ -230,14 +253,21 @@ class MavlinkVehicle:
         if on_message is not None:
             self.conn.mav.set_send_callback(self._sent)
         self._lock = threading.Lock()
+        self._changed = threading.Condition(self._lock)
+        self._version = 0
+        self._latest_boot_s = math.nan
+        self._marker_ms = -1
+        self._arrival_vt: dict[str, float] = {}
         self._send_lock = threading.Lock()
         self._state: dict[str, object] = {}
+        self._texts: list[tuple[float, int, str]] = []  # the autopilot's STATUSTEXT: (monotonic, severity, text)
         self._arrival: dict[str, float] = {}
         self._boot_s = math.nan
         self._boot_arrival = math.nan
         self._acks: dict[int, tuple[int, float]] = {}
         self._params: dict[str, tuple[float, float]] = {}
-        self._heartbeat_period_wall_s = 1.0 / (heartbeat_hz * self.speedup)
+        self._heartbeat_hz = heartbeat_hz
+        self._heartbeat_period_wall_s = 1.0 / (heartbeat_hz * min(self.speedup, UNPACED_PACE))
         self._t0 = time.monotonic()
         self._stop = threading.Event()
         self.messages_received = 0
@@ -273,6 +303,10 @@ class MavlinkVehicle:
             fn(*args)
 
     def _time_boot_ms(self) -> int:
+        if self.vehicle_clock:
+            with self._lock:
+                latest = self._latest_boot_s
+            return int(latest * 1000.0) & 0xFFFFFFFF if math.isfinite(latest) else 0
         return int(((time.monotonic() - self._t0) * self.speedup * 1000.0)) & 0xFFFFFFFF
 
     def _run(self) -> None:
@@ -319,11 +353,30 @@ class MavlinkVehicle:
             elif mtype == "PARAM_VALUE":
                 pid = msg.param_id if isinstance(msg.param_id, str) else msg.param_id.decode(errors="replace")
                 self._params[pid.rstrip("\x00")] = (msg.param_value, now)
+            elif mtype == "STATUSTEXT" and msg.get_srcComponent() == 1:
+                text = msg.text if isinstance(msg.text, str) else msg.text.decode(errors="replace")
+                self._texts.append((now, int(msg.severity), text.rstrip("\x00")))
+                del self._texts[:-20]
             tb = getattr(msg, "time_boot_ms", None)
-            if tb is not None and mtype in ("GLOBAL_POSITION_INT", "LOCAL_POSITION_NED", "ATTITUDE"):
-                self._boot_s, self._boot_arrival = tb / 1000.0, now
+            if tb is not None and mtype in ("GLOBAL_POSITION_INT", "LOCAL_POSITION_NED", "ATTITUDE", "SYSTEM_TIME"):
+                if mtype != "SYSTEM_TIME":
+                    self._boot_s, self._boot_arrival = tb / 1000.0, now
+                if not tb / 1000.0 <= self._latest_boot_s:
+                    self._latest_boot_s = tb / 1000.0
+                if mtype == "SYSTEM_TIME":
+                    self._marker_ms = max(self._marker_ms, int(tb))
             self._state[mtype] = msg
             self._arrival[mtype] = now
+            self._arrival_vt[mtype] = self._latest_boot_s if math.isfinite(self._latest_boot_s) else 0.0
+            if mtype in WAKE_TYPES:
+                self._version += 1
+                self._changed.notify_all()
+
+    def recent_texts(self, within_wall_s: float) -> list[str]:
+        """The autopilot's STATUSTEXT of the last `within_wall_s` wall seconds (failsafe notices, ...)."""
+        now = time.monotonic()
+        with self._lock:
+            return [text for t, _, text in self._texts if now - t <= within_wall_s]
 
     def _adopt_autopilot(self, msg) -> bool:
         """Take the sender of the first autopilot HEARTBEAT as the vehicle (as MAVSDK does); a companion
@@ -346,6 +399,13 @@ class MavlinkVehicle:
 
     # --- telemetry ------------------------------------------------------------------------------
     def _age(self, mtype: str, now: float) -> float:
+        if self.vehicle_clock:
+            t = self._arrival_vt.get(mtype)
+            if t is None or not math.isfinite(self._latest_boot_s):
+                return math.inf
+            if self.wall_stale_s is not None and now - self._arrival[mtype] > self.wall_stale_s:
+                return math.inf
+            return max(0.0, self._latest_boot_s - t)
         t = self._arrival.get(mtype)
         return math.inf if t is None else (now - t) * self.speedup
 
@@ -355,7 +415,10 @@ class MavlinkVehicle:
             s = dict(self._state)
             pos_age = self._age("GLOBAL_POSITION_INT", now)
             hb_age = self._age("HEARTBEAT", now)
-            vt = self._boot_s + (now - self._boot_arrival) * self.speedup
+            if self.vehicle_clock:
+                vt = self._latest_boot_s
+            else:
+                vt = self._boot_s + (now - self._boot_arrival) * self.speedup
         kw: dict[str, object] = {"position_age_s": pos_age, "heartbeat_age_s": hb_age, "vehicle_time_s": vt}
         if (g := s.get("GLOBAL_POSITION_INT")) is not None:
             kw.update(lat_deg=g.lat * 1e-7, lon_deg=g.lon * 1e-7, alt_amsl_m=g.alt * 1e-3,
@@ -386,6 +449,31 @@ class MavlinkVehicle:
                 kw["battery_pct"] = float(st.battery_remaining)
         return Telemetry(**kw)
 
+    def updates(self) -> int:
+        """A counter of received messages the agent waits on (for `wait_update`)."""
+        with self._lock:
+            return self._version
+
+    def wait_update(self, seen: int, timeout_wall_s: float) -> int:
+        """Block until a position, heartbeat, ack, parameter or SYSTEM_TIME newer than `seen` arrives
+        (or the timeout passes); returns the new counter."""
+        with self._changed:
+            self._changed.wait_for(lambda: self._version != seen, timeout_wall_s)
+            return self._version
+
+    def sync_through(self, vehicle_time_s: float, timeout_wall_s: float = 10.0) -> None:
+        """Wait until the vehicle's hold marker (SYSTEM_TIME) for `vehicle_time_s` has arrived: then every
+        message the vehicle sent up to that step has been handled. LinkError if it does not come."""
+        want = int(round(vehicle_time_s * 1000.0)) - 1
+        with self._changed:
+            if not self._changed.wait_for(lambda: self._marker_ms >= want, timeout_wall_s):
+                raise LinkError(f"no SYSTEM_TIME for vehicle time {vehicle_time_s:.3f} s within "
+                                f"{timeout_wall_s:g} s (lockstep hold marker)")
+
+    def _wait_for(self, pred: Callable[[], bool], deadline: float) -> bool:
+        with self._changed:
+            return self._changed.wait_for(pred, max(0.0, deadline - time.monotonic()))
+
     def _request_message(self, msg_id: int) -> None:
         """MAV_CMD_REQUEST_MESSAGE, not waiting for its ACK (the message itself is the answer)."""
         if self.target_system is None:
@@ -407,7 +495,8 @@ class MavlinkVehicle:
                 self.stream_requests[name] = str(exc)
         return dict(self.stream_requests)
 
-    def readiness_problems(self, t: Telemetry, origin_grace_over: bool = True) -> list[str]:
+    def readiness_problems(self, t: Telemetry, origin_grace_over: bool = True,
+                           require_prearm: bool = True) -> list[str]:
         """What keeps the vehicle from being ready to fly, as it reports itself (empty: ready)."""
         with self._lock:
             has_ess = "EXTENDED_SYS_STATE" in self._state
@@ -418,15 +507,16 @@ class MavlinkVehicle:
             (t.has_origin and (t.origin_source == "GPS_GLOBAL_ORIGIN" or origin_grace_over),
              "estimator origin (GPS_GLOBAL_ORIGIN, or HOME_POSITION x/y/z)"),
             (t.sensors_healthy is not False, "healthy sensors (SYS_STATUS)"),
-            (t.prearm_ok is not False, "pre-arm checks passed (SYS_STATUS)"),
+            (t.prearm_ok is not False or not require_prearm, "pre-arm checks passed (SYS_STATUS)"),
             (has_ess, "landed state (EXTENDED_SYS_STATE)"),
         )
         return [what for ok, what in checks if not ok]
 
-    def wait_ready(self, timeout_s: float = 30.0) -> Telemetry:
+    def wait_ready(self, timeout_s: float = 30.0, require_prearm: bool = True) -> Telemetry:
         """Wait (wall seconds) until the vehicle reports itself ready: an autopilot heartbeat, the streams the
         agent needs (requested), a position, home, the estimator origin, healthy sensors, pre-arm checks
-        passed and a landed state. Missing one-shot messages are requested with MAV_CMD_REQUEST_MESSAGE."""
+        passed (PX4 checks them for its current mode: unless `require_prearm`, that one is left to the
+        caller) and a landed state. Missing one-shot messages are requested with MAV_CMD_REQUEST_MESSAGE."""
         deadline = time.monotonic() + timeout_s
         next_request = 0.0
         origin_asked_at = None
@@ -439,7 +529,7 @@ class MavlinkVehicle:
                 self.request_streams()
                 continue
             grace_over = origin_asked_at is not None and now - origin_asked_at > ORIGIN_GRACE_WALL_S
-            missing = self.readiness_problems(t, grace_over)
+            missing = self.readiness_problems(t, grace_over, require_prearm)
             if not missing:
                 return t
             if now > deadline:
@@ -454,7 +544,7 @@ class MavlinkVehicle:
                         self._request_message(getattr(mavlink, f"MAVLINK_MSG_ID_{name}"))
                 if origin_asked_at is None:
                     origin_asked_at = now
-            time.sleep(0.01)
+            self.wait_update(self.updates(), min(0.1, max(0.0, next_request - now)) or 0.1)
 
     def _not_ready_hint(self) -> str:
         why = ""
@@ -483,15 +573,13 @@ class MavlinkVehicle:
         for attempt in range(retries):
             sent = time.monotonic()
             self._send(self.conn.mav.command_long_send, self.target_system, 1, cmd, attempt, *p)
-            while time.monotonic() - sent < timeout_s:
+            if self._wait_for(lambda: (a := self._acks.get(cmd)) is not None and a[1] >= sent, sent + timeout_s):
                 with self._lock:
                     ack = self._acks.get(cmd)
-                if ack is not None and ack[1] >= sent:
                     if ack[0] in (mavlink.MAV_RESULT_ACCEPTED, mavlink.MAV_RESULT_IN_PROGRESS):
                         return
                     name = mavlink.enums["MAV_RESULT"][ack[0]].name if ack[0] in mavlink.enums["MAV_RESULT"] else ack[0]
                     raise LinkError(f"vehicle refused command {cmd}: {name}")
-                time.sleep(0.005)
         raise LinkError(f"no COMMAND_ACK for command {cmd} after {retries} tries")
 
     def set_param(self, name: str, value: float, timeout_s: float = 1.5) -> float:
@@ -500,33 +588,50 @@ class MavlinkVehicle:
             sent = time.monotonic()
             self._send(self.conn.mav.param_set_send, self.target_system, 1, name.encode(), float(value),
                        mavlink.MAV_PARAM_TYPE_REAL32)
-            while time.monotonic() - sent < timeout_s:
+            if self._wait_for(lambda: (g := self._params.get(name)) is not None and g[1] >= sent, sent + timeout_s):
                 with self._lock:
-                    got = self._params.get(name)
-                if got is not None and got[1] >= sent:
-                    if abs(got[0] - value) > 1e-3 * max(1.0, abs(value)):
-                        raise LinkError(f"vehicle kept {name} = {got[0]} instead of {value}")
-                    return float(got[0])
-                time.sleep(0.005)
+                    got = self._params[name]
+                if abs(got[0] - value) > 1e-3 * max(1.0, abs(value)):
+                    raise LinkError(f"vehicle kept {name} = {got[0]} instead of {value}")
+                return float(got[0])
         raise LinkError(f"no PARAM_VALUE for {name} after PARAM_SET")
 
     def read_param(self, name: str, timeout_s: float = 0.5) -> float | None:
         self._require_target()
         sent = time.monotonic()
         self._send(self.conn.mav.param_request_read_send, self.target_system, 1, name.encode(), -1)
-        while time.monotonic() - sent < timeout_s:
+        if self._wait_for(lambda: (g := self._params.get(name)) is not None and g[1] >= sent, sent + timeout_s):
             with self._lock:
-                got = self._params.get(name)
-            if got is not None and got[1] >= sent:
-                return float(got[0])
-            time.sleep(0.005)
+                return float(self._params[name][0])
         return None
 
+    def adopt_announced_speedup(self, timeout_s: float = 1.0, tries: int = 3) -> float | None:
+        """Run this link's sim-time arithmetic at the speedup the vehicle announces, and return it.
+
+        A simulator announces it as the parameter SIM_SPEEDUP (sim_bridge; ArduPilot SITL's name), read
+        with PARAM_REQUEST_READ like any parameter. A vehicle without it (PX4, a real aircraft) keeps
+        the speedup this link was opened with, and None is returned."""
+        value = None
+        for _ in range(tries):  # UDP may drop a request or its answer
+            value = self.read_param(SPEEDUP_PARAM, timeout_s=timeout_s)
+            if value is not None:
+                break
+        if value is None or not math.isfinite(value) or value < 0:
+            return None
+        if value == 0 and not self.vehicle_clock:
+            raise LinkError(f"the vehicle runs unpaced ({SPEEDUP_PARAM} = 0): the agent needs a paced "
+                            "vehicle, or lockstep; start it with a finite --speedup")
+        self.speedup = math.inf if value == 0 else float(value)
+        self._heartbeat_period_wall_s = 1.0 / (self._heartbeat_hz * min(self.speedup, UNPACED_PACE))
+        return self.speedup
+
     def simulator_evidence(self, timeout_s: float = 1.0) -> str | None:
-        """Why we believe this is a simulator (a SIM_* parameter it answers for), or None."""
-        for name in SIMULATOR_PARAMS:
-            if self.read_param(name, timeout_s=timeout_s / len(SIMULATOR_PARAMS)) is not None:
-                return f"answers for simulator parameter {name}"
+        """Why we believe this is a simulator (a SIM_* parameter it answers for), or None. Two rounds: an
+        autopilot that has just booted (PX4 SITL under load) may let the first request go unanswered."""
+        for _ in range(2):
+            for name in SIMULATOR_PARAMS:
+                if self.read_param(name, timeout_s=timeout_s / len(SIMULATOR_PARAMS)) is not None:
+                    return f"answers for simulator parameter {name}"
         return None
 
     def arm(self) -> None:
@@ -588,6 +693,7 @@ class FakeVehicle:
     setpoints: list[tuple[float, Setpoint]] = field(default_factory=list)
     statustexts: list[str] = field(default_factory=list)
     commands: list[str] = field(default_factory=list)
+    autopilot_texts: list[str] = field(default_factory=list)  # what the "autopilot" announced
 
     def __post_init__(self):
         from hett_uav.citynav.geo import NedFrame
@@ -606,6 +712,8 @@ class FakeVehicle:
         self._frozen_at: float | None = None
         self._frozen: Telemetry | None = None
         self._last_setpoint_sim_s = -math.inf
+        self._updates = 0
+        self.vehicle_clock = False
 
     def _advance(self) -> None:
         now = time.monotonic()
@@ -659,6 +767,15 @@ class FakeVehicle:
                 return replace(self._frozen, position_age_s=age, heartbeat_age_s=age, vehicle_time_s=self._sim_s)
             return self._snapshot()
 
+    def updates(self) -> int:
+        return self._updates
+
+    def wait_update(self, seen: int, timeout_wall_s: float) -> int:
+        """Time moves on by itself here: wake after a short wall interval, as a new sample would."""
+        time.sleep(min(timeout_wall_s, 0.01))
+        self._updates += 1
+        return self._updates
+
     def freeze_telemetry(self, frozen: bool = True) -> None:
         with self._lock:
             self._advance()
@@ -669,11 +786,22 @@ class FakeVehicle:
             self._advance()
             self._mode = custom_mode
 
-    def wait_ready(self, timeout_s: float = 30.0) -> Telemetry:
+    def failsafe(self, custom_mode: int, text: str) -> None:
+        """The autopilot's own mode change, announced as PX4 does (a STATUSTEXT)."""
+        self.autopilot_texts.append(text)
+        self.operator_mode(custom_mode)
+
+    def recent_texts(self, within_wall_s: float) -> list[str]:
+        return list(self.autopilot_texts)
+
+    def wait_ready(self, timeout_s: float = 30.0, require_prearm: bool = True) -> Telemetry:
         return self.telemetry()
 
     def simulator_evidence(self, timeout_s: float = 1.0) -> str | None:
         return "fake vehicle" if self.is_simulator else None
+
+    def adopt_announced_speedup(self) -> float | None:
+        return self.speedup if self.is_simulator else None
 
     def _cmd(self, name: str, cmd_id: int) -> None:
         self.commands.append(name)

@@ -393,6 +393,11 @@ def render(evals, source: str, earlier: dict | None = None, earlier_source: str 
         *end_table(evals),
         "",
     ]
+    parts += ["## Diagnostics: what the agents predict", "",
+              "Goal err: the median distance from the first predicted goal to the target. Fine heading err: "
+              "the mean angle between the heading the fine stage (HETT) or the blob step (rule, view path) "
+              "commands and the bearing to the target; 90 degrees is chance (`evaluate._diagnostics`).", "",
+              *diag_table(evals), ""]
     if any(r.startswith("abl_") for r, _ in evals):
         parts += ["## Ablations", "", *ablation_sections(evals)]
     if probe:

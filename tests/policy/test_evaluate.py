@@ -81,7 +81,9 @@ def test_threshold_truncation_equals_a_real_run(bench, net):
     free = evaluate(HettAgent(PolicyBatch(net, PolicyConfig(max_steps=6, stop_threshold=1.0))), bench, tasks,
                     "val_unseen")["episodes"]
     progress = sorted(p["progress"] for e in free for p in e["predictions"] if "progress" in p and p["stage"] != "stop")
-    th = float(np.median(progress))  # some episodes stop early, some do not
+    values = sorted(set(progress))
+    k = len(values) // 2
+    th = (values[k - 1] + values[k]) / 2  # some episodes stop early, some do not (no ties with th)
     real = evaluate(HettAgent(PolicyBatch(net, PolicyConfig(max_steps=6, stop_threshold=th))), bench, tasks,
                     "val_unseen")["episodes"]
     assert len(free) == len(real) == len(tasks) == 6
@@ -102,6 +104,44 @@ def test_metrics_hand_made():
     rows = summarise([dict(m, difficulty="easy"), dict(episode_metrics(traj, (300.0, 0.0)), difficulty="hard")])
     assert rows["all"]["sr_pct"] == 50.0 and rows["easy"]["sr_pct"] == 100.0 and rows["hard"]["sr_pct"] == 0.0
     assert "medium" not in rows
+
+
+def test_summary_standard_errors_and_end_reasons():
+    """SR's standard error is 100 sqrt(p (1 - p) / n); end reasons fall into stop / step limit / left map."""
+    ok = {"ne_m": 5.0, "success": 1.0, "oracle_success": 1.0, "spl": 0.5}
+    bad = {"ne_m": 95.0, "success": 0.0, "oracle_success": 1.0, "spl": 0.0}
+    eps = ([dict(ok, end_reason="progress")] * 3 + [dict(bad, end_reason="max_steps")] * 4
+           + [dict(bad, end_reason="left_map"), dict(ok, end_reason="max_calls")])
+    row = summarise(eps)["all"]
+    p, n = 4 / 9, 9
+    assert row["sr_pct"] == pytest.approx(100 * p)
+    assert row["sr_se_pct"] == pytest.approx(100 * math.sqrt(p * (1 - p) / n))
+    assert row["osr_se_pct"] == 0.0 and row["ne_se_m"] == pytest.approx(np.std([5.0] * 4 + [95.0] * 5) / 3)
+    assert row["end_reasons"] == {"stop": 3, "step_limit": 5, "left_map": 1, "off_map_at_end": 0,
+                                  "successes_by_stop": 3}
+
+
+def test_an_episode_that_leaves_the_map_is_counted_not_ended(bench):
+    """As the released evaluators, `evaluate` flies on off the map; the summary counts such episodes."""
+    from hett_uav.citynav.tasks import Step
+    from hett_uav.policy.evaluate import run_episodes
+
+    class East:
+        name, max_calls, needs_observation = "east", 6, False
+
+        def reset(self, tasks):
+            pass
+
+        def act(self, observations, poses):
+            return [Step((p[0] + 30.0, p[1], p[2], 0.0), False, {}) for p in poses]
+
+    res = run_episodes(East(), bench, bench.tasks("val_unseen")[:2], batch_size=2)
+    x_max = bench.map_bounds(res[0]["map_name"])[2]
+    for r in res:
+        assert r["end_reason"] == "max_calls" and r["off_map_at_end"] and r["trajectory"][-1][0] > x_max
+        assert len(r["predictions"]) == 6
+    ends = summarise(res)["all"]["end_reasons"]
+    assert ends["step_limit"] == 2 and ends["off_map_at_end"] == 2 and ends["left_map"] == 0
 
 
 def test_summary_diagnostics_hand_made():
@@ -220,7 +260,7 @@ def test_make_results_builds_the_tables_and_checks(tmp_path):
     evals = tmp_path / "evals"
 
     def report(agent, sr):
-        row = {"n": 10, "ne_m": 30.0, "sr_pct": sr, "osr_pct": sr + 5, "spl_pct": sr / 2}
+        row = {"n": 1000, "ne_m": 30.0, "sr_pct": sr, "osr_pct": sr + 5, "spl_pct": sr / 2}
         return {"kind": "hett-eval", "agent": agent, "split": "x", "summary": {"all": row}, "meta": {}, "episodes": []}
 
     for row, agent, sr_pct in (("hett", "hett", 30.0), ("mgp", "mgp", 10.0), ("seq2seq", "seq2seq", 1.0),
@@ -230,12 +270,18 @@ def test_make_results_builds_the_tables_and_checks(tmp_path):
     out = tmp_path / "results.md"
     assert mr.main(["--evals", str(evals), "--out", str(out)]) == 0
     text = out.read_text()
-    assert "| HETT* (shipped default) | 30.0 / 30.00 / 35.00 / 15.00" in text
-    assert "- PASS: Val unseen: HETT SR (30.00) >= 2 x MGP SR (10.00)" in text
-    assert "- FAIL: Val seen: HETT without the history grid has lower SR (35.00 < 30.00)" in text
-    assert "- FAIL: Test unseen: HETT without the history grid has lower SR (35.00 < 30.00)" in text
-    assert "| 0 x 0 | 30.0 / 35.00 / 40.00 | 30.0 / 35.00 / 40.00 | 30.0 / 35.00 / 40.00 |" in text
+    assert "| HETT* (shipped default) | 30.0 / 30.00 ± 1.45 / 35.00 / 15.00 (1000)" in text  # SE from SR and n
+    assert "- PASS: Val unseen: HETT SR (30.00 ± 1.45) >= 2 x MGP SR (10.00 ± 0.95) beyond 2 SE" in text
+    assert "- FAIL: Val seen: HETT without the history grid has lower SR (35.00 ± 1.51 vs 30.00 ± 1.45)" in text
+    assert "- FAIL: Test unseen: HETT without the history grid has lower SR (35.00 ± 1.51 vs 30.00 ± 1.45)" in text
+    assert "| 0 x 0 | 30.0 / 35.00 ± 1.51 / 40.00 | 30.0 / 35.00 ± 1.51 / 40.00 | 30.0 / 35.00 ± 1.51 / 40.00 |" in text
     assert "- MISSING: Val seen: HETT with a 7 x 7 grid" in text
+    assert "- PASS: Val unseen has >= 1,000 episodes (1000)" in text
+    assert "- FAIL: Test unseen: shipped HETT SR >= 44 % (30.00 ± 1.45)" in text
+    # 2 SE decide: 31 % vs 30 % on 1,000 episodes each is within noise
+    write_report(evals / "abl_g3.val_seen.json", report("hett", 29.0))
+    assert mr.main(["--evals", str(evals), "--out", str(out)]) == 0
+    assert "- FAIL: Val seen: HETT with a 3 x 3 grid has lower SR (29.00 ± 1.43 vs 30.00 ± 1.45)" in out.read_text()
     assert mr.main(["--evals", str(tmp_path / "none"), "--out", str(out)]) == 2
     slim = tmp_path / "slim"
     assert mr.main(["--evals", str(evals), "--out", str(out), "--summaries-to", str(slim)]) == 0

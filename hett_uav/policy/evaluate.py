@@ -86,8 +86,29 @@ def episode_metrics(trajectory: Sequence[Sequence[float]], target_xy: Sequence[f
             "spl": M.spl(ok, length, M.navigation_error(xy[0], target_xy)), "path_length_m": length}
 
 
+#: How an episode ended, by the `end_reason` its record carries: the agent's own stop or the step limit
+#: (or leaving the map, where the flight is truncated there: `fly_batch(end_off_map=True)`, `CityNavEnv`).
+END_KINDS = {"progress": "stop", "goal": "stop", "stop": "stop", "arrived": "stop", "at_target": "stop",
+             "end_of_path": "stop", "max_steps": "step_limit", "max_calls": "step_limit", "left_map": "left_map"}
+
+
+def end_kind(reason: str) -> str:
+    """'stop', 'step_limit' or 'left_map' for a record's end_reason (unknown reasons count as 'stop')."""
+    return END_KINDS.get(reason, "stop")
+
+
+def standard_error_pct(values: Sequence[float]) -> float:
+    """The standard error of a mean of per-episode values in [0, 1], in points (%): 100 sd / sqrt(n),
+    which for a success rate p is 100 sqrt(p (1 - p) / n) (population sd; 0 for n < 2)."""
+    n = len(values)
+    if n < 2:
+        return 0.0
+    return 100.0 * float(np.std(np.asarray(values, dtype=np.float64))) / math.sqrt(n)
+
+
 def summarise(episodes: Sequence[dict]) -> dict[str, dict[str, float]]:
-    """Rows "all" and one per difficulty present: n, NE (m), SR, OSR, SPL (%)."""
+    """Rows "all" and one per difficulty present: n, NE (m), SR, OSR, SPL (%), the standard error of each
+    (`*_se_pct`, `ne_se_m`) and how the episodes ended (`end_reasons`, see `_end_reasons`)."""
     groups: dict[str, list[dict]] = {"all": list(episodes)}
     for d in DIFFICULTIES:
         sel = [e for e in episodes if e.get("difficulty") == d]
@@ -105,8 +126,27 @@ def summarise(episodes: Sequence[dict]) -> dict[str, dict[str, float]]:
             "sr_pct": 100.0 * sum(e["success"] for e in eps) / n,
             "osr_pct": 100.0 * sum(e["oracle_success"] for e in eps) / n,
             "spl_pct": 100.0 * sum(e["spl"] for e in eps) / n,
+            "sr_se_pct": standard_error_pct([e["success"] for e in eps]),
+            "osr_se_pct": standard_error_pct([e["oracle_success"] for e in eps]),
+            "spl_se_pct": standard_error_pct([e["spl"] for e in eps]),
+            "ne_se_m": standard_error_pct([e["ne_m"] for e in eps]) / 100.0,
+            "end_reasons": _end_reasons(eps),
             **_diagnostics(eps),
         }
+    return out
+
+
+def _end_reasons(episodes: Sequence[dict]) -> dict[str, int]:
+    """Episodes ended by the agent's stop, by the step limit, by leaving the map (truncated flights only);
+    `off_map_at_end`: episodes whose last pose is off the map, whatever ended them (the released
+    evaluators, and so `evaluate`, do not end an episode there); `successes_by_stop`: successful
+    episodes that ended by the agent's stop."""
+    out = {"stop": 0, "step_limit": 0, "left_map": 0, "off_map_at_end": 0, "successes_by_stop": 0}
+    for e in episodes:
+        kind = end_kind(e.get("end_reason", "stop"))
+        out[kind] += 1
+        out["off_map_at_end"] += int(bool(e.get("off_map_at_end")))
+        out["successes_by_stop"] += int(kind == "stop" and bool(e.get("success")))
     return out
 
 
@@ -171,6 +211,8 @@ def _run_batch(agent: NavAgent, bench: Benchmark, tasks: list[Task]) -> list[dic
     out = []
     for t, f in zip(tasks, fly_batch(agent, bench, tasks)):
         m = episode_metrics(f.trajectory, t.target_xy)
+        x0, y0, x1, y1 = bench.map_bounds(t.map_name)
+        m["off_map_at_end"] = not (x0 <= f.pose[0] <= x1 and y0 <= f.pose[1] <= y1)
         out.append({
             "episode_id": t.episode_id, "map_name": t.map_name, "difficulty": t.difficulty,
             "instruction": t.instruction, "target_xy": list(t.target_xy),

@@ -7,12 +7,13 @@ Each configuration runs in a fresh process (OMP_WAIT_POLICY is read when OpenMP 
 
 The ratio column is wall time over the best configuration's. --hog adds one busy process per CPU.
 
-    python bench/bench_threads.py [--parts eval,train] [--hog] [--episodes N]
+    python bench/bench_threads.py [--parts eval,train] [--hog] [--episodes N] [--repeat R] [--configs 0,2]
 """
 
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import os
 import re
@@ -42,16 +43,23 @@ def main() -> None:
     ap.add_argument("--parts", default="eval,train")
     ap.add_argument("--hog", action="store_true")
     ap.add_argument("--episodes", type=int, default=0, help="eval: a seeded subset (0 = the whole split)")
+    ap.add_argument("--repeat", type=int, default=1, help="eval: interleaved runs per configuration")
+    ap.add_argument("--configs", default="", help="eval: comma-separated indices into CONFIGS (default all)")
     args = ap.parse_args()
     hogs = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(os.cpu_count() or 1)] \
         if args.hog else []
+    global CONFIGS
+    if args.configs:
+        CONFIGS = [CONFIGS[int(i)] for i in args.configs.split(",")]
     print(f"bench_threads: {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f} at start"
           + (f", {len(hogs)} CPU hogs beside it" if hogs else ""))
     try:
         if "eval" in args.parts:
             rows = []
             with tempfile.TemporaryDirectory() as tmp:
-                for label, threads, policy in CONFIGS:
+                # interleaved, so a load that changes over the run hits every configuration alike
+                for (label, threads, policy), _ in itertools.product(CONFIGS, range(1)) if args.repeat == 1 else \
+                        [(c, r) for r in range(args.repeat) for c in CONFIGS]:
                     out_json = Path(tmp) / "eval.json"
                     cmd = [sys.executable, "-m", "hett_uav.cli", "eval", "--split", "val_seen", "--agent", "hett",
                            "--threads", threads, "--no-progress", "--json", str(out_json)]
@@ -63,10 +71,15 @@ def main() -> None:
                         s = json.loads(out_json.read_text())["summary"]["all"]
                         score = f"SR {s['sr_pct']:.1f} % NE {s['ne_m']:.2f} m ({s['n']} episodes)"
                     rows.append((label, wall, out.returncode, score))
-            best = min(w for _, w, rc, _ in rows if rc == 0)
-            print("\neval val_seen (hett)")
+            fastest = {}
             for label, wall, rc, score in rows:
-                print(f"  {label:<24} wall {wall:7.1f} s  x{wall / best:4.2f} of best  exit {rc}  {score}")
+                if rc == 0:
+                    fastest[label] = min(wall, fastest.get(label, wall))
+            best = min(fastest.values())
+            print(f"\neval val_seen (hett), fastest of {args.repeat} interleaved run(s) each")
+            for label, wall in fastest.items():
+                score = next(sc for lb, _, rc, sc in rows if lb == label and rc == 0)
+                print(f"  {label:<24} wall {wall:7.1f} s  x{wall / best:4.2f} of best  {score}")
         if "train" in args.parts:
             print("\ntrain (bench_train_eval: AdamW steps on rollouts; batched eval)")
             for label, threads, policy in CONFIGS:

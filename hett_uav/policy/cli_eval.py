@@ -30,7 +30,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--batch-size", type=int, default=16, help="episodes stepped together")
     p.add_argument("--stop-threshold", type=float, help="HETT: override the checkpoint's tuned stop threshold")
     p.add_argument("--device", default="cpu")
-    p.add_argument("--threads", type=int, help="torch CPU threads")
+    p.add_argument("--threads", type=int, default=1,
+                   help="torch CPU threads (default 1: measured fastest on a busy 2-core machine, README 'Threads')")
     p.add_argument("--no-progress", action="store_true")
 
 
@@ -100,8 +101,9 @@ def run(args) -> int:
         raise EvalError(f"--batch-size must be positive, got {args.batch_size}")
     import torch
 
-    if args.threads:
-        torch.set_num_threads(args.threads)
+    if args.threads < 1:
+        raise EvalError(f"--threads must be >= 1, got {args.threads}")
+    torch.set_num_threads(args.threads)
     agent, loaded = load_agent(args.agent, args.checkpoint, args.device, args.seed, args.stop_threshold)
     root = ensure_data(args.data)
     bench = Benchmark(root, refined=not args.original)

@@ -42,7 +42,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--val-split", choices=("val_seen", "val_unseen"), help="split that picks the best checkpoint")
     p.add_argument("--val-episodes", type=int, help="validation episodes per iteration (0 = all)")
     p.add_argument("--device", help="auto, cpu, cuda or cuda:N (HETT only)")
-    p.add_argument("--threads", type=int, help="torch CPU threads")
+    p.add_argument("--threads", type=int,
+                   help="torch CPU threads (default 1: measured fastest on a busy 2-core machine, README 'Threads')")
     p.add_argument("--resume", action="store_true", help="continue from OUT/last.safetensors (HETT only)")
     p.add_argument("--train-visual", action="store_true", help="train the Darknet encoder end to end (slow on CPU)")
     p.add_argument("--visual-init", metavar="PATH",
@@ -106,8 +107,7 @@ def run(args) -> int:
 
         if args.device is not None:
             d["device"] = args.device
-        if args.threads is not None:
-            d["threads"] = args.threads
+        d["threads"] = args.threads if args.threads is not None else d.get("threads") or 1
         if args.resume:
             d["resume"] = True
         if args.train_visual:
@@ -133,8 +133,7 @@ def run(args) -> int:
             raise HettError("--goal-warmup applies to --agent hett and mgp only")
         import torch
 
-        if args.threads:
-            torch.set_num_threads(args.threads)
+        torch.set_num_threads(args.threads or 1)
         torch.manual_seed(d.get("seed", 0))
         unknown = sorted(set(d) - set(BaselineTrainConfig.__dataclass_fields__))
         if unknown:

@@ -97,9 +97,6 @@ def main(argv: list[str] | None = None) -> int:
     from hett_uav.errors import EXIT_INTERNAL, EXIT_INTERRUPTED, EXIT_OK, EXIT_REFUSED, HettError
 
     argv = list(sys.argv[1:] if argv is None else argv)
-    # OpenMP threads that wait by sleeping, not spinning: on a busy machine a spinning thread burns the
-    # core another thread needs (README, "Threads"; bench/bench_threads.py). Read when torch loads.
-    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     first = next((a for a in argv if not a.startswith("-")), None)
     only = first if first in COMMANDS else None
     parser = build_parser(only)

@@ -24,15 +24,9 @@ def test_generated_module_map_matches_the_code():
     assert gen.splice(doc, gen.render()) == doc, "run: python scripts/gen_architecture.py"
 
 
-#: Circles being broken by issue 14's policy half (h14p); this list only shrinks, and goes when empty.
-KNOWN_CIRCLES = [
-    ["hett_uav.citynav.cache", "hett_uav.citynav.synth", "hett_uav.citynav.synth.build"],
-]
-
-
 def test_no_import_circles():
     gen = _gen()
-    assert [c for c in gen.circles(gen.import_graph()) if c not in KNOWN_CIRCLES] == []
+    assert gen.circles(gen.import_graph()) == []
 
 
 def test_no_forbidden_arrows():

@@ -11,9 +11,7 @@ from pathlib import Path
 from hett_uav.citynav.layout import DataRoot
 from hett_uav.errors import DataRootError
 
-SYNTH_VERSION = "v1"
 DEFAULT_SEED = 0
-MANIFEST = "synth.json"
 _COMPLETE = ".complete"
 
 
@@ -40,6 +38,9 @@ def generator_fingerprint() -> str:
 
 
 def default_data_root() -> Path:
+    """Where the built-in city of this generator (version, seed, source digest) is cached."""
+    from hett_uav.citynav.synth.build import SYNTH_VERSION
+
     return cache_dir() / f"synth-{SYNTH_VERSION}-seed{DEFAULT_SEED}-{generator_fingerprint()}"
 
 
@@ -112,7 +113,7 @@ def ensure_data(path: str | Path | None = None, progress: bool = True) -> Path:
 def default_map_name(root: str | Path) -> str:
     """The map commands use when none is named: the manifest's choice, else the first map of the root."""
     root = Path(root)
-    manifest = root / MANIFEST
+    manifest = DataRoot(root).manifest_path
     if manifest.exists():
         name = json.loads(manifest.read_text(encoding="utf-8")).get("default_map")
         if name:

@@ -54,6 +54,11 @@ class DataRoot:
         return self.path / "rgbd" / "bounds.csv"
 
     @property
+    def manifest_path(self) -> Path:
+        """`synth.json`: the built-in generator's manifest of a root it wrote (our addition)."""
+        return self.path / "synth.json"
+
+    @property
     def anchors_path(self) -> Path:
         """Optional geodetic anchors (our addition): JSON {map_or_area: {lat_deg, lon_deg, alt_amsl_m}}."""
         return self.path / "rgbd" / "anchors.json"

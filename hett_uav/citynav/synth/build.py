@@ -23,6 +23,7 @@ from hett_uav.errors import HettError
 from hett_uav.io import write_json
 
 GENERATOR = "hett-uav synth"
+SYNTH_VERSION = "v1"  # the built-in city's version, in its manifest and its cache folder name
 #: Default map choice: smaller real blocks first so that the default city is quick to build and to use.
 SEEN_ORDER = ("cambridge_block_18", "birmingham_block_7", "cambridge_block_25", "birmingham_block_0",
               "cambridge_block_12", "birmingham_block_2", "cambridge_block_13", "birmingham_block_3")
@@ -245,8 +246,6 @@ def generate(out_dir, *, seed: int = 0, progress: bool = True, n_seen_maps: int 
              n_test_unseen_maps: int = 2, targets_per_map: int = 48, descriptions_per_target: int = 4,
              val_seen_fraction: float = 0.12, error_rates: dict[str, dict[str, float]] | None = None) -> None:
     """Write a complete CityNav data root (both annotation sets, rasters, objects, manifest) into out_dir."""
-    from hett_uav.citynav.cache import MANIFEST, SYNTH_VERSION
-
     if targets_per_map < 1 or descriptions_per_target < 1:
         raise SynthError(f"targets_per_map and descriptions_per_target must be >= 1, got {targets_per_map}, "
                          f"{descriptions_per_target}")
@@ -338,7 +337,7 @@ def generate(out_dir, *, seed: int = 0, progress: bool = True, n_seen_maps: int 
                               [e for e in refined if _difficulty(e, th) == diff])
     write_json(root.path / "synth_errors.json", errors)
     seen = [n for n in names if roles[n] == "seen"]
-    write_json(root.path / MANIFEST, {
+    write_json(root.manifest_path, {
         "generator": GENERATOR, "version": SYNTH_VERSION, "seed": seed, "default_map": seen[0],
         "maps": {n: ("train_seen+val_seen" if roles[n] == "seen" else roles[n]) for n in names},
         "params": {"n_seen_maps": n_seen_maps, "n_val_unseen_maps": n_val_unseen_maps,

@@ -96,6 +96,7 @@ class Benchmark:
         self._tasks: dict[str, list[Task]] = {}
         self._rasters: dict[str, Any] = {}
         self._renderers: dict[str, Any] = {}
+        self._bounds: dict[str, tuple[float, float, float, float]] = {}
         self.dataset = None
         if root is not None:
             from hett_uav.citynav.dataset import CityNavDataset
@@ -132,6 +133,12 @@ class Benchmark:
 
             self._renderers[map_name] = Renderer(self.raster(map_name))
         return self._renderers[map_name]
+
+    def map_bounds(self, map_name: str) -> tuple[float, float, float, float]:
+        """(x_min, y_min, x_max, y_max) of a map in xy_map: leaving it ends an evaluated episode."""
+        if map_name not in self._bounds:
+            self._bounds[map_name] = tuple(float(v) for v in self.raster(map_name).bounds)
+        return self._bounds[map_name]
 
     def tasks(self, split: str) -> list[Task]:
         """Every episode of `split` as a Task, grouped by map (the renderer cache rarely misses)."""

@@ -96,8 +96,11 @@ def operator_takeover(rig: Rig) -> dict:
     rc = agent.wait(30.0)
     after = _settle(rig, change[0], 5.0)
     msgs = read_tlog(agent.log_dir / "flight.tlog")
+    from hostile import tlog_epoch_s  # the .tlog is stamped in vehicle time: map the command onto it
+
+    log_cmd = tlog_epoch_s(msgs) + sim_cmd
     seen = next(i for i, m in enumerate(msgs) if m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 1
-                and m.custom_mode == PX4_HOLD and m._timestamp >= unix_cmd - 0.01)
+                and m.custom_mode == PX4_HOLD and m._timestamp >= log_cmd - 0.1)
     sent_after = [m.get_type() for m in msgs[seen + 1:] if m.get_srcComponent() == 191]
     records = agent.records()
     stop_event = next((r for r in records if r["kind"] == "event" and "operator took control" in r["text"]), None)
@@ -121,7 +124,7 @@ def camera_late(rig: Rig, n_late: int = 3, late_wall_s: float = 0.4) -> dict:
     ages = [d["vehicle_time_s"] - d["frame_capture_time_s"] for d in decisions]
     first_late = next(t for i, f, t in rig.cam_relay.log if f != "ok")
     return {"fault": f"{n_late} camera frames {late_wall_s * SPEEDUP:g} s sim late", "rc": rc,
-            "summary": agent.summary() if rc in (0, 3) else None, "output": agent.output,
+            "summary": agent.summary() if rc in (0, 3, 5) else None, "output": agent.output,
             "stale_events": len(stale), "decisions": decisions, "frame_ages_sim_s": ages,
             "requests": rig.cam_relay.requests, "modes": [mode_name(m[2]) for m in rig.gcs.modes],
             "hold_reaction_sim_s": (stale[0]["wall_time_s"] - first_late) * SPEEDUP - late_wall_s * SPEEDUP
@@ -130,7 +133,7 @@ def camera_late(rig: Rig, n_late: int = 3, late_wall_s: float = 0.4) -> dict:
 
 def camera_missing(rig: Rig) -> dict:
     """Every frame after the first is lost (connection dropped): the agent holds, then ends in Hold."""
-    rig.cam_relay.faults = {0: "ok"}
+    rig.cam_relay.faults = {0: "ok", 1: "ok"}  # the pre-arm check's frame and the first decision's
     rig.cam_relay.default_fault = "drop"
     agent = rig.start_agent(FAR_INSTRUCTION)
     rc = agent.wait(60.0)

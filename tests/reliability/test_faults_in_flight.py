@@ -10,6 +10,7 @@ import pytest
 import scenarios as S
 from harness import GROUND_M, PX4_HOLD, SPEEDUP, X_MAX
 
+from hett_uav.errors import EXIT_FLIGHT_FAILED, EXIT_OPERATOR
 from sim_bridge.params import ParamStore
 
 pytestmark = [pytest.mark.mavlink, pytest.mark.slow, pytest.mark.timeout(120)]
@@ -54,7 +55,7 @@ def test_agent_killed_vehicle_fails_safe_and_logs_survive(rig, obl_action):
 
 def test_operator_takeover_stops_all_commanding(rig):
     r = S.operator_takeover(rig())
-    assert r["rc"] == 3 and r["summary"]["outcome"] == "operator_takeover", r["output"]
+    assert r["rc"] == EXIT_OPERATOR and r["summary"]["outcome"] == "operator_takeover", r["output"]
     assert "operator took control (vehicle switched to HOLD)" in r["output"]
     # at most one setpoint can race the heartbeat that shows Hold; no command at all after it
     assert r["setpoints_after"] <= 1 and r["commands_after"] == 0
@@ -72,7 +73,7 @@ def test_late_frames_hold_and_never_decide_on_a_stale_frame(rig):
 
 def test_missing_frames_end_the_flight_in_hold(rig):
     r = S.camera_missing(rig(camera_relay=True))
-    assert r["rc"] == 3 and r["summary"]["outcome"] == "camera_lost", r["output"]
+    assert r["rc"] == EXIT_FLIGHT_FAILED and r["summary"]["outcome"] == "camera_lost", r["output"]
     assert len(r["decisions"]) == 1  # never decided without a frame
     assert r["camera_holds"] == 10
     assert r["mode_at_end"] == PX4_HOLD
@@ -89,7 +90,7 @@ def test_link_lost_and_back_agent_holds_then_resumes(rig):
 
 def test_link_lost_for_good_agent_lands_as_configured(rig):
     r = S.link_lost_for_good(rig(relay=True), give_up_sim_s=3.0)
-    assert r["rc"] == 3 and r["summary"]["outcome"] == "telemetry_lost", r["output"]
+    assert r["rc"] == EXIT_FLIGHT_FAILED and r["summary"]["outcome"] == "telemetry_lost", r["output"]
     assert 3.0 <= r["reaction_sim_s"] <= 6.0, r["reaction_sim_s"]
     assert r["max_from_loss_m"] < 40.0 and r["final_z_m"] < GROUND_M + 1.0
 
@@ -119,6 +120,7 @@ def test_low_battery_returns_home(rig):
     r = S.low_battery(rig(params={"SIM_BAT_START": 0.45}))
     assert "battery critical" in r["text"]
     assert r["reaction_sim_s"] <= 1.0
-    assert r["rc"] == 3 and "vehicle switched to RTL" in r["output"], r["output"]
+    assert r["rc"] == EXIT_FLIGHT_FAILED and "vehicle switched to RTL" in r["output"], r["output"]
+    assert r["summary"]["outcome"] == "failsafe"
     assert r["max_from_home_m"] <= r["fault_from_home_m"] + 30.0
 

@@ -147,7 +147,11 @@ RIG_PARAMS = {"MPC_TKO_SPEED": 4.0, "MPC_Z_VEL_MAX_UP": 4.0, "MPC_Z_VEL_MAX_DN":
 
 
 class Gcs:
-    """A pymavlink ground station on PX4's ground-station link (its first peer, so PX4 answers it)."""
+    """A pymavlink ground station on PX4's ground-station link (its first peer, so PX4 answers it). A thread
+    reads all the time: PX4 streams ~2000 messages per wall second on this link at 5x, and a socket left
+    unread for seconds fills up and drops what comes next (the COMMAND_ACK a test waits for)."""
+
+    KEPT = ("HEARTBEAT", "COMMAND_ACK", "PARAM_VALUE", "STATUSTEXT")
 
     def __init__(self, px4: Px4Sih):
         os.environ.setdefault("MAVLINK20", "1")
@@ -159,46 +163,73 @@ class Gcs:
                                                source_component=190)
         self.texts: list[str] = []
         self.modes: list[int] = []
-        self._last_hb = 0.0
+        self._kept: list = []  # messages of KEPT kinds from the vehicle's autopilot, in arrival order
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
 
-    def recv(self, timeout_s: float = 0.05):
-        if time.monotonic() - self._last_hb > 0.5:
-            self._last_hb = time.monotonic()
-            self.conn.mav.heartbeat_send(self.mav.MAV_TYPE_GCS, self.mav.MAV_AUTOPILOT_INVALID, 0, 0, 0)
-        m = self.conn.recv_match(blocking=True, timeout=timeout_s)
-        if m is None or m.get_srcSystem() != self.sysid:
-            return None
-        if m.get_type() == "STATUSTEXT":
-            self.texts.append(m.text)
-        elif m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 1:
-            if not self.modes or self.modes[-1] != m.custom_mode:
-                self.modes.append(m.custom_mode)
-        return m
+    def _run(self) -> None:
+        last_hb = 0.0
+        while not self._stop.is_set():
+            if time.monotonic() - last_hb > 0.5:
+                last_hb = time.monotonic()
+                self.conn.mav.heartbeat_send(self.mav.MAV_TYPE_GCS, self.mav.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+            try:
+                m = self.conn.recv_match(blocking=True, timeout=0.05)
+            except (OSError, ValueError):
+                continue
+            if m is None or m.get_srcSystem() != self.sysid or m.get_type() not in self.KEPT:
+                continue
+            if m.get_type() == "HEARTBEAT" and m.get_srcComponent() != 1:
+                continue
+            with self._lock:
+                self._kept.append(m)
+                if m.get_type() == "STATUSTEXT":
+                    self.texts.append(m.text)
+                elif m.get_type() == "HEARTBEAT" and (not self.modes or self.modes[-1] != m.custom_mode):
+                    self.modes.append(m.custom_mode)
 
-    def wait(self, kind: str, cond=None, timeout_s: float = 10.0):
+    def mark(self) -> int:
+        """A cursor: `wait(..., since=mark)` looks only at messages that arrived after it."""
+        with self._lock:
+            return len(self._kept)
+
+    def wait(self, kind: str, cond=None, timeout_s: float = 10.0, since: int | None = None):
+        """The first message of `kind` (satisfying `cond`) after `since` (default: now), within the timeout."""
+        seen = self.mark() if since is None else since
         deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            m = self.recv()
-            if m is not None and m.get_type() == kind and (cond is None or cond(m)):
-                return m
-        raise AssertionError(f"no {kind} from PX4 within {timeout_s} s")
+        while True:
+            with self._lock:
+                new = self._kept[seen:]
+                seen += len(new)
+            for m in new:
+                if m.get_type() == kind and (cond is None or cond(m)):
+                    return m
+            if time.monotonic() > deadline:
+                raise AssertionError(f"no {kind} from PX4 within {timeout_s} s")
+            time.sleep(0.02)
 
     def set_param(self, name: str, value: float) -> float:
         for _ in range(3):
+            since = self.mark()
             self.conn.mav.param_set_send(self.sysid, 1, name.encode(), float(value),
                                          self.mav.MAV_PARAM_TYPE_REAL32)
             try:
-                return self.wait("PARAM_VALUE", lambda m: m.param_id == name, 2.0).param_value
+                return self.wait("PARAM_VALUE", lambda m: m.param_id == name, 2.0, since).param_value
             except AssertionError:
                 continue
         raise AssertionError(f"PX4 did not confirm {name}")
 
     def command(self, cmd: int, *params: float, timeout_s: float = 5.0) -> int:
         p = list(params) + [0.0] * (7 - len(params))
+        since = self.mark()
         self.conn.mav.command_long_send(self.sysid, 1, cmd, 0, *p)
-        return self.wait("COMMAND_ACK", lambda m: m.command == cmd, timeout_s).result
+        return self.wait("COMMAND_ACK", lambda m: m.command == cmd, timeout_s, since).result
 
     def close(self) -> None:
+        self._stop.set()
+        self._thread.join(2.0)
         self.conn.close()
 
 

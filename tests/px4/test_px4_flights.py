@@ -4,6 +4,7 @@ from `hett-uav camera --follow` on PX4's camera link, an operator on its ground-
 from __future__ import annotations
 
 import math
+import time
 
 import pytest
 from flightcheck import fly_cli, read_flight, step_errors_m
@@ -77,8 +78,7 @@ def test_agent_killed_mid_flight_px4_fails_safe(tiny_rig, tiny_root, tmp_path):
         hb = gcs.wait("HEARTBEAT", lambda m: m.get_srcComponent() == 1 and m.custom_mode != OFFBOARD,
                       (5.0 + 2.0) / SPEED + 3.0)  # COM_OF_LOSS_T 5 s of PX4 time (RIG_PARAMS)
         assert hb.base_mode & 128  # armed: it failed safe in the air, not by cutting motors
-        for _ in range(40):
-            gcs.recv(0.05)
+        time.sleep(1.0)
         assert any("failsafe" in t.lower() or "offboard" in t.lower() for t in gcs.texts), gcs.texts
     finally:
         fly.close()

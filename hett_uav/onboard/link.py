@@ -716,7 +716,7 @@ class FakeVehicle:
         self._ned = [0.0, 0.0, 0.0]
         self._yaw = 0.0
         self._armed = False
-        self._mode = PX4_HOLD
+        self._mode = self._chosen_mode = PX4_HOLD
         self._target: tuple[float, float, float, float] | None = None
         self._last_wall = time.monotonic()
         self._sim_s = 0.0
@@ -756,6 +756,12 @@ class FakeVehicle:
             self._mode = PX4_HOLD
         if self._mode == PX4_LAND and self._ned[2] >= -0.01:
             self._armed = False
+            self._mode = self._chosen_mode  # as PX4: back in the mode last chosen (Offboard, for the agent)
+
+    def _prearm_ok(self) -> bool:
+        """As PX4, pre-arm checks are for the current mode: Offboard needs a live setpoint stream."""
+        return self._armed or self._mode != PX4_OFFBOARD or (
+            self._sim_s - self._last_setpoint_sim_s <= self.offboard_loss_s)
 
     def _snapshot(self) -> Telemetry:
         lat, lon, alt = self.ned.ned_to_wgs84(*self._ned)
@@ -767,7 +773,7 @@ class FakeVehicle:
             home_lon_deg=self.home_lon_deg, home_alt_amsl_m=self.home_alt_amsl_m, home_north_m=self._home_ned[0],
             home_east_m=self._home_ned[1], home_down_m=self._home_ned[2], origin_lat_deg=self.origin_wgs84[0],
             origin_lon_deg=self.origin_wgs84[1], origin_alt_amsl_m=self.origin_wgs84[2],
-            origin_source="GPS_GLOBAL_ORIGIN", sensors_healthy=True, prearm_ok=True,
+            origin_source="GPS_GLOBAL_ORIGIN", sensors_healthy=True, prearm_ok=self._prearm_ok(),
             autopilot=mavlink.MAV_AUTOPILOT_PX4, position_age_s=0.0, heartbeat_age_s=0.0, vehicle_time_s=self._sim_s)
 
     def telemetry(self) -> Telemetry:
@@ -829,9 +835,9 @@ class FakeVehicle:
         self._cmd("arm", mavlink.MAV_CMD_COMPONENT_ARM_DISARM)
         with self._lock:
             self._advance()
+            if not self._prearm_ok():
+                raise LinkError("vehicle refused command 400: pre-arm checks fail in OFFBOARD")
             self._armed = True
-            if self._mode == PX4_LAND:
-                self._mode = PX4_HOLD  # armed again after an auto-disarm on landing
             self._home_ned = tuple(self._ned)
             self.home_lat_deg, self.home_lon_deg, self.home_alt_amsl_m = self.ned.ned_to_wgs84(*self._ned)
 
@@ -849,7 +855,7 @@ class FakeVehicle:
             self._advance()
             if custom_mode == PX4_OFFBOARD and self._sim_s - self._last_setpoint_sim_s > 0.5:
                 raise LinkError("vehicle refused command 176: no offboard setpoints streaming")
-            self._mode = custom_mode
+            self._mode = self._chosen_mode = custom_mode
 
     def land(self) -> None:
         self._cmd("land", mavlink.MAV_CMD_NAV_LAND)

@@ -4,6 +4,7 @@ while home moves to each new take-off point (as PX4 does), so every flight reach
 from __future__ import annotations
 
 import math
+import time
 
 import pytest
 from fakemap import GROUND_M
@@ -19,18 +20,21 @@ MAX_STEP_ERROR_M = 2.0
 
 def test_two_flights_on_one_fake_vehicle(vehicle, camera, geo, limits):
     """The second flight takes off 140 m from the first home: its setpoints must not be offset by that."""
-    finals = []
+    finals, lines = [], []
     for goal in ((200.0, 180.0), (120.0, 280.0)):
         agent = Agent(vehicle, camera, ScriptedPolicy(goal_xy_map=goal), geo, limits, GROUND_M,
-                      config=AgentConfig(on_arrival="land"), print_fn=lambda s: None)
+                      config=AgentConfig(on_arrival="land"), print_fn=lines.append)
         r = agent.fly("go", [], None)
         assert r.outcome == "arrived", r.detail
         errors = step_errors_m(r.decisions)
         assert errors and max(errors) <= MAX_STEP_ERROR_M, errors
         finals.append(r.final_xy_map)
         assert math.hypot(r.final_xy_map[0] - goal[0], r.final_xy_map[1] - goal[1]) < 6.0
+        time.sleep(0.3)  # 6 s of sim between the flights: the setpoint stream of the first is stale
     t = vehicle.telemetry()
     assert math.hypot(t.home_north_m, t.home_east_m) > 50.0  # home moved at the second arm; the origin did not
+    # landed, the vehicle was back in Offboard (as PX4), where it cannot arm: the agent chose Hold first
+    assert sum("fails its pre-arm checks in OFFBOARD: switching to HOLD" in ln for ln in lines) == 1
 
 
 @pytest.fixture(scope="module")

@@ -23,6 +23,7 @@ from hett_uav.errors import HettError
 from hett_uav.io import write_json
 
 GENERATOR = "hett-uav synth"
+SYNTH_VERSION = "v2"  # v2: 3 + 3 unseen maps of 96 targets (>= 1,000 episodes per unseen split)
 #: Default map choice: smaller real blocks first so that the default city is quick to build and to use.
 SEEN_ORDER = ("cambridge_block_18", "birmingham_block_7", "cambridge_block_25", "birmingham_block_0",
               "cambridge_block_12", "birmingham_block_2", "cambridge_block_13", "birmingham_block_3")
@@ -258,8 +259,6 @@ def generate(out_dir, *, seed: int = 0, progress: bool = True, n_seen_maps: int 
     The defaults give >= 1,000 refined episodes in each unseen split (SR standard error <= 1.6 points)
     while train_seen / val_seen are the ones of the 4-seen-map city the shipped checkpoint was trained on
     (a seen map's draws depend only on the seed, its name and `targets_per_map`)."""
-    from hett_uav.citynav.cache import MANIFEST, SYNTH_VERSION
-
     if targets_per_map < 1 or descriptions_per_target < 1 or unseen_target_factor < 1:
         raise SynthError(f"targets_per_map, unseen_target_factor and descriptions_per_target must be >= 1, got "
                          f"{targets_per_map}, {unseen_target_factor}, {descriptions_per_target}")
@@ -352,7 +351,7 @@ def generate(out_dir, *, seed: int = 0, progress: bool = True, n_seen_maps: int 
                               [e for e in refined if _difficulty(e, th) == diff])
     write_json(root.path / "synth_errors.json", errors)
     seen = [n for n in names if roles[n] == "seen"]
-    write_json(root.path / MANIFEST, {
+    write_json(root.manifest_path, {
         "generator": GENERATOR, "version": SYNTH_VERSION, "seed": seed, "default_map": seen[0],
         "maps": {n: ("train_seen+val_seen" if roles[n] == "seen" else roles[n]) for n in names},
         "params": {"n_seen_maps": n_seen_maps, "n_val_unseen_maps": n_val_unseen_maps,

@@ -4,7 +4,7 @@
 
 PX4 SIH is found as tests/conformance/vehicles.py says ($HETT_UAV_PX4_SIH, else ../shared beside the
 repo). Each vehicle is started once; every scenario runs on both; each observed key is a row: match,
-deliberate (the reason, from tests/conformance/scenarios.py DELIBERATE) or DIFFERS. Exit 1 if any
+deliberate (the reason, from tests/conformance/differential_scenarios.py DELIBERATE) or DIFFERS. Exit 1 if any
 row DIFFERS or a deliberate difference has gone away. --write-doc puts the table in docs/sim_bridge.md
 between its conformance-table markers (atomically; the rest of the file is kept).
 """
@@ -20,7 +20,7 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parents[1]
 sys.path[:0] = [str(HERE / "tests" / "conformance"), str(HERE)]
 
-import scenarios as S  # noqa: E402
+import differential_scenarios as S  # noqa: E402
 from vehicles import SPEED, start_px4, start_sim_bridge  # noqa: E402
 
 

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-import scenarios as S
+import differential_scenarios as S
 
 pytestmark = [pytest.mark.slow, pytest.mark.mavlink]
 

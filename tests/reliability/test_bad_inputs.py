@@ -265,7 +265,7 @@ def test_bad_checkpoints_refused_and_pickle_never_run(checkpoints, good_root, tm
     res = run_all({n: (*fly, checkpoints[n], "--log-dir", tmp_path / n) for n in names})
     assert_refused("truncated", res["truncated"], "truncated.safetensors", "sha256 differs")
     assert_refused("mixed", res["mixed"], "mixed.safetensors", "sha256 differs")
-    assert_refused("wrongcfg", res["wrongcfg"], "wrongcfg.safetensors", "do not match the config")
+    assert_refused("wrongcfg", res["wrongcfg"], "wrongcfg.safetensors", "no longer matches the config digest")
     assert_refused("evil", res["evil"], "evil.safetensors", "not a readable safetensors file")
     assert_refused("evil_pt", res["evil_pt"], "hostile.json", "does not exist")
     assert_refused("missing", res["missing"], "absent.safetensors", "does not exist")

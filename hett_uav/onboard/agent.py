@@ -366,6 +366,15 @@ class Agent:
             return 0.0
         return (time.monotonic() - sent_wall_s) * self.vehicle.speedup
 
+    def _frame_ages(self, frame, sent_wall_s: float) -> tuple[float, float, float]:
+        """(round trip, capture time, age) of a frame, all in sim seconds; the age is the frame's own
+        time against the vehicle's clock when both are known, else the round trip."""
+        round_trip_s = self._frame_round_trip_s(sent_wall_s)
+        cap = float(getattr(frame, "capture_time_s", math.nan))
+        vt = self.vehicle.telemetry().vehicle_time_s
+        age = vt - cap if math.isfinite(vt) and math.isfinite(cap) else round_trip_s
+        return round_trip_s, cap, age
+
     def _prearm_frame(self) -> None:
         why = ""
         for _ in range(self.cfg.prearm_frame_attempts):
@@ -376,10 +385,7 @@ class Agent:
                 why = f"{type(exc).__name__}: {exc}"
                 self._sim_sleep(0.5)
                 continue
-            round_trip_s = self._frame_round_trip_s(sent)
-            cap = float(getattr(frame, "capture_time_s", math.nan))
-            vt = self.vehicle.telemetry().vehicle_time_s
-            age = vt - cap if math.isfinite(vt) and math.isfinite(cap) else round_trip_s
+            round_trip_s, cap, age = self._frame_ages(frame, sent)
             if round_trip_s <= self.cfg.max_frame_age_s and age <= self.cfg.max_frame_age_s + 0.5:
                 return
             why = f"stale frame (age {max(age, round_trip_s):.2f} s)"
@@ -483,10 +489,7 @@ class Agent:
                 self._event(f"holding: camera {type(exc).__name__}: {exc}"[:120], SEV_WARNING)
                 self._sim_sleep(0.5)
                 continue
-            round_trip_s = self._frame_round_trip_s(sent)
-            cap = float(getattr(frame, "capture_time_s", math.nan))
-            vt = self.vehicle.telemetry().vehicle_time_s
-            age = vt - cap if math.isfinite(vt) and math.isfinite(cap) else round_trip_s
+            round_trip_s, cap, age = self._frame_ages(frame, sent)
             if round_trip_s > self.cfg.max_frame_age_s or age > self.cfg.max_frame_age_s + 0.5 or (
                     math.isfinite(cap) and math.isfinite(not_before_s) and cap < not_before_s - 0.25):
                 self._event(f"holding: stale frame (age {max(age, round_trip_s):.2f} s), retaking", SEV_WARNING)

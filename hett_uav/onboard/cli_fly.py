@@ -21,7 +21,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from hett_uav.errors import HettError
+from hett_uav.errors import EXIT_REFUSED, HettError
 
 from hett_uav.onboard.outcomes import exit_code
 from hett_uav.wire import SIGNING_ENV
@@ -430,8 +430,9 @@ def run(args) -> int:
             result = agent.fly(plan.instruction, plan.polygons, nav_frame)
     except HettError as exc:
         if agent is None or not agent.armed_once:
-            # nothing flew: no half-written log folder (a simulator that failed keeps its sim.log)
-            if isinstance(exc, SimProcessError):
+            # nothing flew: no half-written log folder. A simulator that refused its input said why in
+            # the relayed line; one that crashed keeps its sim.log for the diagnosis.
+            if isinstance(exc, SimProcessError) and exc.returncode != EXIT_REFUSED:
                 logs.discard()
                 say(f"simulator log: {logs.dir / 'sim.log'}")
             else:

@@ -42,7 +42,11 @@ _LAUNCHER = (
 
 
 class SimProcessError(HettError):
-    """The simulator child process failed to start or died."""
+    """The simulator child process failed to start or died; `returncode` is its exit code, if it exited."""
+
+    def __init__(self, message: str, returncode: int | None = None):
+        super().__init__(message)
+        self.returncode = returncode
 
 
 def free_udp_port() -> int:
@@ -139,7 +143,7 @@ class SimProcess:
             if self.proc.poll() is not None:
                 self.close()
                 raise SimProcessError(f"the simulator exited with code {self.proc.returncode} before it was ready"
-                                      + self._stderr_tail())
+                                      + self._stderr_tail(), returncode=self.proc.returncode)
             if time.monotonic() > deadline:
                 self.close()
                 raise SimProcessError(f"the simulator printed no 'sim ready' within {ready_timeout_s:g} s")

@@ -62,6 +62,8 @@ def test_vehicle_and_fly_refuse_a_bit_flipped_geotiff_in_one_line(corrupt_root, 
              "the saint aldate church", "--gcs-port", "0", "--no-png", "--log-dir", str(tmp_path / "logs"))
     assert p.returncode != 0 and "Traceback" not in p.stderr + p.stdout, p.stderr
     assert str(tif) in p.stderr and "corrupt GeoTIFF" in p.stderr
+    logs = tmp_path / "logs"
+    assert not logs.exists() or not any(logs.iterdir()), f"a flight that never started left {list(logs.iterdir())}"
 
 
 @pytest.mark.parametrize("speedup, message", [("1.0e308", "1e+308 is out of range"),

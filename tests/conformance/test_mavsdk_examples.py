@@ -12,7 +12,7 @@ pytest.importorskip("mavsdk.asyncio")
 pytestmark = [pytest.mark.slow, pytest.mark.mavlink]
 
 EXAMPLES = Path(__file__).resolve().parent / "mavsdk_examples"
-#: program -> lines its output must contain (in order)
+#: program -> lines its output must contain (in order, except for ANY_ORDER programs)
 EXPECT = {
     "telemetry.py": ["position: ", "battery: ", "gps_info: ", "in_air: False", "flight_mode: "],
     "takeoff_and_land.py": ["-- Arming", "-- Taking off", "-- Landing", "-- Landed and disarmed"],
@@ -21,6 +21,8 @@ EXPECT = {
                                  "-- Landed and disarmed"],
     "mission.py": ["-- Uploading 4 waypoints", "Mission progress: 4/", "-- Mission finished; landed"],
 }
+#: programs whose streams print concurrently, so their lines interleave in any order
+ANY_ORDER = {"telemetry.py"}
 
 
 @pytest.mark.parametrize("program", list(EXPECT))
@@ -33,4 +35,5 @@ def test_example_program(vehicle, program):
     for line in EXPECT[program]:
         i = out.find(line, pos)
         assert i >= 0, f"{program} on {vehicle.name}: {line!r} missing after offset {pos}:\n{out}"
-        pos = i + len(line)
+        if program not in ANY_ORDER:
+            pos = i + len(line)

@@ -6,5 +6,6 @@ timeout_s: 300
 expect:
   reach_within_m: 20
   # the shipped checkpoint's progress head stays under its stop threshold here: the flight ends by the
-  # 20-decision limit (step_limit, exit 3), within 20 m of the target (measured 12.6 m on the built-in city)
+  # 20-decision limit (step_limit, exit 3), within 20 m of the target (measured 17.2 m on the built-in
+  # city, the same at every speedup under lockstep)
   outcome: step_limit

@@ -151,16 +151,36 @@ class MemoryLink(Link):
         return out
 
 
+def _bind_udp(bind: tuple[str, int], avoid_ports: frozenset[int]) -> socket.socket:
+    """A non-blocking UDP socket bound to `bind`; an OS-chosen port never lands on one of `avoid_ports`.
+
+    The vehicle's own sockets take OS-chosen ports before its ground stations bind theirs, so without this
+    the kernel may hand the vehicle the very port it is about to send to (a client then fails with
+    "address already in use"). The losing sockets stay open until a good one is bound so the OS moves on.
+    """
+    held: list[socket.socket] = []
+    try:
+        for _ in range(16):
+            sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 1 << 20)
+            sock.bind(bind)
+            if bind[1] != 0 or sock.getsockname()[1] not in avoid_ports:
+                sock.setblocking(False)
+                return sock
+            held.append(sock)
+        raise OSError(f"no free UDP port on {bind[0]} outside {sorted(avoid_ports)}")
+    finally:
+        for h in held:
+            h.close()
+
+
 class UdpLink(Link):
     """A UDP socket that sends to a default target and to every peer that has sent to it."""
 
     def __init__(self, name: str, profile: str, sysid: int, bind: tuple[str, int], target: tuple[str, int] | None,
-                 **kw):
+                 avoid_ports: frozenset[int] = frozenset(), **kw):
         super().__init__(name, profile, sysid, **kw)
-        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 1 << 20)
-        self.sock.bind(bind)
-        self.sock.setblocking(False)
+        self.sock = _bind_udp(bind, avoid_ports)
         self.target = target
         self.parser = _parser()
         self.peers: dict[tuple[str, int], float] = {}  # addr -> last_seen_wall

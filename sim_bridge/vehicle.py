@@ -177,8 +177,9 @@ class SimVehicle:
 
     def _add_udp(self, name: str, profile: str, bind_port: int, target_port: int) -> None:
         c = self.config
+        avoid = frozenset(p for p in (c.api_port, c.gcs_port) if p)  # the UDP ports its clients bind
         link = UdpLink(name, profile, self.sysid, (c.host, bind_port), (c.host, target_port) if target_port else None,
-                       link_id=len(self.links), **self._link_kw)
+                       avoid_ports=avoid, link_id=len(self.links), **self._link_kw)
         self.links.append(link)
         self._sel.register(link, selectors.EVENT_READ, link)
         self.endpoints[name] = link.local_address

@@ -15,6 +15,7 @@ from pathlib import Path
 from hett_uav.errors import HettError
 
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parent.parent / "assets" / "hett_default.safetensors"
+HETT_MEMORY = ("off", "model", "colour")  # colour: PolicyConfig.memory "detector" with the rule's detector
 AGENTS = ("hett", "mgp", "seq2seq", "cma", "rule", "viewpath", "random", "oracle", "human")
 
 
@@ -29,6 +30,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0, help="seed of the subset and of the random agent")
     p.add_argument("--batch-size", type=int, default=16, help="episodes stepped together")
     p.add_argument("--stop-threshold", type=float, help="HETT: override the checkpoint's tuned stop threshold")
+    p.add_argument("--memory", metavar="MODE",
+                   help="grounding memory (policy/history.py): hett 'off', 'model' (its view attention) or "
+                        "'colour' (the rule's detector), default the checkpoint's; rule / viewpath 'on' or 'off' "
+                        "(default off)")
     p.add_argument("--device", default="cpu")
     p.add_argument("--threads", type=int, default=1,
                    help="torch CPU threads (default 1: measured fastest on a busy 2-core machine, README 'Threads')")
@@ -36,9 +41,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def load_agent(kind: str, checkpoint: str | None, device: str = "cpu", seed: int = 0,
-               stop_threshold: float | None = None):
+               stop_threshold: float | None = None, memory: str | None = None):
     """(agent, description of what was loaded) for an agent name and checkpoint."""
     from hett_uav.policy import baselines
+    if memory is not None:
+        allowed = HETT_MEMORY if kind == "hett" else ("on", "off") if kind in ("rule", "viewpath") else ()
+        if memory not in allowed:
+            raise HettError(f"--memory {memory!r} does not apply to --agent {kind}"
+                            + (f" (one of {', '.join(allowed)})" if allowed else ""))
+    rule_memory = memory == "on"
 
     if kind == "hett":
         from hett_uav.policy.evaluate import HettAgent
@@ -54,21 +65,30 @@ def load_agent(kind: str, checkpoint: str | None, device: str = "cpu", seed: int
         pcfg = ck.policy_config
         if stop_threshold is not None:
             pcfg = PolicyConfig(**{**pcfg.to_dict(), "stop_threshold": stop_threshold})
-        return HettAgent(PolicyBatch(ck.model, pcfg, device)), {
+        detector = None
+        if memory is not None:
+            pcfg = PolicyConfig(**{**pcfg.to_dict(), "memory": "detector" if memory == "colour" else memory})
+            if memory == "colour":
+                from hett_uav.policy.rule import ColourDetector
+
+                detector = ColourDetector()
+        return HettAgent(PolicyBatch(ck.model, pcfg, device, detector=detector)), {
             "checkpoint": str(path), "model_config": ck.model.config.to_dict(), "policy_config": pcfg.to_dict(),
+            "memory_detector": "colour" if detector is not None else None,
             "train_config": ck.meta.get("train_config")}
     if stop_threshold is not None:
         raise HettError("--stop-threshold applies to --agent hett only")
     if kind == "viewpath":
         from dataclasses import asdict
 
-        from hett_uav.policy.rule import RuleAgent, ViewPathDetector
+        from hett_uav.policy.rule import RuleAgent, RuleConfig, ViewPathDetector
         from hett_uav.policy.viewpath import load_viewpath
 
         if not checkpoint:
             raise HettError("--agent viewpath needs --checkpoint (a view path from "
                             "`scripts/probe_fine_heading.py --encoder viewpath --save VP`)")
-        agent = RuleAgent(detector=ViewPathDetector(load_viewpath(checkpoint)), name="viewpath")
+        agent = RuleAgent(RuleConfig(memory=rule_memory), detector=ViewPathDetector(load_viewpath(checkpoint)),
+                          name="viewpath")
         return agent, {"checkpoint": str(checkpoint), "rule_config": asdict(agent.config)}
     if kind in baselines.LEARNED:
         if not checkpoint:
@@ -82,9 +102,9 @@ def load_agent(kind: str, checkpoint: str | None, device: str = "cpu", seed: int
     if kind == "rule":
         from dataclasses import asdict
 
-        from hett_uav.policy.rule import RuleAgent
+        from hett_uav.policy.rule import RuleAgent, RuleConfig
 
-        agent = RuleAgent()
+        agent = RuleAgent(RuleConfig(memory=rule_memory))
         return agent, {"rule_config": asdict(agent.config)}
     return baselines.make_agent(kind, seed=seed), {}
 
@@ -104,7 +124,8 @@ def run(args) -> int:
     if args.threads < 1:
         raise EvalError(f"--threads must be >= 1, got {args.threads}")
     torch.set_num_threads(args.threads)
-    agent, loaded = load_agent(args.agent, args.checkpoint, args.device, args.seed, args.stop_threshold)
+    agent, loaded = load_agent(args.agent, args.checkpoint, args.device, args.seed, args.stop_threshold,
+                               args.memory)
     root = ensure_data(args.data)
     bench = Benchmark(root, refined=not args.original)
     tasks = select(bench.tasks(args.split), args.episodes, seed=args.seed)

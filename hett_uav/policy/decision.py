@@ -17,6 +17,8 @@ class Decision:
     progress:       r_t in [0, 1]
     stop:           True when the episode ends here; reason "progress" or "max_steps" ("" otherwise)
     step_index:     0-based index of this decision in the episode
+    goal_source:    where goal_xy_map came from: "model" (the network's g_t), "memory" (a candidate the
+                    grounding memory kept, `policy.history`)
     """
 
     stage: str
@@ -30,3 +32,4 @@ class Decision:
     stop: bool
     reason: str
     step_index: int
+    goal_source: str = "model"

@@ -64,6 +64,8 @@ class HettAgent:
         for d in self.policy.step(observations, poses):
             info = {"stage": d.stage, "goal_xy_map": [round(v, 3) for v in d.goal_xy_map],
                     "progress": round(d.progress, 5), "turn_rad": round(d.turn_rad, 5)}
+            if d.goal_source != "model":
+                info["goal_source"] = d.goal_source
             if d.stop:
                 info["reason"] = d.reason
             out.append(Step((d.target_xy_map[0], d.target_xy_map[1], d.target_z, d.target_yaw_rad), d.stop, info))

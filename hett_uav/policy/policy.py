@@ -38,6 +38,8 @@ import torch
 from hett_uav.citynav.geo import wrap_pi
 from hett_uav.errors import HettError
 from hett_uav.policy.decision import Decision
+from hett_uav.policy.history import (MEMORY_SOURCES, GroundingMemory, GroundingMemoryError, make_grounding,
+                                     view_attention_map)
 from hett_uav.citynav.navmap import NavFrame, Polygon
 from hett_uav.policy.model import HettModel, preprocess_view
 
@@ -60,6 +62,9 @@ class PolicyConfig:
     released_turn_min_rad: float = math.radians(15.0)
     stop_threshold: float = 0.9
     max_steps: int = 20
+    memory: str = "off"  # grounding memory (policy.history): "off", "model" (view attention), "detector"
+    memory_min_score: float | None = None  # a candidate's score to become the goal; None: the source's
+    memory_return_m: float = 10.0  # the fine stage flies back to a remembered candidate farther than this
 
     def __post_init__(self) -> None:
         if self.fine_mode not in ("turn_move", "released"):
@@ -68,6 +73,10 @@ class PolicyConfig:
             raise PolicyInputError(f"stop_threshold must be in [0, 1], got {self.stop_threshold}")
         if self.max_steps < 1 or self.coarse_max_step_m <= 0 or self.fine_step_m <= 0 or self.coarse_arrive_m < 0:
             raise PolicyInputError(f"bad PolicyConfig distances/limits: {self}")
+        if self.memory not in MEMORY_SOURCES:
+            raise PolicyInputError(f"memory must be one of {', '.join(MEMORY_SOURCES)}, got {self.memory!r}")
+        if self.memory_return_m <= 0:
+            raise PolicyInputError(f"memory_return_m must be positive, got {self.memory_return_m}")
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -92,6 +101,8 @@ class _Episode:
     history_v: list[torch.Tensor] | None = None
     history_uv: list[tuple[float, float]] | None = None
     last: Decision | None = None
+    memory: GroundingMemory | None = None
+    score_fn: Any = None
 
 
 def _check_observation(obs: Any, i: int) -> tuple[np.ndarray, np.ndarray]:
@@ -137,10 +148,17 @@ class PolicyBatch:
     training; each call runs in eval mode and restores the model's mode afterwards.
     """
 
-    def __init__(self, model: HettModel, config: PolicyConfig | None = None, device: str | torch.device = "cpu"):
+    def __init__(self, model: HettModel, config: PolicyConfig | None = None, device: str | torch.device = "cpu",
+                 detector: Any = None):
+        """detector: the grounding memory's detector when `config.memory` is "detector"
+        (`rule.ViewPathDetector` for a trained view path, `rule.ColourDetector`)."""
         self.model = model.to(device)
         self.config = config or PolicyConfig()
         self.device = torch.device(device)
+        try:
+            self.grounding = make_grounding(self.config.memory, detector)
+        except GroundingMemoryError as exc:
+            raise PolicyInputError(str(exc)) from exc
         self._episodes: list[_Episode] = []
 
     def __len__(self) -> int:
@@ -164,6 +182,11 @@ class PolicyBatch:
             self._e, self._e_mask = self.model.encode_instruction(tokens)  # (B, N, D), (B, N)
             self._l = self.model.encode_landmarks(torch.from_numpy(maps).unsqueeze(1).to(self.device))  # (B, D)
         self._episodes = [_Episode(fr, history_v=[], history_uv=[]) for fr in frames]
+        if self.grounding is not None:
+            for ep, text in zip(self._episodes, instructions):
+                ep.memory = GroundingMemory()
+                if not self.grounding.needs_network:
+                    ep.score_fn = self.grounding.for_instruction(text)
 
     def step(self, observations: Sequence[Any], poses: Sequence[Sequence[float]]) -> list[Decision]:
         """Decide for every episode. Episodes that already stopped return their stop decision again
@@ -175,7 +198,7 @@ class PolicyBatch:
                 f"step needs {len(self._episodes)} observations and poses, got {len(observations)} and {len(poses)}"
             )
         out: list[Decision | None] = [None] * len(self._episodes)
-        run, rgbs, depths, pose_list = [], [], [], []
+        run, rgbs, depths, pose_list, obs_list = [], [], [], [], []
         for i, ep in enumerate(self._episodes):
             if ep.done is not None:
                 out[i] = ep.done
@@ -189,21 +212,25 @@ class PolicyBatch:
             rgbs.append(rgb)
             depths.append(depth)
             pose_list.append(pose)
+            obs_list.append(observations[i])
         if run:
             with _eval_mode(self.model):
-                decisions = self._network_step(run, rgbs, depths, pose_list)
+                decisions = self._network_step(run, rgbs, depths, pose_list, obs_list)
             for i, dec in zip(run, decisions):
                 out[i] = dec
         return out  # type: ignore[return-value]
 
-    def _network_step(self, run, rgbs, depths, poses) -> list[Decision]:
+    def _network_step(self, run, rgbs, depths, poses, observations) -> list[Decision]:
         model, dev = self.model, self.device
         idx = torch.tensor(run, device=dev)
         e, e_mask, l = self._e[idx], self._e_mask[idx], self._l[idx]
         view = preprocess_view(torch.from_numpy(np.stack(rgbs)).to(dev), torch.from_numpy(np.stack(depths)).to(dev))
         feats = np.stack([self._episodes[i].frame.pose_features(*p) for i, p in zip(run, poses)])
         pose_t = torch.from_numpy(feats).to(dev)  # (A, 5)
-        v = model.encode_view(view, e, e_mask)  # (A, D)
+        o = model.encode_views(view)  # (A, C, h, w)
+        v = model.encode_view(None, e, e_mask, features=o)  # (A, D)
+        if self.grounding is not None:
+            self._remember(run, poses, observations, o, e, e_mask)
         p = model.encode_pose(pose_t)  # (A, D)
         for k, i in enumerate(run):
             ep = self._episodes[i]
@@ -227,12 +254,39 @@ class PolicyBatch:
         return [self._control(self._episodes[i], poses[k], goal[k], float(turn[k]), float(prog[k]))
                 for k, i in enumerate(run)]
 
+    def _remember(self, run, poses, observations, o, e, e_mask) -> None:
+        """Each running episode's grounding map of this view, merged into its memory (before deciding)."""
+        heat = None
+        if self.grounding.needs_network:
+            heat = view_attention_map(self.model.view_attn, o, e, e_mask).float().cpu().numpy()  # (A, h, w)
+        for k, i in enumerate(run):
+            ep = self._episodes[i]
+            half_m = max(poses[k][2] - ep.frame.ground_level_m, 1.0)
+            score = heat[k] if heat is not None else ep.score_fn(observations[k], half_m)
+            ep.memory.observe(score, poses[k], half_m, step=ep.calls)
+
+    def _memory_goal(self, ep: _Episode):
+        """The remembered candidate the coarse target moves to, or None."""
+        if ep.memory is None:
+            return None
+        lo = self.config.memory_min_score
+        return ep.memory.best(self.grounding.min_score if lo is None else lo)
+
     def _control(self, ep: _Episode, pose, goal_unit, turn_rad: float, progress: float) -> Decision:
         cfg = self.config
         x, y, z, yaw = pose
         gx, gy = ep.frame.unit_to_xy(float(goal_unit[0]), float(goal_unit[1]))
+        goal_source = "model"
+        cand = self._memory_goal(ep)
+        if cand is not None:
+            gx, gy = cand.xy_map
+            goal_unit = ep.frame.xy_to_unit(gx, gy)
+            goal_source = "memory"
+            if ep.fine and math.hypot(gx - x, gy - y) > cfg.memory_return_m:
+                ep.fine = False  # the remembered target is behind: fly back to it
         common = dict(goal_xy_map=(gx, gy), goal_unit=(float(goal_unit[0]), float(goal_unit[1])),
-                      target_z=z, turn_rad=turn_rad, progress=progress, step_index=ep.calls)
+                      target_z=z, turn_rad=turn_rad, progress=progress, step_index=ep.calls,
+                      goal_source=goal_source)
         ep.calls += 1
         if progress > cfg.stop_threshold:
             ep.done = Decision(stage="stop", target_xy_map=(x, y), target_yaw_rad=yaw, stop=True,
@@ -270,7 +324,8 @@ class PolicyBatch:
         goal_unit = last.goal_unit if last else ep.frame.xy_to_unit(x, y)
         dec = Decision(stage="stop", goal_xy_map=goal, goal_unit=goal_unit, target_xy_map=(x, y), target_z=z,
                        target_yaw_rad=yaw, turn_rad=last.turn_rad if last else 0.0,
-                       progress=last.progress if last else 0.0, stop=True, reason=reason, step_index=ep.calls)
+                       progress=last.progress if last else 0.0, stop=True, reason=reason, step_index=ep.calls,
+                       goal_source=last.goal_source if last else "model")
         ep.calls += 1
         return dec
 
@@ -278,8 +333,9 @@ class PolicyBatch:
 class Policy:
     """One episode at a time: `reset(instruction, landmarks, frame=...)`, `step(observation, pose)`."""
 
-    def __init__(self, model: HettModel, config: PolicyConfig | None = None, device: str | torch.device = "cpu"):
-        self._batch = PolicyBatch(model, config, device)
+    def __init__(self, model: HettModel, config: PolicyConfig | None = None, device: str | torch.device = "cpu",
+                 detector: Any = None):
+        self._batch = PolicyBatch(model, config, device, detector)
 
     @property
     def model(self) -> HettModel:

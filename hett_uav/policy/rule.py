@@ -44,6 +44,7 @@ import numpy as np
 
 from hett_uav.citynav.geo import wrap_pi
 from hett_uav.policy.decision import Decision
+from hett_uav.policy.history import GroundingMemory, map_to_view
 from hett_uav.citynav.navmap import NavFrame, Polygon
 
 NAME = "rule (colour + height detector, training-free)"
@@ -208,10 +209,14 @@ class RuleConfig:
     recentre_max_m: float = 15.0
     car_rgb_tol: float = 28.0
     max_steps: int = 20
+    memory: bool = False  # remember blobs seen on the way (policy.history); fall back to them at the look
+    memory_min_score: float = 0.1  # a remembered blob's score (matching fraction of its box) to fly back to
 
 
 class ColourDetector:
     """The rule's detector: `detect` with the instruction's parsed cue."""
+
+    memory_min_score = 0.3  # HETT's grounding memory: a box at least 30 % matching pixels
 
     def __init__(self, car_rgb_tol: float = 28.0):
         self.car_rgb_tol = car_rgb_tol
@@ -229,6 +234,8 @@ class ViewPathDetector:
     """A trained view path (`policy.viewpath`) in the detector's place: its heatmap (softmax over
     the view's cells) is the blob score, so the same look / fly / re-centre rule tests what it
     learned."""
+
+    memory_min_score = 0.02  # HETT's grounding memory: ~60 x a cell's uniform share of the 56 x 56 softmax
 
     def __init__(self, net):
         self.net = net.eval()
@@ -270,6 +277,7 @@ class RulePolicy:
         self._calls = 0
         self._moves = 0
         self._goal: tuple[float, float] | None = self._look
+        self.memory = GroundingMemory(peaks_per_view=5) if self.config.memory else None
 
     def step(self, observation: Any, pose: Sequence[float]) -> Decision:
         if self._frame is None:
@@ -282,6 +290,11 @@ class RulePolicy:
             return self._stop(pose, "stop")
         if self._moves >= cfg.max_steps:
             return self._stop(pose, "max_steps")
+        half_m = max(z - self._frame.ground_level_m, 1.0)
+        score = None
+        if self.memory is not None:
+            score = self._score(observation, half_m)
+            self.memory.observe(score, pose, half_m, step=self._calls)
         if self._phase == "coarse":
             gx, gy = self._look
             dist = math.hypot(gx - x, gy - y)
@@ -292,10 +305,12 @@ class RulePolicy:
                     "coarse", x + step * math.cos(b), y + step * math.sin(b), z, wrap_pi(b)
                 )
             self._phase = "look"
-        half_m = max(z - self._frame.ground_level_m, 1.0)
-        score = self._score(observation, half_m)
+        if score is None:
+            score = self._score(observation, half_m)
         if self._phase == "look":
             blob = pick_blob(score, half_m, cfg.prior_sigma_m)
+            if blob is None and self.memory is not None:
+                blob = self._remembered_blob(pose)
             if blob is None:
                 return self._stop(pose, "stop")
             dist = math.hypot(*blob)
@@ -313,6 +328,12 @@ class RulePolicy:
         ):
             return self._stop(pose, "stop")
         return self._move_to_blob(pose, blob)
+
+    def _remembered_blob(self, pose) -> tuple[float, float] | None:
+        """(forward_m, left_m) of the blob seen earlier that is strongest under the prior around the look
+        point, when the current view has none."""
+        c = self.memory.best(self.config.memory_min_score, near_xy=self._look, sigma_m=self.config.prior_sigma_m)
+        return None if c is None else map_to_view(pose, *c.xy_map)
 
     def _move_to_blob(self, pose, blob: tuple[float, float]) -> Decision:
         x, y, z, yaw = (float(v) for v in pose)

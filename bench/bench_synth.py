@@ -66,6 +66,14 @@ def landmark_centroid_results(root: Path, refined: bool = True):
     return out
 
 
+def print_splits(results) -> None:
+    """One `citynav.metrics.summarise` table per split (rows: all and each difficulty), 3-D diagnostic added."""
+    from hett_uav.citynav.metrics import by_split, diagnostic_3d, format_table
+
+    for split, summary in by_split(results, diagnostic_3d).items():
+        print(format_table({f"{split} {k}": m for k, m in summary.items()}, label="split subset"))
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--maps", nargs="*", default=list(DEFAULT_MAPS))
@@ -87,14 +95,13 @@ def main() -> int:
             build.generate(Path(tmp) / "city", seed=0, progress=False)
             print(f"generate(default city): {time.perf_counter() - t0:.1f} s")
         if args.humans:
-            from hett_uav.citynav.metrics import format_table, summarise
             from hett_uav.citynav.synth.check import demonstration_results
 
             for refined in (True, False):
                 print(f"demonstrations ({'refined' if refined else 'original'} set, filtered as released):")
-                print(format_table(summarise(demonstration_results(Path(tmp) / "city", refined=refined))))
+                print_splits(demonstration_results(Path(tmp) / "city", refined=refined))
             print("fly to the named landmark's centroid and stop (refined set):")
-            print(format_table(summarise(landmark_centroid_results(Path(tmp) / "city"))))
+            print_splits(landmark_centroid_results(Path(tmp) / "city"))
     return 0
 
 

@@ -89,9 +89,10 @@ def load_evals(folder: Path) -> dict[tuple[str, str], dict]:
         if rep.get("kind") != "hett-eval":
             raise SystemExit(f"{path}: not an evaluation report")
         if rep.get("episodes"):  # summaries from the records, with the fields of the current code
-            from hett_uav.policy.evaluate import summarise
+            from hett_uav.citynav.metrics import summarise
+            from hett_uav.policy.evaluate import agent_diagnostics
 
-            rep["summary"] = summarise(rep["episodes"])
+            rep["summary"] = summarise(rep["episodes"], agent_diagnostics)
         out[(row, split)] = rep
     return out
 

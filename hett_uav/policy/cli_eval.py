@@ -136,18 +136,9 @@ def run(args) -> int:
 
 
 def format_summary(report: dict) -> str:
-    """The report's table: SR, OSR and SPL with their standard errors, then how the episodes ended."""
-    lines = [f"{report['agent']} on {report['split']} ({report['episodes_per_s']:.2f} episodes/s)",
-             f"{'subset':<8}{'n':>6}{'NE m':>9}{'SR % +- SE':>16}{'OSR % +- SE':>16}{'SPL % +- SE':>16}"
-             f"   ends: stop / step limit (off the map)"]
-    for name, m in report["summary"].items():
-        ends = m.get("end_reasons", {})
-        lines.append(f"{name:<8}{m['n']:>6}{m['ne_m']:>9.1f}"
-                     f"{_pm(m['sr_pct'], m.get('sr_se_pct')):>16}{_pm(m['osr_pct'], m.get('osr_se_pct')):>16}"
-                     f"{_pm(m['spl_pct'], m.get('spl_se_pct')):>16}   "
-                     f"{ends.get('stop', 0)} / {ends.get('step_limit', 0)} ({ends.get('off_map_at_end', 0)})")
-    return "\n".join(lines)
+    """The report's table (`citynav.metrics.format_table`): SR, OSR and SPL with their standard errors, then
+    how the episodes ended."""
+    from hett_uav.citynav.metrics import format_table
 
-
-def _pm(value: float, se: float | None) -> str:
-    return f"{value:.2f}" if se is None else f"{value:.2f} +- {se:.2f}"
+    return (f"{report['agent']} on {report['split']} ({report['episodes_per_s']:.2f} episodes/s)\n"
+            + format_table(report["summary"]))

@@ -15,7 +15,8 @@ decisions are the ones the vehicle would take.
 
 Protocol (citynav-format.md): agents start at the episode's start pose at ground + 50 m; the metrics are
 2-D with a 20 m threshold (NE, SR, OSR over the logged poses, SPL with l* the straight start-target
-distance), per split and per difficulty where the difficulty files exist.
+distance), per split and per difficulty where the difficulty files exist; the report's summary is
+`citynav.metrics.summarise` of the episode records with `agent_diagnostics` added to each row.
 """
 
 from __future__ import annotations
@@ -29,7 +30,7 @@ import numpy as np
 
 from hett_uav.citynav.env import fly_batch
 from hett_uav.citynav.geo import wrap_pi
-from hett_uav.citynav.layout import DIFFICULTIES
+from hett_uav.citynav.metrics import episode_metrics, summarise
 from hett_uav.citynav.tasks import Benchmark, NavAgent, Step, Task
 from hett_uav.errors import HettError
 from hett_uav.io import write_json
@@ -71,83 +72,7 @@ class HettAgent:
 
 
 # ---------------------------------------------------------------------------------------------------
-# metrics (citynav-format.md, "Metrics": 2-D, 20 m)
-
-
-def episode_metrics(trajectory: Sequence[Sequence[float]], target_xy: Sequence[float]) -> dict[str, float]:
-    """NE, success, oracle success, SPL and path length of one logged trajectory (`citynav.metrics`)."""
-    from hett_uav.citynav import metrics as M
-
-    xy = [(p[0], p[1]) for p in trajectory]
-    ok = M.success(xy[-1], target_xy)
-    length = M.path_length(xy)
-    return {"ne_m": M.navigation_error(xy[-1], target_xy), "success": float(ok),
-            "oracle_success": float(M.oracle_success(xy, target_xy)),
-            "spl": M.spl(ok, length, M.navigation_error(xy[0], target_xy)), "path_length_m": length}
-
-
-#: How an episode ended, by the `end_reason` its record carries: the agent's own stop or the step limit
-#: (or leaving the map, where the flight is truncated there: `fly_batch(end_off_map=True)`, `CityNavEnv`).
-END_KINDS = {"progress": "stop", "goal": "stop", "stop": "stop", "arrived": "stop", "at_target": "stop",
-             "end_of_path": "stop", "max_steps": "step_limit", "max_calls": "step_limit", "left_map": "left_map"}
-
-
-def end_kind(reason: str) -> str:
-    """'stop', 'step_limit' or 'left_map' for a record's end_reason (unknown reasons count as 'stop')."""
-    return END_KINDS.get(reason, "stop")
-
-
-def standard_error_pct(values: Sequence[float]) -> float:
-    """The standard error of a mean of per-episode values in [0, 1], in points (%): 100 sd / sqrt(n),
-    which for a success rate p is 100 sqrt(p (1 - p) / n) (population sd; 0 for n < 2)."""
-    n = len(values)
-    if n < 2:
-        return 0.0
-    return 100.0 * float(np.std(np.asarray(values, dtype=np.float64))) / math.sqrt(n)
-
-
-def summarise(episodes: Sequence[dict]) -> dict[str, dict[str, float]]:
-    """Rows "all" and one per difficulty present: n, NE (m), SR, OSR, SPL (%), the standard error of each
-    (`*_se_pct`, `ne_se_m`) and how the episodes ended (`end_reasons`, see `_end_reasons`)."""
-    groups: dict[str, list[dict]] = {"all": list(episodes)}
-    for d in DIFFICULTIES:
-        sel = [e for e in episodes if e.get("difficulty") == d]
-        if sel:
-            groups[d] = sel
-    out = {}
-    for name, eps in groups.items():
-        n = len(eps)
-        if n == 0:
-            out[name] = {"n": 0, "ne_m": float("nan"), "sr_pct": 0.0, "osr_pct": 0.0, "spl_pct": 0.0}
-            continue
-        out[name] = {
-            "n": n,
-            "ne_m": sum(e["ne_m"] for e in eps) / n,
-            "sr_pct": 100.0 * sum(e["success"] for e in eps) / n,
-            "osr_pct": 100.0 * sum(e["oracle_success"] for e in eps) / n,
-            "spl_pct": 100.0 * sum(e["spl"] for e in eps) / n,
-            "sr_se_pct": standard_error_pct([e["success"] for e in eps]),
-            "osr_se_pct": standard_error_pct([e["oracle_success"] for e in eps]),
-            "spl_se_pct": standard_error_pct([e["spl"] for e in eps]),
-            "ne_se_m": standard_error_pct([e["ne_m"] for e in eps]) / 100.0,
-            "end_reasons": _end_reasons(eps),
-            **_diagnostics(eps),
-        }
-    return out
-
-
-def _end_reasons(episodes: Sequence[dict]) -> dict[str, int]:
-    """Episodes ended by the agent's stop, by the step limit, by leaving the map (truncated flights only);
-    `off_map_at_end`: episodes whose last pose is off the map, whatever ended them (the released
-    evaluators, and so `evaluate`, do not end an episode there); `successes_by_stop`: successful
-    episodes that ended by the agent's stop."""
-    out = {"stop": 0, "step_limit": 0, "left_map": 0, "off_map_at_end": 0, "successes_by_stop": 0}
-    for e in episodes:
-        kind = end_kind(e.get("end_reason", "stop"))
-        out[kind] += 1
-        out["off_map_at_end"] += int(bool(e.get("off_map_at_end")))
-        out["successes_by_stop"] += int(kind == "stop" and bool(e.get("success")))
-    return out
+# metrics: the benchmark's (`citynav.metrics.summarise`), plus what an agent's own records allow
 
 
 def better_validation(sr_pct: float, ne_m: float, best_sr_pct: float, best_ne_m: float) -> bool:
@@ -156,7 +81,7 @@ def better_validation(sr_pct: float, ne_m: float, best_sr_pct: float, best_ne_m:
     return (sr_pct, -ne_m) > (best_sr_pct, -best_ne_m)
 
 
-def _diagnostics(episodes: Sequence[dict]) -> dict[str, float]:
+def agent_diagnostics(episodes: Sequence[dict]) -> dict[str, float]:
     """What a goal-predicting agent's records allow (absent keys where they do not): `goal_err_m`, the median
     distance from the first predicted goal to the target, and `fine_heading_err_deg`, the mean angle between
     the fine stage's commanded heading and the bearing to the target (90 = no better than chance)."""
@@ -235,7 +160,7 @@ def evaluate(agent: NavAgent, bench: Benchmark, tasks: Sequence[Task], split: st
     seconds = time.perf_counter() - t0
     return {
         "kind": REPORT_KIND, "version": REPORT_VERSION, "agent": agent.name, "split": split,
-        "summary": summarise(results), "seconds": seconds,
+        "summary": summarise(results, agent_diagnostics), "seconds": seconds,
         "episodes_per_s": len(tasks) / seconds if seconds > 0 else float("inf"),
         "meta": dict(meta or {}), "episodes": results,
     }
@@ -285,7 +210,7 @@ def tune_stop_threshold(results: Sequence[dict], thresholds: Sequence[float]) ->
     """The threshold with the best SR (ties: lower NE, then the higher threshold), and every row."""
     table = {}
     for th in thresholds:
-        table[float(th)] = summarise([truncate_at_threshold(r, th) for r in results])["all"]
+        table[float(th)] = summarise([truncate_at_threshold(r, th) for r in results], agent_diagnostics)["all"]
     best = max(table, key=lambda th: (table[th]["sr_pct"], -table[th]["ne_m"], th))
     return best, table
 

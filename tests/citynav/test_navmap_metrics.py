@@ -1,12 +1,10 @@
-"""The navigation frame and map, and the metrics on hand-computed trajectories."""
+"""The navigation frame and map on hand-made cases (the metrics: test_metrics.py)."""
 
-import json
 import math
 
 import numpy as np
 import pytest
 
-from hett_uav.citynav import metrics as M
 from hett_uav.citynav.navmap import NavFrame, NavigationMap, footprint_xy, landmark_map
 
 
@@ -54,48 +52,3 @@ def test_navigation_map_footprints():
     assert nm.explored.sum() == pytest.approx(view_a.sum() + nm.view.sum(), rel=0.01)
     arr = nm.as_array()
     assert arr.shape == (3, 240, 240) and arr[2].sum() > 0
-
-
-def test_metric_functions_by_hand():
-    goal = (0.0, 0.0)
-    assert M.navigation_error((3.0, 4.0), goal) == 5.0
-    assert M.success((12.0, 16.0), goal) and not M.success((12.0, 16.01), goal)  # 20 m is a success
-    assert M.oracle_success([(100, 0), (15, 0), (50, 0)], goal) and not M.oracle_success([(100, 0), (21, 0)], goal)
-    assert M.path_length([(0, 0), (3, 4), (3, 10)]) == 11.0
-    assert M.spl(True, 150.0, 100.0) == pytest.approx(100 / 150)
-    assert M.spl(True, 80.0, 100.0) == 1.0  # l < l*: capped by max(l, l*)
-    assert M.spl(False, 100.0, 100.0) == 0.0
-    assert M.spl(True, 0.0, 0.0) == 0.0
-
-
-def test_episode_results_and_summary(tmp_path):
-    g = (100.0, 0.0, 10.0)
-    # A: straight to 10 m short of the goal, 50 m above it: success (2-D), fails in 3-D
-    a = M.EpisodeResult(("m", 1, 0), "val_seen", [(0, 0, 60), (50, 0, 60), (90, 0, 60)], g, "easy")
-    # B: passes 10 m from the goal, overshoots to 130, comes back to 125: 25 m off, oracle success only
-    b = M.EpisodeResult(("m", 2, 0), "val_seen", [(0, 0, 10), (110, 0, 10), (130, 0, 10), (125, 0, 10)], g,
-                        "hard")
-    # C: wanders away: only oracle success
-    c = M.EpisodeResult(("m", 3, 0), "val_seen", [(0, 0, 10), (95, 0, 10), (0, 100, 10)], g, "hard")
-    assert (a.ne, a.success, a.oracle_success) == (10.0, True, True)
-    assert a.spl == pytest.approx(100.0 / 100.0)  # l = 90 < l* = 100
-    assert a.success_3d is False and a.ne_3d == pytest.approx(math.hypot(10, 50))
-    assert (b.ne, b.success, b.oracle_success, b.path_length) == (25.0, False, True, 135.0)
-    assert c.ne == pytest.approx(math.hypot(100, 100)) and c.oracle_success and c.spl == 0.0
-    s = M.summarise([a, b, c])
-    allm = s["val_seen"]["all"]
-    assert allm["n"] == 3
-    assert allm["sr"] == pytest.approx(1 / 3) and allm["osr"] == 1.0
-    assert allm["ne_m"] == pytest.approx((10 + 25 + math.hypot(100, 100)) / 3)
-    assert allm["spl"] == pytest.approx(1 / 3)
-    assert allm["diagnostic_3d"]["sr_3d"] == 0.0
-    assert s["val_seen"]["easy"]["n"] == 1 and s["val_seen"]["hard"]["n"] == 2 and "medium" not in s["val_seen"]
-    assert "medium" not in M.summarise([a], by_difficulty=False)["val_seen"]
-    table = M.format_table(s)
-    assert "val_seen" in table and "33.33" in table and "100.00" in table
-    M.write_summary(tmp_path / "m.json", s, [a, b, c])
-    doc = json.loads((tmp_path / "m.json").read_text())
-    assert doc["metrics"]["val_seen"]["all"]["n"] == 3 and len(doc["episodes"]) == 3
-    assert doc["episodes"][1]["ne_m"] == 25.0
-    with pytest.raises(ValueError, match="no logged positions"):
-        M.EpisodeResult(("m", 4, 0), "val_seen", [], g)

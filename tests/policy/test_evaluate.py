@@ -12,9 +12,9 @@ import torch
 from hett_uav.cli import main
 from hett_uav.policy.checkpoint import save_checkpoint
 from hett_uav.citynav.tasks import TaskError, select
-from hett_uav.policy.evaluate import (HettAgent, better_validation, episode_metrics, evaluate, load_report,
-                                      summarise, truncate_at_threshold, tune_stop_threshold,
-                                      write_report)
+from hett_uav.citynav.metrics import episode_metrics, summarise
+from hett_uav.policy.evaluate import (HettAgent, agent_diagnostics, better_validation, evaluate, load_report,
+                                      truncate_at_threshold, tune_stop_threshold, write_report)
 from hett_uav.policy.model import HettModel
 from hett_uav.policy.policy import Policy, PolicyBatch, PolicyConfig
 from hett_uav.policy.text import Vocabulary
@@ -95,32 +95,6 @@ def test_threshold_truncation_equals_a_real_run(bench, net):
     assert best in table and table[th]["n"] == len(tasks)
 
 
-def test_metrics_hand_made():
-    traj = [(0.0, 0.0, 60.0, 0.0), (30.0, 0.0, 60.0, 0.0), (30.0, 40.0, 60.0, 0.0)]
-    m = episode_metrics(traj, (30.0, 25.0))
-    assert m["ne_m"] == pytest.approx(15.0) and m["success"] == 1.0 and m["oracle_success"] == 1.0
-    assert m["path_length_m"] == pytest.approx(70.0)
-    assert m["spl"] == pytest.approx(math.hypot(30, 25) / 70.0)
-    rows = summarise([dict(m, difficulty="easy"), dict(episode_metrics(traj, (300.0, 0.0)), difficulty="hard")])
-    assert rows["all"]["sr_pct"] == 50.0 and rows["easy"]["sr_pct"] == 100.0 and rows["hard"]["sr_pct"] == 0.0
-    assert "medium" not in rows
-
-
-def test_summary_standard_errors_and_end_reasons():
-    """SR's standard error is 100 sqrt(p (1 - p) / n); end reasons fall into stop / step limit / left map."""
-    ok = {"ne_m": 5.0, "success": 1.0, "oracle_success": 1.0, "spl": 0.5}
-    bad = {"ne_m": 95.0, "success": 0.0, "oracle_success": 1.0, "spl": 0.0}
-    eps = ([dict(ok, end_reason="progress")] * 3 + [dict(bad, end_reason="max_steps")] * 4
-           + [dict(bad, end_reason="left_map"), dict(ok, end_reason="max_calls")])
-    row = summarise(eps)["all"]
-    p, n = 4 / 9, 9
-    assert row["sr_pct"] == pytest.approx(100 * p)
-    assert row["sr_se_pct"] == pytest.approx(100 * math.sqrt(p * (1 - p) / n))
-    assert row["osr_se_pct"] == 0.0 and row["ne_se_m"] == pytest.approx(np.std([5.0] * 4 + [95.0] * 5) / 3)
-    assert row["end_reasons"] == {"stop": 3, "step_limit": 5, "left_map": 1, "off_map_at_end": 0,
-                                  "successes_by_stop": 3}
-
-
 def test_an_episode_that_leaves_the_map_is_counted_not_ended(bench):
     """As the released evaluators, `evaluate` flies on off the map; the summary counts such episodes."""
     from hett_uav.citynav.tasks import Step
@@ -154,10 +128,11 @@ def test_summary_diagnostics_hand_made():
     e1 = dict(episode_metrics(traj, target), target_xy=list(target), trajectory=traj, decision_at=[0, 1, 1],
               predictions=preds)
     e2 = dict(e1, predictions=[dict(preds[0], goal_xy_map=[10.0, 30.0])], decision_at=[0])
-    row = summarise([e1, e2])["all"]
+    row = summarise([e1, e2], agent_diagnostics)["all"]
     assert row["goal_err_m"] == pytest.approx((6.0 + 20.0) / 2)  # median of two
     assert row["fine_heading_err_deg"] == pytest.approx((30.0 + 90.0) / 2)
-    assert "goal_err_m" not in summarise([dict(e1, predictions=[{"stage": "move"}])])["all"]  # no goals logged
+    no_goals = [dict(e1, predictions=[{"stage": "move"}])]
+    assert "goal_err_m" not in summarise(no_goals, agent_diagnostics)["all"]
 
 
 def test_model_selection_prefers_sr_then_lower_ne():

@@ -229,14 +229,15 @@ def _pm(value: float, se: float | None) -> str:
 def format_table(summary: dict[str, dict], label: str = "subset") -> str:
     """A `summarise` result (rows by subset) as a text table: NE in metres, SR / OSR / SPL in percent with
     their standard errors, how the episodes ended, and the 3-D diagnostic where the rows have it."""
-    lines = [f"{label:<14}{'n':>6}{'NE m':>9}{'SR % +- SE':>16}{'OSR % +- SE':>16}{'SPL % +- SE':>16}"
+    w = max([len(label), *map(len, summary)]) + 2
+    lines = [f"{label:<{w}}{'n':>6}{'NE m':>9}{'SR % +- SE':>16}{'OSR % +- SE':>16}{'SPL % +- SE':>16}"
              f"   ends: stop / step limit (off the map)"]
     for name, m in summary.items():
         if not m.get("n"):
             continue
         ends = m.get("end_reasons", {})
         diag = f"   3-D diag. SR {m['sr_3d_pct']:.2f} %" if "sr_3d_pct" in m else ""
-        lines.append(f"{name:<14}{m['n']:>6}{m['ne_m']:>9.1f}"
+        lines.append(f"{name:<{w}}{m['n']:>6}{m['ne_m']:>9.1f}"
                      f"{_pm(m['sr_pct'], m.get('sr_se_pct')):>16}{_pm(m['osr_pct'], m.get('osr_se_pct')):>16}"
                      f"{_pm(m['spl_pct'], m.get('spl_se_pct')):>16}   "
                      f"{ends.get('stop', 0)} / {ends.get('step_limit', 0)} ({ends.get('off_map_at_end', 0)}){diag}")

@@ -17,12 +17,13 @@
 * Human: replays the demonstration (the reference path), ending at its final point.
 * Oracle: flies straight to the target, 50 m at a time, and stops on it.
 
-Learned baselines are saved as `NAME.safetensors` + `NAME.json` (kind, config, vocabulary; no pickle).
+The learned baselines' networks are in `baseline_models.py`; they are saved as every policy is
+(`checkpoint.save_checkpoint`: `NAME.safetensors` + `NAME.json` with kind, config and vocabulary; no pickle)
+and loaded by `checkpoint.load_checkpoint(path, kind=...)`.
 """
 
 from __future__ import annotations
 
-import hashlib
 import math
 import random
 import time
@@ -38,15 +39,15 @@ import torch.nn.functional as F
 
 from hett_uav.citynav.navmap import NavigationMap, landmark_map
 from hett_uav.citynav.teacher import Action, apply_action, teacher_action, teacher_rollout
-from hett_uav.errors import HettError
-from hett_uav.policy.checkpoint import CheckpointError, read_pair, sidecar_path, write_pair
+from hett_uav.policy.baseline_models import (N_ACTIONS, ActionPolicy, BaselineConfig, BaselineError, MGPNet,
+                                             build_baseline)
+from hett_uav.policy.checkpoint import save_checkpoint
 from hett_uav.citynav.tasks import Benchmark, Step, Task, select
 from hett_uav.policy.dagger import BestKeeper, fly_students, shifted_goal_sample, teacher_forced_poses
 from hett_uav.policy.evaluate import evaluate
 from hett_uav.citynav.geo import wrap_pi
-from hett_uav.policy.text import HashedTextEncoder, Vocabulary
+from hett_uav.policy.text import Vocabulary
 
-N_ACTIONS = len(Action)
 MAX_ACTIONS = 500
 VIEW_PX = 32
 MAP_PX = 240
@@ -54,14 +55,6 @@ MGP_INPUT_PX = 120
 COARSE_STEP_M = 50.0
 ARRIVE_M = 5.0
 MAX_MACRO_STEPS = 20
-BASELINE_FORMAT = "hett-baseline"
-LEARNED = ("seq2seq", "cma", "mgp")
-
-
-class BaselineError(HettError):
-    """A baseline that cannot be built, trained or loaded."""
-
-
 # ---------------------------------------------------------------------------------------------------
 # rule-based rows
 
@@ -142,182 +135,6 @@ class OracleAgent:
             b = math.atan2(gy - y, gx - x)
             out.append(Step((x + s * math.cos(b), y + s * math.sin(b), z, b), False, {}))
         return out
-
-
-# ---------------------------------------------------------------------------------------------------
-# learned models
-
-
-@dataclass
-class BaselineConfig:
-    kind: str = "seq2seq"  # seq2seq, cma, mgp
-    d: int = 128
-    text_dim: int = 64
-    text_buckets: int = 4096
-    max_tokens: int = 64
-
-    def __post_init__(self):
-        if self.kind not in LEARNED:
-            raise BaselineError(f"unknown learned baseline {self.kind!r}; expected one of {', '.join(LEARNED)}")
-
-
-class ViewCNN(nn.Module):
-    """(B, 4, 32, 32) RGB-D -> (B, 64, 4, 4) feature cells."""
-
-    def __init__(self):
-        super().__init__()
-        self.net = nn.Sequential(nn.Conv2d(4, 32, 3, 2, 1), nn.ReLU(), nn.Conv2d(32, 64, 3, 2, 1), nn.ReLU(),
-                                 nn.Conv2d(64, 64, 3, 2, 1), nn.ReLU())
-
-    def forward(self, x):
-        return self.net(x)
-
-
-class InstructionEncoder(nn.Module):
-    """The baselines' text path: hashed token embeddings projected to width d, (B, N, d) and mask (B, N)."""
-
-    def __init__(self, cfg: BaselineConfig, vocab: Vocabulary):
-        super().__init__()
-        self.text = HashedTextEncoder(vocab, cfg.text_dim, cfg.text_buckets, cfg.max_tokens)
-        self.proj = nn.Linear(cfg.text_dim, cfg.d)
-
-    @property
-    def vocab(self) -> Vocabulary:
-        return self.text.vocab
-
-    def forward(self, texts: Sequence[str], device) -> tuple[torch.Tensor, torch.Tensor]:
-        tokens = {k: v.to(device) for k, v in self.text.tokenize(list(texts)).items()}
-        e, mask = self.text(tokens)
-        return self.proj(e), mask
-
-
-def masked_mean(e: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-    """Mean of (B, N, d) over the valid tokens of mask (B, N) -> (B, d)."""
-    m = mask.unsqueeze(-1).to(e.dtype)
-    return (e * m).sum(1) / m.sum(1).clamp(min=1)
-
-
-class ActionPolicy(nn.Module):
-    """Seq2Seq or CMA over discrete actions; `forward` on whole sequences, `step` for rollouts."""
-
-    def __init__(self, cfg: BaselineConfig, vocab: Vocabulary):
-        super().__init__()
-        self.cfg = cfg
-        d = cfg.d
-        self.instruction = InstructionEncoder(cfg, vocab)
-        self.cnn = ViewCNN()
-        self.vis = nn.Linear(64, d)
-        self.prev = nn.Embedding(N_ACTIONS + 1, 32)  # index N_ACTIONS = "no previous action"
-        self.gru1 = nn.GRUCell(d + 32 + (d if cfg.kind == "seq2seq" else 0), d)
-        if cfg.kind == "cma":
-            self.q_text = nn.Linear(d, d)
-            self.q_vis = nn.Linear(2 * d, d)
-            self.gru2 = nn.GRUCell(3 * d, d)
-        self.head = nn.Sequential(nn.Linear(d, d), nn.ReLU(), nn.Linear(d, N_ACTIONS))
-
-    def encode_text(self, texts: Sequence[str], device) -> tuple[torch.Tensor, torch.Tensor]:
-        return self.instruction(texts, device)  # (B, N, d), (B, N)
-
-    def init_state(self, b: int, device) -> list[torch.Tensor]:
-        return [torch.zeros(b, self.cfg.d, device=device) for _ in range(2)]
-
-    def step(self, view, prev_action, e, e_mask, state):
-        """view (B, 4, 32, 32), prev_action (B,) long -> logits (B, 6), new state."""
-        cells = self.vis(self.cnn(view).flatten(2).transpose(1, 2))  # (B, 16, d)
-        v = cells.mean(1)
-        pa = self.prev(prev_action)
-        if self.cfg.kind == "seq2seq":
-            h = self.gru1(torch.cat([v, pa, masked_mean(e, e_mask)], -1), state[0])
-            return self.head(h), [h, state[1]]
-        h1 = self.gru1(torch.cat([v, pa], -1), state[0])
-        att = torch.einsum("bd,bnd->bn", self.q_text(h1), e) / math.sqrt(e.shape[-1])
-        att = att.masked_fill(~e_mask, float("-inf")).softmax(-1)
-        t_ctx = torch.einsum("bn,bnd->bd", att, e)
-        q = self.q_vis(torch.cat([h1, t_ctx], -1))
-        va = (torch.einsum("bd,bcd->bc", q, cells) / math.sqrt(q.shape[-1])).softmax(-1)
-        v_ctx = torch.einsum("bc,bcd->bd", va, cells)
-        h2 = self.gru2(torch.cat([h1, t_ctx, v_ctx], -1), state[1])
-        return self.head(h2), [h1, h2]
-
-    def forward(self, views, prev, texts, mask):
-        """views (B, T, 4, 32, 32), prev (B, T), mask (B, T) -> logits (B, T, 6)."""
-        b, t = prev.shape
-        e, e_mask = self.encode_text(texts, views.device)
-        state = self.init_state(b, views.device)
-        out = []
-        for k in range(t):
-            logits, state = self.step(views[:, k], prev[:, k], e, e_mask, state)
-            out.append(logits)
-        return torch.stack(out, 1)
-
-
-class MGPNet(nn.Module):
-    """(B, 3, 120, 120) navigation map + instruction -> goal (B, 2) unit (u, v) in [0, 1]."""
-
-    def __init__(self, cfg: BaselineConfig, vocab: Vocabulary):
-        super().__init__()
-        self.cfg = cfg
-        d = cfg.d
-        self.instruction = InstructionEncoder(cfg, vocab)
-        chans = [3 + 2, 32, 64, 64, 128]  # + 2 coordinate channels
-        self.convs = nn.ModuleList(nn.Conv2d(a, b, 3, 2, 1) for a, b in zip(chans, chans[1:]))
-        self.films = nn.ModuleList(nn.Linear(d, 2 * b) for b in chans[1:])
-        self.head = nn.Sequential(nn.Flatten(), nn.Linear(128 * 8 * 8, d), nn.ReLU(), nn.Linear(d, 2))
-
-    def forward(self, maps: torch.Tensor, texts: Sequence[str]) -> torch.Tensor:
-        t = masked_mean(*self.instruction(texts, maps.device))  # (B, d)
-        b, _, h, w = maps.shape
-        ys, xs = torch.meshgrid(torch.linspace(0, 1, h, device=maps.device),
-                                torch.linspace(0, 1, w, device=maps.device), indexing="ij")
-        x = torch.cat([maps, xs.expand(b, 1, h, w), ys.expand(b, 1, h, w)], 1)
-        for conv, film in zip(self.convs, self.films):
-            x = conv(x)
-            g, bias = film(t).chunk(2, -1)
-            x = F.relu(x * (1 + g[..., None, None]) + bias[..., None, None])
-        x = F.adaptive_avg_pool2d(x, 8)
-        return torch.sigmoid(self.head(x))
-
-
-def build_baseline(cfg: BaselineConfig, vocab: Vocabulary) -> nn.Module:
-    return MGPNet(cfg, vocab) if cfg.kind == "mgp" else ActionPolicy(cfg, vocab)
-
-
-def save_baseline(path: str | Path, model: nn.Module, meta: dict | None = None) -> Path:
-    """`path` (.safetensors) + `.json` sidecar (kind, config, vocabulary, sha256 of the tensors)."""
-    from safetensors.torch import save
-
-    path = Path(path)
-    if path.suffix != ".safetensors":
-        raise BaselineError(f"baseline checkpoint path {path} must end in .safetensors")
-    blob = save({k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()})
-    side = {"format": BASELINE_FORMAT, "version": 1, "config": asdict(model.cfg),
-            "vocab": model.instruction.vocab.to_json(), "tensors_sha256": hashlib.sha256(blob).hexdigest(),
-            "meta": meta or {}}
-    write_pair(path, blob, side)
-    return path
-
-
-def load_baseline(path: str | Path, kind: str | None = None) -> tuple[nn.Module, dict]:
-    """A baseline checkpoint -> (model in eval mode, sidecar). BaselineError names what is wrong."""
-    from safetensors.torch import load
-
-    path = Path(path)
-    side_path = sidecar_path(path)
-    try:
-        blob, side = read_pair(path, BASELINE_FORMAT)
-    except CheckpointError as e:
-        raise BaselineError(f"baseline {e}") from e
-    if hashlib.sha256(blob).hexdigest() != side.get("tensors_sha256"):
-        raise BaselineError(f"{path}: tensors do not match {side_path.name} (sha256 differs)")
-    try:
-        cfg = BaselineConfig(**side["config"])
-        model = build_baseline(cfg, Vocabulary.from_json(side["vocab"]))
-        model.load_state_dict(load(blob), strict=True)
-    except (KeyError, TypeError, RuntimeError, ValueError, HettError) as e:
-        raise BaselineError(f"{path}: cannot build the baseline it describes: {e}") from e
-    if kind is not None and cfg.kind != kind:
-        raise BaselineError(f"{path} holds a {cfg.kind} baseline, not {kind}")
-    return model.eval(), side
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -640,8 +457,8 @@ class BaselineTrainer:
                    "val": val, "seconds": time.perf_counter() - t0}
             self.history.append(row)
             if best.offer(val["sr_pct"], val["ne_m"]):
-                save_baseline(self.out / "best.safetensors", self.model, {"train_config": asdict(self.cfg),
-                                                                          "iteration": it, "history": self.history})
+                save_checkpoint(self.out / "best.safetensors", self.model, None,
+                                {"train_config": asdict(self.cfg), "iteration": it, "history": self.history})
             if log is not None:
                 log(f"{self.cfg.kind} iter {it}: loss {row['loss_first']:.4f} -> {row['loss_last']:.4f}, "
                     f"{self.cfg.val_split} SR {val['sr_pct']:.1f}% NE {val['ne_m']:.1f} m, {row['seconds']:.0f} s")

@@ -39,18 +39,18 @@ def load_agent(kind: str, checkpoint: str | None, device: str = "cpu", seed: int
                stop_threshold: float | None = None):
     """(agent, description of what was loaded) for an agent name and checkpoint."""
     from hett_uav.policy import baselines
+    from hett_uav.policy.baseline_models import LEARNED
+    from hett_uav.policy.checkpoint import load_checkpoint
 
     if kind == "hett":
         from hett_uav.policy.evaluate import HettAgent
         from hett_uav.policy.policy import PolicyBatch, PolicyConfig
 
-        from hett_uav.policy.checkpoint import load_checkpoint
-
         path = Path(checkpoint) if checkpoint else DEFAULT_CHECKPOINT
         if not checkpoint and not path.exists():
             raise HettError(f"no --checkpoint given and the shipped default {path} is missing "
                             f"(train it with scripts/train_default.sh)")
-        ck = load_checkpoint(path, map_location=device)
+        ck = load_checkpoint(path, map_location=device, kind="hett")
         pcfg = ck.policy_config
         if stop_threshold is not None:
             pcfg = PolicyConfig(**{**pcfg.to_dict(), "stop_threshold": stop_threshold})
@@ -70,13 +70,13 @@ def load_agent(kind: str, checkpoint: str | None, device: str = "cpu", seed: int
                             "`scripts/probe_fine_heading.py --encoder viewpath --save VP`)")
         agent = RuleAgent(detector=ViewPathDetector(load_viewpath(checkpoint)), name="viewpath")
         return agent, {"checkpoint": str(checkpoint), "rule_config": asdict(agent.config)}
-    if kind in baselines.LEARNED:
+    if kind in LEARNED:
         if not checkpoint:
             raise HettError(f"--agent {kind} needs --checkpoint (train one with `hett-uav train --agent {kind}`)")
-        model, side = baselines.load_baseline(checkpoint, kind)
-        return baselines.make_agent(kind, model, device), {
-            "checkpoint": str(checkpoint), "config": side["config"],
-            "train_config": side.get("meta", {}).get("train_config")}
+        ck = load_checkpoint(checkpoint, map_location=device, kind=kind)
+        return baselines.make_agent(kind, ck.model, device), {
+            "checkpoint": str(checkpoint), "config": ck.model.config.to_dict(),
+            "train_config": ck.meta.get("train_config")}
     if checkpoint:
         raise HettError(f"--agent {kind} takes no checkpoint")
     if kind == "rule":

@@ -7,9 +7,9 @@ import pytest
 import torch
 
 from hett_uav.citynav.teacher import Action
-from hett_uav.policy.baselines import (ActionPolicy, BaselineConfig, BaselineError, BaselineTrainConfig,
-                                       BaselineTrainer, MGPNet, build_baseline, load_baseline, make_agent,
-                                       nav_maps_along, save_baseline)
+from hett_uav.policy.baseline_models import ActionPolicy, BaselineConfig, BaselineError, MGPNet, build_baseline
+from hett_uav.policy.baselines import BaselineTrainConfig, BaselineTrainer, make_agent, nav_maps_along
+from hett_uav.policy.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from hett_uav.policy.evaluate import evaluate
 from hett_uav.policy.text import Vocabulary
 
@@ -100,24 +100,27 @@ def test_baseline_training_lowers_its_loss_and_round_trips(bench, tmp_path, kind
     assert after < 0.8 * before, (before, after)
     students = tr.student_seqs([0, 1])
     assert len(students) == 2 and all(len(s.labels) == len(s.inputs) for s in students)
-    p = save_baseline(tmp_path / "b.safetensors", tr.model)
-    back, side = load_baseline(p, kind)
-    assert side["config"]["kind"] == kind
+    p = save_checkpoint(tmp_path / "b.safetensors", tr.model)
+    back = load_checkpoint(p, kind=kind)
+    assert back.kind == kind and back.policy_config is None and back.model.config == tr.model.config
     for k, v in tr.model.state_dict().items():
-        torch.testing.assert_close(v, back.state_dict()[k])
+        torch.testing.assert_close(v, back.model.state_dict()[k])
 
 
 def test_baseline_checkpoint_errors(tmp_path):
-    p = save_baseline(tmp_path / "m.safetensors", build_baseline(BaselineConfig(kind="mgp", d=16), Vocabulary.build(["a"])))
-    with pytest.raises(BaselineError, match="not cma"):
-        load_baseline(p, "cma")
+    p = save_checkpoint(tmp_path / "m.safetensors",
+                        build_baseline(BaselineConfig(kind="mgp", d=16), Vocabulary.build(["a"])))
+    with pytest.raises(CheckpointError, match="not cma"):
+        load_checkpoint(p, kind="cma")
     p.write_bytes(p.read_bytes() + b"x")
-    with pytest.raises(BaselineError, match="sha256"):
-        load_baseline(p)
-    with pytest.raises(BaselineError, match="does not exist"):
-        load_baseline(tmp_path / "none.safetensors")
+    with pytest.raises(CheckpointError, match="sha256"):
+        load_checkpoint(p, kind=None)
+    with pytest.raises(CheckpointError, match="does not exist"):
+        load_checkpoint(tmp_path / "none.safetensors", kind="mgp")
     with pytest.raises(BaselineError, match="unknown learned baseline"):
         BaselineConfig(kind="aerialvln")
+    with pytest.raises(BaselineError, match="d = 0 is out of range"):
+        BaselineConfig(kind="mgp", d=0)
 
 
 def test_mgp_goal_warmup_lowers_the_goal_loss(bench, tmp_path):

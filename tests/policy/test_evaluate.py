@@ -179,11 +179,13 @@ def test_cli_rejects_a_bad_split_and_agent(capsys):
 
 
 def test_cli_rejects_a_baseline_checkpoint_of_the_wrong_kind(tmp_path, capsys):
-    from hett_uav.policy.baselines import BaselineConfig, build_baseline, save_baseline
+    from hett_uav.policy.baseline_models import BaselineConfig, build_baseline
 
-    p = save_baseline(tmp_path / "m.safetensors", build_baseline(BaselineConfig(kind="mgp"), Vocabulary.build(["a"])))
+    p = save_checkpoint(tmp_path / "m.safetensors", build_baseline(BaselineConfig(kind="mgp"), Vocabulary.build(["a"])))
     assert main(["eval", "--split", "val_unseen", "--agent", "cma", "--checkpoint", str(p)]) == 2
-    assert "holds a mgp baseline, not cma" in capsys.readouterr().err
+    assert "m.safetensors holds a mgp policy, not cma" in capsys.readouterr().err
+    assert main(["eval", "--split", "val_unseen", "--agent", "hett", "--checkpoint", str(p)]) == 2
+    assert "holds a mgp policy, not hett" in capsys.readouterr().err
 
 
 @pytest.mark.slow

@@ -1,0 +1,132 @@
+"""One checkpoint format and one loader for every policy (issue 14): HETT and the learned baselines are
+saved the same way and load without unpickling; the baselines' earlier format still loads; the shipped
+default checkpoint loads and flies as it did before the format covered baselines."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import pickle
+
+import pytest
+import torch
+from safetensors.torch import save
+
+from hett_uav.citynav.navmap import NavFrame
+from hett_uav.policy.baseline_models import BaselineConfig, build_baseline
+from hett_uav.policy.checkpoint import (CheckpointError, default_checkpoint_path, load_checkpoint, load_policy,
+                                        save_checkpoint, sidecar_path)
+from hett_uav.policy.text import Vocabulary
+
+from .conftest import INSTRUCTIONS, make_obs
+
+SMALL = {"d": 16, "text_dim": 8, "text_buckets": 32, "max_tokens": 16}
+
+
+@pytest.fixture
+def no_unpickling(monkeypatch):
+    """Loading must not unpickle anything: pickle and torch.load raise while it runs."""
+    def refuse(*a, **k):
+        raise AssertionError("a checkpoint load unpickled something")
+
+    for mod, name in ((pickle, "load"), (pickle, "loads"), (torch, "load")):
+        monkeypatch.setattr(mod, name, refuse)
+
+
+@pytest.mark.parametrize("kind", ["mgp", "seq2seq", "cma"])
+def test_every_kind_saves_and_loads_the_same_way(tmp_path, kind, model, no_unpickling):
+    torch.manual_seed(0)
+    net = build_baseline(BaselineConfig(kind=kind, **SMALL), Vocabulary.build(INSTRUCTIONS))
+    p = save_checkpoint(tmp_path / f"{kind}.safetensors", net, meta={"iteration": 3})
+    side = json.loads(sidecar_path(p).read_text())
+    assert (side["format"], side["version"], side["kind"], side["policy_config"]) == ("hett-policy", 2, kind, None)
+    ck = load_checkpoint(p, kind=kind)
+    assert ck.kind == kind and ck.meta == {"iteration": 3} and not ck.model.training
+    for k, v in net.state_dict().items():
+        assert torch.equal(v, ck.model.state_dict()[k])
+    assert load_checkpoint(p, kind=None).kind == kind
+    with pytest.raises(CheckpointError, match=f"{kind}.safetensors holds a {kind} policy, not hett"):
+        load_checkpoint(p)  # the default asks for HETT, as every HETT caller does
+    h = save_checkpoint(tmp_path / "hett.safetensors", model)
+    assert json.loads(sidecar_path(h).read_text())["kind"] == "hett"
+    assert load_checkpoint(h).kind == "hett"
+    with pytest.raises(CheckpointError, match="holds a hett policy, not mgp"):
+        load_checkpoint(h, kind="mgp")
+
+
+def test_an_edited_kind_or_config_no_longer_matches(tmp_path):
+    net = build_baseline(BaselineConfig(kind="seq2seq", **SMALL), Vocabulary.build(INSTRUCTIONS))
+    p = save_checkpoint(tmp_path / "s.safetensors", net)
+    side = json.loads(sidecar_path(p).read_text())
+    sidecar_path(p).write_text(json.dumps(dict(side, kind="cma")))
+    with pytest.raises(CheckpointError, match="s.json: its model/policy config .* was changed after the save"):
+        load_checkpoint(p, kind=None)
+    sidecar_path(p).write_text(json.dumps(dict(side, kind="aerialvln")))
+    with pytest.raises(CheckpointError, match="s.json: unknown policy kind 'aerialvln'"):
+        load_checkpoint(p, kind=None)
+    sidecar_path(p).write_text(json.dumps(dict(side, format="something-else")))
+    with pytest.raises(CheckpointError, match="s.json: 'format' is 'something-else'"):
+        load_checkpoint(p, kind=None)
+
+
+def _legacy_baseline_pair(path, net) -> None:
+    """A pair as the baselines wrote them before this format covered them ("hett-baseline", version 1)."""
+    blob = save({k: v.detach().contiguous() for k, v in net.state_dict().items()})
+    path.write_bytes(blob)
+    side = {"format": "hett-baseline", "version": 1, "config": net.config.to_dict(),
+            "vocab": net.instruction.vocab.to_json(), "tensors_sha256": hashlib.sha256(blob).hexdigest(),
+            "meta": {"train_config": {"kind": net.config.kind}}}
+    sidecar_path(path).write_text(json.dumps(side))
+
+
+def test_baseline_checkpoints_of_the_earlier_format_still_load(tmp_path, no_unpickling):
+    torch.manual_seed(1)
+    net = build_baseline(BaselineConfig(kind="mgp", **SMALL), Vocabulary.build(INSTRUCTIONS))
+    p = tmp_path / "old.safetensors"
+    _legacy_baseline_pair(p, net)
+    ck = load_checkpoint(p, kind="mgp")
+    assert ck.kind == "mgp" and ck.meta["train_config"] == {"kind": "mgp"}
+    for k, v in net.state_dict().items():
+        assert torch.equal(v, ck.model.state_dict()[k])
+    with pytest.raises(CheckpointError, match="old.safetensors holds a mgp policy, not cma"):
+        load_checkpoint(p, kind="cma")
+    p.write_bytes(p.read_bytes()[:-4])
+    with pytest.raises(CheckpointError, match="old.safetensors: tensors do not match the sidecar old.json"):
+        load_checkpoint(p, kind="mgp")
+    side = json.loads(sidecar_path(p).read_text())
+    sidecar_path(p).write_text(json.dumps(dict(side, version=7)))
+    with pytest.raises(CheckpointError, match="old.json: a 'hett-baseline' sidecar of version 7 .* retrain it"):
+        load_checkpoint(p, kind="mgp")
+
+
+#: What the shipped default decided on this fixed input when it was trained, before the checkpoint format
+#: covered baselines (stage, goal x, y, target x, y, target yaw, turn, progress); regenerate only together
+#: with a retrained default.
+DEFAULT_DECISIONS = [
+    ("coarse", 172.371, 222.692, 88.416, 101.141, 0.96634, -0.91383, 0.43927),
+    ("coarse", 171.236, 223.057, 116.512, 142.5, 0.97409, -1.67356, 0.46288),
+    ("coarse", 171.226, 223.056, 144.605, 183.862, 0.97416, -1.66937, 0.46274),
+    ("coarse", 170.243, 223.365, 170.243, 223.365, 0.99512, -2.15826, 0.48131),
+    ("fine", 169.383, 223.615, 171.194, 218.456, -1.37942, -2.37455, 0.49551),
+    ("fine", 169.377, 223.616, 167.183, 221.442, 2.50178, -2.40198, 0.49659),
+    ("fine", 169.377, 223.614, 172.145, 222.055, 0.12299, -2.37879, 0.49598),
+    ("fine", 169.375, 223.615, 168.953, 218.207, -2.26341, -2.38639, 0.49573),
+]
+
+
+def test_the_shipped_default_loads_and_decides_as_it_did(no_unpickling):
+    path = default_checkpoint_path()
+    assert path is not None, "the shipped HETT checkpoint (hett_uav/assets) is missing"
+    assert json.loads(sidecar_path(path).read_text())["version"] == 1  # written before kinds existed
+    assert load_checkpoint(path).kind == "hett"
+    policy = load_policy(path)
+    policy.reset("the grey car parked south of the first row of the parking lot",
+                 [[(150.0, 260.0), (210.0, 260.0), (210.0, 220.0), (150.0, 220.0)]], frame=NavFrame(0.0, 410.0, 10.0))
+    pose = (60.0, 60.0, 60.0, 0.3)
+    for k, want in enumerate(DEFAULT_DECISIONS):
+        d = policy.step(make_obs(k), pose)
+        got = (d.stage, *d.goal_xy_map, *d.target_xy_map, d.target_yaw_rad, d.turn_rad, d.progress)
+        assert got[0] == want[0] and not d.stop, (k, got)
+        assert got[1:5] == pytest.approx(want[1:5], abs=2e-3), (k, got)
+        assert got[5:] == pytest.approx(want[5:], abs=2e-5), (k, got)
+        pose = (*d.target_xy_map, d.target_z, d.target_yaw_rad)

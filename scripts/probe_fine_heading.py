@@ -75,35 +75,37 @@ def probe_viewpath(a) -> list[dict]:
     """Train the view path on train_seen walks; rows of heading errors on seen and unseen walks."""
     from hett_uav.citynav.cache import ensure_data
     from hett_uav.policy import viewpath as vp
+    from hett_uav.policy import viewpath_train as vt
     from hett_uav.citynav.tasks import Benchmark, select
     from hett_uav.policy.text import Vocabulary
 
     t0 = time.perf_counter()
     world = Benchmark(ensure_data(a.data))
     train_tasks = world.tasks("train_seen")
-    cfg = vp.ViewPathConfig()
+    cfg = vp.ViewPathConfig(cue_channels=a.cue, channels=a.channels)
     rng = np.random.default_rng(a.seed)
-    train = vp.render_walks(world, train_tasks, a.walks, rng, cfg)
+    train = vt.render_walks(world, train_tasks, a.walks, rng, cfg)
     sets = {}
     for split in ("val_seen", "val_unseen", "test_unseen"):
         tasks = select(world.tasks(split), a.heldout, seed=a.seed)
-        sets[split] = (vp.render_walks(world, tasks, len(tasks), np.random.default_rng(a.seed + 1), cfg,
+        sets[split] = (vt.render_walks(world, tasks, len(tasks), np.random.default_rng(a.seed + 1), cfg,
                                        pick_random=False), [t.instruction for t in tasks])
     sub = np.arange(min(len(train.views), 8 * a.heldout))
-    train_sub = vp.WalkViews(*(getattr(train, f)[sub] for f in ("views", "task", "turn_rad", "cell", "dist_m")))
+    train_sub = vt.WalkViews(*(getattr(train, f)[sub] for f in ("views", "task", "turn_rad", "cell", "dist_m")))
     instr = [t.instruction for t in train_tasks]
     print(f"{len(train.views)} training views ({a.walks} walks of train_seen), held-out "
-          + ", ".join(f"{k} {len(v[0].views)}" for k, v in sets.items()) + f"; rendered in {vp.elapsed(t0)}",
+          + ", ".join(f"{k} {len(v[0].views)}" for k, v in sets.items()) + f"; rendered in {vt.elapsed(t0)}",
           flush=True)
     torch.manual_seed(a.seed)
     net = vp.ViewPath(cfg, Vocabulary.build(instr))
     opt = torch.optim.AdamW(net.parameters(), lr=a.lr, weight_decay=1e-4)
+    schedule = torch.optim.lr_scheduler.OneCycleLR(opt, a.lr, total_steps=a.steps, pct_start=0.1) if a.cosine else None
     gen = torch.Generator().manual_seed(a.seed)
 
     def rows_now(steps, loss=None):
-        row = {"steps": steps, **_row("train", vp.heading_errors_deg(net, train_sub, instr), train_sub.dist_m)}
+        row = {"steps": steps, **_row("train", vt.heading_errors_deg(net, train_sub, instr), train_sub.dist_m)}
         for k, (d, ins) in sets.items():
-            row.update(_row(k, vp.heading_errors_deg(net, d, ins), d.dist_m))
+            row.update(_row(k, vt.heading_errors_deg(net, d, ins), d.dist_m))
         if loss is not None:
             row["loss"] = loss
         row["seconds"] = time.perf_counter() - t0
@@ -114,13 +116,14 @@ def probe_viewpath(a) -> list[dict]:
     done = 0
     for r in range(a.rounds):
         n = a.steps * (r + 1) // a.rounds - done
-        losses = vp.train_steps(net, opt, train, instr, n, a.batch, gen)
+        losses = vt.train_steps(net, opt, train, instr, n, a.batch, gen, a.label_sigma, schedule)
         done += n
         rows.append(rows_now(done, float(np.mean(losses[-50:]))))
         report(rows[-1])
         if a.save:
             vp.save_viewpath(a.save, net, {"steps": done, "walks": a.walks, "rows": rows})
-    print(f"view path: {net.num_params()} parameters, {vp.elapsed(t0)} in all")
+    print(f"view path: {net.num_params()} parameters, {vp.view_macs(net) / 1e6:.0f} M multiply-adds a view, "
+          f"{vt.elapsed(t0)} in all")
     return rows
 
 
@@ -142,6 +145,13 @@ def main(argv: list[str] | None = None) -> int:
                     help="darknet: HETT's network as the recipe builds it; viewpath: the view path heatmap")
     ap.add_argument("--batch", type=int, default=32, help="viewpath: views per AdamW step")
     ap.add_argument("--save", default="", help="viewpath: write the trained view path here (.safetensors)")
+    ap.add_argument("--cue", action=argparse.BooleanOptionalAction, default=True,
+                    help="viewpath: the parsed colour cue's per-pixel similarity and height bands as input channels")
+    ap.add_argument("--channels", type=int, default=16, help="viewpath: conv channels")
+    ap.add_argument("--label-sigma", type=float, default=1.0,
+                    help="viewpath: spread the target cell's label over its neighbours (Gaussian sigma, cells; 0: one-hot)")
+    ap.add_argument("--cosine", action=argparse.BooleanOptionalAction, default=True,
+                    help="viewpath: one-cycle learning rate (warm-up, cosine decay to the end of --steps)")
     a = ap.parse_args(argv)
     if a.walks < 1 or a.steps < 1 or a.rounds < 1 or a.heldout < 1:
         ap.error("--walks, --steps, --rounds and --heldout must be positive")

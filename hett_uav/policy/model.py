@@ -14,6 +14,15 @@ frame (see `hett_uav.citynav.navmap`).
     fine:   MLT([q_prog; q_head; E; L; F_t; V_t; P_t]) -> R_t, A_t
             r_t = sigmoid(MLP(R_t)),  a_t = atan2(tanh(MLP(A_t)))
 
+With `view_path` on (off in the shipped default), the fine stage also reads the view path's grounding:
+    H_t = ViewPath(view at 112 px + height above ground, instruction tokens)   (B, 56*56) "the target is here"
+    h_t = MLP(summary(H_t))                              (B, D)      expected and peak offset, their direction,
+                                                                     peak probability, entropy
+    fine:   MLT([q_prog; q_head; E; L; F_t; V_t; P_t; h_t]) -> R_t, A_t
+so the commanded turn and the progress (stop) readouts attend to where the heatmap puts the target. The view
+path (`policy.viewpath`) uses HETT's vocabulary; its tokens ride in the batch's tokens under "vp_" keys
+(`HettModel.tokenize`).
+
 Choices the paper leaves open, made here:
 * The readouts G_t, R_t, A_t are learned query tokens prepended to the sequence (as BERT's [CLS]).
 * g_t uses a sigmoid per coordinate: the paper writes Softmax, but a softmax over two numbers makes
@@ -43,9 +52,11 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from hett_uav.citynav.navmap import ALT_SCALE_M
 from hett_uav.errors import HettError
 from hett_uav.policy.darknet import FULL_DEPTH, Darknet53
 from hett_uav.policy.text import Vocabulary, build_text_encoder
+from hett_uav.policy.viewpath import ViewPath, ViewPathConfig, ViewPathError, ViewPathFeatures, hett_view_input
 
 IMAGE_PX = 224
 DEPTH_SCALE_M = 200.0
@@ -91,6 +102,9 @@ class HettConfig:
     # history and ablations
     history_grid: int = 5  # S in {0, 3, 5, 7}; 0 = no history tokens
     two_stage: bool = True
+    # the view path's heatmap as a fine-stage token (`policy.viewpath`); its ViewPathConfig fields
+    view_path: bool = False
+    view_path_config: dict = field(default_factory=dict)
     # loss weights
     goal_weight: float = 2.0
     heading_weight: float = 1.5
@@ -116,6 +130,14 @@ class HettConfig:
         for name in ("text_dim", "text_buckets", "max_tokens", "n_layer", "visual_channels", "mlp_ratio"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"{name} must be positive, got {getattr(self, name)}")
+        if not isinstance(self.view_path, bool):
+            raise ConfigError(f"view_path must be true or false, got {self.view_path!r}")
+        try:
+            ViewPathConfig.from_dict(self.view_path_config)
+        except (ViewPathError, TypeError, AttributeError) as e:
+            raise ConfigError(f"bad view_path_config {self.view_path_config!r}: {e}") from e
+        if self.view_path and self.text_encoder != "hashed":
+            raise ConfigError("view_path needs text_encoder='hashed' (the view path embeds HETT's vocabulary)")
 
     @classmethod
     def paper(cls, **overrides: Any) -> "HettConfig":
@@ -170,6 +192,8 @@ class HettBatch:
     step_mask:    (B, T) bool
     view_features: (B, T, C, 7, 7) float, the views already through `HettModel.encode_views` (a frozen
                   encoder's cached feature maps); the Darknet is then not run
+    view_heatmap: (B, T, G*G) float, the view path's logits already computed (a frozen view path's cache);
+                  with view_path on and view None it must be given
     """
 
     tokens: dict[str, torch.Tensor]
@@ -178,6 +202,7 @@ class HettBatch:
     pose: torch.Tensor
     step_mask: torch.Tensor
     view_features: torch.Tensor | None = None
+    view_heatmap: torch.Tensor | None = None
 
 
 def make_batch(model: "HettModel", instructions, landmark_maps, rgb, depth_m, pose, step_mask) -> HettBatch:
@@ -192,7 +217,7 @@ def make_batch(model: "HettModel", instructions, landmark_maps, rgb, depth_m, po
     b, t = rgb_t.shape[:2]
     view = preprocess_view(rgb_t.reshape(b * t, *rgb_t.shape[2:]).to(dev),
                            depth_t.reshape(b * t, *depth_t.shape[2:]).to(dev)).view(b, t, 4, *rgb_t.shape[2:4])
-    tokens = {k: v.to(dev) for k, v in model.text.tokenize(list(instructions)).items()}
+    tokens = {k: v.to(dev) for k, v in model.tokenize(list(instructions)).items()}
     lm = torch.as_tensor(landmark_maps, dtype=torch.float32).unsqueeze(1).to(dev)
     return HettBatch(tokens, lm, view, torch.as_tensor(pose, dtype=torch.float32).to(dev),
                      torch.as_tensor(step_mask, dtype=torch.bool).to(dev))
@@ -388,6 +413,12 @@ class HettModel(nn.Module):
         self.pose = nn.Sequential(nn.Linear(POSE_FEATURES, d), nn.GELU(), nn.Linear(d, d))
         self.history = HistoryGrid(cfg.history_grid, d) if cfg.history_grid > 0 else None
         self.queries = nn.Parameter(torch.zeros(1, 3, d))  # goal, progress, heading readouts
+        self.viewpath: ViewPath | None = None
+        if cfg.view_path:
+            vp_cfg = ViewPathConfig.from_dict(cfg.view_path_config)
+            self.viewpath = ViewPath(vp_cfg, vocab)
+            self.heatmap_token = ViewPathFeatures(vp_cfg.grid, d)
+            self.heatmap_type = nn.Parameter(torch.zeros(d))  # its token type (type_emb keeps its 6 rows)
         self.coarse = Transformer(cfg) if cfg.two_stage else None
         self.fine = Transformer(cfg)
         self.goal_head = _head(d, 2)
@@ -397,6 +428,31 @@ class HettModel(nn.Module):
         nn.init.normal_(self.queries, std=0.02)
 
     # -- encoders -----------------------------------------------------------------------------------
+
+    def tokenize(self, instructions) -> dict[str, torch.Tensor]:
+        """The text encoder's tokens, plus the view path's under "vp_" keys when view_path is on."""
+        tokens = self.text.tokenize(list(instructions))
+        if self.viewpath is not None:
+            tokens.update({f"vp_{k}": v for k, v in self.viewpath.tokenize(list(instructions)).items()})
+        return tokens
+
+    def view_path_tokens(self, tokens: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        if not any(k.startswith("vp_") for k in tokens):
+            raise ValueError("view_path is on: tokenize instructions with HettModel.tokenize (no vp_ tokens)")
+        return {k[3:]: v for k, v in tokens.items() if k.startswith("vp_")}
+
+    def encode_heatmap(self, view: torch.Tensor, alt_agl_m: torch.Tensor, tokens: dict[str, torch.Tensor]
+                       ) -> torch.Tensor:
+        """The view path's logits (B, G*G) from preprocessed views (B, 4, 224, 224), the altitude above the
+        ground (B,) and `tokenize` tokens (B rows)."""
+        if self.viewpath is None:
+            raise ValueError("encode_heatmap needs view_path on")
+        x = hett_view_input(view, alt_agl_m, self.viewpath.config.image_px)
+        return self.viewpath(x, self.view_path_tokens(tokens))
+
+    def encode_heatmap_token(self, logits: torch.Tensor) -> torch.Tensor:
+        """h_t (B, D): the fine stage's token for heatmap logits (B, G*G)."""
+        return self.heatmap_token(logits.float())
 
     def encode_instruction(self, tokens: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
         """E (B, N, D) and its mask (B, N); padding rows are zero."""
@@ -433,25 +489,30 @@ class HettModel(nn.Module):
 
     # -- the two stages -------------------------------------------------------------------------------
 
-    def decide(self, e, e_mask, l, f, f_mask, v, p) -> HettOutput:
+    def decide(self, e, e_mask, l, f, f_mask, v, p, h=None) -> HettOutput:
         """One decision per row. e (B, N, D), e_mask (B, N), l (B, D), f (B, S*S, D), f_mask (B, S*S),
-        v (B, D), p (B, D) -> goal (B, 2), heading_vec (B, 2), turn_rad (B), progress (B)."""
+        v (B, D), p (B, D), h (B, D) the heatmap token (view_path on; None: no such token)
+        -> goal (B, 2), heading_vec (B, 2), turn_rad (B), progress (B)."""
         b = e.shape[0]
         te = self.type_emb.weight
         q = self.queries.expand(b, -1, -1) + te[QUERY]  # (B, 3, D)
         ctx = [e + te[TEXT], (l + te[LANDMARK]).unsqueeze(1), f + te[HISTORY]]  # coarse context
         ctx_mask = [e_mask, e_mask.new_ones(b, 1), f_mask]
-        local = torch.stack([v + te[VIEW], p + te[POSE]], 1)  # (B, 2, D)
+        local_toks = [v + te[VIEW], p + te[POSE]]
+        if h is not None:
+            local_toks.append(h + self.heatmap_type)
+        local = torch.stack(local_toks, 1)  # (B, 2 or 3, D)
         ones = e_mask.new_ones(b, 1)
+        local_mask = e_mask.new_ones(b, local.shape[1])
         if self.coarse is not None:
             x = torch.cat([q[:, :1], *ctx], 1)  # (B, 1 + N + 1 + S*S, D)
             g_tok = self.coarse(x, torch.cat([ones, *ctx_mask], 1))[:, 0]  # G_t (B, D)
-            x = torch.cat([q[:, 1:], *ctx, local], 1)  # (B, 2 + N + 1 + S*S + 2, D)
-            y = self.fine(x, torch.cat([ones, ones, *ctx_mask, ones, ones], 1))
+            x = torch.cat([q[:, 1:], *ctx, local], 1)  # (B, 2 + N + 1 + S*S + 2|3, D)
+            y = self.fine(x, torch.cat([ones, ones, *ctx_mask, local_mask], 1))
             r_tok, a_tok = y[:, 0], y[:, 1]  # R_t, A_t (B, D)
         else:
-            x = torch.cat([q, *ctx, local], 1)  # single stage (B, 3 + N + 1 + S*S + 2, D)
-            y = self.fine(x, torch.cat([ones, ones, ones, *ctx_mask, ones, ones], 1))
+            x = torch.cat([q, *ctx, local], 1)  # single stage (B, 3 + N + 1 + S*S + 2|3, D)
+            y = self.fine(x, torch.cat([ones, ones, ones, *ctx_mask, local_mask], 1))
             g_tok, r_tok, a_tok = y[:, 0], y[:, 1], y[:, 2]
         goal = torch.sigmoid(self.goal_head(g_tok))  # (B, 2)
         progress = torch.sigmoid(self.progress_head(r_tok)).squeeze(-1)  # (B,)
@@ -481,7 +542,18 @@ class HettModel(nn.Module):
         uv = pose[..., :2].unsqueeze(1).expand(b, t, t, 2).reshape(b * t, t, 2)
         f, f_mask = self.history_tokens(m, uv, hist_mask, e_bt, em_bt)
         l_bt = l.unsqueeze(1).expand(b, t, -1).reshape(b * t, -1)
-        out = self.decide(e_bt, em_bt, l_bt, f, f_mask, v, p)
+        h = None
+        if self.viewpath is not None:
+            if batch.view_heatmap is not None:
+                logits = batch.view_heatmap.reshape(b * t, -1)
+            elif batch.view is not None:
+                vp_tok = {k: v_.repeat_interleave(t, 0) for k, v_ in batch.tokens.items() if k.startswith("vp_")}
+                logits = self.encode_heatmap(batch.view.reshape(b * t, *batch.view.shape[2:]),
+                                             pose[..., 2].reshape(b * t) * ALT_SCALE_M, vp_tok)
+            else:
+                raise ValueError("view_path is on: the batch needs view or view_heatmap")
+            h = self.encode_heatmap_token(logits)
+        out = self.decide(e_bt, em_bt, l_bt, f, f_mask, v, p, h)
         out = HettOutput(out.goal.view(b, t, 2), out.heading_vec.view(b, t, 2), out.turn_rad.view(b, t),
                          out.progress.view(b, t))
         if targets is not None:
@@ -532,7 +604,7 @@ class HettModel(nn.Module):
             was_training = self.training
             self.eval()
             with torch.no_grad():
-                tokens = self.text.tokenize([" ".join(["word"] * n_tokens)])
+                tokens = self.tokenize([" ".join(["word"] * n_tokens)])
                 tokens = {k: v.to(dev) for k, v in tokens.items()}
                 e, e_mask = self.encode_instruction(tokens)
                 self.encode_landmarks(torch.zeros(1, 1, cfg.landmark_px, cfg.landmark_px, device=dev))
@@ -546,14 +618,21 @@ class HettModel(nn.Module):
                 m = v.unsqueeze(1).expand(1, history_steps, d)
                 uv = torch.rand(1, history_steps, 2, device=dev)
                 f, f_mask = self.history_tokens(m, uv, torch.ones(1, history_steps, dtype=torch.bool, device=dev), e, e_mask)
-                self.decide(e, e_mask, v.new_zeros(1, d), f, torch.ones_like(f_mask), v, p)
+                h = None
+                if self.viewpath is not None:
+                    view0 = torch.zeros(1, 4, IMAGE_PX, IMAGE_PX, device=dev)
+                    h = self.encode_heatmap_token(self.encode_heatmap(view0, torch.full((1,), 50.0, device=dev),
+                                                                      tokens))
+                self.decide(e, e_mask, v.new_zeros(1, d), f, torch.ones_like(f_mask), v, p, h)
             self.train(was_training)
         finally:
             for h in handles:
                 h.remove()
         # attention matmuls: q k^T and att v, 2 * 2 * T^2 * D per layer and stage
         s2 = cfg.history_grid ** 2
-        seqs = [1 + n_tokens + 1 + s2, 2 + n_tokens + 1 + s2 + 2] if cfg.two_stage else [3 + n_tokens + 1 + s2 + 2]
+        n_local = 3 if self.viewpath is not None else 2
+        seqs = ([1 + n_tokens + 1 + s2, 2 + n_tokens + 1 + s2 + n_local] if cfg.two_stage
+                else [3 + n_tokens + 1 + s2 + n_local])
         attn = sum(4 * t * t * d * cfg.n_layer for t in seqs) + 4 * 49 * d  # + visual cross-attention
         grid = (2 * history_steps * n_tokens * d + 2 * s2 * history_steps * d) if s2 else 0  # logits + sums
         return {"step": counts["conv_linear"] + attn + grid, "darknet": darknet, "reset": reset}

@@ -38,7 +38,7 @@ import torch
 from hett_uav.citynav.geo import wrap_pi
 from hett_uav.errors import HettError
 from hett_uav.policy.decision import Decision
-from hett_uav.citynav.navmap import NavFrame, Polygon
+from hett_uav.citynav.navmap import ALT_SCALE_M, NavFrame, Polygon
 from hett_uav.policy.model import HettModel, preprocess_view
 
 RGB_SHAPE = (224, 224, 3)
@@ -160,8 +160,9 @@ class PolicyBatch:
         cfg = self.model.config
         maps = np.stack([fr.landmark_map(lm, cfg.landmark_px) for fr, lm in zip(frames, landmarks)])
         with _eval_mode(self.model):
-            tokens = {k: v.to(self.device) for k, v in self.model.text.tokenize(list(instructions)).items()}
+            tokens = {k: v.to(self.device) for k, v in self.model.tokenize(list(instructions)).items()}
             self._e, self._e_mask = self.model.encode_instruction(tokens)  # (B, N, D), (B, N)
+            self._vp_tokens = {k: v for k, v in tokens.items() if k.startswith("vp_")}  # view path's, if on
             self._l = self.model.encode_landmarks(torch.from_numpy(maps).unsqueeze(1).to(self.device))  # (B, D)
         self._episodes = [_Episode(fr, history_v=[], history_uv=[]) for fr in frames]
 
@@ -205,6 +206,10 @@ class PolicyBatch:
         pose_t = torch.from_numpy(feats).to(dev)  # (A, 5)
         v = model.encode_view(view, e, e_mask)  # (A, D)
         p = model.encode_pose(pose_t)  # (A, D)
+        h = None
+        if model.viewpath is not None:
+            vp_tokens = {k: t[idx] for k, t in self._vp_tokens.items()}
+            h = model.encode_heatmap_token(model.encode_heatmap(view, pose_t[:, 2] * ALT_SCALE_M, vp_tokens))
         for k, i in enumerate(run):
             ep = self._episodes[i]
             ep.history_v.append(v[k])
@@ -220,7 +225,7 @@ class PolicyBatch:
             uv[k, :n] = torch.tensor(ep.history_uv, dtype=uv.dtype, device=dev)
             m_mask[k, :n] = True
         f, f_mask = model.history_tokens(m, uv, m_mask, e, e_mask)
-        pred = model.decide(e, e_mask, l, f, f_mask, v, p)
+        pred = model.decide(e, e_mask, l, f, f_mask, v, p, h)
         goal = pred.goal.cpu().numpy().astype(np.float64)
         turn = pred.turn_rad.cpu().numpy().astype(np.float64)
         prog = pred.progress.cpu().numpy().astype(np.float64)

@@ -43,11 +43,11 @@ import cv2
 import numpy as np
 
 from hett_uav.citynav.geo import wrap_pi
+from hett_uav.policy.cue import TargetCue, car_palette, parse_target, roof_palette  # noqa: F401 (re-exported)
 from hett_uav.policy.decision import Decision
 from hett_uav.citynav.navmap import NavFrame, Polygon
 
 NAME = "rule (colour + height detector, training-free)"
-VEHICLE_NOUNS = ("car", "hatchback", "suv", "van", "vehicle")
 COMPASS_DEG = {
     "east": 0,
     "north-east": 45,
@@ -58,54 +58,6 @@ COMPASS_DEG = {
     "south": 270,
     "south-east": 315,
 }
-
-
-def car_palette() -> dict[str, tuple[int, int, int]]:
-    from hett_uav.citynav.synth.plan import CAR_COLOURS
-
-    return dict(CAR_COLOURS)
-
-
-def roof_palette() -> dict[str, tuple[int, int, int]]:
-    from hett_uav.citynav.synth.plan import ROOF_COLOURS
-
-    return dict(ROOF_COLOURS)
-
-
-@dataclass(frozen=True)
-class TargetCue:
-    """What the instruction says the target looks like: kind ("Car" / "Building") and colour, or
-    none."""
-
-    kind: str | None
-    colour: str | None
-    rgb: tuple[int, int, int] | None = None
-
-
-def _colour_alternation(names: Sequence[str]) -> str:
-    return "|".join(re.escape(n) for n in sorted(names, key=len, reverse=True))
-
-
-def parse_target(instruction: str) -> TargetCue:
-    """The described target's kind and colour (longest colour names first: "dark blue" before
-    "blue")."""
-    text = " ".join(
-        instruction.lower().replace(",", " , ").replace(".", " . ").replace(";", " ; ").split()
-    )
-    roofs = roof_palette()
-    rc = _colour_alternation(roofs)
-    m = re.search(rf"\b({rc}) (?:[a-z-]+ )?roof\b", text) or re.search(rf"\broof is ({rc})\b", text)
-    if m:
-        return TargetCue("Building", m.group(1), roofs[m.group(1)])
-    cars = car_palette()
-    cc = _colour_alternation(cars)
-    nouns = "|".join(VEHICLE_NOUNS)
-    m = re.search(rf"\btarget is [^.;]*?\b({cc}) (?:{nouns})\b", text) or re.search(
-        rf"\b({cc}) (?:{nouns})\b", text
-    )
-    if m:
-        return TargetCue("Car", m.group(1), cars[m.group(1)])
-    return TargetCue(None, None)
 
 
 def height_above_ground(depth_m: np.ndarray, alt_agl_m: float, size: int) -> np.ndarray:

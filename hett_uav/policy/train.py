@@ -24,6 +24,10 @@ training only runs the rest of the network on the cached 7 x 7 feature maps, whi
 as `HettBatch.view_features`. `freeze_visual=False` trains
 end to end, re-rendering every view (for GPUs).
 
+`view_path_init` (a `scripts/probe_fine_heading.py --encoder viewpath --save` file) turns on HETT's view path
+token (`HettConfig.view_path`) with those weights; with `freeze_visual` it is frozen too and its heatmap
+logits are cached per visited state like the Darknet features (`HettBatch.view_heatmap`).
+
 `last.safetensors` (checkpoint.py: tensors + JSON sidecar, no pickle) also holds the optimizer state and
 the buffer's visited poses, so `resume=True` continues from the last finished iteration. Randomness is
 seeded per (seed, iteration, rank), so a resumed run draws what the uninterrupted one would have.
@@ -81,6 +85,7 @@ class TrainConfig:
     freeze_visual: bool = True
     darknet_weights: str = ""
     visual_init: str = ""  # a `hett-uav pretrain-visual` result loaded into the Darknet before freezing it
+    view_path_init: str = ""  # a trained view path (`viewpath.save_viewpath`): HETT's fine stage reads its heatmap
     teacher_spacing_m: float = 50.0
     goal_warmup_steps: int = 0  # coarse-stage goal steps with translation augmentation before DAgger
     goal_warmup_batch: int = 32
@@ -177,22 +182,27 @@ class Rollout:
     poses: np.ndarray  # (T, 4) x, y, z, yaw_rad
     kind: str  # "teacher" or "student"
     feats: torch.Tensor | None = None  # (T, C, 7, 7) float16 when the visual encoder is frozen
+    heatmaps: torch.Tensor | None = None  # (T, G*G) float16 view path logits (view path on and frozen)
 
 
 class _FeatureRecorder:
     """A `HettAgent` whose network calls are recorded: per episode, the Darknet feature map of every view
     the network encoded (`captured` is filled by a forward hook on the encoder, one tensor per act())."""
 
-    def __init__(self, agent: HettAgent, max_steps: int, record: bool = True):
+    def __init__(self, agent: HettAgent, max_steps: int, record: bool = True, record_heatmaps: bool = False):
         self.agent, self.max_steps, self.record = agent, max_steps, record
+        self.record_heatmaps = record_heatmaps
         self.name, self.needs_observation, self.max_calls = agent.name, agent.needs_observation, agent.max_calls
         self.captured: list[torch.Tensor] = []
+        self.captured_heatmaps: list[torch.Tensor] = []  # the view path's logits, by a hook like `captured`
         self.feats: list[list[torch.Tensor]] = []
+        self.heatmaps: list[list[torch.Tensor]] = []
 
     def reset(self, tasks: Sequence[Task]) -> None:
         self.agent.reset(tasks)
         self._base = len(self.feats)
         self.feats.extend([] for _ in tasks)
+        self.heatmaps.extend([] for _ in tasks)
         self._calls = [0] * len(tasks)
 
     def act(self, observations, poses):
@@ -200,13 +210,16 @@ class _FeatureRecorder:
         for i, o in enumerate(observations):
             self._calls[i] += o is not None
         self.captured.clear()
+        self.captured_heatmaps.clear()
         steps = self.agent.act(observations, poses)
-        if ran and self.record:
-            f = self.captured[0].clone().to(torch.float16).cpu()
-            if f.shape[0] != len(ran):
-                raise TrainError(f"feature hook saw {f.shape[0]} views for {len(ran)} episodes")
-            for k, i in enumerate(ran):
-                self.feats[self._base + i].append(f[k])
+        for on, captured, store in ((self.record, self.captured, self.feats),
+                                    (self.record_heatmaps, self.captured_heatmaps, self.heatmaps)):
+            if ran and on:
+                f = captured[0].clone().to(torch.float16).cpu()
+                if f.shape[0] != len(ran):
+                    raise TrainError(f"feature hook saw {f.shape[0]} views for {len(ran)} episodes")
+                for k, i in enumerate(ran):
+                    store[self._base + i].append(f[k])
         return steps
 
 
@@ -333,7 +346,13 @@ class Trainer:
         else:
             torch.manual_seed(cfg.seed)
             vocab = Vocabulary.build(t.instruction for t in self.train_tasks)
-            self.model = HettModel(HettConfig(**cfg.model), vocab)
+            vp_init = self._load_view_path(vocab) if cfg.view_path_init else None
+            model_cfg = dict(cfg.model)
+            if vp_init is not None:
+                model_cfg.update(view_path=True, view_path_config=vp_init.config.to_dict())
+            self.model = HettModel(HettConfig(**model_cfg), vocab)
+            if vp_init is not None:
+                self.model.viewpath.load_state_dict(vp_init.state_dict())
             if cfg.darknet_weights:
                 from hett_uav.policy.darknet import load_darknet_weights
 
@@ -348,9 +367,13 @@ class Trainer:
         self.model.to(self.device)
         self.policy_config = PolicyConfig(**{**cfg.policy})
         self.darknet = self.model.darknet
+        self.cache_heatmaps = cfg.freeze_visual and self.model.viewpath is not None
         if cfg.freeze_visual:
             self.darknet.requires_grad_(False)
             self.darknet.eval()
+            if self.model.viewpath is not None:
+                self.model.viewpath.requires_grad_(False)
+                self.model.viewpath.eval()
         params = [p for p in self.model.parameters() if p.requires_grad]
         self.opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
         self.ddp = None
@@ -378,6 +401,21 @@ class Trainer:
                 self.ddp = DDP(self.model, device_ids=ids, broadcast_buffers=False)
             self._broadcast_darknet()
 
+    def _load_view_path(self, vocab: Vocabulary):
+        """The `view_path_init` view path; its vocabulary must be HETT's (both built from train_seen)."""
+        from hett_uav.policy.viewpath import ViewPathError, load_viewpath
+
+        try:
+            net = load_viewpath(self.cfg.view_path_init)
+        except ViewPathError as e:
+            raise TrainError(str(e)) from e
+        if net.text.vocab.words != vocab.words:
+            raise TrainError(f"view path {self.cfg.view_path_init} was trained with another vocabulary than "
+                             f"these training instructions' ({len(net.text.vocab)} vs {len(vocab)} words)")
+        if self.cfg.model.get("view_path") is False:
+            raise TrainError("view_path_init given but the model overrides say view_path false")
+        return net
+
     def _broadcast_darknet(self) -> None:
         import torch.distributed as dist
 
@@ -402,6 +440,18 @@ class Trainer:
     def _features(self, views: torch.Tensor) -> torch.Tensor:
         with torch.no_grad():
             out = [self.model.encode_views(views[lo: lo + 16].to(self.device)) for lo in range(0, len(views), 16)]
+        return torch.cat(out).to(torch.float16).cpu()
+
+    def _heatmaps(self, task: Task, views: torch.Tensor, poses: np.ndarray) -> torch.Tensor:
+        """(T, G*G) float16 view path logits of a rollout's preprocessed views, for the task's instruction."""
+        tokens = {k: v.to(self.device) for k, v in self.model.tokenize([task.instruction]).items()}
+        alt = torch.as_tensor(np.asarray(poses)[:, 2] - task.ground_level_m, dtype=torch.float32)
+        out = []
+        with torch.no_grad():
+            for lo in range(0, len(views), 16):
+                v = views[lo: lo + 16].to(self.device)
+                rep = {k: t.expand(len(v), *t.shape[1:]) for k, t in tokens.items()}
+                out.append(self.model.encode_heatmap(v, alt[lo: lo + 16].to(self.device), rep))
         return torch.cat(out).to(torch.float16).cpu()
 
     def landmark_map(self, ti: int, task_list: Sequence[Task] | None = None) -> torch.Tensor:
@@ -431,7 +481,10 @@ class Trainer:
         Darknet features when the encoder is frozen."""
         r = Rollout(ti, np.asarray(poses, dtype=np.float64), kind)
         if self.cfg.freeze_visual:
-            r.feats = self._features(self.render_views(task, r.poses))
+            views = self.render_views(task, r.poses)
+            r.feats = self._features(views)
+            if self.cache_heatmaps:
+                r.heatmaps = self._heatmaps(task, views, r.poses)
         return r
 
     def teacher_rollouts(self, task_ids: Sequence[int]) -> list[Rollout]:
@@ -450,23 +503,29 @@ class Trainer:
         tasks = [self.train_tasks[ti] for ti in task_ids]
         pcfg = PolicyConfig(**{**self.policy_config.to_dict(), "stop_threshold": self.stop_threshold})
         agent = _FeatureRecorder(HettAgent(PolicyBatch(self.model, pcfg, self.device)), pcfg.max_steps,
-                                 record=self.cfg.freeze_visual)
+                                 record=self.cfg.freeze_visual, record_heatmaps=self.cache_heatmaps)
         was_training = self.model.training
-        hook = self.darknet.register_forward_hook(lambda m, i, o: agent.captured.append(o))
+        hooks = [self.darknet.register_forward_hook(lambda m, i, o: agent.captured.append(o))]
+        if self.cache_heatmaps:
+            hooks.append(self.model.viewpath.register_forward_hook(lambda m, i, o: agent.captured_heatmaps.append(o)))
         try:
             with self.ema.applied(self.model):
                 flights = fly_students(agent, self.bench, tasks, batch)
         finally:
-            hook.remove()
+            for hook in hooks:
+                hook.remove()
             self.model.train(was_training)
             if self.cfg.freeze_visual:
                 self.darknet.eval()
+                if self.model.viewpath is not None:
+                    self.model.viewpath.eval()
         out = []
-        for ti, f, feats in zip(task_ids, flights, agent.feats):
+        for ti, f, feats, hms in zip(task_ids, flights, agent.feats, agent.heatmaps):
             poses = [f.trajectory[k] for k in f.decision_at[: pcfg.max_steps]]  # the network's decisions
             if poses:
                 stacked = torch.stack(feats) if self.cfg.freeze_visual and feats else None
-                out.append(Rollout(ti, np.array(poses), "student", stacked))
+                heat = torch.stack(hms) if self.cache_heatmaps and hms else None
+                out.append(Rollout(ti, np.array(poses), "student", stacked, heat))
         return out
 
     def ensure_features(self, rollouts: Sequence[Rollout], task_list: Sequence[Task] | None = None) -> None:
@@ -475,8 +534,11 @@ class Trainer:
             return
         task_list = self.train_tasks if task_list is None else task_list
         for r in rollouts:
-            if r.feats is None:
-                r.feats = self._features(self.render_views(task_list[r.task], r.poses))
+            if r.feats is None or (self.cache_heatmaps and r.heatmaps is None):
+                views = self.render_views(task_list[r.task], r.poses)
+                r.feats = self._features(views)
+                if self.cache_heatmaps:
+                    r.heatmaps = self._heatmaps(task_list[r.task], views, r.poses)
 
     # -- batches and steps ----------------------------------------------------------------------------------
 
@@ -488,12 +550,12 @@ class Trainer:
         t = max(len(r.poses) for r in rollouts)
         task_list = self.train_tasks if task_list is None else task_list
         tasks = [task_list[r.task] for r in rollouts]
-        tokens = {k: v.to(self.device) for k, v in self.model.text.tokenize([x.instruction for x in tasks]).items()}
+        tokens = {k: v.to(self.device) for k, v in self.model.tokenize([x.instruction for x in tasks]).items()}
         lm = torch.stack([self.landmark_map(r.task, task_list) for r in rollouts]).unsqueeze(1)
         pose = torch.zeros(b, t, 5)
         mask = torch.zeros(b, t, dtype=torch.bool)
         goal, heading, prog = torch.zeros(b, t, 2), torch.zeros(b, t, 2), torch.zeros(b, t)
-        views = []
+        views, heat = [], []
         for k, (r, task) in enumerate(zip(rollouts, tasks)):
             n = len(r.poses)
             pose[k, :n] = torch.from_numpy(np.stack([task.frame.pose_features(*p) for p in r.poses]))
@@ -503,10 +565,13 @@ class Trainer:
             v = r.feats.float() if self.cfg.freeze_visual else self.render_views(task, r.poses)
             pad = torch.zeros((t - n,) + tuple(v.shape[1:]))
             views.append(torch.cat([v, pad]))
+            if self.cache_heatmaps:
+                heat.append(torch.cat([r.heatmaps.float(), torch.zeros(t - n, r.heatmaps.shape[1])]))
         d = self.device
         views_t = torch.stack(views).to(d)
         if self.cfg.freeze_visual:  # cached feature maps through the model's own interface
-            batch = HettBatch(tokens, lm.to(d), None, pose.to(d), mask.to(d), view_features=views_t)
+            batch = HettBatch(tokens, lm.to(d), None, pose.to(d), mask.to(d), view_features=views_t,
+                              view_heatmap=torch.stack(heat).to(d) if self.cache_heatmaps else None)
         else:
             batch = HettBatch(tokens, lm.to(d), views_t, pose.to(d), mask.to(d))
         return batch, HettTargets(goal.to(d), heading.to(d), prog.to(d))

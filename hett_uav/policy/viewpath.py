@@ -6,20 +6,23 @@ cars). Input: the view at 112 px, RGB + height above ground ((z - ground level) 
 that separates a car from the asphalt) + pixel coordinates. The instruction conditions it token by
 token:
 
-    E        = HashedTextEncoder(instruction)                 (B, N, d)   mask (B, N)
-    Q        = Attention(learned queries (K), E)              (B, K, d)   attention over the tokens
-    colour   = sigmoid(Linear(Q_0..Q_{P-1}))                  (B, P, 3)   P colour prototypes read
-    off the text S_p      = exp(-|rgb - colour_p|^2 / 2 sigma_p^2)         (B, P, H, W) per-pixel
-    similarity maps FiLM     = Linear(Q) -> (gamma, beta) per conv layer       conditions every conv
-    stage H        = conv stack([rgb, height, coords, S]) + FiLM     (B, 1, 56, 56) logits: "the
-    target is here"
+    E      = HashedTextEncoder(instruction)              (B, N, d)   mask (B, N)
+    Q      = Attention(learned queries (K), E)           (B, K, d)   attention over the tokens
+    colour = sigmoid(Linear(Q_0..Q_{P-1}))               (B, P, 3)   P colour prototypes read off the text
+    S_p    = exp(-|rgb - colour_p|^2 / 2 sigma_p^2)      (B, P, H, W) per-pixel similarity maps
+    FiLM   = Linear(Q) -> (gamma, beta) per conv layer               conditions every conv stage
+    H      = conv stack([rgb, height, coords, S]) + FiLM (B, 1, 56, 56) logits: "the target is here"
 
-Everything (word vectors, queries, prototypes, convs) is learned end to end from near-target walks
-(`train.near_target_walk`) with cross-entropy on the target's cell, 90-degree rotation augmentation.
+With `cue_channels` the colour and kind parsed from the instruction (`policy.cue`) enter too: each
+pixel's similarity to the described car / roof colour and soft height bands (`cue_maps`) as input
+channels, the cue into the FiLM. Everything else (word vectors, queries, prototypes, convs) is learned end
+to end from near-target walks (`viewpath_train`: cross-entropy on the target's cell, optionally spread
+over its neighbours, 90-degree rotation augmentation).
 `heading_of(logits)` turns the heatmap into the fine stage's command: the turn towards the best
 cell.
 `ViewPathFeatures` summarises the heatmap for a transformer (expected offset, peak, spread): the
-token HETT's fine stage reads when `HettConfig.view_path` is on.
+token HETT's fine stage reads when `HettConfig.view_path` is on (`hett_view_input` makes its input from
+HETT's preprocessed views).
 
     python scripts/probe_fine_heading.py --encoder viewpath     # train and probe on unseen maps
 """
@@ -27,7 +30,6 @@ token HETT's fine stage reads when `HettConfig.view_path` is on.
 from __future__ import annotations
 
 import math
-import time
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, fields
 from typing import Any
@@ -39,9 +41,14 @@ import torch.nn.functional as F
 from torch import nn
 
 from hett_uav.errors import HettError
+from hett_uav.policy.cue import parse_target
 from hett_uav.policy.text import HashedTextEncoder, Vocabulary
 
 HEIGHT_SCALE_M = 10.0
+CUE_DIM = 5  # cue vector: RGB / 255 of the described colour, is-car, is-roof
+N_CUE_CHANNELS = 5  # car colour, roof chromaticity, roof brightness, car height band, roof height band
+CAR_RGB_SIGMA = 28.0 / 255.0
+ROOF_CHROM_SIGMA = 0.03
 
 
 class ViewPathError(HettError):
@@ -58,6 +65,9 @@ class ViewPathConfig:
     max_tokens: int = 64
     queries: int = 4  # K attention queries over the tokens
     prototypes: int = 2  # P colour prototypes (from the first P queries)
+    # the parsed cue (`policy.cue`) as input: each pixel's similarity to the described car / roof colour,
+    # soft height bands (car 0.8-2.8 m, roof > 3 m above ground) and the cue's kind into the FiLM
+    cue_channels: bool = False
 
     def __post_init__(self) -> None:
         if self.image_px != 2 * self.grid:
@@ -93,6 +103,16 @@ def view_input(
     return np.concatenate([img, np.clip(hag, 0.0, 5.0)[..., None]], -1).astype(np.float16)
 
 
+def hett_view_input(view: torch.Tensor, alt_agl_m: torch.Tensor, size: int = 112,
+                    depth_scale_m: float = 200.0) -> torch.Tensor:
+    """`view_input` from HETT's preprocessed views (B, 4, 224, 224: RGB / 255, depth / depth_scale_m) and the
+    altitude above the ground (B,): (B, 4, size, size), RGB and height above ground / 10 m, area-resized."""
+    rgb, depth_m = view[:, :3].float(), view[:, 3:4].float() * depth_scale_m
+    hag = torch.where(depth_m > 0, alt_agl_m.float().view(-1, 1, 1, 1) - depth_m, torch.zeros_like(depth_m))
+    x = F.adaptive_avg_pool2d(torch.cat([rgb, hag], 1), size)
+    return torch.cat([x[:, :3], (x[:, 3:] / HEIGHT_SCALE_M).clamp(0.0, 5.0)], 1)
+
+
 class _FiLMConv(nn.Module):
     def __init__(self, c_in: int, c_out: int, dilation: int = 1, stride: int = 1):
         super().__init__()
@@ -116,16 +136,18 @@ class ViewPath(nn.Module):
         self.value = nn.Linear(c.text_dim, c.text_dim)
         self.proto = nn.Linear(c.text_dim, 4)  # RGB + log sigma per prototype query
         ch = c.channels
+        n_in = 4 + 2 + c.prototypes + (N_CUE_CHANNELS if c.cue_channels else 0)
         self.layers = nn.ModuleList(
             [
-                _FiLMConv(4 + 2 + c.prototypes, ch),
+                _FiLMConv(n_in, ch),
                 _FiLMConv(ch, ch, stride=2),
                 _FiLMConv(ch, ch),
                 _FiLMConv(ch, ch, dilation=2),
                 _FiLMConv(ch, ch, dilation=4),
             ]
         )
-        self.film = nn.Linear(c.queries * c.text_dim, 2 * ch * len(self.layers))
+        film_in = c.queries * c.text_dim + (CUE_DIM if c.cue_channels else 0)
+        self.film = nn.Linear(film_in, 2 * ch * len(self.layers))
         nn.init.zeros_(self.film.weight)
         nn.init.zeros_(self.film.bias)
         self.out = nn.Conv2d(ch, 1, 1)
@@ -135,7 +157,11 @@ class ViewPath(nn.Module):
         self.register_buffer("coords", torch.stack([yy, xx])[None], persistent=False)
 
     def tokenize(self, instructions: Sequence[str]) -> dict[str, torch.Tensor]:
-        return self.text.tokenize(list(instructions))
+        """The text encoder's tokens, plus tokens["cue"] (B, CUE_DIM) when the config has cue_channels."""
+        tokens = self.text.tokenize(list(instructions))
+        if self.config.cue_channels:
+            tokens["cue"] = torch.stack([cue_vector(t) for t in instructions])
+        return tokens
 
     def attend(self, tokens: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
         """(Q (B, K, d): the K queries' attention over the tokens, weights (B, K, N))."""
@@ -157,14 +183,67 @@ class ViewPath(nn.Module):
         )  # sigma starts near e^-2 ~ 0.14 (36 RGB units)
         diff = x[:, None, :3] - colour[..., None, None]  # (B, P, 3, S, S)
         sim = torch.exp(-0.5 * (diff**2).sum(2) * inv_var[..., None, None])  # (B, P, S, S)
-        h = torch.cat([x, self.coords.expand(b, -1, -1, -1), sim], 1)
-        film = self.film(q.flatten(1)).view(b, len(self.layers), 2, -1)
+        parts = [x, self.coords.expand(b, -1, -1, -1), sim]
+        film_in = q.flatten(1)
+        if c.cue_channels:
+            if "cue" not in tokens:
+                raise ViewPathError("this view path has cue_channels: tokenize the instructions with its tokenize()")
+            parts.append(cue_maps(x, tokens["cue"]))
+            film_in = torch.cat([film_in, tokens["cue"]], 1)
+        h = torch.cat(parts, 1)
+        film = self.film(film_in).view(b, len(self.layers), 2, -1)
         for k, layer in enumerate(self.layers):
             h = layer(h, film[:, k, 0], film[:, k, 1])
         return self.out(h).flatten(1)  # (B, G*G)
 
     def num_params(self) -> int:
         return sum(p.numel() for p in self.parameters())
+
+
+def cue_vector(instruction: str) -> torch.Tensor:
+    """(CUE_DIM,): the described colour (RGB / 255) and kind (is-car, is-roof) parsed from the text; zeros
+    when the instruction names no colour of a car or roof."""
+    cue = parse_target(instruction)
+    if cue.rgb is None:
+        return torch.zeros(CUE_DIM)
+    r, g, b = (v / 255.0 for v in cue.rgb)
+    return torch.tensor([r, g, b, float(cue.kind == "Car"), float(cue.kind == "Building")])
+
+
+def cue_maps(view: torch.Tensor, cue: torch.Tensor) -> torch.Tensor:
+    """(B, N_CUE_CHANNELS, S, S) per-pixel evidence for the cue from a view (B, 4, S, S): similarity to the car
+    colour (Gaussian in RGB, sigma 28 units), to the roof's chromaticity (sigma 0.03) and brightness (log ratio,
+    sigma 0.3), each zero unless the cue is of that kind, and soft height bands: 0.8-2.8 m (cars), > 3 m (roofs)."""
+    rgb, hag_m = view[:, :3], view[:, 3:4] * HEIGHT_SCALE_M
+    col = cue[:, :3, None, None]
+    is_car, is_roof = cue[:, 3, None, None, None], cue[:, 4, None, None, None]
+    car = torch.exp(-0.5 * ((rgb - col) ** 2).sum(1, keepdim=True) / CAR_RGB_SIGMA**2) * is_car
+    chrom = rgb / (rgb.sum(1, keepdim=True) + 1e-2) - col / (col.sum(1, keepdim=True) + 1e-2)
+    roof = torch.exp(-0.5 * (chrom**2).sum(1, keepdim=True) / ROOF_CHROM_SIGMA**2) * is_roof
+    ratio = torch.log((rgb.mean(1, keepdim=True) + 1e-2) / (col.mean(1, keepdim=True) + 1e-2))
+    bright = torch.exp(-0.5 * (ratio / 0.3) ** 2) * is_roof
+    car_band = torch.sigmoid((hag_m - 0.8) / 0.2) * torch.sigmoid((2.8 - hag_m) / 0.2)
+    roof_band = torch.sigmoid((hag_m - 3.0) / 0.5)
+    return torch.cat([car, roof, bright, car_band, roof_band], 1)
+
+
+def view_macs(net: ViewPath) -> int:
+    """Multiply-adds of the view path's convolutions for one view (a forward with hooks on a zero view)."""
+    total = 0
+
+    def hook(mod, _inp, out):
+        nonlocal total
+        total += out.numel() * (mod.in_channels // mod.groups) * mod.kernel_size[0] * mod.kernel_size[1]
+
+    handles = [m.register_forward_hook(hook) for m in net.modules() if isinstance(m, nn.Conv2d)]
+    try:
+        s = net.config.image_px
+        with torch.no_grad():
+            net(torch.zeros(1, 4, s, s), net.tokenize(["a red car"]))
+    finally:
+        for h in handles:
+            h.remove()
+    return total
 
 
 # -------------------------------------------------------------------------------------------------
@@ -212,9 +291,10 @@ def rotate90(
 
 class ViewPathFeatures(nn.Module):
     """A heatmap as one D-wide token: expected (forward, left), the peak's (forward, left), peak
-    probability and entropy, through an MLP (what HETT's fine stage reads when view_path is on)."""
+    probability and entropy, and the (sin, cos) of the turn to the peak and to the expected offset, through
+    an MLP (what HETT's fine stage reads when view_path is on)."""
 
-    N_SUMMARY = 6
+    N_SUMMARY = 10
 
     def __init__(self, grid: int, d_model: int):
         super().__init__()
@@ -229,133 +309,17 @@ class ViewPathFeatures(nn.Module):
         p = logits.softmax(-1)
         i = p.argmax(-1)
         ent = -(p * torch.log(p + 1e-9)).sum(-1) / math.log(p.shape[-1])
+        e_fwd, e_left = (p * self.fwd).sum(-1), (p * self.left).sum(-1)
+        peak_turn = torch.atan2(self.left[i], self.fwd[i])
+        mean_turn = torch.atan2(e_left, e_fwd)
         return torch.stack(
-            [
-                (p * self.fwd).sum(-1),
-                (p * self.left).sum(-1),
-                self.fwd[i],
-                self.left[i],
-                p.max(-1).values,
-                ent,
-            ],
+            [e_fwd, e_left, self.fwd[i], self.left[i], p.max(-1).values, ent,
+             torch.sin(peak_turn), torch.cos(peak_turn), torch.sin(mean_turn), torch.cos(mean_turn)],
             -1,
         )
 
     def forward(self, logits: torch.Tensor) -> torch.Tensor:
         return self.mlp(self.summary(logits))
-
-
-# -------------------------------------------------------------------------------------------------
-# data and training (near-target walks)
-
-
-@dataclass
-class WalkViews:
-    """Rendered walk states: views (V, S, S, 4) float16, task index, label turn (rad), cell,
-    distance (m)."""
-
-    views: np.ndarray
-    task: np.ndarray
-    turn_rad: np.ndarray
-    cell: np.ndarray
-    dist_m: np.ndarray
-
-
-def render_walks(
-    world,
-    tasks,
-    n_walks: int,
-    rng: np.random.Generator,
-    config: ViewPathConfig,
-    states: int = 8,
-    pick_random: bool = True,
-) -> WalkViews:
-    """n_walks near-target walks (`train.near_target_walk`) over `tasks`, every state rendered and
-    labelled with the turn to face the target and its heatmap cell. pick_random False: walk k uses
-    tasks[k]."""
-    from hett_uav.citynav.geo import wrap_pi
-    from hett_uav.policy.train import near_target_walk
-
-    views, task_ids, turns, cells, dists = [], [], [], [], []
-    for k in range(n_walks):
-        ti = int(rng.integers(len(tasks))) if pick_random else k % len(tasks)
-        t = tasks[ti]
-        r = world.renderer(t.map_name)
-        tx, ty = t.target_xy
-        for x, y, z, yaw in near_target_walk(t, rng, n_states=states):
-            obs = r.render(x, y, z, yaw)
-            half = max(z - t.ground_level_m, 1.0)
-            views.append(view_input(obs.rgb, obs.depth_m, half, config.image_px))
-            turn = wrap_pi(math.atan2(ty - y, tx - x) - yaw)
-            dist = math.hypot(tx - x, ty - y)
-            turns.append(turn)
-            cells.append(
-                target_cell(dist * math.cos(turn), dist * math.sin(turn), half, config.grid)
-            )
-            task_ids.append(ti)
-            dists.append(dist)
-    return WalkViews(
-        np.stack(views),
-        np.asarray(task_ids),
-        np.asarray(turns, np.float32),
-        np.asarray(cells, np.int64),
-        np.asarray(dists, np.float32),
-    )
-
-
-def _batch_tokens(
-    net: ViewPath, instructions: Sequence[str], task_ids: np.ndarray
-) -> dict[str, torch.Tensor]:
-    return net.tokenize([instructions[int(i)] for i in task_ids])
-
-
-def heading_errors_deg(
-    net: ViewPath, data: WalkViews, instructions: Sequence[str], batch: int = 128
-) -> np.ndarray:
-    """Per-state |turn error| (degrees) of the heatmap's heading against the bearing to the
-    target."""
-    was = net.training
-    net.eval()
-    out = []
-    with torch.no_grad():
-        for lo in range(0, len(data.views), batch):
-            v = torch.from_numpy(data.views[lo : lo + batch]).permute(0, 3, 1, 2)
-            logits = net(v, _batch_tokens(net, instructions, data.task[lo : lo + batch]))
-            e = heading_of(logits, net.config.grid) - torch.from_numpy(
-                data.turn_rad[lo : lo + batch]
-            )
-            out.append(torch.rad2deg(torch.atan2(torch.sin(e), torch.cos(e)).abs()).numpy())
-    net.train(was)
-    return np.concatenate(out)
-
-
-def train_steps(
-    net: ViewPath,
-    opt: torch.optim.Optimizer,
-    data: WalkViews,
-    instructions: Sequence[str],
-    n_steps: int,
-    batch: int,
-    gen: torch.Generator,
-) -> list[float]:
-    """n_steps of cross-entropy on the target's cell (states whose target is out of view are
-    skipped), each batch rotated by a random multiple of 90 degrees."""
-    net.train()
-    g = net.config.grid
-    losses = []
-    cells_all = torch.from_numpy(data.cell)
-    valid = torch.nonzero(cells_all >= 0).flatten()
-    for _ in range(n_steps):
-        idx = valid[torch.randint(0, len(valid), (batch,), generator=gen)]
-        v = torch.from_numpy(data.views[idx.numpy()]).permute(0, 3, 1, 2).float()
-        v, cells = rotate90(v, cells_all[idx], int(torch.randint(0, 4, (1,), generator=gen)), g)
-        logits = net(v, _batch_tokens(net, instructions, data.task[idx.numpy()]))
-        loss = F.cross_entropy(logits, cells)
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        losses.append(float(loss.detach()))
-    return losses
 
 
 def save_viewpath(path, net: ViewPath, meta: dict | None = None) -> None:
@@ -400,7 +364,3 @@ def load_viewpath(path) -> ViewPath:
     )
     net.load_state_dict(state)
     return net.eval()
-
-
-def elapsed(t0: float) -> str:
-    return f"{time.perf_counter() - t0:.0f} s"

@@ -83,3 +83,136 @@ def test_config_is_checked():
         ViewPathConfig(image_px=100)
     with pytest.raises(ViewPathError, match="unknown"):
         ViewPathConfig.from_dict({"bogus": 1})
+
+
+def test_cue_maps_light_the_described_car_and_not_the_asphalt():
+    from hett_uav.policy.viewpath import cue_maps, cue_vector
+
+    view = torch.zeros(1, 4, 112, 112)
+    view[0, :3] = 0.35  # grey asphalt on the ground
+    view[0, :3, 50:54, 60:66] = torch.tensor([168, 32, 30]).view(3, 1, 1) / 255.0  # a red car ...
+    view[0, 3, 50:54, 60:66] = 0.15  # ... 1.5 m above the ground
+    view[0, :3, 10:14, 10:16] = torch.tensor([168, 32, 30]).view(3, 1, 1) / 255.0  # red paint on the road
+    m = cue_maps(view, cue_vector("the red car north of the hall")[None])[0]
+    car, roof, band = m[0], m[1], m[3]
+    assert float(car[52, 62]) > 0.9 and float(car[30, 30]) < 0.01 and float(roof.abs().max()) == 0.0
+    assert float(band[52, 62]) > 0.9 and float(band[12, 12]) < 0.05  # paint is on the ground, the car is not
+    view[0, :3, 80:100, 80:100] = torch.tensor([152, 74, 58]).view(3, 1, 1) / 255.0 * 0.9  # a shaded red roof
+    view[0, 3, 80:100, 80:100] = 0.6
+    roof_cue = cue_maps(view, cue_vector("the building with the red roof")[None])[0]
+    assert float(roof_cue[0].abs().max()) == 0.0
+    assert float(roof_cue[1, 90, 90]) > 0.9 and float(roof_cue[2, 90, 90]) > 0.9 and float(roof_cue[4, 90, 90]) > 0.9
+    assert float(roof_cue[1, 30, 30]) < 0.01 and float(roof_cue[4, 52, 62]) < 0.05
+    assert torch.equal(cue_vector("the park by the river"), torch.zeros(5))  # no colour: no cue
+
+
+def test_hett_view_input_matches_view_input():
+    from hett_uav.policy.model import preprocess_view
+    from hett_uav.policy.viewpath import hett_view_input
+
+    rng = np.random.default_rng(1)
+    rgb = rng.integers(0, 255, (224, 224, 3), dtype=np.uint8)
+    depth = np.full((256, 256), 50.0, np.float32)
+    depth[64:128, 64:128] = 48.5  # a 1.5 m box under a camera 50 m above the ground
+    want = torch.from_numpy(view_input(rgb, depth, 50.0)).permute(2, 0, 1).float()
+    got = hett_view_input(preprocess_view(torch.from_numpy(rgb)[None], torch.from_numpy(depth)[None]),
+                          torch.tensor([50.0]))[0]
+    assert got.shape == want.shape
+    assert float((got[:3] - want[:3]).abs().max()) < 3e-3  # the same area resize (cv2 rounds to uint8, float16)
+    assert float((got[3] - want[3]).abs().mean()) < 0.01 and float(got[3, 40, 40]) == pytest.approx(0.15, abs=0.01)
+
+
+def _hett_with_view_path():
+    from hett_uav.policy.model import HettConfig, HettModel
+
+    from .fake_city import TINY
+
+    torch.manual_seed(0)
+    cfg = HettConfig(**TINY, view_path=True, view_path_config={"cue_channels": True, "channels": 8})
+    return HettModel(cfg, Vocabulary.build(TEXTS)).eval()
+
+
+def test_hett_fine_stage_reads_the_heatmap_and_cached_logits_equal_the_view():
+    from hett_uav.policy.model import HettBatch
+
+    model = _hett_with_view_path()
+    b, t = 2, 3
+    tokens = model.tokenize(TEXTS)
+    assert "vp_cue" in tokens and "word_ids" in tokens
+    view = torch.rand(b, t, 4, 224, 224)
+    view[:, :, 3] = 0.24  # depth 48 m
+    pose = torch.rand(b, t, 5)
+    pose[..., 2] = 0.5
+    lm = torch.zeros(b, 1, 32, 32)
+    mask = torch.ones(b, t, dtype=torch.bool)
+    with torch.no_grad():
+        raw = model(HettBatch(tokens, lm, view, pose, mask))
+        vp_tok = {k: v.repeat_interleave(t, 0) for k, v in tokens.items()}
+        logits = model.encode_heatmap(view.view(b * t, 4, 224, 224), torch.full((b * t,), 50.0), vp_tok)
+        cached = model(HettBatch(tokens, lm, view, pose, mask, view_heatmap=logits.view(b, t, -1)))
+        assert torch.allclose(raw.turn_rad, cached.turn_rad, atol=1e-5)
+        moved = torch.roll(logits, 700, dims=1).view(b, t, -1)  # the heatmap says: elsewhere
+        other = model(HettBatch(tokens, lm, view, pose, mask, view_heatmap=moved))
+    assert not torch.allclose(other.turn_rad, cached.turn_rad, atol=1e-4)  # the heading reads it
+    assert not torch.allclose(other.progress, cached.progress, atol=1e-6)  # and the progress (stop) head
+    assert torch.allclose(other.goal, cached.goal)  # the coarse stage does not
+    with pytest.raises(ValueError, match="tokenize"):
+        model(HettBatch(model.text.tokenize(TEXTS), lm, view, pose, mask))
+
+
+def test_hett_with_view_path_saves_loads_and_flies_a_step(tmp_path):
+    from hett_uav.citynav.navmap import NavFrame
+    from hett_uav.policy.checkpoint import load_policy, save_checkpoint
+
+    from .conftest import make_obs
+
+    model = _hett_with_view_path()
+    assert model.estimate_flops()["step"] > 0
+    path = save_checkpoint(tmp_path / "vp_hett.safetensors", model)
+    frame = NavFrame(0.0, 410.0, 10.0)
+    runs = []
+    for policy in (load_policy(path), load_policy(path)):
+        policy.reset(TEXTS[0], [[(0.0, 100.0), (40.0, 100.0), (40.0, 150.0)]], frame=frame)
+        runs.append([policy.step(make_obs(i), (50.0, 120.0, 60.0, 0.0)) for i in range(3)])
+    assert runs[0] == runs[1] and all(d.turn_rad is not None for d in runs[0])
+
+
+def test_trainer_loads_a_view_path_freezes_it_and_caches_its_heatmaps(tmp_path):
+    from hett_uav.policy.train import TrainConfig, TrainError, Trainer, near_target_walk
+
+    from .fake_city import TINY, make_bench
+
+    torch.set_num_threads(1)
+    bench = make_bench()
+    instructions = [t.instruction for t in bench.tasks("train_seen")]
+    torch.manual_seed(0)
+    vp = ViewPath(ViewPathConfig(cue_channels=True, channels=8), Vocabulary.build(instructions))
+    path = tmp_path / "vp.safetensors"
+    save_viewpath(path, vp)
+    cfg = TrainConfig(out=str(tmp_path / "run"), episodes_per_iter=2, steps_per_iter=1, batch_size=2, lr=1e-2,
+                      model=TINY, val_episodes=2, progress=False, seed=1, view_path_init=str(path))
+    tr = Trainer(cfg, bench=bench)
+    assert tr.model.config.view_path and tr.model.config.view_path_config["channels"] == 8
+    assert torch.equal(tr.model.viewpath.out.weight, vp.out.weight)
+    rng = np.random.default_rng(0)
+    tr.ensure_calibrated([0, 1])
+    walks = [tr.encode_rollout(tr.train_tasks[i], i, near_target_walk(tr.train_tasks[i], rng, n_states=3), "walk")
+             for i in range(2)]
+    students = tr.student_rollouts([0, 1], batch=2)
+    for r in walks + students:
+        assert r.heatmaps is not None and r.heatmaps.shape == (len(r.poses), 56 * 56)
+    # the hook's logits during the flight are what the view path gives for that view and instruction
+    again = tr._heatmaps(tr.train_tasks[students[0].task], tr.render_views(tr.train_tasks[students[0].task],
+                         students[0].poses), students[0].poses)
+    assert torch.allclose(again.float(), students[0].heatmaps.float(), atol=2e-2)
+    batch, _ = tr.make_batch(walks)
+    assert batch.view_heatmap is not None and batch.view_heatmap.shape == (2, 3, 56 * 56)
+    tr.buffer = walks + students
+    frozen = tr.model.viewpath.out.weight.clone()
+    head = tr.model.heading_head[-1].weight.clone()
+    tr.train_steps(2, rng)
+    assert torch.equal(tr.model.viewpath.out.weight, frozen) and not torch.equal(tr.model.heading_head[-1].weight, head)
+    other = ViewPath(ViewPathConfig(), Vocabulary.build(["another city"]))
+    save_viewpath(tmp_path / "other.safetensors", other)
+    with pytest.raises(TrainError, match="vocabulary"):
+        Trainer(TrainConfig(**{**cfg.to_dict(), "view_path_init": str(tmp_path / "other.safetensors")}), bench=bench)

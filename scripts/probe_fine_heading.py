@@ -10,10 +10,14 @@ need before `scripts/run_ablations.sh` can show their effect.
 
     python scripts/probe_fine_heading.py [--data ROOT] [--walks 600] [--steps 800] [--json OUT]
     python scripts/probe_fine_heading.py --encoder viewpath [--walks 1500] [--steps 3000] [--save VP]
+    python scripts/probe_fine_heading.py --view-path-init VP [--walks 600] [--steps 800]
 
 `--encoder viewpath` trains the view path instead (`hett_uav/policy/viewpath.py`: 112 px RGB + height
 above ground, token-level FiLM, heatmap; its heading is the turn to the heatmap's best cell) on walks of
 train_seen and reports it on walks of val_seen (seen maps, held-out targets), val_unseen and test_unseen.
+The view path's inputs include, by default, each pixel's similarity to the colour the instruction names and
+soft height bands (`--cue`, `viewpath.cue_maps`). `--view-path-init VP` probes HETT itself with that view
+path's heatmap as a fine-stage token (`HettConfig.view_path`): the turn HETT's heading head commands.
 Every row also gives the error at states >= 8 m from the target (nearer ones are inside the 20 m
 success radius whatever the heading).
 """
@@ -48,7 +52,7 @@ def _errors_deg(tr, rollouts, task_list) -> tuple[np.ndarray, np.ndarray]:
     was = tr.model.training
     tr.model.eval()
     errs, dists = [], []
-    with torch.no_grad(), tr._visual_swapped():
+    with torch.no_grad():
         for lo in range(0, len(rollouts), 32):
             chunk = rollouts[lo: lo + 32]
             b, tg = tr.make_batch(chunk, task_list)
@@ -137,6 +141,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--heldout", type=int, default=150, help="held-out episodes (one walk each)")
     ap.add_argument("--visual-init", default="", help="a `hett-uav pretrain-visual` result")
     ap.add_argument("--darknet-weights", default="", help="a Darknet/YOLOv3 .weights file")
+    ap.add_argument("--view-path-init", default="",
+                    help="darknet: HETT with the view path token (a `--encoder viewpath --save` file), frozen")
     ap.add_argument("--lr", type=float, default=5e-4)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=2)
@@ -171,7 +177,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         torch.set_num_threads(a.threads)
         cfg = TrainConfig(data=a.data, progress=False, lr=a.lr, batch_size=16, seed=a.seed, val_split=a.heldout_split,
-                          val_episodes=a.heldout, visual_init=a.visual_init, darknet_weights=a.darknet_weights)
+                          val_episodes=a.heldout, visual_init=a.visual_init, darknet_weights=a.darknet_weights,
+                          view_path_init=a.view_path_init)
         tr = Trainer(cfg)
         rng = np.random.default_rng(a.seed)
         t0 = time.perf_counter()

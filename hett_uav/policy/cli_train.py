@@ -49,6 +49,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--visual-init", metavar="PATH",
                    help="HETT: Darknet state from `hett-uav pretrain-visual`, loaded before the encoder is frozen")
     p.add_argument("--darknet-weights", metavar="PATH", help="Darknet/YOLOv3 .weights for the visual encoder")
+    p.add_argument("--view-path-init", metavar="PATH",
+                   help="HETT: a trained view path (`scripts/probe_fine_heading.py --encoder viewpath --save`) whose "
+                        "heatmap the fine stage reads (model view_path on; frozen with the Darknet)")
     p.add_argument("--model", action="append", default=[], metavar="KEY=VALUE",
                    help="network config override (HettConfig field, e.g. history_grid=3); repeatable")
     p.add_argument("--policy", action="append", default=[], metavar="KEY=VALUE",
@@ -116,6 +119,8 @@ def run(args) -> int:
             d["darknet_weights"] = args.darknet_weights
         if args.visual_init:
             d["visual_init"] = args.visual_init
+        if args.view_path_init:
+            d["view_path_init"] = args.view_path_init
         policy = parse_overrides(args.policy, "policy")
         if policy:
             d["policy"] = {**d.get("policy", {}), **policy}
@@ -123,7 +128,7 @@ def run(args) -> int:
     else:
         from hett_uav.policy.baselines import BaselineTrainConfig, BaselineTrainer
 
-        for flag in ("resume", "train_visual", "darknet_weights", "visual_init", "device"):
+        for flag in ("resume", "train_visual", "darknet_weights", "visual_init", "view_path_init", "device"):
             if getattr(args, flag):
                 raise HettError(f"--{flag.replace('_', '-')} applies to --agent hett only")
         if args.policy:

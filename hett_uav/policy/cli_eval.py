@@ -39,18 +39,18 @@ def load_agent(kind: str, checkpoint: str | None, device: str = "cpu", seed: int
                stop_threshold: float | None = None):
     """(agent, description of what was loaded) for an agent name and checkpoint."""
     from hett_uav.policy import baselines
+    from hett_uav.policy.baseline_models import LEARNED
+    from hett_uav.policy.checkpoint import load_checkpoint
 
     if kind == "hett":
         from hett_uav.policy.evaluate import HettAgent
         from hett_uav.policy.policy import PolicyBatch, PolicyConfig
 
-        from hett_uav.policy.checkpoint import load_checkpoint
-
         path = Path(checkpoint) if checkpoint else DEFAULT_CHECKPOINT
         if not checkpoint and not path.exists():
             raise HettError(f"no --checkpoint given and the shipped default {path} is missing "
                             f"(train it with scripts/train_default.sh)")
-        ck = load_checkpoint(path, map_location=device)
+        ck = load_checkpoint(path, map_location=device, kind="hett")
         pcfg = ck.policy_config
         if stop_threshold is not None:
             pcfg = PolicyConfig(**{**pcfg.to_dict(), "stop_threshold": stop_threshold})
@@ -70,13 +70,13 @@ def load_agent(kind: str, checkpoint: str | None, device: str = "cpu", seed: int
                             "`scripts/probe_fine_heading.py --encoder viewpath --save VP`)")
         agent = RuleAgent(detector=ViewPathDetector(load_viewpath(checkpoint)), name="viewpath")
         return agent, {"checkpoint": str(checkpoint), "rule_config": asdict(agent.config)}
-    if kind in baselines.LEARNED:
+    if kind in LEARNED:
         if not checkpoint:
             raise HettError(f"--agent {kind} needs --checkpoint (train one with `hett-uav train --agent {kind}`)")
-        model, side = baselines.load_baseline(checkpoint, kind)
-        return baselines.make_agent(kind, model, device), {
-            "checkpoint": str(checkpoint), "config": side["config"],
-            "train_config": side.get("meta", {}).get("train_config")}
+        ck = load_checkpoint(checkpoint, map_location=device, kind=kind)
+        return baselines.make_agent(kind, ck.model, device), {
+            "checkpoint": str(checkpoint), "config": ck.model.config.to_dict(),
+            "train_config": ck.meta.get("train_config")}
     if checkpoint:
         raise HettError(f"--agent {kind} takes no checkpoint")
     if kind == "rule":
@@ -136,18 +136,9 @@ def run(args) -> int:
 
 
 def format_summary(report: dict) -> str:
-    """The report's table: SR, OSR and SPL with their standard errors, then how the episodes ended."""
-    lines = [f"{report['agent']} on {report['split']} ({report['episodes_per_s']:.2f} episodes/s)",
-             f"{'subset':<8}{'n':>6}{'NE m':>9}{'SR % +- SE':>16}{'OSR % +- SE':>16}{'SPL % +- SE':>16}"
-             f"   ends: stop / step limit (off the map)"]
-    for name, m in report["summary"].items():
-        ends = m.get("end_reasons", {})
-        lines.append(f"{name:<8}{m['n']:>6}{m['ne_m']:>9.1f}"
-                     f"{_pm(m['sr_pct'], m.get('sr_se_pct')):>16}{_pm(m['osr_pct'], m.get('osr_se_pct')):>16}"
-                     f"{_pm(m['spl_pct'], m.get('spl_se_pct')):>16}   "
-                     f"{ends.get('stop', 0)} / {ends.get('step_limit', 0)} ({ends.get('off_map_at_end', 0)})")
-    return "\n".join(lines)
+    """The report's table (`citynav.metrics.format_table`): SR, OSR and SPL with their standard errors, then
+    how the episodes ended."""
+    from hett_uav.citynav.metrics import format_table
 
-
-def _pm(value: float, se: float | None) -> str:
-    return f"{value:.2f}" if se is None else f"{value:.2f} +- {se:.2f}"
+    return (f"{report['agent']} on {report['split']} ({report['episodes_per_s']:.2f} episodes/s)\n"
+            + format_table(report["summary"]))

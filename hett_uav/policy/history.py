@@ -233,11 +233,15 @@ def view_attention_map(view_attn: Any, o, e, e_mask):
 
 
 class ModelGrounding:
-    """Scores from HETT's own view attention (`view_attention_map`); the policy computes them in its
-    network step. min_score 0.2: a cell holding 10 x its uniform share of a 7 x 7 map's attention."""
+    """Scores from the network, computed in the policy's network step: the view path's heatmap (softmax
+    over its G x G cells) when the model has one, else its view attention (`view_attention_map`)."""
 
-    min_score = 0.2
     needs_network = True
+
+    def min_score_for(self, model: Any) -> float:
+        """0.02 of a 56 x 56 view path heatmap (~60 x a cell's uniform share), 0.2 of a 7 x 7 attention
+        map (10 x): a priori thresholds, not tuned."""
+        return 0.02 if getattr(model, "viewpath", None) is not None else 0.2
 
 
 class DetectorGrounding:
@@ -249,6 +253,9 @@ class DetectorGrounding:
     def __init__(self, detector: Any, min_score: float):
         self.detector = detector
         self.min_score = min_score
+
+    def min_score_for(self, model: Any) -> float:
+        return self.min_score
 
     def for_instruction(self, instruction: str):
         return self.detector.for_instruction(instruction)[1]

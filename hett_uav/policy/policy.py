@@ -40,7 +40,7 @@ from hett_uav.errors import HettError
 from hett_uav.policy.decision import Decision
 from hett_uav.policy.history import (MEMORY_SOURCES, GroundingMemory, GroundingMemoryError, make_grounding,
                                      view_attention_map)
-from hett_uav.citynav.navmap import NavFrame, Polygon
+from hett_uav.citynav.navmap import ALT_SCALE_M, NavFrame, Polygon
 from hett_uav.policy.model import HettModel, preprocess_view
 
 RGB_SHAPE = (224, 224, 3)
@@ -178,8 +178,9 @@ class PolicyBatch:
         cfg = self.model.config
         maps = np.stack([fr.landmark_map(lm, cfg.landmark_px) for fr, lm in zip(frames, landmarks)])
         with _eval_mode(self.model):
-            tokens = {k: v.to(self.device) for k, v in self.model.text.tokenize(list(instructions)).items()}
+            tokens = {k: v.to(self.device) for k, v in self.model.tokenize(list(instructions)).items()}
             self._e, self._e_mask = self.model.encode_instruction(tokens)  # (B, N, D), (B, N)
+            self._vp_tokens = {k: v for k, v in tokens.items() if k.startswith("vp_")}  # view path's, if on
             self._l = self.model.encode_landmarks(torch.from_numpy(maps).unsqueeze(1).to(self.device))  # (B, D)
         self._episodes = [_Episode(fr, history_v=[], history_uv=[]) for fr in frames]
         if self.grounding is not None:
@@ -229,9 +230,14 @@ class PolicyBatch:
         pose_t = torch.from_numpy(feats).to(dev)  # (A, 5)
         o = model.encode_views(view)  # (A, C, h, w)
         v = model.encode_view(None, e, e_mask, features=o)  # (A, D)
-        if self.grounding is not None:
-            self._remember(run, poses, observations, o, e, e_mask)
         p = model.encode_pose(pose_t)  # (A, D)
+        h = vp_logits = None
+        if model.viewpath is not None:
+            vp_tokens = {k: t[idx] for k, t in self._vp_tokens.items()}
+            vp_logits = model.encode_heatmap(view, pose_t[:, 2] * ALT_SCALE_M, vp_tokens)  # (A, G*G)
+            h = model.encode_heatmap_token(vp_logits)
+        if self.grounding is not None:
+            self._remember(run, poses, observations, o, e, e_mask, vp_logits)
         for k, i in enumerate(run):
             ep = self._episodes[i]
             ep.history_v.append(v[k])
@@ -247,17 +253,21 @@ class PolicyBatch:
             uv[k, :n] = torch.tensor(ep.history_uv, dtype=uv.dtype, device=dev)
             m_mask[k, :n] = True
         f, f_mask = model.history_tokens(m, uv, m_mask, e, e_mask)
-        pred = model.decide(e, e_mask, l, f, f_mask, v, p)
+        pred = model.decide(e, e_mask, l, f, f_mask, v, p, h)
         goal = pred.goal.cpu().numpy().astype(np.float64)
         turn = pred.turn_rad.cpu().numpy().astype(np.float64)
         prog = pred.progress.cpu().numpy().astype(np.float64)
         return [self._control(self._episodes[i], poses[k], goal[k], float(turn[k]), float(prog[k]))
                 for k, i in enumerate(run)]
 
-    def _remember(self, run, poses, observations, o, e, e_mask) -> None:
-        """Each running episode's grounding map of this view, merged into its memory (before deciding)."""
+    def _remember(self, run, poses, observations, o, e, e_mask, vp_logits) -> None:
+        """Each running episode's grounding map of this view, merged into its memory (before deciding):
+        memory "model" reads the view path's heatmap when the model has one, else its view attention."""
         heat = None
-        if self.grounding.needs_network:
+        if self.grounding.needs_network and vp_logits is not None:
+            g = self.model.viewpath.config.grid
+            heat = vp_logits.float().softmax(-1).view(-1, g, g).cpu().numpy()  # (A, G, G)
+        elif self.grounding.needs_network:
             heat = view_attention_map(self.model.view_attn, o, e, e_mask).float().cpu().numpy()  # (A, h, w)
         for k, i in enumerate(run):
             ep = self._episodes[i]
@@ -270,7 +280,9 @@ class PolicyBatch:
         if ep.memory is None:
             return None
         lo = self.config.memory_min_score
-        return ep.memory.best(self.grounding.min_score if lo is None else lo)
+        if lo is None:
+            lo = self.grounding.min_score_for(self.model)
+        return ep.memory.best(lo)
 
     def _control(self, ep: _Episode, pose, goal_unit, turn_rad: float, progress: float) -> Decision:
         cfg = self.config

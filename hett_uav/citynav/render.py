@@ -31,9 +31,10 @@ class Observation:
 
 
 def _max_pool2(a: np.ndarray) -> np.ndarray:
+    """2 x 2 max pooling (an odd last row / column dropped), as two elementwise maxima of strided views."""
     h, w = a.shape[0] // 2 * 2, a.shape[1] // 2 * 2
-    b = a[:h, :w].reshape(h // 2, 2, w // 2, 2)
-    return b.max(axis=(1, 3))
+    b = a[:h, :w]
+    return np.maximum(np.maximum(b[0::2, 0::2], b[0::2, 1::2]), np.maximum(b[1::2, 0::2], b[1::2, 1::2]))
 
 
 class Renderer:

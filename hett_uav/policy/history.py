@@ -181,18 +181,22 @@ class GroundingMemory:
             self.candidates = sorted(self.candidates, key=lambda c: -c.score)[: self.max_candidates]
         return touched
 
-    def best(self, min_score: float = 0.0, near_xy: Sequence[float] | None = None,
-             sigma_m: float = 0.0) -> Candidate | None:
-        """The strongest candidate with score >= min_score; with near_xy and sigma_m > 0 the score is
-        weighted by a Gaussian prior around near_xy before choosing (the threshold is on the raw score)."""
+    def best(self, min_score: float = 0.0, near_xy: Sequence[float] | None = None, sigma_m: float = 0.0,
+             radius_m: float = math.inf) -> Candidate | None:
+        """The strongest candidate with score >= min_score; with near_xy, only those within radius_m of it,
+        and with sigma_m > 0 the score weighted by a Gaussian prior around it before choosing (the threshold
+        is on the raw score)."""
         best, best_w = None, -math.inf
         for c in self.candidates:
             if c.score < min_score or c.score <= 0.0:
                 continue
             w = c.score
-            if near_xy is not None and sigma_m > 0:
+            if near_xy is not None:
                 d2 = (c.xy_map[0] - near_xy[0]) ** 2 + (c.xy_map[1] - near_xy[1]) ** 2
-                w *= math.exp(-0.5 * d2 / sigma_m**2)
+                if d2 > radius_m**2:
+                    continue
+                if sigma_m > 0:
+                    w *= math.exp(-0.5 * d2 / sigma_m**2)
             if w > best_w:
                 best, best_w = c, w
         return best

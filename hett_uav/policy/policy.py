@@ -17,6 +17,12 @@ Control rule (PolicyConfig):
   if |a_t| < 15 deg, else only rotate by a_t;
 * stop, in either stage, when r_t > `stop_threshold` (tune it on validation), or when `max_steps` (20)
   moves have been made: the call after the 20th move returns a stop without running the network.
+* grounding memory (`memory`, off by default; `hett_uav.policy.history`): every view's grounding map (the
+  view path's heatmap or the view attention for "model", a given detector for "detector") is merged into
+  candidate target positions in xy_map with scores; the goal moves from g_t to the strongest candidate
+  within `memory_radius_m` (50 m) of g_t (scores weighted by a `memory_sigma_m` 25 m prior around g_t)
+  that reaches the source's minimum score, and the fine stage flies back to it (coarse) once it is
+  farther than `memory_return_m` (10 m): a target seen earlier is returned to after it left the view;
 * a model built with `two_stage=False` (the ablation) is one stage: every step flies towards g_t
   (re-predicted from all tokens, the view included) by the coarse rule, and the episode stops once the
   agent is within `coarse_arrive_m` of g_t (reason "goal"): goal prediction without the refinement.
@@ -65,6 +71,8 @@ class PolicyConfig:
     memory: str = "off"  # grounding memory (policy.history): "off", "model" (view attention), "detector"
     memory_min_score: float | None = None  # a candidate's score to become the goal; None: the source's
     memory_return_m: float = 10.0  # the fine stage flies back to a remembered candidate farther than this
+    memory_radius_m: float = 50.0  # only candidates this close to the network's goal g_t can become the goal
+    memory_sigma_m: float = 25.0  # and among them a Gaussian prior around g_t weighs the scores (as the rule's)
 
     def __post_init__(self) -> None:
         if self.fine_mode not in ("turn_move", "released"):
@@ -75,8 +83,9 @@ class PolicyConfig:
             raise PolicyInputError(f"bad PolicyConfig distances/limits: {self}")
         if self.memory not in MEMORY_SOURCES:
             raise PolicyInputError(f"memory must be one of {', '.join(MEMORY_SOURCES)}, got {self.memory!r}")
-        if self.memory_return_m <= 0:
-            raise PolicyInputError(f"memory_return_m must be positive, got {self.memory_return_m}")
+        if min(self.memory_return_m, self.memory_radius_m, self.memory_sigma_m) <= 0:
+            raise PolicyInputError(f"memory_return_m, memory_radius_m and memory_sigma_m must be positive, got "
+                                   f"{self.memory_return_m}, {self.memory_radius_m}, {self.memory_sigma_m}")
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -149,10 +158,17 @@ class PolicyBatch:
     """
 
     def __init__(self, model: HettModel, config: PolicyConfig | None = None, device: str | torch.device = "cpu",
-                 detector: Any = None):
+                 detector: Any = None, fuse_darknet: bool = False):
         """detector: the grounding memory's detector when `config.memory` is "detector"
-        (`rule.ViewPathDetector` for a trained view path, `rule.ColourDetector`)."""
+        (`rule.ViewPathDetector` for a trained view path, `rule.ColourDetector`). fuse_darknet: run a
+        snapshot of the Darknet with its batch norms folded (`policy.inference`; evaluation of a fixed
+        checkpoint only: later weight updates are not seen)."""
         self.model = model.to(device)
+        self._darknet = None
+        if fuse_darknet:
+            from hett_uav.policy.inference import fused_darknet
+
+            self._darknet = fused_darknet(self.model.darknet)
         self.config = config or PolicyConfig()
         self.device = torch.device(device)
         try:
@@ -228,7 +244,7 @@ class PolicyBatch:
         view = preprocess_view(torch.from_numpy(np.stack(rgbs)).to(dev), torch.from_numpy(np.stack(depths)).to(dev))
         feats = np.stack([self._episodes[i].frame.pose_features(*p) for i, p in zip(run, poses)])
         pose_t = torch.from_numpy(feats).to(dev)  # (A, 5)
-        o = model.encode_views(view)  # (A, C, h, w)
+        o = model.encode_views(view) if self._darknet is None else self._darknet(view)  # (A, C, h, w)
         v = model.encode_view(None, e, e_mask, features=o)  # (A, D)
         p = model.encode_pose(pose_t)  # (A, D)
         h = vp_logits = None
@@ -275,21 +291,22 @@ class PolicyBatch:
             score = heat[k] if heat is not None else ep.score_fn(observations[k], half_m)
             ep.memory.observe(score, poses[k], half_m, step=ep.calls)
 
-    def _memory_goal(self, ep: _Episode):
-        """The remembered candidate the coarse target moves to, or None."""
+    def _memory_goal(self, ep: _Episode, goal_xy: tuple[float, float]):
+        """The remembered candidate the coarse target moves to (near the network's goal), or None."""
         if ep.memory is None:
             return None
-        lo = self.config.memory_min_score
+        cfg = self.config
+        lo = cfg.memory_min_score
         if lo is None:
             lo = self.grounding.min_score_for(self.model)
-        return ep.memory.best(lo)
+        return ep.memory.best(lo, near_xy=goal_xy, sigma_m=cfg.memory_sigma_m, radius_m=cfg.memory_radius_m)
 
     def _control(self, ep: _Episode, pose, goal_unit, turn_rad: float, progress: float) -> Decision:
         cfg = self.config
         x, y, z, yaw = pose
         gx, gy = ep.frame.unit_to_xy(float(goal_unit[0]), float(goal_unit[1]))
         goal_source = "model"
-        cand = self._memory_goal(ep)
+        cand = self._memory_goal(ep, (gx, gy))
         if cand is not None:
             gx, gy = cand.xy_map
             goal_unit = ep.frame.xy_to_unit(gx, gy)

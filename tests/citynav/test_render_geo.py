@@ -105,3 +105,13 @@ def test_local_distances_match_the_ellipsoid_over_two_km():
         lb, lob, _ = geo.xy_to_wgs84(*b)
         _, _, d_ellipsoid = geod.inv(lo, la, lob, lb)
         assert abs(math.dist(a, b) - d_ellipsoid) / d_ellipsoid < 1e-3
+
+
+def test_pyramid_max_pool_is_the_2x2_maximum():
+    import numpy as np
+
+    from hett_uav.citynav.render import _max_pool2
+
+    a = np.random.default_rng(0).random((7, 9)).astype(np.float32)
+    want = np.array([[a[2 * r: 2 * r + 2, 2 * c: 2 * c + 2].max() for c in range(4)] for r in range(3)])
+    assert np.array_equal(_max_pool2(a), want)

@@ -13,7 +13,7 @@ from hett_uav.citynav.navmap import NavFrame
 from hett_uav.citynav.raster import MapRaster
 from hett_uav.citynav.render import Renderer
 from hett_uav.citynav.synth.plan import CAR_COLOURS
-from hett_uav.policy.history import GroundingMemory, view_attention_map, view_peaks
+from hett_uav.policy.history import Candidate, GroundingMemory, view_attention_map, view_peaks
 from hett_uav.policy.model import HettModel, preprocess_view
 from hett_uav.policy.policy import Policy, PolicyConfig, PolicyInputError
 from hett_uav.policy.rule import RuleConfig, RulePolicy
@@ -23,7 +23,8 @@ from .conftest import make_obs, tiny_config
 
 GROUND_M, RES_M, SIZE_M = 20.0, 0.5, 400.0
 AGL_M = 50.0
-CAR_XY = (60.0, 330.0)  # far from the 410 m frame's centre, where an untrained goal head points
+CAR_XY = (60.0, 330.0)
+NET_GOAL_XY = (60.0, 298.0)  # the network's g_t, pinned: 32 m from the car (a miss), within memory_radius_m
 HALL = [[40.0, 350.0], [50.0, 350.0], [50.0, 340.0], [40.0, 340.0]]
 TEXT = "the red car parked south-east of the hall"
 
@@ -60,6 +61,9 @@ def _fly_see_leave_return(renderer, memory: str):
     decide again. Returns the three decisions and the pose after the push."""
     torch.manual_seed(0)
     model = HettModel(tiny_config(), Vocabulary.build([TEXT])).eval()
+    with torch.no_grad():  # g_t = NET_GOAL_XY whatever the tokens
+        model.goal_head[-1].weight.zero_()
+        model.goal_head[-1].bias.copy_(torch.logit(torch.tensor(FRAME.xy_to_unit(*NET_GOAL_XY))))
     from hett_uav.policy.rule import ColourDetector
 
     detector = ColourDetector() if memory == "detector" else None
@@ -87,12 +91,12 @@ def test_target_left_the_view_and_the_policy_flies_back_to_it(renderer):
     assert math.dist(d3.target_xy_map, CAR_XY) < math.dist(pushed[:2], CAR_XY) - 45.0
 
 
-def test_without_the_memory_the_pushed_policy_does_not_return(renderer):
-    """The same flight with the memory off: the network's own goal is nowhere near the car."""
+def test_without_the_memory_the_pushed_policy_flies_to_its_own_goal(renderer):
+    """The same flight with the memory off: back to the network's g_t, 32 m from the car (a miss)."""
     d1, _, d3, pushed = _fly_see_leave_return(renderer, "off")
     assert d1.goal_source == d3.goal_source == "model"
-    assert math.dist(d3.goal_xy_map, CAR_XY) > 50.0
-    assert math.dist(d3.target_xy_map, CAR_XY) > math.dist(pushed[:2], CAR_XY) - 45.0
+    assert math.dist(d3.goal_xy_map, NET_GOAL_XY) < 0.01 and math.dist(d3.goal_xy_map, CAR_XY) > 20.0
+    assert _bearing_err_deg(pushed, CAR_XY, d3.target_yaw_rad) > 8.0
 
 
 def test_rule_agent_falls_back_to_a_blob_seen_on_the_way(renderer):
@@ -156,6 +160,16 @@ def test_a_second_look_merges_and_a_vanished_peak_loses_its_score():
     c[5, 5] = 0.5
     mem.observe(c, (500.0, 0.0, 50.0, 0.0), half)  # elsewhere: the first candidate is out of view, kept
     assert len(mem) == 2 and mem.best().score == pytest.approx(0.5)
+
+
+def test_best_candidate_stays_near_the_given_goal():
+    mem = GroundingMemory()
+    mem.candidates = [Candidate((0.0, 0.0), 0.9, 0, 0), Candidate((100.0, 0.0), 0.5, 0, 0),
+                      Candidate((120.0, 0.0), 0.3, 0, 0)]
+    assert mem.best().xy_map == (0.0, 0.0)
+    assert mem.best(near_xy=(110.0, 0.0), radius_m=50.0).xy_map == (100.0, 0.0)
+    assert mem.best(near_xy=(118.0, 0.0), sigma_m=5.0, radius_m=50.0).xy_map == (120.0, 0.0)
+    assert mem.best(min_score=0.4, near_xy=(200.0, 0.0), radius_m=50.0) is None
 
 
 def test_view_peaks_keep_apart_and_find_a_plateau_centre():

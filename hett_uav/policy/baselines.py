@@ -17,6 +17,10 @@
 * Human: replays the demonstration (the reference path), ending at its final point.
 * Oracle: flies straight to the target, 50 m at a time, and stops on it.
 
+Training (`BaselineTrainer`) is the shared DAgger loop (`dagger.DaggerTrainer`: rollout collection,
+batching, the weights' moving average, validation, model selection, checkpoints, resume, DDP) with the
+baselines' teacher and student rollouts, their inputs (32 x 32 views or navigation maps) and losses.
+
 The learned baselines' networks are in `baseline_models.py`; they are saved as every policy is
 (`checkpoint.save_checkpoint`: `NAME.safetensors` + `NAME.json` with kind, config and vocabulary; no pickle)
 and loaded by `checkpoint.load_checkpoint(path, kind=...)`.
@@ -24,11 +28,10 @@ and loaded by `checkpoint.load_checkpoint(path, kind=...)`.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import random
-import time
-from dataclasses import asdict, dataclass, field
-from pathlib import Path
+from dataclasses import dataclass, field
 from typing import Sequence
 
 import cv2
@@ -41,10 +44,9 @@ from hett_uav.citynav.navmap import NavigationMap, landmark_map
 from hett_uav.citynav.teacher import Action, apply_action, teacher_action, teacher_rollout
 from hett_uav.policy.baseline_models import (N_ACTIONS, ActionPolicy, BaselineConfig, BaselineError, MGPNet,
                                              build_baseline)
-from hett_uav.policy.checkpoint import save_checkpoint
-from hett_uav.citynav.tasks import Benchmark, Step, Task, select
-from hett_uav.policy.dagger import BestKeeper, fly_students, shifted_goal_sample, teacher_forced_poses
-from hett_uav.policy.evaluate import evaluate
+from hett_uav.citynav.tasks import Step, Task
+from hett_uav.policy.dagger import (DaggerTrainer, LoopConfig, Rollout, TrainError, run_training, shifted_goal_sample,
+                                    teacher_forced_poses)
 from hett_uav.citynav.geo import wrap_pi
 from hett_uav.policy.text import Vocabulary
 
@@ -55,6 +57,8 @@ MGP_INPUT_PX = 120
 COARSE_STEP_M = 50.0
 ARRIVE_M = 5.0
 MAX_MACRO_STEPS = 20
+
+
 # ---------------------------------------------------------------------------------------------------
 # rule-based rows
 
@@ -264,202 +268,144 @@ def make_agent(kind: str, model: nn.Module | None = None, device="cpu", seed: in
 
 
 # ---------------------------------------------------------------------------------------------------
-# training: teacher forcing + DAgger
+# training: the shared DAgger loop with the baselines' rollouts and losses
 
 
 @dataclass
-class BaselineTrainConfig:
+class BaselineTrainConfig(LoopConfig):
+    """A baseline's training run: the loop's settings (smaller defaults) and the baseline's own."""
+
     kind: str = "mgp"
     out: str = "runs/mgp"
-    data: str | None = None
-    refined: bool = True
     iterations: int = 4
-    episodes_per_iter: int = 128
-    steps_per_iter: int = 150
     batch_size: int = 16
     lr: float = 1e-3
-    seed: int = 0
-    val_split: str = "val_unseen"
-    val_episodes: int = 64
     max_train_actions: int = 200  # teacher/student sequences are cut here for training
-    goal_warmup_steps: int = 0  # MGP: goal steps on translated landmark maps first (as HETT's warm-up)
-    progress: bool = True
-    model: dict = field(default_factory=dict)
+    model: dict = field(default_factory=dict)  # BaselineConfig overrides
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.max_train_actions < 1:
+            raise TrainError(f"max_train_actions must be at least 1, got {self.max_train_actions}")
+        if not isinstance(self.model, dict) or "kind" in self.model:
+            raise TrainError("model overrides must be a mapping of BaselineConfig fields other than kind")
+        try:
+            BaselineConfig.from_dict({"kind": self.kind, **self.model})
+        except BaselineError as e:
+            raise TrainError(str(e)) from e
 
 
-@dataclass
-class _Seq:
-    task: int
-    inputs: np.ndarray  # views (T, 4, 32, 32) float16 or maps (T, 3, 120, 120) uint8
-    labels: np.ndarray  # actions (T,) or goals (T, 2)
-    prev: np.ndarray | None = None  # previous actions (T,)
+class BaselineTrainer(DaggerTrainer):
+    """DAgger for the learned baselines (`dagger.DaggerTrainer`): Seq2Seq / CMA learn the lookahead
+    teacher's actions along their sequences, MGP the target from its navigation maps; the first iteration
+    is pure teacher forcing."""
 
+    student_from_iteration = 1
 
-class BaselineTrainer:
-    """DAgger for the learned baselines; mirrors `train.Trainer` at a smaller scale."""
+    @property
+    def kind(self) -> str:
+        return self.cfg.kind
 
-    def __init__(self, cfg: BaselineTrainConfig, bench: Benchmark | None = None, train_tasks=None, val_tasks=None):
-        self.cfg = cfg
-        if bench is None:
-            from hett_uav.citynav.cache import ensure_data
-
-            bench = Benchmark(ensure_data(cfg.data), refined=cfg.refined)
-        self.bench = bench
-        self.train_tasks = train_tasks if train_tasks is not None else bench.tasks("train_seen")
-        self.val_tasks = val_tasks if val_tasks is not None else select(
-            bench.tasks(cfg.val_split), cfg.val_episodes or None, seed=cfg.seed)
-        torch.manual_seed(cfg.seed)
-        vocab = Vocabulary.build(t.instruction for t in self.train_tasks)
-        self.model = build_baseline(BaselineConfig(kind=cfg.kind, **cfg.model), vocab)
-        self.opt = torch.optim.AdamW(self.model.parameters(), lr=cfg.lr, weight_decay=0.01)
-        self.buffer: list[_Seq] = []
-        self.history: list[dict] = []
-        self.out = Path(cfg.out)
+    def build_model(self, vocab: Vocabulary) -> nn.Module:
+        return build_baseline(BaselineConfig(kind=self.cfg.kind, **self.cfg.model), vocab)
 
     # rollouts --------------------------------------------------------------------------------------
     def _views(self, task: Task, poses) -> np.ndarray:
         r = self.bench.renderer(task.map_name)
         return np.stack([small_view(r.render(*p)) for p in poses]).astype(np.float16)
 
-    def teacher_seq(self, ti: int) -> _Seq:
+    def features(self, task: Task, rollout: Rollout) -> np.ndarray:
+        """MGP: the (T, 3, 120, 120) uint8 navigation maps after each pose; Seq2Seq / CMA: the (T, 4, 32, 32)
+        float16 views."""
+        if self.cfg.kind == "mgp":
+            return nav_maps_along(task, rollout.poses)
+        return self._views(task, rollout.poses)
+
+    def teacher_rollout(self, ti: int) -> Rollout:
         task = self.train_tasks[ti]
         if self.cfg.kind == "mgp":
-            poses = teacher_forced_poses(task)
-            return _Seq(ti, nav_maps_along(task, poses), self._goal_labels(task, len(poses)))
+            return Rollout(ti, np.asarray(teacher_forced_poses(task), dtype=np.float64), "teacher")
         actions, poses = teacher_rollout(task.start, task.reference_path(), max_actions=self.cfg.max_train_actions)
         n = min(len(actions), len(poses), self.cfg.max_train_actions)
         actions, poses = actions[:n], poses[:n]
-        prev = np.array([N_ACTIONS] + actions[:-1])
-        return _Seq(ti, self._views(task, poses), np.array(actions), prev)
+        return Rollout(ti, np.asarray(poses, dtype=np.float64), "teacher", None, np.array(actions),
+                       np.array([N_ACTIONS] + actions[:-1]))
 
-    def _goal_labels(self, task: Task, n: int) -> np.ndarray:
+    def _goal_label(self, task: Task) -> np.ndarray:
         u, v = task.frame.xy_to_unit(*task.target_xy)
-        return np.tile(np.clip([u, v], 0.0, 1.0), (n, 1)).astype(np.float32)
+        return np.clip([u, v], 0.0, 1.0).astype(np.float32)
 
-    def student_seqs(self, ids: list[int]) -> list[_Seq]:
-        """The model's own rollouts; every visited pose relabelled by the teacher (actions) or the target (goal)."""
-        tasks = [self.train_tasks[i] for i in ids]
-        agent = make_agent(self.cfg.kind, self.model)
-        limit = self.cfg.max_train_actions
+    def student_agent(self):
+        agent = make_agent(self.cfg.kind, self.model, self.device)
         if self.cfg.kind != "mgp":
-            agent.max_calls = limit
-        flights = fly_students(agent, self.bench, tasks, batch_size=16)
-        self.model.train()
-        out = []
-        for ti, task, f in zip(ids, tasks, flights):
-            poses = [f.trajectory[k] for k in f.decision_at]
-            if not poses:
-                continue
-            if self.cfg.kind == "mgp":
-                out.append(_Seq(ti, nav_maps_along(task, poses), self._goal_labels(task, len(poses))))
-                continue
-            path = task.reference_path()
-            idx, labels = 0, []
-            for p in poses:
-                a, idx = teacher_action(p, path, idx)
-                labels.append(int(a))
-            acts = [int(pr.get("action", 0)) for pr in f.decisions][: len(poses)]
-            prev = np.array([N_ACTIONS] + acts[:-1])
-            out.append(_Seq(ti, self._views(task, poses), np.array(labels), prev))
-        return out
+            agent.max_calls = self.cfg.max_train_actions
+        return contextlib.nullcontext(agent)
+
+    def student_rollout(self, ti: int, flight, agent, k: int) -> Rollout | None:
+        """The visited poses, relabelled by the teacher (actions) or the target (goal)."""
+        poses = [flight.trajectory[j] for j in flight.decision_at]
+        if not poses:
+            return None
+        if self.cfg.kind == "mgp":
+            return Rollout(ti, np.asarray(poses, dtype=np.float64), "student")
+        path = self.train_tasks[ti].reference_path()
+        idx, labels = 0, []
+        for p in poses:
+            a, idx = teacher_action(p, path, idx)
+            labels.append(int(a))
+        acts = [int(pr.get("action", 0)) for pr in flight.decisions][: len(poses)]
+        return Rollout(ti, np.asarray(poses, dtype=np.float64), "student", None, np.array(labels),
+                       np.array([N_ACTIONS] + acts[:-1]))
 
     # training --------------------------------------------------------------------------------------
-    def _loss(self, seqs: list[_Seq]) -> torch.Tensor:
-        texts = [self.train_tasks[s.task].instruction for s in seqs]
+    def batch_loss(self, rows: Sequence[Rollout], rng) -> torch.Tensor:
+        """MGP: goal MSE at one random state of each rollout; Seq2Seq / CMA: cross-entropy of the teacher's
+        actions over whole sequences (padding ignored)."""
+        dev = self.device
+        texts = [self.train_tasks[r.task].instruction for r in rows]
         if self.cfg.kind == "mgp":
-            maps, goals, rep = [], [], []
-            for s, t in zip(seqs, texts):
-                k = random.randrange(len(s.inputs))
-                maps.append(s.inputs[k])
-                goals.append(s.labels[k])
-                rep.append(t)
-            pred = self.model(torch.from_numpy(np.stack(maps)).float(), rep)
-            return F.mse_loss(pred, torch.from_numpy(np.stack(goals)))
-        t = max(len(s.labels) for s in seqs)
-        b = len(seqs)
+            maps, goals = [], []
+            for r in rows:
+                maps.append(r.feats[int(rng.integers(len(r.feats)))])
+                goals.append(self._goal_label(self.train_tasks[r.task]))
+            pred = self.net(torch.from_numpy(np.stack(maps)).float().to(dev), texts)
+            return F.mse_loss(pred, torch.from_numpy(np.stack(goals)).to(dev))
+        t = max(len(r.actions) for r in rows)
+        b = len(rows)
         views = torch.zeros(b, t, 4, VIEW_PX, VIEW_PX)
         prev = torch.full((b, t), N_ACTIONS, dtype=torch.long)
         labels = torch.full((b, t), -100, dtype=torch.long)
-        for k, s in enumerate(seqs):
-            n = len(s.labels)
-            views[k, :n] = torch.from_numpy(s.inputs.astype(np.float32))
-            prev[k, :n] = torch.from_numpy(s.prev)
-            labels[k, :n] = torch.from_numpy(s.labels)
-        logits = self.model(views, prev, texts, labels >= 0)
+        for k, r in enumerate(rows):
+            n = len(r.actions)
+            views[k, :n] = torch.from_numpy(r.feats.astype(np.float32))
+            prev[k, :n] = torch.from_numpy(r.prev_actions)
+            labels[k, :n] = torch.from_numpy(r.actions)
+        labels = labels.to(dev)
+        logits = self.net(views.to(dev), prev.to(dev), texts, labels >= 0)
         return F.cross_entropy(logits.reshape(-1, N_ACTIONS), labels.reshape(-1), ignore_index=-100)
 
-    def train_steps(self, n: int, bar: bool = False) -> list[float]:
-        self.model.train()
-        losses = []
-        it = range(n)
-        if bar:
-            from tqdm import tqdm
-
-            it = tqdm(it, desc=f"train {self.cfg.kind}", unit="step", leave=False)
-        for _ in it:
-            seqs = random.sample(self.buffer, min(self.cfg.batch_size, len(self.buffer)))
-            loss = self._loss(seqs)
-            self.opt.zero_grad(set_to_none=True)
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(self.model.parameters(), 1.0)
-            self.opt.step()
-            losses.append(loss.item())
-        return losses
-
-    def goal_warmup(self, n_steps: int, rng: np.random.Generator) -> list[float]:
+    def warmup_loss(self, rng: np.random.Generator) -> torch.Tensor:
         """MGP: the goal from the landmark channel alone (view and explored empty, as before the first
         step) on translated copies of the training problems, the same augmentation HETT's warm-up uses."""
-        self.model.train()
-        losses = []
-        for _ in range(n_steps):
-            ids = rng.choice(len(self.train_tasks), size=min(32, len(self.train_tasks)), replace=False)
-            tasks = [self.train_tasks[i] for i in ids]
-            maps, goals = [], []
-            for t in tasks:
-                polys, g = shifted_goal_sample(t, rng)
-                a = np.zeros((3, MGP_INPUT_PX, MGP_INPUT_PX), np.float32)
-                lm = landmark_map(polys, t.frame.with_size_px(MAP_PX))
-                a[2] = lm.reshape(MGP_INPUT_PX, 2, MGP_INPUT_PX, 2).max(axis=(1, 3)) > 0.5
-                maps.append(a)
-                goals.append(g)
-            pred = self.model(torch.from_numpy(np.stack(maps)), [t.instruction for t in tasks])
-            loss = F.mse_loss(pred, torch.from_numpy(np.stack(goals)))
-            self.opt.zero_grad(set_to_none=True)
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(self.model.parameters(), 1.0)
-            self.opt.step()
-            losses.append(loss.item())
-        return losses
+        if self.cfg.kind != "mgp":
+            raise TrainError(f"the goal warm-up applies to hett and mgp, not {self.cfg.kind}")
+        n = min(self.cfg.goal_warmup_batch, len(self.train_tasks))
+        tasks = [self.train_tasks[i] for i in rng.choice(len(self.train_tasks), size=n, replace=False)]
+        maps, goals = [], []
+        for t in tasks:
+            polys, g = shifted_goal_sample(t, rng)
+            a = np.zeros((3, MGP_INPUT_PX, MGP_INPUT_PX), np.float32)
+            lm = landmark_map(polys, t.frame.with_size_px(MAP_PX))
+            a[2] = lm.reshape(MGP_INPUT_PX, 2, MGP_INPUT_PX, 2).max(axis=(1, 3)) > 0.5
+            maps.append(a)
+            goals.append(g)
+        pred = self.model(torch.from_numpy(np.stack(maps)).to(self.device), [t.instruction for t in tasks])
+        return F.mse_loss(pred, torch.from_numpy(np.stack(goals)).to(self.device))
 
-    def validate(self) -> dict:
-        rep = evaluate(make_agent(self.cfg.kind, self.model), self.bench, self.val_tasks, self.cfg.val_split)
-        self.model.train()
-        return rep["summary"]["all"]
+    def validation_agent(self):
+        return make_agent(self.cfg.kind, self.model, self.device)
 
-    def fit(self, log=print) -> dict:
-        best = BestKeeper()
-        for it in range(self.cfg.iterations):
-            t0 = time.perf_counter()
-            random.seed(self.cfg.seed * 1000 + it)
-            torch.manual_seed(self.cfg.seed * 1000 + it)
-            rng = np.random.default_rng([self.cfg.seed, it])
-            if it == 0 and self.cfg.kind == "mgp" and self.cfg.goal_warmup_steps:
-                warm = self.goal_warmup(self.cfg.goal_warmup_steps, rng)
-                if log is not None:
-                    log(f"mgp goal warm-up: loss {warm[0]:.4f} -> {np.mean(warm[-20:]):.4f}")
-            ids = sorted(rng.permutation(len(self.train_tasks))[: self.cfg.episodes_per_iter].tolist())
-            self.buffer.extend(self.teacher_seq(i) for i in ids)
-            if it > 0:  # the first iteration is pure teacher forcing
-                self.buffer.extend(self.student_seqs(ids))
-            losses = self.train_steps(self.cfg.steps_per_iter, bar=self.cfg.progress)
-            val = self.validate()
-            row = {"iteration": it, "loss_first": losses[0], "loss_last": float(np.mean(losses[-10:])),
-                   "val": val, "seconds": time.perf_counter() - t0}
-            self.history.append(row)
-            if best.offer(val["sr_pct"], val["ne_m"]):
-                save_checkpoint(self.out / "best.safetensors", self.model, None,
-                                {"train_config": asdict(self.cfg), "iteration": it, "history": self.history})
-            if log is not None:
-                log(f"{self.cfg.kind} iter {it}: loss {row['loss_first']:.4f} -> {row['loss_last']:.4f}, "
-                    f"{self.cfg.val_split} SR {val['sr_pct']:.1f}% NE {val['ne_m']:.1f} m, {row['seconds']:.0f} s")
-        return {"best_sr_pct": best.sr_pct, "history": self.history, "best": str(self.out / "best.safetensors")}
+
+def train_baseline(config: BaselineTrainConfig, log=print) -> dict:
+    """Entry point: set up (DDP when launched by torchrun), train, clean up."""
+    return run_training(BaselineTrainer, config, log)

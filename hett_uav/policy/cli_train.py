@@ -13,7 +13,7 @@ from pathlib import Path
 
 from hett_uav.errors import HettError
 
-_FLAGS = {  # flag dest -> TrainConfig / BaselineTrainConfig field
+_FLAGS = {  # flag dest -> TrainConfig / BaselineTrainConfig field (both extend dagger.LoopConfig)
     "data": "data", "out": "out", "iterations": "iterations", "episodes_per_iter": "episodes_per_iter",
     "steps_per_iter": "steps_per_iter", "batch_size": "batch_size", "lr": "lr", "seed": "seed",
     "val_split": "val_split", "val_episodes": "val_episodes", "goal_warmup": "goal_warmup_steps",
@@ -38,13 +38,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--goal-aux", type=int, metavar="N",
                    help="HETT: N translated goal problems added to every DAgger step's loss (keeps the warm-up's goal skill)")
     p.add_argument("--ema", type=float, metavar="DECAY",
-                   help="HETT: roll out, validate and keep a moving average of the weights (e.g. 0.98; 0 = off)")
+                   help="roll out, validate and keep a moving average of the weights (e.g. 0.98; 0 = off)")
     p.add_argument("--val-split", choices=("val_seen", "val_unseen"), help="split that picks the best checkpoint")
     p.add_argument("--val-episodes", type=int, help="validation episodes per iteration (0 = all)")
-    p.add_argument("--device", help="auto, cpu, cuda or cuda:N (HETT only)")
+    p.add_argument("--device", help="auto, cpu, cuda or cuda:N")
     p.add_argument("--threads", type=int,
                    help="torch CPU threads (default 1: measured fastest on a busy 2-core machine, README 'Threads')")
-    p.add_argument("--resume", action="store_true", help="continue from OUT/last.safetensors (HETT only)")
+    p.add_argument("--resume", action="store_true", help="continue from OUT/last.safetensors")
     p.add_argument("--train-visual", action="store_true", help="train the Darknet encoder end to end (slow on CPU)")
     p.add_argument("--visual-init", metavar="PATH",
                    help="HETT: Darknet state from `hett-uav pretrain-visual`, loaded before the encoder is frozen")
@@ -72,7 +72,7 @@ def parse_overrides(items: list[str], what: str) -> dict:
 
 
 def _settings(args) -> dict:
-    from hett_uav.policy.train import load_config_file
+    from hett_uav.policy.dagger import load_config_file
 
     d = load_config_file(args.config) if args.config else {}
     for dest, fld in _FLAGS.items():
@@ -102,14 +102,14 @@ def install(best: Path, dest: str) -> Path:
 
 def run(args) -> int:
     d = _settings(args)
+    if args.device is not None:
+        d["device"] = args.device
+    d["threads"] = args.threads if args.threads is not None else d.get("threads") or 1
+    if args.resume:
+        d["resume"] = True
     if args.agent == "hett":
         from hett_uav.policy.train import TrainConfig, train
 
-        if args.device is not None:
-            d["device"] = args.device
-        d["threads"] = args.threads if args.threads is not None else d.get("threads") or 1
-        if args.resume:
-            d["resume"] = True
         if args.train_visual:
             d["freeze_visual"] = False
         if args.darknet_weights:
@@ -121,9 +121,9 @@ def run(args) -> int:
             d["policy"] = {**d.get("policy", {}), **policy}
         result = train(TrainConfig.from_dict(d))
     else:
-        from hett_uav.policy.baselines import BaselineTrainConfig, BaselineTrainer
+        from hett_uav.policy.baselines import BaselineTrainConfig, train_baseline
 
-        for flag in ("resume", "train_visual", "darknet_weights", "visual_init", "device"):
+        for flag in ("train_visual", "darknet_weights", "visual_init"):
             if getattr(args, flag):
                 raise HettError(f"--{flag.replace('_', '-')} applies to --agent hett only")
         if args.policy:
@@ -131,14 +131,13 @@ def run(args) -> int:
         d["kind"] = args.agent
         if args.agent != "mgp" and d.get("goal_warmup_steps"):
             raise HettError("--goal-warmup applies to --agent hett and mgp only")
-        import torch
-
-        torch.set_num_threads(args.threads or 1)
-        torch.manual_seed(d.get("seed", 0))
+        if d.get("goal_aux_batch"):
+            raise HettError("--goal-aux applies to --agent hett only")
+        d.pop("goal_aux_batch", None)
         unknown = sorted(set(d) - set(BaselineTrainConfig.__dataclass_fields__))
         if unknown:
             raise HettError(f"unknown settings for {args.agent}: {unknown}")
-        result = BaselineTrainer(BaselineTrainConfig(**d)).fit()
+        result = train_baseline(BaselineTrainConfig(**d))
     best = Path(result["best"])
     print(f"best {args.agent} checkpoint: {best} (validation SR {result['best_sr_pct']:.1f}%)")
     if args.install:

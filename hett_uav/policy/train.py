@@ -1,112 +1,75 @@
-"""DAgger training of the HETT network, single process or DDP under torchrun.
+"""DAgger training of the HETT network: HETT's part of the shared loop (`dagger.DaggerTrainer`).
 
-Per iteration, for a fresh draw of training episodes:
-  1. teacher-forced rollout: the states of the demonstration (the reference path sampled every
-     `teacher_spacing_m`, at most `max_states` of them, facing the direction of travel);
-  2. student rollout: the current network flies the episode as `HettAgent` through `dagger.fly_students`
-     (`citynav.env.fly_batch`, the flight logic of the evaluator and `CityNavEnv`; `PolicyBatch`, the control
-     rule the evaluator and the onboard agent use);
-  3. the teacher relabels every visited state of both (`citynav.teacher.hett_labels`: the goal
-     normalised in the 410 m frame, the relative heading as (sin, cos), progress = clip(1 - d / 100 m,
-     0, 1)), the rollouts join the aggregated buffer, and the network takes `steps_per_iter` AdamW
-     steps on episode prefixes drawn from it (loss 2.0 goal + 1.5 heading + 0.1 progress);
-  4. validation on `val_split` with the stop threshold tuned from one run (`evaluate.tune_stop_threshold`);
-     the best validation SR is kept as `best.safetensors` with that threshold in its policy config.
-The parts HETT and the baselines share (rollout collection, batch draws, the weights' moving average,
-model selection, checkpoint files) are in `dagger.py`.
-With `ema_decay` the student rollouts, the validation and `best` use a moving average of the weights
-over the DAgger steps; with `goal_aux_batch` every DAgger step also keeps the warm-up's goal loss.
+The loop (rollout collection, batching, the weights' moving average, validation, model selection,
+checkpoints, resume, DDP under torchrun) is shared with the baselines; this module supplies HETT's part.
+
+What HETT supplies:
+  * teacher rollouts: the states of the demonstration (the reference path sampled every
+    `teacher_spacing_m`, at most `max_states` of them, facing the direction of travel);
+  * student rollouts: the network flies the episode as `HettAgent` (`PolicyBatch`, the control rule the
+    evaluator and the onboard agent use), recording the pose of every decision it took;
+  * the loss: the teacher relabels every visited state (`citynav.teacher.hett_labels`: the goal
+    normalised in the 410 m frame, the relative heading as (sin, cos), progress = clip(1 - d / 100 m,
+    0, 1)); loss 2.0 goal + 1.5 heading + 0.1 progress on whole rollouts, plus, with `goal_aux_batch`,
+    the goal loss on translated problems (the goal warm-up's loss);
+  * validation with the stop threshold tuned from one run (`evaluate.tune_stop_threshold`); the best
+    validation SR is kept as `best.safetensors` with that threshold in its policy config.
 
 Speed on CPUs: with `freeze_visual` (the default) the Darknet encoder keeps its initial (or loaded
 Darknet) weights, its batch-norm statistics calibrated once on training views, so each visited state is
 encoded once (teacher states once per episode, student states by a hook during the rollout itself) and
 training only runs the rest of the network on the cached 7 x 7 feature maps, which it hands to the model
-as `HettBatch.view_features`. `freeze_visual=False` trains
-end to end, re-rendering every view (for GPUs).
-
-`last.safetensors` (checkpoint.py: tensors + JSON sidecar, no pickle) also holds the optimizer state and
-the buffer's visited poses, so `resume=True` continues from the last finished iteration. Randomness is
-seeded per (seed, iteration, rank), so a resumed run draws what the uninterrupted one would have.
-
-DDP: launched by torchrun (`RANK`, `WORLD_SIZE`, `LOCAL_RANK`), gloo on CPU and nccl on GPU; ranks
-roll out disjoint shards of each iteration's episodes, gradients are all-reduced by
-DistributedDataParallel, and validation shards episodes across ranks and gathers the results.
+as `HettBatch.view_features`. `freeze_visual=False` trains end to end, re-rendering every view (for GPUs).
 """
 
 from __future__ import annotations
 
-import json
+import contextlib
 import math
-import os
-import time
-from dataclasses import asdict, dataclass, field, fields
-from pathlib import Path
-from typing import Any, Sequence
+from dataclasses import dataclass, field, fields
+from typing import Iterator, Sequence
 
 import numpy as np
 import torch
 
+from hett_uav.citynav.env import Flight
 from hett_uav.citynav.geo import Pose, wrap_pi
-from hett_uav.citynav.tasks import Benchmark, Task, select
+from hett_uav.citynav.tasks import Task
 from hett_uav.citynav.teacher import hett_labels
-from hett_uav.errors import HettError
 from hett_uav.policy.darknet import calibrate_batch_norm
-from hett_uav.policy.dagger import (BestKeeper, WeightAverage, draw_batch, fly_students, shifted_goal_sample,
-                                    teacher_forced_poses)
-from hett_uav.policy.evaluate import DEFAULT_THRESHOLDS, HettAgent, evaluate, tune_stop_threshold
+from hett_uav.policy.dagger import (DaggerTrainer, LoopConfig, Rollout, TrainError, buffer_from_tensors,
+                                    buffer_to_tensors, init_distributed, load_config_file, run_training,
+                                    shifted_goal_sample, teacher_forced_poses)
+from hett_uav.policy.evaluate import DEFAULT_THRESHOLDS, HettAgent, tune_stop_threshold
 from hett_uav.policy.model import HettBatch, HettConfig, HettModel, HettTargets, preprocess_view
 from hett_uav.policy.policy import PolicyBatch, PolicyConfig
 from hett_uav.policy.text import Vocabulary
 
-
-class TrainError(HettError):
-    """A training request that cannot run (bad config, missing data, unusable checkpoint to resume)."""
+__all__ = ["TrainConfig", "TrainError", "Trainer", "Rollout", "buffer_from_tensors", "buffer_to_tensors",
+           "init_distributed", "load_config_file", "near_target_walk", "shifted_goal_sample", "teacher_forced_poses",
+           "teacher_labels", "train"]
 
 
 @dataclass
-class TrainConfig:
-    """Everything a training run depends on; saved in every checkpoint's meta."""
+class TrainConfig(LoopConfig):
+    """Everything a HETT training run depends on (the loop's settings and HETT's); saved in every
+    checkpoint's meta."""
 
-    data: str | None = None  # data root; None = the built-in synthetic city
-    out: str = "runs/hett"
-    refined: bool = True  # train (and validate) on processed_citynav/ (HETT's refined annotations)
-    iterations: int = 6
-    episodes_per_iter: int = 128
-    steps_per_iter: int = 150
-    batch_size: int = 8
-    lr: float = 1e-4
-    weight_decay: float = 0.01
-    grad_clip: float = 1.0
-    seed: int = 0
     freeze_visual: bool = True
     darknet_weights: str = ""
     visual_init: str = ""  # a `hett-uav pretrain-visual` result loaded into the Darknet before freezing it
     teacher_spacing_m: float = 50.0
-    goal_warmup_steps: int = 0  # coarse-stage goal steps with translation augmentation before DAgger
-    goal_warmup_batch: int = 32
     goal_aux_batch: int = 0  # translated goal problems added to every DAgger step's loss (0 = none)
-    ema_decay: float = 0.0  # exponential moving average of the weights over DAgger steps (0 = off)
     max_states: int = 20
-    val_split: str = "val_unseen"
-    val_episodes: int = 64  # 0 = the whole split
-    eval_batch: int = 16
-    device: str = "auto"  # auto, cpu, cuda, cuda:N
-    threads: int = 0  # torch CPU threads; 0 = torch's default
-    resume: bool = False
-    progress: bool = True
     model: dict = field(default_factory=dict)  # HettConfig overrides
     policy: dict = field(default_factory=dict)  # PolicyConfig overrides
 
     def __post_init__(self) -> None:
-        for name in ("iterations", "episodes_per_iter", "batch_size", "max_states", "eval_batch"):
-            if getattr(self, name) < 1:
-                raise TrainError(f"{name} must be at least 1, got {getattr(self, name)}")
-        if self.steps_per_iter < 0 or self.val_episodes < 0 or self.goal_warmup_steps < 0 or self.goal_aux_batch < 0:
-            raise TrainError("steps_per_iter, val_episodes, goal_warmup_steps and goal_aux_batch must be >= 0")
-        if not (self.lr > 0 and math.isfinite(self.lr)):
-            raise TrainError(f"lr must be a positive number, got {self.lr}")
-        if not 0.0 <= self.ema_decay < 1.0:
-            raise TrainError(f"ema_decay must be in [0, 1), got {self.ema_decay}")
+        super().__post_init__()
+        if self.max_states < 1:
+            raise TrainError(f"max_states must be at least 1, got {self.max_states}")
+        if self.goal_aux_batch < 0:
+            raise TrainError(f"goal_aux_batch must be >= 0, got {self.goal_aux_batch}")
         if self.teacher_spacing_m <= 0:
             raise TrainError(f"teacher_spacing_m must be positive, got {self.teacher_spacing_m}")
         for what, cls, overrides in (("model", HettConfig, self.model), ("policy", PolicyConfig, self.policy)):
@@ -116,16 +79,6 @@ class TrainConfig:
             if unknown:
                 raise TrainError(f"unknown {what} config fields {unknown} (see {cls.__name__})")
             cls(**overrides)  # range checks raise their own HettError
-
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
-
-    @classmethod
-    def from_dict(cls, d: dict) -> "TrainConfig":
-        unknown = sorted(set(d) - {f.name for f in fields(cls)})
-        if unknown:
-            raise TrainError(f"unknown training config fields {unknown}")
-        return cls(**d)
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -169,16 +122,6 @@ def near_target_walk(task: Task, rng: np.random.Generator, n_states: int = 8, sp
     return poses
 
 
-@dataclass
-class Rollout:
-    """The states one rollout visited (the poses each decision was taken at) and their cached features."""
-
-    task: int
-    poses: np.ndarray  # (T, 4) x, y, z, yaw_rad
-    kind: str  # "teacher" or "student"
-    feats: torch.Tensor | None = None  # (T, C, 7, 7) float16 when the visual encoder is frozen
-
-
 class _FeatureRecorder:
     """A `HettAgent` whose network calls are recorded: per episode, the Darknet feature map of every view
     the network encoded (`captured` is filled by a forward hook on the encoder, one tensor per act())."""
@@ -211,178 +154,65 @@ class _FeatureRecorder:
 
 
 # ---------------------------------------------------------------------------------------------------
-# distributed helpers
-
-
-def init_distributed(device: str = "auto") -> tuple[int, int, torch.device]:
-    """(rank, world_size, device). Under torchrun (WORLD_SIZE > 1) joins the process group: nccl when
-    the device is CUDA, gloo otherwise."""
-    import torch.distributed as dist
-
-    world_size = int(os.environ.get("WORLD_SIZE", "1"))
-    local_rank = int(os.environ.get("LOCAL_RANK", "0"))
-    if device == "auto":
-        device = "cuda" if torch.cuda.is_available() else "cpu"
-    dev = torch.device(device)
-    if dev.type == "cuda":
-        if not torch.cuda.is_available():
-            raise TrainError(f"device {device!r} requested but CUDA is not available")
-        dev = torch.device("cuda", local_rank if world_size > 1 else (dev.index or 0))
-        torch.cuda.set_device(dev)
-    if world_size > 1 and not dist.is_initialized():
-        dist.init_process_group("nccl" if dev.type == "cuda" else "gloo")
-    rank = dist.get_rank() if dist.is_initialized() else 0
-    return rank, (dist.get_world_size() if dist.is_initialized() else 1), dev
-
-
-# ---------------------------------------------------------------------------------------------------
-# optimizer state and buffer as plain tensors (no pickle)
-
-
-def optimizer_to_tensors(opt: torch.optim.Optimizer) -> tuple[dict[str, torch.Tensor], list[dict]]:
-    sd = opt.state_dict()
-    tensors = {}
-    for pid, st in sd["state"].items():
-        for k, v in st.items():
-            tensors[f"optim/{pid}/{k}"] = v if torch.is_tensor(v) else torch.tensor(v)
-    groups = [{k: (list(v) if isinstance(v, tuple) else v) for k, v in g.items()} for g in sd["param_groups"]]
-    return tensors, groups
-
-
-def optimizer_from_tensors(opt: torch.optim.Optimizer, tensors: dict[str, torch.Tensor], groups: list[dict]) -> None:
-    state: dict[int, dict[str, torch.Tensor]] = {}
-    for key, v in tensors.items():
-        if key.startswith("optim/"):
-            _, pid, k = key.split("/", 2)
-            state.setdefault(int(pid), {})[k] = v
-    pg = [{k: (tuple(v) if k == "betas" else v) for k, v in g.items()} for g in groups]
-    opt.load_state_dict({"state": state, "param_groups": pg})
-
-
-def buffer_to_tensors(buffer: Sequence[Rollout]) -> dict[str, torch.Tensor]:
-    if not buffer:
-        return {}
-    index = torch.tensor([[r.task, len(r.poses), r.kind == "student"] for r in buffer], dtype=torch.int64)
-    return {"buffer/index": index, "buffer/poses": torch.from_numpy(np.concatenate([r.poses for r in buffer]))}
-
-
-def buffer_from_tensors(tensors: dict[str, torch.Tensor]) -> list[Rollout]:
-    if "buffer/index" not in tensors:
-        return []
-    poses = tensors["buffer/poses"].numpy()
-    out, at = [], 0
-    for task, n, student in tensors["buffer/index"].tolist():
-        out.append(Rollout(int(task), poses[at: at + n].copy(), "student" if student else "teacher"))
-        at += n
-    return out
-
-
-# ---------------------------------------------------------------------------------------------------
 # the trainer
 
 
-class Trainer:
-    """One DAgger run. `fit()` does everything; the pieces are public for tests and benches."""
+class Trainer(DaggerTrainer):
+    """HETT's DAgger run (`dagger.DaggerTrainer` with HETT's rollouts, features, loss and validation)."""
 
-    def __init__(self, config: TrainConfig, bench: Benchmark | None = None, train_tasks: list[Task] | None = None,
+    kind = "hett"
+
+    def __init__(self, config: TrainConfig, bench=None, train_tasks: list[Task] | None = None,
                  val_tasks: list[Task] | None = None, rank: int = 0, world_size: int = 1,
                  device: torch.device | str = "cpu"):
-        self.cfg = config
-        self.rank, self.world_size = rank, world_size
-        self.device = torch.device(device)
-        if config.threads > 0:
-            torch.set_num_threads(config.threads)
-        if bench is None:
-            from hett_uav.citynav.cache import ensure_data
-
-            bench = Benchmark(ensure_data(config.data), refined=config.refined)
-        self.bench = bench
-        self.train_tasks = train_tasks if train_tasks is not None else bench.tasks("train_seen")
-        if not self.train_tasks:
-            raise TrainError("no training episodes")
-        if val_tasks is None:
-            val_tasks = select(bench.tasks(config.val_split), config.val_episodes or None, seed=config.seed)
-        self.val_tasks = val_tasks
-        self.out = Path(config.out)
-        self.buffer: list[Rollout] = []
-        self._teacher_cache: dict[int, Rollout] = {}
+        self.policy_config = PolicyConfig(**config.policy)
+        self.stop_threshold = self.policy_config.stop_threshold
         self._landmark_cache: dict[int, torch.Tensor] = {}
-        self.history: list[dict] = []
-        self.best = BestKeeper()
-        self.start_iteration = 0
-        self.stop_threshold = PolicyConfig(**config.policy).stop_threshold
-        self.ema = WeightAverage(config.ema_decay)
-        self._build()
+        super().__init__(config, bench, train_tasks, val_tasks, rank, world_size, device)
 
-    # -- setup ------------------------------------------------------------------------------------------
+    # -- the network ----------------------------------------------------------------------------------------
 
-    def _build(self) -> None:
+    def build_model(self, vocab: Vocabulary) -> HettModel:
         cfg = self.cfg
-        resume_ck = None
-        last = self.out / "last.safetensors"
-        if cfg.resume and last.exists():
-            from hett_uav.policy.checkpoint import CheckpointError, load_checkpoint
+        model = HettModel(HettConfig(**cfg.model), vocab)
+        if cfg.darknet_weights:
+            from hett_uav.policy.darknet import load_darknet_weights
+
+            load_darknet_weights(model.darknet, cfg.darknet_weights)
+        if cfg.visual_init:
+            from hett_uav.policy.pretrain import PretrainError, load_visual_init
 
             try:
-                resume_ck = load_checkpoint(last)
-            except CheckpointError as e:
-                raise TrainError(f"cannot resume from {last}: {e}") from e
-            self.model = resume_ck.model
-        elif cfg.resume and not last.exists():
-            raise TrainError(f"resume requested but {last} does not exist")
-        else:
-            torch.manual_seed(cfg.seed)
-            vocab = Vocabulary.build(t.instruction for t in self.train_tasks)
-            self.model = HettModel(HettConfig(**cfg.model), vocab)
-            if cfg.darknet_weights:
-                from hett_uav.policy.darknet import load_darknet_weights
+                load_visual_init(model.darknet, cfg.visual_init)
+            except PretrainError as e:
+                raise TrainError(str(e)) from e
+        return model
 
-                load_darknet_weights(self.model.darknet, cfg.darknet_weights)
-            if cfg.visual_init:
-                from hett_uav.policy.pretrain import PretrainError, load_visual_init
-
-                try:
-                    load_visual_init(self.model.darknet, cfg.visual_init)
-                except PretrainError as e:
-                    raise TrainError(str(e)) from e
-        self.model.to(self.device)
-        self.policy_config = PolicyConfig(**{**cfg.policy})
+    def prepare_model(self) -> None:
+        cfg = self.cfg
         self.darknet = self.model.darknet
         if cfg.freeze_visual:
             self.darknet.requires_grad_(False)
             self.darknet.eval()
-        params = [p for p in self.model.parameters() if p.requires_grad]
-        self.opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
-        self.ddp = None
-        if resume_ck is not None:
-            meta = resume_ck.meta
-            optimizer_from_tensors(self.opt, resume_ck.extra_tensors, meta["optimizer_groups"])
-            self.start_iteration = int(meta["iteration"]) + 1
-            best_ne = meta.get("best_ne_m")  # None before any validation (JSON has no inf)
-            self.best = BestKeeper(float(meta["best_sr"]), math.inf if best_ne is None else float(best_ne))
-            self.history = list(meta["history"])
-            self.stop_threshold = float(meta["stop_threshold"])
-            self.ema.load(resume_ck.extra_tensors, self.device)
-            everything = buffer_from_tensors(resume_ck.extra_tensors)
-            self.buffer = everything[self.rank::self.world_size]
-            self._calibrated = True
-        else:
-            self._calibrated = bool(cfg.darknet_weights or cfg.visual_init) or not cfg.freeze_visual
-        if self.world_size > 1:
-            from torch.nn.parallel import DistributedDataParallel as DDP
+        self._calibrated = bool(cfg.darknet_weights or cfg.visual_init) or not cfg.freeze_visual
 
-            ids = [self.device.index] if self.device.type == "cuda" else None
-            try:  # newer torch: buffers synced at init only
-                self.ddp = DDP(self.model, device_ids=ids, forward_sync_buffers=False)
-            except TypeError:
-                self.ddp = DDP(self.model, device_ids=ids, broadcast_buffers=False)
-            self._broadcast_darknet()
+    def train_mode(self, on: bool = True) -> None:
+        self.model.train(on)
+        if self.cfg.freeze_visual:
+            self.darknet.eval()
 
-    def _broadcast_darknet(self) -> None:
-        import torch.distributed as dist
+    def checkpoint_meta(self) -> dict:
+        return {"stop_threshold": self.stop_threshold}
 
-        for t in self.darknet.state_dict().values():
-            dist.broadcast(t, 0)
+    def restore(self, meta: dict) -> None:
+        self.stop_threshold = float(meta["stop_threshold"])
+        self._calibrated = True
+
+    def saved_policy_config(self) -> PolicyConfig:
+        return PolicyConfig(**{**self.policy_config.to_dict(), "stop_threshold": self.stop_threshold})
+
+    def result(self) -> dict:
+        return {"stop_threshold": self.stop_threshold}
 
     def _calibrate(self, views: torch.Tensor) -> None:
         """Batch-norm statistics of the frozen random Darknet from training views (cumulative average)."""
@@ -415,6 +245,13 @@ class Trainer:
             self._landmark_cache[ti] = m
         return m
 
+    def features(self, task: Task, rollout: Rollout) -> torch.Tensor | None:
+        """The frozen encoder's (T, C, 7, 7) float16 feature maps of the rollout's views (None when the
+        encoder is trained: its views are rendered for every batch)."""
+        if not self.cfg.freeze_visual:
+            return None
+        return self._features(self.render_views(task, rollout.poses))
+
     # -- rollouts -------------------------------------------------------------------------------------------
 
     def ensure_calibrated(self, task_ids: Sequence[int]) -> None:
@@ -430,55 +267,42 @@ class Trainer:
         """A Rollout of `poses` on `task` (index ti of the task list it will be batched with), with its
         Darknet features when the encoder is frozen."""
         r = Rollout(ti, np.asarray(poses, dtype=np.float64), kind)
-        if self.cfg.freeze_visual:
-            r.feats = self._features(self.render_views(task, r.poses))
+        r.feats = self.features(task, r)
         return r
+
+    def teacher_rollout(self, ti: int) -> Rollout:
+        task = self.train_tasks[ti]
+        poses = teacher_forced_poses(task, self.cfg.teacher_spacing_m, self.cfg.max_states)
+        return Rollout(ti, np.asarray(poses, dtype=np.float64), "teacher")
 
     def teacher_rollouts(self, task_ids: Sequence[int]) -> list[Rollout]:
         self.ensure_calibrated([ti for ti in task_ids if ti not in self._teacher_cache])
-        for ti in task_ids:
-            if ti not in self._teacher_cache:
-                task = self.train_tasks[ti]
-                poses = teacher_forced_poses(task, self.cfg.teacher_spacing_m, self.cfg.max_states)
-                self._teacher_cache[ti] = self.encode_rollout(task, ti, poses, "teacher")
-        return [self._teacher_cache[ti] for ti in task_ids]
+        return super().teacher_rollouts(task_ids)
 
-    def student_rollouts(self, task_ids: Sequence[int], batch: int = 16) -> list[Rollout]:
-        """Fly the current network (the moving average when on) on the tasks through `HettAgent` and
-        `dagger.fly_students`; record the pose (and, frozen, the Darknet features, by a forward hook on
-        the encoder) of every decision the network took."""
-        tasks = [self.train_tasks[ti] for ti in task_ids]
-        pcfg = PolicyConfig(**{**self.policy_config.to_dict(), "stop_threshold": self.stop_threshold})
+    @contextlib.contextmanager
+    def student_agent(self) -> Iterator[_FeatureRecorder]:
+        """`HettAgent` on the network with its rollout stop threshold; frozen, a forward hook on the encoder
+        records the feature map of every view it encodes."""
+        pcfg = self.saved_policy_config()
         agent = _FeatureRecorder(HettAgent(PolicyBatch(self.model, pcfg, self.device)), pcfg.max_steps,
                                  record=self.cfg.freeze_visual)
-        was_training = self.model.training
         hook = self.darknet.register_forward_hook(lambda m, i, o: agent.captured.append(o))
         try:
-            with self.ema.applied(self.model):
-                flights = fly_students(agent, self.bench, tasks, batch)
+            yield agent
         finally:
             hook.remove()
-            self.model.train(was_training)
-            if self.cfg.freeze_visual:
-                self.darknet.eval()
-        out = []
-        for ti, f, feats in zip(task_ids, flights, agent.feats):
-            poses = [f.trajectory[k] for k in f.decision_at[: pcfg.max_steps]]  # the network's decisions
-            if poses:
-                stacked = torch.stack(feats) if self.cfg.freeze_visual and feats else None
-                out.append(Rollout(ti, np.array(poses), "student", stacked))
-        return out
 
-    def ensure_features(self, rollouts: Sequence[Rollout], task_list: Sequence[Task] | None = None) -> None:
-        """Encode rollouts restored without features (after a resume)."""
-        if not self.cfg.freeze_visual:
-            return
-        task_list = self.train_tasks if task_list is None else task_list
-        for r in rollouts:
-            if r.feats is None:
-                r.feats = self._features(self.render_views(task_list[r.task], r.poses))
+    def student_rollout(self, ti: int, flight: Flight, agent: _FeatureRecorder, k: int) -> Rollout | None:
+        """The pose (and, frozen, the recorded features) of every decision the network took."""
+        max_steps = agent.agent.policy.config.max_steps
+        poses = [flight.trajectory[j] for j in flight.decision_at[:max_steps]]
+        if not poses:
+            return None
+        feats = agent.feats[k]
+        stacked = torch.stack(feats) if self.cfg.freeze_visual and feats else None
+        return Rollout(ti, np.array(poses), "student", stacked)
 
-    # -- batches and steps ----------------------------------------------------------------------------------
+    # -- batches and losses ---------------------------------------------------------------------------------
 
     def make_batch(self, rollouts: Sequence[Rollout], task_list: Sequence[Task] | None = None
                    ) -> tuple[HettBatch, HettTargets]:
@@ -539,40 +363,12 @@ class Trainer:
         self.model.train(was)
         return math.degrees(float(torch.cat(errs).mean()))
 
-    def train_steps(self, n_steps: int, rng: np.random.Generator, bar: bool = False) -> list[float]:
-        """n_steps AdamW steps on batches drawn from this rank's buffer; the per-step losses."""
-        if not self.buffer:
-            raise TrainError("the training buffer is empty")
-        self.ensure_features(self.buffer)
-        net = self.ddp if self.ddp is not None else self.model
-        self.model.train()
-        if self.cfg.freeze_visual:
-            self.darknet.eval()
-        losses = []
-        it = range(n_steps)
-        pbar = None
-        if bar:
-            from tqdm import tqdm
-
-            it = pbar = tqdm(it, desc="train", unit="step", leave=False)
-        params = [p for p in self.model.parameters() if p.requires_grad]
-        for _ in it:
-            idx = draw_batch(len(self.buffer), self.cfg.batch_size, rng)
-            batch, targets = self.make_batch([self.buffer[i] for i in idx])
-            out = net(batch, targets)
-            loss = out.loss
-            if self.cfg.goal_aux_batch:
-                loss = loss + self._translated_goal_loss(rng, self.cfg.goal_aux_batch)
-            self.opt.zero_grad(set_to_none=True)
-            loss.backward()
-            if self.cfg.grad_clip > 0:
-                torch.nn.utils.clip_grad_norm_(params, self.cfg.grad_clip)
-            self.opt.step()
-            self.ema.update(self.model)
-            losses.append(loss.item())
-            if pbar is not None:
-                pbar.set_postfix(loss=f"{losses[-1]:.4f}")
-        return losses
+    def batch_loss(self, rows: Sequence[Rollout], rng: np.random.Generator) -> torch.Tensor:
+        batch, targets = self.make_batch(rows)
+        loss = self.net(batch, targets).loss
+        if self.cfg.goal_aux_batch:
+            loss = loss + self._translated_goal_loss(rng, self.cfg.goal_aux_batch)
+        return loss
 
     def goal_loss(self, tasks: Sequence[Task], samples) -> torch.Tensor:
         """Weighted goal MSE of the coarse stage at an episode's first step (no history) on
@@ -598,172 +394,27 @@ class Trainer:
         tasks = [self.train_tasks[i] for i in ids]
         return self.goal_loss(tasks, [shifted_goal_sample(t, rng) for t in tasks])
 
-    def goal_warmup(self, n_steps: int, rng: np.random.Generator, bar: bool = False) -> list[float]:
-        """Supervise the coarse stage's goal alone (no history yet, as at an episode's first step) on
-        translated copies of the training problems; cheap (no views), so it runs many more samples than
-        DAgger can. The loss is the goal term of the training loss."""
-        m = self.model
-        net = self.ddp if self.ddp is not None else None
-        params = [p for p in m.parameters() if p.requires_grad]
-        m.train()
-        losses = []
-        it = range(n_steps)
-        if bar:
-            from tqdm import tqdm
+    def warmup_loss(self, rng: np.random.Generator) -> torch.Tensor:
+        """The coarse stage's goal alone (no history yet, as at an episode's first step) on translated copies
+        of the training problems; cheap (no views), so it runs many more samples than DAgger can."""
+        return self._translated_goal_loss(rng, self.cfg.goal_warmup_batch)
 
-            it = tqdm(it, desc="goal warm-up", unit="step", leave=False)
-        for _ in it:
-            loss = self._translated_goal_loss(rng, self.cfg.goal_warmup_batch)
-            self.opt.zero_grad(set_to_none=True)
-            loss.backward()
-            if net is not None:  # outside DDP's forward: average the gradients by hand
-                import torch.distributed as dist
+    # -- validation -----------------------------------------------------------------------------------------
 
-                for p in params:
-                    if p.grad is None:
-                        p.grad = torch.zeros_like(p)
-                    dist.all_reduce(p.grad)
-                    p.grad /= self.world_size
-            if self.cfg.grad_clip > 0:
-                torch.nn.utils.clip_grad_norm_(params, self.cfg.grad_clip)
-            self.opt.step()
-            losses.append(loss.item())
-        return losses
-
-    # -- validation, checkpoints ----------------------------------------------------------------------------
-
-    def validate(self) -> dict:
-        """Validation SR with the stop threshold tuned on the same run (never stopping on progress)."""
+    def validation_agent(self) -> HettAgent:
+        """The network never stopping on progress (stop threshold 1), so one run tunes the threshold."""
         pcfg = PolicyConfig(**{**self.policy_config.to_dict(), "stop_threshold": 1.0})
-        agent = HettAgent(PolicyBatch(self.model, pcfg, self.device))
-        with self.ema.applied(self.model):
-            report = evaluate(agent, self.bench, self.val_tasks, self.cfg.val_split, self.cfg.eval_batch,
-                              progress=self.cfg.progress and self.rank == 0, rank=self.rank,
-                              world_size=self.world_size)
-        self.model.train()
+        return HettAgent(PolicyBatch(self.model, pcfg, self.device))
+
+    def score_validation(self, report: dict) -> dict:
+        """Validation SR with the stop threshold tuned on the same run."""
         best, table = tune_stop_threshold(report["episodes"], DEFAULT_THRESHOLDS)
         return {"stop_threshold": best, **table[best], "no_stop_sr_pct": report["summary"]["all"]["sr_pct"]}
 
-    def _gather_buffer(self) -> list[Rollout]:
-        if self.world_size == 1:
-            return list(self.buffer)
-        import torch.distributed as dist
-
-        mine = [(r.task, r.poses, r.kind) for r in self.buffer]
-        shards: list[Any] = [None] * self.world_size
-        dist.all_gather_object(shards, mine)
-        return [Rollout(t, p, k) for shard in shards for (t, p, k) in shard]
-
-    def save(self, name: str, iteration: int, with_state: bool) -> Path | None:
-        """Write `out/name.safetensors` (rank 0 only); with_state adds optimizer and buffer for resuming."""
-        from hett_uav.policy.checkpoint import save_checkpoint
-
-        everything = self._gather_buffer() if with_state else []
-        if self.rank != 0:
-            return None
-        extra, groups = optimizer_to_tensors(self.opt) if with_state else ({}, [])
-        if with_state:
-            extra.update(buffer_to_tensors(everything))
-            extra.update(self.ema.state())
-        meta = {"train_config": self.cfg.to_dict(), "iteration": iteration, "best_sr": self.best.sr_pct,
-                "best_ne_m": self.best.ne_m if math.isfinite(self.best.ne_m) else None,
-                "stop_threshold": self.stop_threshold, "history": self.history, "optimizer_groups": groups,
-                "world_size": self.world_size}
-        pcfg = PolicyConfig(**{**self.policy_config.to_dict(), "stop_threshold": self.stop_threshold})
-        if with_state:  # the raw weights, to continue training; the average rides along in `extra`
-            return save_checkpoint(self.out / f"{name}.safetensors", self.model, pcfg, meta, extra)
-        with self.ema.applied(self.model):
-            return save_checkpoint(self.out / f"{name}.safetensors", self.model, pcfg, meta, extra)
-
-    # -- the loop -------------------------------------------------------------------------------------------------
-
-    def iteration_tasks(self, iteration: int) -> list[int]:
-        """This rank's share of the episodes drawn for an iteration (the draw is the same on every rank)."""
-        rng = np.random.default_rng([self.cfg.seed, iteration])
-        n = len(self.train_tasks)
-        order = rng.permutation(n)
-        k = min(self.cfg.episodes_per_iter, n)
-        chosen = sorted(order[:k].tolist(), key=lambda i: (self.train_tasks[i].map_name, i))
-        return chosen[self.rank::self.world_size]
-
-    def run_iteration(self, iteration: int) -> dict:
-        t0 = time.perf_counter()
-        torch.manual_seed(self.cfg.seed * 1000 + iteration)
-        rng = np.random.default_rng([self.cfg.seed, iteration, self.rank])
-        warm = []
-        if iteration == 0 and self.cfg.goal_warmup_steps:
-            warm = self.goal_warmup(self.cfg.goal_warmup_steps, rng, bar=self.cfg.progress and self.rank == 0)
-        ids = self.iteration_tasks(iteration)
-        teacher = self.teacher_rollouts(ids)
-        student = self.student_rollouts(ids, self.cfg.eval_batch)
-        self.buffer.extend(teacher)
-        self.buffer.extend(student)
-        t1 = time.perf_counter()
-        losses = self.train_steps(self.cfg.steps_per_iter, rng, bar=self.cfg.progress and self.rank == 0)
-        t2 = time.perf_counter()
-        val = self.validate()
-        t3 = time.perf_counter()
-        n_states = sum(len(r.poses) for r in teacher + student)
-        row = {"iteration": iteration, "episodes": len(ids) * self.world_size, "states": n_states,
-               "goal_warmup": {"steps": len(warm), "loss_first": warm[0], "loss_last": float(np.mean(warm[-20:]))}
-               if warm else None,
-               "buffer_rollouts": len(self.buffer), "loss_first": losses[0] if losses else None,
-               "loss_last": float(np.mean(losses[-10:])) if losses else None, "val": val,
-               "seconds": {"rollouts": t1 - t0, "train": t2 - t1, "validate": t3 - t2},
-               "train_samples_per_s": (len(losses) * self.cfg.batch_size) / (t2 - t1) if losses else 0.0}
-        self.history.append(row)
-        if self.best.offer(val["sr_pct"], val["ne_m"]):
-            self.stop_threshold = val["stop_threshold"]
-            self.save("best", iteration, with_state=False)
-        self.save("last", iteration, with_state=True)
-        if self.rank == 0:
-            from hett_uav.io import write_json
-
-            write_json(self.out / "train_log.json", {"config": self.cfg.to_dict(), "history": self.history}, indent=1)
-        return row
-
-    def fit(self, log=print) -> dict:
-        """Run the remaining iterations; returns {"best_sr_pct", "stop_threshold", "history", "best"}."""
-        for it in range(self.start_iteration, self.cfg.iterations):
-            row = self.run_iteration(it)
-            if self.rank == 0 and log is not None:
-                v = row["val"]
-                log(f"iter {it}: loss {row['loss_first']:.4f} -> {row['loss_last']:.4f}, "
-                    f"{self.cfg.val_split} SR {v['sr_pct']:.1f}% NE {v['ne_m']:.1f} m "
-                    f"(stop > {v['stop_threshold']:.2f}), {sum(row['seconds'].values()):.0f} s")
-        return {"best_sr_pct": self.best.sr_pct, "stop_threshold": self.stop_threshold, "history": self.history,
-                "best": str(self.out / "best.safetensors")}
+    def on_best(self, val: dict) -> None:
+        self.stop_threshold = val["stop_threshold"]
 
 
 def train(config: TrainConfig, log=print) -> dict:
     """Entry point: set up (DDP when launched by torchrun), train, clean up."""
-    import torch.distributed as dist
-
-    rank, world_size, device = init_distributed(config.device)
-    try:
-        trainer = Trainer(config, rank=rank, world_size=world_size, device=device)
-        result = trainer.fit(log=log if rank == 0 else None)
-    finally:
-        if dist.is_initialized():
-            dist.destroy_process_group()
-    return result
-
-
-def load_config_file(path: str | Path) -> dict:
-    """A JSON or YAML file of TrainConfig fields."""
-    path = Path(path)
-    if not path.is_file():
-        raise TrainError(f"config file {path} does not exist")
-    text = path.read_text(encoding="utf-8")
-    try:
-        if path.suffix in (".yaml", ".yml"):
-            import yaml
-
-            data = yaml.safe_load(text)
-        else:
-            data = json.loads(text)
-    except Exception as e:  # yaml and json raise different types
-        raise TrainError(f"{path}: not a readable config: {e}") from e
-    if not isinstance(data, dict):
-        raise TrainError(f"{path}: a config file holds a mapping of TrainConfig fields")
-    return data
+    return run_training(Trainer, config, log)

@@ -10,6 +10,7 @@ from hett_uav.citynav.teacher import Action
 from hett_uav.policy.baseline_models import ActionPolicy, BaselineConfig, BaselineError, MGPNet, build_baseline
 from hett_uav.policy.baselines import BaselineTrainConfig, BaselineTrainer, make_agent, nav_maps_along
 from hett_uav.policy.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from hett_uav.policy.dagger import TrainError
 from hett_uav.policy.evaluate import evaluate
 from hett_uav.policy.text import Vocabulary
 
@@ -88,23 +89,51 @@ def test_baseline_training_lowers_its_loss_and_round_trips(bench, tmp_path, kind
                               steps_per_iter=0, batch_size=4, lr=3e-3, progress=False, max_train_actions=40,
                               model={"d": 32, "text_dim": 16, "text_buckets": 64})
     tr = BaselineTrainer(cfg, bench=bench)
-    tr.buffer = [tr.teacher_seq(i) for i in range(4)]
+    tr.buffer = tr.teacher_rollouts(range(4))
+    assert all(r.feats is not None and len(r.feats) == len(r.poses) for r in tr.buffer)
     torch.manual_seed(1)
-    import random
-
-    random.seed(0)
-    before = tr._loss(tr.buffer).item()
-    tr.train_steps(30)
-    random.seed(0)
-    after = tr._loss(tr.buffer).item()
+    before = tr.batch_loss(tr.buffer, np.random.default_rng(0)).item()
+    tr.train_steps(30, np.random.default_rng(1))
+    after = tr.batch_loss(tr.buffer, np.random.default_rng(0)).item()
     assert after < 0.8 * before, (before, after)
-    students = tr.student_seqs([0, 1])
-    assert len(students) == 2 and all(len(s.labels) == len(s.inputs) for s in students)
+    students = tr.student_rollouts([0, 1])
+    assert len(students) == 2 and all(len(s.feats) == len(s.poses) for s in students)
+    if kind == "seq2seq":
+        assert all(len(s.actions) == len(s.prev_actions) == len(s.poses) for s in students)
     p = save_checkpoint(tmp_path / "b.safetensors", tr.model)
     back = load_checkpoint(p, kind=kind)
     assert back.kind == kind and back.policy_config is None and back.model.config == tr.model.config
     for k, v in tr.model.state_dict().items():
         torch.testing.assert_close(v, back.model.state_dict()[k])
+
+
+@pytest.mark.parametrize("kind", ["mgp", "cma"])
+def test_baseline_fit_writes_the_shared_checkpoints_and_resumes(bench, tmp_path, kind):
+    """The baselines run the shared loop: best and last in the one format, train_log.json, a resume that
+    restores the optimizer, the buffer (with the teacher's action labels) and continues."""
+    cfg = dict(kind=kind, out=str(tmp_path / kind), iterations=1, episodes_per_iter=4, steps_per_iter=3,
+               batch_size=2, lr=1e-3, progress=False, max_train_actions=20, val_episodes=2, ema_decay=0.5,
+               model={"d": 16, "text_dim": 8, "text_buckets": 32})
+    out = BaselineTrainer(BaselineTrainConfig(**cfg), bench=bench).fit(log=None)
+    run = tmp_path / kind
+    best = load_checkpoint(run / "best.safetensors", kind=kind)
+    last = load_checkpoint(run / "last.safetensors", kind=kind)
+    assert out["best"] == str(run / "best.safetensors") and best.meta["iteration"] == 0
+    assert any(k.startswith("optim/") for k in last.extra_tensors)
+    assert any(k.startswith("ema/") for k in last.extra_tensors)
+    assert ("buffer/actions" in last.extra_tensors) == (kind == "cma")
+    resumed = BaselineTrainer(BaselineTrainConfig(**{**cfg, "iterations": 2, "resume": True}), bench=bench)
+    assert resumed.start_iteration == 1 and len(resumed.buffer) == 4  # iteration 0: teacher forcing only
+    assert resumed.opt.state_dict()["state"], "optimizer state restored"
+    if kind == "cma":
+        want = {r.task: r for r in resumed.teacher_rollouts(range(4))}
+        for r in resumed.buffer:
+            np.testing.assert_array_equal(r.actions, want[r.task].actions)
+    resumed.fit(log=None)
+    assert len(resumed.buffer) > 8  # iteration 1 added teacher and student rollouts
+    assert load_checkpoint(run / "last.safetensors", kind=kind).meta["iteration"] == 1
+    with pytest.raises(TrainError, match="holds a hett policy|does not exist"):
+        BaselineTrainer(BaselineTrainConfig(**{**cfg, "out": str(tmp_path / "none"), "resume": True}), bench=bench)
 
 
 def test_baseline_checkpoint_errors(tmp_path):
@@ -130,3 +159,8 @@ def test_mgp_goal_warmup_lowers_the_goal_loss(bench, tmp_path):
     tr = BaselineTrainer(cfg, bench=bench)
     losses = tr.goal_warmup(40, np.random.default_rng(0))
     assert np.mean(losses[-5:]) < 0.5 * np.mean(losses[:5])
+    s2s = BaselineTrainer(BaselineTrainConfig(**{**cfg.to_dict(), "kind": "seq2seq"}), bench=bench)
+    with pytest.raises(TrainError, match="applies to hett and mgp"):
+        s2s.goal_warmup(1, np.random.default_rng(0))
+    with pytest.raises(TrainError, match="d = 0 is out of range"):
+        BaselineTrainConfig(kind="mgp", model={"d": 0})

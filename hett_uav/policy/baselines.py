@@ -314,12 +314,13 @@ class BaselineTrainer(DaggerTrainer):
         r = self.bench.renderer(task.map_name)
         return np.stack([small_view(r.render(*p)) for p in poses]).astype(np.float16)
 
-    def features(self, task: Task, rollout: Rollout) -> np.ndarray:
+    def prepare_features(self, task: Task, rollout: Rollout) -> None:
         """MGP: the (T, 3, 120, 120) uint8 navigation maps after each pose; Seq2Seq / CMA: the (T, 4, 32, 32)
         float16 views."""
         if self.cfg.kind == "mgp":
-            return nav_maps_along(task, rollout.poses)
-        return self._views(task, rollout.poses)
+            rollout.feats = nav_maps_along(task, rollout.poses)
+        else:
+            rollout.feats = self._views(task, rollout.poses)
 
     def teacher_rollout(self, ti: int) -> Rollout:
         task = self.train_tasks[ti]
@@ -328,8 +329,8 @@ class BaselineTrainer(DaggerTrainer):
         actions, poses = teacher_rollout(task.start, task.reference_path(), max_actions=self.cfg.max_train_actions)
         n = min(len(actions), len(poses), self.cfg.max_train_actions)
         actions, poses = actions[:n], poses[:n]
-        return Rollout(ti, np.asarray(poses, dtype=np.float64), "teacher", None, np.array(actions),
-                       np.array([N_ACTIONS] + actions[:-1]))
+        return Rollout(ti, np.asarray(poses, dtype=np.float64), "teacher", actions=np.array(actions),
+                       prev_actions=np.array([N_ACTIONS] + actions[:-1]))
 
     def _goal_label(self, task: Task) -> np.ndarray:
         u, v = task.frame.xy_to_unit(*task.target_xy)
@@ -354,8 +355,8 @@ class BaselineTrainer(DaggerTrainer):
             a, idx = teacher_action(p, path, idx)
             labels.append(int(a))
         acts = [int(pr.get("action", 0)) for pr in flight.decisions][: len(poses)]
-        return Rollout(ti, np.asarray(poses, dtype=np.float64), "student", None, np.array(labels),
-                       np.array([N_ACTIONS] + acts[:-1]))
+        return Rollout(ti, np.asarray(poses, dtype=np.float64), "student", actions=np.array(labels),
+                       prev_actions=np.array([N_ACTIONS] + acts[:-1]))
 
     # training --------------------------------------------------------------------------------------
     def batch_loss(self, rows: Sequence[Rollout], rng) -> torch.Tensor:

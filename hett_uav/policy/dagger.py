@@ -17,7 +17,7 @@ An optional goal warm-up (`goal_warmup_steps`) runs before the first iteration. 
 (seed, iteration, rank), so a resumed run draws what the uninterrupted one would have.
 
 What a model supplies (the methods a subclass overrides): `build_model`, `teacher_rollout`,
-`student_agent` / `student_rollout`, `features` (its feature prep: what it caches per visited state),
+`student_agent` / `student_rollout`, `prepare_features` (its feature prep: what it caches per state),
 `batch_loss`, optionally `warmup_loss`, `validation_agent` / `score_validation` and the hooks that carry
 its own state through checkpoints. No module is swapped at run time: cached features reach a model
 through its own interface.
@@ -243,6 +243,7 @@ class Rollout:
     poses: np.ndarray  # (T, 4) x, y, z, yaw_rad
     kind: str  # "teacher" or "student" (or a caller's label)
     feats: Any = None  # per-state cached inputs (tensor or array, T first); recomputed after a resume
+    heatmaps: Any = None  # a second per-state cache (HETT: (T, G*G) view path logits, view path on and frozen)
     actions: np.ndarray | None = None  # (T,) the teacher's action at each state (action baselines)
     prev_actions: np.ndarray | None = None  # (T,) the action taken before each state
 
@@ -339,7 +340,7 @@ class DaggerTrainer:
     """One DAgger run of one model. `fit()` does everything; the pieces are public for tests and benches.
 
     A subclass supplies `kind`, `build_model`, `teacher_rollout`, `student_agent`, `student_rollout`,
-    `features` and `batch_loss` (and, where the model has them, `warmup_loss`, `validation_agent`,
+    `prepare_features` and `batch_loss` (and, where the model has them, `warmup_loss`, `validation_agent`,
     `score_validation` and the checkpoint hooks). Losses run through `self.net` (the DDP wrapper when
     there is one)."""
 
@@ -395,9 +396,13 @@ class DaggerTrainer:
         """The rollout of training task ti from its flight (the k-th flown), or None when it decided nothing."""
         raise NotImplementedError
 
-    def features(self, task: Task, rollout: Rollout) -> Any:
-        """The model's cached inputs for every state of a rollout (None: nothing to cache)."""
+    def prepare_features(self, task: Task, rollout: Rollout) -> None:
+        """Fill in the model's cached inputs for every state of a rollout (`feats`, ...)."""
         raise NotImplementedError
+
+    def has_features(self, rollout: Rollout) -> bool:
+        """Whether a rollout's cached inputs are all there (default: `feats` is set)."""
+        return rollout.feats is not None
 
     def batch_loss(self, rows: Sequence[Rollout], rng: np.random.Generator) -> torch.Tensor:
         """The training loss on buffer rows (through `self.net`)."""
@@ -492,8 +497,8 @@ class DaggerTrainer:
         """Fill in the cached inputs of rollouts that have none (new ones, or restored by a resume)."""
         task_list = self.train_tasks if task_list is None else task_list
         for r in rollouts:
-            if r.feats is None:
-                r.feats = self.features(task_list[r.task], r)
+            if not self.has_features(r):
+                self.prepare_features(task_list[r.task], r)
 
     def teacher_rollouts(self, task_ids: Sequence[int]) -> list[Rollout]:
         for ti in task_ids:
@@ -586,7 +591,7 @@ class DaggerTrainer:
         mine = [(r.task, r.poses, r.kind, r.actions, r.prev_actions) for r in self.buffer]
         shards: list[Any] = [None] * self.world_size
         dist.all_gather_object(shards, mine)
-        return [Rollout(t, p, k, None, a, pa) for shard in shards for (t, p, k, a, pa) in shard]
+        return [Rollout(t, p, k, actions=a, prev_actions=pa) for shard in shards for (t, p, k, a, pa) in shard]
 
     def save(self, name: str, iteration: int, with_state: bool) -> Path | None:
         """Write `out/name.safetensors` (rank 0 only); with_state adds optimizer and buffer for resuming."""

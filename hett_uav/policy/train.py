@@ -20,6 +20,10 @@ Darknet) weights, its batch-norm statistics calibrated once on training views, s
 encoded once (teacher states once per episode, student states by a hook during the rollout itself) and
 training only runs the rest of the network on the cached 7 x 7 feature maps, which it hands to the model
 as `HettBatch.view_features`. `freeze_visual=False` trains end to end, re-rendering every view (for GPUs).
+
+`view_path_init` (a `scripts/probe_fine_heading.py --encoder viewpath --save` file) turns on HETT's view path
+token (`HettConfig.view_path`) with those weights; with `freeze_visual` it is frozen too and its heatmap
+logits are cached per visited state like the Darknet features (`HettBatch.view_heatmap`).
 """
 
 from __future__ import annotations
@@ -58,6 +62,7 @@ class TrainConfig(LoopConfig):
     freeze_visual: bool = True
     darknet_weights: str = ""
     visual_init: str = ""  # a `hett-uav pretrain-visual` result loaded into the Darknet before freezing it
+    view_path_init: str = ""  # a trained view path (`viewpath.save_viewpath`): HETT's fine stage reads its heatmap
     teacher_spacing_m: float = 50.0
     goal_aux_batch: int = 0  # translated goal problems added to every DAgger step's loss (0 = none)
     max_states: int = 20
@@ -126,16 +131,20 @@ class _FeatureRecorder:
     """A `HettAgent` whose network calls are recorded: per episode, the Darknet feature map of every view
     the network encoded (`captured` is filled by a forward hook on the encoder, one tensor per act())."""
 
-    def __init__(self, agent: HettAgent, max_steps: int, record: bool = True):
+    def __init__(self, agent: HettAgent, max_steps: int, record: bool = True, record_heatmaps: bool = False):
         self.agent, self.max_steps, self.record = agent, max_steps, record
+        self.record_heatmaps = record_heatmaps
         self.name, self.needs_observation, self.max_calls = agent.name, agent.needs_observation, agent.max_calls
         self.captured: list[torch.Tensor] = []
+        self.captured_heatmaps: list[torch.Tensor] = []  # the view path's logits, by a hook like `captured`
         self.feats: list[list[torch.Tensor]] = []
+        self.heatmaps: list[list[torch.Tensor]] = []
 
     def reset(self, tasks: Sequence[Task]) -> None:
         self.agent.reset(tasks)
         self._base = len(self.feats)
         self.feats.extend([] for _ in tasks)
+        self.heatmaps.extend([] for _ in tasks)
         self._calls = [0] * len(tasks)
 
     def act(self, observations, poses):
@@ -143,13 +152,16 @@ class _FeatureRecorder:
         for i, o in enumerate(observations):
             self._calls[i] += o is not None
         self.captured.clear()
+        self.captured_heatmaps.clear()
         steps = self.agent.act(observations, poses)
-        if ran and self.record:
-            f = self.captured[0].clone().to(torch.float16).cpu()
-            if f.shape[0] != len(ran):
-                raise TrainError(f"feature hook saw {f.shape[0]} views for {len(ran)} episodes")
-            for k, i in enumerate(ran):
-                self.feats[self._base + i].append(f[k])
+        for on, captured, store in ((self.record, self.captured, self.feats),
+                                    (self.record_heatmaps, self.captured_heatmaps, self.heatmaps)):
+            if ran and on:
+                f = captured[0].clone().to(torch.float16).cpu()
+                if f.shape[0] != len(ran):
+                    raise TrainError(f"feature hook saw {f.shape[0]} views for {len(ran)} episodes")
+                for k, i in enumerate(ran):
+                    store[self._base + i].append(f[k])
         return steps
 
 
@@ -174,7 +186,13 @@ class Trainer(DaggerTrainer):
 
     def build_model(self, vocab: Vocabulary) -> HettModel:
         cfg = self.cfg
-        model = HettModel(HettConfig(**cfg.model), vocab)
+        vp_init = self._load_view_path(vocab) if cfg.view_path_init else None
+        model_cfg = dict(cfg.model)
+        if vp_init is not None:
+            model_cfg.update(view_path=True, view_path_config=vp_init.config.to_dict())
+        model = HettModel(HettConfig(**model_cfg), vocab)
+        if vp_init is not None:
+            model.viewpath.load_state_dict(vp_init.state_dict())
         if cfg.darknet_weights:
             from hett_uav.policy.darknet import load_darknet_weights
 
@@ -188,18 +206,39 @@ class Trainer(DaggerTrainer):
                 raise TrainError(str(e)) from e
         return model
 
+    def _load_view_path(self, vocab: Vocabulary):
+        """The `view_path_init` view path; its vocabulary must be HETT's (both built from train_seen)."""
+        from hett_uav.policy.viewpath import ViewPathError, load_viewpath
+
+        try:
+            net = load_viewpath(self.cfg.view_path_init)
+        except ViewPathError as e:
+            raise TrainError(str(e)) from e
+        if net.text.vocab.words != vocab.words:
+            raise TrainError(f"view path {self.cfg.view_path_init} was trained with another vocabulary than "
+                             f"these training instructions' ({len(net.text.vocab)} vs {len(vocab)} words)")
+        if self.cfg.model.get("view_path") is False:
+            raise TrainError("view_path_init given but the model overrides say view_path false")
+        return net
+
     def prepare_model(self) -> None:
         cfg = self.cfg
         self.darknet = self.model.darknet
+        self.cache_heatmaps = cfg.freeze_visual and self.model.viewpath is not None
         if cfg.freeze_visual:
             self.darknet.requires_grad_(False)
             self.darknet.eval()
+            if self.model.viewpath is not None:
+                self.model.viewpath.requires_grad_(False)
+                self.model.viewpath.eval()
         self._calibrated = bool(cfg.darknet_weights or cfg.visual_init) or not cfg.freeze_visual
 
     def train_mode(self, on: bool = True) -> None:
         self.model.train(on)
         if self.cfg.freeze_visual:
             self.darknet.eval()
+            if self.model.viewpath is not None:
+                self.model.viewpath.eval()
 
     def checkpoint_meta(self) -> dict:
         return {"stop_threshold": self.stop_threshold}
@@ -234,6 +273,18 @@ class Trainer(DaggerTrainer):
             out = [self.model.encode_views(views[lo: lo + 16].to(self.device)) for lo in range(0, len(views), 16)]
         return torch.cat(out).to(torch.float16).cpu()
 
+    def _heatmaps(self, task: Task, views: torch.Tensor, poses: np.ndarray) -> torch.Tensor:
+        """(T, G*G) float16 view path logits of a rollout's preprocessed views, for the task's instruction."""
+        tokens = {k: v.to(self.device) for k, v in self.model.tokenize([task.instruction]).items()}
+        alt = torch.as_tensor(np.asarray(poses)[:, 2] - task.ground_level_m, dtype=torch.float32)
+        out = []
+        with torch.no_grad():
+            for lo in range(0, len(views), 16):
+                v = views[lo: lo + 16].to(self.device)
+                rep = {k: t.expand(len(v), *t.shape[1:]) for k, t in tokens.items()}
+                out.append(self.model.encode_heatmap(v, alt[lo: lo + 16].to(self.device), rep))
+        return torch.cat(out).to(torch.float16).cpu()
+
     def landmark_map(self, ti: int, task_list: Sequence[Task] | None = None) -> torch.Tensor:
         """The landmark map of task ti of task_list (default: the training tasks, whose maps are cached)."""
         cached = task_list is None or task_list is self.train_tasks
@@ -245,12 +296,21 @@ class Trainer(DaggerTrainer):
             self._landmark_cache[ti] = m
         return m
 
-    def features(self, task: Task, rollout: Rollout) -> torch.Tensor | None:
-        """The frozen encoder's (T, C, 7, 7) float16 feature maps of the rollout's views (None when the
-        encoder is trained: its views are rendered for every batch)."""
+    def prepare_features(self, task: Task, rollout: Rollout) -> None:
+        """The frozen encoder's (T, C, 7, 7) float16 feature maps of the rollout's views and, with a frozen
+        view path, its (T, G*G) heatmap logits, from one rendering (nothing when the encoder is trained: its
+        views are rendered for every batch)."""
         if not self.cfg.freeze_visual:
-            return None
-        return self._features(self.render_views(task, rollout.poses))
+            return
+        views = self.render_views(task, rollout.poses)
+        rollout.feats = self._features(views)
+        if self.cache_heatmaps:
+            rollout.heatmaps = self._heatmaps(task, views, rollout.poses)
+
+    def has_features(self, rollout: Rollout) -> bool:
+        if not self.cfg.freeze_visual:
+            return True
+        return rollout.feats is not None and (not self.cache_heatmaps or rollout.heatmaps is not None)
 
     # -- rollouts -------------------------------------------------------------------------------------------
 
@@ -267,7 +327,7 @@ class Trainer(DaggerTrainer):
         """A Rollout of `poses` on `task` (index ti of the task list it will be batched with), with its
         Darknet features when the encoder is frozen."""
         r = Rollout(ti, np.asarray(poses, dtype=np.float64), kind)
-        r.feats = self.features(task, r)
+        self.prepare_features(task, r)
         return r
 
     def teacher_rollout(self, ti: int) -> Rollout:
@@ -281,16 +341,19 @@ class Trainer(DaggerTrainer):
 
     @contextlib.contextmanager
     def student_agent(self) -> Iterator[_FeatureRecorder]:
-        """`HettAgent` on the network with its rollout stop threshold; frozen, a forward hook on the encoder
-        records the feature map of every view it encodes."""
+        """`HettAgent` on the network with its rollout stop threshold; frozen, forward hooks on the encoder
+        (and the view path) record the feature map (and heatmap) of every view it encodes."""
         pcfg = self.saved_policy_config()
         agent = _FeatureRecorder(HettAgent(PolicyBatch(self.model, pcfg, self.device)), pcfg.max_steps,
-                                 record=self.cfg.freeze_visual)
-        hook = self.darknet.register_forward_hook(lambda m, i, o: agent.captured.append(o))
+                                 record=self.cfg.freeze_visual, record_heatmaps=self.cache_heatmaps)
+        hooks = [self.darknet.register_forward_hook(lambda m, i, o: agent.captured.append(o))]
+        if self.cache_heatmaps:
+            hooks.append(self.model.viewpath.register_forward_hook(lambda m, i, o: agent.captured_heatmaps.append(o)))
         try:
             yield agent
         finally:
-            hook.remove()
+            for hook in hooks:
+                hook.remove()
 
     def student_rollout(self, ti: int, flight: Flight, agent: _FeatureRecorder, k: int) -> Rollout | None:
         """The pose (and, frozen, the recorded features) of every decision the network took."""
@@ -298,9 +361,10 @@ class Trainer(DaggerTrainer):
         poses = [flight.trajectory[j] for j in flight.decision_at[:max_steps]]
         if not poses:
             return None
-        feats = agent.feats[k]
+        feats, hms = agent.feats[k], agent.heatmaps[k]
         stacked = torch.stack(feats) if self.cfg.freeze_visual and feats else None
-        return Rollout(ti, np.array(poses), "student", stacked)
+        heat = torch.stack(hms) if self.cache_heatmaps and hms else None
+        return Rollout(ti, np.array(poses), "student", stacked, heat)
 
     # -- batches and losses ---------------------------------------------------------------------------------
 
@@ -312,12 +376,12 @@ class Trainer(DaggerTrainer):
         t = max(len(r.poses) for r in rollouts)
         task_list = self.train_tasks if task_list is None else task_list
         tasks = [task_list[r.task] for r in rollouts]
-        tokens = {k: v.to(self.device) for k, v in self.model.text.tokenize([x.instruction for x in tasks]).items()}
+        tokens = {k: v.to(self.device) for k, v in self.model.tokenize([x.instruction for x in tasks]).items()}
         lm = torch.stack([self.landmark_map(r.task, task_list) for r in rollouts]).unsqueeze(1)
         pose = torch.zeros(b, t, 5)
         mask = torch.zeros(b, t, dtype=torch.bool)
         goal, heading, prog = torch.zeros(b, t, 2), torch.zeros(b, t, 2), torch.zeros(b, t)
-        views = []
+        views, heat = [], []
         for k, (r, task) in enumerate(zip(rollouts, tasks)):
             n = len(r.poses)
             pose[k, :n] = torch.from_numpy(np.stack([task.frame.pose_features(*p) for p in r.poses]))
@@ -327,10 +391,13 @@ class Trainer(DaggerTrainer):
             v = r.feats.float() if self.cfg.freeze_visual else self.render_views(task, r.poses)
             pad = torch.zeros((t - n,) + tuple(v.shape[1:]))
             views.append(torch.cat([v, pad]))
+            if self.cache_heatmaps:
+                heat.append(torch.cat([r.heatmaps.float(), torch.zeros(t - n, r.heatmaps.shape[1])]))
         d = self.device
         views_t = torch.stack(views).to(d)
         if self.cfg.freeze_visual:  # cached feature maps through the model's own interface
-            batch = HettBatch(tokens, lm.to(d), None, pose.to(d), mask.to(d), view_features=views_t)
+            batch = HettBatch(tokens, lm.to(d), None, pose.to(d), mask.to(d), view_features=views_t,
+                              view_heatmap=torch.stack(heat).to(d) if self.cache_heatmaps else None)
         else:
             batch = HettBatch(tokens, lm.to(d), views_t, pose.to(d), mask.to(d))
         return batch, HettTargets(goal.to(d), heading.to(d), prog.to(d))

@@ -119,7 +119,7 @@ def _a_landmark(data: str | None, map_name: str) -> str:
         from hett_uav.citynav.formats import load_objects
         from hett_uav.citynav.layout import DataRoot
 
-        objects = load_objects(DataRoot(ensure_data(data)).objects_path).get(map_name, {})
+        objects = load_objects(DataRoot(ensure_data(data)).objects_path, only_map=map_name).get(map_name, {})
     except (OSError, ValueError, KeyError):
         return ""
     named = sorted((o for o in objects.values() if o.name.strip()), key=lambda o: o.id)

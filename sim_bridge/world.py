@@ -27,6 +27,7 @@ class World:
     ground_level_m: float
     geo: MapGeo
     raster: object = None
+    pyramid: object = None  # the renderer's pyramid of `raster`, when it was loaded with the map
 
     @classmethod
     def from_raster(cls, raster, anchor: GeoAnchor | None = None) -> "World":
@@ -43,12 +44,16 @@ class World:
     @classmethod
     def load(cls, data_root: str | Path | None, map_name: str | None) -> "World":
         """Load a map from a data root (the built-in synthetic city when `data_root` is None)."""
+        import dataclasses
+
         from hett_uav.citynav.cache import default_map_name, ensure_data
-        from hett_uav.citynav.raster import load_map
+        from hett_uav.citynav.decoded import load_map_and_pyramid
 
         root = ensure_data(data_root)
         name = map_name or default_map_name(root)
-        return cls.from_raster(load_map(root, name), default_anchor(name, load_anchors_of(root)))
+        raster, pyramid = load_map_and_pyramid(root, name)  # memory-mapped once the built-in map is cached
+        world = cls.from_raster(raster, default_anchor(name, load_anchors_of(root)))
+        return dataclasses.replace(world, pyramid=pyramid)
 
     @classmethod
     def synthetic(cls, name: str = "birmingham_block_0", size_px: int = 4001, ground_level_m: float = 10.0,
@@ -85,7 +90,7 @@ class World:
             raise WorldError(f"map {self.name}: no raster loaded, so there is no camera image")
         from hett_uav.citynav.render import Renderer
 
-        return Renderer(self.raster)
+        return Renderer(self.raster, pyramid=self.pyramid)
 
 
 def load_anchors_of(data_root: str | Path) -> dict[str, GeoAnchor] | None:

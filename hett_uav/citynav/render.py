@@ -36,22 +36,30 @@ def _max_pool2(a: np.ndarray) -> np.ndarray:
     return b.max(axis=(1, 3))
 
 
-class Renderer:
-    """Renders observations from one map raster; build once per map (it keeps a small pyramid)."""
+def build_pyramid(raster: MapRaster, levels: int = 5) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """The renderer's pyramid of a raster: RGB halved by area averaging, heights (empty cells -1e9) by
+    the maximum of each 2 x 2 block; level 0 is full resolution, levels stop below 64 px."""
+    rgb = np.ascontiguousarray(raster.rgb)
+    height = np.where(np.isnan(raster.height_m), _EMPTY, raster.height_m).astype(np.float32)
+    rgbs, heights = [rgb], [height]
+    for _ in range(levels - 1):
+        if min(rgb.shape[:2]) < 64:
+            break
+        rgb = cv2.resize(rgb, (rgb.shape[1] // 2, rgb.shape[0] // 2), interpolation=cv2.INTER_AREA)
+        height = _max_pool2(height)
+        rgbs.append(rgb)
+        heights.append(height)
+    return rgbs, heights
 
-    def __init__(self, raster: MapRaster, levels: int = 5):
+
+class Renderer:
+    """Renders observations from one map raster; build once per map (it keeps a small pyramid).
+    `pyramid`: one `build_pyramid` made earlier for this raster (hett_uav.citynav.decoded keeps them)."""
+
+    def __init__(self, raster: MapRaster, levels: int = 5,
+                 pyramid: tuple[list[np.ndarray], list[np.ndarray]] | None = None):
         self.raster = raster
-        rgb = np.ascontiguousarray(raster.rgb)
-        height = np.where(np.isnan(raster.height_m), _EMPTY, raster.height_m).astype(np.float32)
-        self._rgb = [rgb]
-        self._height = [height]
-        for _ in range(levels - 1):
-            if min(rgb.shape[:2]) < 64:
-                break
-            rgb = cv2.resize(rgb, (rgb.shape[1] // 2, rgb.shape[0] // 2), interpolation=cv2.INTER_AREA)
-            height = _max_pool2(height)
-            self._rgb.append(rgb)
-            self._height.append(height)
+        self._rgb, self._height = pyramid if pyramid is not None else build_pyramid(raster, levels)
 
     def _matrix(self, x: float, y: float, half_m: float, yaw_rad: float, size: int, level: int) -> np.ndarray:
         """Affine matrix taking output pixel (u, v) to source pixel (col, row) at a pyramid level."""

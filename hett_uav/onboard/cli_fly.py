@@ -172,7 +172,7 @@ def plan_flight(args) -> FlightPlan:
 
     root = cache.ensure_data(args.data)
     droot = DataRoot(root)
-    start, target_xy, label, landmarks = args.start, None, None, None
+    start, target_xy, label, landmarks, objects = args.start, None, None, None, None
     instruction = args.instruction
     if args.episode is not None:
         from hett_uav.citynav.dataset import CityNavDataset
@@ -194,6 +194,7 @@ def plan_flight(args) -> FlightPlan:
         target_xy = tuple(ep.target_xy)
         label = f"{split}:{n} {ep.episode_id}"
         official = ds.landmarks_for(ep) if not args.instruction else []
+        objects = ds.objects  # read once: the episode's landmarks came from the same file
         if official:
             landmarks = [GroundedLandmark(o.id, o.name, 100.0, "episode landmark phrase",
                                           tuple((float(p[0]), float(p[1])) for p in o.contour),
@@ -203,7 +204,8 @@ def plan_flight(args) -> FlightPlan:
     if not instruction or not instruction.strip():
         raise HettError("no instruction: pass --instruction \"...\" or --episode SPLIT:N")
     droot.require_map(map_name)
-    objects = load_objects(droot.objects_path)
+    if objects is None:
+        objects = load_objects(droot.objects_path, only_map=map_name)
     if map_name not in objects:
         raise UnknownMapError(f"map {map_name!r} has no entry in {droot.objects_path}")
     if landmarks is None:
@@ -219,34 +221,66 @@ def plan_flight(args) -> FlightPlan:
                       bounds, bounds.ground_level_m, default_anchor(map_name, anchors), start, target_xy, label)
 
 
-def load_policy(args):
-    """(policy object, its name). The scripted policy says it is not HETT wherever it is named."""
-    if args.policy == "scripted":
-        from hett_uav.onboard.scripted import NAME, ScriptedPolicy
+@dataclass(frozen=True)
+class PolicyRequest:
+    """The policy a flight asked for, checked without loading it (no torch import): `fly` starts its
+    simulator next and loads the network while the simulator loads its map."""
 
-        return ScriptedPolicy(), "scripted", NAME
+    kind: str  # hett, rule or scripted
+    name: str  # HETT, rule or scripted (the agent's policy_name)
+    label: str  # how logs and the summary name it
+    checkpoint: Path | None = None
+    threads: int = 1
+
+
+def policy_request(args) -> PolicyRequest:
+    """Check `--policy`, `--threads` and `--checkpoint`; HettError (exit 2) before anything starts."""
+    if args.policy == "scripted":
+        from hett_uav.onboard.scripted import NAME
+
+        return PolicyRequest("scripted", "scripted", NAME)
     if args.policy == "rule":
         from hett_uav.policy.rule import NAME as RULE_NAME
-        from hett_uav.policy.rule import RulePolicy
 
-        return RulePolicy(), "rule", RULE_NAME
-    import torch
-
-    from hett_uav.policy import checkpoint as ck
+        return PolicyRequest("rule", "rule", RULE_NAME)
+    from hett_uav.policy.shipped import default_checkpoint_path
 
     if args.threads < 1:
         raise HettError(f"--threads must be >= 1, got {args.threads}")
-    torch.set_num_threads(args.threads)
-
     path = args.checkpoint
     if path is None:
-        path = ck.default_checkpoint_path()
+        path = default_checkpoint_path()
         if path is None:
             raise HettError("no shipped HETT checkpoint is installed; pass --checkpoint PATH "
                             "(or --policy scripted to test the flight loop without HETT)")
     if not Path(path).exists():
         raise HettError(f"checkpoint {path} does not exist")
-    return ck.load_policy(path), "HETT", f"HETT ({path})"
+    return PolicyRequest("hett", "HETT", f"HETT ({path})", Path(path), args.threads)
+
+
+def load_requested_policy(req: PolicyRequest):
+    """The policy object of a checked request (HETT: torch on `req.threads` threads, the checkpoint
+    verified and loaded; CheckpointError if it is corrupt)."""
+    if req.kind == "scripted":
+        from hett_uav.onboard.scripted import ScriptedPolicy
+
+        return ScriptedPolicy()
+    if req.kind == "rule":
+        from hett_uav.policy.rule import RulePolicy
+
+        return RulePolicy()
+    import torch
+
+    from hett_uav.policy import checkpoint as ck
+
+    torch.set_num_threads(req.threads)
+    return ck.load_policy(req.checkpoint)
+
+
+def load_policy(args):
+    """(policy object, its name, its label). The scripted policy says it is not HETT wherever it is named."""
+    req = policy_request(args)
+    return load_requested_policy(req), req.name, req.label
 
 
 def signing_key(args) -> bytes | None:
@@ -365,7 +399,8 @@ def run(args) -> int:
     say = lambda text: print(text, file=out, flush=True)  # noqa: E731
     plan = plan_flight(args)
     key = signing_key(args)
-    policy, policy_name, policy_label = load_policy(args)
+    req = policy_request(args)
+    policy_name, policy_label = req.name, req.label
     say(f"map {plan.map_name}; instruction: {plan.instruction!r}")
     say("landmarks: " + "; ".join(f"{lm.name} (id {lm.object_id}, {lm.how})" for lm in plan.landmarks))
     say(f"policy: {policy_label}")
@@ -392,6 +427,7 @@ def run(args) -> int:
     supervisor = Supervisor().__enter__()  # threads, the simulator, SIGINT/SIGTERM (supervise.py)
     try:
         if args.connect:
+            policy = load_requested_policy(req)
             # the speedup of a vehicle that does not announce one (SIM_SPEEDUP): --speedup, else 1
             vehicle = MavlinkVehicle(args.connect, speedup=speedup, signing_key=key, on_message=logs.tlog.on_message,
                                      vehicle_clock=vehicle_clock)
@@ -402,7 +438,11 @@ def run(args) -> int:
                                      vehicle_clock=vehicle_clock)
             say("starting the simulator" + (f" (ground stations: udp 127.0.0.1:{args.gcs_port})"
                                             if args.gcs_port else " (no ground-station port; --gcs-port to add one)"))
-            sim = SimProcess(dataclasses.replace(launch, api_port=vehicle.local_port), log_path=logs.dir / "sim.log")
+            # the simulator loads its map while this process imports torch and loads the checkpoint
+            sim = SimProcess(dataclasses.replace(launch, api_port=vehicle.local_port), log_path=logs.dir / "sim.log",
+                             wait=False)
+            policy = load_requested_policy(req)
+            sim.wait_ready()
             for line in sim.lines:
                 if not line.startswith("to fly it:"):  # the paste line is for a standalone sim
                     say(f"sim: {line}")
@@ -458,12 +498,14 @@ def run(args) -> int:
     if not args.no_png:
         from hett_uav.citynav.layout import DataRoot
 
+        from hett_uav.citynav.decoded import cache_folder
+
         rgb = DataRoot(plan.root).rgb_path(plan.map_name)
         try:  # post-flight report: the flight is over, reading the orthophoto is allowed now
             draw_flight_png(logs.png_path, rgb, plan.bounds, result.track_xy, result.decisions, result.start_xy_map,
                             plan.target_xy, title=f"{policy_name}: {plan.instruction}",
                             landmarks=[(lm.name, list(lm.contour_xy)) for lm in plan.landmarks],
-                            caption=png_caption(summary))
+                            caption=png_caption(summary), cache=cache_folder(plan.root, plan.map_name))
         except OSError as exc:
             say(f"no flight.png: {exc}")
     say(summary_line(summary))

@@ -186,20 +186,19 @@ def nice_scale_m(span_m: float) -> float:
     return max(m * base for m in (1.0, 2.0, 5.0) if m * base <= want) if want >= base else base
 
 
-def draw_flight_png(path: str | Path, rgb_png: str | Path, bounds, track_xy: list[tuple[float, float]],
-                    decisions: list[dict], start_xy: tuple[float, float] | None = None,
-                    target_xy: tuple[float, float] | None = None, max_px: int = 1200,
-                    title: str = "", landmarks: list[tuple[str, list]] | None = None,
-                    caption: list[str] | None = None) -> None:
-    """Post-flight: the flight on the orthophoto, with a scale bar and a north arrow on the map and,
-    beside it, the title, `caption` lines (the summary) and the legend, so nothing covers the map.
-    Marks: track, start, end, the grounded landmarks' outlines (`landmarks`: name, contour xy_map),
-    predicted goals (coarse, fine), setpoint steps, the coarse -> fine switch, the known target."""
-    import textwrap
-
+def report_background(rgb_png: str | Path, max_px: int = 1200, cache: Path | None = None):
+    """The orthophoto as the flight picture shows it: BGR, at most `max_px` on its longer side, dimmed
+    to 80 %. `cache`: a folder that keeps it for the next flight on this map (the map's decoded folder,
+    hett_uav.citynav.decoded.cache_folder; used only if it exists)."""
     import cv2
     import numpy as np
 
+    kept = None if cache is None else Path(cache) / f"report{int(max_px)}.npy"
+    if kept is not None and kept.is_file():
+        try:
+            return np.load(kept)
+        except (OSError, ValueError):
+            pass
     img = cv2.imread(str(rgb_png), cv2.IMREAD_COLOR)
     if img is None:
         raise OSError(f"cannot read orthophoto {rgb_png}")
@@ -208,6 +207,34 @@ def draw_flight_png(path: str | Path, rgb_png: str | Path, bounds, track_xy: lis
     if scale < 1.0:
         img = cv2.resize(img, (int(round(w0 * scale)), int(round(h0 * scale))), interpolation=cv2.INTER_AREA)
     img = (img.astype(np.float32) * 0.8).astype(np.uint8)
+    if kept is not None and kept.parent.is_dir():
+        import io
+
+        buf = io.BytesIO()
+        np.save(buf, img)
+        try:
+            write_bytes(kept, buf.getvalue())
+        except OSError:
+            pass
+    return img
+
+
+def draw_flight_png(path: str | Path, rgb_png: str | Path, bounds, track_xy: list[tuple[float, float]],
+                    decisions: list[dict], start_xy: tuple[float, float] | None = None,
+                    target_xy: tuple[float, float] | None = None, max_px: int = 1200,
+                    title: str = "", landmarks: list[tuple[str, list]] | None = None,
+                    caption: list[str] | None = None, cache: Path | None = None) -> None:
+    """Post-flight: the flight on the orthophoto, with a scale bar and a north arrow on the map and,
+    beside it, the title, `caption` lines (the summary) and the legend, so nothing covers the map.
+    Marks: track, start, end, the grounded landmarks' outlines (`landmarks`: name, contour xy_map),
+    predicted goals (coarse, fine), setpoint steps, the coarse -> fine switch, the known target.
+    `cache`: see `report_background`."""
+    import textwrap
+
+    import cv2
+    import numpy as np
+
+    img = np.array(report_background(rgb_png, max_px, cache))
     px_per_m = img.shape[1] / (bounds.x_max - bounds.x_min)
     font, aa = cv2.FONT_HERSHEY_SIMPLEX, cv2.LINE_AA
     c = FLIGHT_MARKS

@@ -122,8 +122,11 @@ class SimProcess:
     endpoints it printed."""
 
     def __init__(self, launch: SimLaunch, ready_timeout_s: float = 120.0, log_path: Path | None = None,
-                 extra_args: list[str] | None = None):
+                 extra_args: list[str] | None = None, wait: bool = True):
+        """Start the simulator; with `wait` (the default) return once it printed `sim ready`, else at once
+        (call `wait_ready` before using its endpoints), so the caller can load its policy meanwhile."""
         self.launch = launch
+        self.ready_timeout_s = ready_timeout_s
         cmd = [sys.executable, "-m", "hett_uav.cli", "sim", *launch.sim_argv(), *(extra_args or [])]
         self.cmd = cmd
         self.lines: list[str] = []
@@ -138,15 +141,21 @@ class SimProcess:
         self._ready = threading.Event()
         self._reader = threading.Thread(target=self._read, name="sim-stdout", daemon=True)
         self._reader.start()
-        deadline = time.monotonic() + ready_timeout_s
+        self._deadline = time.monotonic() + ready_timeout_s
+        if wait:
+            self.wait_ready()
+
+    def wait_ready(self) -> None:
+        """Block until the simulator printed `sim ready` (its endpoints are then known); SimProcessError,
+        with the simulator stopped, if it exits first or the ready timeout (counted from the start) runs out."""
         while not self._ready.wait(0.05):
             if self.proc.poll() is not None:
                 self.close()
                 raise SimProcessError(f"the simulator exited with code {self.proc.returncode} before it was ready"
                                       + self._stderr_tail(), returncode=self.proc.returncode)
-            if time.monotonic() > deadline:
+            if time.monotonic() > self._deadline:
                 self.close()
-                raise SimProcessError(f"the simulator printed no 'sim ready' within {ready_timeout_s:g} s")
+                raise SimProcessError(f"the simulator printed no 'sim ready' within {self.ready_timeout_s:g} s")
 
     def _stderr_tail(self) -> str:
         if self._stderr_path is None:

@@ -34,6 +34,7 @@ from hett_uav.errors import HettError
 from hett_uav.io import write_bytes, write_json
 from hett_uav.policy.model import ConfigError, HettConfig, HettModel
 from hett_uav.policy.policy import Policy, PolicyConfig, PolicyInputError
+from hett_uav.policy.shipped import default_checkpoint_path, sidecar_path  # noqa: F401 (re-exported)
 from hett_uav.policy.text import TextEncoderError, Vocabulary
 
 FORMAT = "hett-policy"
@@ -53,19 +54,6 @@ class Checkpoint:
     policy_config: PolicyConfig
     meta: dict[str, Any] = field(default_factory=dict)
     extra_tensors: dict[str, torch.Tensor] = field(default_factory=dict)
-
-
-def default_checkpoint_path() -> Path | None:
-    """The shipped default checkpoint (trained on the built-in city by scripts/train_default.sh), if installed."""
-    from importlib import resources
-
-    path = Path(str(resources.files("hett_uav").joinpath("assets", "hett_default.safetensors")))
-    return path if path.exists() and sidecar_path(path).exists() else None
-
-
-def sidecar_path(path: str | Path) -> Path:
-    """The JSON sidecar of a `.safetensors` checkpoint path."""
-    return Path(path).with_suffix(".json")
 
 
 def save_checkpoint(path: str | Path, model: HettModel, policy_config: PolicyConfig | None = None,

@@ -105,3 +105,47 @@ def test_fly_starts_its_simulator_without_a_ground_station_port():
 
     args = build_parser("fly").parse_args(["fly", "--instruction", "x"])
     assert args.gcs_port == 0
+
+
+def _children_running_the_simulator() -> list[int]:
+    import os
+    from pathlib import Path
+
+    pids = []
+    for proc in Path("/proc").iterdir():
+        try:
+            ppid = int((proc / "stat").read_text().rsplit(")", 1)[1].split()[1])
+            cmd = (proc / "cmdline").read_bytes().split(b"\0")
+        except (OSError, ValueError, IndexError):
+            continue
+        if ppid == os.getpid() and b"sim" in cmd and any(b"hett_uav.cli" in c for c in cmd):
+            pids.append(int(proc.name))
+    return pids
+
+
+def test_the_simulator_starts_before_the_policy_loads_and_a_bad_checkpoint_stops_it(root, tmp_path, capsys):
+    """fly starts its simulator, then loads HETT while the simulator loads its map. A checkpoint that
+    fails to load (here: tensors that do not match the sidecar's digest) is still a refusal (exit 2, one
+    line), the simulator is stopped and no log folder is left; a missing checkpoint is refused before the
+    simulator starts."""
+    import shutil
+
+    from hett_uav.policy.shipped import default_checkpoint_path, sidecar_path
+
+    shipped = default_checkpoint_path()
+    if shipped is None:
+        pytest.skip("no shipped checkpoint")
+    bad = tmp_path / "bad.safetensors"
+    shutil.copy(sidecar_path(shipped), sidecar_path(bad))
+    bad.write_bytes(b"\0" * 64)
+    code = main(["fly", "--data", root, "--instruction", "Merton Hall", "--checkpoint", str(bad), "--speedup", "max",
+                 "--log-dir", str(tmp_path / "logs")])
+    out, err = capsys.readouterr()
+    assert code == 2 and err.startswith("hett-uav fly: error:") and "sha256 differs" in err
+    assert "starting the simulator" in out  # started before the checkpoint was read
+    assert not (tmp_path / "logs").exists()
+    assert _children_running_the_simulator() == []
+    code = main(["fly", "--data", root, "--instruction", "Merton Hall", "--checkpoint", str(tmp_path / "none.safetensors"),
+                 "--log-dir", str(tmp_path / "logs")])
+    out, err = capsys.readouterr()
+    assert code == 2 and "does not exist" in err and "starting the simulator" not in out

@@ -114,3 +114,27 @@ def test_flight_png_has_scale_bar_north_arrow_landmark_outline_and_legend_beside
     red = np.array(FLIGHT_MARKS["target, 20 m radius"], np.uint8)
     assert (img[:, 400:] == red).all(axis=2).sum() > 10  # the target's legend entry, in the panel
     assert nice_scale_m(200.0) == 20.0 and nice_scale_m(400.0) == 50.0 and nice_scale_m(1000.0) == 200.0
+
+
+def test_the_flight_picture_keeps_its_orthophoto_for_the_next_flight_and_is_the_same(tmp_path):
+    """With the map's decoded folder given, the dimmed, scaled orthophoto is kept there; a picture drawn
+    from it is byte for byte the picture drawn from the PNG."""
+    import numpy as np
+
+    from hett_uav.citynav.mapinfo import MapBounds
+    from hett_uav.citynav.raster import write_rgb_png
+    from hett_uav.onboard.logs import draw_flight_png
+
+    rng = np.random.default_rng(1)
+    write_rgb_png(tmp_path / "m.png", rng.integers(0, 255, (1500, 1300, 3), dtype=np.uint8))
+    bounds = MapBounds("m", 0.0, 0.0, 130.0, 150.0, 1300, 1500, 0.0)
+    folder = tmp_path / "decoded"
+    folder.mkdir()
+    args = ([(10.0, 10.0), (60.0, 90.0)], [{"stage": "coarse", "goal_xy_map": [70.0, 100.0]}], (10.0, 10.0), (70.0, 100.0))
+    draw_flight_png(tmp_path / "plain.png", tmp_path / "m.png", bounds, *args, title="t")
+    draw_flight_png(tmp_path / "first.png", tmp_path / "m.png", bounds, *args, title="t", cache=folder)
+    assert (folder / "report1200.npy").is_file()
+    (tmp_path / "m.png").unlink()  # the second picture must come from the kept copy
+    draw_flight_png(tmp_path / "second.png", tmp_path / "m.png", bounds, *args, title="t", cache=folder)
+    plain = (tmp_path / "plain.png").read_bytes()
+    assert (tmp_path / "first.png").read_bytes() == plain == (tmp_path / "second.png").read_bytes()

@@ -45,3 +45,27 @@ def test_sim_argv_matches_the_sim_command():
     assert math.isinf(unpaced.speedup) and not unpaced.lockstep
     with pytest.raises(SimProcessError, match="data root and a map"):
         SimLaunch(map_name="m").sim_argv()
+
+
+@pytest.fixture(scope="module")
+def tiny_root(tmp_path_factory):
+    from tinycity import make_tiny_city
+
+    return make_tiny_city(tmp_path_factory.mktemp("tiny"))
+
+
+def test_a_simulator_started_without_waiting_is_ready_after_wait_ready(tiny_root, tmp_path):
+    """`SimProcess(..., wait=False)` returns with the simulator loading (fly loads its policy meanwhile);
+    `wait_ready` then gives its endpoints, or the simulator's own exit code and error when it refused."""
+    from hett_uav.onboard.simproc import SimProcess
+
+    launch = SimLaunch(data_root=Path(tiny_root), map_name="tinytown_block_1", speedup=math.inf)
+    with SimProcess(launch, log_path=tmp_path / "sim.log", wait=False) as sim:
+        sim.wait_ready()
+        assert sim.camera is not None and any(line.startswith("sim ready") for line in sim.lines)
+    assert sim.proc.poll() is not None
+    bad = SimProcess(SimLaunch(data_root=Path(tiny_root), map_name="nowhere_block_9"), log_path=tmp_path / "bad.log",
+                     wait=False)
+    with pytest.raises(SimProcessError, match="exited with code 2 before it was ready.*nowhere_block_9") as exc:
+        bad.wait_ready()
+    assert exc.value.returncode == 2 and bad.proc.poll() == 2

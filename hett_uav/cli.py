@@ -93,7 +93,37 @@ def write_traceback(command: str | None, argv: list[str]) -> Path:
     return path
 
 
+def exit_without_teardown(code: int) -> None:
+    """End a finished `hett-uav` process now, without the interpreter's teardown, when torch was
+    imported: unloading it takes 0.5-1 s after the work is done (bench/bench_mission_speed.py). Exit
+    handlers still run and stdout/stderr are flushed; a process with a live non-daemon thread, or
+    without torch, returns and exits normally."""
+    import threading
+
+    if "torch" not in sys.modules or any(t.is_alive() and not t.daemon and t is not threading.main_thread()
+                                         for t in threading.enumerate()):
+        return
+    import atexit
+
+    atexit._run_exitfuncs()
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):
+            pass
+    os._exit(code)
+
+
 def main(argv: list[str] | None = None) -> int:
+    """Run one command; as the program itself (`argv` None: the process's own command line) it may end
+    the process without the interpreter's teardown once the command is done."""
+    code = _main(argv)
+    if argv is None:
+        exit_without_teardown(code)
+    return code
+
+
+def _main(argv: list[str] | None) -> int:
     from hett_uav.errors import EXIT_INTERNAL, EXIT_INTERRUPTED, EXIT_OK, EXIT_REFUSED, HettError
 
     argv = list(sys.argv[1:] if argv is None else argv)

@@ -57,3 +57,42 @@ def test_docs_list_every_exit_code():
     assert len(codes) == 7
     for name, value in codes.items():
         assert f"| {value} | `{name}` |" in table, name
+
+
+_QUICK_EXIT = """
+import atexit, sys, threading, time
+import torch
+from hett_uav.cli import exit_without_teardown
+atexit.register(lambda: print("exit handler ran", flush=True))
+print("buffered line", end="")  # not flushed yet: the exit must flush it
+sys.stderr.write("an error line")
+if sys.argv[1] == "thread":
+    threading.Thread(target=time.sleep, args=(0.3,)).start()  # non-daemon: the normal exit joins it
+exit_without_teardown(int(sys.argv[2]))
+print(" returned", end="")
+sys.exit(int(sys.argv[2]) + 1)
+"""
+
+
+def test_a_finished_torch_process_exits_with_its_code_its_output_and_its_exit_handlers():
+    """The program's quick exit (no interpreter teardown once torch is loaded) keeps what a normal exit
+    gives: the exit code, buffered stdout and stderr, atexit handlers. With a non-daemon thread still
+    running it does not cut it off: it returns and the normal exit follows."""
+    import subprocess
+
+    quick = subprocess.run([sys.executable, "-c", _QUICK_EXIT, "plain", "3"], capture_output=True, text=True,
+                           timeout=120)
+    assert (quick.returncode, quick.stdout, quick.stderr) == (3, "buffered lineexit handler ran\n", "an error line")
+    joined = subprocess.run([sys.executable, "-c", _QUICK_EXIT, "thread", "3"], capture_output=True, text=True,
+                            timeout=120)
+    assert (joined.returncode, joined.stdout) == (4, "buffered line returned" + "exit handler ran\n")
+
+
+def test_main_ends_the_process_only_when_it_is_the_program(monkeypatch):
+    """`main(argv)` called in-process (tests, scripts) always returns its code."""
+    calls = []
+    monkeypatch.setattr(cli, "exit_without_teardown", calls.append)
+    _fake_command(monkeypatch, HettError("no"))
+    assert cli.main(["boom"]) == EXIT_REFUSED and calls == []
+    monkeypatch.setattr(sys, "argv", ["hett-uav", "boom"])
+    assert cli.main() == EXIT_REFUSED and calls == [EXIT_REFUSED]

@@ -240,7 +240,7 @@ def resolve_landmarks(m: Mission, data_root: str | Path) -> Mission:
     from hett_uav.onboard.grounding import landmarks_of
 
     name = m.map or cache.default_map_name(data_root)
-    names = [o.name for o in landmarks_of(load_objects(DataRoot(data_root).objects_path).get(name, {}))]
+    names = [o.name for o in landmarks_of(load_objects(DataRoot(data_root).objects_path, only_map=name).get(name, {}))]
 
     def sub(text: str | None, fld: str) -> str | None:
         if text is None:
@@ -269,7 +269,14 @@ def collect_missions(target: str | Path) -> list[Mission]:
         files = [target]
     else:
         raise MissionError(target, None, "no such mission file or folder")
-    return [load_mission(f) for f in files]
+    missions = [load_mission(f) for f in files]
+    seen: dict[str, Path] = {}
+    for m in missions:  # each mission's logs go to WORK_DIR/NAME
+        if m.name in seen:
+            raise MissionError(m.path, "name", f"{m.name!r} is also the name of {seen[m.name]} "
+                                               "(each mission's logs go to a folder of its name)")
+        seen[m.name] = m.path
+    return missions
 
 
 # ------------------------------------------------------------------------------------------------
@@ -303,6 +310,7 @@ class GcsObserver:
         self.modes: list[int] = []
         self.statustexts: list[tuple[int, int, str]] = []  # (sysid, compid, text)
         self.heartbeats = 0
+        self.last_rx = time.monotonic()  # when the last message arrived
         self._stop = threading.Event()
         self._t = threading.Thread(target=self._run, daemon=True, name="gcs-observer")
         self._t.start()
@@ -324,6 +332,7 @@ class GcsObserver:
                 continue
             if msg is None:
                 continue
+            self.last_rx = time.monotonic()
             kind = msg.get_type()
             if kind == "HEARTBEAT":
                 if msg.get_srcComponent() == 1:
@@ -335,6 +344,12 @@ class GcsObserver:
             elif kind == "STATUSTEXT":
                 text = msg.text if isinstance(msg.text, str) else msg.text.decode(errors="replace")
                 self.statustexts.append((msg.get_srcSystem(), msg.get_srcComponent(), text.rstrip("\x00")))
+
+    def drain(self, quiet_s: float, most_s: float) -> None:
+        """Wait until nothing has arrived for `quiet_s` (what was sent is read), at most `most_s`."""
+        end = time.monotonic() + most_s
+        while (now := time.monotonic()) < end and now - self.last_rx < quiet_s:
+            time.sleep(min(quiet_s, end - now) / 2)
 
     def set_hold(self) -> None:
         """The operator's takeover: DO_SET_MODE Hold, sent three times (UDP may drop one)."""
@@ -368,7 +383,7 @@ def _target_of(m: Mission, data_root: Path, map_name: str | None) -> tuple[float
     from hett_uav.onboard.scripted import polygon_centroid
 
     name = map_name or cache.default_map_name(data_root)
-    objs = load_objects(DataRoot(data_root).objects_path).get(name, {})
+    objs = load_objects(DataRoot(data_root).objects_path, only_map=name).get(name, {})
     for obj in landmarks_of(objs):
         if normalise(obj.name) == normalise(e.target_landmark):
             return polygon_centroid(obj.contour)
@@ -388,8 +403,10 @@ def _kill_group(proc: subprocess.Popen) -> None:
             proc.wait(5)
 
 
-def run_mission(m: Mission, data_root: str | Path | None, work_dir: str | Path) -> MissionResult:
-    """Fly one mission closed loop and check its expectations."""
+def run_mission(m: Mission, data_root: str | Path | None, work_dir: str | Path,
+                cancel: threading.Event | None = None) -> MissionResult:
+    """Fly one mission closed loop and check its expectations; `cancel` set (the runner interrupted)
+    kills its agent and fails it. Missions may run concurrently (distinct names: distinct folders)."""
     from hett_uav.citynav import cache
     from hett_uav.onboard.logs import read_jsonl
 
@@ -439,20 +456,36 @@ def run_mission(m: Mission, data_root: str | Path | None, work_dir: str | Path) 
         took_over_at = None
         decisions_path = work / "logs" / "decisions.jsonl"
         deadline = wall0 + m.timeout_s
-        while agent.poll() is None and time.monotonic() < deadline:
-            n = m.expect.operator_takeover_at_step
+        n = m.expect.operator_takeover_at_step
+        # the reader ends when the agent closes its stdout (it exits): joining it wakes at once
+        while reader.is_alive() and (left := deadline - time.monotonic()) > 0:
+            if cancel is not None and cancel.is_set():
+                break
+            reader.join(min(left, 0.02 if n is not None and took_over_at is None else 0.1))
             if n is not None and took_over_at is None and decisions_path.exists():
                 steps = [r for r in read_jsonl(decisions_path) if r.get("kind") == "decision"]
                 if len(steps) > n:
                     gcs.set_hold()
                     took_over_at = time.monotonic()
-            time.sleep(0.02)
+        try:
+            if cancel is None or not cancel.is_set():
+                agent.wait(max(0.0, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            pass
         if agent.poll() is None:
-            reasons.append(f"agent still running after {m.timeout_s:g} s: killed")
+            if cancel is not None and cancel.is_set():
+                reasons.append("cancelled (the runner was interrupted): killed")
+            else:
+                reasons.append(f"agent still running after {m.timeout_s:g} s: killed")
             _kill_group(agent)
         reader.join(timeout=5)
         agent.stdout.close()
-        time.sleep(0.3)  # let the last STATUSTEXT / heartbeats arrive
+        # the vehicle stopped with the agent: read what it sent last (the last STATUSTEXT, heartbeats);
+        # MAVProxy forwards on its own schedule, so it gets the full 0.3 s
+        if mavproxy is not None:
+            time.sleep(0.3)
+        else:
+            gcs.drain(quiet_s=0.05, most_s=0.3)
     finally:
         gcs.close()
         if mavproxy is not None:

@@ -15,6 +15,7 @@ from pathlib import Path
 from hett_uav.errors import HettError
 
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parent.parent / "assets" / "hett_default.safetensors"
+HETT_MEMORY = ("off", "model", "colour")  # colour: PolicyConfig.memory "detector" with the rule's detector
 AGENTS = ("hett", "mgp", "seq2seq", "cma", "rule", "viewpath", "random", "oracle", "human")
 
 
@@ -29,6 +30,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0, help="seed of the subset and of the random agent")
     p.add_argument("--batch-size", type=int, default=16, help="episodes stepped together")
     p.add_argument("--stop-threshold", type=float, help="HETT: override the checkpoint's tuned stop threshold")
+    p.add_argument("--memory", metavar="MODE",
+                   help="grounding memory (policy/history.py): hett 'off', 'model' (its view attention) or "
+                        "'colour' (the rule's detector), default the checkpoint's; rule / viewpath 'on' or 'off' "
+                        "(default off)")
     p.add_argument("--device", default="cpu")
     p.add_argument("--threads", type=int, default=1,
                    help="torch CPU threads (default 1: measured fastest on a busy 2-core machine, README 'Threads')")
@@ -36,55 +41,71 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def load_agent(kind: str, checkpoint: str | None, device: str = "cpu", seed: int = 0,
-               stop_threshold: float | None = None):
+               stop_threshold: float | None = None, memory: str | None = None):
     """(agent, description of what was loaded) for an agent name and checkpoint."""
     from hett_uav.policy import baselines
+    from hett_uav.policy.baseline_models import LEARNED
+    from hett_uav.policy.checkpoint import load_checkpoint
+
+    if memory is not None:
+        allowed = HETT_MEMORY if kind == "hett" else ("on", "off") if kind in ("rule", "viewpath") else ()
+        if memory not in allowed:
+            raise HettError(f"--memory {memory!r} does not apply to --agent {kind}"
+                            + (f" (one of {', '.join(allowed)})" if allowed else ""))
+    rule_memory = memory == "on"
 
     if kind == "hett":
         from hett_uav.policy.evaluate import HettAgent
         from hett_uav.policy.policy import PolicyBatch, PolicyConfig
 
-        from hett_uav.policy.checkpoint import load_checkpoint
-
         path = Path(checkpoint) if checkpoint else DEFAULT_CHECKPOINT
         if not checkpoint and not path.exists():
             raise HettError(f"no --checkpoint given and the shipped default {path} is missing "
                             f"(train it with scripts/train_default.sh)")
-        ck = load_checkpoint(path, map_location=device)
+        ck = load_checkpoint(path, map_location=device, kind="hett")
         pcfg = ck.policy_config
         if stop_threshold is not None:
             pcfg = PolicyConfig(**{**pcfg.to_dict(), "stop_threshold": stop_threshold})
-        return HettAgent(PolicyBatch(ck.model, pcfg, device)), {
+        detector = None
+        if memory is not None:
+            pcfg = PolicyConfig(**{**pcfg.to_dict(), "memory": "detector" if memory == "colour" else memory})
+            if memory == "colour":
+                from hett_uav.policy.rule import ColourDetector
+
+                detector = ColourDetector()
+        return HettAgent(PolicyBatch(ck.model, pcfg, device, detector=detector)), {
             "checkpoint": str(path), "model_config": ck.model.config.to_dict(), "policy_config": pcfg.to_dict(),
+            "memory_detector": "colour" if detector is not None else None,
             "train_config": ck.meta.get("train_config")}
     if stop_threshold is not None:
         raise HettError("--stop-threshold applies to --agent hett only")
     if kind == "viewpath":
         from dataclasses import asdict
 
-        from hett_uav.policy.rule import RuleAgent, ViewPathDetector
+        from hett_uav.policy.rule import RuleAgent, RuleConfig, ViewPathDetector
         from hett_uav.policy.viewpath import load_viewpath
 
         if not checkpoint:
             raise HettError("--agent viewpath needs --checkpoint (a view path from "
                             "`scripts/probe_fine_heading.py --encoder viewpath --save VP`)")
-        agent = RuleAgent(detector=ViewPathDetector(load_viewpath(checkpoint)), name="viewpath")
+        agent = RuleAgent(RuleConfig(memory=rule_memory), detector=ViewPathDetector(load_viewpath(checkpoint)),
+                          name="viewpath")
         return agent, {"checkpoint": str(checkpoint), "rule_config": asdict(agent.config)}
-    if kind in baselines.LEARNED:
+    if kind in LEARNED:
         if not checkpoint:
             raise HettError(f"--agent {kind} needs --checkpoint (train one with `hett-uav train --agent {kind}`)")
-        model, side = baselines.load_baseline(checkpoint, kind)
-        return baselines.make_agent(kind, model, device), {
-            "checkpoint": str(checkpoint), "config": side["config"],
-            "train_config": side.get("meta", {}).get("train_config")}
+        ck = load_checkpoint(checkpoint, map_location=device, kind=kind)
+        return baselines.make_agent(kind, ck.model, device), {
+            "checkpoint": str(checkpoint), "config": ck.model.config.to_dict(),
+            "train_config": ck.meta.get("train_config")}
     if checkpoint:
         raise HettError(f"--agent {kind} takes no checkpoint")
     if kind == "rule":
         from dataclasses import asdict
 
-        from hett_uav.policy.rule import RuleAgent
+        from hett_uav.policy.rule import RuleAgent, RuleConfig
 
-        agent = RuleAgent()
+        agent = RuleAgent(RuleConfig(memory=rule_memory))
         return agent, {"rule_config": asdict(agent.config)}
     return baselines.make_agent(kind, seed=seed), {}
 
@@ -104,7 +125,8 @@ def run(args) -> int:
     if args.threads < 1:
         raise EvalError(f"--threads must be >= 1, got {args.threads}")
     torch.set_num_threads(args.threads)
-    agent, loaded = load_agent(args.agent, args.checkpoint, args.device, args.seed, args.stop_threshold)
+    agent, loaded = load_agent(args.agent, args.checkpoint, args.device, args.seed, args.stop_threshold,
+                               args.memory)
     root = ensure_data(args.data)
     bench = Benchmark(root, refined=not args.original)
     tasks = select(bench.tasks(args.split), args.episodes, seed=args.seed)
@@ -136,18 +158,9 @@ def run(args) -> int:
 
 
 def format_summary(report: dict) -> str:
-    """The report's table: SR, OSR and SPL with their standard errors, then how the episodes ended."""
-    lines = [f"{report['agent']} on {report['split']} ({report['episodes_per_s']:.2f} episodes/s)",
-             f"{'subset':<8}{'n':>6}{'NE m':>9}{'SR % +- SE':>16}{'OSR % +- SE':>16}{'SPL % +- SE':>16}"
-             f"   ends: stop / step limit (off the map)"]
-    for name, m in report["summary"].items():
-        ends = m.get("end_reasons", {})
-        lines.append(f"{name:<8}{m['n']:>6}{m['ne_m']:>9.1f}"
-                     f"{_pm(m['sr_pct'], m.get('sr_se_pct')):>16}{_pm(m['osr_pct'], m.get('osr_se_pct')):>16}"
-                     f"{_pm(m['spl_pct'], m.get('spl_se_pct')):>16}   "
-                     f"{ends.get('stop', 0)} / {ends.get('step_limit', 0)} ({ends.get('off_map_at_end', 0)})")
-    return "\n".join(lines)
+    """The report's table (`citynav.metrics.format_table`): SR, OSR and SPL with their standard errors, then
+    how the episodes ended."""
+    from hett_uav.citynav.metrics import format_table
 
-
-def _pm(value: float, se: float | None) -> str:
-    return f"{value:.2f}" if se is None else f"{value:.2f} +- {se:.2f}"
+    return (f"{report['agent']} on {report['split']} ({report['episodes_per_s']:.2f} episodes/s)\n"
+            + format_table(report["summary"]))

@@ -135,12 +135,14 @@ class GroundingMemory:
     """Candidate target positions (xy_map) with scores, merged over one episode's views."""
 
     def __init__(self, peaks_per_view: int = 3, min_peak_score: float = 0.0, merge_m: float = 8.0,
-                 max_candidates: int = 64):
+                 max_candidates: int = 64, rel_peak_score: float = 0.25):
+        """A view's peaks are stored when above min_peak_score and rel_peak_score x the view's maximum."""
         if peaks_per_view < 1 or merge_m <= 0 or max_candidates < 1:
             raise GroundingMemoryError(f"bad memory settings: peaks_per_view={peaks_per_view}, merge_m={merge_m}, "
                                f"max_candidates={max_candidates}")
         self.peaks_per_view = peaks_per_view
         self.min_peak_score = min_peak_score
+        self.rel_peak_score = rel_peak_score
         self.merge_m = merge_m
         self.max_candidates = max_candidates
         self.candidates: list[Candidate] = []
@@ -158,7 +160,8 @@ class GroundingMemory:
         if score is None:
             return []
         s = np.asarray(score, np.float32)
-        peaks = view_peaks(s, half_m, self.peaks_per_view, self.min_peak_score, self.merge_m)
+        floor = max(self.min_peak_score, self.rel_peak_score * float(s.max()) if s.size else 0.0)
+        peaks = view_peaks(s, half_m, self.peaks_per_view, floor, self.merge_m)
         touched: list[Candidate] = []
         for f, lf, sc in peaks:
             x, y = view_to_map(pose, f, lf)

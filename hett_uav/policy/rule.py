@@ -229,7 +229,7 @@ class RulePolicy:
         self._calls = 0
         self._moves = 0
         self._goal: tuple[float, float] | None = self._look
-        self.memory = GroundingMemory(peaks_per_view=5) if self.config.memory else None
+        self.memory = GroundingMemory(peaks_per_view=5, rel_peak_score=0.0) if self.config.memory else None
 
     def step(self, observation: Any, pose: Sequence[float]) -> Decision:
         if self._frame is None:

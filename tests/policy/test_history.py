@@ -241,3 +241,25 @@ def test_eval_memory_flag_is_checked_per_agent():
         load_agent("hett", None, memory="on")
     agent, _ = load_agent("rule", None, memory="on")
     assert agent.config.memory
+
+
+def test_model_memory_reads_the_view_path_heatmap_when_hett_has_one(vocab, frame):
+    """With view_path on, memory='model' stores the view path's heatmap peak (here pinned to one cell)."""
+    torch.manual_seed(0)
+    model = HettModel(tiny_config(view_path=True), vocab).eval()
+    g = model.viewpath.config.grid
+    cell = 10 * g + 40  # row 10 (ahead), col 40 (right of centre)
+
+    def pinned(view, alt_agl_m, tokens):
+        logits = torch.full((view.shape[0], g * g), -20.0)
+        logits[:, cell] = 20.0
+        return logits
+
+    model.encode_heatmap = pinned
+    policy = Policy(model, PolicyConfig(memory="model"))
+    policy.reset("fly to the red car", [], frame=frame)
+    pose = (50.0, 100.0, 60.0, 0.0)  # 50 m above the frame's 10 m ground, facing east
+    policy.step(make_obs(4), pose)
+    (c,) = policy._batch._episodes[0].memory.candidates
+    fwd, left = 50.0 * (1 - 21 / g), 50.0 * (1 - 81 / g)
+    assert math.dist(c.xy_map, (50.0 + fwd, 100.0 + left)) < 1e-3 and c.score > 0.99

@@ -438,7 +438,8 @@ class DaggerTrainer:
         return {}
 
     def train_mode(self, on: bool = True) -> None:
-        """The mode training steps run in (a model with frozen parts keeps them in eval mode)."""
+        """The mode the network is left in between rollouts, validation and steps (a model with frozen
+        parts keeps them in eval mode, so what encodes views later still uses their calibrated statistics)."""
         self.model.train(on)
 
     # -- setup -------------------------------------------------------------------------------------------------
@@ -563,7 +564,7 @@ class DaggerTrainer:
 
     def goal_warmup(self, n_steps: int, rng: np.random.Generator, bar: bool = False) -> list[float]:
         """n_steps of the model's goal warm-up (`warmup_loss`), before DAgger; the per-step losses."""
-        self.model.train()
+        self.train_mode(True)
         losses = []
         for _ in _bar(range(n_steps), bar, f"{self.kind} goal warm-up"):
             loss = self.warmup_loss(rng)
@@ -580,7 +581,7 @@ class DaggerTrainer:
             report = evaluate(agent, self.bench, self.val_tasks, self.cfg.val_split, self.cfg.eval_batch,
                               progress=self.cfg.progress and self.rank == 0, rank=self.rank,
                               world_size=self.world_size)
-        self.model.train()
+        self.train_mode(True)
         return self.score_validation(report)
 
     def _gather_buffer(self) -> list[Rollout]:

@@ -247,3 +247,22 @@ def test_heading_error_falls_with_training_on_walks(tmp_path):
     assert not np.array_equal(want, tr.landmark_map(0).numpy())
     np.testing.assert_array_equal(batch.landmark_map[0, 0].cpu().numpy(), want)
     assert 0.0 <= tr.heading_error_deg([r], other) <= 180.0
+
+
+def test_a_frozen_encoder_stays_in_eval_mode_through_warm_up_and_validation(tmp_path):
+    """Teacher features of a task first drawn after a goal warm-up or a validation come from the calibrated,
+    eval-mode encoder: no batch statistics, and its running statistics do not drift (before the shared loop
+    both left the Darknet in train mode until the next student rollout)."""
+    torch.set_num_threads(1)
+    tr = Trainer(_config(tmp_path, goal_warmup_batch=2, val_episodes=1, policy={"max_steps": 2}), bench=make_bench())
+    tr.ensure_calibrated([0, 1])
+    tr.goal_warmup(1, np.random.default_rng(0))
+    assert not tr.darknet.training
+    tr.validate()
+    assert tr.model.training and not tr.darknet.training
+    stats = [t.clone() for n, t in tr.darknet.state_dict().items() if "running" in n]
+    (r,) = tr.teacher_rollouts([2])
+    assert all(torch.equal(a, b) for a, b in zip(stats, [t for n, t in tr.darknet.state_dict().items()
+                                                         if "running" in n]))
+    tr.darknet.eval()
+    torch.testing.assert_close(tr._features(tr.render_views(tr.train_tasks[2], r.poses)).float(), r.feats.float())

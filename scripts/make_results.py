@@ -295,6 +295,10 @@ def issue10_checks(evals, earlier, probe) -> list[str]:
             seen = last.get("val_seen_deg")
             _claim(out, f"View path probe, {s} within 10 deg of seen maps ({_fmt(v)} vs val_seen {_fmt(seen)} deg)",
                    None if v is None or seen is None else v - seen <= 10.0)
+            r = (probe.get("rule") or {}).get(f"{s}_deg")
+            if r is not None:
+                _claim(out, f"View path probe, {s} walks: below the rule's error on the same walks ({_fmt(v)} vs "
+                            f"{_fmt(r)} deg)", None if v is None else v < r)
     return out
 
 
@@ -305,6 +309,11 @@ def probe_table(probe) -> list[str]:
     for r in probe["rounds"]:
         lines.append(f"| {r['steps']} | " + " | ".join(f"{r[c + '_deg']:.1f} ({r[c + '_far_deg']:.1f})" for c in cols)
                      + f" | {r.get('seconds', 0):.0f} |")
+    rule = probe.get("rule") or {}
+    if rule:
+        lines.append("| rule, same walks (no training) | " + " | ".join(
+            f"{rule[c + '_deg']:.1f} ({rule[c + '_far_deg']:.1f})" if c + "_deg" in rule else "–" for c in cols)
+            + " | – |")
     return lines
 
 
@@ -407,9 +416,12 @@ def render(evals, source: str, earlier: dict | None = None, earlier_source: str 
                   "`scripts/probe_fine_heading.py --encoder viewpath` (`hett_uav/policy/viewpath.py`): mean "
                   "heading error (degrees; 90 = chance) of the turn to the heatmap's best cell on near-target "
                   "walks (`train.near_target_walk`), trained on walks of train_seen; val_seen walks are seen maps "
-                  "with held-out targets. In brackets: states >= 8 m from the target. Args: "
+                  "with held-out targets. In brackets: states >= 8 m from the target. The rule row: the "
+                  "training-free colour + height rule's turn to the blob it would fly to, on the same held-out "
+                  "walks (90 degrees where it finds none). Args: "
                   + ", ".join(f"{k}={v}" for k, v in probe.get("args", {}).items()
-                              if k in ("walks", "steps", "batch", "lr", "heldout", "seed")) + ".", "",
+                              if k in ("walks", "steps", "batch", "lr", "heldout", "seed", "cue", "channels",
+                                       "label_sigma", "cosine")) + ".", "",
                   *probe_table(probe), ""]
     parts += ["## Issue 10: what is shown", "", *issue10_checks(evals, earlier, probe), ""]
     if notes:
@@ -438,6 +450,9 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default="docs/results.md")
     ap.add_argument("--earlier", metavar="DIR", help="reports of rows not rerun on the current splits")
     ap.add_argument("--probe", metavar="JSON", help="the view path probe's --json output")
+    ap.add_argument("--probe-rule", metavar="JSON",
+                    help="the rule's errors on the probe's walks (`probe_fine_heading.py --encoder viewpath "
+                         "--rule-only --json`), when the --probe JSON has none")
     ap.add_argument("--notes", metavar="MD", help="a markdown file appended after the issue 10 checks")
     ap.add_argument("--summaries-to", metavar="DIR",
                     help="also write each report without its per-episode records into DIR (what docs/results/evals keeps)")
@@ -467,6 +482,8 @@ def main(argv=None) -> int:
         source = args.summaries_to
     earlier = load_evals(Path(args.earlier)) if args.earlier else {}
     probe = json.loads(Path(args.probe).read_text(encoding="utf-8")) if args.probe else None
+    if probe is not None and args.probe_rule and not probe.get("rule"):
+        probe["rule"] = json.loads(Path(args.probe_rule).read_text(encoding="utf-8")).get("rule", {})
     notes = Path(args.notes).read_text(encoding="utf-8") if args.notes else ""
     with atomic_write(args.out) as f:
         f.write(render(evals, source, earlier, args.earlier or "", probe, notes))

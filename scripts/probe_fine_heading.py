@@ -75,8 +75,9 @@ def probe_darknet_rows(tr, seen, held, held_tasks) -> dict:
     return {**_row("train", *_errors_deg(tr, seen, None)), **_row("heldout", *_errors_deg(tr, held, held_tasks))}
 
 
-def probe_viewpath(a) -> list[dict]:
-    """Train the view path on train_seen walks; rows of heading errors on seen and unseen walks."""
+def probe_viewpath(a) -> tuple[list[dict], dict]:
+    """Train the view path on train_seen walks; rows of heading errors on seen and unseen walks, and the
+    rule's errors on the same held-out walks."""
     from hett_uav.citynav.cache import ensure_data
     from hett_uav.policy import viewpath as vp
     from hett_uav.policy import viewpath_train as vt
@@ -87,13 +88,20 @@ def probe_viewpath(a) -> list[dict]:
     world = Benchmark(ensure_data(a.data))
     train_tasks = world.tasks("train_seen")
     cfg = vp.ViewPathConfig(cue_channels=a.cue, channels=a.channels)
-    rng = np.random.default_rng(a.seed)
-    train = vt.render_walks(world, train_tasks, a.walks, rng, cfg)
     sets = {}
     for split in ("val_seen", "val_unseen", "test_unseen"):
         tasks = select(world.tasks(split), a.heldout, seed=a.seed)
         sets[split] = (vt.render_walks(world, tasks, len(tasks), np.random.default_rng(a.seed + 1), cfg,
-                                       pick_random=False), [t.instruction for t in tasks])
+                                       pick_random=False, rule=True), [t.instruction for t in tasks])
+    rule = {}
+    for k, (d, _) in sets.items():
+        rule.update(_row(k, d.rule_err_deg, d.dist_m))
+    print("rule (colour + height, no training) on the same walks: heading error (deg) "
+          + ", ".join(f"{k} {rule[k + '_deg']:5.1f} (>= {FAR_M:.0f} m: {rule[k + '_far_deg']:5.1f})" for k in sets),
+          flush=True)
+    if a.rule_only:
+        return [], rule
+    train = vt.render_walks(world, train_tasks, a.walks, np.random.default_rng(a.seed), cfg)
     sub = np.arange(min(len(train.views), 8 * a.heldout))
     train_sub = vt.WalkViews(*(getattr(train, f)[sub] for f in ("views", "task", "turn_rad", "cell", "dist_m")))
     instr = [t.instruction for t in train_tasks]
@@ -128,7 +136,7 @@ def probe_viewpath(a) -> list[dict]:
             vp.save_viewpath(a.save, net, {"steps": done, "walks": a.walks, "rows": rows})
     print(f"view path: {net.num_params()} parameters, {vp.view_macs(net) / 1e6:.0f} M multiply-adds a view, "
           f"{vt.elapsed(t0)} in all")
-    return rows
+    return rows, rule
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -153,6 +161,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--save", default="", help="viewpath: write the trained view path here (.safetensors)")
     ap.add_argument("--cue", action=argparse.BooleanOptionalAction, default=True,
                     help="viewpath: the parsed colour cue's per-pixel similarity and height bands as input channels")
+    ap.add_argument("--rule-only", action="store_true",
+                    help="viewpath: render the held-out walks, print the rule's heading error on them, train nothing")
     ap.add_argument("--channels", type=int, default=16, help="viewpath: conv channels")
     ap.add_argument("--label-sigma", type=float, default=1.0,
                     help="viewpath: spread the target cell's label over its neighbours (Gaussian sigma, cells; 0: one-hot)")
@@ -167,12 +177,13 @@ def main(argv: list[str] | None = None) -> int:
         torch.set_num_threads(a.threads)
         t0 = time.perf_counter()
         try:
-            rows = probe_viewpath(a)
+            rows, rule = probe_viewpath(a)
         except HettError as e:
             print(f"probe_fine_heading: {e}", file=sys.stderr)
             return 2
         if a.json_out:
-            write_json(a.json_out, {"args": vars(a), "rounds": rows, "seconds": time.perf_counter() - t0}, indent=1)
+            write_json(a.json_out, {"args": vars(a), "rounds": rows, "rule": rule,
+                                    "seconds": time.perf_counter() - t0}, indent=1)
         return 0
     try:
         torch.set_num_threads(a.threads)

@@ -34,6 +34,7 @@ class WalkViews:
     turn_rad: np.ndarray
     cell: np.ndarray
     dist_m: np.ndarray
+    rule_err_deg: np.ndarray | None = None  # (V,) the rule's heading error per state, when rendered with rule
 
 
 def render_walks(
@@ -44,11 +45,12 @@ def render_walks(
     config: ViewPathConfig,
     states: int = 8,
     pick_random: bool = True,
+    rule: bool = False,
 ) -> WalkViews:
     """n_walks near-target walks (`train.near_target_walk`) over `tasks`, every state rendered and
     labelled with the turn to face the target and its heatmap cell. pick_random False: walk k uses
-    tasks[k]."""
-    views, task_ids, turns, cells, dists = [], [], [], [], []
+    tasks[k]. rule True: also the training-free rule's heading error at each state (`rule_heading_rad`)."""
+    views, task_ids, turns, cells, dists, rule_errs = [], [], [], [], [], []
     for k in range(n_walks):
         ti = int(rng.integers(len(tasks))) if pick_random else k % len(tasks)
         t = tasks[ti]
@@ -66,13 +68,29 @@ def render_walks(
             )
             task_ids.append(ti)
             dists.append(dist)
+            if rule:
+                pred = rule_heading_rad(t.instruction, obs, half)
+                err = 90.0 if pred is None else abs(math.degrees(wrap_pi(pred - turn)))
+                rule_errs.append(err)
     return WalkViews(
         np.stack(views),
         np.asarray(task_ids),
         np.asarray(turns, np.float32),
         np.asarray(cells, np.int64),
         np.asarray(dists, np.float32),
+        np.asarray(rule_errs, np.float32) if rule else None,
     )
+
+
+def rule_heading_rad(instruction: str, observation, alt_agl_m: float, prior_sigma_m: float = 25.0) -> float | None:
+    """The training-free rule's turn (rad, CCW +) at one view: to the colour + height blob it would fly to
+    (`rule.detect`, `rule.pick_blob` with its 25 m prior), None when it finds none or the text has no cue
+    (the probe counts those as 90 degrees, a random heading's mean error)."""
+    from hett_uav.policy.rule import detect, parse_target, pick_blob
+
+    score = detect(observation.rgb, observation.depth_m, alt_agl_m, parse_target(instruction))
+    blob = pick_blob(score, alt_agl_m, prior_sigma_m)
+    return None if blob is None else math.atan2(blob[1], blob[0])
 
 
 def _batch_tokens(

@@ -265,3 +265,18 @@ def test_make_results_builds_the_tables_and_checks(tmp_path):
     kept = json.loads((slim / "hett.val_unseen.json").read_text())
     assert "episodes" not in kept and kept["episodes_stripped"] == 0 and kept["summary"]["all"]["sr_pct"] == 30.0
     assert f"reports in `{slim}`" in out.read_text()
+    # the view path probe: its rounds, and the rule's errors on the same walks from a --rule-only run
+    row = {"steps": 100, "seconds": 5.0}
+    for s, v in (("train", 30.0), ("val_seen", 40.0), ("val_unseen", 44.0), ("test_unseen", 47.0)):
+        row.update({f"{s}_deg": v, f"{s}_far_deg": v - 2})
+    probe, rule = tmp_path / "probe.json", tmp_path / "rule.json"
+    probe.write_text(json.dumps({"args": {"walks": 10, "cue": True}, "rounds": [row]}))
+    rule.write_text(json.dumps({"rule": {"val_seen_deg": 52.3, "val_seen_far_deg": 51.5, "val_unseen_deg": 48.1,
+                                         "val_unseen_far_deg": 45.3, "test_unseen_deg": 46.0,
+                                         "test_unseen_far_deg": 45.7}}))
+    assert mr.main(["--evals", str(evals), "--out", str(out), "--probe", str(probe), "--probe-rule", str(rule)]) == 0
+    text = out.read_text()
+    assert "| rule, same walks (no training) | – | 52.3 (51.5) | 48.1 (45.3) | 46.0 (45.7) | – |" in text
+    assert "- PASS: View path probe, val_unseen walks: below the rule's error on the same walks (44.0 vs 48.1" in text
+    assert "- FAIL: View path probe, test_unseen walks: below the rule's error on the same walks (47.0 vs 46.0" in text
+    assert "walks=10, cue=True" in text

@@ -421,7 +421,7 @@ def render(evals, source: str, earlier: dict | None = None, earlier_source: str 
                   "walks (90 degrees where it finds none). Args: "
                   + ", ".join(f"{k}={v}" for k, v in probe.get("args", {}).items()
                               if k in ("walks", "steps", "batch", "lr", "heldout", "seed", "cue", "channels",
-                                       "label_sigma", "cosine")) + ".", "",
+                                       "label_sigma", "cosine", "flip")) + ".", "",
                   *probe_table(probe), ""]
     parts += ["## Issue 10: what is shown", "", *issue10_checks(evals, earlier, probe), ""]
     if notes:

@@ -128,7 +128,7 @@ def probe_viewpath(a) -> tuple[list[dict], dict]:
     done = 0
     for r in range(a.rounds):
         n = a.steps * (r + 1) // a.rounds - done
-        losses = vt.train_steps(net, opt, train, instr, n, a.batch, gen, a.label_sigma, schedule)
+        losses = vt.train_steps(net, opt, train, instr, n, a.batch, gen, a.label_sigma, schedule, a.flip)
         done += n
         rows.append(rows_now(done, float(np.mean(losses[-50:]))))
         report(rows[-1])
@@ -161,6 +161,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--save", default="", help="viewpath: write the trained view path here (.safetensors)")
     ap.add_argument("--cue", action=argparse.BooleanOptionalAction, default=True,
                     help="viewpath: the parsed colour cue's per-pixel similarity and height bands as input channels")
+    ap.add_argument("--flip", action=argparse.BooleanOptionalAction, default=False,
+                    help="viewpath: also mirror training batches left-right (half of them)")
     ap.add_argument("--rule-only", action="store_true",
                     help="viewpath: render the held-out walks, print the rule's heading error on them, train nothing")
     ap.add_argument("--channels", type=int, default=16, help="viewpath: conv channels")

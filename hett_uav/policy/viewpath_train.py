@@ -130,6 +130,12 @@ def soft_targets(cells: torch.Tensor, grid: int, sigma_cells: float) -> torch.Te
     return w / w.sum(1, keepdim=True)
 
 
+def mirror(view: torch.Tensor, cells: torch.Tensor, grid: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Mirror views (B, C, S, S) left-right and their target cells with them (-1 stays -1)."""
+    r, c = cells // grid, cells % grid
+    return torch.flip(view, dims=(3,)), torch.where(cells >= 0, r * grid + (grid - 1 - c), cells)
+
+
 def train_steps(
     net: ViewPath,
     opt: torch.optim.Optimizer,
@@ -140,10 +146,12 @@ def train_steps(
     gen: torch.Generator,
     label_sigma_cells: float = 0.0,
     schedule=None,
+    flip: bool = False,
 ) -> list[float]:
     """n_steps of cross-entropy on the target's cell (states whose target is out of view are
     skipped), each batch rotated by a random multiple of 90 degrees. label_sigma_cells > 0 spreads
-    the label over the neighbouring cells (a Gaussian); `schedule` (an LR scheduler) steps after each step."""
+    the label over the neighbouring cells (a Gaussian); `schedule` (an LR scheduler) steps after each step;
+    flip True mirrors each batch left-right with probability 1/2 (the labels with it)."""
     net.train()
     g = net.config.grid
     losses = []
@@ -153,6 +161,8 @@ def train_steps(
         idx = valid[torch.randint(0, len(valid), (batch,), generator=gen)]
         v = torch.from_numpy(data.views[idx.numpy()]).permute(0, 3, 1, 2).float()
         v, cells = rotate90(v, cells_all[idx], int(torch.randint(0, 4, (1,), generator=gen)), g)
+        if flip and bool(torch.randint(0, 2, (1,), generator=gen)):
+            v, cells = mirror(v, cells, g)
         logits = net(v, _batch_tokens(net, instructions, data.task[idx.numpy()]))
         target = soft_targets(cells, g, label_sigma_cells)
         loss = -(target * F.log_softmax(logits, -1)).sum(-1).mean()

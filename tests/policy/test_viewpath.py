@@ -216,3 +216,16 @@ def test_trainer_loads_a_view_path_freezes_it_and_caches_its_heatmaps(tmp_path):
     save_viewpath(tmp_path / "other.safetensors", other)
     with pytest.raises(TrainError, match="vocabulary"):
         Trainer(TrainConfig(**{**cfg.to_dict(), "view_path_init": str(tmp_path / "other.safetensors")}), bench=bench)
+
+
+def test_mirror_moves_the_label_with_the_image():
+    from hett_uav.policy.viewpath_train import mirror
+
+    g = 56
+    view = torch.zeros(1, 1, 2 * g, 2 * g)
+    r, c = 10, 40
+    view[0, 0, 2 * r: 2 * r + 2, 2 * c: 2 * c + 2] = 1.0
+    v, cl = mirror(view, torch.tensor([r * g + c]), g)
+    rr, cc = divmod(int(cl[0]), g)
+    assert (rr, cc) == (10, 15) and float(v[0, 0, 2 * rr: 2 * rr + 2, 2 * cc: 2 * cc + 2].mean()) == 1.0
+    assert int(mirror(view, torch.tensor([-1]), g)[1][0]) == -1

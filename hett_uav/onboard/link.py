@@ -688,8 +688,12 @@ class FakeVehicle:
     it started (the `home_*` fields give the first home) and home moves to where it is at each arm.
 
     Offboard is left for Hold when setpoints stop for `offboard_loss_s` (sim time), as PX4 does.
+    As sim_bridge's clock, it does not catch up on a stall: at most `max_lag_wall_s` of wall time counts
+    between two calls, so a test process starved of CPU (a loaded machine) slows sim time instead of
+    losing Offboard; a caller that stops sending while others keep calling still does.
     Test hooks: `freeze_telemetry()` (positions stop arriving), `operator_mode(custom_mode)` (a takeover),
-    `is_simulator`, `refuse` (command ids to refuse). `setpoints` records (wall time, setpoint)."""
+    `is_simulator`, `refuse` (command ids to refuse). `setpoints` records (wall time, setpoint),
+    `setpoint_sim_s` the sim time each one arrived at."""
 
     home_lat_deg: float = 52.4775
     home_lon_deg: float = -1.9020
@@ -700,8 +704,10 @@ class FakeVehicle:
     takeoff_alt_m: float = 2.5
     is_simulator: bool = True
     offboard_loss_s: float = 1.0
+    max_lag_wall_s: float = 0.05
     refuse: set[int] = field(default_factory=set)
     setpoints: list[tuple[float, Setpoint]] = field(default_factory=list)
+    setpoint_sim_s: list[float] = field(default_factory=list)
     statustexts: list[str] = field(default_factory=list)
     commands: list[str] = field(default_factory=list)
     autopilot_texts: list[str] = field(default_factory=list)  # what the "autopilot" announced
@@ -728,7 +734,7 @@ class FakeVehicle:
 
     def _advance(self) -> None:
         now = time.monotonic()
-        dt = (now - self._last_wall) * self.speedup
+        dt = min(now - self._last_wall, self.max_lag_wall_s) * self.speedup
         self._last_wall = now
         self._sim_s += dt
         if not self._armed:
@@ -867,6 +873,7 @@ class FakeVehicle:
         with self._lock:
             self._advance()
             self.setpoints.append((time.monotonic(), setpoint))
+            self.setpoint_sim_s.append(self._sim_s)
             self._last_setpoint_sim_s = self._sim_s
             if isinstance(setpoint, GlobalSetpoint):
                 n, e, d = self.ned.wgs84_to_ned(setpoint.lat_deg, setpoint.lon_deg, setpoint.alt_amsl_m)

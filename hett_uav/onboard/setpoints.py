@@ -140,7 +140,19 @@ class SetpointStreamer:
                 self.errors += 1
         return True
 
+    def _warm_geo(self) -> None:
+        """Build this thread's map and LOCAL_NED transforms now, before the first send: pyproj builds them
+        per thread on first use (0.1 s each on an idle machine, more under load), and the guard's first
+        hold position (stale telemetry) would otherwise stall the stream by that much, inviting the
+        vehicle's offboard-loss failsafe."""
+        with self._lock:
+            target = self._target
+        lat, lon, alt = self.geo.xy_to_wgs84(target.x_m, target.y_m, target.z_m)
+        self.geo.wgs84_to_xy(lat, lon, alt)
+        self.ned.ned_to_wgs84(*self.ned.wgs84_to_ned(lat, lon, alt))
+
     def _run(self) -> None:
+        self._warm_geo()
         next_t = time.monotonic()
         self._wake.clear()
         while not self._stop.is_set():

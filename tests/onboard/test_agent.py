@@ -1,3 +1,4 @@
+import math
 import threading
 import time
 
@@ -121,32 +122,51 @@ def test_operator_takeover_stops_commanding(vehicle, camera, geo, limits):
 
 
 def test_stale_telemetry_holds_then_resumes(vehicle, camera, geo, limits):
+    """Position telemetry frozen for 6 s (sim) after the first decision. All times are the fake vehicle's
+    sim clock, so a loaded machine (a starved thread) changes how many setpoints go out, not what is checked."""
     frozen = {}
+    judged = {}  # thread id -> sim time of the telemetry that thread last read (the streamer's guard)
+    sent = []  # (sim time the guard judged, setpoint)
+    telemetry, send_setpoint = vehicle.telemetry, vehicle.send_setpoint
 
-    def unfreeze():
-        frozen["off"] = time.monotonic()
+    def telemetry_noted():
+        t = telemetry()
+        judged[threading.get_ident()] = t.vehicle_time_s
+        return t
+
+    def send_noted(sp):
+        sent.append((judged.get(threading.get_ident(), -math.inf), sp))
+        send_setpoint(sp)
+
+    vehicle.telemetry, vehicle.send_setpoint = telemetry_noted, send_noted
+
+    def unfreeze_after(sim_s):
+        while vehicle._sim_s < frozen["on"] + sim_s:
+            time.sleep(0.002)
+        frozen["off"] = telemetry().vehicle_time_s
         vehicle.freeze_telemetry(False)
 
     calls = []
 
     def freeze(step):
-        calls.append(time.monotonic())
+        calls.append(telemetry().vehicle_time_s)
         if step == 1 and not frozen:
-            frozen["on"] = time.monotonic()
             vehicle.freeze_telemetry(True)
+            frozen["on"] = vehicle._frozen_at
             frozen["ned"] = (vehicle._frozen.north_m, vehicle._frozen.east_m)
-            threading.Timer(0.3, unfreeze).start()  # 6 s sim at 20x
+            threading.Thread(target=unfreeze_after, args=(6.0,), daemon=True).start()
 
     agent, lines = make_agent(vehicle, camera, geo, limits, policy=SlowPolicy(0.0, freeze))
     r = agent.fly("to the square", SQUARE, FRAME)
     assert r.outcome == "arrived" and r.holds >= 1
     assert any("holding: position telemetry" in l for l in lines)
-    # once the telemetry was 1 s (sim) old, only the last fresh position went out until it came back
-    t_held = frozen["on"] + 1.5 / vehicle.speedup
-    held = [sp for t, sp in vehicle.setpoints if t_held <= t < frozen["off"] - 0.01]
+    # every setpoint judged on telemetry over 1 s (sim) old was the last fresh position, until it came back
+    stale_from = frozen["on"] + limits.max_telemetry_age_s
+    held = [sp for t, sp in sent if stale_from < t < frozen["off"]]
     assert len(held) > 10
     assert {(round(sp.north_m, 2), round(sp.east_m, 2)) for sp in held} == {tuple(round(v, 2) for v in frozen["ned"])}
     assert not [t for t in calls if frozen["on"] < t < frozen["off"]]  # no decision while stale
+    assert [sp for t, sp in sent if t > frozen["off"]], "the flight went on after the telemetry came back"
 
 
 def test_stale_frames_are_retaken_not_decided_on(vehicle, camera, geo, limits):
@@ -202,7 +222,8 @@ def test_stale_camera_or_telemetry_or_no_landmark_refuses_before_arming(vehicle,
     with pytest.raises(FlightError, match="grounded on no landmark"):
         agent.fly("to the square", [], FRAME)
     vehicle.freeze_telemetry(True)
-    time.sleep(0.1)  # 2 s sim at 20x: older than the 1 s freshness limit
+    while vehicle.telemetry().position_age_s <= limits.max_telemetry_age_s:  # older than the freshness limit
+        time.sleep(0.01)
     agent, _ = make_agent(vehicle, camera, geo, limits)
     with pytest.raises(FlightError, match="pre-arm check failed: position telemetry"):
         agent.prearm_checks("to the square", SQUARE, FRAME)

@@ -8,26 +8,45 @@ from hett_uav.onboard.link import GlobalSetpoint, LocalNedSetpoint
 from hett_uav.onboard.setpoints import SetpointStreamer
 
 
+def _sent_more(vehicle, n: int, timeout_wall_s: float = 10.0) -> None:
+    """Wait until the vehicle has received more than `n` setpoints (the stream's first ones wait for its
+    thread's map transforms)."""
+    deadline = time.monotonic() + timeout_wall_s
+    while len(vehicle.setpoints) <= n:
+        assert time.monotonic() < deadline, f"no setpoint beyond {n} within {timeout_wall_s} s"
+        time.sleep(0.002)
+
+
 def _home(vehicle):
     t = vehicle.telemetry()
     return (t.home_lat_deg, t.home_lon_deg, t.home_alt_amsl_m)
 
 
 def test_stream_keeps_going_while_the_policy_thinks(vehicle, limits, geo):
+    """A CPU-bound main thread does not starve the stream. Gaps are measured in this process's CPU time:
+    a machine that does not run the process at all (loaded) stops both clocks, a starved thread only one."""
     vehicle.speedup = 1.0
+    cpu_stamps = []
+    send = vehicle.send_setpoint
+
+    def send_stamped(sp):
+        cpu_stamps.append(time.process_time())
+        send(sp)
+
+    vehicle.send_setpoint = send_stamped
     s = SetpointStreamer(vehicle, limits, geo, _home(vehicle), rate_hz=20.0)
     s.set_target(150.0, 150.0, 60.0, 0.0)
     s.start()
+    _sent_more(vehicle, 0)
     try:
-        # a "policy" that holds the main thread for 0.6 s, longer than PX4's 0.5 s offboard-loss margin
-        end = time.monotonic() + 0.6
-        while time.monotonic() < end:
+        # a "policy" that holds the main thread for 0.6 s of CPU, longer than PX4's 0.5 s offboard-loss margin
+        end = time.process_time() + 0.6
+        while time.process_time() < end:
             sum(i * i for i in range(2000))
     finally:
         s.stop()
-    times = [t for t, _ in vehicle.setpoints]
-    gaps = [b - a for a, b in zip(times, times[1:])]
-    assert len(times) >= 8  # 20 Hz over 0.6 s is 12; the floor allows for a loaded CI machine
+    gaps = [b - a for a, b in zip(cpu_stamps, cpu_stamps[1:])]
+    assert len(cpu_stamps) >= 8  # 20 Hz (wall) over >= 0.6 s (wall) is >= 12
     assert max(gaps) < 0.3  # never close to COM_OF_LOSS_T (1 s)
     n_after_stop = len(vehicle.setpoints)
     time.sleep(0.15)
@@ -38,9 +57,9 @@ def test_resends_the_latest_target(vehicle, limits, geo):
     s = SetpointStreamer(vehicle, limits, geo, _home(vehicle), rate_hz=20.0)
     s.set_target(150.0, 150.0, 60.0, 0.0)
     s.start()
-    time.sleep(0.05)
+    _sent_more(vehicle, 0)
     s.set_target(200.0, 120.0, 60.0, 1.0)
-    time.sleep(0.05)
+    _sent_more(vehicle, len(vehicle.setpoints) + 1)  # one more may have read the old target already
     s.stop()
     last = vehicle.setpoints[-1][1]
     assert isinstance(last, LocalNedSetpoint)
@@ -76,9 +95,9 @@ def test_guard_can_hold_and_stop(vehicle, limits, geo):
     state = {"action": hold}
     s.guard = lambda: state["action"]
     s.start()
-    time.sleep(0.05)
-    assert vehicle.setpoints and all(sp == hold for _, sp in vehicle.setpoints)
+    _sent_more(vehicle, 1)
+    assert all(sp == hold for _, sp in vehicle.setpoints)
     state["action"] = "stop"
-    time.sleep(0.05)
+    s._thread.join(10.0)
     assert not s.running and s.stopped_by_guard
     s.stop()

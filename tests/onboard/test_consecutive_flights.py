@@ -30,7 +30,9 @@ def test_two_flights_on_one_fake_vehicle(vehicle, camera, geo, limits):
         assert errors and max(errors) <= MAX_STEP_ERROR_M, errors
         finals.append(r.final_xy_map)
         assert math.hypot(r.final_xy_map[0] - goal[0], r.final_xy_map[1] - goal[1]) < 6.0
-        time.sleep(0.3)  # 6 s of sim between the flights: the setpoint stream of the first is stale
+        t0_s = vehicle.telemetry().vehicle_time_s  # 6 s of sim between the flights: the first's stream is stale
+        while vehicle.telemetry().vehicle_time_s < t0_s + 6.0:
+            time.sleep(0.01)
     t = vehicle.telemetry()
     assert math.hypot(t.home_north_m, t.home_east_m) > 50.0  # home moved at the second arm; the origin did not
     # landed, the vehicle was back in Offboard (as PX4), where it cannot arm: the agent chose Hold first

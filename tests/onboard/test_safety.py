@@ -1,7 +1,7 @@
 import math
 
 import pytest
-from hypothesis import given, strategies as st
+from hypothesis import given, settings, strategies as st
 
 from hett_uav.onboard.link import FakeVehicle, Telemetry
 from hett_uav.onboard.safety import RealVehicleError, SafetyError, SafetyLimits, check_simulator
@@ -9,6 +9,7 @@ from hett_uav.onboard.safety import RealVehicleError, SafetyError, SafetyLimits,
 LIM = SafetyLimits(0.0, 0.0, 400.0, 300.0, 30.0, 90.0, margin_m=5.0)
 
 
+@settings(deadline=None)  # hypothesis's 200 ms per example is wall time: a loaded machine misses it
 @given(st.floats(-1e6, 1e6), st.floats(-1e6, 1e6), st.floats(-1e4, 1e4))
 def test_every_clamped_target_is_inside(x, y, z):
     cx, cy, cz, clamped = LIM.clamp(x, y, z)

@@ -81,6 +81,9 @@ def agent_killed(rig: Rig, obl_action: int) -> dict:
     out["max_from_home_m"] = max(horizontal_m(s, HOME) for s in after)
     out["modes_after"] = [mode_name(m[2]) for m in rig.gcs.mode_changes_since(change[0])]
     out["tlog"] = read_tlog(agent.log_dir / "flight.tlog")
+    from hostile import tlog_epoch_s  # the .tlog is stamped in vehicle time: map the kill onto it
+
+    out["killed_log_s"] = tlog_epoch_s(out["tlog"]) + sim_kill
     out["records"] = agent.records()  # strict: every line must parse
     out["killed_unix_s"] = agent.killed_unix_s
     return out

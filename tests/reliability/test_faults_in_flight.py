@@ -42,12 +42,14 @@ def test_agent_killed_vehicle_fails_safe_and_logs_survive(rig, obl_action):
         assert r["samples_after"][-1].z_m < GROUND_M + 1.0
     else:  # returns home and never strays further than it already was
         assert r["max_from_home_m"] <= math.hypot(r["at_kill"].x_m - S.HOME.x_m, r["at_kill"].y_m - S.HOME.y_m) + drift_m
-    # logs survive kill -9: the .tlog reads to the end and reaches the last second; every JSONL line parses
-    msgs = r["tlog"]
+    # logs survive kill -9: the .tlog reads to the end and reaches the last second (of vehicle time, the
+    # .tlog's clock, onto which the kill is mapped by the ground station's clock estimate, which lags the
+    # vehicle's on a loaded machine, so no upper bound); every JSONL line parses; its records are in UNIX time
+    msgs, killed_s = r["tlog"], r["killed_log_s"]
     assert len(msgs) > 100 and not any(m.get_type() == "BAD_DATA" for m in msgs)
-    assert msgs[-1]._timestamp >= r["killed_unix_s"] - 1.0
+    assert msgs[-1]._timestamp >= killed_s - 1.0, msgs[-1]._timestamp - killed_s
     sent = [m for m in msgs if m.get_srcComponent() == 191 and m.get_type().startswith("SET_POSITION_TARGET")]
-    assert sent and sent[-1]._timestamp >= r["killed_unix_s"] - 1.0
+    assert sent and sent[-1]._timestamp >= killed_s - 1.0, sent[-1]._timestamp - killed_s
     records = r["records"]
     assert any(x["kind"] == "decision" for x in records)
     assert records[-1]["wall_time_s"] <= r["killed_unix_s"] + 0.01

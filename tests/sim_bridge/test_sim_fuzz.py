@@ -221,20 +221,35 @@ def test_drop_reports_are_rate_limited():
 
 
 # ---------------------------------------------------------------------------------------- over loopback
-def _rate_hz(g: Gcs, kind: str, wall_s: float) -> float:
+def _thread_cpu_s(thread) -> float:
+    return time.clock_gettime(time.pthread_getcpuclockid(thread.ident))
+
+
+def _telemetry_window(g: Gcs, v: SimVehicle, kind: str, sim_s: float, frames: int = 0) -> tuple[float, float]:
+    """Receive for `sim_s` of the vehicle's time and until it has taken in `frames` more frames: (`kind`
+    messages per sim second, by their time_boot_ms; CPU seconds the vehicle's thread used per sim second).
+    Sim time, CPU time and frame counts, not wall time: a loaded machine slows the vehicle and the flood
+    down without changing any of them."""
     g.drain()  # what queued before the window is not part of the rate
-    n = 0
-    deadline = time.monotonic() + wall_s
-    while time.monotonic() < deadline:
+    stamps_ms = []
+    sim0, cpu0, rx0 = v.clock.now_s, _thread_cpu_s(v._thread), v.rx.total
+    deadline = time.monotonic() + 60.0
+    while v.clock.now_s < sim0 + sim_s or v.rx.total < rx0 + frames:
+        assert time.monotonic() < deadline, (f"in 60 s wall: {v.clock.now_s - sim0:.2f} s sim, "
+                                             f"{v.rx.total - rx0} frames")
         m = g.recv(0.02)
         if m is not None and m.get_type() == kind:
-            n += 1
-    return n / wall_s
+            stamps_ms.append(m.time_boot_ms)
+    cpu_per_sim_s = (_thread_cpu_s(v._thread) - cpu0) / (v.clock.now_s - sim0)
+    span_s = (stamps_ms[-1] - stamps_ms[0]) / 1000.0 if len(stamps_ms) > 1 else 0.0
+    return ((len(stamps_ms) - 1) / span_s if span_s > 0 else 0.0), cpu_per_sim_s
 
 
 @pytest.mark.slow
 def test_udp_and_tcp_floods_keep_telemetry_going(world):
-    """A flood of every kind of hostile frame from another process, on the API port and a TCP link at once."""
+    """A flood of every kind of hostile frame from other processes, on the API port and a TCP link at once:
+    telemetry keeps its rate (per sim second) and the vehicle's thread needs under one core to keep real
+    time (its per-step input budget), so only a machine without a free core can slow it down."""
     port = free_port()
     g = Gcs(port)
     tcp_port = free_port(socket.SOCK_STREAM)
@@ -243,18 +258,25 @@ def test_udp_and_tcp_floods_keep_telemetry_going(world):
     try:
         v.start()
         g.wait_heartbeat()
-        base_hz = _rate_hz(g, "GLOBAL_POSITION_INT", 1.0)
+        base_hz, base_cpu = _telemetry_window(g, v, "GLOBAL_POSITION_INT", 1.0)
         for tcp in (False, True):
             target = v.endpoints["tcp" if tcp else "api"][1]
-            cmd = [sys.executable, "-m", "sim_bridge.redteam", "flood", "--port", str(target), "--seconds", "3",
+            cmd = [sys.executable, "-m", "sim_bridge.redteam", "flood", "--port", str(target), "--seconds", "120",
                    "--kinds", "random", "truncated", "bad_crc", "unknown_id", "out_of_range", "wrong_key"]
-            floods.append(subprocess.Popen(cmd + (["--tcp"] if tcp else []), stdout=subprocess.PIPE, text=True))
-        time.sleep(0.5)
-        flood_hz = _rate_hz(g, "GLOBAL_POSITION_INT", 2.0)
-        sent = sum(int(p.communicate(timeout=30)[0].split()[-1]) for p in floods)
-        assert sent > 1000
+            floods.append(subprocess.Popen(cmd + (["--tcp"] if tcp else []), stdout=subprocess.DEVNULL))
+        rx0 = v.rx.total
+        wait_until = time.monotonic() + 60.0
+        while v.rx.total < rx0 + 500:  # both floods started (a loaded machine starts Python slowly)
+            assert time.monotonic() < wait_until, f"only {v.rx.total - rx0} flood frames in 60 s"
+            g.recv(0.02)
+        flood_hz, flood_cpu = _telemetry_window(g, v, "GLOBAL_POSITION_INT", 2.0, frames=5000)
+        for p in floods:  # the TCP flood may have ended already: the vehicle stopped reading it (its budget)
+            if p.poll() is None:
+                p.kill()
+                p.wait(5)
         assert flood_hz >= 0.5 * base_hz and flood_hz >= 20, (base_hz, flood_hz)
-        assert v.error is None and v.clock.now_s > 3.0
+        assert flood_cpu < 1.0, f"the flood costs {flood_cpu:.2f} CPU s per sim s (idle {base_cpu:.2f})"
+        assert v.error is None
         c = v.rx.counts
         assert c["corrupt"] > 0 and c["unknown id"] > 0 and c["invalid value"] > 0
         _assert_sane(v)

@@ -18,10 +18,17 @@ from hett_uav.citynav.mapinfo import write_bounds_csv
 pytestmark = pytest.mark.mavlink
 
 
+def _thread_cpu_s(thread) -> float:
+    return time.clock_gettime(time.pthread_getcpuclockid(thread.ident))
+
+
 def test_takeoff_fly_land_runs_at_least_20x_real_time(make_vehicle):
+    """A whole flight asked at 50x. Its speed is judged by the CPU time the vehicle's thread used: one sim
+    second must cost under 1/20 s of one core, so a machine that gives the vehicle a core runs it >= 20x;
+    the wall-clock ratio depends on the load beside it (bench/bench_sim_speedup.py measures it)."""
     v, g = make_vehicle(speedup=50, params={"MIS_TAKEOFF_ALT": 10.0})
     geo, (cx, cy) = v.config.world.geo, v.config.world.centre_xy
-    wall0, sim0 = time.monotonic(), v.clock.now_s
+    wall0, sim0, cpu0 = time.monotonic(), v.clock.now_s, _thread_cpu_s(v._thread)
     g.wait_armable(30)
     assert g.command(400, 1) == 0 and g.command(22, *nan7()) == 0
     g.wait("GLOBAL_POSITION_INT", lambda m: m.relative_alt > 9500, 30)
@@ -30,9 +37,11 @@ def test_takeoff_fly_land_runs_at_least_20x_real_time(make_vehicle):
     g.wait("GLOBAL_POSITION_INT", lambda m: abs(m.lat / 1e7 - lat) < 3e-6 and abs(m.lon / 1e7 - lon) < 5e-6, 30)
     assert g.command(21) == 0
     g.wait("HEARTBEAT", lambda m: m.get_srcComponent() == 1 and not m.base_mode & 128, 60)
-    sim_s, wall_s = v.clock.now_s - sim0, time.monotonic() - wall0
+    sim_s, wall_s, cpu_s = v.clock.now_s - sim0, time.monotonic() - wall0, _thread_cpu_s(v._thread) - cpu0
     assert sim_s > 30.0  # a real flight: climb, 72 m cruise, descent
-    assert sim_s / wall_s >= 20.0, f"{sim_s:.1f} sim s in {wall_s:.2f} wall s"
+    assert sim_s / cpu_s >= 20.0, f"{sim_s:.1f} sim s cost {cpu_s:.2f} s of the vehicle thread's CPU"
+    # paced, never faster than asked: a clock that fell behind catches up by at most max_lag_wall_s
+    assert sim_s <= 50.0 * (wall_s + v.clock.max_lag_wall_s) + v.clock.dt_s, f"{sim_s:.1f} sim s in {wall_s:.2f} s"
 
 
 @pytest.fixture(scope="module")

@@ -43,6 +43,7 @@ from hett_uav.policy.baseline_models import (LEARNED, ActionPolicy, BaselineConf
                                              build_baseline)
 from hett_uav.policy.model import ConfigError, HettConfig, HettModel
 from hett_uav.policy.policy import Policy, PolicyConfig, PolicyInputError
+from hett_uav.policy.shipped import default_checkpoint_path, sidecar_path  # noqa: F401 (re-exported)
 from hett_uav.policy.text import TextEncoderError, Vocabulary
 
 FORMAT = "hett-policy"
@@ -76,19 +77,6 @@ def model_kind(model: nn.Module) -> str:
     if isinstance(model, (ActionPolicy, MGPNet)):
         return model.config.kind
     raise CheckpointError(f"no checkpoint kind for a {type(model).__name__}")
-
-
-def default_checkpoint_path() -> Path | None:
-    """The shipped default checkpoint (trained on the built-in city by scripts/train_default.sh), if installed."""
-    from importlib import resources
-
-    path = Path(str(resources.files("hett_uav").joinpath("assets", "hett_default.safetensors")))
-    return path if path.exists() and sidecar_path(path).exists() else None
-
-
-def sidecar_path(path: str | Path) -> Path:
-    """The JSON sidecar of a `.safetensors` checkpoint path."""
-    return Path(path).with_suffix(".json")
 
 
 def save_checkpoint(path: str | Path, model: nn.Module, policy_config: PolicyConfig | None = None,

@@ -13,7 +13,8 @@ from pathlib import Path
 
 from rapidfuzz.distance import Levenshtein
 
-from hett_uav.citynav.formats import CityObject, Description, Episode, load_descriptions, load_episodes, load_objects
+from hett_uav.citynav.formats import (CityObject, Description, Episode, load_descriptions, load_episodes, load_objects,
+                                      objects_from_json, read_json_file)
 from hett_uav.citynav.layout import DIFFICULTIES, SPLITS, DataRoot
 from hett_uav.citynav.navmap import NavFrame
 from hett_uav.citynav.raster import MapRaster, load_map, map_bounds_for
@@ -45,6 +46,8 @@ class CityNavDataset:
         self.max_cached_maps = max(1, int(max_cached_maps))
         self._episodes: dict[tuple[str, str | None], list[Episode]] = {}
         self._objects: dict[str, dict[int, CityObject]] | None = None
+        self._objects_json = None  # objects.json as parsed, for one map's objects at a time
+        self._map_objects: dict[str, dict[int, CityObject]] = {}
         self._descriptions = None
         self._landmarks: dict[str, dict[str, CityObject]] = {}
         self._rasters: OrderedDict[str, MapRaster] = OrderedDict()
@@ -93,8 +96,24 @@ class CityNavDataset:
     @property
     def objects(self) -> dict[str, dict[int, CityObject]]:
         if self._objects is None:
-            self._objects = load_objects(self.root.objects_path)
+            if self._objects_json is None:
+                self._objects = load_objects(self.root.objects_path)
+            else:
+                self._objects = objects_from_json(self._objects_json, self.root.objects_path)
+                self._objects_json = None
         return self._objects
+
+    def map_objects(self, map_name: str) -> dict[int, CityObject]:
+        """One map's objects; until every map's are asked for (`objects`), only that map's records are
+        checked (a flight needs one map: a third of a second less on the built-in city)."""
+        if self._objects is not None:
+            return self._objects.get(map_name, {})
+        if map_name not in self._map_objects:
+            if self._objects_json is None:
+                self._objects_json = read_json_file(self.root.objects_path)
+            self._map_objects[map_name] = objects_from_json(self._objects_json, self.root.objects_path,
+                                                            only_map=map_name).get(map_name, {})
+        return self._map_objects[map_name]
 
     @property
     def descriptions_path(self) -> Path:
@@ -112,7 +131,7 @@ class CityNavDataset:
         return self._descriptions
 
     def target(self, episode: Episode) -> CityObject:
-        obj = self.objects.get(episode.map_name, {}).get(episode.object_id)
+        obj = self.map_objects(episode.map_name).get(episode.object_id)
         if obj is None:
             raise FormatError(self.root.objects_path, f"{episode.map_name}/{episode.object_id}", None,
                               f"target object of episode {episode.episode_id} is not in objects.json")
@@ -143,7 +162,7 @@ class CityNavDataset:
         """name -> landmark of a map; among landmarks sharing a name the largest polygon is kept."""
         if map_name not in self._landmarks:
             best: dict[str, CityObject] = {}
-            for obj in sorted(self.objects.get(map_name, {}).values(), key=lambda o: o.id):
+            for obj in sorted(self.map_objects(map_name).values(), key=lambda o: o.id):
                 if not obj.is_landmark:
                     continue
                 cur = best.get(obj.name)

@@ -190,6 +190,11 @@ class _Checker:
         return value
 
 
+def read_json_file(path: str | Path):
+    """A JSON file, parsed; FormatError naming the file if it is missing or not JSON."""
+    return _read_json(Path(path))
+
+
 def _read_json(path: Path):
     path = Path(path)
     if not path.exists():
@@ -284,7 +289,12 @@ def load_objects(path: str | Path, only_map: str | None = None) -> dict[str, dic
     """Read `objects.json`: {map_name: {object_id: CityObject}}. With `only_map`, only that map's
     records are checked and returned (a third of a second less per process on the built-in city)."""
     path = Path(path)
-    data = _read_json(path)
+    return objects_from_json(_read_json(path), path, only_map)
+
+
+def objects_from_json(data: Any, path: str | Path, only_map: str | None = None) -> dict[str, dict[int, CityObject]]:
+    """`load_objects` on an already parsed `objects.json` (`path` names it in errors)."""
+    path = Path(path)
     if not isinstance(data, dict):
         raise FormatError(path, None, None, "expected an object keyed by map name")
     out: dict[str, dict[int, CityObject]] = {}

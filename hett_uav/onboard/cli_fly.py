@@ -172,7 +172,7 @@ def plan_flight(args) -> FlightPlan:
 
     root = cache.ensure_data(args.data)
     droot = DataRoot(root)
-    start, target_xy, label, landmarks, objects = args.start, None, None, None, None
+    start, target_xy, label, landmarks = args.start, None, None, None
     instruction = args.instruction
     if args.episode is not None:
         from hett_uav.citynav.dataset import CityNavDataset
@@ -194,7 +194,6 @@ def plan_flight(args) -> FlightPlan:
         target_xy = tuple(ep.target_xy)
         label = f"{split}:{n} {ep.episode_id}"
         official = ds.landmarks_for(ep) if not args.instruction else []
-        objects = ds.objects  # read once: the episode's landmarks came from the same file
         if official:
             landmarks = [GroundedLandmark(o.id, o.name, 100.0, "episode landmark phrase",
                                           tuple((float(p[0]), float(p[1])) for p in o.contour),
@@ -204,8 +203,7 @@ def plan_flight(args) -> FlightPlan:
     if not instruction or not instruction.strip():
         raise HettError("no instruction: pass --instruction \"...\" or --episode SPLIT:N")
     droot.require_map(map_name)
-    if objects is None:
-        objects = load_objects(droot.objects_path, only_map=map_name)
+    objects = load_objects(droot.objects_path, only_map=map_name)
     if map_name not in objects:
         raise UnknownMapError(f"map {map_name!r} has no entry in {droot.objects_path}")
     if landmarks is None:

@@ -144,3 +144,30 @@ def test_write_height_tif_round_trip(tmp_path):
     write_height_tif(tmp_path / "h.tif", h, 5.0, 9.0, 0.1, dtype=np.float64)
     arr, t = read_height_tif(tmp_path / "h.tif")
     assert (t.x_min, t.y_max) == (5.0, 9.0) and math.isnan(arr[0, 0]) and arr[2, 3] == 11.0
+
+
+def test_one_maps_objects_are_read_without_checking_the_others(tiny_root, tmp_path):
+    """`map_objects` (what a flight needs) gives the same objects as `objects`, checking only that map's
+    records: a broken record of another map stops `objects` (naming it), not the flight's map."""
+    import json
+    import shutil
+
+    from hett_uav.citynav.layout import DataRoot
+    from hett_uav.errors import FormatError
+
+    root = tmp_path / "root"
+    shutil.copytree(tiny_root, root)
+    ds = CityNavDataset(root)
+    whole = CityNavDataset(root).objects
+    assert len(whole) >= 2
+    for name in whole:
+        assert ds.map_objects(name) == whole[name]
+    path = DataRoot(root).objects_path
+    data = json.loads(path.read_text())
+    first, other = sorted(data)[:2]
+    data[other][next(iter(data[other]))]["position"] = "not a position"
+    path.write_text(json.dumps(data))
+    fresh = CityNavDataset(root)
+    assert fresh.map_objects(first) == whole[first]
+    with pytest.raises(FormatError, match=other):
+        _ = fresh.objects

@@ -105,6 +105,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--lockstep-hold-at-boot", action="store_true",
                         help="with --lockstep: stand still at t=0 until the first lockstep request (or the "
                              "lockstep timeout), so a flight starts from the same vehicle state every time")
+    parser.add_argument("--lockstep-boot-timeout", type=_positive_s, default=None, metavar="WALL_S",
+                        help="with --lockstep-hold-at-boot: wall seconds the boot hold waits for the first request "
+                             "(default: --lockstep-timeout; `hett-uav fly` asks for longer, as it loads its policy "
+                             "while the vehicle boots)")
     parser.add_argument("--require-signing", action="store_true",
                         help="drop every unsigned or wrongly signed message (telemetry still goes out)")
 
@@ -164,7 +168,7 @@ def run(args: argparse.Namespace) -> int:
         api_port=args.api_port or None, gcs_port=args.gcs_port or None, tcp_port=args.tcp_port,
         camera_port=None if args.no_camera else args.camera_port, params=dict(args.param), sysid=args.sysid,
         signing_key=key, require_signing=args.require_signing, lockstep=args.lockstep,
-        lockstep_hold_at_boot=args.lockstep_hold_at_boot,
+        lockstep_hold_at_boot=args.lockstep_hold_at_boot, lockstep_boot_timeout_wall_s=args.lockstep_boot_timeout,
         lockstep_timeout_wall_s=args.lockstep_timeout or LOCKSTEP_TIMEOUT_WALL_S,
     )
     vehicle = SimVehicle(cfg)

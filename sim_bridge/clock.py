@@ -56,6 +56,7 @@ class SimClock:
         self._grants = 0
         self._announced = 0
         self._held_since_wall = math.inf
+        self._hold_timeout_wall_s = lockstep_timeout_wall_s  # of the current hold (the boot hold's may be longer)
 
     @property
     def lockstep(self) -> bool:
@@ -104,11 +105,16 @@ class SimClock:
                 self._ls.wait(left)
             return self._now_s
 
-    def hold_at_boot(self) -> None:
-        """Stand still at t=0 until the first `run_until` (or the lockstep timeout, from now)."""
+    def hold_at_boot(self, timeout_wall_s: float | None = None) -> None:
+        """Stand still at t=0 until the first `run_until`, or until `timeout_wall_s` (default: the lockstep
+        timeout) from now: a client that starts the vehicle and then loads its own policy asks for longer."""
+        if timeout_wall_s is not None and not timeout_wall_s > 0:
+            raise ClockError(f"boot hold timeout must be > 0 s, got {timeout_wall_s!r}")
         with self._ls:
             self.hold_until_s = 0.0
             self._held_since_wall = time.monotonic()
+            if timeout_wall_s is not None:
+                self._hold_timeout_wall_s = float(timeout_wall_s)
 
     def release(self) -> None:
         """End the hold: the clock runs free (paced at `speedup`)."""
@@ -127,13 +133,14 @@ class SimClock:
             self._announced = self._grants
             self.holds += 1
             self._held_since_wall = time.monotonic()
+            self._hold_timeout_wall_s = self.lockstep_timeout_wall_s
             self._ls.notify_all()
 
     def hold_expired(self) -> bool:
         """A hold older than the lockstep timeout (the client is gone or hung): release it; True if so."""
         if self.hold_until_s is None or self.lockstep_timeout_wall_s is None:
             return False
-        if time.monotonic() - self._held_since_wall <= self.lockstep_timeout_wall_s:
+        if time.monotonic() - self._held_since_wall <= self._hold_timeout_wall_s:
             return False
         self.releases_by_timeout += 1
         self.release()
@@ -143,7 +150,12 @@ class SimClock:
         """Wall seconds the vehicle may wait in the current hold before `hold_expired`."""
         if self.lockstep_timeout_wall_s is None:
             return 0.05
-        return max(0.0, self._held_since_wall + self.lockstep_timeout_wall_s - time.monotonic())
+        return max(0.0, self._held_since_wall + self._hold_timeout_wall_s - time.monotonic())
+
+    @property
+    def hold_timeout_wall_s(self) -> float | None:
+        """Wall seconds the current hold lasts without a request (the boot hold's own, then the lockstep timeout)."""
+        return self._hold_timeout_wall_s
 
     def resume_pacing(self) -> None:
         """Pace from now on after a hold, without resetting `ratio()`'s origin."""

@@ -88,6 +88,8 @@ class VehicleConfig:
     lockstep_timeout_wall_s: float = LOCKSTEP_TIMEOUT_WALL_S
     #: lockstep: stand still at t=0 until the first run-until request (or the lockstep timeout)
     lockstep_hold_at_boot: bool = False
+    #: how long that boot hold waits (None: the lockstep timeout)
+    lockstep_boot_timeout_wall_s: float | None = None
 
 
 def _announced_speedup(speedup: float | None) -> float:
@@ -115,7 +117,7 @@ class SimVehicle:
         self.clock = SimClock(config.speedup, config.dt_s,
                               lockstep_timeout_wall_s=config.lockstep_timeout_wall_s if config.lockstep else None)
         if config.lockstep and config.lockstep_hold_at_boot:
-            self.clock.hold_at_boot()
+            self.clock.hold_at_boot(config.lockstep_boot_timeout_wall_s)
         self.commander = Commander(w, self.params, x0, y0, config.start_yaw_rad, seed=config.seed)
         self.sysid = config.sysid
         self.protocol = MissionProtocol(self.commander.mission, self.commander.mission_changed_by_upload,
@@ -279,9 +281,10 @@ class SimVehicle:
                     link.send(T.build(T.SYSTEM_TIME, link.mav, self.commander, None, clock))
             clock.announce()
         self._poll(min(clock.hold_wait_wall_s(), 0.5))
+        waited = clock.hold_timeout_wall_s
         if clock.hold_expired():
             with self.lock:
-                self.commander.say(SEV_WARNING, f"Lockstep client silent for {clock.lockstep_timeout_wall_s:g} s "
+                self.commander.say(SEV_WARNING, f"Lockstep client silent for {waited:g} s "
                                                 "(wall): clock runs free")
 
     def _poll(self, timeout_s: float) -> None:

@@ -402,13 +402,13 @@ def run(args) -> int:
     say(f"map {plan.map_name}; instruction: {plan.instruction!r}")
     say("landmarks: " + "; ".join(f"{lm.name} (id {lm.object_id}, {lm.how})" for lm in plan.landmarks))
     say(f"policy: {policy_label}")
-    from hett_uav.onboard.simproc import SimLaunch, SimProcess, SimProcessError
+    from hett_uav.onboard.simproc import FLY_BOOT_HOLD_WALL_S, SimLaunch, SimProcess, SimProcessError
 
     # the simulator fly starts, as one launch description; its speedup reaches the link from the vehicle
     use_lockstep = args.lockstep if args.lockstep is not None else not args.connect
     launch = None if args.connect else dataclasses.replace(
         SimLaunch.from_fly_args(args), data_root=plan.root, map_name=plan.map_name, start=plan.start,
-        lockstep=use_lockstep, hold_at_boot=use_lockstep)
+        lockstep=use_lockstep, hold_at_boot=use_lockstep, boot_hold_wall_s=FLY_BOOT_HOLD_WALL_S)
     speedup = launch.speedup if launch is not None else (args.speedup or 1.0)
     # lockstep or unpaced: the agent reads sim time off the vehicle's own clock (link.py)
     vehicle_clock = use_lockstep or math.isinf(speedup)

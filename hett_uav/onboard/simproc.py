@@ -57,6 +57,10 @@ def free_udp_port() -> int:
 
 #: The speedup of the simulator `fly` starts when it is given none.
 DEFAULT_SPEEDUP = 5.0
+#: Wall seconds the simulator `fly` starts stands at t=0 for the agent's first request: the agent loads
+#: its policy while the simulator boots, so a busy machine's slow torch import must not start the flight
+#: from another state (the simulator dies with the agent, so a long wait costs nothing).
+FLY_BOOT_HOLD_WALL_S = 600.0
 
 
 def _number(v: float) -> str:
@@ -81,6 +85,7 @@ class SimLaunch:
     api_port: int = 0  # UDP port the agent listens on (fly sets it once its link is open)
     lockstep: bool = True  # the agent may hold the vehicle's clock (camera endpoint, run-until)
     hold_at_boot: bool = False  # with lockstep: stand still at t=0 until the agent's first request
+    boot_hold_wall_s: float | None = None  # how long that boot hold waits (None: the simulator's lockstep timeout)
     params: tuple[tuple[str, float], ...] = ()  # vehicle parameters at boot
 
     def sim_argv(self) -> list[str]:
@@ -92,6 +97,8 @@ class SimLaunch:
                 "--seed", str(self.seed)]
         if self.lockstep:
             argv += ["--lockstep"] + (["--lockstep-hold-at-boot"] if self.hold_at_boot else [])
+            if self.hold_at_boot and self.boot_hold_wall_s is not None:
+                argv += ["--lockstep-boot-timeout", repr(float(self.boot_hold_wall_s))]
         if self.start is not None:
             argv += ["--start", ",".join(repr(float(v)) for v in self.start)]
         for name, value in self.params:

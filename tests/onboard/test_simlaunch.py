@@ -45,6 +45,10 @@ def test_sim_argv_matches_the_sim_command():
     assert math.isinf(unpaced.speedup) and not unpaced.lockstep
     with pytest.raises(SimProcessError, match="data root and a map"):
         SimLaunch(map_name="m").sim_argv()
+    held = parser.parse_args(SimLaunch(data_root=Path("/d"), map_name="m", hold_at_boot=True,
+                                       boot_hold_wall_s=600.0).sim_argv())
+    assert held.lockstep_hold_at_boot and held.lockstep_boot_timeout == 600.0
+    assert "--lockstep-boot-timeout" not in SimLaunch(data_root=Path("/d"), map_name="m", boot_hold_wall_s=600.0).sim_argv()
 
 
 @pytest.fixture(scope="module")

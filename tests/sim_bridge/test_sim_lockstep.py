@@ -113,6 +113,23 @@ def test_a_vehicle_held_at_boot_waits_for_its_client_then_runs_free_without_one(
     _wait_sim_time(v, 5.0, timeout_s=10.0)  # nobody asked within 3 s wall: it runs free
 
 
+def test_a_longer_boot_hold_outlasts_the_lockstep_timeout_and_later_holds_get_the_lockstep_timeout(make_vehicle):
+    """`--lockstep-boot-timeout`: the boot hold waits that long for its first client (fly loads its policy
+    meanwhile), and once the client has taken the clock each hold lasts the lockstep timeout again."""
+    v, _g = make_vehicle(speedup=None, camera=True, lockstep=True, lockstep_hold_at_boot=True,
+                         lockstep_timeout_wall_s=1.0, lockstep_boot_timeout_wall_s=30.0, gcs=False)
+    time.sleep(2.0)  # twice the lockstep timeout
+    assert v.clock.now_s == 0.0 and v.clock.releases_by_timeout == 0
+    ls = LockstepClient(*v.endpoints["camera"])
+    try:
+        assert ls.run_until(1.0) == pytest.approx(1.0, abs=1e-9)
+        assert v.clock.hold_timeout_wall_s == 1.0
+        _wait_sim_time(v, 5.0, timeout_s=10.0)  # the client went silent: after 1 s it runs free
+        assert v.clock.releases_by_timeout == 1
+    finally:
+        ls.close()
+
+
 def test_a_client_takes_a_vehicle_held_at_boot_from_t0(make_vehicle):
     v, _g = make_vehicle(speedup=None, camera=True, lockstep=True, lockstep_hold_at_boot=True, gcs=False)
     ls = LockstepClient(*v.endpoints["camera"])

@@ -172,7 +172,7 @@ def plan_flight(args) -> FlightPlan:
 
     root = cache.ensure_data(args.data)
     droot = DataRoot(root)
-    start, target_xy, label, landmarks, objects = args.start, None, None, None, None
+    start, target_xy, label, landmarks = args.start, None, None, None
     instruction = args.instruction
     if args.episode is not None:
         from hett_uav.citynav.dataset import CityNavDataset
@@ -194,7 +194,6 @@ def plan_flight(args) -> FlightPlan:
         target_xy = tuple(ep.target_xy)
         label = f"{split}:{n} {ep.episode_id}"
         official = ds.landmarks_for(ep) if not args.instruction else []
-        objects = ds.objects  # read once: the episode's landmarks came from the same file
         if official:
             landmarks = [GroundedLandmark(o.id, o.name, 100.0, "episode landmark phrase",
                                           tuple((float(p[0]), float(p[1])) for p in o.contour),
@@ -204,8 +203,7 @@ def plan_flight(args) -> FlightPlan:
     if not instruction or not instruction.strip():
         raise HettError("no instruction: pass --instruction \"...\" or --episode SPLIT:N")
     droot.require_map(map_name)
-    if objects is None:
-        objects = load_objects(droot.objects_path, only_map=map_name)
+    objects = load_objects(droot.objects_path, only_map=map_name)
     if map_name not in objects:
         raise UnknownMapError(f"map {map_name!r} has no entry in {droot.objects_path}")
     if landmarks is None:
@@ -404,13 +402,13 @@ def run(args) -> int:
     say(f"map {plan.map_name}; instruction: {plan.instruction!r}")
     say("landmarks: " + "; ".join(f"{lm.name} (id {lm.object_id}, {lm.how})" for lm in plan.landmarks))
     say(f"policy: {policy_label}")
-    from hett_uav.onboard.simproc import SimLaunch, SimProcess, SimProcessError
+    from hett_uav.onboard.simproc import FLY_BOOT_HOLD_WALL_S, SimLaunch, SimProcess, SimProcessError
 
     # the simulator fly starts, as one launch description; its speedup reaches the link from the vehicle
     use_lockstep = args.lockstep if args.lockstep is not None else not args.connect
     launch = None if args.connect else dataclasses.replace(
         SimLaunch.from_fly_args(args), data_root=plan.root, map_name=plan.map_name, start=plan.start,
-        lockstep=use_lockstep, hold_at_boot=use_lockstep)
+        lockstep=use_lockstep, hold_at_boot=use_lockstep, boot_hold_wall_s=FLY_BOOT_HOLD_WALL_S)
     speedup = launch.speedup if launch is not None else (args.speedup or 1.0)
     # lockstep or unpaced: the agent reads sim time off the vehicle's own clock (link.py)
     vehicle_clock = use_lockstep or math.isinf(speedup)

@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Evaluation speed of the shipped HETT: where the time goes, and the faster path against the current one.
 
-    python bench/bench_eval_speed.py [--episodes 32] [--threads 1] [--split val_unseen]
+    python bench/bench_eval_speed.py [--episodes 64] [--threads 1] [--repeats 2] [--split val_unseen]
 
 Rows (the same episodes, renderers built beforehand): `current` is what `hett-uav eval` runs (batch 16);
 `batch 64` steps 64 episodes per network call; `fused` folds the Darknet's batch norms into its
@@ -27,8 +27,9 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", help="CityNav data root (default: the built-in synthetic city)")
     ap.add_argument("--split", default="val_unseen")
-    ap.add_argument("--episodes", type=int, default=32)
+    ap.add_argument("--episodes", type=int, default=64, help="episodes (batch 64 needs 64 to differ from 16)")
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--repeats", type=int, default=2, help="runs of each path (the best is kept)")
     args = ap.parse_args()
 
     import numpy as np
@@ -71,11 +72,19 @@ def main() -> int:
         res = run_episodes(agent, bench, tasks, batch)
         return time.perf_counter() - t, res
 
-    base_s, base = run(16, False)
+    paths = (("current", 16, False), ("batch 64", 64, False), ("fused", 16, True), ("fused, batch 64", 64, True))
+    best: dict[str, float] = {}
+    results: dict[str, list] = {}
+    for _ in range(args.repeats):  # round robin, so that a change of the machine's load hits every path
+        for name, batch, fuse in paths:
+            s, res = run(batch, fuse)
+            best[name] = min(best.get(name, float("inf")), s)
+            results[name] = res
+    base_s, base = best["current"], results["current"]
+    print(f"best of {args.repeats} runs each, interleaved")
     print(f"{'path':<18}{'episodes/s':>12}{'ratio':>8}   SR %   same trajectory / success, max |NE change| m")
-    print(f"{'current':<18}{len(tasks) / base_s:>12.2f}{1.0:>8.2f}{_sr(base):>7.1f}")
-    for name, batch, fuse in (("batch 64", 64, False), ("fused", 16, True), ("fused, batch 64", 64, True)):
-        s, res = run(batch, fuse)
+    for name, _, _ in paths:
+        s, res = best[name], results[name]
         same = sum(a["trajectory"] == b["trajectory"] for a, b in zip(base, res))
         succ = sum(a["success"] == b["success"] for a, b in zip(base, res))
         dne = max(abs(a["ne_m"] - b["ne_m"]) for a, b in zip(base, res))

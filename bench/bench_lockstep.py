@@ -6,7 +6,8 @@ Parts (all by default):
 * spread: the same episode with lockstep at speedups 5, 20, 50 and max (and, with --spread-free, without
   lockstep): end points, their largest pairwise distance (the flight-to-flight NE spread) and decisions.
 * mission: missions/hett_demo_episode.yaml (the 21-step HETT mission) as `hett-uav mission run` flies it.
-* suite: every mission in missions/, total wall time (the mission suite).
+* suite: every mission in missions/, total wall time (the mission suite), flown as `mission run` does
+  (one mission per CPU at a time; bench/bench_mission_speed.py compares it with earlier commits).
 
 --hog runs one busy-looping process per CPU beside the bench (a loaded CI runner).
 
@@ -104,10 +105,13 @@ def main() -> None:
                           f"{'PASS' if r.passed else 'FAIL'}, sim {r.sim_time_s} s, wall {r.wall_time_s:.2f} s "
                           "(runner to exit, agent and vehicle processes included)")
                 if "suite" in parts:
+                    from hett_uav.onboard.cli_mission import default_jobs, fly_all
+
+                    jobs = min(default_jobs(), len(missions))
                     t0 = time.monotonic()
-                    results = [run_mission(m, None, tmp / "suite") for m in missions]
+                    results = fly_all(missions, None, tmp / "suite", jobs)  # as `hett-uav mission run missions/`
                     wall = time.monotonic() - t0
-                    print(f"\nmission suite missions/ ({len(results)} missions): "
+                    print(f"\nmission suite missions/ ({len(results)} missions, {jobs} at a time): "
                           f"{sum(r.passed for r in results)}/{len(results)} passed, wall {wall:.1f} s")
                     for r in results:
                         print(f"  {r.name:<28} {r.outcome:<18} wall {r.wall_time_s:6.2f} s")

@@ -72,9 +72,6 @@ def run(args) -> int:
             print(f"{bad} of {len(missions)} missions would not fly as written")
         return EXIT_REFUSED if bad else EXIT_OK
     work = Path(args.work_dir or Path("runs") / time.strftime("missions-%Y%m%d-%H%M%S", time.gmtime()))
-    from hett_uav.citynav import cache
-
-    cache.ensure_data(args.data)  # once, before any mission: the built-in city is generated on first use
     jobs = min(args.jobs or default_jobs(), len(missions))
     t0 = time.monotonic()
     results = fly_all(missions, args.data, work, jobs)
@@ -93,8 +90,10 @@ def fly_all(missions: list, data_root, work: Path, jobs: int) -> list:
     missions still flying (their agents killed) and is raised too."""
     from concurrent.futures import ThreadPoolExecutor
 
+    from hett_uav.citynav import cache
     from hett_uav.onboard.missions import run_mission
 
+    cache.ensure_data(data_root)  # once, before any mission: the built-in city is generated on first use
     cancel = threading.Event()
     lock = threading.Lock()
 

@@ -93,15 +93,21 @@ def write_traceback(command: str | None, argv: list[str]) -> Path:
     return path
 
 
-def exit_without_teardown(code: int) -> None:
+#: commands that write no files of their own, ended without the teardown even without torch (the
+#: simulator `fly` starts: `fly` waits for it to exit before it writes its summary)
+QUICK_EXIT_COMMANDS = {"sim"}
+
+
+def exit_without_teardown(code: int, command: str | None = None) -> None:
     """End a finished `hett-uav` process now, without the interpreter's teardown, when torch was
-    imported: unloading it takes 0.5-1 s after the work is done (bench/bench_mission_speed.py). Exit
-    handlers still run and stdout/stderr are flushed; a process with a live non-daemon thread, or
-    without torch, returns and exits normally."""
+    imported (unloading it takes 0.5-1 s after the work is done) or the command is in
+    QUICK_EXIT_COMMANDS. Exit handlers still run and stdout/stderr are flushed; a process with a live
+    non-daemon thread, or neither, returns and exits normally."""
     import threading
 
-    if "torch" not in sys.modules or any(t.is_alive() and not t.daemon and t is not threading.main_thread()
-                                         for t in threading.enumerate()):
+    if "torch" not in sys.modules and command not in QUICK_EXIT_COMMANDS:
+        return
+    if any(t.is_alive() and not t.daemon and t is not threading.main_thread() for t in threading.enumerate()):
         return
     import atexit
 
@@ -119,7 +125,7 @@ def main(argv: list[str] | None = None) -> int:
     the process without the interpreter's teardown once the command is done."""
     code = _main(argv)
     if argv is None:
-        exit_without_teardown(code)
+        exit_without_teardown(code, next((a for a in sys.argv[1:] if not a.startswith("-")), None))
     return code
 
 

@@ -202,6 +202,7 @@ class SimVehicle:
     def stop(self) -> None:
         """Stop the loop and close every endpoint (safe to call twice)."""
         self._stop.set()
+        self._wake()  # out of its select at once (a held clock waits there up to 0.5 s)
         if self._thread is not None:
             self._thread.join(timeout=5.0)
             self._thread = None

@@ -91,8 +91,35 @@ def test_a_finished_torch_process_exits_with_its_code_its_output_and_its_exit_ha
 def test_main_ends_the_process_only_when_it_is_the_program(monkeypatch):
     """`main(argv)` called in-process (tests, scripts) always returns its code."""
     calls = []
-    monkeypatch.setattr(cli, "exit_without_teardown", calls.append)
+    monkeypatch.setattr(cli, "exit_without_teardown", lambda code, command=None: calls.append((code, command)))
     _fake_command(monkeypatch, HettError("no"))
     assert cli.main(["boom"]) == EXIT_REFUSED and calls == []
     monkeypatch.setattr(sys, "argv", ["hett-uav", "boom"])
-    assert cli.main() == EXIT_REFUSED and calls == [EXIT_REFUSED]
+    assert cli.main() == EXIT_REFUSED and calls == [(EXIT_REFUSED, "boom")]
+
+
+_TEARDOWN = """
+import sys
+from hett_uav.cli import exit_without_teardown
+
+class Marker:
+    def __del__(self):
+        sys.stdout.write("teardown ran")
+
+marker = Marker()  # a module global: collected only by the interpreter's teardown
+exit_without_teardown(0, sys.argv[1])
+"""
+
+
+def test_only_torch_processes_and_quick_exit_commands_skip_the_teardown():
+    """`sim` (QUICK_EXIT_COMMANDS) ends without the interpreter's teardown even without torch; any other
+    command without torch gets the normal exit, teardown included."""
+    import subprocess
+
+    def run(command):
+        return subprocess.run([sys.executable, "-c", _TEARDOWN, command], capture_output=True, text=True,
+                              timeout=60).stdout
+
+    assert "sim" in cli.QUICK_EXIT_COMMANDS
+    assert run("sim") == ""
+    assert run("data") == "teardown ran"

@@ -58,6 +58,8 @@ class Commander:
         self.battery = Battery(remaining=params["SIM_BAT_START"])
         self.dist = Disturbances(np.random.default_rng(seed))
         self.origin = MapNed(world.geo, start_x_m, start_y_m, world.ground_level_m)
+        #: sim time (us) the origin was first announced: GPS_GLOBAL_ORIGIN's time_usec, as PX4's ref_timestamp
+        self.origin_time_usec: int | None = None
         self.home_xyz = (start_x_m, start_y_m, world.ground_level_m)
         self.home_version = 0
         self.armed = False

@@ -87,6 +87,7 @@ class Link:
         self.forwarded = 0
         self.received = 0
         self.closed = False
+        self.origin_announced = False  # GPS_GLOBAL_ORIGIN goes out once per link unasked, as PX4's stream
         self.seen: dict[tuple[int, int], None] = {}  # (sysid, compid) heard here, least recent first
 
     def send(self, msg) -> None:

@@ -33,7 +33,8 @@ DEFAULT_RATES_HZ: dict[str, dict[int, float]] = {
             BATTERY_STATUS: 0.5, VFR_HUD: 4, SYSTEM_TIME: 1, HOME_POSITION: 0.5, MISSION_CURRENT: 1,
             POSITION_TARGET_LOCAL_NED: 1.5, POSITION_TARGET_GLOBAL_INT: 1.5},
 }
-#: GPS_GLOBAL_ORIGIN is not streamed by default (PX4 sends it when its origin is set, and on request).
+#: GPS_GLOBAL_ORIGIN is not streamed: as PX4, each link gets it once unasked (the origin is set at boot), and on
+#: request; its time_usec is when the origin was set, not when it is sent.
 STREAMABLE = set(DEFAULT_RATES_HZ["onboard"]) | {AUTOPILOT_VERSION, GPS_GLOBAL_ORIGIN}
 
 SENSOR_GYRO, SENSOR_ACCEL, SENSOR_MAG, SENSOR_BARO, SENSOR_GPS = 1, 2, 4, 8, 32
@@ -218,8 +219,9 @@ def build(msg_id: int, mav, cmd: Commander, snap: Snapshot, clock):
                                         n, e, d, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, clock.time_usec)
     if msg_id == GPS_GLOBAL_ORIGIN:  # LOCAL_NED's origin: where the estimator started, for the whole run
         lat, lon, alt = cmd.world.geo.xy_to_wgs84(*cmd.origin.home_xyz)
+        set_usec = cmd.origin_time_usec if cmd.origin_time_usec is not None else clock.time_usec
         return mav.gps_global_origin_encode(int(round(lat * 1e7)), int(round(lon * 1e7)), int(round(alt * 1000)),
-                                            clock.time_usec)
+                                            set_usec)
     if msg_id == EXTENDED_SYS_STATE:
         return mav.extended_sys_state_encode(0, landed_state(cmd))
     if msg_id == AUTOPILOT_VERSION:

@@ -431,6 +431,12 @@ class SimVehicle:
             mission_changed, cmd.mission_changed = cmd.mission_changed, False
             for link in self.links:
                 due = link.streams.due(now, eps)
+                if not link.origin_announced:  # as PX4: GPS_GLOBAL_ORIGIN unasked, once the origin is set
+                    link.origin_announced = True
+                    if cmd.origin_time_usec is None:
+                        cmd.origin_time_usec = self.clock.time_usec
+                    if T.GPS_GLOBAL_ORIGIN not in due:
+                        due.append(T.GPS_GLOBAL_ORIGIN)
                 for msg_id in urgent:
                     if msg_id not in due:
                         due.append(msg_id)
@@ -553,9 +559,9 @@ class SimVehicle:
             except ParamError as exc:
                 self.commander.say(SEV_WARNING, str(exc))
                 result = MAV_RESULT_DENIED
-        link.send(link.mav.command_ack_encode(c, result, 0, 0, msg.get_srcSystem(), msg.get_srcComponent()))
-        if after is not None:
+        if after is not None:  # as PX4: the requested message first, then the ACK (measured, docs/sim_bridge.md)
             link.send(T.build(after, link.mav, self.commander, T.snapshot(self.commander), self.clock))
+        link.send(link.mav.command_ack_encode(c, result, 0, 0, msg.get_srcSystem(), msg.get_srcComponent()))
         if c in (400, 176, 22, 21, 20, 300):
             self._last_mode = (None, None)  # announce the new state at once
 

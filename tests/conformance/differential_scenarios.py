@@ -22,7 +22,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-from client import NAN7, Client, mode_name, param_int
+from client import NAN7, RESULT_NAMES, Client, mode_name, param_int
 
 from hett_uav import px4
 
@@ -201,6 +201,70 @@ def identity(v) -> dict:
         obs["sys_status.geofence(present, enabled, healthy)"] = (
             bool(st.onboard_control_sensors_present & fence), bool(st.onboard_control_sensors_enabled & fence),
             bool(st.onboard_control_sensors_health & fence))
+        return obs
+    finally:
+        c.close()
+
+
+#: (message id, name) of the messages the request_message scenario asks for
+_REQUESTED = ((148, "AUTOPILOT_VERSION"), (242, "HOME_POSITION"), (49, "GPS_GLOBAL_ORIGIN"))
+
+
+@scenario("request_message", "pymavlink", "MAV_CMD_REQUEST_MESSAGE: the requested message and the ACK, in wire order")
+def request_message(v) -> dict:
+    c = Client(v)
+    try:
+        c.wait_heartbeat()
+        obs = {}
+        for msg_id, kind in _REQUESTED:
+            n0 = len(c.log)
+            c.conn.mav.command_long_send(c.target, 1, 512, 0, msg_id, 0, 0, 0, 0, 0, 0)
+            ack = c.wait("COMMAND_ACK", lambda m: m.command == 512, 4.0)
+            c.pump(c.wall_s(1.0))
+            log = [m for _, m in c.log[n0:] if m.get_srcComponent() == 1]
+            if ack is None:
+                obs[f"{kind}.order"] = "no ack"
+                continue
+            i = next(j for j, m in enumerate(log) if m is ack)
+            before = any(m.get_type() == kind for m in log[:i])
+            after = any(m.get_type() == kind for m in log[i + 1:])
+            obs[f"{kind}.result"] = RESULT_NAMES.get(ack.result, str(ack.result))
+            obs[f"{kind}.order"] = "message, ack" if before else "ack, message" if after else "ack only"
+        return obs
+    finally:
+        c.close()
+
+
+#: how much of the boot both vehicles' boot listeners cover (PX4 turns to the relay once it is ready, at
+#: about 4 s of its time at speed 4)
+_BOOT_WINDOW_MS = 3500
+
+
+@scenario("origin_unasked", "pymavlink", "GPS_GLOBAL_ORIGIN unasked from boot: how often, when; its time_usec later")
+def origin_unasked(v) -> dict:
+    if not v.boot.done.wait(180):
+        raise AssertionError(f"{v.name}: the boot listener did not finish")
+    boot = [(t, m) for t, m in v.boot.messages if t <= _BOOT_WINDOW_MS]
+    if not boot or boot[-1][0] < _BOOT_WINDOW_MS - 500:
+        raise AssertionError(f"{v.name}: boot messages reach only {boot[-1][0] if boot else 0} ms")
+    origins = [(t, m) for t, m in boot if m.get_type() == "GPS_GLOBAL_ORIGIN"]
+    obs = {"unasked_in_first_3.5s": len(origins),
+           "first_unasked_within_3s_of_boot": bool(origins) and origins[0][0] <= 3000}
+    c = Client(v)
+    try:
+        c.wait_heartbeat()
+        n0 = len(c.log)
+        c.pump(c.wall_s(5.0))
+        obs["streamed_later"] = any(m.get_type() == "GPS_GLOBAL_ORIGIN" for _, m in c.log[n0:])
+        t0 = time.monotonic()
+        c.conn.mav.command_long_send(c.target, 1, 512, 0, 49, 0, 0, 0, 0, 0, 0)
+        c.wait("COMMAND_ACK", lambda m: m.command == 512, 4.0)
+        asked = c.seen_since("GPS_GLOBAL_ORIGIN", t0) or c.wait("GPS_GLOBAL_ORIGIN", timeout_s=2.0)
+        if origins and asked is not None:
+            first = origins[0][1]
+            obs["asked.same_origin"] = (asked.latitude, asked.longitude, asked.altitude) == (
+                first.latitude, first.longitude, first.altitude)
+            obs["asked.time_usec_is_when_set"] = asked.time_usec == first.time_usec
         return obs
     finally:
         c.close()

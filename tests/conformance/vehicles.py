@@ -117,6 +117,53 @@ class UdpRelay:
         self.for_clients.close()
 
 
+class BootListener:
+    """What a vehicle's API link sends unasked from boot, to the port it sends to before any client writes
+    (PX4's 14540+N, sim_bridge's --api-port): bound before the vehicle starts, it keeps (time_boot_ms of
+    the latest timed message, message) for the first `window_s` of vehicle time, or until the vehicle stops
+    sending there (PX4 turns to the first peer that writes to it: the relay)."""
+
+    def __init__(self, port: int = 0, window_s: float = 4.0):
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RCVBUF_BYTES)
+        self.sock.bind(("127.0.0.1", port))
+        self.port = self.sock.getsockname()[1]
+        self.window_ms = int(window_s * 1000)
+        self.messages: list[tuple[int, object]] = []
+        self.done = threading.Event()
+        self._thread = threading.Thread(target=self._run, name=f"boot-{self.port}", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        os.environ.setdefault("MAVLINK20", "1")
+        from pymavlink.dialects.v20 import common
+
+        mav = common.MAVLink(None)
+        mav.robust_parsing = True
+        boot_ms, last_rx, start = 0, None, time.monotonic()
+        try:
+            while boot_ms <= self.window_ms and time.monotonic() - start < 180.0:
+                if not select.select([self.sock], [], [], 0.2)[0]:
+                    if last_rx is not None and time.monotonic() - last_rx > 3.0:
+                        return  # the vehicle sends elsewhere now
+                    continue
+                data = self.sock.recv(65535)
+                last_rx = time.monotonic()
+                for m in mav.parse_buffer(data) or []:
+                    if m.get_type() == "BAD_DATA" or m.get_srcComponent() != 1:
+                        continue
+                    boot_ms = getattr(m, "time_boot_ms", boot_ms)
+                    self.messages.append((boot_ms, m))
+        except OSError:
+            pass
+        finally:
+            self.done.set()
+            self.sock.close()
+
+    def close(self) -> None:
+        self.done.wait(5.0)
+
+
 def _heartbeat_bytes() -> bytes:
     os.environ.setdefault("MAVLINK20", "1")
     from pymavlink.dialects.v20 import common
@@ -136,6 +183,7 @@ class Vehicle:
     speed: float
     proc: subprocess.Popen
     raw_api_port: int = 0  # the vehicle's own API port (no relay in between)
+    boot: BootListener | None = None  # what the API link sent unasked from boot
     log: list[str] = field(default_factory=list)
     _closers: list = field(default_factory=list)
 
@@ -189,13 +237,15 @@ def _wait_line(v: Vehicle, pattern: str, timeout_s: float) -> re.Match:
 
 def start_sim_bridge(speed: float = SPEED, params: dict[str, float] | None = None) -> Vehicle:
     """`hett-uav sim` on the built-in city's default map (PX4 SIH's default home is its centre)."""
+    boot = BootListener()
     cmd = [sys.executable, "-m", "hett_uav.cli", "sim", "--speedup", repr(speed), "--no-camera",
-           "--api-port", str(free_udp_port()), "--gcs-port", str(free_udp_port())]
+           "--api-port", str(boot.port), "--gcs-port", str(free_udp_port())]
     for k, val in (params or {}).items():
         cmd += ["--param", f"{k}={val}"]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                             env=dict(os.environ, PYTHONUNBUFFERED="1"), start_new_session=True)
-    v = Vehicle("sim_bridge", 1, 0, 0, speed, proc)
+    v = Vehicle("sim_bridge", 1, 0, 0, speed, proc, boot=boot)
+    v._closers.append(boot.close)
     threading.Thread(target=_reader, args=(proc, v.log), daemon=True).start()
     _wait_line(v, r"^sim ready", 120)
     for ln in v.log:
@@ -206,6 +256,9 @@ def start_sim_bridge(speed: float = SPEED, params: dict[str, float] | None = Non
         if m:
             v.sysid = int(m.group(1))
     v.raw_api_port = v.api_port
+    # its boot first, undisturbed: sim_bridge answers every peer and its target too, so what a scenario
+    # asks for would reach the boot listener as well (PX4 has turned to its relay by then)
+    boot.done.wait(60)
     return v
 
 
@@ -219,11 +272,16 @@ def start_px4(speed: float = SPEED, instances=range(1, 10)) -> Vehicle:
         ports = [14580 + n, 18570 + n, 14540 + n, 14280 + n, 13030 + n, 19450 + n]
         if not all(_port_free(p) for p in ports):
             continue
+        try:
+            boot = BootListener(14540 + n)
+        except OSError:
+            continue
         work = Path(tempfile.mkdtemp(prefix=f"px4-sih-{n}-"))
         proc = subprocess.Popen([str(script), "--speed", repr(speed), "--instance", str(n), "--workdir", str(work)],
                                 stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                                 start_new_session=True, stdin=subprocess.DEVNULL)
-        v = Vehicle("px4", n + 1, 0, 0, speed, proc, raw_api_port=14580 + n)
+        v = Vehicle("px4", n + 1, 0, 0, speed, proc, raw_api_port=14580 + n, boot=boot)
+        v._closers.append(boot.close)
         v._closers.append(lambda w=work: shutil.rmtree(w, ignore_errors=True))
         threading.Thread(target=_reader, args=(proc, v.log), daemon=True).start()
         try:

@@ -52,14 +52,71 @@ def test_heartbeat_identity_and_all_streams(make_vehicle):
 
 def test_request_message_and_unsupported(make_vehicle):
     v, g = make_vehicle(speedup=5)
-    assert g.command(512, 148) == ACCEPTED
-    av = g.wait("AUTOPILOT_VERSION")
+    got = _request(g, 148)  # the message comes before its ACK (as PX4)
+    assert got[-1].result == ACCEPTED
+    av = next(m for m in got if m.get_type() == "AUTOPILOT_VERSION")
     assert av.capabilities & 4 and av.capabilities & 8192
-    assert g.command(512, 242) == ACCEPTED
-    g.wait("HOME_POSITION")
+    got = _request(g, 242)
+    assert got[-1].result == ACCEPTED and any(m.get_type() == "HOME_POSITION" for m in got)
     assert g.command(512, 9999) == DENIED
     assert g.command(183) == UNSUPPORTED  # DO_SET_SERVO: not implemented
     assert g.command(176, 1, 1, 0) == DENIED  # Manual mode: not flown by this vehicle
+
+
+def _request(g, msg_id: int, timeout_s: float = 10.0) -> list:
+    """MAV_CMD_REQUEST_MESSAGE; every message received up to and including its COMMAND_ACK, in order."""
+    g.conn.mav.command_long_send(1, 1, 512, 0, msg_id, 0, 0, 0, 0, 0, 0)
+    got = []
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        m = g.recv()
+        if m is not None:
+            got.append(m)
+            if m.get_type() == "COMMAND_ACK" and m.command == 512:
+                return got
+    raise AssertionError(f"no COMMAND_ACK for REQUEST_MESSAGE({msg_id}) within {timeout_s} s")
+
+
+def test_requested_message_comes_before_its_ack(make_vehicle):
+    """As PX4 SIH on the wire (docs/sim_bridge.md): the requested message first, then the COMMAND_ACK."""
+    v, g = make_vehicle(speedup=5)
+    for msg_id, kind in ((148, "AUTOPILOT_VERSION"), (242, "HOME_POSITION"), (49, "GPS_GLOBAL_ORIGIN")):
+        g.drain()
+        got = [m.get_type() for m in _request(g, msg_id)]
+        assert got[-2:] == [kind, "COMMAND_ACK"], (kind, got[-4:])
+
+
+def test_gps_global_origin_is_sent_once_unasked_with_the_time_it_was_set(world):
+    """As PX4 SIH: GPS_GLOBAL_ORIGIN once on each link when the origin is set (boot), not streamed; its
+    time_usec is the time it was set, on request too."""
+    from sim_bridge.vehicle import SimVehicle, VehicleConfig
+    from sim_helpers import Gcs, free_port
+
+    port = free_port()
+    g = Gcs(port)  # listening before the vehicle boots, as PX4's API peer on 14540
+    v = SimVehicle(VehicleConfig(world=world, speedup=10.0, api_port=port, gcs_port=None))
+    try:
+        v.start()
+        origins, boot_ms = [], 0
+        deadline = time.monotonic() + 30
+        while boot_ms < 6000:  # 6 s of the vehicle's time
+            assert time.monotonic() < deadline, f"only {boot_ms} ms of vehicle time in 30 s"
+            m = g.recv()
+            if m is None:
+                continue
+            boot_ms = getattr(m, "time_boot_ms", boot_ms)
+            if m.get_type() == "GPS_GLOBAL_ORIGIN":
+                origins.append((boot_ms, m))
+        assert len(origins) == 1, [t for t, _ in origins]
+        t_ms, first = origins[0]
+        assert t_ms <= 1000 and first.time_usec <= 1_000_000
+        lat, lon, alt = world.geo.xy_to_wgs84(*v.commander.origin.home_xyz)
+        assert (first.latitude, first.longitude) == (round(lat * 1e7), round(lon * 1e7))
+        asked = next(m for m in _request(g, 49) if m.get_type() == "GPS_GLOBAL_ORIGIN")
+        assert asked.time_usec == first.time_usec and asked.latitude == first.latitude
+    finally:
+        v.stop()
+        g.close()
 
 
 def test_set_message_interval_changes_rate_in_sim_time(make_vehicle):

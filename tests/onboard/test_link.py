@@ -103,7 +103,10 @@ def test_ready_commands_and_setpoints(link):
     v.set_mode(PX4_OFFBOARD)
     v.send_setpoint(LocalNedSetpoint(1.0, 2.0, -50.0, 0.5))
     v.statustext("hello")
-    time.sleep(0.2)
+    deadline = time.monotonic() + 10.0
+    while not {"SET_POSITION_TARGET_LOCAL_NED", "STATUSTEXT"} <= {m.get_type() for m in ap.received}:
+        assert time.monotonic() < deadline, [m.get_type() for m in ap.received]
+        time.sleep(0.01)
     kinds = [m.get_type() for m in ap.received]
     assert "SET_POSITION_TARGET_LOCAL_NED" in kinds and "STATUSTEXT" in kinds
     hb = [m for m in ap.received if m.get_type() == "HEARTBEAT"]
@@ -123,10 +126,15 @@ def test_no_simulator_parameter_means_real(link):
 def test_ages_are_sim_seconds(link):
     v, ap = link(speedup=10.0)
     v.wait_ready(10)
+    w0 = time.monotonic()
     ap.send_position = False
     time.sleep(0.25)
+    w1 = time.monotonic()
     age = v.telemetry().position_age_s
-    assert 2.0 < age < 6.0  # 0.25 s wall at 10x is 2.5 s of sim time
+    w2 = time.monotonic()
+    # 10x the wall seconds since the positions stopped (0.25 s wall is 2.5 s sim), however long that took;
+    # the margins: a position in flight as they stopped, and the last one's own age then
+    assert 10.0 * (w1 - w0) - 2.0 < age < 10.0 * (w2 - w0) + 2.0, (age, w1 - w0, w2 - w0)
 
 
 def test_signed_link(link):

@@ -178,8 +178,8 @@ class UdpRelay:
     uplink datagrams (the signing gate); `rewrite_down(datagram) -> bytes` may rewrite downlink ones.
     """
 
-    def __init__(self, agent_port: int):
-        self.agent_port = agent_port
+    def __init__(self, agent_port: int | None):
+        self.agent_port = agent_port  # None until the agent's port is chosen: vehicle frames wait in vain
         self.vside = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.vside.bind(("127.0.0.1", 0))
         self.aside = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -209,6 +209,8 @@ class UdpRelay:
                         continue
                     if self.rewrite_down is not None:
                         data = self.rewrite_down(data)
+                    if self.agent_port is None:
+                        continue
                     self.down += 1
                     self._send(self.aside, data, ("127.0.0.1", self.agent_port))
                 else:
@@ -425,7 +427,10 @@ class Rig:
 
     def __post_init__(self):
         self._closers = []
-        self.agent_port = free_udp_port()
+        # the agent binds its port last; it is chosen when nothing of the rig binds an OS-chosen port
+        # after it (the relay's sockets, the sim's links), or one of those could land on it; without a
+        # relay the sim sends there, and its own ports keep off its targets
+        self.agent_port = None if self.relay else free_udp_port()
         self.udp_relay = UdpRelay(self.agent_port) if self.relay else None
         if self.udp_relay is not None:
             self._closers.append(self.udp_relay.close)
@@ -442,6 +447,8 @@ class Rig:
             self.close()
             raise
         self._closers.insert(0, self.sim.close)
+        if self.udp_relay is not None:
+            self.agent_port = self.udp_relay.agent_port = free_udp_port()
         self.camera = self.sim.camera
         self.cam_relay = None
         if self.camera_relay:

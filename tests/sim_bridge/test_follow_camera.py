@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import subprocess
 import sys
-import time
 
 import numpy as np
 import pytest
@@ -39,7 +38,7 @@ def test_follow_camera_matches_the_vehicles_own(world, vehicle_to):
     with FollowCamera(world, f"udpin:127.0.0.1:{port}") as cam:
         v = vehicle_to(port)
         cam.follower.wait_pose(10.0)
-        time.sleep(2.0)  # 10 s of vehicle time: a stamp from any clock but the vehicle's would be seconds off
+        v.wait_sim(10.0 - v.clock.now_s)  # a stamp from any clock but the vehicle's would be seconds off
         with CameraClient(*cam.local_address) as ext, CameraClient(*v.endpoints["camera"]) as own:
             a, b = ext.capture(5.0), own.capture(5.0)
     assert cam.follower.target_system == 1
@@ -57,14 +56,14 @@ def test_follower_asks_for_its_streams(world, vehicle_to):
     try:
         v = vehicle_to(port)
         follower.wait_pose(10.0)
-        time.sleep(1.0)
-        n0 = follower.positions_received
-        time.sleep(1.0)
-        rate_wall = follower.positions_received - n0
+        v.wait_sim(5.0)  # its stream request has been answered
+        n0, sim0 = follower.positions_received, v.clock.now_s
+        v.wait_sim(5.0)
+        rate_hz = (follower.positions_received - n0) / (v.clock.now_s - sim0)  # per sim second: load-proof
     finally:
         follower.close()
-    # the GCS link streams GLOBAL_POSITION_INT at 5 Hz by default; asked for 40 Hz at speedup 5: 200/s wall
-    assert rate_wall > 100, rate_wall
+    # the GCS link streams GLOBAL_POSITION_INT at 5 Hz by default; the follower asked for 40 Hz
+    assert rate_hz > 20, rate_hz
     assert v.stats()["links"]["gcs"]["received"] > 0
 
 

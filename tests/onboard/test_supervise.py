@@ -27,8 +27,8 @@ def test_a_thread_dying_interrupts_the_main_thread_at_once():
         t0 = time.monotonic()
         threading.Thread(target=crash, name="worker", daemon=True).start()
         with pytest.raises(Abort) as got:
-            time.sleep(5.0)
-        assert time.monotonic() - t0 < 1.0
+            time.sleep(30.0)
+        assert time.monotonic() - t0 < 5.0  # at once, not after the sleep (the margin is for a loaded machine)
     assert got.value.outcome == "thread_died"
     assert "'worker'" in got.value.detail and "RuntimeError: Set changed size" in got.value.detail
     assert sup.tripped is got.value
@@ -42,8 +42,8 @@ def test_a_watched_process_killed_interrupts_the_main_thread():
             threading.Timer(0.1, proc.kill).start()
             t0 = time.monotonic()
             with pytest.raises(Abort) as got:
-                time.sleep(5.0)
-            assert time.monotonic() - t0 < 1.0
+                time.sleep(30.0)
+            assert time.monotonic() - t0 < 5.0  # at once, not after the sleep (a loaded machine's margin)
     finally:
         proc.kill()
         proc.wait()

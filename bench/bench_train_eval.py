@@ -36,7 +36,8 @@ def main() -> int:
     import torch
 
     from hett_uav.citynav.cache import ensure_data
-    from hett_uav.policy.baselines import BaselineConfig, MGPAgent, build_baseline
+    from hett_uav.policy.baseline_models import BaselineConfig, build_baseline
+    from hett_uav.policy.baselines import MGPAgent
     from hett_uav.citynav.tasks import Benchmark, select
     from hett_uav.policy.evaluate import HettAgent, run_episodes
     from hett_uav.policy.policy import PolicyBatch, PolicyConfig

@@ -53,7 +53,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="HETT: a trained view path (`scripts/probe_fine_heading.py --encoder viewpath --save`) whose "
                         "heatmap the fine stage reads (model view_path on; frozen with the Darknet)")
     p.add_argument("--model", action="append", default=[], metavar="KEY=VALUE",
-                   help="network config override (HettConfig field, e.g. history_grid=3); repeatable")
+                   help="network config override (HettConfig field, e.g. history_grid=3; for a baseline a "
+                        "BaselineConfig field, e.g. d=64); repeatable")
     p.add_argument("--policy", action="append", default=[], metavar="KEY=VALUE",
                    help="control rule override (PolicyConfig field); repeatable")
     p.add_argument("--install", metavar="PATH", help="copy the best checkpoint (and its .json) to PATH.safetensors")

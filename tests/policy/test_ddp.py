@@ -1,4 +1,5 @@
-"""DDP on CPU: two gloo processes on 127.0.0.1 take training steps and shard an evaluation."""
+"""DDP on CPU: two gloo processes on 127.0.0.1 take training steps (HETT's and a baseline's, through the
+shared loop) and shard an evaluation."""
 
 from __future__ import annotations
 
@@ -65,9 +66,26 @@ def _worker(rank: int, port: int, out_dir: str) -> None:
         rep = evaluate(HettAgent(PolicyBatch(tr.model, PolicyConfig(max_steps=4))), bench, bench.tasks("val_unseen"),
                        "val_unseen", rank=r, world_size=w)
         saved = tr.save("last", 0, with_state=True)
+        # the same loop trains a baseline: the warm-up's hand-averaged and the steps' DDP gradients
+        from hett_uav.policy.baselines import BaselineTrainConfig, BaselineTrainer
+
+        bcfg = BaselineTrainConfig(kind="mgp", out=os.path.join(out_dir, "mgp"), iterations=1, episodes_per_iter=4,
+                                   steps_per_iter=2, batch_size=2, goal_warmup_batch=2, progress=False,
+                                   val_episodes=2, ema_decay=0.5, model={"d": 16, "text_dim": 8, "text_buckets": 32})
+        bt = BaselineTrainer(bcfg, bench=bench, rank=r, world_size=w, device=dev)
+        b0 = torch.cat([p.detach().flatten() for p in bt.model.parameters()])
+        bt.goal_warmup(2, np.random.default_rng([1, r]))
+        bt.buffer = bt.teacher_rollouts(bt.iteration_tasks(0))
+        bt.train_steps(2, np.random.default_rng([2, r]))
+        bflat = torch.cat([p.detach().flatten() for p in bt.model.parameters()]
+                          + [t.flatten() for _, t in sorted(bt.ema.tensors.items())])
+        bgathered = [torch.zeros_like(bflat) for _ in range(w)]
+        dist.all_gather(bgathered, bflat)
         Path(out_dir, f"rank{r}.json").write_text(json.dumps({
             "ids": ids, "grad_err": grad_err, "param_diff": param_diff, "episodes": rep["episodes"],
-            "buffer": len(tr.buffer), "saved": str(saved) if saved else None}))
+            "buffer": len(tr.buffer), "saved": str(saved) if saved else None,
+            "baseline_ids": bt.iteration_tasks(0), "baseline_param_diff": float((bgathered[0] - bgathered[1]).abs().max()),
+            "baseline_moved": float((bflat[: len(b0)] - b0).abs().max())}))
     finally:
         dist.destroy_process_group()
 
@@ -81,6 +99,8 @@ def test_two_gloo_ranks_agree(tmp_path):
     for r in res:
         assert r["grad_err"] < 1e-5
         assert r["param_diff"] == 0.0  # same weights (and moving averages) after steps on different data
+        assert r["baseline_param_diff"] == 0.0 and r["baseline_moved"] > 0  # the baseline's too (and it trained)
+    assert sorted(res[0]["baseline_ids"] + res[1]["baseline_ids"]) == [0, 1, 2, 3]
     assert res[0]["episodes"] == res[1]["episodes"]  # every rank has the gathered results
     assert res[0]["saved"] and res[1]["saved"] is None  # only rank 0 writes
 

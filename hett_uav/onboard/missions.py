@@ -37,7 +37,6 @@ import math
 import os
 import re
 import shutil
-import signal
 import subprocess
 import sys
 import threading
@@ -50,7 +49,7 @@ from hett_uav import px4
 from hett_uav.errors import EXIT_REFUSED, FormatError
 from hett_uav.io import write_bytes
 from hett_uav.onboard.outcomes import OUTCOMES
-from hett_uav.onboard.simproc import SimLaunch
+from hett_uav.onboard.simproc import SimLaunch, stop_process_group
 
 _PLACEHOLDER = re.compile(r"\{landmark:(\d+)\}")
 
@@ -375,19 +374,6 @@ def _target_of(m: Mission, data_root: Path, map_name: str | None) -> tuple[float
     raise MissionError(m.path, "expect.target_landmark", f"no landmark named {e.target_landmark!r} on {name}")
 
 
-def _kill_group(proc: subprocess.Popen) -> None:
-    if proc.poll() is None:
-        try:
-            os.killpg(proc.pid, signal.SIGTERM)
-            proc.wait(5)
-        except (ProcessLookupError, subprocess.TimeoutExpired):
-            try:
-                os.killpg(proc.pid, signal.SIGKILL)
-            except ProcessLookupError:
-                pass
-            proc.wait(5)
-
-
 def run_mission(m: Mission, data_root: str | Path | None, work_dir: str | Path) -> MissionResult:
     """Fly one mission closed loop and check its expectations."""
     from hett_uav.citynav import cache
@@ -449,14 +435,14 @@ def run_mission(m: Mission, data_root: str | Path | None, work_dir: str | Path) 
             time.sleep(0.02)
         if agent.poll() is None:
             reasons.append(f"agent still running after {m.timeout_s:g} s: killed")
-            _kill_group(agent)
+            stop_process_group(agent)
         reader.join(timeout=5)
         agent.stdout.close()
         time.sleep(0.3)  # let the last STATUSTEXT / heartbeats arrive
     finally:
         gcs.close()
         if mavproxy is not None:
-            _kill_group(mavproxy)
+            stop_process_group(mavproxy)
     wall = time.monotonic() - wall0
     summary: dict[str, Any] = {}
     for line in reversed(stdout_lines):

@@ -55,6 +55,24 @@ def free_udp_port() -> int:
         return s.getsockname()[1]
 
 
+def stop_process_group(proc: subprocess.Popen, timeout_s: float = 5.0) -> int | None:
+    """Stop a child started with `start_new_session=True` and what it started: SIGTERM to its process
+    group, up to `timeout_s` for it to exit, then SIGKILL and up to `timeout_s` more. Returns its exit
+    code (None if even SIGKILL left it running that long). A child that has exited is left alone."""
+    if proc.poll() is not None:
+        return proc.returncode
+    for sig in (signal.SIGTERM, signal.SIGKILL):
+        try:
+            os.killpg(proc.pid, sig)
+        except ProcessLookupError:
+            pass  # the group is gone; wait() reaps the child
+        try:
+            return proc.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            continue
+    return None
+
+
 #: The speedup of the simulator `fly` starts when it is given none.
 DEFAULT_SPEEDUP = 5.0
 
@@ -169,20 +187,8 @@ class SimProcess:
                 self._ready.set()
 
     def close(self, timeout_s: float = 5.0) -> None:
-        """SIGTERM, then SIGKILL if it has not exited; closes its pipes."""
-        if self.proc.poll() is None:
-            try:
-                os.killpg(self.proc.pid, signal.SIGTERM)
-            except ProcessLookupError:
-                pass
-            try:
-                self.proc.wait(timeout_s)
-            except subprocess.TimeoutExpired:
-                try:
-                    os.killpg(self.proc.pid, signal.SIGKILL)
-                except ProcessLookupError:
-                    pass
-                self.proc.wait(timeout_s)
+        """Stop it (`stop_process_group`) and close its pipes."""
+        stop_process_group(self.proc, timeout_s)
         if self.proc.stdout is not None:
             self.proc.stdout.close()
         if self._stderr is not subprocess.DEVNULL:

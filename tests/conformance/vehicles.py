@@ -4,10 +4,11 @@ Each `Vehicle` gives its two MAVLink links (onboard API, ground station) as UDP 
 client reaches with `udpout:` (pymavlink) / `udpout://` (MAVSDK) / `--master=udpout:` (MAVProxy). The
 vehicle answers whoever sends to that port.
 
-PX4 answers only the first address that writes to a UDP link (`mavlink_receiver`: the client source is
-latched once), and its ports are fixed by `--instance`. So each PX4 link gets a small relay here whose
-vehicle side is that first writer, and whose client side (a port the OS chose) forwards to every client
-heard; clients can then come and go, as they can with sim_bridge, which answers every peer itself.
+PX4 is started by the PX4 tests' launcher (tests/px4/px4sih.py `Px4Sih`). It answers only the first
+address that writes to a UDP link (`mavlink_receiver`: the client source is latched once), and its ports
+are fixed by `--instance`. So each PX4 link gets a small relay here whose vehicle side is that first
+writer, and whose client side (a port the OS chose) forwards to every client heard; clients can then come
+and go, as they can with sim_bridge, which answers every peer itself.
 """
 
 from __future__ import annotations
@@ -15,19 +16,19 @@ from __future__ import annotations
 import os
 import re
 import select
-import shutil
-import signal
 import socket
 import subprocess
 import sys
-import tempfile
 import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-REPO_ROOT = Path(__file__).resolve().parents[2]
-PX4_ENV = "HETT_UAV_PX4_SIH"
+from hett_uav.onboard.simproc import free_udp_port, stop_process_group
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "px4"))
+from px4sih import PX4_ENV, Px4Sih, free_instance, run_script  # noqa: E402
+
 #: PX4 SITL sends ~1500 datagrams/s on a link at 4x; the default 208 KiB socket buffer holds ~0.15 s of
 #: them, less than a loaded 2-core machine may keep a test process off the CPU
 RCVBUF_BYTES = 4 << 20
@@ -35,29 +36,9 @@ SPEED = 4.0  # sim seconds per wall second on both vehicles: MAVSDK's 20 Hz setp
 
 
 def px4_run_script() -> Path | None:
-    """PX4 SIH's run script: $HETT_UAV_PX4_SIH, else ../shared/autopilots/px4-sih/run beside the repo."""
-    if os.environ.get(PX4_ENV):
-        return Path(os.environ[PX4_ENV])
-    for base in (REPO_ROOT.parent / "shared", REPO_ROOT / "shared"):
-        p = base / "autopilots" / "px4-sih" / "run"
-        if p.exists():
-            return p
-    return None
-
-
-def _port_free(port: int) -> bool:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        try:
-            s.bind(("0.0.0.0", port))
-        except OSError:
-            return False
-    return True
-
-
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+    """PX4 SIH's run script (px4sih.run_script), None when it is not there."""
+    p = run_script()
+    return p if p.exists() else None
 
 
 class UdpRelay:
@@ -149,16 +130,7 @@ class Vehicle:
         return self.proc.poll() is None
 
     def stop(self) -> None:
-        if self.proc.poll() is None:
-            try:
-                os.killpg(self.proc.pid, signal.SIGTERM)
-            except ProcessLookupError:
-                pass
-            try:
-                self.proc.wait(10)
-            except subprocess.TimeoutExpired:
-                os.killpg(self.proc.pid, signal.SIGKILL)
-                self.proc.wait(5)
+        stop_process_group(self.proc, 10.0)
         for close in self._closers:
             close()
         self._closers.clear()
@@ -209,38 +181,32 @@ def start_sim_bridge(speed: float = SPEED, params: dict[str, float] | None = Non
     return v
 
 
-def start_px4(speed: float = SPEED, instances=range(1, 10)) -> Vehicle:
-    """PX4 SIH on the first instance whose ports are free, both links behind relays."""
-    script = px4_run_script()
-    if script is None or not script.exists():
+def start_px4(speed: float = SPEED, attempts: int = 3) -> Vehicle:
+    """PX4 SIH (`Px4Sih`) on a free instance, both links behind relays; up to `attempts` instances tried."""
+    if px4_run_script() is None:
         raise FileNotFoundError(f"PX4 SIH run script not found (set {PX4_ENV} or put shared/ beside the repo)")
+    tried: set[int] = set()
     last = ""
-    for n in instances:
-        ports = [14580 + n, 18570 + n, 14540 + n, 14280 + n, 13030 + n, 19450 + n]
-        if not all(_port_free(p) for p in ports):
-            continue
-        work = Path(tempfile.mkdtemp(prefix=f"px4-sih-{n}-"))
-        proc = subprocess.Popen([str(script), "--speed", repr(speed), "--instance", str(n), "--workdir", str(work)],
-                                stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                                start_new_session=True, stdin=subprocess.DEVNULL)
-        v = Vehicle("px4", n + 1, 0, 0, speed, proc, raw_api_port=14580 + n)
-        v._closers.append(lambda w=work: shutil.rmtree(w, ignore_errors=True))
-        threading.Thread(target=_reader, args=(proc, v.log), daemon=True).start()
+    for _ in range(attempts):
+        n = free_instance(exclude=tried)
+        tried.add(n)
         try:
-            _wait_line(v, r"Ready for takeoff", 60)
+            px4 = Px4Sih(speed=speed, instance=n)
         except RuntimeError as e:
             last = str(e)
             continue
+        v = Vehicle("px4", px4.sysid, 0, 0, speed, px4.proc, raw_api_port=px4.ports["api_px4"], log=px4.lines)
+        v._closers.append(px4.close)
         hb = _heartbeat_bytes()
         relays = []
-        for attr, port in (("api_port", 14580 + n), ("gcs_port", 18570 + n)):
+        for attr, port in (("api_port", px4.ports["api_px4"]), ("gcs_port", px4.ports["gcs_px4"])):
             relay = UdpRelay(port)
             relay.start(hb)
             relays.append(relay)
             setattr(v, attr, relay.port)
-            v._closers.append(relay.close)
+            v._closers.insert(0, relay.close)
         if all(r.heard_vehicle.wait(15) for r in relays):
             return v
         last = f"instance {n}: a link never answered its relay (another client latched it first?)"
         v.stop()
-    raise RuntimeError(f"PX4 SIH did not start on any instance of {list(instances)}: {last}")
+    raise RuntimeError(f"PX4 SIH did not start on any of instances {sorted(tried)}: {last}")

@@ -1,29 +1,40 @@
 """PX4 SITL with its SIH quadrotor (../shared/autopilots/px4-sih beside the repository) as a test vehicle.
 
 `Px4Sih` starts `run --home ... --speed K --instance N --workdir DIR` in its own process group, waits for
-`Ready for takeoff!`, and stops it (SIGTERM, then SIGKILL) on close. PX4's ports follow from the instance
-(README there), so `free_instance()` picks one whose ports are all free right now: other PX4 runs on the
-same machine (other test sessions) keep theirs. `$HETT_UAV_PX4_SIH` may name another `run` script.
+`Ready for takeoff!`, and stops it (`stop_process_group`: SIGTERM, then SIGKILL) on close. PX4's ports
+follow from the instance (README there), so `free_instance()` picks one whose ports are all free right now:
+other PX4 runs on the same machine (other test sessions) keep theirs. `$HETT_UAV_PX4_SIH` may name another
+`run` script. This is the one PX4 launcher of the tests: tests/px4 flies it with a ground station on its
+GCS link (`Rig`), tests/conformance puts relays in front of its links (`vehicles.start_px4`).
 """
 
 from __future__ import annotations
 
 import os
 import random
+import shutil
 import signal
 import socket
 import subprocess
+import tempfile
 import threading
 import time
 from pathlib import Path
 
+from hett_uav.onboard.simproc import stop_process_group
+
 REPO = Path(__file__).resolve().parents[2]
+PX4_ENV = "HETT_UAV_PX4_SIH"
 
 
 def run_script() -> Path:
-    """The PX4 SIH `run` script: $HETT_UAV_PX4_SIH, else ../shared/autopilots/px4-sih/run of the repo."""
-    env = os.environ.get("HETT_UAV_PX4_SIH")
-    return Path(env) if env else REPO / ".." / "shared" / "autopilots" / "px4-sih" / "run"
+    """The PX4 SIH `run` script: $HETT_UAV_PX4_SIH, else shared/autopilots/px4-sih/run beside the repo (or
+    inside it, as a device copy has it); the first of those when neither exists."""
+    env = os.environ.get(PX4_ENV)
+    if env:
+        return Path(env)
+    found = [base / "autopilots" / "px4-sih" / "run" for base in (REPO.parent / "shared", REPO / "shared")]
+    return next((p for p in found if p.exists()), found[0])
 
 
 def ports(instance: int) -> dict[str, int]:
@@ -72,13 +83,18 @@ def free_instance(exclude: set[int] = frozenset()) -> int:
 
 
 class Px4Sih:
-    """One PX4 SIH process; `lines` collects its console output."""
+    """One PX4 SIH process; `lines` collects its console output. `workdir` None: a temporary folder,
+    removed on close."""
 
-    def __init__(self, workdir: Path, home: str | None = None, speed: float = 1.0, instance: int | None = None,
-                 ready_timeout_s: float = 60.0):
+    def __init__(self, workdir: Path | None = None, home: str | None = None, speed: float = 1.0,
+                 instance: int | None = None, ready_timeout_s: float = 60.0):
         script = run_script()
         if not script.exists():
             raise FileNotFoundError(script)
+        self._own_workdir = workdir is None
+        if workdir is None:
+            workdir = Path(tempfile.mkdtemp(prefix="px4-sih-"))
+        self.workdir = Path(workdir)
         self.instance = free_instance() if instance is None else instance
         self.ports = ports(self.instance)
         self.sysid = self.instance + 1  # PX4 SITL sets MAV_SYS_ID = instance + 1
@@ -89,11 +105,19 @@ class Px4Sih:
         self.lines: list[str] = []
         self._ready = threading.Event()
         self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                                     errors="replace", start_new_session=True)
-        threading.Thread(target=self._read, daemon=True).start()
-        if not self._ready.wait(ready_timeout_s):
+                                     errors="replace", start_new_session=True, stdin=subprocess.DEVNULL)
+        reader = threading.Thread(target=self._read, daemon=True)
+        reader.start()
+        deadline = time.monotonic() + ready_timeout_s
+        while not self._ready.wait(0.1):
+            if time.monotonic() > deadline or not self.alive():
+                break
+        if not self._ready.is_set():
+            if not self.alive():
+                reader.join(1.0)  # its last lines, for the message
             self.close()
-            raise RuntimeError(f"PX4 SIH printed no 'Ready for takeoff!' in {ready_timeout_s:g} s: "
+            raise RuntimeError(f"PX4 SIH (instance {self.instance}) printed no 'Ready for takeoff!' in "
+                               f"{ready_timeout_s:g} s (exit {self.proc.returncode}): "
                                + " | ".join(self.lines[-5:]))
 
     def _read(self) -> None:
@@ -116,20 +140,15 @@ class Px4Sih:
             time.sleep(0.05)
         return False
 
-    def close(self) -> None:
-        if self.proc.poll() is None:
-            for sig, wait_s in ((signal.SIGTERM, 5.0), (signal.SIGKILL, 5.0)):
-                try:
-                    os.killpg(self.proc.pid, sig)
-                except ProcessLookupError:
-                    break
-                try:
-                    self.proc.wait(wait_s)
-                    break
-                except subprocess.TimeoutExpired:
-                    continue
+    def alive(self) -> bool:
+        return self.proc.poll() is None
+
+    def close(self, timeout_s: float = 5.0) -> None:
+        stop_process_group(self.proc, timeout_s)
         if self.proc.stdout is not None:
             self.proc.stdout.close()
+        if self._own_workdir:
+            shutil.rmtree(self.workdir, ignore_errors=True)
 
     def __enter__(self) -> "Px4Sih":
         return self
@@ -266,13 +285,7 @@ class CameraProcess:
         return f"tcp://127.0.0.1:{self.port}"
 
     def close(self) -> None:
-        if self.proc.poll() is None:
-            os.killpg(self.proc.pid, signal.SIGTERM)
-            try:
-                self.proc.wait(5)
-            except subprocess.TimeoutExpired:
-                os.killpg(self.proc.pid, signal.SIGKILL)
-                self.proc.wait(5)
+        stop_process_group(self.proc, 5.0)
         if self.proc.stdout is not None:
             self.proc.stdout.close()
 

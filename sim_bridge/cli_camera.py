@@ -12,6 +12,7 @@ import argparse
 import signal
 import threading
 
+from hett_uav.citynav.layout import episode_ref
 from hett_uav.errors import HettError
 
 
@@ -26,16 +27,6 @@ def _xy(text: str) -> tuple[float, float]:
     return x, y
 
 
-def _episode(text: str) -> tuple[str, int]:
-    split, sep, n = text.partition(":")
-    try:
-        if not sep:
-            raise ValueError
-        return split, int(n)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"--episode wants SPLIT:N, e.g. val_seen:2, got {text!r}") from None
-
-
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--follow", default=None, metavar="URL",
                         help="MAVLink address of the autopilot to ride on, e.g. udpin:127.0.0.1:14030 (PX4 SITL's "
@@ -47,8 +38,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="print LAT,LON,ALT_AMSL for the autopilot's home (PX4 SITL `run --home`) and exit")
     parser.add_argument("--start", type=_xy, default=None, metavar="X,Y",
                         help="with --print-home: the start point in xy_map (default: the map centre)")
-    parser.add_argument("--episode", type=_episode, default=None, metavar="SPLIT:N",
-                        help="with --print-home: the start of this episode (and its map)")
+    parser.add_argument("--episode", type=episode_ref, default=None, metavar="SPLIT:N",
+                        help="with --print-home: the start of this episode (and its map); 'demo' = the data "
+                             "root's demo episode, as for fly")
 
 
 def _map_and_start(args) -> tuple[object, str, tuple[float, float] | None]:
@@ -59,13 +51,7 @@ def _map_and_start(args) -> tuple[object, str, tuple[float, float] | None]:
     if args.episode is not None:
         from hett_uav.citynav.dataset import CityNavDataset
 
-        split, n = args.episode
-        eps = CityNavDataset(root).episodes(split)
-        if not 0 <= n < len(eps):
-            raise HettError(f"--episode {split}:{n}: the split has {len(eps)} episodes (0..{len(eps) - 1})")
-        ep = eps[n]
-        if name is not None and name != ep.map_name:
-            raise HettError(f"--map {name} contradicts --episode {split}:{n}, which is on {ep.map_name}")
+        _, _, ep = CityNavDataset(root).episode_at(*args.episode, map_name=name)
         name = ep.map_name
         start = start or tuple(ep.start_pose()[:2])
     return root, name or default_map_name(root), start

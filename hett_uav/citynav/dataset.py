@@ -8,16 +8,17 @@ Levenshtein distance, keeping the largest polygon among landmarks that share a n
 
 from __future__ import annotations
 
+import json
 from collections import OrderedDict
 from pathlib import Path
 
 from rapidfuzz.distance import Levenshtein
 
 from hett_uav.citynav.formats import CityObject, Description, Episode, load_descriptions, load_episodes, load_objects
-from hett_uav.citynav.layout import DIFFICULTIES, SPLITS, DataRoot
+from hett_uav.citynav.layout import DEMO, DIFFICULTIES, SPLITS, DataRoot, episode_ref
 from hett_uav.citynav.navmap import NavFrame
 from hett_uav.citynav.raster import MapRaster, load_map, map_bounds_for
-from hett_uav.errors import DataRootError, FormatError
+from hett_uav.errors import DataRootError, FormatError, HettError
 
 REFINED_DESCRIPTIONS = Path("processed_citynav") / "processed_descriptions.json"
 
@@ -77,6 +78,28 @@ class CityNavDataset:
                 raise DataRootError(f"no {which} episode file {path} in {self.root.path}")
             self._episodes[key] = load_episodes(path)
         return self._episodes[key]
+
+    def demo_episode(self) -> tuple[str, int]:
+        """The episode `--episode demo` names: the manifest's `demo_episode` ("SPLIT:N"), else val_seen:0."""
+        manifest = self.root.path / "synth.json"
+        if manifest.exists():
+            text = json.loads(manifest.read_text(encoding="utf-8")).get("demo_episode")
+            if text:
+                return episode_ref(str(text))
+        return ("val_seen", 0)
+
+    def episode_at(self, split: str, n: int, map_name: str | None = None) -> tuple[str, int, Episode]:
+        """The N-th episode of a split (`episode_ref`'s pair; DEMO resolved) as (split, n, episode); a
+        clear error when the split has no such episode or `map_name` (a --map given beside it) differs."""
+        if split == DEMO:
+            split, n = self.demo_episode()
+        eps = self.episodes(split)
+        if not 0 <= n < len(eps):
+            raise HettError(f"--episode {split}:{n}: the split has {len(eps)} episodes (0..{len(eps) - 1})")
+        ep = eps[n]
+        if map_name is not None and map_name != ep.map_name:
+            raise HettError(f"--map {map_name} contradicts --episode {split}:{n}, which is on {ep.map_name}")
+        return split, n, ep
 
     def difficulty_of(self, episode: Episode) -> str | None:
         """easy / medium / hard from the split's difficulty files, None where they do not exist."""

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 from pathlib import Path
 
 from hett_uav.errors import DataRootError, UnknownMapError
@@ -86,3 +87,22 @@ class DataRoot:
 def _map_sort_key(name: str):
     area, _, block = name.rpartition("_block_")
     return (area, int(block) if block.isdigit() else 1 << 30, name)
+
+
+#: `--episode demo`: the data root's demo episode (synth.json's `demo_episode`, else val_seen:0)
+DEMO = "demo"
+
+
+def episode_ref(text: str) -> tuple[str, int]:
+    """`--episode` as the CLIs read it (an argparse type): SPLIT:N, or `demo` as (DEMO, -1), which
+    `CityNavDataset.episode_at` resolves."""
+    if text == DEMO:
+        return (DEMO, -1)
+    split, sep, n = text.partition(":")
+    try:
+        if not sep or not split:
+            raise ValueError
+        return split, int(n)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--episode wants SPLIT:N (or demo), e.g. val_seen:3, got {text!r}") \
+            from None

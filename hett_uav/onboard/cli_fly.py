@@ -21,6 +21,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from hett_uav.citynav.layout import episode_ref
 from hett_uav.errors import EXIT_REFUSED, HettError
 
 from hett_uav.onboard.outcomes import exit_code
@@ -37,18 +38,6 @@ def _start(text: str) -> tuple[float, float, float]:
     if len(vals) not in (2, 3) or not all(math.isfinite(v) for v in vals):
         raise argparse.ArgumentTypeError(f"--start wants two or three finite numbers x,y[,yaw_rad], got {text!r}")
     return (vals[0], vals[1], vals[2] if len(vals) == 3 else 0.0)
-
-
-def _episode(text: str) -> tuple[str, int]:
-    if text == "demo":
-        return ("demo", -1)
-    split, sep, n = text.partition(":")
-    try:
-        if not sep:
-            raise ValueError
-        return split, int(n)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"--episode wants SPLIT:N, e.g. val_seen:3, got {text!r}") from None
 
 
 def _positive(text: str) -> float:
@@ -84,7 +73,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--start", type=_start, default=None, metavar="X,Y[,YAW_RAD]",
                         help="start pose in xy_map of the simulator fly starts (yaw 0 = east if left out; "
                              "default: the map centre)")
-    parser.add_argument("--episode", type=_episode, default=None, metavar="SPLIT:N",
+    parser.add_argument("--episode", type=episode_ref, default=None, metavar="SPLIT:N",
                         help="fly the N-th episode of a split: its map, start and instruction, scored on its "
                              "target; 'demo' = the data root's demo episode (synth.json 'demo_episode', else val_seen:0)")
     parser.add_argument("--policy", choices=("hett", "rule", "scripted"), default="hett",
@@ -150,16 +139,6 @@ class FlightPlan:
     episode_label: str | None
 
 
-def demo_episode(root: Path) -> tuple[str, int]:
-    """The episode `--episode demo` flies: the manifest's `demo_episode` ("SPLIT:N"), else val_seen:0."""
-    manifest = Path(root) / "synth.json"
-    if manifest.exists():
-        text = json.loads(manifest.read_text(encoding="utf-8")).get("demo_episode")
-        if text:
-            return _episode(str(text))
-    return ("val_seen", 0)
-
-
 def plan_flight(args) -> FlightPlan:
     """Resolve data, map, instruction, landmarks, bounds: every refusal happens here, before any link."""
     from hett_uav.citynav import cache
@@ -177,16 +156,8 @@ def plan_flight(args) -> FlightPlan:
     if args.episode is not None:
         from hett_uav.citynav.dataset import CityNavDataset
 
-        split, n = args.episode
-        if split == "demo":
-            split, n = demo_episode(root)
         ds = CityNavDataset(root)
-        eps = ds.episodes(split)
-        if not 0 <= n < len(eps):
-            raise HettError(f"--episode {split}:{n}: the split has {len(eps)} episodes (0..{len(eps) - 1})")
-        ep = eps[n]
-        if args.map is not None and args.map != ep.map_name:
-            raise HettError(f"--map {args.map} contradicts --episode {split}:{n}, which is on {ep.map_name}")
+        split, n, ep = ds.episode_at(*args.episode, map_name=args.map)
         map_name = ep.map_name
         x, y, _, yaw = ep.start_pose()
         start = start or (x, y, yaw)

@@ -144,3 +144,28 @@ def test_write_height_tif_round_trip(tmp_path):
     write_height_tif(tmp_path / "h.tif", h, 5.0, 9.0, 0.1, dtype=np.float64)
     arr, t = read_height_tif(tmp_path / "h.tif")
     assert (t.x_min, t.y_max) == (5.0, 9.0) and math.isnan(arr[0, 0]) and arr[2, 3] == 11.0
+
+
+def test_episode_ref_and_episode_at(tiny_root, tmp_path):
+    """`--episode` of fly and camera: SPLIT:N or demo; a missing episode or a contradicting map is refused."""
+    import argparse
+    import shutil
+
+    from hett_uav.citynav.layout import DEMO, episode_ref
+    from hett_uav.errors import HettError
+
+    assert episode_ref("val_seen:2") == ("val_seen", 2) and episode_ref("demo") == (DEMO, -1)
+    for bad in ("val_seen", ":2", "val_seen:x", "val_seen:1.5"):
+        with pytest.raises(argparse.ArgumentTypeError, match="SPLIT:N"):
+            episode_ref(bad)
+    ds = CityNavDataset(tiny_root)
+    split, n, ep = ds.episode_at(*episode_ref("val_seen:1"))
+    assert (split, n, ep) == ("val_seen", 1, ds.episodes("val_seen")[1])
+    assert ds.episode_at(DEMO, -1)[:2] == ("val_seen", 0)  # no manifest: val_seen:0
+    with pytest.raises(HettError, match=r"val_seen:3: the split has 3 episodes \(0..2\)"):
+        ds.episode_at("val_seen", 3)
+    with pytest.raises(HettError, match=f"--map {MAP_B} contradicts --episode val_seen:0, which is on {MAP_A}"):
+        ds.episode_at("val_seen", 0, map_name=MAP_B)
+    root = shutil.copytree(tiny_root, tmp_path / "root")
+    (root / "synth.json").write_text(json.dumps({"demo_episode": "val_seen:2"}))
+    assert CityNavDataset(root).episode_at(DEMO, -1)[:2] == ("val_seen", 2)

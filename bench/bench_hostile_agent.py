@@ -19,13 +19,13 @@ from __future__ import annotations
 import argparse
 import math
 import secrets
-import statistics
-import sys
 import tempfile
 from pathlib import Path
 
-REPO = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(REPO / "tests" / "reliability"))
+from _common import median_min_max, reliability_modules, repeat_on_rigs
+
+#: the signing key the `forged` attack's vehicle is started with, in its work folder
+KEY_FILE = "mavlink.key"
 
 
 def _attacks(H, harness):
@@ -53,13 +53,17 @@ def _attacks(H, harness):
         r = H.simulator_killed(harness.tinycity.make_tiny_city(work / "city"), work)
         return r["said_after_wall_s"], "s wall", _outcome(r), f"exit {r['rc']} after {r['exit_after_wall_s']:.2f} s"
 
+    def forged(rig, work):
+        r = H.forged_future_packet(rig, work / KEY_FILE)
+        return (r["max_position_age_sim_s"], "s pos. gap", _outcome(r), f"{r['positions_after']} positions after")
+
     def wrong_camera(rig, work):
         r = H.wrong_camera_port(rig)
         return float(r["rc"]), "exit code", "refused" if r["rc"] == 2 else "?", (
             f"armed {r['armed_ever']}; log folder left {r['log_dir_exists']}")
 
-    return {"forged": ({"relay": True, "speedup": 2.0}, None), "flood_5000": ({"speedup": 5.0}, flood(5000)),
-            "flood_50000": ({"speedup": 5.0}, flood(50000)), "churn": ({}, churn), "sigint": ({}, sigint),
+    return {"forged": ({"relay": True, "speedup": 2.0, "signed": True}, forged),
+            "flood_5000": ({"speedup": 5.0}, flood(5000)), "flood_50000": ({"speedup": 5.0}, flood(50000)), "churn": ({}, churn), "sigint": ({}, sigint),
             "sim_killed": (None, sim_killed), "wrong_camera": ({}, wrong_camera)}
 
 
@@ -68,12 +72,27 @@ def _outcome(r) -> str:
     return str(s.get("outcome", f"exit {r.get('rc')}"))
 
 
+def _rig_starter(harness, root: Path, opts: dict | None):
+    """work -> the attack's rig (None: the attack starts its own); `signed`: a fresh key in work/KEY_FILE."""
+    def start(work: Path):
+        if opts is None:
+            return None
+        kw = {k: v for k, v in opts.items() if k != "signed"}
+        if opts.get("signed"):
+            key = work / KEY_FILE
+            key.write_text(secrets.token_hex(32) + "\n")
+            kw["sim_args"] = ["--signing-key-file", str(key)]
+        return harness.Rig(root, work, **kw)
+    return start
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeat", type=int, default=2)
     ap.add_argument("--only", default=None, help="comma-separated attack names")
     args = ap.parse_args()
 
+    reliability_modules()
     import harness
     import hostile as H
 
@@ -85,38 +104,16 @@ def main() -> None:
         root = harness.tinycity.make_tiny_city(Path(tmp) / "city")
         for name in names:
             opts, run = attacks[name]
+            results = repeat_on_rigs(Path(tmp), name, args.repeat, _rig_starter(harness, root, opts), run)
             values, outcomes, unit, note = [], [], "", ""
-            for i in range(args.repeat):
-                work = Path(tmp) / f"{name}-{i}"
-                work.mkdir()
-                rig = None
-                try:
-                    if opts is not None:
-                        opts = dict(opts)
-                        if name == "forged":
-                            key = work / "mavlink.key"
-                            key.write_text(secrets.token_hex(32) + "\n")
-                            opts["sim_args"] = ["--signing-key-file", str(key)]
-                            rig = harness.Rig(root, work, **opts)
-                            r = H.forged_future_packet(rig, key)
-                            v, unit, out, note = (r["max_position_age_sim_s"], "s pos. gap", _outcome(r),
-                                                  f"{r['positions_after']} positions after")
-                        else:
-                            rig = harness.Rig(root, work, **opts)
-                            v, unit, out, note = run(rig, work)
-                    else:
-                        v, unit, out, note = run(None, work)
-                except AssertionError as exc:
-                    v, out, note = math.nan, "FAILED", str(exc).splitlines()[0][:80]
-                finally:
-                    if rig is not None:
-                        rig.close()
+            for r in results:
+                if isinstance(r, str):
+                    v, out, note = math.nan, "FAILED", r
+                else:
+                    v, unit, out, note = r
                 values.append(v)
                 outcomes.append(out)
-            ok = [v for v in values if math.isfinite(v)]
-            f = (lambda x: f"{x:7.2f}") if ok else (lambda x: "      -")
-            med, lo, hi = (statistics.median(ok), min(ok), max(ok)) if ok else (0, 0, 0)
-            print(f"{name:<13} {unit:<12} {f(med)} {f(lo)} {f(hi)}  {','.join(sorted(set(outcomes)))}; {note}",
+            print(f"{name:<13} {unit:<12} {median_min_max(values)}  {','.join(sorted(set(outcomes)))}; {note}",
                   flush=True)
 
 

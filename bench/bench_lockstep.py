@@ -26,6 +26,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from _common import cpu_hogs
+
 REPO = Path(__file__).resolve().parent.parent
 EPISODE = "val_seen:2"
 
@@ -68,12 +70,9 @@ def main() -> None:
     ap.add_argument("--spread-free", action="store_true", help="also the spread without lockstep")
     args = ap.parse_args()
     parts = set(args.parts.split(","))
-    hogs = []
-    if args.hog:
-        hogs = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(os.cpu_count() or 1)]
-    print(f"bench_lockstep: {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f} at start"
-          + (f", {len(hogs)} CPU hogs beside it" if hogs else ""))
-    try:
+    with cpu_hogs(args.hog) as hogs:
+        print(f"bench_lockstep: {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f} at start"
+              + (f", {len(hogs)} CPU hogs beside it" if hogs else ""))
         with tempfile.TemporaryDirectory(prefix="bench-lockstep-") as tmp:
             tmp = Path(tmp)
             if "demo" in parts:
@@ -111,10 +110,6 @@ def main() -> None:
                           f"{sum(r.passed for r in results)}/{len(results)} passed, wall {wall:.1f} s")
                     for r in results:
                         print(f"  {r.name:<28} {r.outcome:<18} wall {r.wall_time_s:6.2f} s")
-    finally:
-        for h in hogs:
-            h.kill()
-            h.wait()
 
 
 if __name__ == "__main__":

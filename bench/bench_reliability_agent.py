@@ -23,13 +23,10 @@ from __future__ import annotations
 
 import argparse
 import math
-import statistics
-import sys
 import tempfile
 from pathlib import Path
 
-REPO = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(REPO / "tests" / "reliability"))
+from _common import median_min_max, reliability_modules, repeat_on_rigs
 
 
 def _faults(S):
@@ -92,6 +89,7 @@ def main() -> None:
     ap.add_argument("--only", default=None, help="comma-separated fault names")
     args = ap.parse_args()
 
+    reliability_modules()
     import harness
     import scenarios as S
 
@@ -104,24 +102,14 @@ def main() -> None:
         root = harness.tinycity.make_tiny_city(Path(tmp) / "city")
         for name in names:
             opts, run = faults[name]
+            results = repeat_on_rigs(Path(tmp), name, args.repeat,
+                                     lambda work, o=opts: harness.Rig(root, work, speedup=args.speedup, **o),
+                                     lambda rig, work, f=run: f(rig))
             times, what, note = [], "", ""
-            for i in range(args.repeat):
-                work = Path(tmp) / f"{name}-{i}"
-                work.mkdir()
-                rig = harness.Rig(root, work, speedup=args.speedup, **opts)
-                try:
-                    t, what, note = run(rig)
-                except AssertionError as exc:
-                    what, note = "FAILED", str(exc).splitlines()[0][:80]
-                    t = math.nan
-                finally:
-                    rig.close()
+            for r in results:
+                t, what, note = (math.nan, "FAILED", r) if isinstance(r, str) else r
                 times.append(t)
-            ok = [t for t in times if math.isfinite(t)]
-            fmt = (lambda v: f"{v:7.2f}") if ok else (lambda v: "      -")
-            med = statistics.median(ok) if ok else math.nan
-            print(f"{name:<13} {what:<16} {fmt(med)} {fmt(min(ok) if ok else 0):>6} {fmt(max(ok) if ok else 0):>6}"
-                  f"  {note}", flush=True)
+            print(f"{name:<13} {what:<16} {median_min_max(times)}  {note}", flush=True)
 
 
 if __name__ == "__main__":

@@ -23,6 +23,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from _common import cpu_hogs
+
 REPO = Path(__file__).resolve().parent.parent
 CONFIGS = [("threads 1", "1", None), ("threads 2", "2", None), ("threads 2, OMP passive", "2", "PASSIVE"),
            ("threads 1, OMP passive", "1", "PASSIVE"), ("threads 2, OMP active", "2", "ACTIVE")]
@@ -46,14 +48,12 @@ def main() -> None:
     ap.add_argument("--repeat", type=int, default=1, help="eval: interleaved runs per configuration")
     ap.add_argument("--configs", default="", help="eval: comma-separated indices into CONFIGS (default all)")
     args = ap.parse_args()
-    hogs = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(os.cpu_count() or 1)] \
-        if args.hog else []
     global CONFIGS
     if args.configs:
         CONFIGS = [CONFIGS[int(i)] for i in args.configs.split(",")]
-    print(f"bench_threads: {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f} at start"
-          + (f", {len(hogs)} CPU hogs beside it" if hogs else ""))
-    try:
+    with cpu_hogs(args.hog) as hogs:
+        print(f"bench_threads: {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f} at start"
+              + (f", {len(hogs)} CPU hogs beside it" if hogs else ""))
         if "eval" in args.parts:
             rows = []
             with tempfile.TemporaryDirectory() as tmp:
@@ -90,10 +90,6 @@ def main() -> None:
                 ev = re.search(r"^HETT evaluation, batch 16: ([0-9.]+) episodes/s", out.stdout, re.M)
                 print(f"  {label:<24} wall {wall:7.1f} s  train {train.group(1) if train else '?'} steps/s  "
                       f"eval {ev.group(1) if ev else '?'} episodes/s  exit {out.returncode}")
-    finally:
-        for h in hogs:
-            h.kill()
-            h.wait()
 
 
 if __name__ == "__main__":

@@ -408,14 +408,7 @@ def run_mission(m: Mission, data_root: str | Path | None, work_dir: str | Path) 
         launch = SimLaunch(data_root=Path(root), map_name=m.map, start=m.start, speedup=m.speedup,
                            gcs_port=vehicle_gcs_port)
         cmd = [sys.executable, "-m", "hett_uav.cli", "fly", *launch.fly_args(), "--json",
-               "--log-dir", str(work / "logs"), "--policy", m.policy, "--on-arrival", m.on_arrival,
-               "--setpoint-frame", m.setpoint_frame]
-        if m.instruction:
-            cmd += ["--instruction", m.instruction]
-        if m.episode:
-            cmd += ["--episode", m.episode]
-        if m.checkpoint:
-            cmd += ["--checkpoint", m.checkpoint]
+               "--log-dir", str(work / "logs"), *_plan_args(m)]
         agent_out = open(work / "agent.out", "wb")
         agent = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=agent_out, start_new_session=True)
         agent_out.close()
@@ -506,20 +499,23 @@ def agent_error_line(path: Path) -> str | None:
     return (errors[-1] if errors else lines[-1] if lines else None)
 
 
+def _plan_args(m: Mission) -> list[str]:
+    """The `hett-uav fly` options of a mission's agent: policy, instruction or episode, checkpoint."""
+    argv = ["--policy", m.policy, "--on-arrival", m.on_arrival, "--setpoint-frame", m.setpoint_frame]
+    for option, value in (("--instruction", m.instruction), ("--episode", m.episode),
+                          ("--checkpoint", m.checkpoint)):
+        if value:
+            argv += [option, value]
+    return argv
+
+
 def fly_argv(m: Mission, root: str | Path) -> list[str]:
     """The `hett-uav fly` arguments a mission's flight plan is made of (no ports, logs or speed)."""
-    argv = ["fly", "--data", str(root), "--policy", m.policy, "--on-arrival", m.on_arrival,
-            "--setpoint-frame", m.setpoint_frame]
-    if m.instruction:
-        argv += ["--instruction", m.instruction]
-    if m.episode:
-        argv += ["--episode", m.episode]
+    argv = ["fly", "--data", str(root), *_plan_args(m)]
     if m.map:
         argv += ["--map", m.map]
     if m.start:
         argv += ["--start", ",".join(repr(v) for v in m.start)]
-    if m.checkpoint:
-        argv += ["--checkpoint", m.checkpoint]
     return argv
 
 

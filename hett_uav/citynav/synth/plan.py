@@ -610,13 +610,18 @@ def parking_block(plan: Plan, rng, names: NamePool, r: Rect, info: dict):
     _trees_in(plan, rng, (u0, v0, u1, v0 + 2.5), int((u1 - u0) / 12), 1.8, 3.0)
 
 
+def _named_grass(plan: Plan, rng, names: NamePool, r: Rect, jitter: float, category: str) -> None:
+    """A grass area over `r`, a named landmark ("Ground", a park name) where its centre is on the map."""
+    poly = plan.area(r, "grass", _jitter(rng, GRASS, jitter))
+    item = Item("Ground", poly, 0.0, names.park(), dict(category=category))
+    if plan.inside_map(item.centre):
+        plan.items.append(item)
+
+
 def park(plan: Plan, rng, names: NamePool, r: Rect, info: dict):
     """A named park: grass, crossing paths, tree clumps, sometimes a pond, a playground and a cafe."""
     u0, v0, u1, v1 = r
-    poly = plan.area(r, "grass", _jitter(rng, GRASS, 6))
-    item = Item("Ground", poly, 0.0, names.park(), dict(category="park"))
-    if plan.inside_map(item.centre):
-        plan.items.append(item)
+    _named_grass(plan, rng, names, r, 6, "park")
     cu, cv = rng.uniform(u0 + 0.35 * (u1 - u0), u0 + 0.65 * (u1 - u0)), rng.uniform(v0 + 0.35 * (v1 - v0), v0 + 0.65 * (v1 - v0))
     ends = [(u0, rng.uniform(v0, v1)), (u1, rng.uniform(v0, v1)), (rng.uniform(u0, u1), v0), (rng.uniform(u0, u1), v1)]
     for e in ends[: int(rng.integers(2, 5))]:
@@ -668,10 +673,7 @@ def _pitch_lines(plan, r: Rect, along_u: bool):
 def sports(plan: Plan, rng, names: NamePool, r: Rect, info: dict):
     """A named recreation ground: striped pitches, tennis courts, a clubhouse, trees round the edge."""
     u0, v0, u1, v1 = r
-    poly = plan.area(r, "grass", _jitter(rng, GRASS, 5))
-    item = Item("Ground", poly, 0.0, names.park(), dict(category="recreation ground"))
-    if plan.inside_map(item.centre):
-        plan.items.append(item)
+    _named_grass(plan, rng, names, r, 5, "recreation ground")
     along_u = (u1 - u0) >= (v1 - v0)
     L, Wd = (u1 - u0, v1 - v0) if along_u else (v1 - v0, u1 - u0)
     pl, pw = min(100.0, L - 10), min(64.0, Wd - 12)

@@ -22,6 +22,7 @@ out once per period of sim time, from the waits; the setpoint thread only keeps 
 from __future__ import annotations
 
 import contextlib
+import enum
 import math
 import threading
 import time
@@ -112,6 +113,28 @@ class FlightResult:
     goal_distance_m: float | None = None  # from the final position to that goal
 
 
+class Phase(enum.Enum):
+    """Where the agent's flight is; `Agent.phase` holds one, and `_enter` allows only the moves in
+    `_NEXT` (a flight goes down this list, skipping ahead only where `_NEXT` says)."""
+
+    GROUND = "ground"  # preflight and pre-arm checks: nothing sent that moves the vehicle
+    CLIMBING = "climbing"  # arm and takeoff sent
+    STREAMING = "streaming"  # the setpoint stream is on; Offboard asked for, not yet reported
+    OFFBOARD = "offboard"  # the vehicle reported Offboard: the agent flies it, a mode change is a takeover
+    LEAVING = "leaving"  # the agent itself ends the flight (hold, land, abort): mode changes are its own
+    ENDED = "ended"  # the stream has stopped
+
+
+_NEXT = {
+    Phase.GROUND: {Phase.CLIMBING, Phase.ENDED},
+    Phase.CLIMBING: {Phase.STREAMING, Phase.LEAVING, Phase.ENDED},
+    Phase.STREAMING: {Phase.OFFBOARD, Phase.LEAVING, Phase.ENDED},
+    Phase.OFFBOARD: {Phase.LEAVING, Phase.ENDED},
+    Phase.LEAVING: {Phase.ENDED},
+    Phase.ENDED: set(),
+}
+
+
 class Agent:
     """Flies `vehicle` with `policy` over one map. `camera.capture(timeout_s)` returns frames with .rgb,
     .depth_m and .capture_time_s (sim time); `print_fn` gets the live per-decision lines."""
@@ -125,13 +148,11 @@ class Agent:
         #: a LockstepClient: the agent then advances the vehicle's clock itself (None: it runs free)
         self.lockstep = lockstep
         self._vehicle_clock = bool(getattr(vehicle, "vehicle_clock", False)) or lockstep is not None
-        self._streaming = False
+        self._phases = [Phase.GROUND]  # every phase this flight has been in, in order
         self.limits, self.ground_level_m, self.logs = limits, ground_level_m, logs
         self.cfg = config or AgentConfig()
         self.print = print_fn
         self.streamer: SetpointStreamer | None = None
-        self._offboard_confirmed = False
-        self._leaving_offboard = False
         self._takeover: str | None = None
         self._stale: str | None = None
         self._hold_setpoint: Setpoint | None = None
@@ -141,7 +162,27 @@ class Agent:
         self._holds = 0
         self._stage: str | None = None
         self.result: FlightResult | None = None
-        self.armed_once = False  # the agent has sent arm: from here on the logs are a flight's
+
+    @property
+    def phase(self) -> Phase:
+        return self._phases[-1]
+
+    @property
+    def armed_once(self) -> bool:
+        """The agent has sent arm: from here on the logs are a flight's."""
+        return Phase.CLIMBING in self._phases
+
+    def _enter(self, phase: Phase) -> None:
+        if phase is self.phase:
+            return
+        if phase not in _NEXT[self.phase]:
+            raise RuntimeError(f"agent phase {self.phase.value} -> {phase.value} is not a move it makes")
+        self._phases.append(phase)
+
+    def _leave(self) -> None:
+        """The agent ends the flight itself from here (nothing to leave on the ground or once ended)."""
+        if self.phase not in (Phase.GROUND, Phase.ENDED):
+            self._enter(Phase.LEAVING)
 
     @property
     def goal_xy_map(self) -> tuple[float, float] | None:
@@ -166,7 +207,7 @@ class Agent:
 
     def _advance(self) -> None:
         """Lockstep: send the current setpoint, let the vehicle run one setpoint period, read it all."""
-        if self._streaming and self.streamer is not None:
+        if self.phase in (Phase.STREAMING, Phase.OFFBOARD, Phase.LEAVING) and self.streamer is not None:
             self.streamer.send_once()
         try:
             self._run_to(self.lockstep.now_s + self.cfg.lockstep_period_s)
@@ -252,7 +293,7 @@ class Agent:
             return self._hold_setpoint or "skip"
         self._stale = None
         self._last_fresh = t
-        if self._offboard_confirmed and not self._leaving_offboard:
+        if self.phase is Phase.OFFBOARD:
             if t.custom_mode != PX4_OFFBOARD:
                 self._takeover = f"vehicle switched to {mode_name(t.custom_mode)}"
                 return "stop"
@@ -403,7 +444,7 @@ class Agent:
             raise FlightError(f"the vehicle at ({x:.1f}, {y:.1f}) is outside the map bounds")
         self.vehicle.set_param("MIS_TAKEOFF_ALT", climb_m)
         self._event(f"arming; takeoff to {self.cfg.agl_m:g} m AGL")
-        self.armed_once = True
+        self._enter(Phase.CLIMBING)
         self.vehicle.arm()
         self.vehicle.takeoff()
         seen_takeoff = False
@@ -440,7 +481,7 @@ class Agent:
                                          self.cfg.setpoint_rate_hz, self.cfg.setpoint_frame)
         self.streamer.guard = self._guard
         self.streamer.set_target(x, y, self.ground_level_m + self.cfg.agl_m, yaw)
-        self._streaming = True
+        self._enter(Phase.STREAMING)
         if self.lockstep is not None:
             # a slow keep-alive only: should the vehicle free its clock (the agent stalled past its
             # lockstep timeout), setpoints keep coming and it stays in Offboard; a held vehicle's clock
@@ -462,7 +503,7 @@ class Agent:
                     raise
                 self._sim_sleep(self.cfg.offboard_warmup_s)
         self._wait(lambda s: s.custom_mode == PX4_OFFBOARD, 5.0, "the vehicle to report OFFBOARD")
-        self._offboard_confirmed = True
+        self._enter(Phase.OFFBOARD)
         self._event("offboard: agent in control")
 
     def _local_origin(self, t: Telemetry) -> tuple[float, float, float]:
@@ -575,7 +616,7 @@ class Agent:
 
     def arrive(self, outcome: str = "arrived") -> None:
         """Hold (or land) where the flight ended; the event says why it ended there."""
-        self._leaving_offboard = True
+        self._leave()
         why = "arrived" if outcome == "arrived" else "step limit reached"
         if self.cfg.on_arrival == "land":
             self._event(f"{why}: landing")
@@ -619,7 +660,7 @@ class Agent:
                     self._end_on_abort(died)
                 else:
                     self._event(f"{outcome}: {detail}"[:120], SEV_WARNING)
-                    self._leaving_offboard = True
+                    self._leave()
                     land = outcome == "telemetry_lost" and self.cfg.on_link_loss == "land"
                     try:
                         self.vehicle.land() if land else self.vehicle.set_mode(PX4_HOLD)
@@ -630,17 +671,17 @@ class Agent:
             # an error mid-flight (a refused command, a timeout): leave the vehicle holding
             with self._no_abort():
                 if self.streamer is not None and self._takeover is None:
-                    self._leaving_offboard = True
+                    self._leave()
                     try:
                         self.vehicle.set_mode(PX4_HOLD)
                     except (LinkError, OSError):
                         pass  # the vehicle's offboard-loss failsafe acts once the stream stops
             raise
         finally:
-            self._streaming = False
             if self.streamer is not None:
                 with self._no_abort():
                     self.streamer.stop()
+            self._enter(Phase.ENDED)
         if outcome == "operator_takeover":
             detail = self._takeover or ""
             notice = self._failsafe_notice()
@@ -677,7 +718,7 @@ class Agent:
         `hold_budget_wall_s`: a dead receive thread means no ACK will ever come."""
         tb = self.supervisor.traceback if self.supervisor is not None else ""
         self._event(f"{abort.outcome}: {abort.detail}"[:200], SEV_WARNING, **({"traceback": tb} if tb else {}))
-        self._leaving_offboard = True
+        self._leave()
         if self.streamer is not None:
             self.streamer.stop()
         if self._takeover is not None or abort.outcome == "simulator_died" or not self.armed_once:

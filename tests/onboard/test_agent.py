@@ -3,7 +3,7 @@ import time
 
 import pytest
 
-from hett_uav.onboard.agent import Agent, AgentConfig, FlightError
+from hett_uav.onboard.agent import Agent, AgentConfig, FlightError, Phase
 from hett_uav.onboard.link import PX4_HOLD
 from hett_uav.onboard.safety import RealVehicleError
 from hett_uav.onboard.scripted import ScriptedPolicy
@@ -34,6 +34,14 @@ def make_agent(vehicle, camera, geo, limits, policy=None, **cfg):
     return agent, lines
 
 
+def test_a_phase_move_the_agent_never_makes_is_refused(vehicle, camera, geo, limits):
+    agent, _ = make_agent(vehicle, camera, geo, limits)
+    agent._leave()  # on the ground there is nothing to leave
+    assert agent.phase is Phase.GROUND and not agent.armed_once
+    with pytest.raises(RuntimeError, match="ground -> offboard"):
+        agent._enter(Phase.OFFBOARD)
+
+
 def test_flies_to_the_goal_and_holds(vehicle, camera, geo, limits):
     agent, lines = make_agent(vehicle, camera, geo, limits)
     r = agent.fly("to the square", SQUARE, FRAME)
@@ -46,6 +54,8 @@ def test_flies_to_the_goal_and_holds(vehicle, camera, geo, limits):
     assert all(d["step_distance_m"] <= 50.0 + 1e-6 for d in r.decisions)
     assert sum(l.startswith("step ") for l in lines) == len(r.decisions)
     assert any("stage coarse" in t for t in vehicle.statustexts)
+    assert agent._phases == [Phase.GROUND, Phase.CLIMBING, Phase.STREAMING, Phase.OFFBOARD, Phase.LEAVING,
+                             Phase.ENDED]
 
 
 def test_policy_stopping_on_its_step_budget_is_a_step_limit_not_an_arrival(vehicle, camera, geo, limits):
@@ -68,6 +78,7 @@ def test_operator_mode_change_during_takeoff_is_a_takeover(vehicle, camera, geo,
     r = agent.fly("to the square", SQUARE, FRAME)
     assert r.outcome == "operator_takeover" and "during takeoff" in r.detail
     assert "mode OFFBOARD" not in vehicle.commands and r.steps == 0
+    assert agent._phases == [Phase.GROUND, Phase.CLIMBING, Phase.ENDED]
 
 
 def test_a_failsafe_mode_change_is_a_failsafe_not_an_operator(vehicle, camera, geo, limits):
@@ -117,6 +128,7 @@ def test_operator_takeover_stops_commanding(vehicle, camera, geo, limits):
     time.sleep(0.1)
     assert len(vehicle.setpoints) == n
     assert "mode HOLD" not in vehicle.commands  # the agent did not command anything after the takeover
+    assert agent._phases[-2:] == [Phase.OFFBOARD, Phase.ENDED]  # never LEAVING: the operator has it
     assert any("operator took control" in t for t in vehicle.statustexts)
 
 

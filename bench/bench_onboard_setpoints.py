@@ -58,7 +58,7 @@ def main() -> None:
         while not stop.is_set():
             try:
                 data = rx.recv(65535)
-            except socket.timeout:
+            except TimeoutError:
                 continue
             now = time.monotonic()
             for m in parser.parse_buffer(data) or []:
@@ -77,8 +77,8 @@ def main() -> None:
     if not args.no_network:
         from hett_uav.citynav.navmap import NavFrame
         from hett_uav.policy.model import HettConfig, HettModel
-        from hett_uav.policy.text import Vocabulary
         from hett_uav.policy.policy import Policy, PolicyConfig
+        from hett_uav.policy.text import Vocabulary
 
         torch.manual_seed(0)
         vocab = Vocabulary.build(["fly to the tall white building"])

@@ -18,10 +18,10 @@ import cv2
 
 from hett_uav.citynav.layout import DataRoot
 from hett_uav.citynav.mapinfo import real_map_table
+from hett_uav.citynav.raster import MapRaster
 from hett_uav.citynav.synth import build
 from hett_uav.citynav.synth.paint import paint
 from hett_uav.citynav.synth.plan import make_plan
-from hett_uav.citynav.raster import MapRaster
 
 DEFAULT_MAPS = ("cambridge_block_18", "birmingham_block_7", "cambridge_block_25", "birmingham_block_0",
                 "cambridge_block_3", "cambridge_block_4", "cambridge_block_28", "birmingham_block_5")

@@ -36,12 +36,12 @@ def main() -> int:
     import torch
 
     from hett_uav.citynav.cache import ensure_data
-    from hett_uav.policy.baselines import BaselineConfig, MGPAgent, build_baseline
     from hett_uav.citynav.tasks import Benchmark, select
+    from hett_uav.policy.baselines import BaselineConfig, MGPAgent, build_baseline
     from hett_uav.policy.evaluate import HettAgent, run_episodes
     from hett_uav.policy.policy import PolicyBatch, PolicyConfig
     from hett_uav.policy.text import Vocabulary
-    from hett_uav.policy.train import Trainer, TrainConfig
+    from hett_uav.policy.train import TrainConfig, Trainer
 
     torch.set_num_threads(args.threads)
     bench = Benchmark(ensure_data(args.data))

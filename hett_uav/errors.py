@@ -4,7 +4,6 @@ from __future__ import annotations
 
 from pathlib import Path
 
-
 # Exit codes of every `hett-uav` command (docs/onboard.md lists them for `fly` and `mission`).
 EXIT_OK = 0  # done: a flight ended by the policy's stop (or the command did what it was asked)
 EXIT_INTERNAL = 1  # an internal error: a bug, reported with where its log is

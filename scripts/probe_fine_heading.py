@@ -74,8 +74,8 @@ def probe_darknet_rows(tr, seen, held, held_tasks) -> dict:
 def probe_viewpath(a) -> list[dict]:
     """Train the view path on train_seen walks; rows of heading errors on seen and unseen walks."""
     from hett_uav.citynav.cache import ensure_data
-    from hett_uav.policy import viewpath as vp
     from hett_uav.citynav.tasks import Benchmark, select
+    from hett_uav.policy import viewpath as vp
     from hett_uav.policy.text import Vocabulary
 
     t0 = time.perf_counter()

@@ -25,25 +25,25 @@ import socket
 import struct
 import threading
 import time
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 
 from hett_uav.wire import (  # the wire format, shared with the other end
-    CAMERA_REQUEST_FMT as REQUEST_FMT,
-    CAMERA_REQUEST_MAGIC as REQUEST_MAGIC,
-    CAMERA_RESPONSE_FMT as RESPONSE_FMT,
-    CAMERA_RESPONSE_MAGIC as RESPONSE_MAGIC,
-    CAMERA_VERSION as VERSION,
     CAMERA_OP_CAPTURE as OP_CAPTURE,
     CAMERA_OP_RUN_UNTIL as OP_RUN_UNTIL,
-    CAMERA_RUN_UNTIL_ARG_FMT as RUN_UNTIL_ARG_FMT,
-    CAMERA_STATUS_LOCKSTEP_REFUSED as STATUS_LOCKSTEP_REFUSED,
+    CAMERA_REQUEST_FMT as REQUEST_FMT,
+    CAMERA_REQUEST_MAGIC as REQUEST_MAGIC,
     CAMERA_REQUEST_SIZE as REQUEST_SIZE,
+    CAMERA_RESPONSE_FMT as RESPONSE_FMT,
+    CAMERA_RESPONSE_MAGIC as RESPONSE_MAGIC,
     CAMERA_RESPONSE_SIZE as RESPONSE_SIZE,  # noqa: F401 (part of this module's protocol surface)
-    CAMERA_STATUS_OK as STATUS_OK,
+    CAMERA_RUN_UNTIL_ARG_FMT as RUN_UNTIL_ARG_FMT,
     CAMERA_STATUS_BAD_REQUEST as STATUS_BAD_REQUEST,
+    CAMERA_STATUS_LOCKSTEP_REFUSED as STATUS_LOCKSTEP_REFUSED,
+    CAMERA_STATUS_OK as STATUS_OK,
     CAMERA_STATUS_RENDER_FAILED as STATUS_RENDER_FAILED,
+    CAMERA_VERSION as VERSION,
 )
 
 MAX_CLIENTS = 8
@@ -134,7 +134,7 @@ class CameraServer:
         while not self._stop.is_set():
             try:
                 conn, _ = self.sock.accept()
-            except socket.timeout:
+            except TimeoutError:
                 continue
             except OSError:
                 break
@@ -185,7 +185,7 @@ class CameraServer:
                         return
                     conn.settimeout(PARTIAL_REQUEST_S)
                     rest = _recv_exact(conn, REQUEST_SIZE - len(first)) if len(first) < REQUEST_SIZE else b""
-                except socket.timeout:
+                except TimeoutError:
                     self.clients_timed_out += 1
                     return
                 if rest is None:

@@ -20,8 +20,7 @@ from hett_uav.citynav.geo import MapNed, heading_to_yaw, wrap_pi
 from hett_uav.px4 import MAV_CMD_DO_SET_MODE
 from sim_bridge import mission as M
 from sim_bridge.dynamics import Battery, Disturbances, Limits, PointMass, Setpoint, VehicleState
-from sim_bridge.modes import MODE_UNITS, FlightMode, Mode, NavTarget
-from sim_bridge.modes import finite as _finite
+from sim_bridge.modes import MODE_UNITS, FlightMode, Mode, NavTarget, finite as _finite
 from sim_bridge.params import ParamStore
 
 MAV_RESULT_ACCEPTED = 0

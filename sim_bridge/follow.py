@@ -172,7 +172,7 @@ class FollowCamera:
     def local_address(self) -> tuple[str, int]:
         return self.server.local_address
 
-    def start(self) -> "FollowCamera":
+    def start(self) -> FollowCamera:
         self.server.start()
         return self
 
@@ -180,7 +180,7 @@ class FollowCamera:
         self.server.stop()
         self.follower.close()
 
-    def __enter__(self) -> "FollowCamera":
+    def __enter__(self) -> FollowCamera:
         return self.start()
 
     def __exit__(self, *exc) -> None:

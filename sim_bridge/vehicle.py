@@ -28,8 +28,7 @@ from hett_uav.errors import HettError  # noqa: E402
 from sim_bridge import telemetry as T  # noqa: E402
 from sim_bridge.camera import CameraServer  # noqa: E402
 from sim_bridge.clock import SimClock  # noqa: E402
-from sim_bridge.commander import (MAV_RESULT_ACCEPTED, MAV_RESULT_DENIED,  # noqa: E402
-                                  SEV_WARNING, Commander, Mode)
+from sim_bridge.commander import MAV_RESULT_ACCEPTED, MAV_RESULT_DENIED, SEV_WARNING, Commander, Mode  # noqa: E402
 from sim_bridge.dynamics import Setpoint  # noqa: E402
 from sim_bridge.guard import RxStats  # noqa: E402
 from sim_bridge.link import Link, RxCounters, TcpServer, UdpLink, is_valid  # noqa: E402
@@ -185,7 +184,7 @@ class SimVehicle:
         self.endpoints[name] = link.local_address
         self.endpoint_lines.append(link.describe())
 
-    def start(self) -> "SimVehicle":
+    def start(self) -> SimVehicle:
         """Open endpoints and run the vehicle loop in a background thread."""
         if self._thread is not None:
             return self
@@ -231,7 +230,7 @@ class SimVehicle:
         except OSError:
             pass  # the pipe is full: the loop is awake anyway
 
-    def __enter__(self) -> "SimVehicle":
+    def __enter__(self) -> SimVehicle:
         return self.start()
 
     def __exit__(self, *exc) -> None:

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -29,19 +28,19 @@ class World:
     raster: object = None
 
     @classmethod
-    def from_raster(cls, raster, anchor: GeoAnchor | None = None) -> "World":
+    def from_raster(cls, raster, anchor: GeoAnchor | None = None) -> World:
         x_min, y_min, x_max, y_max = raster.bounds
         return cls(raster.name, x_min, y_min, x_max, y_max, float(raster.ground_level_m),
                    MapGeo(anchor or default_anchor(raster.name)), raster)
 
     @classmethod
     def flat(cls, name: str, x_min: float, y_min: float, x_max: float, y_max: float, ground_level_m: float,
-             anchor: GeoAnchor | None = None) -> "World":
+             anchor: GeoAnchor | None = None) -> World:
         """A world without imagery (telemetry-only tests and benches); the camera refuses to start."""
         return cls(name, x_min, y_min, x_max, y_max, ground_level_m, MapGeo(anchor or default_anchor(name)))
 
     @classmethod
-    def load(cls, data_root: str | Path | None, map_name: str | None) -> "World":
+    def load(cls, data_root: str | Path | None, map_name: str | None) -> World:
         """Load a map from a data root (the built-in synthetic city when `data_root` is None)."""
         from hett_uav.citynav.cache import default_map_name, ensure_data
         from hett_uav.citynav.raster import load_map
@@ -52,7 +51,7 @@ class World:
 
     @classmethod
     def synthetic(cls, name: str = "birmingham_block_0", size_px: int = 4001, ground_level_m: float = 10.0,
-                  seed: int = 0) -> "World":
+                  seed: int = 0) -> World:
         """A textured map with box buildings, full CityNav block size by default (benches, demos)."""
         import numpy as np
 

@@ -29,8 +29,9 @@ released filter (more than 500 teacher actions) costs a teacher rollout per epis
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import gymnasium as gym
 import numpy as np

@@ -21,7 +21,7 @@ class DataRoot:
     def __repr__(self) -> str:
         return f"DataRoot({str(self.path)!r})"
 
-    def check(self) -> "DataRoot":
+    def check(self) -> DataRoot:
         """Raise DataRootError unless the root exists and has its objects and rasters."""
         if not self.path.is_dir():
             raise DataRootError(f"data root {self.path} does not exist")

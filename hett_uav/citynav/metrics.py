@@ -12,9 +12,9 @@ Benchmarks report the means over the episodes of a split (and of each difficulty
 from __future__ import annotations
 
 import math
+from collections.abc import Iterable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Iterable, Sequence
 
 from hett_uav.io import write_json
 

@@ -16,8 +16,8 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
-from typing import Iterable, Sequence
 
 import cv2
 import numpy as np
@@ -59,14 +59,14 @@ class NavFrame:
             raise FrameError(f"a navigation frame needs a positive size, got {self.size_m} m, {self.size_px} px")
 
     @classmethod
-    def from_bounds(cls, bounds: object) -> "NavFrame":
+    def from_bounds(cls, bounds: object) -> NavFrame:
         """From anything with x_min, y_max and ground_level_m (a MapBounds, a MapRaster)."""
         try:
             return cls(float(bounds.x_min), float(bounds.y_max), float(bounds.ground_level_m))  # type: ignore[attr-defined]
         except AttributeError as e:
             raise FrameError(f"{type(bounds).__name__} has no x_min / y_max / ground_level_m: {e}") from e
 
-    def with_size_px(self, size_px: int) -> "NavFrame":
+    def with_size_px(self, size_px: int) -> NavFrame:
         """The same frame rasterised at another resolution."""
         return self if size_px == self.size_px else dataclasses.replace(self, size_px=int(size_px))
 

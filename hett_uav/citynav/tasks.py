@@ -12,9 +12,10 @@ one `act(observations, poses) -> list[Step]` per macro-step for the whole batch.
 from __future__ import annotations
 
 import random
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Protocol, Sequence
+from typing import Any, Protocol
 
 from hett_uav.citynav.episodes import fly_altitude, reference_path
 from hett_uav.citynav.formats import Episode
@@ -104,7 +105,7 @@ class Benchmark:
             self.dataset = CityNavDataset(root, refined=refined, max_cached_maps=max_cached_maps)
 
     @classmethod
-    def from_parts(cls, rasters: dict, tasks: dict[str, list[Task]]) -> "Benchmark":
+    def from_parts(cls, rasters: dict, tasks: dict[str, list[Task]]) -> Benchmark:
         """An in-memory benchmark (tests, benches): rasters by map name and tasks by split."""
         w = cls(None)
         w._rasters = dict(rasters)

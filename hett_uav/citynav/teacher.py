@@ -12,9 +12,9 @@ Poses are `(x, y, z, yaw_rad)` in xy_map (z absolute, yaw CCW from east, wrapped
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from enum import IntEnum
-from typing import Sequence
 
 import numpy as np
 

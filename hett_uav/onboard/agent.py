@@ -26,13 +26,22 @@ import enum
 import math
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, Callable
+from typing import Any
 
 from hett_uav.citynav.geo import MapGeo, heading_to_yaw, wrap_pi
 from hett_uav.errors import HettError
-from hett_uav.onboard.link import (PX4_HOLD, PX4_OFFBOARD, PX4_TAKEOFF, LinkError, Setpoint, Telemetry, Vehicle,
-                                   mode_name)
+from hett_uav.onboard.link import (
+    PX4_HOLD,
+    PX4_OFFBOARD,
+    PX4_TAKEOFF,
+    LinkError,
+    Setpoint,
+    Telemetry,
+    Vehicle,
+    mode_name,
+)
 from hett_uav.onboard.lockstep import LockstepError
 from hett_uav.onboard.logs import FlightLogs
 from hett_uav.onboard.safety import FIXED_AGL_M, SafetyLimits, check_simulator

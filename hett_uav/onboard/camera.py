@@ -17,15 +17,15 @@ import numpy as np
 
 from hett_uav.errors import HettError
 from hett_uav.wire import (  # the wire format, shared with the other end
+    CAMERA_MAX_PAYLOAD_BYTES as MAX_PAYLOAD_BYTES,
+    CAMERA_OP_CAPTURE as OP_CAPTURE,
     CAMERA_REQUEST_FMT as REQUEST_FMT,
     CAMERA_REQUEST_MAGIC as REQUEST_MAGIC,
     CAMERA_RESPONSE_FMT as RESPONSE_FMT,
     CAMERA_RESPONSE_MAGIC as RESPONSE_MAGIC,
-    CAMERA_VERSION as VERSION,
-    CAMERA_OP_CAPTURE as OP_CAPTURE,
     CAMERA_RESPONSE_SIZE as RESPONSE_SIZE,
-    CAMERA_MAX_PAYLOAD_BYTES as MAX_PAYLOAD_BYTES,
     CAMERA_STATUS_TEXT as STATUS_TEXT,
+    CAMERA_VERSION as VERSION,
 )
 
 
@@ -126,7 +126,7 @@ class CameraClient:
             self._sock.settimeout(left)
             try:
                 chunk = self._sock.recv(min(n - len(buf), 1 << 20))
-            except socket.timeout:
+            except TimeoutError:
                 continue
             if not chunk:
                 raise CameraError(f"camera at {self.host}:{self.port}: connection closed after "
@@ -141,7 +141,7 @@ class CameraClient:
             finally:
                 self._sock = None
 
-    def __enter__(self) -> "CameraClient":
+    def __enter__(self) -> CameraClient:
         self.connect()
         return self
 

@@ -23,9 +23,9 @@ from pathlib import Path
 
 from hett_uav.citynav.layout import episode_ref
 from hett_uav.errors import EXIT_REFUSED, HettError
-
 from hett_uav.onboard.outcomes import exit_code
 from hett_uav.wire import SIGNING_ENV
+
 SUCCESS_RADIUS_M = 20.0
 
 
@@ -197,8 +197,7 @@ def load_policy(args):
 
         return ScriptedPolicy(), "scripted", NAME
     if args.policy == "rule":
-        from hett_uav.policy.rule import NAME as RULE_NAME
-        from hett_uav.policy.rule import RulePolicy
+        from hett_uav.policy.rule import NAME as RULE_NAME, RulePolicy
 
         return RulePolicy(), "rule", RULE_NAME
     import torch
@@ -323,10 +322,10 @@ def open_flight_logs(args, speedup: float):
 
 def run(args) -> int:
     from hett_uav.citynav.geo import MapGeo
+    from hett_uav.citynav.navmap import NavFrame
     from hett_uav.onboard.agent import Agent, AgentConfig
     from hett_uav.onboard.logs import draw_flight_png
     from hett_uav.onboard.safety import SafetyLimits
-    from hett_uav.citynav.navmap import NavFrame
 
     check_request(args)
     out = sys.stderr if args.json else sys.stdout  # --json: stdout carries the JSON summary only

@@ -25,8 +25,9 @@ import os
 import struct
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
-from typing import Callable, Protocol
+from typing import Protocol
 
 os.environ["MAVLINK20"] = "1"  # MAVLink 2 (signing, extension fields) before mavutil loads
 from pymavlink import mavutil  # noqa: E402
@@ -312,7 +313,7 @@ class MavlinkVehicle:
             with self._lock:
                 latest = self._latest_boot_s
             return int(latest * 1000.0) & 0xFFFFFFFF if math.isfinite(latest) else 0
-        return int(((time.monotonic() - self._t0) * self.speedup * 1000.0)) & 0xFFFFFFFF
+        return int((time.monotonic() - self._t0) * self.speedup * 1000.0) & 0xFFFFFFFF
 
     def _run(self) -> None:
         next_hb = 0.0

@@ -523,8 +523,8 @@ def check_mission(m: Mission, data_root: str | Path | None) -> list[str]:
     """What would stop `m` on this data root, found without flying: its map, episode, start pose,
     instruction (grounded on the map's landmarks), target landmark and checkpoint. A mission that
     expects a refusal must be refused by the same planning."""
-    from hett_uav.cli import build_parser
     from hett_uav.citynav import cache
+    from hett_uav.cli import build_parser
     from hett_uav.errors import HettError
     from hett_uav.onboard.cli_fly import check_request, plan_flight
 

@@ -6,8 +6,7 @@ mission files all use these names, so a label is always the reason the flight re
 
 from __future__ import annotations
 
-from hett_uav.errors import (EXIT_FLIGHT_FAILED, EXIT_INCOMPLETE, EXIT_INTERRUPTED, EXIT_OK,
-                             EXIT_OPERATOR)
+from hett_uav.errors import EXIT_FLIGHT_FAILED, EXIT_INCOMPLETE, EXIT_INTERRUPTED, EXIT_OK, EXIT_OPERATOR
 
 # outcome -> (exit code, what it means to a pilot)
 END_REASONS: dict[str, tuple[int, str]] = {

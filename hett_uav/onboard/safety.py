@@ -45,7 +45,7 @@ class SafetyLimits:
 
     @classmethod
     def for_map(cls, bounds, ground_level_m: float, agl_min_m: float = 20.0, agl_max_m: float = 80.0,
-                margin_m: float = 5.0) -> "SafetyLimits":
+                margin_m: float = 5.0) -> SafetyLimits:
         """Limits for a map (`MapBounds`-like): the bounds, and ground + [agl_min_m, agl_max_m]."""
         return cls(bounds.x_min, bounds.y_min, bounds.x_max, bounds.y_max, ground_level_m + agl_min_m,
                    ground_level_m + agl_max_m, margin_m)

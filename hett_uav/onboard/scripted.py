@@ -8,7 +8,8 @@ interface and returns the same `hett_uav.policy.decision.Decision` (a torch-free
 from __future__ import annotations
 
 import math
-from typing import Any, Sequence
+from collections.abc import Sequence
+from typing import Any
 
 from hett_uav.policy.decision import Decision
 

@@ -11,8 +11,8 @@ from __future__ import annotations
 import math
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 from hett_uav.citynav.geo import MapGeo, NedFrame, yaw_to_heading
 from hett_uav.errors import HettError

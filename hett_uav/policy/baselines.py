@@ -26,9 +26,9 @@ import hashlib
 import math
 import random
 import time
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Sequence
 
 import cv2
 import numpy as np
@@ -36,14 +36,14 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from hett_uav.citynav.geo import wrap_pi
 from hett_uav.citynav.navmap import NavigationMap, landmark_map
+from hett_uav.citynav.tasks import Benchmark, Step, Task, select
 from hett_uav.citynav.teacher import Action, apply_action, teacher_action, teacher_rollout
 from hett_uav.errors import HettError
 from hett_uav.policy.checkpoint import CheckpointError, read_pair, sidecar_path, write_pair
-from hett_uav.citynav.tasks import Benchmark, Step, Task, select
 from hett_uav.policy.dagger import BestKeeper, fly_students, shifted_goal_sample, teacher_forced_poses
 from hett_uav.policy.evaluate import evaluate
-from hett_uav.citynav.geo import wrap_pi
 from hett_uav.policy.text import HashedTextEncoder, Vocabulary
 
 N_ACTIONS = len(Action)

@@ -41,10 +41,9 @@ def load_agent(kind: str, checkpoint: str | None, device: str = "cpu", seed: int
     from hett_uav.policy import baselines
 
     if kind == "hett":
+        from hett_uav.policy.checkpoint import load_checkpoint
         from hett_uav.policy.evaluate import HettAgent
         from hett_uav.policy.policy import PolicyBatch, PolicyConfig
-
-        from hett_uav.policy.checkpoint import load_checkpoint
 
         path = Path(checkpoint) if checkpoint else DEFAULT_CHECKPOINT
         if not checkpoint and not path.exists():

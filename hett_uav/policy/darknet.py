@@ -26,9 +26,9 @@ residual blocks per stage; `Darknet53(width=1.0, depth=(1, 2, 8, 8, 4))` is the 
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 import torch

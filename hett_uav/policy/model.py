@@ -118,7 +118,7 @@ class HettConfig:
                 raise ConfigError(f"{name} must be positive, got {getattr(self, name)}")
 
     @classmethod
-    def paper(cls, **overrides: Any) -> "HettConfig":
+    def paper(cls, **overrides: Any) -> HettConfig:
         """Full Darknet-53 (41 M parameters, 512 x 7 x 7) and a wider transformer, for GPUs."""
         base = dict(darknet_width=1.0, darknet_depth=FULL_DEPTH, visual_channels=512, d_model=256,
                     n_head=8, n_layer=4, text_dim=256, landmark_px=240)
@@ -130,7 +130,7 @@ class HettConfig:
         return d
 
     @classmethod
-    def from_dict(cls, d: Any) -> "HettConfig":
+    def from_dict(cls, d: Any) -> HettConfig:
         if not isinstance(d, dict):
             raise ConfigError(f"config must be a JSON object, got {type(d).__name__}")
         known = {f.name for f in fields(cls)}
@@ -180,7 +180,7 @@ class HettBatch:
     view_features: torch.Tensor | None = None
 
 
-def make_batch(model: "HettModel", instructions, landmark_maps, rgb, depth_m, pose, step_mask) -> HettBatch:
+def make_batch(model: HettModel, instructions, landmark_maps, rgb, depth_m, pose, step_mask) -> HettBatch:
     """Collate numpy episode prefixes into a HettBatch on the model's device.
 
     instructions: B strings; landmark_maps (B, S_L, S_L) float (`NavFrame.landmark_map`);

@@ -29,16 +29,17 @@ from __future__ import annotations
 
 import contextlib
 import math
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, fields
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 import torch
 
 from hett_uav.citynav.geo import wrap_pi
+from hett_uav.citynav.navmap import NavFrame, Polygon
 from hett_uav.errors import HettError
 from hett_uav.policy.decision import Decision
-from hett_uav.citynav.navmap import NavFrame, Polygon
 from hett_uav.policy.model import HettModel, preprocess_view
 
 RGB_SHAPE = (224, 224, 3)
@@ -73,7 +74,7 @@ class PolicyConfig:
         return asdict(self)
 
     @classmethod
-    def from_dict(cls, d: Any) -> "PolicyConfig":
+    def from_dict(cls, d: Any) -> PolicyConfig:
         if not isinstance(d, dict):
             raise PolicyInputError(f"policy config must be a JSON object, got {type(d).__name__}")
         unknown = sorted(set(d) - {f.name for f in fields(cls)})

@@ -97,8 +97,8 @@ def pretrain(cfg: PretrainConfig, bench=None, log=print) -> dict:
     """Render views, fit Darknet + a 1x1 head to the colour layout, write the Darknet state. Returns figures."""
     from safetensors.torch import save
 
-    from hett_uav.io import write_bytes, write_json
     from hett_uav.citynav.tasks import Benchmark
+    from hett_uav.io import write_bytes, write_json
 
     if cfg.threads > 0:
         torch.set_num_threads(cfg.threads)

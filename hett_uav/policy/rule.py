@@ -43,8 +43,8 @@ import cv2
 import numpy as np
 
 from hett_uav.citynav.geo import wrap_pi
-from hett_uav.policy.decision import Decision
 from hett_uav.citynav.navmap import NavFrame, Polygon
+from hett_uav.policy.decision import Decision
 
 NAME = "rule (colour + height detector, training-free)"
 VEHICLE_NOUNS = ("car", "hatchback", "suv", "van", "vehicle")

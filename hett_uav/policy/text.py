@@ -20,8 +20,9 @@ from __future__ import annotations
 import re
 import zlib
 from collections import Counter
+from collections.abc import Iterable, Sequence
 from pathlib import Path
-from typing import Any, Iterable, Sequence
+from typing import Any
 
 import torch
 import torch.nn as nn
@@ -66,7 +67,7 @@ class Vocabulary:
         self._index = {w: i for i, w in enumerate(words)}
 
     @classmethod
-    def build(cls, texts: Iterable[str], min_count: int = 1, max_size: int | None = None) -> "Vocabulary":
+    def build(cls, texts: Iterable[str], min_count: int = 1, max_size: int | None = None) -> Vocabulary:
         """Words of `texts` seen at least `min_count` times, most frequent first (ties alphabetical)."""
         counts = Counter(w for t in texts for w in split_words(t))
         ranked = sorted((w for w, c in counts.items() if c >= min_count), key=lambda w: (-counts[w], w))
@@ -84,7 +85,7 @@ class Vocabulary:
         return {"kind": "hett-vocab", "version": 1, "words": self.words}
 
     @classmethod
-    def from_json(cls, obj: Any) -> "Vocabulary":
+    def from_json(cls, obj: Any) -> Vocabulary:
         if not isinstance(obj, dict) or obj.get("kind") != "hett-vocab" or obj.get("version") != 1:
             raise TextEncoderError("vocabulary JSON must be {'kind': 'hett-vocab', 'version': 1, 'words': [...]}")
         words = obj.get("words")

@@ -39,9 +39,10 @@ import json
 import math
 import os
 import time
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 import torch
@@ -50,9 +51,15 @@ from hett_uav.citynav.geo import Pose, wrap_pi
 from hett_uav.citynav.tasks import Benchmark, Task, select
 from hett_uav.citynav.teacher import hett_labels
 from hett_uav.errors import HettError
+from hett_uav.policy.dagger import (
+    BestKeeper,
+    WeightAverage,
+    draw_batch,
+    fly_students,
+    shifted_goal_sample,
+    teacher_forced_poses,
+)
 from hett_uav.policy.darknet import calibrate_batch_norm
-from hett_uav.policy.dagger import (BestKeeper, WeightAverage, draw_batch, fly_students, shifted_goal_sample,
-                                    teacher_forced_poses)
 from hett_uav.policy.evaluate import DEFAULT_THRESHOLDS, HettAgent, evaluate, tune_stop_threshold
 from hett_uav.policy.model import HettBatch, HettConfig, HettModel, HettTargets, preprocess_view
 from hett_uav.policy.policy import PolicyBatch, PolicyConfig
@@ -121,7 +128,7 @@ class TrainConfig:
         return asdict(self)
 
     @classmethod
-    def from_dict(cls, d: dict) -> "TrainConfig":
+    def from_dict(cls, d: dict) -> TrainConfig:
         unknown = sorted(set(d) - {f.name for f in fields(cls)})
         if unknown:
             raise TrainError(f"unknown training config fields {unknown}")

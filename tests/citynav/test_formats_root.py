@@ -8,7 +8,13 @@ import pytest
 
 from hett_uav.citynav.dataset import CityNavDataset, polygon_area_m2
 from hett_uav.citynav.formats import (
-    Description, load_descriptions, load_episodes, load_objects, save_descriptions, save_episodes, save_objects,
+    Description,
+    load_descriptions,
+    load_episodes,
+    load_objects,
+    save_descriptions,
+    save_episodes,
+    save_objects,
 )
 from hett_uav.citynav.layout import DataRoot
 from hett_uav.citynav.raster import load_map, read_height_tif

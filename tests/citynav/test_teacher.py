@@ -8,8 +8,15 @@ from hett_uav.citynav import episodes as E
 from hett_uav.citynav.formats import Episode
 from hett_uav.citynav.navmap import NavFrame
 from hett_uav.citynav.teacher import (
-    Action, apply_action, grid_cell, hett_labels, progress_label, relative_heading_sincos, teacher_action,
-    teacher_actions, teacher_rollout,
+    Action,
+    apply_action,
+    grid_cell,
+    hett_labels,
+    progress_label,
+    relative_heading_sincos,
+    teacher_action,
+    teacher_actions,
+    teacher_rollout,
 )
 
 

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import pytest
-
 from vehicles import px4_run_script, start_px4, start_sim_bridge
 
 VEHICLES = ("sim_bridge", "px4")

@@ -9,9 +9,8 @@ from __future__ import annotations
 import re
 from pathlib import Path
 
-import pytest
-
 import differential_scenarios as S
+import pytest
 
 pytestmark = [pytest.mark.slow, pytest.mark.mavlink]
 

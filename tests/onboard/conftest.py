@@ -6,13 +6,12 @@ from dataclasses import dataclass
 
 import numpy as np
 import pytest
+from fakemap import GROUND_M
 
 from hett_uav.citynav.geo import GeoAnchor, MapGeo
 from hett_uav.citynav.mapinfo import MapBounds
 from hett_uav.onboard.link import FakeVehicle
 from hett_uav.onboard.safety import SafetyLimits
-
-from fakemap import GROUND_M
 
 
 @dataclass

@@ -2,14 +2,13 @@ import threading
 import time
 
 import pytest
+from fakemap import GROUND_M
 
+from hett_uav.citynav.navmap import NavFrame
 from hett_uav.onboard.agent import Agent, AgentConfig, FlightError, Phase
 from hett_uav.onboard.link import PX4_HOLD
 from hett_uav.onboard.safety import RealVehicleError
 from hett_uav.onboard.scripted import ScriptedPolicy
-from hett_uav.citynav.navmap import NavFrame
-
-from fakemap import GROUND_M
 
 SQUARE = [[(250.0, 250.0), (270.0, 250.0), (270.0, 270.0), (250.0, 270.0)]]
 FRAME = NavFrame(0.0, 400.0, GROUND_M)

@@ -1,9 +1,9 @@
 """`hett-uav fly` refusals: each a one-line error, exit 2, and nothing started (no simulator, no link)."""
 
 import pytest
+from tinycity import make_tiny_city
 
 from hett_uav.cli import main
-from tinycity import make_tiny_city
 
 
 @pytest.fixture(scope="module")

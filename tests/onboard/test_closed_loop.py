@@ -5,11 +5,11 @@ from pathlib import Path
 
 import pytest
 from pymavlink import mavutil
+from tinycity import make_tiny_city
 
 from hett_uav import px4
 from hett_uav.onboard.logs import read_jsonl
 from hett_uav.onboard.missions import load_mission, run_mission
-from tinycity import make_tiny_city
 
 pytestmark = [pytest.mark.mavlink, pytest.mark.slow]
 HERE = Path(__file__).parent / "missions"

@@ -10,8 +10,14 @@ import pytest
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil  # noqa: E402
 
-from hett_uav.onboard.link import (COMPANION_COMPONENT_ID, LinkError, LocalNedSetpoint, MavlinkVehicle,  # noqa: E402
-                                   PX4_OFFBOARD, parse_signing_key)
+from hett_uav.onboard.link import (  # noqa: E402
+    COMPANION_COMPONENT_ID,
+    PX4_OFFBOARD,
+    LinkError,
+    LocalNedSetpoint,
+    MavlinkVehicle,
+    parse_signing_key,
+)
 
 mav = mavutil.mavlink
 KEY = parse_signing_key("correct horse battery staple")

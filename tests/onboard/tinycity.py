@@ -6,11 +6,10 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+import tifffile
 
 from hett_uav.citynav.formats import CityObject, save_objects
 from hett_uav.citynav.mapinfo import MapBounds, write_bounds_csv
-import tifffile
-
 from hett_uav.citynav.raster import write_rgb_png
 
 MAP = "tinytown_block_1"

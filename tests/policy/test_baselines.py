@@ -7,9 +7,19 @@ import pytest
 import torch
 
 from hett_uav.citynav.teacher import Action
-from hett_uav.policy.baselines import (ActionPolicy, BaselineConfig, BaselineError, BaselineTrainConfig,
-                                       BaselineTrainer, MGPNet, build_baseline, load_baseline, make_agent,
-                                       nav_maps_along, save_baseline)
+from hett_uav.policy.baselines import (
+    ActionPolicy,
+    BaselineConfig,
+    BaselineError,
+    BaselineTrainConfig,
+    BaselineTrainer,
+    MGPNet,
+    build_baseline,
+    load_baseline,
+    make_agent,
+    nav_maps_along,
+    save_baseline,
+)
 from hett_uav.policy.evaluate import evaluate
 from hett_uav.policy.text import Vocabulary
 

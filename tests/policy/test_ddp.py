@@ -31,7 +31,7 @@ def _worker(rank: int, port: int, out_dir: str) -> None:
 
     from hett_uav.policy.evaluate import HettAgent, evaluate
     from hett_uav.policy.policy import PolicyBatch, PolicyConfig
-    from hett_uav.policy.train import Trainer, TrainConfig, init_distributed
+    from hett_uav.policy.train import TrainConfig, Trainer, init_distributed
 
     torch.set_num_threads(1)
     r, w, dev = init_distributed("cpu")

@@ -9,12 +9,20 @@ import numpy as np
 import pytest
 import torch
 
+from hett_uav.citynav.tasks import TaskError, select
 from hett_uav.cli import main
 from hett_uav.policy.checkpoint import save_checkpoint
-from hett_uav.citynav.tasks import TaskError, select
-from hett_uav.policy.evaluate import (HettAgent, better_validation, episode_metrics, evaluate, load_report,
-                                      summarise, truncate_at_threshold, tune_stop_threshold,
-                                      write_report)
+from hett_uav.policy.evaluate import (
+    HettAgent,
+    better_validation,
+    episode_metrics,
+    evaluate,
+    load_report,
+    summarise,
+    truncate_at_threshold,
+    tune_stop_threshold,
+    write_report,
+)
 from hett_uav.policy.model import HettModel
 from hett_uav.policy.policy import Policy, PolicyBatch, PolicyConfig
 from hett_uav.policy.text import Vocabulary

@@ -8,16 +8,22 @@ import numpy as np
 import pytest
 import torch
 
-from hett_uav.policy.darknet import Darknet53, DarknetWeightsError, load_darknet_weights
 from hett_uav.citynav.navmap import FrameError, NavFrame
+from hett_uav.policy.darknet import Darknet53, DarknetWeightsError, load_darknet_weights
 from hett_uav.policy.model import (
-    ConfigError, HettBatch, HettConfig, HettModel, HettTargets, grid_aggregate, grid_cell_ids, make_batch,
+    ConfigError,
+    HettBatch,
+    HettConfig,
+    HettModel,
+    HettTargets,
+    grid_aggregate,
+    grid_cell_ids,
+    make_batch,
     preprocess_view,
 )
 from hett_uav.policy.text import BertTextEncoder, HashedTextEncoder, TextEncoderError, Vocabulary, char_ngram_buckets
 
 from .conftest import INSTRUCTIONS, make_obs, tiny_config
-
 
 # -- historical grid ------------------------------------------------------------------------------------
 

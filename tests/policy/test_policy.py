@@ -8,9 +8,9 @@ import math
 import pytest
 import torch
 
+from hett_uav.citynav.navmap import NavFrame
 from hett_uav.errors import HettError
 from hett_uav.policy.checkpoint import CheckpointError, load_checkpoint, load_policy, save_checkpoint, sidecar_path
-from hett_uav.citynav.navmap import NavFrame
 from hett_uav.policy.model import HettModel
 from hett_uav.policy.policy import Policy, PolicyBatch, PolicyConfig, PolicyInputError
 

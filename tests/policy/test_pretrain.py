@@ -9,9 +9,15 @@ import pytest
 import torch
 
 from hett_uav.policy.darknet import Darknet53
-from hett_uav.policy.pretrain import (PretrainConfig, PretrainError, colour_layout, load_visual_init, pretrain,
-                                      sample_poses)
-from hett_uav.policy.train import TrainConfig, TrainError, Trainer
+from hett_uav.policy.pretrain import (
+    PretrainConfig,
+    PretrainError,
+    colour_layout,
+    load_visual_init,
+    pretrain,
+    sample_poses,
+)
+from hett_uav.policy.train import TrainConfig, Trainer, TrainError
 
 from .fake_city import TINY, make_bench
 

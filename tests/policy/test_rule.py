@@ -9,11 +9,11 @@ import numpy as np
 import pytest
 
 from hett_uav.citynav.formats import Episode
+from hett_uav.citynav.navmap import NavFrame
 from hett_uav.citynav.raster import MapRaster
 from hett_uav.citynav.synth.plan import CAR_COLOURS, ROOF_COLOURS
 from hett_uav.citynav.tasks import Benchmark, make_task
 from hett_uav.policy.evaluate import run_episodes
-from hett_uav.citynav.navmap import NavFrame
 from hett_uav.policy.rule import RuleAgent, RulePolicy, detect, look_point, parse_target
 
 GROUND_M, RES_M, SIZE_M = 20.0, 0.1, 200.0

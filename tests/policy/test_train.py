@@ -10,10 +10,19 @@ import pytest
 import torch
 
 from hett_uav.citynav.formats import Episode
-from hett_uav.policy.checkpoint import load_checkpoint
 from hett_uav.citynav.tasks import make_task
-from hett_uav.policy.train import (TrainConfig, TrainError, Trainer, buffer_from_tensors, buffer_to_tensors,
-                                   Rollout, near_target_walk, teacher_forced_poses, teacher_labels)
+from hett_uav.policy.checkpoint import load_checkpoint
+from hett_uav.policy.train import (
+    Rollout,
+    TrainConfig,
+    Trainer,
+    TrainError,
+    buffer_from_tensors,
+    buffer_to_tensors,
+    near_target_walk,
+    teacher_forced_poses,
+    teacher_labels,
+)
 
 from .fake_city import TINY, make_bench
 

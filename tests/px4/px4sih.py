@@ -150,7 +150,7 @@ class Px4Sih:
         if self._own_workdir:
             shutil.rmtree(self.workdir, ignore_errors=True)
 
-    def __enter__(self) -> "Px4Sih":
+    def __enter__(self) -> Px4Sih:
         return self
 
     def __exit__(self, *exc) -> None:
@@ -321,7 +321,7 @@ class Rig:
             if thing is not None:
                 thing.close()
 
-    def __enter__(self) -> "Rig":
+    def __enter__(self) -> Rig:
         return self
 
     def __exit__(self, *exc) -> None:

@@ -267,7 +267,7 @@ class CameraRelay:
         while not self._stop.is_set():
             try:
                 client, _ = self.server.accept()
-            except (socket.timeout, OSError):
+            except (TimeoutError, OSError):
                 continue
             self._socks.append(client)
             t = threading.Thread(target=self._serve, args=(client,), daemon=True)
@@ -296,7 +296,7 @@ class CameraRelay:
                 client.settimeout(0.2)
                 try:
                     req = self._recv(client, CAMERA_REQUEST_SIZE)
-                except socket.timeout:
+                except TimeoutError:
                     continue
                 i = self.requests
                 self.requests += 1

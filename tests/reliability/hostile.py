@@ -20,7 +20,7 @@ import threading
 import time
 from pathlib import Path
 
-from harness import MAP, FAR_INSTRUCTION, PX4_HOLD, PX4_OFFBOARD, Rig, mode_name, read_tlog, wait_until
+from harness import FAR_INSTRUCTION, MAP, PX4_HOLD, PX4_OFFBOARD, Rig, mode_name, read_tlog, wait_until
 
 #: A HEARTBEAT claiming system 1, component 1, link 0 and the largest signing timestamp (2^48 - 1),
 #: signed with a key nobody has: the packet that locked a signed agent out of its telemetry.

@@ -5,11 +5,11 @@ from __future__ import annotations
 import socket
 
 import pytest
+from sim_helpers import Gcs, free_port, make_raster
 
 from hett_uav.citynav.raster import MapRaster
 from sim_bridge.vehicle import SimVehicle, VehicleConfig
 from sim_bridge.world import World
-from sim_helpers import Gcs, free_port, make_raster
 
 
 @pytest.fixture(scope="session")

@@ -12,12 +12,10 @@ import sys
 import time
 
 import pytest
-from hypothesis import HealthCheck, given, settings
-from hypothesis import strategies as st
+from hypothesis import HealthCheck, given, settings, strategies as st
 from sim_helpers import Gcs, free_port
 
-from sim_bridge import camera as C
-from sim_bridge import redteam as R
+from sim_bridge import camera as C, redteam as R
 from sim_bridge.commander import Mode
 from sim_bridge.link import MemoryLink
 from sim_bridge.params import PARAM_DEFS

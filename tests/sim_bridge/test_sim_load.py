@@ -44,7 +44,7 @@ class RawGcs:
         while time.monotonic() < deadline:
             try:
                 data = self.sock.recv(65535)
-            except socket.timeout:
+            except TimeoutError:
                 continue
             self.seen.extend(m for m in (self.parser.parse_buffer(data) or []) if m.get_type() != "BAD_DATA")
 
@@ -184,8 +184,7 @@ def test_soak_ten_minutes_of_sim_time_memory_is_flat():
 
 def test_world_uses_the_data_roots_anchors(tmp_path, monkeypatch, raster):
     """Every vehicle of a fleet sits where the agent thinks: World.load reads `rgbd/anchors.json` as the agent."""
-    from hett_uav.citynav import cache
-    from hett_uav.citynav import raster as raster_mod
+    from hett_uav.citynav import cache, raster as raster_mod
     from hett_uav.citynav.geo import default_anchor
     from sim_bridge.world import World
 

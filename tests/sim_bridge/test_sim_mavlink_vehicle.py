@@ -6,7 +6,6 @@ import math
 import time
 
 import pytest
-
 from sim_helpers import nan7
 
 pytestmark = pytest.mark.mavlink

@@ -6,8 +6,8 @@ import re
 from pathlib import Path
 
 import pytest
-
 from sim_helpers import MAVPROXY, Mavproxy, free_port, wait_for
+
 from sim_bridge.commander import Mode
 from sim_bridge.vehicle import SimVehicle, VehicleConfig
 

@@ -16,8 +16,8 @@ import time
 from pathlib import Path
 
 import pytest
-
 from sim_helpers import MAVPROXY, free_port, wait_for
+
 from sim_bridge.commander import Mode
 from sim_bridge.vehicle import SimVehicle, VehicleConfig
 

@@ -7,8 +7,8 @@ import math
 import time
 
 import pytest
-
 from sim_helpers import free_port
+
 from sim_bridge.vehicle import SimVehicle, VehicleConfig
 
 mavsdk = pytest.importorskip("mavsdk.asyncio")

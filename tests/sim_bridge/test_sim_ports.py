@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import socket
 
-
 from sim_bridge import link as link_mod
 
 

@@ -159,7 +159,7 @@ def test_signed_owner_over_udp_while_strangers_are_dropped(world):
         while time.monotonic() < deadline and len(heard) < 3:
             try:
                 heard.append(stranger.recv(4096))
-            except socket.timeout:
+            except TimeoutError:
                 pass
         assert len(heard) >= 3, "telemetry must still reach an unsigned listener"
         v.wait_sim(1.0)

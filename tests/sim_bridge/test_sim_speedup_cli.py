@@ -11,8 +11,8 @@ import time
 import cv2
 import pytest
 import tifffile
-
 from sim_helpers import Gcs, free_port, make_raster, nan7
+
 from hett_uav.citynav.mapinfo import write_bounds_csv
 
 pytestmark = pytest.mark.mavlink

@@ -18,6 +18,7 @@ import socket
 import statistics
 import threading
 import time
+from itertools import pairwise
 
 os.environ.setdefault("MAVLINK20", "1")
 
@@ -116,7 +117,7 @@ def main() -> None:
     vehicle.close()
 
     times = [t for t, _ in arrivals]
-    gaps = [b - a for a, b in zip(times, times[1:])]
+    gaps = [b - a for a, b in pairwise(times)]
     expected = 1.0 / (args.rate * args.speedup)
     lat = []
     j = 0

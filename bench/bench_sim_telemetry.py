@@ -16,6 +16,7 @@ import os
 import socket
 import statistics
 import time
+from itertools import pairwise
 
 os.environ.setdefault("MAVLINK20", "1")
 
@@ -88,7 +89,7 @@ def main() -> None:
             print(f"{name:22s} {hz:9.1f} {'-':>8s}")
             continue
         got = (len(t) - 1) / (t[-1] - t[0])
-        dts = [b - a for a, b in zip(t, t[1:])]
+        dts = [b - a for a, b in pairwise(t)]
         errs = sorted(abs(d - 1.0 / hz) * 1000 for d in dts)
         p99 = errs[min(len(errs) - 1, int(0.99 * len(errs)))]
         print(f"{name:22s} {hz:9.1f} {got:8.2f} {statistics.pstdev(dts) * 1000:14.2f} {p99:13.2f}")

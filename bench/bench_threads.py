@@ -72,7 +72,7 @@ def main() -> None:
                         score = f"SR {s['sr_pct']:.1f} % NE {s['ne_m']:.2f} m ({s['n']} episodes)"
                     rows.append((label, wall, out.returncode, score))
             fastest = {}
-            for label, wall, rc, score in rows:
+            for label, wall, rc, _score in rows:
                 if rc == 0:
                     fastest[label] = min(wall, fastest.get(label, wall))
             best = min(fastest.values())

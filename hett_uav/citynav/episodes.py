@@ -13,6 +13,7 @@ Agents fly at a fixed altitude, ground level + 50 m: pass the map's ground level
 from __future__ import annotations
 
 import math
+from itertools import pairwise
 
 import numpy as np
 
@@ -55,7 +56,7 @@ def interpolate_path(points_xyz, final_marker_xyz, step_m: float = STEP_M) -> li
     if waypoints.ndim != 2 or waypoints.shape[1] != 3 or len(waypoints) < 2:
         raise ValueError("interpolate_path needs at least one (x, y, z) point and a final marker")
     path = [waypoints[0]]
-    for src, dst in zip(waypoints[:-1], waypoints[1:]):
+    for src, dst in pairwise(waypoints):
         for p in _stride_points(src, dst, step_m):
             if np.linalg.norm(path[-1] - p) > step_m:
                 path.append(p)

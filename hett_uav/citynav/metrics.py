@@ -14,6 +14,7 @@ from __future__ import annotations
 import math
 from collections.abc import Iterable, Sequence
 from dataclasses import asdict, dataclass, field
+from itertools import pairwise
 from pathlib import Path
 
 from hett_uav.io import write_json
@@ -44,7 +45,7 @@ def oracle_success(positions_xy: Sequence[Sequence[float]], goal_xy: Sequence[fl
 
 def path_length(positions_xy: Sequence[Sequence[float]]) -> float:
     """l: the 2-D length of the executed path (sum of the steps between logged positions)."""
-    return sum(_dist(a, b) for a, b in zip(positions_xy, positions_xy[1:]))
+    return sum(_dist(a, b) for a, b in pairwise(positions_xy))
 
 
 def spl(succeeded: bool, length_m: float, shortest_m: float) -> float:

@@ -148,8 +148,8 @@ def footprint_xy(x_m: float, y_m: float, yaw_rad: float, half_side_m: float) -> 
     fx, fy = math.cos(yaw_rad), math.sin(yaw_rad)
     lx, ly = -fy, fx
     a = float(half_side_m)
-    return np.array([(x_m + fx * f + lx * l, y_m + fy * f + ly * l)
-                     for f, l in ((a, a), (a, -a), (-a, -a), (-a, a))], dtype=np.float64)
+    return np.array([(x_m + fx * fwd + lx * left, y_m + fy * fwd + ly * left)
+                     for fwd, left in ((a, a), (a, -a), (-a, -a), (-a, a))], dtype=np.float64)
 
 
 class NavigationMap:

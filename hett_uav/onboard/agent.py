@@ -23,11 +23,13 @@ from __future__ import annotations
 
 import contextlib
 import enum
+import functools
 import math
 import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from itertools import pairwise
 from typing import Any
 
 from hett_uav.citynav.geo import MapGeo, heading_to_yaw, wrap_pi
@@ -529,7 +531,7 @@ class Agent:
 
     def _capture(self, not_before_s: float):
         """A frame captured after `not_before_s` (vehicle time) and fresh; None after too many failures."""
-        for attempt in range(self.cfg.max_frame_attempts):
+        for _ in range(self.cfg.max_frame_attempts):
             if self._takeover is not None:
                 return None
             sent = time.monotonic()
@@ -590,8 +592,8 @@ class Agent:
                 return "step_limit" if getattr(d, "reason", "") == "max_steps" else "arrived"
             timeout = math.hypot(tx - pose[0], ty - pose[1]) / self.cfg.cruise_speed_m_s + self.cfg.step_timeout_margin_s
             try:
-                got = self._wait(lambda s: self._reached(s, tx, ty, tz, tyaw), timeout, f"step {step}",
-                                 watch_takeover=True)
+                reached = functools.partial(self._reached, tx=tx, ty=ty, tz=tz, tyaw=tyaw)
+                got = self._wait(reached, timeout, f"step {step}", watch_takeover=True)
             except FlightError:
                 self._event(f"step {step} not reached in {timeout:.0f} s; deciding from here", SEV_WARNING)
                 got = self.vehicle.telemetry()
@@ -701,7 +703,7 @@ class Agent:
         end = self.pose_of(t) if t.has_position else None
         if end is not None:
             self._track.append((end[0], end[1]))
-        path = sum(math.hypot(b[0] - a[0], b[1] - a[1]) for a, b in zip(self._track, self._track[1:]))
+        path = sum(math.hypot(b[0] - a[0], b[1] - a[1]) for a, b in pairwise(self._track))
         goal = tuple(self._decisions[-1]["goal_xy_map"]) if self._decisions else None
         goal_dist = None
         if goal is not None and end is not None and all(map(math.isfinite, goal)):

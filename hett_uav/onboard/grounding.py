@@ -51,7 +51,7 @@ class GroundedLandmark:
         """The polygon's area centroid (the position if the contour is degenerate)."""
         pts = self.contour_xy
         area2 = cx = cy = 0.0
-        for (x0, y0), (x1, y1) in zip(pts, pts[1:] + pts[:1]):
+        for (x0, y0), (x1, y1) in zip(pts, pts[1:] + pts[:1], strict=True):
             cross = x0 * y1 - x1 * y0
             area2 += cross
             cx += (x0 + x1) * cross
@@ -83,7 +83,7 @@ def landmarks_of(objects: dict[int, CityObject]) -> list[CityObject]:
 
 def _area(obj: CityObject) -> float:
     pts = obj.contour
-    return abs(sum(x0 * y1 - x1 * y0 for (x0, y0), (x1, y1) in zip(pts, pts[1:] + pts[:1]))) / 2.0
+    return abs(sum(x0 * y1 - x1 * y0 for (x0, y0), (x1, y1) in zip(pts, pts[1:] + pts[:1], strict=True))) / 2.0
 
 
 def _grounded(obj: CityObject, score: float, how: str) -> GroundedLandmark:

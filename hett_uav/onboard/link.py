@@ -585,7 +585,8 @@ class MavlinkVehicle:
         for attempt in range(retries):
             sent = time.monotonic()
             self._send(self.conn.mav.command_long_send, self.target_system, 1, cmd, attempt, *p)
-            if self._wait_for(lambda: (a := self._acks.get(cmd)) is not None and a[1] >= sent, sent + timeout_s):
+            if self._wait_for(lambda sent=sent: (a := self._acks.get(cmd)) is not None and a[1] >= sent,
+                              sent + timeout_s):
                 with self._lock:
                     ack = self._acks.get(cmd)
                     if ack[0] in (mavlink.MAV_RESULT_ACCEPTED, mavlink.MAV_RESULT_IN_PROGRESS):
@@ -600,7 +601,8 @@ class MavlinkVehicle:
             sent = time.monotonic()
             self._send(self.conn.mav.param_set_send, self.target_system, 1, name.encode(), float(value),
                        mavlink.MAV_PARAM_TYPE_REAL32)
-            if self._wait_for(lambda: (g := self._params.get(name)) is not None and g[1] >= sent, sent + timeout_s):
+            if self._wait_for(lambda sent=sent: (g := self._params.get(name)) is not None and g[1] >= sent,
+                              sent + timeout_s):
                 with self._lock:
                     got = self._params[name]
                 if abs(got[0] - value) > 1e-3 * max(1.0, abs(value)):

@@ -592,8 +592,8 @@ def format_table(results: list[MissionResult]) -> str:
                      "" if r.ne_m is None else f"{r.ne_m:.1f}", "" if r.sim_time_s is None else f"{r.sim_time_s:.1f}",
                      f"{r.wall_time_s:.1f}", "" if ratio is None else f"{ratio:.1f}"])
     widths = [max(len(h), *(len(row[i]) for row in rows)) if rows else len(h) for i, h in enumerate(head)]
-    lines = ["  ".join(h.ljust(w) for h, w in zip(head, widths)), "  ".join("-" * w for w in widths)]
-    lines += ["  ".join(c.ljust(w) for c, w in zip(row, widths)) for row in rows]
+    lines = ["  ".join(h.ljust(w) for h, w in zip(head, widths, strict=True)), "  ".join("-" * w for w in widths)]
+    lines += ["  ".join(c.ljust(w) for c, w in zip(row, widths, strict=True)) for row in rows]
     for r in results:
         for why in r.reasons:
             lines.append(f"{r.name}: {why}")

@@ -19,7 +19,7 @@ NAME = "scripted landmark-centroid policy (not HETT)"
 def polygon_centroid(points: Sequence[Sequence[float]]) -> tuple[float, float]:
     area2 = cx = cy = 0.0
     pts = [(float(p[0]), float(p[1])) for p in points]
-    for (x0, y0), (x1, y1) in zip(pts, pts[1:] + pts[:1]):
+    for (x0, y0), (x1, y1) in zip(pts, pts[1:] + pts[:1], strict=True):
         c = x0 * y1 - x1 * y0
         area2 += c
         cx += (x0 + x1) * c

@@ -28,6 +28,7 @@ import random
 import time
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
+from itertools import pairwise
 from pathlib import Path
 
 import cv2
@@ -132,7 +133,7 @@ class OracleAgent:
 
     def act(self, observations, poses) -> list[Step]:
         out = []
-        for (gx, gy), pose in zip(self._targets, poses):
+        for (gx, gy), pose in zip(self._targets, poses, strict=True):
             x, y, z, yaw = pose
             d = math.hypot(gx - x, gy - y)
             if d < 1e-6:
@@ -260,7 +261,7 @@ class MGPNet(nn.Module):
         d = cfg.d
         self.instruction = InstructionEncoder(cfg, vocab)
         chans = [3 + 2, 32, 64, 64, 128]  # + 2 coordinate channels
-        self.convs = nn.ModuleList(nn.Conv2d(a, b, 3, 2, 1) for a, b in zip(chans, chans[1:]))
+        self.convs = nn.ModuleList(nn.Conv2d(a, b, 3, 2, 1) for a, b in pairwise(chans))
         self.films = nn.ModuleList(nn.Linear(d, 2 * b) for b in chans[1:])
         self.head = nn.Sequential(nn.Flatten(), nn.Linear(128 * 8 * 8, d), nn.ReLU(), nn.Linear(d, 2))
 
@@ -270,7 +271,7 @@ class MGPNet(nn.Module):
         ys, xs = torch.meshgrid(torch.linspace(0, 1, h, device=maps.device),
                                 torch.linspace(0, 1, w, device=maps.device), indexing="ij")
         x = torch.cat([maps, xs.expand(b, 1, h, w), ys.expand(b, 1, h, w)], 1)
-        for conv, film in zip(self.convs, self.films):
+        for conv, film in zip(self.convs, self.films, strict=True):
             x = conv(x)
             g, bias = film(t).chunk(2, -1)
             x = F.relu(x * (1 + g[..., None, None]) + bias[..., None, None])
@@ -375,7 +376,7 @@ class ActionAgent:
         views = torch.from_numpy(np.stack([small_view(observations[i]) for i in live])).to(self.device)
         state = [s[idx] for s in self._state]
         logits, state = self.model.step(views, self._prev[idx], self._e[idx], self._m[idx], state)
-        for s_all, s_new in zip(self._state, state):
+        for s_all, s_new in zip(self._state, state, strict=True):
             s_all[idx] = s_new
         acts = logits.argmax(-1)
         self._prev[idx] = acts
@@ -409,14 +410,14 @@ class MGPAgent:
     @torch.inference_mode()
     def act(self, observations, poses) -> list[Step]:
         arrays = []
-        for nm, p in zip(self._maps, poses):
+        for nm, p in zip(self._maps, poses, strict=True):
             nm.update(p)
             a = nm.as_array().reshape(3, MGP_INPUT_PX, 2, MGP_INPUT_PX, 2).max(axis=(2, 4))
             arrays.append((a > 0.5).astype(np.float32))
         goal = self.model(torch.from_numpy(np.stack(arrays)).to(self.device),
                           [t.instruction for t in self._tasks]).cpu().numpy()
         out = []
-        for i, (t, pose) in enumerate(zip(self._tasks, poses)):
+        for i, (t, pose) in enumerate(zip(self._tasks, poses, strict=True)):
             gx, gy = t.frame.unit_to_xy(float(goal[i, 0]), float(goal[i, 1]))
             x, y, z, yaw = pose
             d = math.hypot(gx - x, gy - y)
@@ -529,7 +530,7 @@ class BaselineTrainer:
         flights = fly_students(agent, self.bench, tasks, batch_size=16)
         self.model.train()
         out = []
-        for ti, task, f in zip(ids, tasks, flights):
+        for ti, task, f in zip(ids, tasks, flights, strict=True):
             poses = [f.trajectory[k] for k in f.decision_at]
             if not poses:
                 continue
@@ -551,7 +552,7 @@ class BaselineTrainer:
         texts = [self.train_tasks[s.task].instruction for s in seqs]
         if self.cfg.kind == "mgp":
             maps, goals, rep = [], [], []
-            for s, t in zip(seqs, texts):
+            for s, t in zip(seqs, texts, strict=True):
                 k = random.randrange(len(s.inputs))
                 maps.append(s.inputs[k])
                 goals.append(s.labels[k])

@@ -131,7 +131,7 @@ def calibrate_batch_norm(net: nn.Module, views: torch.Tensor, device: torch.devi
     with torch.no_grad():
         for lo in range(0, len(views), batch):
             net(views[lo: lo + batch].to(device=device, dtype=torch.float32))
-    for m, mom in zip(bns, saved):
+    for m, mom in zip(bns, saved, strict=True):
         m.momentum = mom
     net.eval()
 

@@ -170,7 +170,7 @@ def _diagnostics(episodes: Sequence[dict]) -> dict[str, float]:
         if preds and "goal_xy_map" in preds[0]:
             gx, gy = preds[0]["goal_xy_map"]
             goal_err.append(math.hypot(gx - tx, gy - ty))
-        for p, k in zip(preds, e.get("decision_at") or []):
+        for p, k in zip(preds, e.get("decision_at") or [], strict=False):  # a report from before decision_at has none
             if p.get("stage") == "fine" and "turn_rad" in p:
                 x, y, _, yaw = e["trajectory"][k][:4]
                 heading_err.append(abs(wrap_pi(yaw + p["turn_rad"] - math.atan2(ty - y, tx - x))))
@@ -210,7 +210,7 @@ def run_episodes(agent: NavAgent, bench: Benchmark, tasks: Sequence[Task], batch
 
 def _run_batch(agent: NavAgent, bench: Benchmark, tasks: list[Task]) -> list[dict]:
     out = []
-    for t, f in zip(tasks, fly_batch(agent, bench, tasks)):
+    for t, f in zip(tasks, fly_batch(agent, bench, tasks), strict=True):
         m = episode_metrics(f.trajectory, t.target_xy)
         x0, y0, x1, y1 = bench.map_bounds(t.map_name)
         m["off_map_at_end"] = not (x0 <= f.pose[0] <= x1 and y0 <= f.pose[1] <= y1)

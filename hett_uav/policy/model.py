@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass, field, fields
+from itertools import pairwise
 from typing import Any
 
 import torch
@@ -270,7 +271,7 @@ class LandmarkEncoder(nn.Module):
         super().__init__()
         chans = [1, 16, 32, 64, 64]
         layers: list[nn.Module] = []
-        for c_in, c_out in zip(chans, chans[1:]):
+        for c_in, c_out in pairwise(chans):
             layers += [nn.Conv2d(c_in, c_out, 3, stride=2, padding=1), nn.ReLU(inplace=True)]
         self.cnn = nn.Sequential(*layers, nn.AdaptiveAvgPool2d(4))  # (B, 64, 4, 4)
         self.mlp = nn.Sequential(nn.Flatten(), nn.Linear(64 * 16, d), nn.GELU(), nn.Linear(d, d))
@@ -433,13 +434,13 @@ class HettModel(nn.Module):
 
     # -- the two stages -------------------------------------------------------------------------------
 
-    def decide(self, e, e_mask, l, f, f_mask, v, p) -> HettOutput:
-        """One decision per row. e (B, N, D), e_mask (B, N), l (B, D), f (B, S*S, D), f_mask (B, S*S),
+    def decide(self, e, e_mask, lmk, f, f_mask, v, p) -> HettOutput:
+        """One decision per row. e (B, N, D), e_mask (B, N), lmk (B, D), f (B, S*S, D), f_mask (B, S*S),
         v (B, D), p (B, D) -> goal (B, 2), heading_vec (B, 2), turn_rad (B), progress (B)."""
         b = e.shape[0]
         te = self.type_emb.weight
         q = self.queries.expand(b, -1, -1) + te[QUERY]  # (B, 3, D)
-        ctx = [e + te[TEXT], (l + te[LANDMARK]).unsqueeze(1), f + te[HISTORY]]  # coarse context
+        ctx = [e + te[TEXT], (lmk + te[LANDMARK]).unsqueeze(1), f + te[HISTORY]]  # coarse context
         ctx_mask = [e_mask, e_mask.new_ones(b, 1), f_mask]
         local = torch.stack([v + te[VIEW], p + te[POSE]], 1)  # (B, 2, D)
         ones = e_mask.new_ones(b, 1)
@@ -465,7 +466,7 @@ class HettModel(nn.Module):
         pose, step_mask = batch.pose, batch.step_mask
         b, t = step_mask.shape
         e, e_mask = self.encode_instruction(batch.tokens)  # (B, N, D), (B, N)
-        l = self.encode_landmarks(batch.landmark_map)  # (B, D)
+        lmk = self.encode_landmarks(batch.landmark_map)  # (B, D)
         n = e.shape[1]
         e_bt = e.unsqueeze(1).expand(b, t, n, -1).reshape(b * t, n, -1)  # (B*T, N, D)
         em_bt = e_mask.unsqueeze(1).expand(b, t, n).reshape(b * t, n)
@@ -480,7 +481,7 @@ class HettModel(nn.Module):
         m = v.view(b, 1, t, -1).expand(b, t, t, -1).reshape(b * t, t, -1)  # (B*T, T', D)
         uv = pose[..., :2].unsqueeze(1).expand(b, t, t, 2).reshape(b * t, t, 2)
         f, f_mask = self.history_tokens(m, uv, hist_mask, e_bt, em_bt)
-        l_bt = l.unsqueeze(1).expand(b, t, -1).reshape(b * t, -1)
+        l_bt = lmk.unsqueeze(1).expand(b, t, -1).reshape(b * t, -1)
         out = self.decide(e_bt, em_bt, l_bt, f, f_mask, v, p)
         out = HettOutput(out.goal.view(b, t, 2), out.heading_vec.view(b, t, 2), out.turn_rad.view(b, t),
                          out.progress.view(b, t))

@@ -159,7 +159,7 @@ class PolicyBatch:
             if not isinstance(fr, NavFrame):
                 raise PolicyInputError(f"frame {i} must be a NavFrame, got {type(fr).__name__}")
         cfg = self.model.config
-        maps = np.stack([fr.landmark_map(lm, cfg.landmark_px) for fr, lm in zip(frames, landmarks)])
+        maps = np.stack([fr.landmark_map(lm, cfg.landmark_px) for fr, lm in zip(frames, landmarks, strict=True)])
         with _eval_mode(self.model):
             tokens = {k: v.to(self.device) for k, v in self.model.text.tokenize(list(instructions)).items()}
             self._e, self._e_mask = self.model.encode_instruction(tokens)  # (B, N, D), (B, N)
@@ -193,16 +193,16 @@ class PolicyBatch:
         if run:
             with _eval_mode(self.model):
                 decisions = self._network_step(run, rgbs, depths, pose_list)
-            for i, dec in zip(run, decisions):
+            for i, dec in zip(run, decisions, strict=True):
                 out[i] = dec
         return out  # type: ignore[return-value]
 
     def _network_step(self, run, rgbs, depths, poses) -> list[Decision]:
         model, dev = self.model, self.device
         idx = torch.tensor(run, device=dev)
-        e, e_mask, l = self._e[idx], self._e_mask[idx], self._l[idx]
+        e, e_mask, lmk = self._e[idx], self._e_mask[idx], self._l[idx]
         view = preprocess_view(torch.from_numpy(np.stack(rgbs)).to(dev), torch.from_numpy(np.stack(depths)).to(dev))
-        feats = np.stack([self._episodes[i].frame.pose_features(*p) for i, p in zip(run, poses)])
+        feats = np.stack([self._episodes[i].frame.pose_features(*p) for i, p in zip(run, poses, strict=True)])
         pose_t = torch.from_numpy(feats).to(dev)  # (A, 5)
         v = model.encode_view(view, e, e_mask)  # (A, D)
         p = model.encode_pose(pose_t)  # (A, D)
@@ -221,7 +221,7 @@ class PolicyBatch:
             uv[k, :n] = torch.tensor(ep.history_uv, dtype=uv.dtype, device=dev)
             m_mask[k, :n] = True
         f, f_mask = model.history_tokens(m, uv, m_mask, e, e_mask)
-        pred = model.decide(e, e_mask, l, f, f_mask, v, p)
+        pred = model.decide(e, e_mask, lmk, f, f_mask, v, p)
         goal = pred.goal.cpu().numpy().astype(np.float64)
         turn = pred.turn_rad.cpu().numpy().astype(np.float64)
         prog = pred.progress.cpu().numpy().astype(np.float64)

@@ -316,11 +316,11 @@ class RulePolicy:
 
     def _move_to_blob(self, pose, blob: tuple[float, float]) -> Decision:
         x, y, z, yaw = (float(v) for v in pose)
-        f, l = blob
-        bx = x + f * math.cos(yaw) - l * math.sin(yaw)
-        by = y + f * math.sin(yaw) + l * math.cos(yaw)
+        fwd_m, left_m = blob
+        bx = x + fwd_m * math.cos(yaw) - left_m * math.sin(yaw)
+        by = y + fwd_m * math.sin(yaw) + left_m * math.cos(yaw)
         self._goal = (bx, by)
-        return self._move("fine", bx, by, z, yaw, turn_rad=math.atan2(l, f))
+        return self._move("fine", bx, by, z, yaw, turn_rad=math.atan2(left_m, fwd_m))
 
     def _move(
         self, stage: str, tx: float, ty: float, z: float, yaw: float, turn_rad: float = 0.0
@@ -378,7 +378,7 @@ class RuleAgent:
         from hett_uav.citynav.tasks import Step
 
         out = []
-        for i, (p, obs, pose) in enumerate(zip(self._policies, observations, poses)):
+        for i, (p, obs, pose) in enumerate(zip(self._policies, observations, poses, strict=True)):
             if self._done[i] is not None:
                 out.append(self._done[i])
                 continue

@@ -123,8 +123,8 @@ class HashedTextEncoder(nn.Module):
         g = max([1] + [len(x) for gs in grams for x in gs])
         word_ids = torch.zeros(len(texts), n, dtype=torch.long)
         ngram_ids = torch.zeros(len(texts), n, g, dtype=torch.long)
-        for b, (ws, gs) in enumerate(zip(per_text, grams)):
-            for i, (w, ids) in enumerate(zip(ws, gs)):
+        for b, (ws, gs) in enumerate(zip(per_text, grams, strict=True)):
+            for i, (w, ids) in enumerate(zip(ws, gs, strict=True)):
                 word_ids[b, i] = self.vocab.id(w)
                 ngram_ids[b, i, : len(ids)] = torch.tensor(ids)
         mask = torch.zeros(len(texts), n, dtype=torch.bool)

@@ -469,7 +469,7 @@ class Trainer:
             if self.cfg.freeze_visual:
                 self.darknet.eval()
         out = []
-        for ti, f, feats in zip(task_ids, flights, agent.feats):
+        for ti, f, feats in zip(task_ids, flights, agent.feats, strict=True):
             poses = [f.trajectory[k] for k in f.decision_at[: pcfg.max_steps]]  # the network's decisions
             if poses:
                 stacked = torch.stack(feats) if self.cfg.freeze_visual and feats else None
@@ -501,7 +501,7 @@ class Trainer:
         mask = torch.zeros(b, t, dtype=torch.bool)
         goal, heading, prog = torch.zeros(b, t, 2), torch.zeros(b, t, 2), torch.zeros(b, t)
         views = []
-        for k, (r, task) in enumerate(zip(rollouts, tasks)):
+        for k, (r, task) in enumerate(zip(rollouts, tasks, strict=True)):
             n = len(r.poses)
             pose[k, :n] = torch.from_numpy(np.stack([task.frame.pose_features(*p) for p in r.poses]))
             mask[k, :n] = True
@@ -585,15 +585,15 @@ class Trainer:
         """Weighted goal MSE of the coarse stage at an episode's first step (no history) on
         (landmark polygons, goal) samples."""
         m, cfg, dev = self.model, self.model.config, self.device
-        lm = np.stack([t.frame.landmark_map(p, cfg.landmark_px) for t, (p, _) in zip(tasks, samples)])
+        lm = np.stack([t.frame.landmark_map(p, cfg.landmark_px) for t, (p, _) in zip(tasks, samples, strict=True)])
         goal = torch.from_numpy(np.stack([g for _, g in samples])).to(dev)
         tokens = {k: v.to(dev) for k, v in m.text.tokenize([t.instruction for t in tasks]).items()}
         b, d, s2 = len(tasks), cfg.d_model, cfg.history_grid ** 2
         e, e_mask = m.encode_instruction(tokens)
-        l = m.encode_landmarks(torch.from_numpy(lm).unsqueeze(1).to(dev))
+        lmk = m.encode_landmarks(torch.from_numpy(lm).unsqueeze(1).to(dev))
         f = e.new_zeros(b, s2, d)
         f_mask = torch.zeros(b, s2, dtype=torch.bool, device=dev)
-        out = m.decide(e, e_mask, l, f, f_mask, e.new_zeros(b, d), e.new_zeros(b, d))
+        out = m.decide(e, e_mask, lmk, f, f_mask, e.new_zeros(b, d), e.new_zeros(b, d))
         return cfg.goal_weight * ((out.goal - goal) ** 2).mean()
 
     def _translated_goal_loss(self, rng: np.random.Generator, n: int) -> torch.Tensor:

@@ -121,13 +121,13 @@ def build_root(root: Path) -> Path:
         train = [_episode(7, t[0], t[ti], traj5 if t[0] % 2 == 0 else traj6, marker, target, "train_seen")
                  for t in INSTRUCTIONS]
         if folder == "processed_citynav":
-            train = [e for e, t in zip(train, INSTRUCTIONS) if t[5] != "deletion"]  # refined drops deletions
+            train = [e for e, t in zip(train, INSTRUCTIONS, strict=True) if t[5] != "deletion"]  # refined drops deletions
         (root / folder / "citynav_train_seen.json").write_text(json.dumps(train))
         val = [_episode(7, 0, INSTRUCTIONS[0][ti], traj5, marker, target, "val_seen"),
                _episode(7, 2, INSTRUCTIONS[2][ti], traj6, marker, target, "val_seen"),
                _episode(7, 5, INSTRUCTIONS[5][ti], traj5, marker, target, "val_seen")]
         (root / folder / "citynav_val_seen.json").write_text(json.dumps(val))
-        for d, part in zip(("easy", "medium", "hard"), ([val[0]], [val[1]], [val[2]])):
+        for d, part in zip(("easy", "medium", "hard"), ([val[0]], [val[1]], [val[2]]), strict=True):
             (root / folder / f"citynav_val_seen_{d}.json").write_text(json.dumps(part))
     errors = [{"split": "train_seen", "map": MAP_A, "object_id": 7, "ann_id": t[0], "kind": t[5]}
               for t in INSTRUCTIONS if t[5]]

@@ -3,6 +3,7 @@ observations; fly_batch drives the same flight logic."""
 
 import dataclasses
 import math
+from itertools import pairwise
 
 import numpy as np
 import pytest
@@ -126,7 +127,7 @@ def test_continuous_moves_log_every_five_metres(ds):
     assert math.hypot(x - x0, y - y0) == pytest.approx(22.0)
     assert yaw == pytest.approx(math.atan2(-40.0, 30.0)) and z == z0
     assert info["steps"] == 5 and len(info["trajectory"]) == 6  # 5 + 5 + 5 + 5 + 2
-    steps = [math.dist(a[:2], b[:2]) for a, b in zip(info["trajectory"], info["trajectory"][1:])]
+    steps = [math.dist(a[:2], b[:2]) for a, b in pairwise(info["trajectory"])]
     assert steps == pytest.approx([5, 5, 5, 5, 2])
     obs, *_, info = env.fly_towards(x0 + 30.0, y0 - 40.0, max_m=50.0)
     assert obs["pose"][:2] == pytest.approx((x0 + 30.0, y0 - 40.0))

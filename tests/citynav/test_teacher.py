@@ -1,6 +1,7 @@
 """Teacher actions, HETT labels and episode generation on hand-made paths."""
 
 import math
+from itertools import pairwise
 
 import pytest
 
@@ -92,7 +93,7 @@ def test_reference_path_like_released_code():
     ep = _episode([[0, 0, 60, 0, 0], [50, 0, 60, 0, 0], [50, 50, 60, 0, 0]], [50, 70, 60])
     path = E.reference_path(ep)
     assert path[0] == (0.0, 0.0, 60.0)
-    gaps = [math.dist(a, b) for a, b in zip(path, path[1:])]
+    gaps = [math.dist(a, b) for a, b in pairwise(path)]
     assert all(g > 5.0 for g in gaps)
     # strides are a hair under 5 m, so straight legs keep every other stride point (about 10 m apart)
     assert gaps[0] == pytest.approx(10.0, abs=0.01)

@@ -51,7 +51,7 @@ def test_flies_to_the_goal_and_holds(vehicle, camera, geo, limits):
     assert abs(x - 260.0) < 5 and abs(y - 260.0) < 5 and z == pytest.approx(GROUND_M + 50.0, abs=1.0)
     assert [d["stage"] for d in r.decisions][-1] == "stop"
     assert all(d["step_distance_m"] <= 50.0 + 1e-6 for d in r.decisions)
-    assert sum(l.startswith("step ") for l in lines) == len(r.decisions)
+    assert sum(ln.startswith("step ") for ln in lines) == len(r.decisions)
     assert any("stage coarse" in t for t in vehicle.statustexts)
     assert agent._phases == [Phase.GROUND, Phase.CLIMBING, Phase.STREAMING, Phase.OFFBOARD, Phase.LEAVING,
                              Phase.ENDED]
@@ -65,7 +65,7 @@ def test_policy_stopping_on_its_step_budget_is_a_step_limit_not_an_arrival(vehic
     assert r.decisions[-1]["stop"] and r.decisions[-1]["reason"] == "max_steps"
     assert r.outcome == "step_limit"
     assert r.goal_xy_map == pytest.approx((260.0, 260.0)) and r.goal_distance_m > 100.0
-    assert any("step limit reached: holding" in l for l in lines)
+    assert any("step limit reached: holding" in ln for ln in lines)
 
 
 def test_operator_mode_change_during_takeoff_is_a_takeover(vehicle, camera, geo, limits):
@@ -151,7 +151,7 @@ def test_stale_telemetry_holds_then_resumes(vehicle, camera, geo, limits):
     agent, lines = make_agent(vehicle, camera, geo, limits, policy=SlowPolicy(0.0, freeze))
     r = agent.fly("to the square", SQUARE, FRAME)
     assert r.outcome == "arrived" and r.holds >= 1
-    assert any("holding: position telemetry" in l for l in lines)
+    assert any("holding: position telemetry" in ln for ln in lines)
     # once the telemetry was 1 s (sim) old, only the last fresh position went out until it came back
     t_held = frozen["on"] + 1.5 / vehicle.speedup
     held = [sp for t, sp in vehicle.setpoints if t_held <= t < frozen["off"] - 0.01]
@@ -172,7 +172,7 @@ def test_stale_frames_are_retaken_not_decided_on(vehicle, camera, geo, limits):
     r = agent.fly("to the square", SQUARE, FRAME)
     assert r.outcome == "arrived"
     assert camera.captures == 1 + len(r.decisions) + 2
-    assert sum("stale frame" in l for l in lines) == 2
+    assert sum("stale frame" in ln for ln in lines) == 2
 
 
 def test_camera_that_stops_answering_in_flight_ends_in_hold(vehicle, camera, geo, limits):

@@ -65,7 +65,7 @@ class MiniAutopilot:
                         if self.origin is None:
                             m.command_ack_send(msg.command, mav.MAV_RESULT_DENIED)
                             continue
-                        m.gps_global_origin_send(*(int(round(v * f)) for v, f in zip(self.origin, (1e7, 1e7, 1e3))),
+                        m.gps_global_origin_send(*(int(round(v * f)) for v, f in zip(self.origin, (1e7, 1e7, 1e3), strict=True)),
                                                  0)
                     m.command_ack_send(msg.command, mav.MAV_RESULT_ACCEPTED)
                 elif kind == "PARAM_REQUEST_READ":

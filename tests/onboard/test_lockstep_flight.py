@@ -47,7 +47,7 @@ def test_an_episode_is_the_same_flight_at_speedup_20_and_max(builtin_root, tmp_p
     assert slow["lockstep"] and fast["lockstep"] and fast["speedup"] == "max"
     assert slow["outcome"] == fast["outcome"] and slow["exit_code"] == fast["exit_code"]
     assert slow["steps"] == fast["steps"] == len(fast_d) > 5
-    for a, b in zip(slow_d, fast_d):  # every decision was taken at the same pose, to the same target
+    for a, b in zip(slow_d, fast_d, strict=True):  # every decision was taken at the same pose, to the same target
         assert a["pose_xy_map"] == pytest.approx(b["pose_xy_map"], abs=1e-6)
         assert a["target_xy_map"] == pytest.approx(b["target_xy_map"], abs=1e-6)
         assert a["frame_capture_time_s"] - slow_d[0]["frame_capture_time_s"] == pytest.approx(

@@ -1,5 +1,6 @@
 import math
 import time
+from itertools import pairwise
 
 import pytest
 
@@ -26,7 +27,7 @@ def test_stream_keeps_going_while_the_policy_thinks(vehicle, limits, geo):
     finally:
         s.stop()
     times = [t for t, _ in vehicle.setpoints]
-    gaps = [b - a for a, b in zip(times, times[1:])]
+    gaps = [b - a for a, b in pairwise(times)]
     assert len(times) >= 8  # 20 Hz over 0.6 s is 12; the floor allows for a loaded CI machine
     assert max(gaps) < 0.3  # never close to COM_OF_LOSS_T (1 s)
     n_after_stop = len(vehicle.setpoints)

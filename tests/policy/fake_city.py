@@ -95,5 +95,5 @@ def write_root(root) -> None:
             eps = [make_episode(k, split) for k in range(count)]
             save_episodes(root.episodes_path(split, refined=refined), eps)
             if split != "train_seen":
-                for d, ep in zip(("easy", "medium", "hard"), eps):
+                for d, ep in zip(("easy", "medium", "hard"), eps, strict=True):
                     save_episodes(root.episodes_path(split, d, refined=refined), [ep])

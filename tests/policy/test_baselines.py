@@ -35,7 +35,7 @@ def test_human_ends_at_the_end_of_the_reference_path(bench):
     tasks = bench.tasks("val_unseen")
     rep = evaluate(make_agent("human"), bench, tasks, "val_unseen")
     assert len(tasks) == 4 and [e["episode_id"] for e in rep["episodes"]] == [t.episode_id for t in tasks]
-    for t, ep in zip(tasks, rep["episodes"]):
+    for t, ep in zip(tasks, rep["episodes"], strict=True):
         end = t.reference_path()[-1]
         assert ep["trajectory"][-1][:2] == pytest.approx(end[:2], abs=1e-3)
         marker = t.episode.final_marker_xyz

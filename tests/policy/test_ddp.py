@@ -55,7 +55,7 @@ def _worker(rank: int, port: int, out_dir: str) -> None:
             g /= w
         tr.model.zero_grad()
         tr.ddp(*batch).loss.backward()
-        grad_err = max(float((p.grad - g).abs().max()) for p, g in zip(params, local))
+        grad_err = max(float((p.grad - g).abs().max()) for p, g in zip(params, local, strict=True))
         tr.train_steps(2, np.random.default_rng([0, r]))  # the aux goal draws differ per rank
         flat = torch.cat([p.detach().flatten() for p in tr.model.parameters()]
                          + [t.flatten() for _, t in sorted(tr.ema.tensors.items())])
@@ -96,5 +96,5 @@ def test_two_gloo_ranks_agree(tmp_path):
                       "val_unseen")
     assert len(single["episodes"]) == 5
     assert [e["episode_id"] for e in single["episodes"]] == [e["episode_id"] for e in res[0]["episodes"]]
-    for a, b in zip(single["episodes"], res[0]["episodes"]):
+    for a, b in zip(single["episodes"], res[0]["episodes"], strict=True):
         np.testing.assert_allclose(a["trajectory"], b["trajectory"], atol=0.05)  # batch-size float drift

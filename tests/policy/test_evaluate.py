@@ -78,7 +78,7 @@ def test_evaluation_decisions_equal_a_policy_replay(bench, net):
                 break
             pose = (d.target_xy_map[0], d.target_xy_map[1], d.target_z, d.target_yaw_rad)
         assert replay and [d.stage for d in replay] == [p["stage"] for p in ep["predictions"]]
-        for d, p in zip(replay, ep["predictions"]):
+        for d, p in zip(replay, ep["predictions"], strict=True):
             assert d.goal_xy_map == pytest.approx(p["goal_xy_map"], abs=2e-3)
             assert d.progress == pytest.approx(p["progress"], abs=1e-4)
         assert ep["trajectory"][-1][:2] == pytest.approx(list(pose[:2]), abs=2e-3)
@@ -95,7 +95,7 @@ def test_threshold_truncation_equals_a_real_run(bench, net):
     real = evaluate(HettAgent(PolicyBatch(net, PolicyConfig(max_steps=6, stop_threshold=th))), bench, tasks,
                     "val_unseen")["episodes"]
     assert len(free) == len(real) == len(tasks) == 6
-    for f, r in zip(free, real):
+    for f, r in zip(free, real, strict=True):
         t = truncate_at_threshold(f, th)
         assert t["trajectory"] == r["trajectory"]
         assert t["ne_m"] == pytest.approx(r["ne_m"])

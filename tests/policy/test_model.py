@@ -117,11 +117,13 @@ def test_darknet_weights_loader_reads_file_order(tmp_path, version):
     report = load_darknet_weights(net, path)
     assert report.convs_loaded == len(expected) == 1 + 3 + 3 + 5 + 3 + 3
     assert report.floats_left == 7 and report.images_seen == 12345 and report.version == version
-    for layer, (bn, kernel) in zip(net.backbone_convs(), expected):
+    for i, (layer, (bn, kernel)) in enumerate(zip(net.backbone_convs(), expected, strict=True)):
         assert np.array_equal(layer.bn.bias.detach().numpy(), bn[0])
         assert np.array_equal(layer.bn.weight.detach().numpy(), bn[1])
         assert np.array_equal(layer.bn.running_mean.numpy(), bn[2])
         assert np.array_equal(layer.bn.running_var.numpy(), bn[3])
+        if i > 0:  # the stem's 3 file channels of 4 are checked below
+            assert np.array_equal(layer.conv.weight.detach().numpy(), kernel)
     stem = net.stem.conv.weight.detach().numpy()
     assert np.array_equal(stem[:, :3], expected[0][1])
     assert np.allclose(stem[:, 3], expected[0][1].mean(axis=1), atol=1e-6)
@@ -226,9 +228,9 @@ def _decide(model, tokens, view, uv_hist, m_extra=None):
     f, f_mask = model.history_tokens(m, uv_hist, m_mask, e, e_mask)
     lm = torch.zeros(view.shape[0], 1, model.config.landmark_px, model.config.landmark_px)
     lm[:, :, 4:9, 10:20] = 1.0
-    l = model.encode_landmarks(lm)
+    lmk = model.encode_landmarks(lm)
     p = model.encode_pose(torch.tensor([[0.3, 0.6, 0.5, 0.0, 1.0]]).expand(view.shape[0], 5))
-    return model.decide(e, e_mask, l, f, f_mask, v, p), e, e_mask
+    return model.decide(e, e_mask, lmk, f, f_mask, v, p), e, e_mask
 
 
 def test_padding_tokens_and_padded_history_do_not_change_outputs(model):

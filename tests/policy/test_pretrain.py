@@ -58,7 +58,7 @@ def test_short_pretraining_learns_the_layout_and_training_loads_it(tmp_path):
     tr = Trainer(cfg, bench=bench)
     net = Darknet53(4, 0.125, (0, 0, 1, 1, 0), 32)
     load_visual_init(net, out)
-    for (k, a), b in zip(net.state_dict().items(), tr.model.darknet.state_dict().values()):
+    for (k, a), b in zip(net.state_dict().items(), tr.model.darknet.state_dict().values(), strict=True):
         assert torch.equal(a, b), k
     assert tr._calibrated  # its batch-norm statistics are kept, not recalibrated on random weights
     with pytest.raises(TrainError, match="does not fit"):

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+from itertools import pairwise
 
 import numpy as np
 import pytest
@@ -222,12 +223,12 @@ def test_near_target_walk_geometry():
     assert a == b and len(a) == 8
     assert math.dist(a[0][:2], task.target_xy) <= 75.0 + 1e-9  # at most 2.5 spread
     assert all(p[2] == task.start[2] for p in a)
-    steps = [math.dist(p[:2], q[:2]) for p, q in zip(a, a[1:])]
+    steps = [math.dist(p[:2], q[:2]) for p, q in pairwise(a)]
     assert steps == pytest.approx([5.0] * 7)
-    for p, q in zip(a, a[1:]):  # each move goes along the yaw of the state it arrives at
+    for p, q in pairwise(a):  # each move goes along the yaw of the state it arrives at
         assert math.atan2(q[1] - p[1], q[0] - p[0]) == pytest.approx(q[3], abs=1e-9)
     always = near_target_walk(task, np.random.default_rng(4), n_states=6, p_face=1.0)
-    for p, q in zip(always, always[1:]):  # facing the target before every move
+    for p, q in pairwise(always):  # facing the target before every move
         assert q[3] == pytest.approx(math.atan2(task.target_xy[1] - p[1], task.target_xy[0] - p[0]), abs=1e-9)
 
 

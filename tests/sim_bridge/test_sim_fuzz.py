@@ -208,7 +208,7 @@ def test_drop_reports_are_rate_limited():
     v, link = _vehicle(require_signing=True)
     link.keep = 100000
     t0 = time.monotonic()
-    for i in range(2000):
+    for _ in range(2000):
         v.receive_datagram(R.arm_command(GCS), link)
         v.step()  # 40 s of sim time
     wall_s = time.monotonic() - t0

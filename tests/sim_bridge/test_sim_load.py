@@ -106,7 +106,7 @@ def test_several_vehicles_and_ground_stations(world):
         assert v1.params["MPC_XY_CRUISE"] == 6.0 and vehicles[1].params["MPC_XY_CRUISE"] == 7.0
         # four more ground stations on vehicle 1: two on its UDP GCS link, two over TCP
         extra = [RawGcs(240), RawGcs(241), TcpGcs(242, v1.endpoints["tcp"]), TcpGcs(243, v1.endpoints["tcp"])]
-        for k, g in enumerate(extra):
+        for g in extra:
             g.send(v1.endpoints["gcs"], g.mav.heartbeat_encode(6, 8, 0, 0, 0))
             g.send(v1.endpoints["gcs"], g.mav.param_request_read_encode(1, 1, b"MIS_TAKEOFF_ALT", -1))
         for g in extra:

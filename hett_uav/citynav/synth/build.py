@@ -136,7 +136,7 @@ def _pick_targets(plan: Plan, rng, n: int) -> list[tuple[Item, Item]]:
             continue
         d = np.linalg.norm(lm_xy - np.array(it.centre), axis=1)
         lot_names = it.attrs.get("lot_landmarks", []) if it.kind == "Car" else []
-        cands = [k for k, l in enumerate(landmarks) if l.name in lot_names and 12.0 <= d[k] <= hi]
+        cands = [k for k, lm in enumerate(landmarks) if lm.name in lot_names and 12.0 <= d[k] <= hi]
         if cands and rng.random() < 0.75:
             pools["Car"].append((it, landmarks[cands[int(rng.integers(len(cands)))]]))
             continue
@@ -314,7 +314,7 @@ def generate(out_dir, *, seed: int = 0, progress: bool = True, n_seen_maps: int 
         for oid, lst in refs_all[name].items():
             texts = []
             noisy_desc[name][oid], clean_desc[name][oid] = [], []
-            for k, (ref, lm) in enumerate(lst):
+            for k, (ref, _lm) in enumerate(lst):
                 kind = kind_of.get((name, oid, k))
                 clean = Phrases(ref.phrases.target, list(ref.phrases.landmarks), list(ref.phrases.surroundings))
                 if kind is None:

@@ -98,7 +98,7 @@ def human_flight(rng, b: MapBounds, target_xy, landmark_xy, ground_level_m: floa
     lost = err > 20.0 and rng.random() < 0.38
     start = _start(rng, b, target)
     back = math.atan2(start[1] - target[1], start[0] - target[0])
-    for attempt in range(10):
+    for _ in range(10):
         a = back + rng.uniform(-1.2, 1.2) if lost else rng.uniform(-math.pi, math.pi)
         marker = _clamp(b, target + err * np.array([math.cos(a), math.sin(a)]), 1.0)
         wp, markers = _waypoints(rng, b, start, target, lm, marker, err, lost)
@@ -118,7 +118,7 @@ def human_flight(rng, b: MapBounds, target_xy, landmark_xy, ground_level_m: floa
     yaw = (yaw + math.pi) % (2 * math.pi) - math.pi
     pitch = -math.pi / 2 + rng.normal(0, 0.03, len(pts))
     traj = [[round(float(p[0]), 3), round(float(p[1]), 3), round(float(ground_level_m + p[2]), 3),
-             round(float(y), 4), round(float(t), 4)] for p, y, t in zip(pts, yaw, pitch)]
+             round(float(y), 4), round(float(t), 4)] for p, y, t in zip(pts, yaw, pitch, strict=True)]
     traj[0][:3] = [round(float(start[0]), 3), round(float(start[1]), 3), round(ground_level_m + FLY_ALT_AGL_M, 3)]
     markers.append(marker)
     return Flight(traj, [(float(m[0]), float(m[1])) for m in markers],

@@ -131,7 +131,7 @@ def _paint_cars(cv: Canvas, plan: Plan):
         p0, p1, p2, p3 = poly
         along, across = p1 - p0, p3 - p0
 
-        def quad(f0, f1, g0, g1):
+        def quad(f0, f1, g0, g1, p0=p0, along=along, across=across):
             return np.array([p0 + along * f0 + across * g0, p0 + along * f1 + across * g0,
                              p0 + along * f1 + across * g1, p0 + along * f0 + across * g1])
 
@@ -172,7 +172,7 @@ def _paint_trees(cv: Canvas, plan: Plan, rng: np.random.Generator):
         k = int(rng.integers(3, 6))
         offs = rng.normal(0, 0.35 * r, (k, 2))
         rads = r * rng.uniform(0.45, 0.7, k)
-        blobs = [(x, y, r)] + [(x + o[0], y + o[1], rr) for o, rr in zip(offs, rads)]
+        blobs = [(x, y, r)] + [(x + o[0], y + o[1], rr) for o, rr in zip(offs, rads, strict=True)]
         ext = np.array([[bx - br, by - br] for bx, by, br in blobs] + [[bx + br, by + br] for bx, by, br in blobs])
         win = cv.crop(ext)
         if win is None:

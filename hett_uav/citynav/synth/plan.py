@@ -144,7 +144,7 @@ class Plan:
         tint = np.clip(base * rng.uniform(0.9, 1.1) + rng.normal(0, 2, 3), 0, 255)
         colour = tuple(int(v) for v in tint)
         houses = int(attrs.get("houses", 1))
-        for k, r in enumerate(rects):
+        for r in rects:
             axis = ridge_axis
             if roof_type == "gable" and len(rects) > 1:
                 axis = "u" if (r[2] - r[0]) >= (r[3] - r[1]) else "v"
@@ -282,7 +282,7 @@ def make_plan(bounds: MapBounds, rng: np.random.Generator) -> Plan:
             continue
         visible.append(r)
     uses = _assign_uses(rng, plan, visible)
-    for bid, (r, use) in enumerate(zip(visible, uses)):
+    for bid, (r, use) in enumerate(zip(visible, uses, strict=True)):
         sw = rng.uniform(2.2, 3.6)
         plan.area(r, "sidewalk", SIDEWALK)
         inner = (r[0] + sw, r[1] + sw, r[2] - sw, r[3] - sw)
@@ -303,7 +303,7 @@ def _road_marks(plan, ups, uws, vps, vws, removed_u, removed_v, half):
     """Centre dashes, edge lines on main roads and zebra crossings, segment by segment between junctions."""
     for axis, (lines_p, lines_w, cross_p, cross_w, removed) in enumerate(
             ((ups, uws, vps, vws, removed_u), (vps, vws, ups, uws, removed_v))):
-        for i, (p, wd) in enumerate(zip(lines_p, lines_w)):
+        for i, (p, wd) in enumerate(zip(lines_p, lines_w, strict=True)):
             for j in range(len(cross_p) - 1):
                 if (i, j) in removed:
                     continue
@@ -311,7 +311,7 @@ def _road_marks(plan, ups, uws, vps, vws, removed_u, removed_v, half):
                 a1 = cross_p[j + 1] - cross_w[j + 1] / 2 - 1.0
                 if a1 - a0 < 8:
                     continue
-                def seg(off, s0, s1):
+                def seg(off, s0, s1, p=p, axis=axis):
                     return [(p + off, s0), (p + off, s1)] if axis == 0 else [(s0, p + off), (s1, p + off)]
                 main = wd > 12.0
                 dash, gap = (3.0, 6.0) if not main else (4.0, 5.0)
@@ -340,7 +340,7 @@ def _assign_uses(rng, plan, rects):
               for r in rects]
     order = sorted(range(len(rects)), key=lambda k: (-round(inside[k], 2), float(rng.random())))
     need = ["commercial", "institution", "parking", "park"] + (["sports"] if len(rects) > 12 else [])
-    for use, k in zip(need, order):
+    for use, k in zip(need, order, strict=False):  # the first len(need) rects of `order`
         uses[k] = use
     return uses
 
@@ -547,7 +547,7 @@ def parking_lot(plan: Plan, rng, r: Rect, name: str, owner: str | None, info: di
     plan.items.append(item)
     aisles = []
     n_stalls = int((along1 - along0) / STALL_W_M)
-    for a, (c0, c1) in enumerate(rows):
+    for c0, c1 in rows:
         cars = []
         for sidx in range(n_stalls + 1):
             s = along0 + sidx * STALL_W_M

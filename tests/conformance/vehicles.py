@@ -161,6 +161,9 @@ def _wait_line(v: Vehicle, pattern: str, timeout_s: float) -> re.Match:
 
 def start_sim_bridge(speed: float = SPEED, params: dict[str, float] | None = None) -> Vehicle:
     """`hett-uav sim` on the built-in city's default map (PX4 SIH's default home is its centre)."""
+    from hett_uav.citynav.cache import ensure_data
+
+    ensure_data(progress=False)  # a city the generator has to build first is not the vehicle being slow to start
     cmd = [sys.executable, "-m", "hett_uav.cli", "sim", "--speedup", repr(speed), "--no-camera",
            "--api-port", str(free_udp_port()), "--gcs-port", str(free_udp_port())]
     for k, val in (params or {}).items():

@@ -135,7 +135,7 @@ def run(args) -> int:
         raise EvalError(f"split {args.split!r} of {root} has no episodes")
     rank, world_size = 0, 1
     if int(os.environ.get("WORLD_SIZE", "1")) > 1:
-        from hett_uav.policy.train import init_distributed
+        from hett_uav.policy.dagger import init_distributed
 
         rank, world_size, _ = init_distributed("cpu" if args.device == "cpu" else args.device)
     label = str(root) if args.data else f"built-in synthetic city ({root.name})"  # not this machine's cache path

@@ -34,6 +34,7 @@ class WalkViews:
     turn_rad: np.ndarray
     cell: np.ndarray
     dist_m: np.ndarray
+    rule_err_deg: np.ndarray | None = None  # (V,) the rule's heading error per state, when rendered with rule
 
 
 def render_walks(
@@ -44,11 +45,12 @@ def render_walks(
     config: ViewPathConfig,
     states: int = 8,
     pick_random: bool = True,
+    rule: bool = False,
 ) -> WalkViews:
     """n_walks near-target walks (`train.near_target_walk`) over `tasks`, every state rendered and
     labelled with the turn to face the target and its heatmap cell. pick_random False: walk k uses
-    tasks[k]."""
-    views, task_ids, turns, cells, dists = [], [], [], [], []
+    tasks[k]. rule True: also the training-free rule's heading error at each state (`rule_heading_rad`)."""
+    views, task_ids, turns, cells, dists, rule_errs = [], [], [], [], [], []
     for k in range(n_walks):
         ti = int(rng.integers(len(tasks))) if pick_random else k % len(tasks)
         t = tasks[ti]
@@ -66,13 +68,29 @@ def render_walks(
             )
             task_ids.append(ti)
             dists.append(dist)
+            if rule:
+                pred = rule_heading_rad(t.instruction, obs, half)
+                err = 90.0 if pred is None else abs(math.degrees(wrap_pi(pred - turn)))
+                rule_errs.append(err)
     return WalkViews(
         np.stack(views),
         np.asarray(task_ids),
         np.asarray(turns, np.float32),
         np.asarray(cells, np.int64),
         np.asarray(dists, np.float32),
+        np.asarray(rule_errs, np.float32) if rule else None,
     )
+
+
+def rule_heading_rad(instruction: str, observation, alt_agl_m: float, prior_sigma_m: float = 25.0) -> float | None:
+    """The training-free rule's turn (rad, CCW +) at one view: to the colour + height blob it would fly to
+    (`rule.detect`, `rule.pick_blob` with its 25 m prior), None when it finds none or the text has no cue
+    (the probe counts those as 90 degrees, a random heading's mean error)."""
+    from hett_uav.policy.rule import detect, parse_target, pick_blob
+
+    score = detect(observation.rgb, observation.depth_m, alt_agl_m, parse_target(instruction))
+    blob = pick_blob(score, alt_agl_m, prior_sigma_m)
+    return None if blob is None else math.atan2(blob[1], blob[0])
 
 
 def _batch_tokens(
@@ -112,6 +130,12 @@ def soft_targets(cells: torch.Tensor, grid: int, sigma_cells: float) -> torch.Te
     return w / w.sum(1, keepdim=True)
 
 
+def mirror(view: torch.Tensor, cells: torch.Tensor, grid: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Mirror views (B, C, S, S) left-right and their target cells with them (-1 stays -1)."""
+    r, c = cells // grid, cells % grid
+    return torch.flip(view, dims=(3,)), torch.where(cells >= 0, r * grid + (grid - 1 - c), cells)
+
+
 def train_steps(
     net: ViewPath,
     opt: torch.optim.Optimizer,
@@ -122,10 +146,12 @@ def train_steps(
     gen: torch.Generator,
     label_sigma_cells: float = 0.0,
     schedule=None,
+    flip: bool = False,
 ) -> list[float]:
     """n_steps of cross-entropy on the target's cell (states whose target is out of view are
     skipped), each batch rotated by a random multiple of 90 degrees. label_sigma_cells > 0 spreads
-    the label over the neighbouring cells (a Gaussian); `schedule` (an LR scheduler) steps after each step."""
+    the label over the neighbouring cells (a Gaussian); `schedule` (an LR scheduler) steps after each step;
+    flip True mirrors each batch left-right with probability 1/2 (the labels with it)."""
     net.train()
     g = net.config.grid
     losses = []
@@ -135,6 +161,8 @@ def train_steps(
         idx = valid[torch.randint(0, len(valid), (batch,), generator=gen)]
         v = torch.from_numpy(data.views[idx.numpy()]).permute(0, 3, 1, 2).float()
         v, cells = rotate90(v, cells_all[idx], int(torch.randint(0, 4, (1,), generator=gen)), g)
+        if flip and bool(torch.randint(0, 2, (1,), generator=gen)):
+            v, cells = mirror(v, cells, g)
         logits = net(v, _batch_tokens(net, instructions, data.task[idx.numpy()]))
         target = soft_targets(cells, g, label_sigma_cells)
         loss = -(target * F.log_softmax(logits, -1)).sum(-1).mean()

@@ -76,9 +76,9 @@ def main() -> int:
     print(f"{'current':<18}{len(tasks) / base_s:>12.2f}{1.0:>8.2f}{_sr(base):>7.1f}")
     for name, batch, fuse in (("batch 64", 64, False), ("fused", 16, True), ("fused, batch 64", 64, True)):
         s, res = run(batch, fuse)
-        same = sum(a["trajectory"] == b["trajectory"] for a, b in zip(base, res))
-        succ = sum(a["success"] == b["success"] for a, b in zip(base, res))
-        dne = max(abs(a["ne_m"] - b["ne_m"]) for a, b in zip(base, res))
+        same = sum(a["trajectory"] == b["trajectory"] for a, b in zip(base, res, strict=True))
+        succ = sum(a["success"] == b["success"] for a, b in zip(base, res, strict=True))
+        dne = max(abs(a["ne_m"] - b["ne_m"]) for a, b in zip(base, res, strict=True))
         print(f"{name:<18}{len(tasks) / s:>12.2f}{base_s / s:>8.2f}{_sr(res):>7.1f}   {same} / {succ} of "
               f"{len(tasks)}, {dne:.2f}")
 

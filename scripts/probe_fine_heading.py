@@ -79,9 +79,8 @@ def probe_viewpath(a) -> tuple[list[dict], dict]:
     """Train the view path on train_seen walks; rows of heading errors on seen and unseen walks, and the
     rule's errors on the same held-out walks."""
     from hett_uav.citynav.cache import ensure_data
-    from hett_uav.policy import viewpath as vp
-    from hett_uav.policy import viewpath_train as vt
     from hett_uav.citynav.tasks import Benchmark, select
+    from hett_uav.policy import viewpath as vp, viewpath_train as vt
     from hett_uav.policy.text import Vocabulary
 
     t0 = time.perf_counter()

@@ -33,9 +33,10 @@ import json
 import math
 import os
 import time
+from collections.abc import Iterator, Sequence
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
-from typing import Any, ContextManager, Iterator, Sequence
+from typing import Any
 
 import numpy as np
 import torch
@@ -227,7 +228,7 @@ class LoopConfig:
         return asdict(self)
 
     @classmethod
-    def from_dict(cls, d: dict) -> "LoopConfig":
+    def from_dict(cls, d: dict) -> LoopConfig:
         unknown = sorted(set(d) - {f.name for f in fields(cls)})
         if unknown:
             raise TrainError(f"unknown training config fields {unknown}")
@@ -388,7 +389,7 @@ class DaggerTrainer:
         """The demonstration's rollout of training task ti (deterministic: cached per task)."""
         raise NotImplementedError
 
-    def student_agent(self) -> ContextManager[NavAgent]:
+    def student_agent(self) -> contextlib.AbstractContextManager[NavAgent]:
         """The agent that flies the current network for student rollouts (a context: it may hook the net)."""
         raise NotImplementedError
 
@@ -520,7 +521,7 @@ class DaggerTrainer:
         finally:
             self.train_mode(was_training)
         out = []
-        for k, (ti, f) in enumerate(zip(task_ids, flights)):
+        for k, (ti, f) in enumerate(zip(task_ids, flights, strict=True)):
             r = self.student_rollout(ti, f, agent, k)
             if r is not None:
                 out.append(r)

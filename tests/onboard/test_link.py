@@ -10,8 +10,14 @@ import pytest
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil  # noqa: E402
 
-from hett_uav.onboard.link import (COMPANION_COMPONENT_ID, LinkError, LocalNedSetpoint, MavlinkVehicle,  # noqa: E402
-                                   PX4_OFFBOARD, parse_signing_key)
+from hett_uav.onboard.link import (  # noqa: E402
+    COMPANION_COMPONENT_ID,
+    PX4_OFFBOARD,
+    LinkError,
+    LocalNedSetpoint,
+    MavlinkVehicle,
+    parse_signing_key,
+)
 
 mav = mavutil.mavlink
 KEY = parse_signing_key("correct horse battery staple")
@@ -59,7 +65,7 @@ class MiniAutopilot:
                         if self.origin is None:
                             m.command_ack_send(msg.command, mav.MAV_RESULT_DENIED)
                             continue
-                        m.gps_global_origin_send(*(int(round(v * f)) for v, f in zip(self.origin, (1e7, 1e7, 1e3))),
+                        m.gps_global_origin_send(*(int(round(v * f)) for v, f in zip(self.origin, (1e7, 1e7, 1e3), strict=True)),
                                                  0)
                     m.command_ack_send(msg.command, mav.MAV_RESULT_ACCEPTED)
                 elif kind == "PARAM_REQUEST_READ":

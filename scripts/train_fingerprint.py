@@ -25,8 +25,8 @@ torch.set_num_threads(1)
 sys.path.insert(0, str(Path(hett_uav.__file__).resolve().parent.parent / "tests" / "policy"))  # that tree's city
 from fake_city import TINY, make_bench  # noqa: E402
 
-from hett_uav.policy.train import TrainConfig, Trainer  # noqa: E402
 from hett_uav.policy import baselines as B  # noqa: E402
+from hett_uav.policy.train import TrainConfig, Trainer  # noqa: E402
 
 
 def digest(sd):

@@ -8,16 +8,26 @@ Levenshtein distance, keeping the largest polygon among landmarks that share a n
 
 from __future__ import annotations
 
+import json
 from collections import OrderedDict
 from pathlib import Path
 
 from rapidfuzz.distance import Levenshtein
 
-from hett_uav.citynav.formats import CityObject, Description, Episode, load_descriptions, load_episodes, load_objects
-from hett_uav.citynav.layout import DIFFICULTIES, SPLITS, DataRoot
+from hett_uav.citynav.formats import (
+    CityObject,
+    Description,
+    Episode,
+    load_descriptions,
+    load_episodes,
+    load_objects,
+    objects_from_json,
+    read_json_file,
+)
+from hett_uav.citynav.layout import DEMO, DIFFICULTIES, SPLITS, DataRoot, episode_ref
 from hett_uav.citynav.navmap import NavFrame
 from hett_uav.citynav.raster import MapRaster, load_map, map_bounds_for
-from hett_uav.errors import DataRootError, FormatError
+from hett_uav.errors import DataRootError, FormatError, HettError
 
 REFINED_DESCRIPTIONS = Path("processed_citynav") / "processed_descriptions.json"
 
@@ -45,6 +55,8 @@ class CityNavDataset:
         self.max_cached_maps = max(1, int(max_cached_maps))
         self._episodes: dict[tuple[str, str | None], list[Episode]] = {}
         self._objects: dict[str, dict[int, CityObject]] | None = None
+        self._objects_json = None  # objects.json as parsed, for one map's objects at a time
+        self._map_objects: dict[str, dict[int, CityObject]] = {}
         self._descriptions = None
         self._landmarks: dict[str, dict[str, CityObject]] = {}
         self._rasters: OrderedDict[str, MapRaster] = OrderedDict()
@@ -78,6 +90,28 @@ class CityNavDataset:
             self._episodes[key] = load_episodes(path)
         return self._episodes[key]
 
+    def demo_episode(self) -> tuple[str, int]:
+        """The episode `--episode demo` names: the manifest's `demo_episode` ("SPLIT:N"), else val_seen:0."""
+        manifest = self.root.path / "synth.json"
+        if manifest.exists():
+            text = json.loads(manifest.read_text(encoding="utf-8")).get("demo_episode")
+            if text:
+                return episode_ref(str(text))
+        return ("val_seen", 0)
+
+    def episode_at(self, split: str, n: int, map_name: str | None = None) -> tuple[str, int, Episode]:
+        """The N-th episode of a split (`episode_ref`'s pair; DEMO resolved) as (split, n, episode); a
+        clear error when the split has no such episode or `map_name` (a --map given beside it) differs."""
+        if split == DEMO:
+            split, n = self.demo_episode()
+        eps = self.episodes(split)
+        if not 0 <= n < len(eps):
+            raise HettError(f"--episode {split}:{n}: the split has {len(eps)} episodes (0..{len(eps) - 1})")
+        ep = eps[n]
+        if map_name is not None and map_name != ep.map_name:
+            raise HettError(f"--map {map_name} contradicts --episode {split}:{n}, which is on {ep.map_name}")
+        return split, n, ep
+
     def difficulty_of(self, episode: Episode) -> str | None:
         """easy / medium / hard from the split's difficulty files, None where they do not exist."""
         split = episode.split
@@ -93,8 +127,24 @@ class CityNavDataset:
     @property
     def objects(self) -> dict[str, dict[int, CityObject]]:
         if self._objects is None:
-            self._objects = load_objects(self.root.objects_path)
+            if self._objects_json is None:
+                self._objects = load_objects(self.root.objects_path)
+            else:
+                self._objects = objects_from_json(self._objects_json, self.root.objects_path)
+                self._objects_json = None
         return self._objects
+
+    def map_objects(self, map_name: str) -> dict[int, CityObject]:
+        """One map's objects; until every map's are asked for (`objects`), only that map's records are
+        checked (a flight needs one map: a third of a second less on the built-in city)."""
+        if self._objects is not None:
+            return self._objects.get(map_name, {})
+        if map_name not in self._map_objects:
+            if self._objects_json is None:
+                self._objects_json = read_json_file(self.root.objects_path)
+            self._map_objects[map_name] = objects_from_json(self._objects_json, self.root.objects_path,
+                                                            only_map=map_name).get(map_name, {})
+        return self._map_objects[map_name]
 
     @property
     def descriptions_path(self) -> Path:
@@ -112,7 +162,7 @@ class CityNavDataset:
         return self._descriptions
 
     def target(self, episode: Episode) -> CityObject:
-        obj = self.objects.get(episode.map_name, {}).get(episode.object_id)
+        obj = self.map_objects(episode.map_name).get(episode.object_id)
         if obj is None:
             raise FormatError(self.root.objects_path, f"{episode.map_name}/{episode.object_id}", None,
                               f"target object of episode {episode.episode_id} is not in objects.json")
@@ -143,7 +193,7 @@ class CityNavDataset:
         """name -> landmark of a map; among landmarks sharing a name the largest polygon is kept."""
         if map_name not in self._landmarks:
             best: dict[str, CityObject] = {}
-            for obj in sorted(self.objects.get(map_name, {}).values(), key=lambda o: o.id):
+            for obj in sorted(self.map_objects(map_name).values(), key=lambda o: o.id):
                 if not obj.is_landmark:
                     continue
                 cur = best.get(obj.name)

@@ -21,10 +21,11 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from hett_uav.citynav.layout import episode_ref
 from hett_uav.errors import EXIT_REFUSED, HettError
-
 from hett_uav.onboard.outcomes import exit_code
 from hett_uav.wire import SIGNING_ENV
+
 SUCCESS_RADIUS_M = 20.0
 
 
@@ -37,18 +38,6 @@ def _start(text: str) -> tuple[float, float, float]:
     if len(vals) not in (2, 3) or not all(math.isfinite(v) for v in vals):
         raise argparse.ArgumentTypeError(f"--start wants two or three finite numbers x,y[,yaw_rad], got {text!r}")
     return (vals[0], vals[1], vals[2] if len(vals) == 3 else 0.0)
-
-
-def _episode(text: str) -> tuple[str, int]:
-    if text == "demo":
-        return ("demo", -1)
-    split, sep, n = text.partition(":")
-    try:
-        if not sep:
-            raise ValueError
-        return split, int(n)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"--episode wants SPLIT:N, e.g. val_seen:3, got {text!r}") from None
 
 
 def _positive(text: str) -> float:
@@ -84,7 +73,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--start", type=_start, default=None, metavar="X,Y[,YAW_RAD]",
                         help="start pose in xy_map of the simulator fly starts (yaw 0 = east if left out; "
                              "default: the map centre)")
-    parser.add_argument("--episode", type=_episode, default=None, metavar="SPLIT:N",
+    parser.add_argument("--episode", type=episode_ref, default=None, metavar="SPLIT:N",
                         help="fly the N-th episode of a split: its map, start and instruction, scored on its "
                              "target; 'demo' = the data root's demo episode (synth.json 'demo_episode', else val_seen:0)")
     parser.add_argument("--policy", choices=("hett", "rule", "scripted"), default="hett",
@@ -150,16 +139,6 @@ class FlightPlan:
     episode_label: str | None
 
 
-def demo_episode(root: Path) -> tuple[str, int]:
-    """The episode `--episode demo` flies: the manifest's `demo_episode` ("SPLIT:N"), else val_seen:0."""
-    manifest = Path(root) / "synth.json"
-    if manifest.exists():
-        text = json.loads(manifest.read_text(encoding="utf-8")).get("demo_episode")
-        if text:
-            return _episode(str(text))
-    return ("val_seen", 0)
-
-
 def plan_flight(args) -> FlightPlan:
     """Resolve data, map, instruction, landmarks, bounds: every refusal happens here, before any link."""
     from hett_uav.citynav import cache
@@ -172,21 +151,13 @@ def plan_flight(args) -> FlightPlan:
 
     root = cache.ensure_data(args.data)
     droot = DataRoot(root)
-    start, target_xy, label, landmarks, objects = args.start, None, None, None, None
+    start, target_xy, label, landmarks = args.start, None, None, None
     instruction = args.instruction
     if args.episode is not None:
         from hett_uav.citynav.dataset import CityNavDataset
 
-        split, n = args.episode
-        if split == "demo":
-            split, n = demo_episode(root)
         ds = CityNavDataset(root)
-        eps = ds.episodes(split)
-        if not 0 <= n < len(eps):
-            raise HettError(f"--episode {split}:{n}: the split has {len(eps)} episodes (0..{len(eps) - 1})")
-        ep = eps[n]
-        if args.map is not None and args.map != ep.map_name:
-            raise HettError(f"--map {args.map} contradicts --episode {split}:{n}, which is on {ep.map_name}")
+        split, n, ep = ds.episode_at(*args.episode, map_name=args.map)
         map_name = ep.map_name
         x, y, _, yaw = ep.start_pose()
         start = start or (x, y, yaw)
@@ -194,7 +165,6 @@ def plan_flight(args) -> FlightPlan:
         target_xy = tuple(ep.target_xy)
         label = f"{split}:{n} {ep.episode_id}"
         official = ds.landmarks_for(ep) if not args.instruction else []
-        objects = ds.objects  # read once: the episode's landmarks came from the same file
         if official:
             landmarks = [GroundedLandmark(o.id, o.name, 100.0, "episode landmark phrase",
                                           tuple((float(p[0]), float(p[1])) for p in o.contour),
@@ -204,8 +174,7 @@ def plan_flight(args) -> FlightPlan:
     if not instruction or not instruction.strip():
         raise HettError("no instruction: pass --instruction \"...\" or --episode SPLIT:N")
     droot.require_map(map_name)
-    if objects is None:
-        objects = load_objects(droot.objects_path, only_map=map_name)
+    objects = load_objects(droot.objects_path, only_map=map_name)
     if map_name not in objects:
         raise UnknownMapError(f"map {map_name!r} has no entry in {droot.objects_path}")
     if landmarks is None:
@@ -386,10 +355,10 @@ def open_flight_logs(args, speedup: float):
 
 def run(args) -> int:
     from hett_uav.citynav.geo import MapGeo
+    from hett_uav.citynav.navmap import NavFrame
     from hett_uav.onboard.agent import Agent, AgentConfig
     from hett_uav.onboard.logs import draw_flight_png
     from hett_uav.onboard.safety import SafetyLimits
-    from hett_uav.citynav.navmap import NavFrame
 
     check_request(args)
     out = sys.stderr if args.json else sys.stdout  # --json: stdout carries the JSON summary only
@@ -404,13 +373,13 @@ def run(args) -> int:
     say(f"map {plan.map_name}; instruction: {plan.instruction!r}")
     say("landmarks: " + "; ".join(f"{lm.name} (id {lm.object_id}, {lm.how})" for lm in plan.landmarks))
     say(f"policy: {policy_label}")
-    from hett_uav.onboard.simproc import SimLaunch, SimProcess, SimProcessError
+    from hett_uav.onboard.simproc import FLY_BOOT_HOLD_WALL_S, SimLaunch, SimProcess, SimProcessError
 
     # the simulator fly starts, as one launch description; its speedup reaches the link from the vehicle
     use_lockstep = args.lockstep if args.lockstep is not None else not args.connect
     launch = None if args.connect else dataclasses.replace(
         SimLaunch.from_fly_args(args), data_root=plan.root, map_name=plan.map_name, start=plan.start,
-        lockstep=use_lockstep, hold_at_boot=use_lockstep)
+        lockstep=use_lockstep, hold_at_boot=use_lockstep, boot_hold_wall_s=FLY_BOOT_HOLD_WALL_S)
     speedup = launch.speedup if launch is not None else (args.speedup or 1.0)
     # lockstep or unpaced: the agent reads sim time off the vehicle's own clock (link.py)
     vehicle_clock = use_lockstep or math.isinf(speedup)
@@ -496,9 +465,8 @@ def run(args) -> int:
     summary = summarise(plan, result, policy_label, logs, vehicle.speedup, lockstep is not None)
     logs.write_summary(summary)
     if not args.no_png:
-        from hett_uav.citynav.layout import DataRoot
-
         from hett_uav.citynav.decoded import cache_folder
+        from hett_uav.citynav.layout import DataRoot
 
         rgb = DataRoot(plan.root).rgb_path(plan.map_name)
         try:  # post-flight report: the flight is over, reading the orthophoto is allowed now

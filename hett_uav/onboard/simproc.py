@@ -55,8 +55,30 @@ def free_udp_port() -> int:
         return s.getsockname()[1]
 
 
+def stop_process_group(proc: subprocess.Popen, timeout_s: float = 5.0) -> int | None:
+    """Stop a child started with `start_new_session=True` and what it started: SIGTERM to its process
+    group, up to `timeout_s` for it to exit, then SIGKILL and up to `timeout_s` more. Returns its exit
+    code (None if even SIGKILL left it running that long). A child that has exited is left alone."""
+    if proc.poll() is not None:
+        return proc.returncode
+    for sig in (signal.SIGTERM, signal.SIGKILL):
+        try:
+            os.killpg(proc.pid, sig)
+        except ProcessLookupError:
+            pass  # the group is gone; wait() reaps the child
+        try:
+            return proc.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            continue
+    return None
+
+
 #: The speedup of the simulator `fly` starts when it is given none.
 DEFAULT_SPEEDUP = 5.0
+#: Wall seconds the simulator `fly` starts stands at t=0 for the agent's first request: the agent loads
+#: its policy while the simulator boots, so a busy machine's slow torch import must not start the flight
+#: from another state (the simulator dies with the agent, so a long wait costs nothing).
+FLY_BOOT_HOLD_WALL_S = 600.0
 
 
 def _number(v: float) -> str:
@@ -81,6 +103,7 @@ class SimLaunch:
     api_port: int = 0  # UDP port the agent listens on (fly sets it once its link is open)
     lockstep: bool = True  # the agent may hold the vehicle's clock (camera endpoint, run-until)
     hold_at_boot: bool = False  # with lockstep: stand still at t=0 until the agent's first request
+    boot_hold_wall_s: float | None = None  # how long that boot hold waits (None: the simulator's lockstep timeout)
     params: tuple[tuple[str, float], ...] = ()  # vehicle parameters at boot
 
     def sim_argv(self) -> list[str]:
@@ -92,6 +115,8 @@ class SimLaunch:
                 "--seed", str(self.seed)]
         if self.lockstep:
             argv += ["--lockstep"] + (["--lockstep-hold-at-boot"] if self.hold_at_boot else [])
+            if self.hold_at_boot and self.boot_hold_wall_s is not None:
+                argv += ["--lockstep-boot-timeout", repr(float(self.boot_hold_wall_s))]
         if self.start is not None:
             argv += ["--start", ",".join(repr(float(v)) for v in self.start)]
         for name, value in self.params:
@@ -178,26 +203,14 @@ class SimProcess:
                 self._ready.set()
 
     def close(self, timeout_s: float = 5.0) -> None:
-        """SIGTERM, then SIGKILL if it has not exited; closes its pipes."""
-        if self.proc.poll() is None:
-            try:
-                os.killpg(self.proc.pid, signal.SIGTERM)
-            except ProcessLookupError:
-                pass
-            try:
-                self.proc.wait(timeout_s)
-            except subprocess.TimeoutExpired:
-                try:
-                    os.killpg(self.proc.pid, signal.SIGKILL)
-                except ProcessLookupError:
-                    pass
-                self.proc.wait(timeout_s)
+        """Stop it (`stop_process_group`) and close its pipes."""
+        stop_process_group(self.proc, timeout_s)
         if self.proc.stdout is not None:
             self.proc.stdout.close()
         if self._stderr is not subprocess.DEVNULL:
             self._stderr.close()
 
-    def __enter__(self) -> "SimProcess":
+    def __enter__(self) -> SimProcess:
         return self
 
     def __exit__(self, *exc) -> None:

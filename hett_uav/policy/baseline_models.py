@@ -13,8 +13,10 @@ policy's checkpoint, can build them without importing the training code.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, fields
-from typing import Any, Sequence
+from itertools import pairwise
+from typing import Any
 
 import torch
 import torch.nn as nn
@@ -58,7 +60,7 @@ class BaselineConfig:
         return asdict(self)
 
     @classmethod
-    def from_dict(cls, d: Any) -> "BaselineConfig":
+    def from_dict(cls, d: Any) -> BaselineConfig:
         if not isinstance(d, dict):
             raise BaselineError(f"baseline config must be a JSON object, got {type(d).__name__}")
         unknown = sorted(set(d) - {f.name for f in fields(cls)})
@@ -166,7 +168,7 @@ class MGPNet(nn.Module):
         d = cfg.d
         self.instruction = InstructionEncoder(cfg, vocab)
         chans = [3 + 2, 32, 64, 64, 128]  # + 2 coordinate channels
-        self.convs = nn.ModuleList(nn.Conv2d(a, b, 3, 2, 1) for a, b in zip(chans, chans[1:]))
+        self.convs = nn.ModuleList(nn.Conv2d(a, b, 3, 2, 1) for a, b in pairwise(chans))
         self.films = nn.ModuleList(nn.Linear(d, 2 * b) for b in chans[1:])
         self.head = nn.Sequential(nn.Flatten(), nn.Linear(128 * 8 * 8, d), nn.ReLU(), nn.Linear(d, 2))
 
@@ -176,7 +178,7 @@ class MGPNet(nn.Module):
         ys, xs = torch.meshgrid(torch.linspace(0, 1, h, device=maps.device),
                                 torch.linspace(0, 1, w, device=maps.device), indexing="ij")
         x = torch.cat([maps, xs.expand(b, 1, h, w), ys.expand(b, 1, h, w)], 1)
-        for conv, film in zip(self.convs, self.films):
+        for conv, film in zip(self.convs, self.films, strict=True):
             x = conv(x)
             g, bias = film(t).chunk(2, -1)
             x = F.relu(x * (1 + g[..., None, None]) + bias[..., None, None])

@@ -31,8 +31,8 @@ from __future__ import annotations
 import contextlib
 import math
 import random
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Sequence
 
 import cv2
 import numpy as np
@@ -40,14 +40,27 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from hett_uav.citynav.navmap import NavigationMap, landmark_map
-from hett_uav.citynav.teacher import Action, apply_action, teacher_action, teacher_rollout
-from hett_uav.policy.baseline_models import (N_ACTIONS, ActionPolicy, BaselineConfig, BaselineError, MGPNet,
-                                             build_baseline)
-from hett_uav.citynav.tasks import Step, Task
-from hett_uav.policy.dagger import (DaggerTrainer, LoopConfig, Rollout, TrainError, run_training, shifted_goal_sample,
-                                    teacher_forced_poses)
 from hett_uav.citynav.geo import wrap_pi
+from hett_uav.citynav.navmap import NavigationMap, landmark_map
+from hett_uav.citynav.tasks import Step, Task
+from hett_uav.citynav.teacher import Action, apply_action, teacher_action, teacher_rollout
+from hett_uav.policy.baseline_models import (
+    N_ACTIONS,
+    ActionPolicy,
+    BaselineConfig,
+    BaselineError,
+    MGPNet,
+    build_baseline,
+)
+from hett_uav.policy.dagger import (
+    DaggerTrainer,
+    LoopConfig,
+    Rollout,
+    TrainError,
+    run_training,
+    shifted_goal_sample,
+    teacher_forced_poses,
+)
 from hett_uav.policy.text import Vocabulary
 
 MAX_ACTIONS = 500
@@ -129,7 +142,7 @@ class OracleAgent:
 
     def act(self, observations, poses) -> list[Step]:
         out = []
-        for (gx, gy), pose in zip(self._targets, poses):
+        for (gx, gy), pose in zip(self._targets, poses, strict=True):
             x, y, z, yaw = pose
             d = math.hypot(gx - x, gy - y)
             if d < 1e-6:
@@ -196,7 +209,7 @@ class ActionAgent:
         views = torch.from_numpy(np.stack([small_view(observations[i]) for i in live])).to(self.device)
         state = [s[idx] for s in self._state]
         logits, state = self.model.step(views, self._prev[idx], self._e[idx], self._m[idx], state)
-        for s_all, s_new in zip(self._state, state):
+        for s_all, s_new in zip(self._state, state, strict=True):
             s_all[idx] = s_new
         acts = logits.argmax(-1)
         self._prev[idx] = acts
@@ -230,14 +243,14 @@ class MGPAgent:
     @torch.inference_mode()
     def act(self, observations, poses) -> list[Step]:
         arrays = []
-        for nm, p in zip(self._maps, poses):
+        for nm, p in zip(self._maps, poses, strict=True):
             nm.update(p)
             a = nm.as_array().reshape(3, MGP_INPUT_PX, 2, MGP_INPUT_PX, 2).max(axis=(2, 4))
             arrays.append((a > 0.5).astype(np.float32))
         goal = self.model(torch.from_numpy(np.stack(arrays)).to(self.device),
                           [t.instruction for t in self._tasks]).cpu().numpy()
         out = []
-        for i, (t, pose) in enumerate(zip(self._tasks, poses)):
+        for i, (t, pose) in enumerate(zip(self._tasks, poses, strict=True)):
             gx, gy = t.frame.unit_to_xy(float(goal[i, 0]), float(goal[i, 1]))
             x, y, z, yaw = pose
             d = math.hypot(gx - x, gy - y)

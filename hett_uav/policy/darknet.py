@@ -26,9 +26,9 @@ residual blocks per stage; `Darknet53(width=1.0, depth=(1, 2, 8, 8, 4))` is the 
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 import torch
@@ -131,7 +131,7 @@ def calibrate_batch_norm(net: nn.Module, views: torch.Tensor, device: torch.devi
     with torch.no_grad():
         for lo in range(0, len(views), batch):
             net(views[lo: lo + batch].to(device=device, dtype=torch.float32))
-    for m, mom in zip(bns, saved):
+    for m, mom in zip(bns, saved, strict=True):
         m.momentum = mom
     net.eval()
 

@@ -3,14 +3,13 @@ import threading
 import time
 
 import pytest
+from fakemap import GROUND_M
 
-from hett_uav.onboard.agent import Agent, AgentConfig, FlightError
+from hett_uav.citynav.navmap import NavFrame
+from hett_uav.onboard.agent import Agent, AgentConfig, FlightError, Phase
 from hett_uav.onboard.link import PX4_HOLD
 from hett_uav.onboard.safety import RealVehicleError
 from hett_uav.onboard.scripted import ScriptedPolicy
-from hett_uav.citynav.navmap import NavFrame
-
-from fakemap import GROUND_M
 
 SQUARE = [[(250.0, 250.0), (270.0, 250.0), (270.0, 270.0), (250.0, 270.0)]]
 FRAME = NavFrame(0.0, 400.0, GROUND_M)
@@ -35,6 +34,14 @@ def make_agent(vehicle, camera, geo, limits, policy=None, **cfg):
     return agent, lines
 
 
+def test_a_phase_move_the_agent_never_makes_is_refused(vehicle, camera, geo, limits):
+    agent, _ = make_agent(vehicle, camera, geo, limits)
+    agent._leave()  # on the ground there is nothing to leave
+    assert agent.phase is Phase.GROUND and not agent.armed_once
+    with pytest.raises(RuntimeError, match="ground -> offboard"):
+        agent._enter(Phase.OFFBOARD)
+
+
 def test_flies_to_the_goal_and_holds(vehicle, camera, geo, limits):
     agent, lines = make_agent(vehicle, camera, geo, limits)
     r = agent.fly("to the square", SQUARE, FRAME)
@@ -45,8 +52,10 @@ def test_flies_to_the_goal_and_holds(vehicle, camera, geo, limits):
     assert abs(x - 260.0) < 5 and abs(y - 260.0) < 5 and z == pytest.approx(GROUND_M + 50.0, abs=1.0)
     assert [d["stage"] for d in r.decisions][-1] == "stop"
     assert all(d["step_distance_m"] <= 50.0 + 1e-6 for d in r.decisions)
-    assert sum(l.startswith("step ") for l in lines) == len(r.decisions)
+    assert sum(ln.startswith("step ") for ln in lines) == len(r.decisions)
     assert any("stage coarse" in t for t in vehicle.statustexts)
+    assert agent._phases == [Phase.GROUND, Phase.CLIMBING, Phase.STREAMING, Phase.OFFBOARD, Phase.LEAVING,
+                             Phase.ENDED]
 
 
 def test_policy_stopping_on_its_step_budget_is_a_step_limit_not_an_arrival(vehicle, camera, geo, limits):
@@ -57,7 +66,7 @@ def test_policy_stopping_on_its_step_budget_is_a_step_limit_not_an_arrival(vehic
     assert r.decisions[-1]["stop"] and r.decisions[-1]["reason"] == "max_steps"
     assert r.outcome == "step_limit"
     assert r.goal_xy_map == pytest.approx((260.0, 260.0)) and r.goal_distance_m > 100.0
-    assert any("step limit reached: holding" in l for l in lines)
+    assert any("step limit reached: holding" in ln for ln in lines)
 
 
 def test_operator_mode_change_during_takeoff_is_a_takeover(vehicle, camera, geo, limits):
@@ -69,6 +78,7 @@ def test_operator_mode_change_during_takeoff_is_a_takeover(vehicle, camera, geo,
     r = agent.fly("to the square", SQUARE, FRAME)
     assert r.outcome == "operator_takeover" and "during takeoff" in r.detail
     assert "mode OFFBOARD" not in vehicle.commands and r.steps == 0
+    assert agent._phases == [Phase.GROUND, Phase.CLIMBING, Phase.ENDED]
 
 
 def test_a_failsafe_mode_change_is_a_failsafe_not_an_operator(vehicle, camera, geo, limits):
@@ -118,6 +128,7 @@ def test_operator_takeover_stops_commanding(vehicle, camera, geo, limits):
     time.sleep(0.1)
     assert len(vehicle.setpoints) == n
     assert "mode HOLD" not in vehicle.commands  # the agent did not command anything after the takeover
+    assert agent._phases[-2:] == [Phase.OFFBOARD, Phase.ENDED]  # never LEAVING: the operator has it
     assert any("operator took control" in t for t in vehicle.statustexts)
 
 
@@ -159,7 +170,7 @@ def test_stale_telemetry_holds_then_resumes(vehicle, camera, geo, limits):
     agent, lines = make_agent(vehicle, camera, geo, limits, policy=SlowPolicy(0.0, freeze))
     r = agent.fly("to the square", SQUARE, FRAME)
     assert r.outcome == "arrived" and r.holds >= 1
-    assert any("holding: position telemetry" in l for l in lines)
+    assert any("holding: position telemetry" in ln for ln in lines)
     # every setpoint judged on telemetry over 1 s (sim) old was the last fresh position, until it came back
     stale_from = frozen["on"] + limits.max_telemetry_age_s
     held = [sp for t, sp in sent if stale_from < t < frozen["off"]]
@@ -181,7 +192,7 @@ def test_stale_frames_are_retaken_not_decided_on(vehicle, camera, geo, limits):
     r = agent.fly("to the square", SQUARE, FRAME)
     assert r.outcome == "arrived"
     assert camera.captures == 1 + len(r.decisions) + 2
-    assert sum("stale frame" in l for l in lines) == 2
+    assert sum("stale frame" in ln for ln in lines) == 2
 
 
 def test_camera_that_stops_answering_in_flight_ends_in_hold(vehicle, camera, geo, limits):

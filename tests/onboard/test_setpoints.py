@@ -1,5 +1,6 @@
 import math
 import time
+from itertools import pairwise
 
 import pytest
 
@@ -45,7 +46,7 @@ def test_stream_keeps_going_while_the_policy_thinks(vehicle, limits, geo):
             sum(i * i for i in range(2000))
     finally:
         s.stop()
-    gaps = [b - a for a, b in zip(cpu_stamps, cpu_stamps[1:])]
+    gaps = [b - a for a, b in pairwise(cpu_stamps)]
     assert len(cpu_stamps) >= 8  # 20 Hz (wall) over >= 0.6 s (wall) is >= 12
     assert max(gaps) < 0.3  # never close to COM_OF_LOSS_T (1 s)
     n_after_stop = len(vehicle.setpoints)

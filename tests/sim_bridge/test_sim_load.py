@@ -44,7 +44,7 @@ class RawGcs:
         while time.monotonic() < deadline:
             try:
                 data = self.sock.recv(65535)
-            except socket.timeout:
+            except TimeoutError:
                 continue
             self.seen.extend(m for m in (self.parser.parse_buffer(data) or []) if m.get_type() != "BAD_DATA")
 
@@ -106,7 +106,7 @@ def test_several_vehicles_and_ground_stations(world):
         assert v1.params["MPC_XY_CRUISE"] == 6.0 and vehicles[1].params["MPC_XY_CRUISE"] == 7.0
         # four more ground stations on vehicle 1: two on its UDP GCS link, two over TCP
         extra = [RawGcs(240), RawGcs(241), TcpGcs(242, v1.endpoints["tcp"]), TcpGcs(243, v1.endpoints["tcp"])]
-        for k, g in enumerate(extra):
+        for g in extra:
             g.send(v1.endpoints["gcs"], g.mav.heartbeat_encode(6, 8, 0, 0, 0))
             g.send(v1.endpoints["gcs"], g.mav.param_request_read_encode(1, 1, b"MIS_TAKEOFF_ALT", -1))
         for g in extra:
@@ -184,8 +184,7 @@ def test_soak_ten_minutes_of_sim_time_memory_is_flat():
 
 def test_world_uses_the_data_roots_anchors(tmp_path, monkeypatch, raster):
     """Every vehicle of a fleet sits where the agent thinks: World.load reads `rgbd/anchors.json` as the agent."""
-    from hett_uav.citynav import cache
-    from hett_uav.citynav import raster as raster_mod
+    from hett_uav.citynav import cache, raster as raster_mod
     from hett_uav.citynav.geo import default_anchor
     from sim_bridge.world import World
 

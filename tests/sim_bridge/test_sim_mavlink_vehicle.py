@@ -6,8 +6,9 @@ import math
 import time
 
 import pytest
+from sim_helpers import Gcs, free_port, nan7
 
-from sim_helpers import nan7
+from sim_bridge.vehicle import SimVehicle, VehicleConfig
 
 pytestmark = pytest.mark.mavlink
 
@@ -89,9 +90,6 @@ def test_requested_message_comes_before_its_ack(make_vehicle):
 def test_gps_global_origin_is_sent_once_unasked_with_the_time_it_was_set(world):
     """As PX4 SIH: GPS_GLOBAL_ORIGIN once on each link when the origin is set (boot), not streamed; its
     time_usec is the time it was set, on request too."""
-    from sim_bridge.vehicle import SimVehicle, VehicleConfig
-    from sim_helpers import Gcs, free_port
-
     port = free_port()
     g = Gcs(port)  # listening before the vehicle boots, as PX4's API peer on 14540
     v = SimVehicle(VehicleConfig(world=world, speedup=10.0, api_port=port, gcs_port=None))

@@ -110,8 +110,9 @@ def test_ready_commands_and_setpoints(link):
     v.send_setpoint(LocalNedSetpoint(1.0, 2.0, -50.0, 0.5))
     v.statustext("hello")
     deadline = time.monotonic() + 10.0
-    while not {"SET_POSITION_TARGET_LOCAL_NED", "STATUSTEXT"} <= {m.get_type() for m in ap.received}:
-        assert time.monotonic() < deadline, [m.get_type() for m in ap.received]
+    while not ({"SET_POSITION_TARGET_LOCAL_NED", "STATUSTEXT"} <= {m.get_type() for m in ap.received}
+               and v.telemetry().custom_mode == PX4_OFFBOARD):  # the heartbeat after the mode change too
+        assert time.monotonic() < deadline, ([m.get_type() for m in ap.received], v.telemetry().custom_mode)
         time.sleep(0.01)
     kinds = [m.get_type() for m in ap.received]
     assert "SET_POSITION_TARGET_LOCAL_NED" in kinds and "STATUSTEXT" in kinds

@@ -8,7 +8,8 @@ interface and returns the same `hett_uav.policy.decision.Decision` (a torch-free
 from __future__ import annotations
 
 import math
-from typing import Any, Sequence
+from collections.abc import Sequence
+from typing import Any
 
 from hett_uav.policy.decision import Decision
 
@@ -18,7 +19,7 @@ NAME = "scripted landmark-centroid policy (not HETT)"
 def polygon_centroid(points: Sequence[Sequence[float]]) -> tuple[float, float]:
     area2 = cx = cy = 0.0
     pts = [(float(p[0]), float(p[1])) for p in points]
-    for (x0, y0), (x1, y1) in zip(pts, pts[1:] + pts[:1]):
+    for (x0, y0), (x1, y1) in zip(pts, pts[1:] + pts[:1], strict=True):
         c = x0 * y1 - x1 * y0
         area2 += c
         cx += (x0 + x1) * c

@@ -33,9 +33,10 @@ import json
 import math
 import os
 import time
+from collections.abc import Iterator, Sequence
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
-from typing import Any, ContextManager, Iterator, Sequence
+from typing import Any
 
 import numpy as np
 import torch
@@ -227,7 +228,7 @@ class LoopConfig:
         return asdict(self)
 
     @classmethod
-    def from_dict(cls, d: dict) -> "LoopConfig":
+    def from_dict(cls, d: dict) -> LoopConfig:
         unknown = sorted(set(d) - {f.name for f in fields(cls)})
         if unknown:
             raise TrainError(f"unknown training config fields {unknown}")
@@ -388,7 +389,7 @@ class DaggerTrainer:
         """The demonstration's rollout of training task ti (deterministic: cached per task)."""
         raise NotImplementedError
 
-    def student_agent(self) -> ContextManager[NavAgent]:
+    def student_agent(self) -> contextlib.AbstractContextManager[NavAgent]:
         """The agent that flies the current network for student rollouts (a context: it may hook the net)."""
         raise NotImplementedError
 
@@ -438,7 +439,8 @@ class DaggerTrainer:
         return {}
 
     def train_mode(self, on: bool = True) -> None:
-        """The mode training steps run in (a model with frozen parts keeps them in eval mode)."""
+        """The mode the network is left in between rollouts, validation and steps (a model with frozen
+        parts keeps them in eval mode, so what encodes views later still uses their calibrated statistics)."""
         self.model.train(on)
 
     # -- setup -------------------------------------------------------------------------------------------------
@@ -519,7 +521,7 @@ class DaggerTrainer:
         finally:
             self.train_mode(was_training)
         out = []
-        for k, (ti, f) in enumerate(zip(task_ids, flights)):
+        for k, (ti, f) in enumerate(zip(task_ids, flights, strict=True)):
             r = self.student_rollout(ti, f, agent, k)
             if r is not None:
                 out.append(r)
@@ -563,7 +565,7 @@ class DaggerTrainer:
 
     def goal_warmup(self, n_steps: int, rng: np.random.Generator, bar: bool = False) -> list[float]:
         """n_steps of the model's goal warm-up (`warmup_loss`), before DAgger; the per-step losses."""
-        self.model.train()
+        self.train_mode(True)
         losses = []
         for _ in _bar(range(n_steps), bar, f"{self.kind} goal warm-up"):
             loss = self.warmup_loss(rng)
@@ -580,7 +582,7 @@ class DaggerTrainer:
             report = evaluate(agent, self.bench, self.val_tasks, self.cfg.val_split, self.cfg.eval_batch,
                               progress=self.cfg.progress and self.rank == 0, rank=self.rank,
                               world_size=self.world_size)
-        self.model.train()
+        self.train_mode(True)
         return self.score_validation(report)
 
     def _gather_buffer(self) -> list[Rollout]:

@@ -35,18 +35,24 @@ from __future__ import annotations
 
 import contextlib
 import math
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, fields
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 import torch
 
 from hett_uav.citynav.geo import wrap_pi
+from hett_uav.citynav.navmap import ALT_SCALE_M, NavFrame, Polygon
 from hett_uav.errors import HettError
 from hett_uav.policy.decision import Decision
-from hett_uav.policy.history import (MEMORY_SOURCES, GroundingMemory, GroundingMemoryError, make_grounding,
-                                     view_attention_map)
-from hett_uav.citynav.navmap import ALT_SCALE_M, NavFrame, Polygon
+from hett_uav.policy.history import (
+    MEMORY_SOURCES,
+    GroundingMemory,
+    GroundingMemoryError,
+    make_grounding,
+    view_attention_map,
+)
 from hett_uav.policy.model import HettModel, preprocess_view
 
 RGB_SHAPE = (224, 224, 3)
@@ -91,7 +97,7 @@ class PolicyConfig:
         return asdict(self)
 
     @classmethod
-    def from_dict(cls, d: Any) -> "PolicyConfig":
+    def from_dict(cls, d: Any) -> PolicyConfig:
         if not isinstance(d, dict):
             raise PolicyInputError(f"policy config must be a JSON object, got {type(d).__name__}")
         unknown = sorted(set(d) - {f.name for f in fields(cls)})
@@ -192,7 +198,7 @@ class PolicyBatch:
             if not isinstance(fr, NavFrame):
                 raise PolicyInputError(f"frame {i} must be a NavFrame, got {type(fr).__name__}")
         cfg = self.model.config
-        maps = np.stack([fr.landmark_map(lm, cfg.landmark_px) for fr, lm in zip(frames, landmarks)])
+        maps = np.stack([fr.landmark_map(lm, cfg.landmark_px) for fr, lm in zip(frames, landmarks, strict=True)])
         with _eval_mode(self.model):
             tokens = {k: v.to(self.device) for k, v in self.model.tokenize(list(instructions)).items()}
             self._e, self._e_mask = self.model.encode_instruction(tokens)  # (B, N, D), (B, N)
@@ -200,7 +206,7 @@ class PolicyBatch:
             self._l = self.model.encode_landmarks(torch.from_numpy(maps).unsqueeze(1).to(self.device))  # (B, D)
         self._episodes = [_Episode(fr, history_v=[], history_uv=[]) for fr in frames]
         if self.grounding is not None:
-            for ep, text in zip(self._episodes, instructions):
+            for ep, text in zip(self._episodes, instructions, strict=True):
                 ep.memory = GroundingMemory()
                 if not self.grounding.needs_network:
                     ep.score_fn = self.grounding.for_instruction(text)
@@ -233,16 +239,16 @@ class PolicyBatch:
         if run:
             with _eval_mode(self.model):
                 decisions = self._network_step(run, rgbs, depths, pose_list, obs_list)
-            for i, dec in zip(run, decisions):
+            for i, dec in zip(run, decisions, strict=True):
                 out[i] = dec
         return out  # type: ignore[return-value]
 
     def _network_step(self, run, rgbs, depths, poses, observations) -> list[Decision]:
         model, dev = self.model, self.device
         idx = torch.tensor(run, device=dev)
-        e, e_mask, l = self._e[idx], self._e_mask[idx], self._l[idx]
+        e, e_mask, lmk = self._e[idx], self._e_mask[idx], self._l[idx]
         view = preprocess_view(torch.from_numpy(np.stack(rgbs)).to(dev), torch.from_numpy(np.stack(depths)).to(dev))
-        feats = np.stack([self._episodes[i].frame.pose_features(*p) for i, p in zip(run, poses)])
+        feats = np.stack([self._episodes[i].frame.pose_features(*p) for i, p in zip(run, poses, strict=True)])
         pose_t = torch.from_numpy(feats).to(dev)  # (A, 5)
         o = model.encode_views(view) if self._darknet is None else self._darknet(view)  # (A, C, h, w)
         v = model.encode_view(None, e, e_mask, features=o)  # (A, D)
@@ -269,7 +275,7 @@ class PolicyBatch:
             uv[k, :n] = torch.tensor(ep.history_uv, dtype=uv.dtype, device=dev)
             m_mask[k, :n] = True
         f, f_mask = model.history_tokens(m, uv, m_mask, e, e_mask)
-        pred = model.decide(e, e_mask, l, f, f_mask, v, p, h)
+        pred = model.decide(e, e_mask, lmk, f, f_mask, v, p, h)
         goal = pred.goal.cpu().numpy().astype(np.float64)
         turn = pred.turn_rad.cpu().numpy().astype(np.float64)
         prog = pred.progress.cpu().numpy().astype(np.float64)

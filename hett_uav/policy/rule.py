@@ -43,10 +43,10 @@ import cv2
 import numpy as np
 
 from hett_uav.citynav.geo import wrap_pi
+from hett_uav.citynav.navmap import NavFrame, Polygon
 from hett_uav.policy.cue import TargetCue, car_palette, parse_target, roof_palette  # noqa: F401 (re-exported)
 from hett_uav.policy.decision import Decision
 from hett_uav.policy.history import GroundingMemory, map_to_view
-from hett_uav.citynav.navmap import NavFrame, Polygon
 
 NAME = "rule (colour + height detector, training-free)"
 COMPASS_DEG = {
@@ -229,7 +229,7 @@ class RulePolicy:
         self._calls = 0
         self._moves = 0
         self._goal: tuple[float, float] | None = self._look
-        self.memory = GroundingMemory(peaks_per_view=5) if self.config.memory else None
+        self.memory = GroundingMemory(peaks_per_view=5, rel_peak_score=0.0) if self.config.memory else None
 
     def step(self, observation: Any, pose: Sequence[float]) -> Decision:
         if self._frame is None:
@@ -289,11 +289,11 @@ class RulePolicy:
 
     def _move_to_blob(self, pose, blob: tuple[float, float]) -> Decision:
         x, y, z, yaw = (float(v) for v in pose)
-        f, l = blob
-        bx = x + f * math.cos(yaw) - l * math.sin(yaw)
-        by = y + f * math.sin(yaw) + l * math.cos(yaw)
+        fwd_m, left_m = blob
+        bx = x + fwd_m * math.cos(yaw) - left_m * math.sin(yaw)
+        by = y + fwd_m * math.sin(yaw) + left_m * math.cos(yaw)
         self._goal = (bx, by)
-        return self._move("fine", bx, by, z, yaw, turn_rad=math.atan2(l, f))
+        return self._move("fine", bx, by, z, yaw, turn_rad=math.atan2(left_m, fwd_m))
 
     def _move(
         self, stage: str, tx: float, ty: float, z: float, yaw: float, turn_rad: float = 0.0
@@ -351,7 +351,7 @@ class RuleAgent:
         from hett_uav.citynav.tasks import Step
 
         out = []
-        for i, (p, obs, pose) in enumerate(zip(self._policies, observations, poses)):
+        for i, (p, obs, pose) in enumerate(zip(self._policies, observations, poses, strict=True)):
             if self._done[i] is not None:
                 out.append(self._done[i])
                 continue

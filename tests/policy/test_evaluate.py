@@ -9,12 +9,20 @@ import numpy as np
 import pytest
 import torch
 
+from hett_uav.citynav.metrics import episode_metrics, summarise
+from hett_uav.citynav.tasks import TaskError, select
 from hett_uav.cli import main
 from hett_uav.policy.checkpoint import save_checkpoint
-from hett_uav.citynav.tasks import TaskError, select
-from hett_uav.citynav.metrics import episode_metrics, summarise
-from hett_uav.policy.evaluate import (HettAgent, agent_diagnostics, better_validation, evaluate, load_report,
-                                      truncate_at_threshold, tune_stop_threshold, write_report)
+from hett_uav.policy.evaluate import (
+    HettAgent,
+    agent_diagnostics,
+    better_validation,
+    evaluate,
+    load_report,
+    truncate_at_threshold,
+    tune_stop_threshold,
+    write_report,
+)
 from hett_uav.policy.model import HettModel
 from hett_uav.policy.policy import Policy, PolicyBatch, PolicyConfig
 from hett_uav.policy.text import Vocabulary
@@ -70,7 +78,7 @@ def test_evaluation_decisions_equal_a_policy_replay(bench, net):
                 break
             pose = (d.target_xy_map[0], d.target_xy_map[1], d.target_z, d.target_yaw_rad)
         assert replay and [d.stage for d in replay] == [p["stage"] for p in ep["predictions"]]
-        for d, p in zip(replay, ep["predictions"]):
+        for d, p in zip(replay, ep["predictions"], strict=True):
             assert d.goal_xy_map == pytest.approx(p["goal_xy_map"], abs=2e-3)
             assert d.progress == pytest.approx(p["progress"], abs=1e-4)
         assert ep["trajectory"][-1][:2] == pytest.approx(list(pose[:2]), abs=2e-3)
@@ -87,7 +95,7 @@ def test_threshold_truncation_equals_a_real_run(bench, net):
     real = evaluate(HettAgent(PolicyBatch(net, PolicyConfig(max_steps=6, stop_threshold=th))), bench, tasks,
                     "val_unseen")["episodes"]
     assert len(free) == len(real) == len(tasks) == 6
-    for f, r in zip(free, real):
+    for f, r in zip(free, real, strict=True):
         t = truncate_at_threshold(f, th)
         assert t["trajectory"] == r["trajectory"]
         assert t["ne_m"] == pytest.approx(r["ne_m"])
@@ -265,3 +273,18 @@ def test_make_results_builds_the_tables_and_checks(tmp_path):
     kept = json.loads((slim / "hett.val_unseen.json").read_text())
     assert "episodes" not in kept and kept["episodes_stripped"] == 0 and kept["summary"]["all"]["sr_pct"] == 30.0
     assert f"reports in `{slim}`" in out.read_text()
+    # the view path probe: its rounds, and the rule's errors on the same walks from a --rule-only run
+    row = {"steps": 100, "seconds": 5.0}
+    for s, v in (("train", 30.0), ("val_seen", 40.0), ("val_unseen", 44.0), ("test_unseen", 47.0)):
+        row.update({f"{s}_deg": v, f"{s}_far_deg": v - 2})
+    probe, rule = tmp_path / "probe.json", tmp_path / "rule.json"
+    probe.write_text(json.dumps({"args": {"walks": 10, "cue": True}, "rounds": [row]}))
+    rule.write_text(json.dumps({"rule": {"val_seen_deg": 52.3, "val_seen_far_deg": 51.5, "val_unseen_deg": 48.1,
+                                         "val_unseen_far_deg": 45.3, "test_unseen_deg": 46.0,
+                                         "test_unseen_far_deg": 45.7}}))
+    assert mr.main(["--evals", str(evals), "--out", str(out), "--probe", str(probe), "--probe-rule", str(rule)]) == 0
+    text = out.read_text()
+    assert "| rule, same walks (no training) | – | 52.3 (51.5) | 48.1 (45.3) | 46.0 (45.7) | – |" in text
+    assert "- PASS: View path probe, val_unseen walks: below the rule's error on the same walks (44.0 vs 48.1" in text
+    assert "- FAIL: View path probe, test_unseen walks: below the rule's error on the same walks (47.0 vs 46.0" in text
+    assert "walks=10, cue=True" in text

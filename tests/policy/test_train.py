@@ -4,16 +4,26 @@ from __future__ import annotations
 
 import json
 import math
+from itertools import pairwise
 
 import numpy as np
 import pytest
 import torch
 
 from hett_uav.citynav.formats import Episode
-from hett_uav.policy.checkpoint import load_checkpoint
 from hett_uav.citynav.tasks import make_task
-from hett_uav.policy.train import (TrainConfig, TrainError, Trainer, buffer_from_tensors, buffer_to_tensors,
-                                   Rollout, near_target_walk, teacher_forced_poses, teacher_labels)
+from hett_uav.policy.checkpoint import load_checkpoint
+from hett_uav.policy.train import (
+    Rollout,
+    TrainConfig,
+    Trainer,
+    TrainError,
+    buffer_from_tensors,
+    buffer_to_tensors,
+    near_target_walk,
+    teacher_forced_poses,
+    teacher_labels,
+)
 
 from .fake_city import TINY, make_bench
 
@@ -213,12 +223,12 @@ def test_near_target_walk_geometry():
     assert a == b and len(a) == 8
     assert math.dist(a[0][:2], task.target_xy) <= 75.0 + 1e-9  # at most 2.5 spread
     assert all(p[2] == task.start[2] for p in a)
-    steps = [math.dist(p[:2], q[:2]) for p, q in zip(a, a[1:])]
+    steps = [math.dist(p[:2], q[:2]) for p, q in pairwise(a)]
     assert steps == pytest.approx([5.0] * 7)
-    for p, q in zip(a, a[1:]):  # each move goes along the yaw of the state it arrives at
+    for p, q in pairwise(a):  # each move goes along the yaw of the state it arrives at
         assert math.atan2(q[1] - p[1], q[0] - p[0]) == pytest.approx(q[3], abs=1e-9)
     always = near_target_walk(task, np.random.default_rng(4), n_states=6, p_face=1.0)
-    for p, q in zip(always, always[1:]):  # facing the target before every move
+    for p, q in pairwise(always):  # facing the target before every move
         assert q[3] == pytest.approx(math.atan2(task.target_xy[1] - p[1], task.target_xy[0] - p[0]), abs=1e-9)
 
 
@@ -247,3 +257,22 @@ def test_heading_error_falls_with_training_on_walks(tmp_path):
     assert not np.array_equal(want, tr.landmark_map(0).numpy())
     np.testing.assert_array_equal(batch.landmark_map[0, 0].cpu().numpy(), want)
     assert 0.0 <= tr.heading_error_deg([r], other) <= 180.0
+
+
+def test_a_frozen_encoder_stays_in_eval_mode_through_warm_up_and_validation(tmp_path):
+    """Teacher features of a task first drawn after a goal warm-up or a validation come from the calibrated,
+    eval-mode encoder: no batch statistics, and its running statistics do not drift (before the shared loop
+    both left the Darknet in train mode until the next student rollout)."""
+    torch.set_num_threads(1)
+    tr = Trainer(_config(tmp_path, goal_warmup_batch=2, val_episodes=1, policy={"max_steps": 2}), bench=make_bench())
+    tr.ensure_calibrated([0, 1])
+    tr.goal_warmup(1, np.random.default_rng(0))
+    assert not tr.darknet.training
+    tr.validate()
+    assert tr.model.training and not tr.darknet.training
+    stats = [t.clone() for n, t in tr.darknet.state_dict().items() if "running" in n]
+    (r,) = tr.teacher_rollouts([2])
+    assert all(torch.equal(a, b) for a, b in zip(stats, [t for n, t in tr.darknet.state_dict().items()
+                                                         if "running" in n], strict=True))
+    tr.darknet.eval()
+    torch.testing.assert_close(tr._features(tr.render_views(tr.train_tasks[2], r.poses)).float(), r.feats.float())

@@ -12,12 +12,10 @@ import sys
 import time
 
 import pytest
-from hypothesis import HealthCheck, given, settings
-from hypothesis import strategies as st
+from hypothesis import HealthCheck, given, settings, strategies as st
 from sim_helpers import Gcs, free_port
 
-from sim_bridge import camera as C
-from sim_bridge import redteam as R
+from sim_bridge import camera as C, redteam as R
 from sim_bridge.commander import Mode
 from sim_bridge.link import MemoryLink
 from sim_bridge.params import PARAM_DEFS
@@ -210,7 +208,7 @@ def test_drop_reports_are_rate_limited():
     v, link = _vehicle(require_signing=True)
     link.keep = 100000
     t0 = time.monotonic()
-    for i in range(2000):
+    for _ in range(2000):
         v.receive_datagram(R.arm_command(GCS), link)
         v.step()  # 40 s of sim time
     wall_s = time.monotonic() - t0

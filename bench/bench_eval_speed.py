@@ -85,9 +85,9 @@ def main() -> int:
     print(f"{'path':<18}{'episodes/s':>12}{'ratio':>8}   SR %   same trajectory / success, max |NE change| m")
     for name, _, _ in paths:
         s, res = best[name], results[name]
-        same = sum(a["trajectory"] == b["trajectory"] for a, b in zip(base, res))
-        succ = sum(a["success"] == b["success"] for a, b in zip(base, res))
-        dne = max(abs(a["ne_m"] - b["ne_m"]) for a, b in zip(base, res))
+        same = sum(a["trajectory"] == b["trajectory"] for a, b in zip(base, res, strict=True))
+        succ = sum(a["success"] == b["success"] for a, b in zip(base, res, strict=True))
+        dne = max(abs(a["ne_m"] - b["ne_m"]) for a, b in zip(base, res, strict=True))
         print(f"{name:<18}{len(tasks) / s:>12.2f}{base_s / s:>8.2f}{_sr(res):>7.1f}   {same} / {succ} of "
               f"{len(tasks)}, {dne:.2f}")
 

@@ -20,8 +20,7 @@ from hett_uav.citynav.geo import MapNed, heading_to_yaw, wrap_pi
 from hett_uav.px4 import MAV_CMD_DO_SET_MODE
 from sim_bridge import mission as M
 from sim_bridge.dynamics import Battery, Disturbances, Limits, PointMass, Setpoint, VehicleState
-from sim_bridge.modes import MODE_UNITS, FlightMode, Mode, NavTarget
-from sim_bridge.modes import finite as _finite
+from sim_bridge.modes import MODE_UNITS, FlightMode, Mode, NavTarget, finite as _finite
 from sim_bridge.params import ParamStore
 
 MAV_RESULT_ACCEPTED = 0
@@ -58,6 +57,8 @@ class Commander:
         self.battery = Battery(remaining=params["SIM_BAT_START"])
         self.dist = Disturbances(np.random.default_rng(seed))
         self.origin = MapNed(world.geo, start_x_m, start_y_m, world.ground_level_m)
+        #: sim time (us) the origin was first announced: GPS_GLOBAL_ORIGIN's time_usec, as PX4's ref_timestamp
+        self.origin_time_usec: int | None = None
         self.home_xyz = (start_x_m, start_y_m, world.ground_level_m)
         self.home_version = 0
         self.armed = False

@@ -76,7 +76,7 @@ def _write(folder: Path, raster: MapRaster, levels: int, rgb: list[np.ndarray], 
     remove_stale_temps(folder)  # left by a writer that was killed
     tmp = Path(tempfile.mkdtemp(prefix=f".{folder.name}.{os.getpid()}.", dir=folder.parent))
     try:
-        for i, (a, h) in enumerate(zip(rgb, height)):
+        for i, (a, h) in enumerate(zip(rgb, height, strict=True)):
             np.save(tmp / f"rgb{i}.npy", np.ascontiguousarray(a))
             np.save(tmp / f"height{i}.npy", np.ascontiguousarray(h))
         np.save(tmp / "height_m.npy", np.ascontiguousarray(raster.height_m))

@@ -46,6 +46,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass, field, fields
+from itertools import pairwise
 from typing import Any
 
 import torch
@@ -140,7 +141,7 @@ class HettConfig:
             raise ConfigError("view_path needs text_encoder='hashed' (the view path embeds HETT's vocabulary)")
 
     @classmethod
-    def paper(cls, **overrides: Any) -> "HettConfig":
+    def paper(cls, **overrides: Any) -> HettConfig:
         """Full Darknet-53 (41 M parameters, 512 x 7 x 7) and a wider transformer, for GPUs."""
         base = dict(darknet_width=1.0, darknet_depth=FULL_DEPTH, visual_channels=512, d_model=256,
                     n_head=8, n_layer=4, text_dim=256, landmark_px=240)
@@ -152,7 +153,7 @@ class HettConfig:
         return d
 
     @classmethod
-    def from_dict(cls, d: Any) -> "HettConfig":
+    def from_dict(cls, d: Any) -> HettConfig:
         if not isinstance(d, dict):
             raise ConfigError(f"config must be a JSON object, got {type(d).__name__}")
         known = {f.name for f in fields(cls)}
@@ -205,7 +206,7 @@ class HettBatch:
     view_heatmap: torch.Tensor | None = None
 
 
-def make_batch(model: "HettModel", instructions, landmark_maps, rgb, depth_m, pose, step_mask) -> HettBatch:
+def make_batch(model: HettModel, instructions, landmark_maps, rgb, depth_m, pose, step_mask) -> HettBatch:
     """Collate numpy episode prefixes into a HettBatch on the model's device.
 
     instructions: B strings; landmark_maps (B, S_L, S_L) float (`NavFrame.landmark_map`);
@@ -295,7 +296,7 @@ class LandmarkEncoder(nn.Module):
         super().__init__()
         chans = [1, 16, 32, 64, 64]
         layers: list[nn.Module] = []
-        for c_in, c_out in zip(chans, chans[1:]):
+        for c_in, c_out in pairwise(chans):
             layers += [nn.Conv2d(c_in, c_out, 3, stride=2, padding=1), nn.ReLU(inplace=True)]
         self.cnn = nn.Sequential(*layers, nn.AdaptiveAvgPool2d(4))  # (B, 64, 4, 4)
         self.mlp = nn.Sequential(nn.Flatten(), nn.Linear(64 * 16, d), nn.GELU(), nn.Linear(d, d))
@@ -489,14 +490,14 @@ class HettModel(nn.Module):
 
     # -- the two stages -------------------------------------------------------------------------------
 
-    def decide(self, e, e_mask, l, f, f_mask, v, p, h=None) -> HettOutput:
-        """One decision per row. e (B, N, D), e_mask (B, N), l (B, D), f (B, S*S, D), f_mask (B, S*S),
+    def decide(self, e, e_mask, lmk, f, f_mask, v, p, h=None) -> HettOutput:
+        """One decision per row. e (B, N, D), e_mask (B, N), lmk (B, D), f (B, S*S, D), f_mask (B, S*S),
         v (B, D), p (B, D), h (B, D) the heatmap token (view_path on; None: no such token)
         -> goal (B, 2), heading_vec (B, 2), turn_rad (B), progress (B)."""
         b = e.shape[0]
         te = self.type_emb.weight
         q = self.queries.expand(b, -1, -1) + te[QUERY]  # (B, 3, D)
-        ctx = [e + te[TEXT], (l + te[LANDMARK]).unsqueeze(1), f + te[HISTORY]]  # coarse context
+        ctx = [e + te[TEXT], (lmk + te[LANDMARK]).unsqueeze(1), f + te[HISTORY]]  # coarse context
         ctx_mask = [e_mask, e_mask.new_ones(b, 1), f_mask]
         local_toks = [v + te[VIEW], p + te[POSE]]
         if h is not None:
@@ -526,7 +527,7 @@ class HettModel(nn.Module):
         pose, step_mask = batch.pose, batch.step_mask
         b, t = step_mask.shape
         e, e_mask = self.encode_instruction(batch.tokens)  # (B, N, D), (B, N)
-        l = self.encode_landmarks(batch.landmark_map)  # (B, D)
+        lmk = self.encode_landmarks(batch.landmark_map)  # (B, D)
         n = e.shape[1]
         e_bt = e.unsqueeze(1).expand(b, t, n, -1).reshape(b * t, n, -1)  # (B*T, N, D)
         em_bt = e_mask.unsqueeze(1).expand(b, t, n).reshape(b * t, n)
@@ -541,7 +542,7 @@ class HettModel(nn.Module):
         m = v.view(b, 1, t, -1).expand(b, t, t, -1).reshape(b * t, t, -1)  # (B*T, T', D)
         uv = pose[..., :2].unsqueeze(1).expand(b, t, t, 2).reshape(b * t, t, 2)
         f, f_mask = self.history_tokens(m, uv, hist_mask, e_bt, em_bt)
-        l_bt = l.unsqueeze(1).expand(b, t, -1).reshape(b * t, -1)
+        l_bt = lmk.unsqueeze(1).expand(b, t, -1).reshape(b * t, -1)
         h = None
         if self.viewpath is not None:
             if batch.view_heatmap is not None:

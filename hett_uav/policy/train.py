@@ -30,8 +30,8 @@ from __future__ import annotations
 
 import contextlib
 import math
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field, fields
-from typing import Iterator, Sequence
 
 import numpy as np
 import torch
@@ -40,10 +40,20 @@ from hett_uav.citynav.env import Flight
 from hett_uav.citynav.geo import Pose, wrap_pi
 from hett_uav.citynav.tasks import Task
 from hett_uav.citynav.teacher import hett_labels
+from hett_uav.policy.dagger import (
+    DaggerTrainer,
+    LoopConfig,
+    Rollout,
+    TrainError,
+    buffer_from_tensors,
+    buffer_to_tensors,
+    init_distributed,
+    load_config_file,
+    run_training,
+    shifted_goal_sample,
+    teacher_forced_poses,
+)
 from hett_uav.policy.darknet import calibrate_batch_norm
-from hett_uav.policy.dagger import (DaggerTrainer, LoopConfig, Rollout, TrainError, buffer_from_tensors,
-                                    buffer_to_tensors, init_distributed, load_config_file, run_training,
-                                    shifted_goal_sample, teacher_forced_poses)
 from hett_uav.policy.evaluate import DEFAULT_THRESHOLDS, HettAgent, tune_stop_threshold
 from hett_uav.policy.model import HettBatch, HettConfig, HettModel, HettTargets, preprocess_view
 from hett_uav.policy.policy import PolicyBatch, PolicyConfig
@@ -382,7 +392,7 @@ class Trainer(DaggerTrainer):
         mask = torch.zeros(b, t, dtype=torch.bool)
         goal, heading, prog = torch.zeros(b, t, 2), torch.zeros(b, t, 2), torch.zeros(b, t)
         views, heat = [], []
-        for k, (r, task) in enumerate(zip(rollouts, tasks)):
+        for k, (r, task) in enumerate(zip(rollouts, tasks, strict=True)):
             n = len(r.poses)
             pose[k, :n] = torch.from_numpy(np.stack([task.frame.pose_features(*p) for p in r.poses]))
             mask[k, :n] = True
@@ -441,15 +451,15 @@ class Trainer(DaggerTrainer):
         """Weighted goal MSE of the coarse stage at an episode's first step (no history) on
         (landmark polygons, goal) samples."""
         m, cfg, dev = self.model, self.model.config, self.device
-        lm = np.stack([t.frame.landmark_map(p, cfg.landmark_px) for t, (p, _) in zip(tasks, samples)])
+        lm = np.stack([t.frame.landmark_map(p, cfg.landmark_px) for t, (p, _) in zip(tasks, samples, strict=True)])
         goal = torch.from_numpy(np.stack([g for _, g in samples])).to(dev)
         tokens = {k: v.to(dev) for k, v in m.text.tokenize([t.instruction for t in tasks]).items()}
         b, d, s2 = len(tasks), cfg.d_model, cfg.history_grid ** 2
         e, e_mask = m.encode_instruction(tokens)
-        l = m.encode_landmarks(torch.from_numpy(lm).unsqueeze(1).to(dev))
+        lmk = m.encode_landmarks(torch.from_numpy(lm).unsqueeze(1).to(dev))
         f = e.new_zeros(b, s2, d)
         f_mask = torch.zeros(b, s2, dtype=torch.bool, device=dev)
-        out = m.decide(e, e_mask, l, f, f_mask, e.new_zeros(b, d), e.new_zeros(b, d))
+        out = m.decide(e, e_mask, lmk, f, f_mask, e.new_zeros(b, d), e.new_zeros(b, d))
         return cfg.goal_weight * ((out.goal - goal) ** 2).mean()
 
     def _translated_goal_loss(self, rng: np.random.Generator, n: int) -> torch.Tensor:

@@ -4,10 +4,11 @@ Each `Vehicle` gives its two MAVLink links (onboard API, ground station) as UDP 
 client reaches with `udpout:` (pymavlink) / `udpout://` (MAVSDK) / `--master=udpout:` (MAVProxy). The
 vehicle answers whoever sends to that port.
 
-PX4 answers only the first address that writes to a UDP link (`mavlink_receiver`: the client source is
-latched once), and its ports are fixed by `--instance`. So each PX4 link gets a small relay here whose
-vehicle side is that first writer, and whose client side (a port the OS chose) forwards to every client
-heard; clients can then come and go, as they can with sim_bridge, which answers every peer itself.
+PX4 is started by the PX4 tests' launcher (tests/px4/px4sih.py `Px4Sih`). It answers only the first
+address that writes to a UDP link (`mavlink_receiver`: the client source is latched once), and its ports
+are fixed by `--instance`. So each PX4 link gets a small relay here whose vehicle side is that first
+writer, and whose client side (a port the OS chose) forwards to every client heard; clients can then come
+and go, as they can with sim_bridge, which answers every peer itself.
 """
 
 from __future__ import annotations
@@ -15,19 +16,25 @@ from __future__ import annotations
 import os
 import re
 import select
-import shutil
-import signal
 import socket
 import subprocess
 import sys
-import tempfile
 import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-REPO_ROOT = Path(__file__).resolve().parents[2]
-PX4_ENV = "HETT_UAV_PX4_SIH"
+from hett_uav.onboard.simproc import free_udp_port, stop_process_group
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "px4"))
+from px4sih import (  # noqa: E402
+    PX4_ENV,
+    Px4Sih,
+    free_instance,
+    ports as px4_ports,
+    run_script,
+)
+
 #: PX4 SITL sends ~1500 datagrams/s on a link at 4x; the default 208 KiB socket buffer holds ~0.15 s of
 #: them, less than a loaded 2-core machine may keep a test process off the CPU
 RCVBUF_BYTES = 4 << 20
@@ -35,29 +42,9 @@ SPEED = 4.0  # sim seconds per wall second on both vehicles: MAVSDK's 20 Hz setp
 
 
 def px4_run_script() -> Path | None:
-    """PX4 SIH's run script: $HETT_UAV_PX4_SIH, else ../shared/autopilots/px4-sih/run beside the repo."""
-    if os.environ.get(PX4_ENV):
-        return Path(os.environ[PX4_ENV])
-    for base in (REPO_ROOT.parent / "shared", REPO_ROOT / "shared"):
-        p = base / "autopilots" / "px4-sih" / "run"
-        if p.exists():
-            return p
-    return None
-
-
-def _port_free(port: int) -> bool:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        try:
-            s.bind(("0.0.0.0", port))
-        except OSError:
-            return False
-    return True
-
-
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+    """PX4 SIH's run script (px4sih.run_script), None when it is not there."""
+    p = run_script()
+    return p if p.exists() else None
 
 
 class UdpRelay:
@@ -117,6 +104,53 @@ class UdpRelay:
         self.for_clients.close()
 
 
+class BootListener:
+    """What a vehicle's API link sends unasked from boot, to the port it sends to before any client writes
+    (PX4's 14540+N, sim_bridge's --api-port): bound before the vehicle starts, it keeps (time_boot_ms of
+    the latest timed message, message) for the first `window_s` of vehicle time, or until the vehicle stops
+    sending there (PX4 turns to the first peer that writes to it: the relay)."""
+
+    def __init__(self, port: int = 0, window_s: float = 4.0):
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RCVBUF_BYTES)
+        self.sock.bind(("127.0.0.1", port))
+        self.port = self.sock.getsockname()[1]
+        self.window_ms = int(window_s * 1000)
+        self.messages: list[tuple[int, object]] = []
+        self.done = threading.Event()
+        self._thread = threading.Thread(target=self._run, name=f"boot-{self.port}", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        os.environ.setdefault("MAVLINK20", "1")
+        from pymavlink.dialects.v20 import common
+
+        mav = common.MAVLink(None)
+        mav.robust_parsing = True
+        boot_ms, last_rx, start = 0, None, time.monotonic()
+        try:
+            while boot_ms <= self.window_ms and time.monotonic() - start < 180.0:
+                if not select.select([self.sock], [], [], 0.2)[0]:
+                    if last_rx is not None and time.monotonic() - last_rx > 3.0:
+                        return  # the vehicle sends elsewhere now
+                    continue
+                data = self.sock.recv(65535)
+                last_rx = time.monotonic()
+                for m in mav.parse_buffer(data) or []:
+                    if m.get_type() == "BAD_DATA" or m.get_srcComponent() != 1:
+                        continue
+                    boot_ms = getattr(m, "time_boot_ms", boot_ms)
+                    self.messages.append((boot_ms, m))
+        except OSError:
+            pass
+        finally:
+            self.done.set()
+            self.sock.close()
+
+    def close(self) -> None:
+        self.done.wait(5.0)
+
+
 def _heartbeat_bytes() -> bytes:
     os.environ.setdefault("MAVLINK20", "1")
     from pymavlink.dialects.v20 import common
@@ -136,6 +170,7 @@ class Vehicle:
     speed: float
     proc: subprocess.Popen
     raw_api_port: int = 0  # the vehicle's own API port (no relay in between)
+    boot: BootListener | None = None  # what the API link sent unasked from boot
     log: list[str] = field(default_factory=list)
     _closers: list = field(default_factory=list)
 
@@ -149,16 +184,7 @@ class Vehicle:
         return self.proc.poll() is None
 
     def stop(self) -> None:
-        if self.proc.poll() is None:
-            try:
-                os.killpg(self.proc.pid, signal.SIGTERM)
-            except ProcessLookupError:
-                pass
-            try:
-                self.proc.wait(10)
-            except subprocess.TimeoutExpired:
-                os.killpg(self.proc.pid, signal.SIGKILL)
-                self.proc.wait(5)
+        stop_process_group(self.proc, 10.0)
         for close in self._closers:
             close()
         self._closers.clear()
@@ -189,13 +215,18 @@ def _wait_line(v: Vehicle, pattern: str, timeout_s: float) -> re.Match:
 
 def start_sim_bridge(speed: float = SPEED, params: dict[str, float] | None = None) -> Vehicle:
     """`hett-uav sim` on the built-in city's default map (PX4 SIH's default home is its centre)."""
+    from hett_uav.citynav.cache import ensure_data
+
+    ensure_data(progress=False)  # a city the generator has to build first is not the vehicle being slow to start
+    boot = BootListener()
     cmd = [sys.executable, "-m", "hett_uav.cli", "sim", "--speedup", repr(speed), "--no-camera",
-           "--api-port", str(free_udp_port()), "--gcs-port", str(free_udp_port())]
+           "--api-port", str(boot.port), "--gcs-port", str(free_udp_port())]
     for k, val in (params or {}).items():
         cmd += ["--param", f"{k}={val}"]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                             env=dict(os.environ, PYTHONUNBUFFERED="1"), start_new_session=True)
-    v = Vehicle("sim_bridge", 1, 0, 0, speed, proc)
+    v = Vehicle("sim_bridge", 1, 0, 0, speed, proc, boot=boot)
+    v._closers.append(boot.close)
     threading.Thread(target=_reader, args=(proc, v.log), daemon=True).start()
     _wait_line(v, r"^sim ready", 120)
     for ln in v.log:
@@ -206,41 +237,46 @@ def start_sim_bridge(speed: float = SPEED, params: dict[str, float] | None = Non
         if m:
             v.sysid = int(m.group(1))
     v.raw_api_port = v.api_port
+    # its boot first, undisturbed: sim_bridge answers every peer and its target too, so what a scenario
+    # asks for would reach the boot listener as well (PX4 has turned to its relay by then)
+    boot.done.wait(60)
     return v
 
 
-def start_px4(speed: float = SPEED, instances=range(1, 10)) -> Vehicle:
-    """PX4 SIH on the first instance whose ports are free, both links behind relays."""
-    script = px4_run_script()
-    if script is None or not script.exists():
+def start_px4(speed: float = SPEED, attempts: int = 3) -> Vehicle:
+    """PX4 SIH (`Px4Sih`) on a free instance, both links behind relays; up to `attempts` instances tried."""
+    if px4_run_script() is None:
         raise FileNotFoundError(f"PX4 SIH run script not found (set {PX4_ENV} or put shared/ beside the repo)")
+    tried: set[int] = set()
     last = ""
-    for n in instances:
-        ports = [14580 + n, 18570 + n, 14540 + n, 14280 + n, 13030 + n, 19450 + n]
-        if not all(_port_free(p) for p in ports):
-            continue
-        work = Path(tempfile.mkdtemp(prefix=f"px4-sih-{n}-"))
-        proc = subprocess.Popen([str(script), "--speed", repr(speed), "--instance", str(n), "--workdir", str(work)],
-                                stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                                start_new_session=True, stdin=subprocess.DEVNULL)
-        v = Vehicle("px4", n + 1, 0, 0, speed, proc, raw_api_port=14580 + n)
-        v._closers.append(lambda w=work: shutil.rmtree(w, ignore_errors=True))
-        threading.Thread(target=_reader, args=(proc, v.log), daemon=True).start()
+    for _ in range(attempts):
+        n = free_instance(exclude=tried)
+        tried.add(n)
         try:
-            _wait_line(v, r"Ready for takeoff", 60)
+            boot = BootListener(px4_ports(n)["api"])  # where PX4 sends before any client writes to it
+        except OSError as e:
+            last = f"instance {n}: {e}"
+            continue
+        try:
+            px4 = Px4Sih(speed=speed, instance=n)
         except RuntimeError as e:
             last = str(e)
+            boot.close()
             continue
+        v = Vehicle("px4", px4.sysid, 0, 0, speed, px4.proc, raw_api_port=px4.ports["api_px4"], log=px4.lines,
+                    boot=boot)
+        v._closers.append(px4.close)
+        v._closers.append(boot.close)
         hb = _heartbeat_bytes()
         relays = []
-        for attr, port in (("api_port", 14580 + n), ("gcs_port", 18570 + n)):
+        for attr, port in (("api_port", px4.ports["api_px4"]), ("gcs_port", px4.ports["gcs_px4"])):
             relay = UdpRelay(port)
             relay.start(hb)
             relays.append(relay)
             setattr(v, attr, relay.port)
-            v._closers.append(relay.close)
+            v._closers.insert(0, relay.close)
         if all(r.heard_vehicle.wait(15) for r in relays):
             return v
         last = f"instance {n}: a link never answered its relay (another client latched it first?)"
         v.stop()
-    raise RuntimeError(f"PX4 SIH did not start on any instance of {list(instances)}: {last}")
+    raise RuntimeError(f"PX4 SIH did not start on any of instances {sorted(tried)}: {last}")

@@ -78,7 +78,7 @@ def test_mission_run_exit_codes(tmp_path, monkeypatch, capsys, passed, code):
     folder.mkdir()
     for i in range(2):
         write(folder, 'instruction: "fly to the merton hall"\npolicy: scripted\n', f"m{i}.yaml")
-    verdicts = dict(zip(("m0", "m1"), passed))
+    verdicts = dict(zip(("m0", "m1"), passed, strict=True))
 
     def fake_run(m, data_root, work_dir, cancel=None):
         ok = verdicts[m.name]

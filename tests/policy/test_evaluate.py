@@ -9,12 +9,20 @@ import numpy as np
 import pytest
 import torch
 
+from hett_uav.citynav.metrics import episode_metrics, summarise
+from hett_uav.citynav.tasks import TaskError, select
 from hett_uav.cli import main
 from hett_uav.policy.checkpoint import save_checkpoint
-from hett_uav.citynav.tasks import TaskError, select
-from hett_uav.citynav.metrics import episode_metrics, summarise
-from hett_uav.policy.evaluate import (HettAgent, agent_diagnostics, better_validation, evaluate, load_report,
-                                      truncate_at_threshold, tune_stop_threshold, write_report)
+from hett_uav.policy.evaluate import (
+    HettAgent,
+    agent_diagnostics,
+    better_validation,
+    evaluate,
+    load_report,
+    truncate_at_threshold,
+    tune_stop_threshold,
+    write_report,
+)
 from hett_uav.policy.model import HettModel
 from hett_uav.policy.policy import Policy, PolicyBatch, PolicyConfig
 from hett_uav.policy.text import Vocabulary
@@ -70,7 +78,7 @@ def test_evaluation_decisions_equal_a_policy_replay(bench, net):
                 break
             pose = (d.target_xy_map[0], d.target_xy_map[1], d.target_z, d.target_yaw_rad)
         assert replay and [d.stage for d in replay] == [p["stage"] for p in ep["predictions"]]
-        for d, p in zip(replay, ep["predictions"]):
+        for d, p in zip(replay, ep["predictions"], strict=True):
             assert d.goal_xy_map == pytest.approx(p["goal_xy_map"], abs=2e-3)
             assert d.progress == pytest.approx(p["progress"], abs=1e-4)
         assert ep["trajectory"][-1][:2] == pytest.approx(list(pose[:2]), abs=2e-3)
@@ -87,7 +95,7 @@ def test_threshold_truncation_equals_a_real_run(bench, net):
     real = evaluate(HettAgent(PolicyBatch(net, PolicyConfig(max_steps=6, stop_threshold=th))), bench, tasks,
                     "val_unseen")["episodes"]
     assert len(free) == len(real) == len(tasks) == 6
-    for f, r in zip(free, real):
+    for f, r in zip(free, real, strict=True):
         t = truncate_at_threshold(f, th)
         assert t["trajectory"] == r["trajectory"]
         assert t["ne_m"] == pytest.approx(r["ne_m"])

@@ -81,6 +81,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "(NOT HETT; the bar HETT must beat); or scripted: fly to the first grounded "
                              "landmark (NOT HETT; for testing the flight loop without a checkpoint)")
     parser.add_argument("--checkpoint", default=None, help="HETT checkpoint (default: the shipped one)")
+    parser.add_argument("--memory", choices=("off", "colour"), default=None,
+                        help="HETT's grounding memory (policy/history.py): colour = remember where the rule's "
+                             "colour + height detector saw the described target and return to it (default: "
+                             "the checkpoint's setting); the rule policy with it falls back to blobs seen on the way")
     parser.add_argument("--threads", type=int, default=1, metavar="N",
                         help="CPU threads for the policy (default 1: the other cores stay with the setpoint stream "
                              "and the simulator, whose offboard-loss timeout is K times shorter at speedup K)")
@@ -200,18 +204,22 @@ class PolicyRequest:
     label: str  # how logs and the summary name it
     checkpoint: Path | None = None
     threads: int = 1
+    memory: str | None = None  # --memory: None = the checkpoint's, "off" or "colour"
 
 
 def policy_request(args) -> PolicyRequest:
     """Check `--policy`, `--threads` and `--checkpoint`; HettError (exit 2) before anything starts."""
+    memory = getattr(args, "memory", None)
     if args.policy == "scripted":
         from hett_uav.onboard.scripted import NAME
 
+        if memory is not None:
+            raise HettError("--memory applies to --policy hett or rule, not scripted")
         return PolicyRequest("scripted", "scripted", NAME)
     if args.policy == "rule":
         from hett_uav.policy.rule import NAME as RULE_NAME
 
-        return PolicyRequest("rule", "rule", RULE_NAME)
+        return PolicyRequest("rule", "rule", RULE_NAME, memory=memory)
     from hett_uav.policy.shipped import default_checkpoint_path
 
     if args.threads < 1:
@@ -224,7 +232,8 @@ def policy_request(args) -> PolicyRequest:
                             "(or --policy scripted to test the flight loop without HETT)")
     if not Path(path).exists():
         raise HettError(f"checkpoint {path} does not exist")
-    return PolicyRequest("hett", "HETT", f"HETT ({path})", Path(path), args.threads)
+    label = f"HETT ({path})" + (f", memory {memory}" if memory else "")
+    return PolicyRequest("hett", "HETT", label, Path(path), args.threads, memory)
 
 
 def load_requested_policy(req: PolicyRequest):
@@ -235,14 +244,20 @@ def load_requested_policy(req: PolicyRequest):
 
         return ScriptedPolicy()
     if req.kind == "rule":
-        from hett_uav.policy.rule import RulePolicy
+        from hett_uav.policy.rule import RuleConfig, RulePolicy
 
-        return RulePolicy()
+        return RulePolicy(RuleConfig(memory=req.memory == "colour"))
     import torch
 
     from hett_uav.policy import checkpoint as ck
 
     torch.set_num_threads(req.threads)
+    if req.memory == "colour":
+        from hett_uav.policy.rule import ColourDetector
+
+        return ck.load_policy(req.checkpoint, detector=ColourDetector(), memory="detector")
+    if req.memory == "off":
+        return ck.load_policy(req.checkpoint, memory="off")
     return ck.load_policy(req.checkpoint)
 
 

@@ -295,8 +295,10 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu",
     return Checkpoint(model, policy_config, dict(sidecar.get("meta") or {}), extra, got)
 
 
-def load_policy(path: str | Path, device: str | torch.device = "cpu", **overrides: Any) -> Policy:
-    """The onboard `Policy` of a HETT checkpoint; keyword overrides replace its PolicyConfig fields."""
+def load_policy(path: str | Path, device: str | torch.device = "cpu", detector: Any = None,
+                **overrides: Any) -> Policy:
+    """The onboard `Policy` of a HETT checkpoint; keyword overrides replace its PolicyConfig fields;
+    detector: the grounding memory's detector (with memory="detector", `policy.history`)."""
     ck = load_checkpoint(path, map_location=device, kind="hett")
     cfg = PolicyConfig.from_dict({**ck.policy_config.to_dict(), **overrides})
-    return Policy(ck.model, cfg, device)
+    return Policy(ck.model, cfg, device, detector)

@@ -31,7 +31,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--batch-size", type=int, default=16, help="episodes stepped together")
     p.add_argument("--stop-threshold", type=float, help="HETT: override the checkpoint's tuned stop threshold")
     p.add_argument("--memory", metavar="MODE",
-                   help="grounding memory (policy/history.py): hett 'off', 'model' (its view attention) or "
+                   help="grounding memory (policy/history.py): hett 'off', 'model' (its view path's heatmap, "
+                        "else its view attention) or "
                         "'colour' (the rule's detector), default the checkpoint's; rule / viewpath 'on' or 'off' "
                         "(default off)")
     p.add_argument("--device", default="cpu")

@@ -263,3 +263,24 @@ def test_model_memory_reads_the_view_path_heatmap_when_hett_has_one(vocab, frame
     (c,) = policy._batch._episodes[0].memory.candidates
     fwd, left = 50.0 * (1 - 21 / g), 50.0 * (1 - 81 / g)
     assert math.dist(c.xy_map, (50.0 + fwd, 100.0 + left)) < 1e-3 and c.score > 0.99
+
+
+def test_fly_memory_flag_gives_the_onboard_policy_the_colour_memory():
+    """`fly --memory colour`: the onboard HETT Policy gets the colour detector's memory (camera frames only)."""
+    import argparse
+
+    from hett_uav.errors import HettError
+    from hett_uav.onboard.cli_fly import add_arguments, load_requested_policy, policy_request
+    from hett_uav.policy.history import DetectorGrounding
+
+    p = argparse.ArgumentParser()
+    add_arguments(p)
+    args = p.parse_args(["--memory", "colour"])
+    req = policy_request(args)
+    assert req.memory == "colour" and "memory colour" in req.label
+    policy = load_requested_policy(req)
+    assert isinstance(policy._batch.grounding, DetectorGrounding) and policy.config.memory == "detector"
+    assert load_requested_policy(policy_request(p.parse_args(["--policy", "rule", "--memory", "colour"]))).config.memory
+    assert load_requested_policy(policy_request(p.parse_args([])))._batch.grounding is None
+    with pytest.raises(HettError, match="not scripted"):
+        policy_request(p.parse_args(["--policy", "scripted", "--memory", "colour"]))

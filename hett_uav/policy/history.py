@@ -191,18 +191,25 @@ class GroundingMemory:
         is on the raw score)."""
         best, best_w = None, -math.inf
         for c in self.candidates:
-            if c.score < min_score or c.score <= 0.0:
-                continue
-            w = c.score
-            if near_xy is not None:
-                d2 = (c.xy_map[0] - near_xy[0]) ** 2 + (c.xy_map[1] - near_xy[1]) ** 2
-                if d2 > radius_m**2:
-                    continue
-                if sigma_m > 0:
-                    w *= math.exp(-0.5 * d2 / sigma_m**2)
-            if w > best_w:
+            w = self.weight(c, min_score, near_xy, sigma_m, radius_m)
+            if w is not None and w > best_w:
                 best, best_w = c, w
         return best
+
+    @staticmethod
+    def weight(c: Candidate, min_score: float = 0.0, near_xy: Sequence[float] | None = None,
+               sigma_m: float = 0.0, radius_m: float = math.inf) -> float | None:
+        """A candidate's score under `best`'s threshold, radius and prior; None when it does not qualify."""
+        if c.score < min_score or c.score <= 0.0:
+            return None
+        w = c.score
+        if near_xy is not None:
+            d2 = (c.xy_map[0] - near_xy[0]) ** 2 + (c.xy_map[1] - near_xy[1]) ** 2
+            if d2 > radius_m**2:
+                return None
+            if sigma_m > 0:
+                w *= math.exp(-0.5 * d2 / sigma_m**2)
+        return w
 
     def as_array(self) -> np.ndarray:
         """(K, 3) float32: x_map, y_map, score of every candidate (the memory as a history input)."""

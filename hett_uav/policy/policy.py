@@ -79,6 +79,7 @@ class PolicyConfig:
     memory_return_m: float = 10.0  # the fine stage flies back to a remembered candidate farther than this
     memory_radius_m: float = 50.0  # only candidates this close to the network's goal g_t can become the goal
     memory_sigma_m: float = 25.0  # and among them a Gaussian prior around g_t weighs the scores (as the rule's)
+    memory_switch_ratio: float = 1.5  # the goal leaves its candidate for one this many times its weight
 
     def __post_init__(self) -> None:
         if self.fine_mode not in ("turn_move", "released"):
@@ -89,6 +90,8 @@ class PolicyConfig:
             raise PolicyInputError(f"bad PolicyConfig distances/limits: {self}")
         if self.memory not in MEMORY_SOURCES:
             raise PolicyInputError(f"memory must be one of {', '.join(MEMORY_SOURCES)}, got {self.memory!r}")
+        if self.memory_switch_ratio < 1.0:
+            raise PolicyInputError(f"memory_switch_ratio must be >= 1, got {self.memory_switch_ratio}")
         if min(self.memory_return_m, self.memory_radius_m, self.memory_sigma_m) <= 0:
             raise PolicyInputError(f"memory_return_m, memory_radius_m and memory_sigma_m must be positive, got "
                                    f"{self.memory_return_m}, {self.memory_radius_m}, {self.memory_sigma_m}")
@@ -118,6 +121,7 @@ class _Episode:
     last: Decision | None = None
     memory: GroundingMemory | None = None
     score_fn: Any = None
+    memory_goal: Any = None  # the candidate the goal moved to last
 
 
 def _check_observation(obs: Any, i: int) -> tuple[np.ndarray, np.ndarray]:
@@ -305,7 +309,15 @@ class PolicyBatch:
         lo = cfg.memory_min_score
         if lo is None:
             lo = self.grounding.min_score_for(self.model)
-        return ep.memory.best(lo, near_xy=goal_xy, sigma_m=cfg.memory_sigma_m, radius_m=cfg.memory_radius_m)
+        gate = dict(min_score=lo, near_xy=goal_xy, sigma_m=cfg.memory_sigma_m, radius_m=cfg.memory_radius_m)
+        best = ep.memory.best(**gate)
+        cur = ep.memory_goal
+        if best is not None and cur is not None and best is not cur and cur in ep.memory.candidates:
+            w_cur = ep.memory.weight(cur, **gate)
+            if w_cur is not None and ep.memory.weight(best, **gate) < cfg.memory_switch_ratio * w_cur:
+                best = cur  # hysteresis: another candidate must be clearly better to be flown to instead
+        ep.memory_goal = best
+        return best
 
     def _control(self, ep: _Episode, pose, goal_unit, turn_rad: float, progress: float) -> Decision:
         cfg = self.config

@@ -284,3 +284,19 @@ def test_fly_memory_flag_gives_the_onboard_policy_the_colour_memory():
     assert load_requested_policy(policy_request(p.parse_args([])))._batch.grounding is None
     with pytest.raises(HettError, match="not scripted"):
         policy_request(p.parse_args(["--policy", "scripted", "--memory", "colour"]))
+
+
+def test_memory_goal_keeps_its_candidate_unless_another_is_clearly_better(model, frame):
+    from hett_uav.policy.rule import ColourDetector
+
+    policy = Policy(model, PolicyConfig(memory="detector"), detector=ColourDetector())
+    policy.reset("the red car", [], frame=frame)
+    batch = policy._batch
+    ep = batch._episodes[0]
+    a, b = Candidate((0.0, 0.0), 0.5, 0, 0), Candidate((30.0, 0.0), 0.6, 0, 0)
+    ep.memory.candidates = [a]
+    assert batch._memory_goal(ep, (15.0, 0.0)) is a
+    ep.memory.candidates = [a, b]
+    assert batch._memory_goal(ep, (15.0, 0.0)) is a  # 0.6 < 1.5 x 0.5: stays
+    b.score = 0.8
+    assert batch._memory_goal(ep, (15.0, 0.0)) is b  # 0.8 >= 0.75: switches

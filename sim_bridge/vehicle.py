@@ -28,8 +28,7 @@ from hett_uav.errors import HettError  # noqa: E402
 from sim_bridge import telemetry as T  # noqa: E402
 from sim_bridge.camera import CameraServer  # noqa: E402
 from sim_bridge.clock import SimClock  # noqa: E402
-from sim_bridge.commander import (MAV_RESULT_ACCEPTED, MAV_RESULT_DENIED,  # noqa: E402
-                                  SEV_WARNING, Commander, Mode)
+from sim_bridge.commander import MAV_RESULT_ACCEPTED, MAV_RESULT_DENIED, SEV_WARNING, Commander, Mode  # noqa: E402
 from sim_bridge.dynamics import Setpoint  # noqa: E402
 from sim_bridge.guard import RxStats  # noqa: E402
 from sim_bridge.link import Link, RxCounters, TcpServer, UdpLink, is_valid  # noqa: E402
@@ -187,7 +186,7 @@ class SimVehicle:
         self.endpoints[name] = link.local_address
         self.endpoint_lines.append(link.describe())
 
-    def start(self) -> "SimVehicle":
+    def start(self) -> SimVehicle:
         """Open endpoints and run the vehicle loop in a background thread."""
         if self._thread is not None:
             return self
@@ -202,6 +201,7 @@ class SimVehicle:
     def stop(self) -> None:
         """Stop the loop and close every endpoint (safe to call twice)."""
         self._stop.set()
+        self._wake()  # out of its select at once (a held clock waits there up to 0.5 s)
         if self._thread is not None:
             self._thread.join(timeout=5.0)
             self._thread = None
@@ -233,7 +233,7 @@ class SimVehicle:
         except OSError:
             pass  # the pipe is full: the loop is awake anyway
 
-    def __enter__(self) -> "SimVehicle":
+    def __enter__(self) -> SimVehicle:
         return self.start()
 
     def __exit__(self, *exc) -> None:
@@ -434,6 +434,12 @@ class SimVehicle:
             mission_changed, cmd.mission_changed = cmd.mission_changed, False
             for link in self.links:
                 due = link.streams.due(now, eps)
+                if not link.origin_announced:  # as PX4: GPS_GLOBAL_ORIGIN unasked, once the origin is set
+                    link.origin_announced = True
+                    if cmd.origin_time_usec is None:
+                        cmd.origin_time_usec = self.clock.time_usec
+                    if T.GPS_GLOBAL_ORIGIN not in due:
+                        due.append(T.GPS_GLOBAL_ORIGIN)
                 for msg_id in urgent:
                     if msg_id not in due:
                         due.append(msg_id)
@@ -556,9 +562,9 @@ class SimVehicle:
             except ParamError as exc:
                 self.commander.say(SEV_WARNING, str(exc))
                 result = MAV_RESULT_DENIED
-        link.send(link.mav.command_ack_encode(c, result, 0, 0, msg.get_srcSystem(), msg.get_srcComponent()))
-        if after is not None:
+        if after is not None:  # as PX4: the requested message first, then the ACK (measured, docs/sim_bridge.md)
             link.send(T.build(after, link.mav, self.commander, T.snapshot(self.commander), self.clock))
+        link.send(link.mav.command_ack_encode(c, result, 0, 0, msg.get_srcSystem(), msg.get_srcComponent()))
         if c in (400, 176, 22, 21, 20, 300):
             self._last_mode = (None, None)  # announce the new state at once
 

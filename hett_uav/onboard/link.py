@@ -25,8 +25,9 @@ import os
 import struct
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
-from typing import Callable, Protocol
+from typing import Protocol
 
 os.environ["MAVLINK20"] = "1"  # MAVLink 2 (signing, extension fields) before mavutil loads
 from pymavlink import mavutil  # noqa: E402
@@ -312,7 +313,7 @@ class MavlinkVehicle:
             with self._lock:
                 latest = self._latest_boot_s
             return int(latest * 1000.0) & 0xFFFFFFFF if math.isfinite(latest) else 0
-        return int(((time.monotonic() - self._t0) * self.speedup * 1000.0)) & 0xFFFFFFFF
+        return int((time.monotonic() - self._t0) * self.speedup * 1000.0) & 0xFFFFFFFF
 
     def _run(self) -> None:
         next_hb = 0.0
@@ -584,7 +585,8 @@ class MavlinkVehicle:
         for attempt in range(retries):
             sent = time.monotonic()
             self._send(self.conn.mav.command_long_send, self.target_system, 1, cmd, attempt, *p)
-            if self._wait_for(lambda: (a := self._acks.get(cmd)) is not None and a[1] >= sent, sent + timeout_s):
+            if self._wait_for(lambda sent=sent: (a := self._acks.get(cmd)) is not None and a[1] >= sent,
+                              sent + timeout_s):
                 with self._lock:
                     ack = self._acks.get(cmd)
                     if ack[0] in (mavlink.MAV_RESULT_ACCEPTED, mavlink.MAV_RESULT_IN_PROGRESS):
@@ -599,7 +601,8 @@ class MavlinkVehicle:
             sent = time.monotonic()
             self._send(self.conn.mav.param_set_send, self.target_system, 1, name.encode(), float(value),
                        mavlink.MAV_PARAM_TYPE_REAL32)
-            if self._wait_for(lambda: (g := self._params.get(name)) is not None and g[1] >= sent, sent + timeout_s):
+            if self._wait_for(lambda sent=sent: (g := self._params.get(name)) is not None and g[1] >= sent,
+                              sent + timeout_s):
                 with self._lock:
                     got = self._params[name]
                 if abs(got[0] - value) > 1e-3 * max(1.0, abs(value)):

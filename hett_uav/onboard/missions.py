@@ -37,7 +37,6 @@ import math
 import os
 import re
 import shutil
-import signal
 import subprocess
 import sys
 import threading
@@ -50,7 +49,7 @@ from hett_uav import px4
 from hett_uav.errors import EXIT_REFUSED, FormatError
 from hett_uav.io import write_bytes
 from hett_uav.onboard.outcomes import OUTCOMES
-from hett_uav.onboard.simproc import SimLaunch
+from hett_uav.onboard.simproc import SimLaunch, stop_process_group
 
 _PLACEHOLDER = re.compile(r"\{landmark:(\d+)\}")
 
@@ -390,19 +389,6 @@ def _target_of(m: Mission, data_root: Path, map_name: str | None) -> tuple[float
     raise MissionError(m.path, "expect.target_landmark", f"no landmark named {e.target_landmark!r} on {name}")
 
 
-def _kill_group(proc: subprocess.Popen) -> None:
-    if proc.poll() is None:
-        try:
-            os.killpg(proc.pid, signal.SIGTERM)
-            proc.wait(5)
-        except (ProcessLookupError, subprocess.TimeoutExpired):
-            try:
-                os.killpg(proc.pid, signal.SIGKILL)
-            except ProcessLookupError:
-                pass
-            proc.wait(5)
-
-
 def run_mission(m: Mission, data_root: str | Path | None, work_dir: str | Path,
                 cancel: threading.Event | None = None) -> MissionResult:
     """Fly one mission closed loop and check its expectations; `cancel` set (the runner interrupted)
@@ -439,14 +425,7 @@ def run_mission(m: Mission, data_root: str | Path | None, work_dir: str | Path,
         launch = SimLaunch(data_root=Path(root), map_name=m.map, start=m.start, speedup=m.speedup,
                            gcs_port=vehicle_gcs_port)
         cmd = [sys.executable, "-m", "hett_uav.cli", "fly", *launch.fly_args(), "--json",
-               "--log-dir", str(work / "logs"), "--policy", m.policy, "--on-arrival", m.on_arrival,
-               "--setpoint-frame", m.setpoint_frame]
-        if m.instruction:
-            cmd += ["--instruction", m.instruction]
-        if m.episode:
-            cmd += ["--episode", m.episode]
-        if m.checkpoint:
-            cmd += ["--checkpoint", m.checkpoint]
+               "--log-dir", str(work / "logs"), *_plan_args(m)]
         agent_out = open(work / "agent.out", "wb")
         agent = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=agent_out, start_new_session=True)
         agent_out.close()
@@ -477,7 +456,7 @@ def run_mission(m: Mission, data_root: str | Path | None, work_dir: str | Path,
                 reasons.append("cancelled (the runner was interrupted): killed")
             else:
                 reasons.append(f"agent still running after {m.timeout_s:g} s: killed")
-            _kill_group(agent)
+            stop_process_group(agent)
         reader.join(timeout=5)
         agent.stdout.close()
         # the vehicle stopped with the agent: read what it sent last (the last STATUSTEXT, heartbeats);
@@ -489,7 +468,7 @@ def run_mission(m: Mission, data_root: str | Path | None, work_dir: str | Path,
     finally:
         gcs.close()
         if mavproxy is not None:
-            _kill_group(mavproxy)
+            stop_process_group(mavproxy)
     wall = time.monotonic() - wall0
     summary: dict[str, Any] = {}
     for line in reversed(stdout_lines):
@@ -553,20 +532,23 @@ def agent_error_line(path: Path) -> str | None:
     return (errors[-1] if errors else lines[-1] if lines else None)
 
 
+def _plan_args(m: Mission) -> list[str]:
+    """The `hett-uav fly` options of a mission's agent: policy, instruction or episode, checkpoint."""
+    argv = ["--policy", m.policy, "--on-arrival", m.on_arrival, "--setpoint-frame", m.setpoint_frame]
+    for option, value in (("--instruction", m.instruction), ("--episode", m.episode),
+                          ("--checkpoint", m.checkpoint)):
+        if value:
+            argv += [option, value]
+    return argv
+
+
 def fly_argv(m: Mission, root: str | Path) -> list[str]:
     """The `hett-uav fly` arguments a mission's flight plan is made of (no ports, logs or speed)."""
-    argv = ["fly", "--data", str(root), "--policy", m.policy, "--on-arrival", m.on_arrival,
-            "--setpoint-frame", m.setpoint_frame]
-    if m.instruction:
-        argv += ["--instruction", m.instruction]
-    if m.episode:
-        argv += ["--episode", m.episode]
+    argv = ["fly", "--data", str(root), *_plan_args(m)]
     if m.map:
         argv += ["--map", m.map]
     if m.start:
         argv += ["--start", ",".join(repr(v) for v in m.start)]
-    if m.checkpoint:
-        argv += ["--checkpoint", m.checkpoint]
     return argv
 
 
@@ -574,8 +556,8 @@ def check_mission(m: Mission, data_root: str | Path | None) -> list[str]:
     """What would stop `m` on this data root, found without flying: its map, episode, start pose,
     instruction (grounded on the map's landmarks), target landmark and checkpoint. A mission that
     expects a refusal must be refused by the same planning."""
-    from hett_uav.cli import build_parser
     from hett_uav.citynav import cache
+    from hett_uav.cli import build_parser
     from hett_uav.errors import HettError
     from hett_uav.onboard.cli_fly import check_request, plan_flight
 
@@ -643,8 +625,8 @@ def format_table(results: list[MissionResult]) -> str:
                      "" if r.ne_m is None else f"{r.ne_m:.1f}", "" if r.sim_time_s is None else f"{r.sim_time_s:.1f}",
                      f"{r.wall_time_s:.1f}", "" if ratio is None else f"{ratio:.1f}"])
     widths = [max(len(h), *(len(row[i]) for row in rows)) if rows else len(h) for i, h in enumerate(head)]
-    lines = ["  ".join(h.ljust(w) for h, w in zip(head, widths)), "  ".join("-" * w for w in widths)]
-    lines += ["  ".join(c.ljust(w) for c, w in zip(row, widths)) for row in rows]
+    lines = ["  ".join(h.ljust(w) for h, w in zip(head, widths, strict=True)), "  ".join("-" * w for w in widths)]
+    lines += ["  ".join(c.ljust(w) for c, w in zip(row, widths, strict=True)) for row in rows]
     for r in results:
         for why in r.reasons:
             lines.append(f"{r.name}: {why}")

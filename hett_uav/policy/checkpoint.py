@@ -39,8 +39,7 @@ import torch.nn as nn
 
 from hett_uav.errors import HettError
 from hett_uav.io import write_bytes, write_json
-from hett_uav.policy.baseline_models import (LEARNED, ActionPolicy, BaselineConfig, BaselineError, MGPNet,
-                                             build_baseline)
+from hett_uav.policy.baseline_models import LEARNED, ActionPolicy, BaselineConfig, BaselineError, MGPNet, build_baseline
 from hett_uav.policy.model import ConfigError, HettConfig, HettModel
 from hett_uav.policy.policy import Policy, PolicyConfig, PolicyInputError
 from hett_uav.policy.shipped import default_checkpoint_path, sidecar_path  # noqa: F401 (re-exported)

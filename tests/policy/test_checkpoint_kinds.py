@@ -14,8 +14,14 @@ from safetensors.torch import save
 
 from hett_uav.citynav.navmap import NavFrame
 from hett_uav.policy.baseline_models import BaselineConfig, build_baseline
-from hett_uav.policy.checkpoint import (CheckpointError, default_checkpoint_path, load_checkpoint, load_policy,
-                                        save_checkpoint, sidecar_path)
+from hett_uav.policy.checkpoint import (
+    CheckpointError,
+    default_checkpoint_path,
+    load_checkpoint,
+    load_policy,
+    save_checkpoint,
+    sidecar_path,
+)
 from hett_uav.policy.text import Vocabulary
 
 from .conftest import INSTRUCTIONS, make_obs

@@ -178,7 +178,7 @@ def test_hett_with_view_path_saves_loads_and_flies_a_step(tmp_path):
 
 
 def test_trainer_loads_a_view_path_freezes_it_and_caches_its_heatmaps(tmp_path):
-    from hett_uav.policy.train import TrainConfig, TrainError, Trainer, near_target_walk
+    from hett_uav.policy.train import TrainConfig, Trainer, TrainError, near_target_walk
 
     from .fake_city import TINY, make_bench
 

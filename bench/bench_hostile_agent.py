@@ -63,7 +63,8 @@ def _attacks(H, harness):
             f"armed {r['armed_ever']}; log folder left {r['log_dir_exists']}")
 
     return {"forged": ({"relay": True, "speedup": 2.0, "signed": True}, forged),
-            "flood_5000": ({"speedup": 5.0}, flood(5000)), "flood_50000": ({"speedup": 5.0}, flood(50000)), "churn": ({}, churn), "sigint": ({}, sigint),
+            "flood_5000": ({"speedup": 5.0}, flood(5000)), "flood_50000": ({"speedup": 5.0}, flood(50000)),
+            "churn": ({}, churn), "sigint": ({}, sigint),
             "sim_killed": (None, sim_killed), "wrong_camera": ({}, wrong_camera)}
 
 

@@ -114,7 +114,8 @@ def main() -> None:
                     rows[label].append(breakdown(mission_run(tree, MISSION, tmp / f"m-{k}-{i}")))
             print(f"\n21-step HETT mission ({MISSION}), whole `hett-uav mission run FILE`, median (min-max) of "
                   f"{args.repeat}; seconds")
-            print(f"{'code':<10} {'total':>18} {'start-up':>18} {'flight':>18} {'rest':>18}  pass  decisions  end xy_map")
+            print(f"{'code':<10} {'total':>18} {'start-up':>18} {'flight':>18} {'rest':>18}  "
+                  "pass  decisions  end xy_map")
             for label, rs in rows.items():
                 ends = sorted({tuple(round(v, 2) for v in r["end"][:2]) for r in rs if r.get("end")})
                 steps = sorted({r.get("steps") for r in rs}, key=str)

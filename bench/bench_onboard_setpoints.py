@@ -135,7 +135,8 @@ def main() -> None:
     print(f"setpoints received: {len(times)} in {span:.2f} s = {(len(times) - 1) / span:.2f} Hz wall "
           f"(target {args.rate * args.speedup:g} Hz wall = {args.rate:g} Hz sim x {args.speedup:g})")
     print(f"interval: mean {1e3 * statistics.mean(gaps):.2f} ms (expected {1e3 * expected:.2f}), "
-          f"jitter (std) {1e3 * statistics.pstdev(gaps):.2f} ms, p99 {1e3 * sorted(gaps)[int(0.99 * len(gaps))]:.2f} ms, "
+          f"jitter (std) {1e3 * statistics.pstdev(gaps):.2f} ms, "
+          f"p99 {1e3 * sorted(gaps)[int(0.99 * len(gaps))]:.2f} ms, "
           f"max {1e3 * max(gaps):.2f} ms")
     if lat:
         lat.sort()

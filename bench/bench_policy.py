@@ -109,7 +109,8 @@ def main() -> int:
     torch.manual_seed(0)
     vocab = Vocabulary.build([INSTRUCTION])
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads")
-    header = f"{'model':<22}{'params':>12}{'darknet':>12}{'GFLOP/step':>12}{'p50 ms':>9}{'p95 ms':>9}{'reset ms':>10}{'batch dec/s':>13}{'train st/s':>12}"
+    header = (f"{'model':<22}{'params':>12}{'darknet':>12}{'GFLOP/step':>12}{'p50 ms':>9}{'p95 ms':>9}"
+              f"{'reset ms':>10}{'batch dec/s':>13}{'train st/s':>12}")
     print(header)
     for name, cfg, steps in (("cpu default", HettConfig(), args.steps),
                              ("full darknet-53", HettConfig.paper(), args.full_steps)):

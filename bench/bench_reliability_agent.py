@@ -63,7 +63,8 @@ def _faults(S):
     def fence(action):
         def run(rig):
             r = S.fence_breach_raw(rig, action)
-            return r["reaction_sim_s"], f"vehicle -> {r['mode']}", f"max {r['max_x_m'] - r['fence_x_m']:.1f} m past fence"
+            past_m = r["max_x_m"] - r["fence_x_m"]
+            return r["reaction_sim_s"], f"vehicle -> {r['mode']}", f"max {past_m:.1f} m past fence"
         return {"start": (1200.0, 2120.0, 0.0), "params": {"GF_ACTION": action}}, run
 
     def low_battery(rig):

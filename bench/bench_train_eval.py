@@ -48,14 +48,16 @@ def main() -> int:
     cfg = TrainConfig(out="/tmp/hett-bench-run", iterations=1, episodes_per_iter=args.episodes, steps_per_iter=0,
                       val_episodes=4, progress=False)
     tr = Trainer(cfg, bench=bench)
-    print(f"torch threads {torch.get_num_threads()}, HETT default config, {tr.model.num_params() / 1e6:.2f} M parameters")
+    print(f"torch threads {torch.get_num_threads()}, HETT default config, "
+          f"{tr.model.num_params() / 1e6:.2f} M parameters")
     ids = tr.iteration_tasks(0)
 
     t = time.perf_counter()
     teacher = tr.teacher_rollouts(ids)
     dt = time.perf_counter() - t
     n = sum(len(r.poses) for r in teacher)
-    print(f"teacher-forced rollouts: {n} states in {dt:.1f} s = {n / dt:.1f} states/s (render + Darknet, incl. BN calibration)")
+    print(f"teacher-forced rollouts: {n} states in {dt:.1f} s = {n / dt:.1f} states/s "
+          "(render + Darknet, incl. BN calibration)")
     t = time.perf_counter()
     student = tr.student_rollouts(ids)
     dt = time.perf_counter() - t

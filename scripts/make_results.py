@@ -198,7 +198,8 @@ def small_table(evals, rows, paper, first_cols: list[str], label_of) -> list[str
     return lines
 
 
-DIAG_ROWS = (("hett", "HETT (default)"), ("rule", "rule agent"), ("viewpath", "view path agent"), ("abl_g0", "no history"), ("abl_g3", "3 x 3 grid"), ("abl_g7", "7 x 7 grid"),
+DIAG_ROWS = (("hett", "HETT (default)"), ("rule", "rule agent"), ("viewpath", "view path agent"),
+             ("abl_g0", "no history"), ("abl_g3", "3 x 3 grid"), ("abl_g7", "7 x 7 grid"),
              ("abl_s1", "one stage"), ("abl_s1_g0", "one stage, no history"), ("abl_original", "original annotations"),
              ("mgp", "MGP"))
 
@@ -247,7 +248,8 @@ def checks(evals) -> list[str]:
                   beyond_2se(evals, "hett", b, s))
     for s in SPLITS:
         for row, what in (("abl_g0", "without the history grid"), ("abl_s1", "without the two-stage policy"),
-                          ("abl_s1_g0", "without both"), ("abl_g3", "with a 3 x 3 grid"), ("abl_g7", "with a 7 x 7 grid")):
+                          ("abl_s1_g0", "without both"), ("abl_g3", "with a 3 x 3 grid"),
+                          ("abl_g7", "with a 7 x 7 grid")):
             claim(f"{SPLIT_TITLES[s]}: HETT {what} has lower SR ({_sr_cell(evals, row, s)} vs "
                   f"{_sr_cell(evals, 'hett', s)})", beyond_2se(evals, "hett", row, s))
         for a, ref_row, orig_row in (("HETT", "hett", "abl_original"), ("MGP", "mgp", "mgp_original")):
@@ -318,7 +320,8 @@ def probe_table(probe) -> list[str]:
 
 
 def provenance(evals, folder: str = "", header: bool = True) -> list[str]:
-    lines = ["| file | agent | split | episodes | checkpoint | episodes/s |", "|---|---|---|---|---|---|"] if header else []
+    lines = (["| file | agent | split | episodes | checkpoint | episodes/s |", "|---|---|---|---|---|---|"]
+             if header else [])
     for (row, split), rep in sorted(evals.items()):
         meta = rep.get("meta", {})
         ck = meta.get("checkpoint") or "–"
@@ -455,7 +458,8 @@ def main(argv=None) -> int:
                          "--rule-only --json`), when the --probe JSON has none")
     ap.add_argument("--notes", metavar="MD", help="a markdown file appended after the issue 10 checks")
     ap.add_argument("--summaries-to", metavar="DIR",
-                    help="also write each report without its per-episode records into DIR (what docs/results/evals keeps)")
+                    help="also write each report without its per-episode records into DIR "
+                         "(what docs/results/evals keeps)")
     args = ap.parse_args(argv)
     folder = Path(args.evals)
     if not folder.is_dir():

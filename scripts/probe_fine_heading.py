@@ -166,7 +166,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="viewpath: render the held-out walks, print the rule's heading error on them, train nothing")
     ap.add_argument("--channels", type=int, default=16, help="viewpath: conv channels")
     ap.add_argument("--label-sigma", type=float, default=1.0,
-                    help="viewpath: spread the target cell's label over its neighbours (Gaussian sigma, cells; 0: one-hot)")
+                    help="viewpath: spread the target cell's label over its neighbours "
+                         "(Gaussian sigma, cells; 0: one-hot)")
     ap.add_argument("--cosine", action=argparse.BooleanOptionalAction, default=True,
                     help="viewpath: one-cycle learning rate (warm-up, cosine decay to the end of --steps)")
     a = ap.parse_args(argv)

@@ -66,7 +66,8 @@ def encode_frame(seq: int, pose: tuple, rgb: np.ndarray, depth_m: np.ndarray) ->
 
 def encode_error(status: int, text: str) -> bytes:
     data = text.encode("utf-8")[:4096]
-    return struct.pack(RESPONSE_FMT, RESPONSE_MAGIC, VERSION, status, 0, *([0.0] * 8), 0, 0, 0, 0, 0, 0, len(data)) + data
+    return struct.pack(RESPONSE_FMT, RESPONSE_MAGIC, VERSION, status, 0, *([0.0] * 8), 0, 0, 0, 0, 0, 0,
+                       len(data)) + data
 
 
 def _recv_exact(conn: socket.socket, n: int) -> bytes | None:

@@ -131,7 +131,8 @@ class Commander:
         p = self.params
         if p["SIM_GF_MAP"] and not self.world.contains_xy(x_m, y_m, p["SIM_GF_MARGIN"]):
             return "outside map bounds"
-        if p["GF_MAX_HOR_DIST"] > 0 and math.hypot(x_m - self.home_xyz[0], y_m - self.home_xyz[1]) > p["GF_MAX_HOR_DIST"]:
+        from_home_m = math.hypot(x_m - self.home_xyz[0], y_m - self.home_xyz[1])
+        if p["GF_MAX_HOR_DIST"] > 0 and from_home_m > p["GF_MAX_HOR_DIST"]:
             return "beyond GF_MAX_HOR_DIST"
         if p["GF_MAX_VER_DIST"] > 0 and z_m - self.world.ground_level_m > p["GF_MAX_VER_DIST"]:
             return "above GF_MAX_VER_DIST"
@@ -468,7 +469,8 @@ class Commander:
         elif not why and self._fence_breached:
             self._fence_breached = False
         rem = self.battery.remaining
-        level = 3 if rem <= p["BAT_EMERGEN_THR"] else 2 if rem <= p["BAT_CRIT_THR"] else 1 if rem <= p["BAT_LOW_THR"] else 0
+        level = (3 if rem <= p["BAT_EMERGEN_THR"] else 2 if rem <= p["BAT_CRIT_THR"]
+                 else 1 if rem <= p["BAT_LOW_THR"] else 0)
         if level > self._bat_level:
             self._bat_level = level
             if level == 1:

@@ -4,9 +4,10 @@ The protocol follows the MAVLink mission microservice as MAVSDK, QGroundControl 
 MISSION_COUNT, then a request for every item, MISSION_ACK at the end. As PX4, a link is asked with
 MISSION_REQUEST until its client has sent a MISSION_ITEM_INT / MISSION_REQUEST_INT, then with
 MISSION_REQUEST_INT (a client that ACKs a request kind as UNSUPPORTED is asked in the other, as
-MAVSDK needs); MISSION_ITEM (float lat/lon) is accepted as well as MISSION_ITEM_INT. Only mission type 0 holds items; fence and rally
-plans read back as empty and their uploads are refused. Retransmissions of a lost item request are
-timed on the wall clock (they concern the link, not the vehicle: a client's own timeouts are wall time).
+MAVSDK needs); MISSION_ITEM (float lat/lon) is accepted as well as MISSION_ITEM_INT. Only mission type 0
+holds items; fence and rally plans read back as empty and their uploads are refused. Retransmissions of a
+lost item request are timed on the wall clock (they concern the link, not the vehicle: a client's own
+timeouts are wall time).
 """
 
 from __future__ import annotations

@@ -88,7 +88,8 @@ def unknown_id(rng: random.Random) -> bytes:
     """A MAVLink 2 frame with a message id no dialect defines, random payload and CRC."""
     n = rng.randrange(0, 40)
     msgid = rng.randrange(60000, 1 << 24)
-    head = struct.pack("<BBBBBBBHB", 0xFD, n, 0, 0, rng.randrange(256), ATTACKER_SYSID, 190, msgid & 0xFFFF, msgid >> 16)
+    head = struct.pack("<BBBBBBBHB", 0xFD, n, 0, 0, rng.randrange(256), ATTACKER_SYSID, 190, msgid & 0xFFFF,
+                       msgid >> 16)
     return head + bytes(rng.randrange(256) for _ in range(n + 2))
 
 
@@ -114,9 +115,10 @@ def out_of_range(mav, rng: random.Random, target_system: int = 1) -> bytes:
     kind = rng.randrange(7)
     ts = target_system
     if kind == 0:
-        return pack(mav, mav.set_position_target_local_ned_encode(0, ts, 1, rng.choice((1, 7, 8, 9, 3, 0)),
-                                                                  rng.choice((0, 0b110111111000, 0b110111000111, 0xFFFF)),
-                                                                  f(), f(), f(), f(), f(), f(), f(), f(), f(), f(), f()))
+        frame = rng.choice((1, 7, 8, 9, 3, 0))
+        type_mask = rng.choice((0, 0b110111111000, 0b110111000111, 0xFFFF))
+        return pack(mav, mav.set_position_target_local_ned_encode(0, ts, 1, frame, type_mask, f(), f(), f(), f(), f(),
+                                                                  f(), f(), f(), f(), f(), f()))
     if kind == 1:
         return pack(mav, mav.set_position_target_global_int_encode(0, ts, 1, rng.choice((0, 3, 5, 6, 1)),
                                                                    rng.choice((0, 0b110111111000)),
@@ -137,7 +139,8 @@ def out_of_range(mav, rng: random.Random, target_system: int = 1) -> bytes:
     if kind == 5:
         return pack(mav, mav.manual_control_encode(ts, rng.randrange(-32768, 32768), rng.randrange(-32768, 32768),
                                                    rng.randrange(-32768, 32768), rng.randrange(-32768, 32768), 0))
-    return pack(mav, mav.mission_item_int_encode(ts, 1, 0, rng.choice((0, 3, 5, 6, 2)), rng.choice((16, 22, 21, 17, 19)),
+    frame, command = rng.choice((0, 3, 5, 6, 2)), rng.choice((16, 22, 21, 17, 19))
+    return pack(mav, mav.mission_item_int_encode(ts, 1, 0, frame, command,
                                                  0, 1, f(), f(), f(), f(), rng.randrange(-(1 << 31), 1 << 31),
                                                  rng.randrange(-(1 << 31), 1 << 31), f()))
 

@@ -37,7 +37,8 @@ DEFAULT_RATES_HZ: dict[str, dict[int, float]] = {
 STREAMABLE = set(DEFAULT_RATES_HZ["onboard"]) | {AUTOPILOT_VERSION, GPS_GLOBAL_ORIGIN}
 
 SENSOR_GYRO, SENSOR_ACCEL, SENSOR_MAG, SENSOR_BARO, SENSOR_GPS = 1, 2, 4, 8, 32
-SENSOR_MOTORS, SENSOR_GEOFENCE, SENSOR_AHRS, SENSOR_BATTERY, SENSOR_PREARM = 0x8000, 0x100000, 0x200000, 0x2000000, 0x10000000
+SENSOR_MOTORS, SENSOR_GEOFENCE, SENSOR_AHRS = 0x8000, 0x100000, 0x200000
+SENSOR_BATTERY, SENSOR_PREARM = 0x2000000, 0x10000000
 CAPABILITIES = 4 | 8 | 16 | 128 | 256 | 8192  # MISSION_INT, COMMAND_INT, bytewise, SET_POS_TGT local/global, MAVLink 2
 PX4_VERSION = (1 << 24) | (14 << 16) | (0 << 8) | 255
 
@@ -170,8 +171,9 @@ def build(msg_id: int, mav, cmd: Commander, snap: Snapshot, clock):
         fix = 3 if cmd.gps_valid else 0
         vel = math.hypot(s.vn_m_s, s.ve_m_s)
         cog = int(math.degrees(math.atan2(s.ve_m_s, s.vn_m_s)) % 360 * 100) if vel > 0.2 else 65535
-        return mav.gps_raw_int_encode(clock.time_usec, fix, int(round(snap.lat_deg * 1e7)), int(round(snap.lon_deg * 1e7)),
-                                      int(snap.alt_amsl_m * 1000), 80, 120, int(vel * 100), cog, 12 if fix else 0,
+        return mav.gps_raw_int_encode(clock.time_usec, fix, int(round(snap.lat_deg * 1e7)),
+                                      int(round(snap.lon_deg * 1e7)), int(snap.alt_amsl_m * 1000), 80, 120,
+                                      int(vel * 100), cog, 12 if fix else 0,
                                       int(snap.alt_amsl_m * 1000), 500, 800, 100, 0, 0)
     if msg_id == ATTITUDE:
         return mav.attitude_encode(clock.time_boot_ms, snap.roll_rad, snap.pitch_rad, snap.heading_rad, 0.0, 0.0,

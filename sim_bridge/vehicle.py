@@ -643,7 +643,8 @@ class SimVehicle:
             sp.yaw_rate_rad_s = -msg.yaw_rate
         if not (use_pos or use_vel):
             raise BadInput(f"type_mask {mask:#x} uses neither position nor velocity")
-        if any(v is not None and not math.isfinite(v) for v in (sp.x_m, sp.y_m, sp.z_m, sp.vn_m_s, sp.ve_m_s, sp.vu_m_s)):
+        if any(v is not None and not math.isfinite(v)
+               for v in (sp.x_m, sp.y_m, sp.z_m, sp.vn_m_s, sp.ve_m_s, sp.vu_m_s)):
             raise BadInput("position not finite after conversion")
         return sp
 

@@ -65,7 +65,8 @@ def typo_budget(name_norm: str) -> int:
 
 def _wordwise(window: str, name_norm: str) -> bool:
     """A typo changes each word only a little: one edit per word of up to 8 letters, two for longer."""
-    return all(OSA.distance(a, b) <= (1 if len(b) <= 8 else 2) for a, b in zip(window.split(), name_norm.split(), strict=True))
+    return all(OSA.distance(a, b) <= (1 if len(b) <= 8 else 2)
+               for a, b in zip(window.split(), name_norm.split(), strict=True))
 
 
 @dataclass

@@ -42,7 +42,8 @@ def _generator_flags() -> dict[str, bool | int | float | str]:
         return {}
     a = fn.args
     pos = a.posonlyargs + a.args
-    pairs = list(zip(pos[len(pos) - len(a.defaults):], a.defaults, strict=True)) + list(zip(a.kwonlyargs, a.kw_defaults, strict=True))
+    pairs = (list(zip(pos[len(pos) - len(a.defaults):], a.defaults, strict=True))
+             + list(zip(a.kwonlyargs, a.kw_defaults, strict=True)))
     out = {}
     for arg, default in pairs:
         if arg.arg in _SYNTH_FIXED or not isinstance(default, ast.Constant):

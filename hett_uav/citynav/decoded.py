@@ -80,8 +80,9 @@ def _write(folder: Path, raster: MapRaster, levels: int, rgb: list[np.ndarray], 
             np.save(tmp / f"rgb{i}.npy", np.ascontiguousarray(a))
             np.save(tmp / f"height{i}.npy", np.ascontiguousarray(h))
         np.save(tmp / "height_m.npy", np.ascontiguousarray(raster.height_m))
-        meta = {"format": FORMAT, "name": raster.name, "levels_asked": levels, "levels": len(rgb), "x_min": raster.x_min,
-                "y_max": raster.y_max, "res_m": raster.res_m, "ground_level_m": raster.ground_level_m}
+        meta = {"format": FORMAT, "name": raster.name, "levels_asked": levels, "levels": len(rgb),
+                "x_min": raster.x_min, "y_max": raster.y_max, "res_m": raster.res_m,
+                "ground_level_m": raster.ground_level_m}
         (tmp / META).write_text(json.dumps(meta), encoding="utf-8")
         if folder.exists() and _read(folder, raster.name, levels) is None:
             shutil.rmtree(folder, ignore_errors=True)  # a damaged copy (a killed writer, a full disk)

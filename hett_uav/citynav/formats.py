@@ -203,7 +203,8 @@ def _read_json(path: Path):
         with open(path, encoding="utf-8") as f:
             return json.load(f)
     except json.JSONDecodeError as exc:
-        raise FormatError(path, None, None, f"not valid JSON (line {exc.lineno}, column {exc.colno}): {exc.msg}") from None
+        raise FormatError(path, None, None,
+                          f"not valid JSON (line {exc.lineno}, column {exc.colno}): {exc.msg}") from None
     except UnicodeDecodeError as exc:
         raise FormatError(path, None, None, f"not UTF-8 text: {exc}") from None
 

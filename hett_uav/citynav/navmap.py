@@ -130,7 +130,8 @@ def _fill(img: np.ndarray, polygon_xy: Sequence[Sequence[float]], frame: NavFram
     cv2.fillPoly(img, [poly], float(value), lineType=cv2.LINE_8, shift=4)
 
 
-def landmark_map(polygons_xy: Iterable[Sequence[Sequence[float]]], frame: NavFrame, size: int | None = None) -> np.ndarray:
+def landmark_map(polygons_xy: Iterable[Sequence[Sequence[float]]], frame: NavFrame,
+                 size: int | None = None) -> np.ndarray:
     """Rasterise landmark polygons (xy_map) into a (size, size) float32 mask of the navigation frame."""
     if size is not None:
         frame = frame.with_size_px(size)

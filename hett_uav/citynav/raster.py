@@ -214,16 +214,18 @@ def load_map(root: str | Path | DataRoot, name: str) -> MapRaster:
     rgb = read_rgb_png(root.rgb_path(name))
     height, transform = read_height_tif(root.height_path(name))
     if height.shape != rgb.shape[:2]:
-        raise FormatError(
-            root.height_path(name), None, None, f"height raster {height.shape} does not match {name}.png {rgb.shape[:2]}"
-        )
+        raise FormatError(root.height_path(name), None, None,
+                          f"height raster {height.shape} does not match {name}.png {rgb.shape[:2]}")
     bounds = map_bounds_for(root, name)
     if transform is None:
         if bounds is None:
             raise FormatError(root.height_path(name), None, None,
                               "no GeoTIFF transform and the map is not in any bounds table")
         transform = GridTransform(bounds.x_min, bounds.y_max, RES_M)
-    ground = bounds.ground_level_m if bounds is not None else float(np.nanmin(height)) if np.isfinite(height).any() else 0.0
+    if bounds is not None:
+        ground = bounds.ground_level_m
+    else:
+        ground = float(np.nanmin(height)) if np.isfinite(height).any() else 0.0
     return MapRaster(name, rgb, height, transform.x_min, transform.y_max, transform.res_m, ground)
 
 

@@ -590,7 +590,8 @@ class Agent:
             if d.stop:
                 # a policy that stops because its own step budget ran out has not arrived
                 return "step_limit" if getattr(d, "reason", "") == "max_steps" else "arrived"
-            timeout = math.hypot(tx - pose[0], ty - pose[1]) / self.cfg.cruise_speed_m_s + self.cfg.step_timeout_margin_s
+            timeout = (math.hypot(tx - pose[0], ty - pose[1]) / self.cfg.cruise_speed_m_s
+                       + self.cfg.step_timeout_margin_s)
             try:
                 reached = functools.partial(self._reached, tx=tx, ty=ty, tz=tz, tyaw=tyaw)
                 got = self._wait(reached, timeout, f"step {step}", watch_takeover=True)

@@ -75,7 +75,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "default: the map centre)")
     parser.add_argument("--episode", type=episode_ref, default=None, metavar="SPLIT:N",
                         help="fly the N-th episode of a split: its map, start and instruction, scored on its "
-                             "target; 'demo' = the data root's demo episode (synth.json 'demo_episode', else val_seen:0)")
+                             "target; 'demo' = the data root's demo episode (synth.json 'demo_episode', "
+                             "else val_seen:0)")
     parser.add_argument("--policy", choices=("hett", "rule", "scripted"), default="hett",
                         help="hett (the checkpoint); rule: the training-free colour + height detector "
                              "(NOT HETT; the bar HETT must beat); or scripted: fly to the first grounded "
@@ -103,7 +104,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "it never mixes with a vehicle a ground station already watches on 14550)")
     parser.add_argument("--json", action="store_true",
                         help="stdout carries only the summary JSON (one line); progress lines go to stderr")
-    parser.add_argument("--on-arrival", choices=("hold", "land"), default="hold", help="what to do where the policy stops")
+    parser.add_argument("--on-arrival", choices=("hold", "land"), default="hold",
+                        help="what to do where the policy stops")
     parser.add_argument("--on-link-loss", choices=("hold", "land"), default="hold",
                         help="after --link-loss-s of stale telemetry (the agent holds meanwhile): hold or land")
     parser.add_argument("--link-loss-s", type=_positive, default=30.0, help="sim seconds of stale telemetry "
@@ -112,7 +114,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                                                         "flight.png (default: runs/fly-<UTC time>)")
     parser.add_argument("--allow-real-vehicle", action="store_true",
                         help="arm a vehicle that does not look like a simulator (a real aircraft)")
-    parser.add_argument("--setpoint-rate", type=_positive, default=20.0, help="setpoint stream rate, Hz of sim time (>= 10)")
+    parser.add_argument("--setpoint-rate", type=_positive, default=20.0,
+                        help="setpoint stream rate, Hz of sim time (>= 10)")
     parser.add_argument("--setpoint-frame", choices=("local_ned", "global_int"), default="local_ned",
                         help="SET_POSITION_TARGET_LOCAL_NED or SET_POSITION_TARGET_GLOBAL_INT")
     parser.add_argument("--signing-key-file", default=None,
@@ -183,7 +186,8 @@ def plan_flight(args) -> FlightPlan:
     if bounds is None:
         raise UnknownMapError(f"map {map_name!r} is in no bounds table ({droot.bounds_path} or the published one)")
     anchors = load_anchors(droot.anchors_path) if droot.anchors_path.exists() else None
-    if start is not None and not (bounds.x_min <= start[0] <= bounds.x_max and bounds.y_min <= start[1] <= bounds.y_max):
+    if start is not None and not (bounds.x_min <= start[0] <= bounds.x_max
+                                  and bounds.y_min <= start[1] <= bounds.y_max):
         raise HettError(f"--start {start[0]:g},{start[1]:g} is outside {map_name} "
                         f"(x {bounds.x_min:g}..{bounds.x_max:g}, y {bounds.y_min:g}..{bounds.y_max:g})")
     return FlightPlan(root, map_name, instruction.strip(), landmarks, [list(lm.contour_xy) for lm in landmarks],

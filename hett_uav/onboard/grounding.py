@@ -166,7 +166,8 @@ def _by_head_word(words: list[str], marks: list[CityObject], map_name: str,
 
 
 def nearest_names(text: str, marks: list[CityObject], limit: int = 5) -> list[str]:
-    """The landmark names closest to `text`: the best word-to-word (Jaro-Winkler: a shared start counts most) first, then whole text."""
+    """The landmark names closest to `text`: the best word-to-word (Jaro-Winkler: a shared start counts most)
+    first, then whole text."""
     words = [w for w in text.split() if w not in STOP_WORDS and len(w) >= 3]
 
     def score(obj: CityObject) -> tuple[float, float]:

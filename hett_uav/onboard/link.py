@@ -439,8 +439,8 @@ class MavlinkVehicle:
             kw.update(armed=bool(hb.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED), custom_mode=int(hb.custom_mode),
                       autopilot=int(hb.autopilot))
         if (h := s.get("HOME_POSITION")) is not None:
-            kw.update(home_lat_deg=h.latitude * 1e-7, home_lon_deg=h.longitude * 1e-7, home_alt_amsl_m=h.altitude * 1e-3,
-                      home_north_m=h.x, home_east_m=h.y, home_down_m=h.z)
+            kw.update(home_lat_deg=h.latitude * 1e-7, home_lon_deg=h.longitude * 1e-7,
+                      home_alt_amsl_m=h.altitude * 1e-3, home_north_m=h.x, home_east_m=h.y, home_down_m=h.z)
         origin = estimator_origin(s.get("GPS_GLOBAL_ORIGIN"), h)
         if origin is not None:
             kw.update(origin_lat_deg=origin[0], origin_lon_deg=origin[1], origin_alt_amsl_m=origin[2],

@@ -8,8 +8,9 @@ what was written; only power loss could drop it). They cannot be written atomica
 The .tlog format is what mavutil writes: for every message an 8-byte big-endian time in microseconds,
 then the raw MAVLink packet. The time is the vehicle's: UNIX time when the vehicle was first heard, plus
 its boot clock (time_boot_ms) since, so at speedup 5 a 100 s flight spans 100 s of the log and
-`mavflighttime.py` / `mavlogdump.py` show sim durations, not the 20 s of wall clock. Both directions are logged (what the agent received and sent),
-so `mavlogdump.py flight.tlog` shows the vehicle's telemetry, the agent's setpoints and its STATUSTEXT.
+`mavflighttime.py` / `mavlogdump.py` show sim durations, not the 20 s of wall clock. Both directions are
+logged (what the agent received and sent), so `mavlogdump.py flight.tlog` shows the vehicle's telemetry,
+the agent's setpoints and its STATUSTEXT.
 
 The PNG is a post-flight report: it is drawn after the flight has ended, from the data root's orthophoto.
 The agent never reads a world raster while flying.

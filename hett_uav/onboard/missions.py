@@ -53,8 +53,8 @@ from hett_uav.onboard.simproc import SimLaunch, stop_process_group
 
 _PLACEHOLDER = re.compile(r"\{landmark:(\d+)\}")
 
-TOP_FIELDS = {"name", "map", "start", "instruction", "episode", "policy", "speedup", "on_arrival", "timeout_s", "expect",
-              "description", "checkpoint", "setpoint_frame"}
+TOP_FIELDS = {"name", "map", "start", "instruction", "episode", "policy", "speedup", "on_arrival", "timeout_s",
+              "expect", "description", "checkpoint", "setpoint_frame"}
 EXPECT_FIELDS = {"reach_within_m", "target_xy", "target_landmark", "refuse_to_start", "operator_takeover_at_step",
                  "watched_by_mavproxy", "outcome"}
 
@@ -183,7 +183,8 @@ def load_mission(path: str | Path) -> Mission:
         m.on_arrival = raw["on_arrival"]
     if "setpoint_frame" in raw:
         if raw["setpoint_frame"] not in ("local_ned", "global_int"):
-            raise MissionError(path, "setpoint_frame", f"expected local_ned or global_int, got {raw['setpoint_frame']!r}")
+            raise MissionError(path, "setpoint_frame",
+                               f"expected local_ned or global_int, got {raw['setpoint_frame']!r}")
         m.setpoint_frame = raw["setpoint_frame"]
     if "timeout_s" in raw:
         m.timeout_s = _number(path, "timeout_s", raw["timeout_s"], positive=True)
@@ -194,7 +195,8 @@ def load_mission(path: str | Path) -> Mission:
         raise MissionError(path, "expect", "expected a mapping of expectations")
     unknown = sorted(set(ex) - EXPECT_FIELDS)
     if unknown:
-        raise MissionError(path, f"expect.{unknown[0]}", f"unknown expectation; known: {', '.join(sorted(EXPECT_FIELDS))}")
+        raise MissionError(path, f"expect.{unknown[0]}",
+                           f"unknown expectation; known: {', '.join(sorted(EXPECT_FIELDS))}")
     e = m.expect
     if "reach_within_m" in ex:
         e.reach_within_m = _number(path, "expect.reach_within_m", ex["reach_within_m"], positive=True)
@@ -223,7 +225,8 @@ def load_mission(path: str | Path) -> Mission:
     if (e.target_xy is not None or e.target_landmark is not None) and e.reach_within_m is None:
         raise MissionError(path, "expect.reach_within_m", "a target without reach_within_m checks nothing")
     if e.refuse_to_start and (e.reach_within_m is not None or e.operator_takeover_at_step is not None):
-        raise MissionError(path, "expect.refuse_to_start", "a refused mission cannot also reach a target or be taken over")
+        raise MissionError(path, "expect.refuse_to_start",
+                           "a refused mission cannot also reach a target or be taken over")
     return m
 
 

@@ -7,7 +7,8 @@ sender thread die with "Set changed size during iteration". `PeerLockedUdp` repl
 the same way, but accepts the peer only from a datagram carrying an autopilot HEARTBEAT (component 1,
 not a ground station) of the expected system (any, when none is given: the first autopilot heard),
 validly signed when signing is on. From then on datagrams from any other address are dropped before
-the parser sees them (and counted), and everything is sent to the peer only. Before the lock nothing is sent at all. Nothing here grows with the number of senders.
+the parser sees them (and counted), and everything is sent to the peer only. Before the lock nothing is
+sent at all. Nothing here grows with the number of senders.
 """
 
 from __future__ import annotations

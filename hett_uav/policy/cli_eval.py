@@ -139,8 +139,8 @@ def run(args) -> int:
 
         rank, world_size, _ = init_distributed("cpu" if args.device == "cpu" else args.device)
     label = str(root) if args.data else f"built-in synthetic city ({root.name})"  # not this machine's cache path
-    meta = {"data_root": label, "builtin_city": not args.data, "refined": not args.original, "episodes_requested": args.episodes,
-            "seed": args.seed, "world_size": world_size, **loaded}
+    meta = {"data_root": label, "builtin_city": not args.data, "refined": not args.original,
+            "episodes_requested": args.episodes, "seed": args.seed, "world_size": world_size, **loaded}
     try:
         report = evaluate(agent, bench, tasks, args.split, args.batch_size, progress=not args.no_progress and rank == 0,
                           meta=meta, rank=rank, world_size=world_size)

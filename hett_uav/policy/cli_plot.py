@@ -47,7 +47,8 @@ def draw_episode(raster, ep: dict, title: str = "") -> np.ndarray:
     import cv2
 
     traj = np.asarray(ep["trajectory"], dtype=np.float64)[:, :2]
-    goals = np.array([p["goal_xy_map"] for p in ep["predictions"] if "goal_xy_map" in p], dtype=np.float64).reshape(-1, 2)
+    goals = np.array([p["goal_xy_map"] for p in ep["predictions"] if "goal_xy_map" in p],
+                     dtype=np.float64).reshape(-1, 2)
     target = np.asarray(ep["target_xy"], dtype=np.float64)
     pts = np.concatenate([traj, goals, target[None]])
     x0, y0 = pts.min(0) - MARGIN_M

@@ -5,7 +5,8 @@ from __future__ import annotations
 
 def add_arguments(p) -> None:
     p.add_argument("--data", metavar="ROOT", help="CityNav data root (default: the built-in synthetic city)")
-    p.add_argument("--out", default="runs/visual_init.safetensors", help="where the Darknet state goes (+ .json figures)")
+    p.add_argument("--out", default="runs/visual_init.safetensors",
+                   help="where the Darknet state goes (+ .json figures)")
     p.add_argument("--views", type=int, default=3000, help="training-map views rendered")
     p.add_argument("--steps", type=int, default=600, help="optimizer steps")
     p.add_argument("--batch-size", type=int, default=16)

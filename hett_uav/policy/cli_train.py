@@ -27,16 +27,19 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--data", metavar="ROOT", help="CityNav data root (default: the built-in synthetic city)")
     p.add_argument("--out", metavar="DIR", help="run folder for checkpoints and train_log.json (default runs/AGENT)")
     p.add_argument("--config", metavar="FILE", help="JSON or YAML file of training settings")
-    p.add_argument("--original", action="store_true", help="train on the original (noisy) annotations, not the refined ones")
+    p.add_argument("--original", action="store_true",
+                   help="train on the original (noisy) annotations, not the refined ones")
     p.add_argument("--iterations", type=int, help="DAgger iterations")
     p.add_argument("--episodes-per-iter", type=int, help="training episodes rolled out per iteration")
     p.add_argument("--steps-per-iter", type=int, help="optimizer steps per iteration")
     p.add_argument("--batch-size", type=int)
     p.add_argument("--lr", type=float, help="AdamW learning rate (HETT default 1e-4)")
     p.add_argument("--seed", type=int)
-    p.add_argument("--goal-warmup", type=int, help="HETT / MGP: goal warm-up steps on translated problems before DAgger")
+    p.add_argument("--goal-warmup", type=int,
+                   help="HETT / MGP: goal warm-up steps on translated problems before DAgger")
     p.add_argument("--goal-aux", type=int, metavar="N",
-                   help="HETT: N translated goal problems added to every DAgger step's loss (keeps the warm-up's goal skill)")
+                   help="HETT: N translated goal problems added to every DAgger step's loss "
+                        "(keeps the warm-up's goal skill)")
     p.add_argument("--ema", type=float, metavar="DECAY",
                    help="roll out, validate and keep a moving average of the weights (e.g. 0.98; 0 = off)")
     p.add_argument("--val-split", choices=("val_seen", "val_unseen"), help="split that picks the best checkpoint")

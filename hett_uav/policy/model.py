@@ -280,7 +280,8 @@ class Transformer(nn.Module):
 
     def __init__(self, cfg: HettConfig):
         super().__init__()
-        self.blocks = nn.ModuleList(Block(cfg.d_model, cfg.n_head, cfg.mlp_ratio, cfg.dropout) for _ in range(cfg.n_layer))
+        self.blocks = nn.ModuleList(Block(cfg.d_model, cfg.n_head, cfg.mlp_ratio, cfg.dropout)
+                                    for _ in range(cfg.n_layer))
         self.ln = nn.LayerNorm(cfg.d_model)
 
     def forward(self, x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
@@ -572,7 +573,8 @@ class HettModel(nn.Module):
             "progress": (((out.progress - tg.progress) ** 2) * w).sum() / denom,
         }
         c = self.config
-        total = c.goal_weight * terms["goal"] + c.heading_weight * terms["heading"] + c.progress_weight * terms["progress"]
+        total = (c.goal_weight * terms["goal"] + c.heading_weight * terms["heading"]
+                 + c.progress_weight * terms["progress"])
         return total, {k: v.detach() for k, v in terms.items()}
 
     # -- accounting -----------------------------------------------------------------------------------
@@ -618,7 +620,8 @@ class HettModel(nn.Module):
                 p = self.encode_pose(torch.zeros(1, POSE_FEATURES, device=dev))
                 m = v.unsqueeze(1).expand(1, history_steps, d)
                 uv = torch.rand(1, history_steps, 2, device=dev)
-                f, f_mask = self.history_tokens(m, uv, torch.ones(1, history_steps, dtype=torch.bool, device=dev), e, e_mask)
+                steps = torch.ones(1, history_steps, dtype=torch.bool, device=dev)
+                f, f_mask = self.history_tokens(m, uv, steps, e, e_mask)
                 h = None
                 if self.viewpath is not None:
                     view0 = torch.zeros(1, 4, IMAGE_PX, IMAGE_PX, device=dev)

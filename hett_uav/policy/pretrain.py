@@ -89,7 +89,8 @@ def sample_poses(tasks, n: int, spread_m: float, rng: np.random.Generator) -> li
         t = tasks[int(i)]
         cx, cy = t.target_xy if rng.random() < 0.7 else t.start[:2]
         r, a = spread_m * math.sqrt(rng.random()), rng.uniform(-math.pi, math.pi)
-        out.append((t.map_name, (cx + r * math.cos(a), cy + r * math.sin(a), t.start[2], rng.uniform(-math.pi, math.pi))))
+        out.append((t.map_name, (cx + r * math.cos(a), cy + r * math.sin(a), t.start[2],
+                                 rng.uniform(-math.pi, math.pi))))
     return out
 
 
@@ -159,7 +160,8 @@ def pretrain(cfg: PretrainConfig, bench=None, log=print) -> dict:
     calibrate_batch_norm(net, x_tr[:512])  # the statistics the frozen encoder will run with
     after = val_figures()
     figures = {"config": asdict(cfg), "views": cfg.views, "render_s": render_s, "train_s": time.perf_counter() - t1,
-               "loss_first": float(np.mean(losses[: min(20, len(losses) // 2 or 1)])), "loss_last": float(np.mean(losses[-20:])),
+               "loss_first": float(np.mean(losses[: min(20, len(losses) // 2 or 1)])),
+               "loss_last": float(np.mean(losses[-20:])),
                "before": before, "after": after}
     out = Path(cfg.out)
     if out.suffix != ".safetensors":

@@ -71,7 +71,8 @@ def build_root(root: Path) -> Path:
     height = np.full((SIZE_PX, SIZE_PX), GROUND, np.float64)
 
     def box(x0, y0, x1, y1):
-        return slice(int((Y_MAX - y1) / RES), int((Y_MAX - y0) / RES)), slice(int((x0 - X_MIN) / RES), int((x1 - X_MIN) / RES))
+        return (slice(int((Y_MAX - y1) / RES), int((Y_MAX - y0) / RES)),
+                slice(int((x0 - X_MIN) / RES), int((x1 - X_MIN) / RES)))
 
     rgb[box(1010, 2060, 1030, 2075)] = (230, 230, 230)
     height[box(1010, 2060, 1030, 2075)] = GROUND + 20.0
@@ -121,7 +122,8 @@ def build_root(root: Path) -> Path:
         train = [_episode(7, t[0], t[ti], traj5 if t[0] % 2 == 0 else traj6, marker, target, "train_seen")
                  for t in INSTRUCTIONS]
         if folder == "processed_citynav":
-            train = [e for e, t in zip(train, INSTRUCTIONS, strict=True) if t[5] != "deletion"]  # refined drops deletions
+            # the refined annotations drop the deletions
+            train = [e for e, t in zip(train, INSTRUCTIONS, strict=True) if t[5] != "deletion"]
         (root / folder / "citynav_train_seen.json").write_text(json.dumps(train))
         val = [_episode(7, 0, INSTRUCTIONS[0][ti], traj5, marker, target, "val_seen"),
                _episode(7, 2, INSTRUCTIONS[2][ti], traj6, marker, target, "val_seen"),

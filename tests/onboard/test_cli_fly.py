@@ -145,7 +145,7 @@ def test_the_simulator_starts_before_the_policy_loads_and_a_bad_checkpoint_stops
     assert "starting the simulator" in out  # started before the checkpoint was read
     assert not (tmp_path / "logs").exists()
     assert _children_running_the_simulator() == []
-    code = main(["fly", "--data", root, "--instruction", "Merton Hall", "--checkpoint", str(tmp_path / "none.safetensors"),
-                 "--log-dir", str(tmp_path / "logs")])
+    code = main(["fly", "--data", root, "--instruction", "Merton Hall",
+                 "--checkpoint", str(tmp_path / "none.safetensors"), "--log-dir", str(tmp_path / "logs")])
     out, err = capsys.readouterr()
     assert code == 2 and "does not exist" in err and "starting the simulator" not in out

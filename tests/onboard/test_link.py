@@ -65,8 +65,8 @@ class MiniAutopilot:
                         if self.origin is None:
                             m.command_ack_send(msg.command, mav.MAV_RESULT_DENIED)
                             continue
-                        m.gps_global_origin_send(*(int(round(v * f)) for v, f in zip(self.origin, (1e7, 1e7, 1e3), strict=True)),
-                                                 0)
+                        scaled = (int(round(v * f)) for v, f in zip(self.origin, (1e7, 1e7, 1e3), strict=True))
+                        m.gps_global_origin_send(*scaled, 0)
                     m.command_ack_send(msg.command, mav.MAV_RESULT_ACCEPTED)
                 elif kind == "PARAM_REQUEST_READ":
                     pid = msg.param_id if isinstance(msg.param_id, str) else msg.param_id.decode()

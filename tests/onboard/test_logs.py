@@ -130,7 +130,8 @@ def test_the_flight_picture_keeps_its_orthophoto_for_the_next_flight_and_is_the_
     bounds = MapBounds("m", 0.0, 0.0, 130.0, 150.0, 1300, 1500, 0.0)
     folder = tmp_path / "decoded"
     folder.mkdir()
-    args = ([(10.0, 10.0), (60.0, 90.0)], [{"stage": "coarse", "goal_xy_map": [70.0, 100.0]}], (10.0, 10.0), (70.0, 100.0))
+    args = ([(10.0, 10.0), (60.0, 90.0)], [{"stage": "coarse", "goal_xy_map": [70.0, 100.0]}], (10.0, 10.0),
+            (70.0, 100.0))
     draw_flight_png(tmp_path / "plain.png", tmp_path / "m.png", bounds, *args, title="t")
     draw_flight_png(tmp_path / "first.png", tmp_path / "m.png", bounds, *args, title="t", cache=folder)
     assert (folder / "report1200.npy").is_file()

@@ -30,8 +30,10 @@ def test_non_finite_targets_are_refused(bad):
 def test_stale_and_missing_telemetry():
     fresh = Telemetry(lat_deg=52.0, lon_deg=-1.0, alt_amsl_m=50.0, position_age_s=0.2, heartbeat_age_s=0.5)
     assert LIM.telemetry_problem(fresh) is None
-    assert "old" in LIM.telemetry_problem(Telemetry(lat_deg=52.0, lon_deg=-1.0, position_age_s=1.5, heartbeat_age_s=0.1))
-    assert "heartbeat" in LIM.telemetry_problem(Telemetry(lat_deg=52.0, lon_deg=-1.0, position_age_s=0.1, heartbeat_age_s=4))
+    old = Telemetry(lat_deg=52.0, lon_deg=-1.0, position_age_s=1.5, heartbeat_age_s=0.1)
+    assert "old" in LIM.telemetry_problem(old)
+    no_heartbeat = Telemetry(lat_deg=52.0, lon_deg=-1.0, position_age_s=0.1, heartbeat_age_s=4)
+    assert "heartbeat" in LIM.telemetry_problem(no_heartbeat)
     assert "no position" in LIM.telemetry_problem(Telemetry())
 
 

@@ -48,7 +48,8 @@ def test_sim_argv_matches_the_sim_command():
     held = parser.parse_args(SimLaunch(data_root=Path("/d"), map_name="m", hold_at_boot=True,
                                        boot_hold_wall_s=600.0).sim_argv())
     assert held.lockstep_hold_at_boot and held.lockstep_boot_timeout == 600.0
-    assert "--lockstep-boot-timeout" not in SimLaunch(data_root=Path("/d"), map_name="m", boot_hold_wall_s=600.0).sim_argv()
+    unheld = SimLaunch(data_root=Path("/d"), map_name="m", boot_hold_wall_s=600.0)
+    assert "--lockstep-boot-timeout" not in unheld.sim_argv()
 
 
 @pytest.fixture(scope="module")

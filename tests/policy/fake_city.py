@@ -80,7 +80,8 @@ def write_root(root) -> None:
     raster = make_raster()
     save_map(root, raster)
     n = raster.shape[0]
-    write_bounds_csv(root.bounds_path, {MAP: MapBounds(MAP, X_MIN, Y_MAX - SIZE_M, X_MIN + SIZE_M, Y_MAX, n, n, GROUND_M)})
+    write_bounds_csv(root.bounds_path,
+                     {MAP: MapBounds(MAP, X_MIN, Y_MAX - SIZE_M, X_MIN + SIZE_M, Y_MAX, n, n, GROUND_M)})
     objs = {1: CityObject(MAP, 1, "White Hall", "Building", [30.0, 90.0, 22.0], [20.0, 20.0, 12.0], [], LANDMARK)}
     descs = {}
     for k in range(len(INSTRUCTIONS)):

@@ -206,7 +206,8 @@ def test_cli_train_eval_plot_on_a_data_root(tmp_path, capsys):
     root = tmp_path / "city"
     write_root(root)
     run = tmp_path / "run"
-    model = [a for k, v in TINY.items() for a in ("--model", f"{k}={json.dumps(list(v) if isinstance(v, tuple) else v)}")]
+    model = [a for k, v in TINY.items()
+             for a in ("--model", f"{k}={json.dumps(list(v) if isinstance(v, tuple) else v)}")]
     rc = main(["train", "--data", str(root), "--out", str(run), "--iterations", "1", "--episodes-per-iter", "4",
                "--steps-per-iter", "3", "--batch-size", "2", "--val-episodes", "3", "--goal-warmup", "2",
                "--no-progress", "--install", str(tmp_path / "installed"), *model])
@@ -239,7 +240,8 @@ def test_make_results_builds_the_tables_and_checks(tmp_path):
     import importlib.util
     from pathlib import Path
 
-    spec = importlib.util.spec_from_file_location("make_results", Path(__file__).parents[2] / "scripts" / "make_results.py")
+    script = Path(__file__).parents[2] / "scripts" / "make_results.py"
+    spec = importlib.util.spec_from_file_location("make_results", script)
     mr = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mr)
     evals = tmp_path / "evals"

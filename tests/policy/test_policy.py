@@ -164,7 +164,8 @@ def test_corrupt_or_mismatched_checkpoints_raise(model, vocab, tmp_path):
 
     path.write_bytes(b"not a safetensors file")  # corrupt, with a sidecar that vouches for it
     import hashlib
-    sidecar_path(path).write_text(json.dumps({**side, "tensors_sha256": hashlib.sha256(b"not a safetensors file").hexdigest()}))
+    wrong_sha = hashlib.sha256(b"not a safetensors file").hexdigest()
+    sidecar_path(path).write_text(json.dumps({**side, "tensors_sha256": wrong_sha}))
     with pytest.raises(CheckpointError, match="not a readable safetensors"):
         load_checkpoint(path)
 

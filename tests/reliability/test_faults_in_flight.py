@@ -41,7 +41,8 @@ def test_agent_killed_vehicle_fails_safe_and_logs_survive(rig, obl_action):
         assert r["max_from_kill_m"] < drift_m, (r["max_from_kill_m"], drift_m)
         assert r["samples_after"][-1].z_m < GROUND_M + 1.0
     else:  # returns home and never strays further than it already was
-        assert r["max_from_home_m"] <= math.hypot(r["at_kill"].x_m - S.HOME.x_m, r["at_kill"].y_m - S.HOME.y_m) + drift_m
+        kill_from_home_m = math.hypot(r["at_kill"].x_m - S.HOME.x_m, r["at_kill"].y_m - S.HOME.y_m)
+        assert r["max_from_home_m"] <= kill_from_home_m + drift_m
     # logs survive kill -9: the .tlog reads to the end and reaches the last second (of vehicle time, the
     # .tlog's clock, onto which the kill is mapped by the ground station's clock estimate, which lags the
     # vehicle's on a loaded machine, so no upper bound); every JSONL line parses; its records are in UNIX time

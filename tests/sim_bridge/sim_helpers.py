@@ -42,7 +42,8 @@ def make_raster(size_px: int = 2000, seed: int = 3) -> MapRaster:
     """A 200 m x 200 m map at 0.1 m: textured ground and a few boxes of known height."""
     rng = np.random.default_rng(seed)
     yy, xx = np.mgrid[0:size_px, 0:size_px]
-    rgb = np.stack([(xx * 255 // size_px), (yy * 255 // size_px), ((xx // 50 + yy // 50) % 2) * 200], -1).astype(np.uint8)
+    rgb = np.stack([(xx * 255 // size_px), (yy * 255 // size_px), ((xx // 50 + yy // 50) % 2) * 200],
+                   -1).astype(np.uint8)
     height = np.full((size_px, size_px), np.nan, np.float32)
     for _ in range(6):
         r, c = rng.integers(100, size_px - 300, 2)

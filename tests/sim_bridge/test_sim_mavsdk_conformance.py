@@ -91,7 +91,8 @@ async def _flow(port: int, v: SimVehicle) -> None:
         back = await mission.download_mission()
         assert len(back.mission_items) == len(items)
         for a, b in zip(back.mission_items, items, strict=True):
-            assert abs(a.latitude_deg - b.latitude_deg) < 1e-6 and abs(a.relative_altitude_m - b.relative_altitude_m) < 1e-3
+            assert abs(a.latitude_deg - b.latitude_deg) < 1e-6
+            assert abs(a.relative_altitude_m - b.relative_altitude_m) < 1e-3
         await mission.start_mission()
         seen = set()
 

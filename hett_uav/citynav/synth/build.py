@@ -48,7 +48,8 @@ def _map_key(name: str) -> int:
 
 def select_maps(n_seen: int, n_val_unseen: int, n_test_unseen: int) -> dict[str, str]:
     """Real map names -> role ('seen', 'val_unseen', 'test_unseen'); seen and unseen never share a map."""
-    for label, n in (("n_seen_maps", n_seen), ("n_val_unseen_maps", n_val_unseen), ("n_test_unseen_maps", n_test_unseen)):
+    for label, n in (("n_seen_maps", n_seen), ("n_val_unseen_maps", n_val_unseen),
+                     ("n_test_unseen_maps", n_test_unseen)):
         if n < 0:
             raise SynthError(f"{label} must be >= 0, got {n}")
     if n_seen < 1:
@@ -170,7 +171,8 @@ def _item_json(plan: Plan, it: Item, oid: int, ground: float) -> CityObject:
     if it.kind == "Building":
         dims = [round(it.attrs["length_m"], 2), round(it.attrs["width_m"], 2), round(it.height_m, 2)]
     elif it.kind == "Car":
-        dims = [round(it.attrs["length_m"], 2), round(float(np.linalg.norm(poly[3] - poly[0])), 2), round(it.height_m, 2)]
+        dims = [round(it.attrs["length_m"], 2), round(float(np.linalg.norm(poly[3] - poly[0])), 2),
+                round(it.height_m, 2)]
     else:
         e1, e2 = np.linalg.norm(poly[1] - poly[0]), np.linalg.norm(poly[-1] - poly[0])
         dims = [round(float(max(e1, e2)), 2), round(float(min(e1, e2)), 2), 0.0]
@@ -356,7 +358,8 @@ def generate(out_dir, *, seed: int = 0, progress: bool = True, n_seen_maps: int 
         "maps": {n: ("train_seen+val_seen" if roles[n] == "seen" else roles[n]) for n in names},
         "params": {"n_seen_maps": n_seen_maps, "n_val_unseen_maps": n_val_unseen_maps,
                    "n_test_unseen_maps": n_test_unseen_maps, "targets_per_map": targets_per_map,
-                   "unseen_target_factor": unseen_target_factor, "descriptions_per_target": descriptions_per_target, "val_seen_fraction": val_seen_fraction},
+                   "unseen_target_factor": unseen_target_factor, "descriptions_per_target": descriptions_per_target,
+                   "val_seen_fraction": val_seen_fraction},
         "difficulty": {"by": "dist_start_to_target tertiles of the original split", **thresholds},
         "error_rates": {s: {k: rates.get(s, {}).get(k, 0.0) for k in ERROR_KINDS} for s in SPLITS},
         "counts": {s: sum(1 for e in eps_all if e.split == s) for s in SPLITS},

@@ -21,7 +21,8 @@ ORDINALS = ("first", "second", "third", "fourth", "fifth", "sixth", "seventh", "
             "eighteenth", "nineteenth", "twentieth")
 OPPOSITE = {"north": "south", "south": "north", "east": "west", "west": "east"}
 COMPASS = ("east", "north-east", "north", "north-west", "west", "south-west", "south", "south-east")
-BUILDING_NOUNS = {"house": "house", "terraced house": "terraced house", "semi-detached house": "semi-detached house", "terrace": "row of terraced houses", "flats": "block of flats",
+BUILDING_NOUNS = {"house": "house", "terraced house": "terraced house", "semi-detached house": "semi-detached house",
+                  "terrace": "row of terraced houses", "flats": "block of flats",
                   "office": "office building", "clubhouse": "clubhouse", "pavilion": "pavilion",
                   "school": "school building", "hall": "hall", "shop": "shop", "pub": "pub", "civic": "building",
                   "church": "church", "college": "college building", "hotel": "hotel"}
@@ -136,15 +137,16 @@ def describe(plan: Plan, target: Item, lm: Item, k: int, rng) -> Referral:
                 (f"In {_lot_phrase(lm)}, go to the {ORDINALS[ia - 1]} aisle from the {a_from}; the target "
                  f"is the {ORDINALS[ic - 1]} vehicle from the {c_from}, a {colour} {noun}.", ["aisle", "parking lot"]),
                 (f"A {colour} {noun} parked in {_lot_phrase(lm)}, between a {a['left_colour']} car and a "
-                 f"{a['right_colour']} car in the {ORDINALS[ia - 1]} row from the {a_from}.", [f"{a['left_colour']} car",
-                                                                             f"{a['right_colour']} car"]),
+                 f"{a['right_colour']} car in the {ORDINALS[ia - 1]} row from the {a_from}.",
+                 [f"{a['left_colour']} car", f"{a['right_colour']} car"]),
                 (f"{_cap(colour)} {noun}, {ORDINALS[ic - 1]} from the {c_from} in the {ORDINALS[ia - 1]} row "
                  f"from the {a_from} of parked cars at {name}.", ["parked cars"]),
             ]
         else:
             where = "parked on the street" if a.get("place") == "street" else "in the parking lot"
             choices = [
-                (f"The {colour} {noun} {where} {rel} {name}.", ["street" if a.get("place") == "street" else "parking lot"]),
+                (f"The {colour} {noun} {where} {rel} {name}.",
+                 ["street" if a.get("place") == "street" else "parking lot"]),
                 (f"A {colour} {noun} {rel} {name}, next to a {a['left_colour']} car.", [f"{a['left_colour']} car"]),
                 (f"Look {rel} {name}: the target is a {colour} {noun} {where}.", ["street" if a.get("place") == "street"
                                                                                else "parking lot"]),

@@ -491,7 +491,8 @@ def residential(plan: Plan, rng, names: NamePool, r: Rect, info: dict):
                 plan.area(plot, "garden", tone)
                 plan.line(fence, 0.25, (118, 100, 78), 1.6)
                 if rng.random() < 0.3:
-                    su, sv = rng.uniform(plot[0], max(plot[0], plot[2] - 3)), rng.uniform(plot[1], max(plot[1], plot[3] - 3))
+                    su = rng.uniform(plot[0], max(plot[0], plot[2] - 3))
+                    sv = rng.uniform(plot[1], max(plot[1], plot[3] - 3))
                     plan.area((su, sv, su + 2.4, sv + 2.0), "shed", _jitter(rng, (120, 110, 96), 12), 2.3)
                 if rng.random() < 0.35:
                     _trees_in(plan, rng, plot, 1, 1.8, 3.5)
@@ -594,7 +595,8 @@ def commercial(plan: Plan, rng, names: NamePool, r: Rect, info: dict):
     lot_name = names.car_park(shop) if rng.random() < 0.6 else ""
     parking_lot(plan, rng, lot_r, lot_name, shop, info)
     ru0, rv0, ru1, rv1 = rest
-    for edge in ((ru0, rv0, ru1, rv0 + 3.0), (ru0, rv1 - 3.0, ru1, rv1), (ru0, rv0, ru0 + 3.0, rv1), (ru1 - 3.0, rv0, ru1, rv1)):
+    for edge in ((ru0, rv0, ru1, rv0 + 3.0), (ru0, rv1 - 3.0, ru1, rv1), (ru0, rv0, ru0 + 3.0, rv1),
+                 (ru1 - 3.0, rv0, ru1, rv1)):
         if rng.random() < 0.5:
             n = int(max(edge[2] - edge[0], edge[3] - edge[1]) / 9.0)
             _trees_in(plan, rng, edge, n, 1.8, 3.2)
@@ -622,7 +624,8 @@ def park(plan: Plan, rng, names: NamePool, r: Rect, info: dict):
     """A named park: grass, crossing paths, tree clumps, sometimes a pond, a playground and a cafe."""
     u0, v0, u1, v1 = r
     _named_grass(plan, rng, names, r, 6, "park")
-    cu, cv = rng.uniform(u0 + 0.35 * (u1 - u0), u0 + 0.65 * (u1 - u0)), rng.uniform(v0 + 0.35 * (v1 - v0), v0 + 0.65 * (v1 - v0))
+    cu = rng.uniform(u0 + 0.35 * (u1 - u0), u0 + 0.65 * (u1 - u0))
+    cv = rng.uniform(v0 + 0.35 * (v1 - v0), v0 + 0.65 * (v1 - v0))
     ends = [(u0, rng.uniform(v0, v1)), (u1, rng.uniform(v0, v1)), (rng.uniform(u0, u1), v0), (rng.uniform(u0, u1), v1)]
     for e in ends[: int(rng.integers(2, 5))]:
         ctrl = ((e[0] + cu) / 2 + rng.normal(0, 8), (e[1] + cv) / 2 + rng.normal(0, 8))
@@ -662,12 +665,14 @@ def _pitch_lines(plan, r: Rect, along_u: bool):
         plan.line([(cu, v0), (cu, v1)], 0.12, W)
         bd, bw = min(16.5, 0.15 * (u1 - u0)), min(40.3, 0.6 * (v1 - v0))
         for x0, sg in ((u0, 1), (u1, -1)):
-            plan.line([(x0, cv - bw / 2), (x0 + sg * bd, cv - bw / 2), (x0 + sg * bd, cv + bw / 2), (x0, cv + bw / 2)], 0.12, W)
+            plan.line([(x0, cv - bw / 2), (x0 + sg * bd, cv - bw / 2), (x0 + sg * bd, cv + bw / 2),
+                       (x0, cv + bw / 2)], 0.12, W)
     else:
         plan.line([(u0, cv), (u1, cv)], 0.12, W)
         bd, bw = min(16.5, 0.15 * (v1 - v0)), min(40.3, 0.6 * (u1 - u0))
         for y0, sg in ((v0, 1), (v1, -1)):
-            plan.line([(cu - bw / 2, y0), (cu - bw / 2, y0 + sg * bd), (cu + bw / 2, y0 + sg * bd), (cu + bw / 2, y0)], 0.12, W)
+            plan.line([(cu - bw / 2, y0), (cu - bw / 2, y0 + sg * bd), (cu + bw / 2, y0 + sg * bd),
+                       (cu + bw / 2, y0)], 0.12, W)
 
 
 def sports(plan: Plan, rng, names: NamePool, r: Rect, info: dict):
@@ -705,7 +710,8 @@ def sports(plan: Plan, rng, names: NamePool, r: Rect, info: dict):
             cr = (ru0 + k * 18.0, rv0, ru0 + k * 18.0 + 17.0, rv0 + 36.0)
             plan.area(cr, "court", court_col[cname])
             a0, b0 = cr[0] + 3.0, cr[1] + 6.4
-            plan.line([(a0, b0), (a0 + 10.97, b0), (a0 + 10.97, b0 + 23.77), (a0, b0 + 23.77), (a0, b0)], 0.08, MARK_WHITE)
+            plan.line([(a0, b0), (a0 + 10.97, b0), (a0 + 10.97, b0 + 23.77), (a0, b0 + 23.77), (a0, b0)], 0.08,
+                      MARK_WHITE)
             plan.line([(a0, b0 + 11.885), (a0 + 10.97, b0 + 11.885)], 0.1, (240, 240, 240))
             plan.line([(a0 + 1.37, b0), (a0 + 1.37, b0 + 23.77)], 0.06, MARK_WHITE)
             plan.line([(a0 + 9.6, b0), (a0 + 9.6, b0 + 23.77)], 0.06, MARK_WHITE)
@@ -728,7 +734,8 @@ def institution(plan: Plan, rng, names: NamePool, r: Rect, info: dict):
     cambridge = plan.bounds.name.startswith("cambridge")
     if kind < 0.4:
         plan.area(r, "grass", _jitter(rng, GRASS, 6))
-        cu, cv = (u0 + u1) / 2 + rng.uniform(-0.15, 0.15) * (u1 - u0), (v0 + v1) / 2 + rng.uniform(-0.15, 0.15) * (v1 - v0)
+        cu = (u0 + u1) / 2 + rng.uniform(-0.15, 0.15) * (u1 - u0)
+        cv = (v0 + v1) / 2 + rng.uniform(-0.15, 0.15) * (v1 - v0)
         nl, nw = min(rng.uniform(30, 45), 0.7 * (u1 - u0)), min(rng.uniform(10, 14), 0.3 * (v1 - v0))
         nave = (cu - nl / 2, cv - nw / 2, cu + nl / 2, cv + nw / 2)
         tl, tw = min(nw * 2.2, 0.6 * (v1 - v0)), nw * 0.9
@@ -779,7 +786,9 @@ def institution(plan: Plan, rng, names: NamePool, r: Rect, info: dict):
     else:
         plan.area(r, "lawn", _jitter(rng, LAWN, 6))
         m = 5.0
-        cu0, cv0, cu1, cv1 = u0 + m, v0 + m, min(u1 - m, u0 + m + rng.uniform(55, 80)), min(v1 - m, v0 + m + rng.uniform(50, 75))
+        cu0, cv0 = u0 + m, v0 + m
+        cu1 = min(u1 - m, u0 + m + rng.uniform(55, 80))
+        cv1 = min(v1 - m, v0 + m + rng.uniform(50, 75))
         d = rng.uniform(9, 13)
         wings = [(cu0, cv0, cu1, cv0 + d), (cu0, cv0, cu0 + d, cv1), (cu1 - d, cv0, cu1, cv1)]
         roof = "brown" if rng.random() < 0.5 else "dark grey"

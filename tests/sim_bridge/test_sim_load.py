@@ -184,7 +184,7 @@ def test_soak_ten_minutes_of_sim_time_memory_is_flat():
 
 def test_world_uses_the_data_roots_anchors(tmp_path, monkeypatch, raster):
     """Every vehicle of a fleet sits where the agent thinks: World.load reads `rgbd/anchors.json` as the agent."""
-    from hett_uav.citynav import cache, raster as raster_mod
+    from hett_uav.citynav import cache, decoded, raster as raster_mod
     from hett_uav.citynav.geo import default_anchor
     from sim_bridge.world import World
 
@@ -194,6 +194,7 @@ def test_world_uses_the_data_roots_anchors(tmp_path, monkeypatch, raster):
     monkeypatch.setattr(cache, "ensure_data", lambda root: tmp_path)
     monkeypatch.setattr(cache, "default_map_name", lambda root: raster.name)
     monkeypatch.setattr(raster_mod, "load_map", lambda root, name: raster)
+    monkeypatch.setattr(decoded, "load_map", lambda root, name: raster)  # World.load reads maps through decoded
     w = World.load(tmp_path, None)
     assert (w.geo.anchor.lat_deg, w.geo.anchor.lon_deg, w.geo.anchor.alt_amsl_m) == (47.5, 8.25, 400.0)
     (tmp_path / "rgbd" / "anchors.json").unlink()

@@ -39,7 +39,8 @@ ENCODERS = {"random": "none", "human": "none (demonstrations)", "oracle": "none 
             "seq2seq": "CNN of the baseline", "cma": "CNN of the baseline", "mgp": "MGP's map encoder",
             "rule": "colour + height-above-ground detector (no network)",
             "viewpath": "view path (`policy/viewpath.py`: 112 px RGB + height above ground, token-level FiLM, "
-                        "heatmap), trained on CPU by `scripts/probe_fine_heading.py --encoder viewpath` "
+                        "heatmap; the parsed colour cue as input channels when its config has cue_channels), "
+                        "trained on CPU by `scripts/probe_fine_heading.py --encoder viewpath` "
                         "(the checkpoint its report names)",
             "hett": "random frozen Darknet-53 at 0.25 width (7 x 7), the CPU recipe"}
 

@@ -27,7 +27,13 @@ from pathlib import Path
 from hett_uav.onboard.simproc import free_udp_port, stop_process_group
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "px4"))
-from px4sih import PX4_ENV, Px4Sih, free_instance, run_script  # noqa: E402
+from px4sih import (  # noqa: E402
+    PX4_ENV,
+    Px4Sih,
+    free_instance,
+    ports as px4_ports,
+    run_script,
+)
 
 #: PX4 SITL sends ~1500 datagrams/s on a link at 4x; the default 208 KiB socket buffer holds ~0.15 s of
 #: them, less than a loaded 2-core machine may keep a test process off the CPU
@@ -98,6 +104,53 @@ class UdpRelay:
         self.for_clients.close()
 
 
+class BootListener:
+    """What a vehicle's API link sends unasked from boot, to the port it sends to before any client writes
+    (PX4's 14540+N, sim_bridge's --api-port): bound before the vehicle starts, it keeps (time_boot_ms of
+    the latest timed message, message) for the first `window_s` of vehicle time, or until the vehicle stops
+    sending there (PX4 turns to the first peer that writes to it: the relay)."""
+
+    def __init__(self, port: int = 0, window_s: float = 4.0):
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RCVBUF_BYTES)
+        self.sock.bind(("127.0.0.1", port))
+        self.port = self.sock.getsockname()[1]
+        self.window_ms = int(window_s * 1000)
+        self.messages: list[tuple[int, object]] = []
+        self.done = threading.Event()
+        self._thread = threading.Thread(target=self._run, name=f"boot-{self.port}", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        os.environ.setdefault("MAVLINK20", "1")
+        from pymavlink.dialects.v20 import common
+
+        mav = common.MAVLink(None)
+        mav.robust_parsing = True
+        boot_ms, last_rx, start = 0, None, time.monotonic()
+        try:
+            while boot_ms <= self.window_ms and time.monotonic() - start < 180.0:
+                if not select.select([self.sock], [], [], 0.2)[0]:
+                    if last_rx is not None and time.monotonic() - last_rx > 3.0:
+                        return  # the vehicle sends elsewhere now
+                    continue
+                data = self.sock.recv(65535)
+                last_rx = time.monotonic()
+                for m in mav.parse_buffer(data) or []:
+                    if m.get_type() == "BAD_DATA" or m.get_srcComponent() != 1:
+                        continue
+                    boot_ms = getattr(m, "time_boot_ms", boot_ms)
+                    self.messages.append((boot_ms, m))
+        except OSError:
+            pass
+        finally:
+            self.done.set()
+            self.sock.close()
+
+    def close(self) -> None:
+        self.done.wait(5.0)
+
+
 def _heartbeat_bytes() -> bytes:
     os.environ.setdefault("MAVLINK20", "1")
     from pymavlink.dialects.v20 import common
@@ -117,6 +170,7 @@ class Vehicle:
     speed: float
     proc: subprocess.Popen
     raw_api_port: int = 0  # the vehicle's own API port (no relay in between)
+    boot: BootListener | None = None  # what the API link sent unasked from boot
     log: list[str] = field(default_factory=list)
     _closers: list = field(default_factory=list)
 
@@ -164,13 +218,15 @@ def start_sim_bridge(speed: float = SPEED, params: dict[str, float] | None = Non
     from hett_uav.citynav.cache import ensure_data
 
     ensure_data(progress=False)  # a city the generator has to build first is not the vehicle being slow to start
+    boot = BootListener()
     cmd = [sys.executable, "-m", "hett_uav.cli", "sim", "--speedup", repr(speed), "--no-camera",
-           "--api-port", str(free_udp_port()), "--gcs-port", str(free_udp_port())]
+           "--api-port", str(boot.port), "--gcs-port", str(free_udp_port())]
     for k, val in (params or {}).items():
         cmd += ["--param", f"{k}={val}"]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                             env=dict(os.environ, PYTHONUNBUFFERED="1"), start_new_session=True)
-    v = Vehicle("sim_bridge", 1, 0, 0, speed, proc)
+    v = Vehicle("sim_bridge", 1, 0, 0, speed, proc, boot=boot)
+    v._closers.append(boot.close)
     threading.Thread(target=_reader, args=(proc, v.log), daemon=True).start()
     _wait_line(v, r"^sim ready", 120)
     for ln in v.log:
@@ -181,6 +237,9 @@ def start_sim_bridge(speed: float = SPEED, params: dict[str, float] | None = Non
         if m:
             v.sysid = int(m.group(1))
     v.raw_api_port = v.api_port
+    # its boot first, undisturbed: sim_bridge answers every peer and its target too, so what a scenario
+    # asks for would reach the boot listener as well (PX4 has turned to its relay by then)
+    boot.done.wait(60)
     return v
 
 
@@ -194,12 +253,20 @@ def start_px4(speed: float = SPEED, attempts: int = 3) -> Vehicle:
         n = free_instance(exclude=tried)
         tried.add(n)
         try:
+            boot = BootListener(px4_ports(n)["api"])  # where PX4 sends before any client writes to it
+        except OSError as e:
+            last = f"instance {n}: {e}"
+            continue
+        try:
             px4 = Px4Sih(speed=speed, instance=n)
         except RuntimeError as e:
             last = str(e)
+            boot.close()
             continue
-        v = Vehicle("px4", px4.sysid, 0, 0, speed, px4.proc, raw_api_port=px4.ports["api_px4"], log=px4.lines)
+        v = Vehicle("px4", px4.sysid, 0, 0, speed, px4.proc, raw_api_port=px4.ports["api_px4"], log=px4.lines,
+                    boot=boot)
         v._closers.append(px4.close)
+        v._closers.append(boot.close)
         hb = _heartbeat_bytes()
         relays = []
         for attr, port in (("api_port", px4.ports["api_px4"]), ("gcs_port", px4.ports["gcs_px4"])):

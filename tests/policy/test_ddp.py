@@ -84,7 +84,8 @@ def _worker(rank: int, port: int, out_dir: str) -> None:
         Path(out_dir, f"rank{r}.json").write_text(json.dumps({
             "ids": ids, "grad_err": grad_err, "param_diff": param_diff, "episodes": rep["episodes"],
             "buffer": len(tr.buffer), "saved": str(saved) if saved else None,
-            "baseline_ids": bt.iteration_tasks(0), "baseline_param_diff": float((bgathered[0] - bgathered[1]).abs().max()),
+            "baseline_ids": bt.iteration_tasks(0),
+            "baseline_param_diff": float((bgathered[0] - bgathered[1]).abs().max()),
             "baseline_moved": float((bflat[: len(b0)] - b0).abs().max())}))
     finally:
         dist.destroy_process_group()

@@ -1,4 +1,5 @@
-"""Atomic file writes: a reader never sees a half-written file, a crash never destroys the old one."""
+"""Atomic file writes (a reader never sees a half-written file, a crash never destroys the old one), and
+configs read back from their JSON form."""
 
 from __future__ import annotations
 
@@ -7,8 +8,11 @@ import json
 import os
 import tempfile
 from collections.abc import Iterator
+from dataclasses import fields
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
+
+T = TypeVar("T")
 
 
 @contextlib.contextmanager
@@ -41,3 +45,15 @@ def write_bytes(path: str | Path, data: bytes) -> None:
     """Write bytes atomically."""
     with atomic_write(path, "wb") as f:
         f.write(data)
+
+
+def config_from_dict(cls: type[T], d: Any, error: type[Exception], what: str) -> T:
+    """Build the dataclass `cls` from a JSON object, refusing a non-object or an unknown field with
+    `error` ("unknown {what} fields [...]"), so a config written by a newer or mistyped file never loads
+    silently with defaults."""
+    if not isinstance(d, dict):
+        raise error(f"{what} must be a JSON object, got {type(d).__name__}")
+    unknown = sorted(set(d) - {f.name for f in fields(cls)})
+    if unknown:
+        raise error(f"unknown {what} fields {unknown}")
+    return cls(**d)

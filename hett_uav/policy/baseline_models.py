@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
 from itertools import pairwise
 from typing import Any
 
@@ -24,6 +24,7 @@ import torch.nn.functional as F
 
 from hett_uav.citynav.teacher import Action
 from hett_uav.errors import HettError
+from hett_uav.io import config_from_dict
 from hett_uav.policy.text import HashedTextEncoder, Vocabulary
 
 N_ACTIONS = len(Action)
@@ -61,12 +62,7 @@ class BaselineConfig:
 
     @classmethod
     def from_dict(cls, d: Any) -> BaselineConfig:
-        if not isinstance(d, dict):
-            raise BaselineError(f"baseline config must be a JSON object, got {type(d).__name__}")
-        unknown = sorted(set(d) - {f.name for f in fields(cls)})
-        if unknown:
-            raise BaselineError(f"unknown baseline config fields {unknown}")
-        return cls(**d)
+        return config_from_dict(cls, d, BaselineError, "baseline config")
 
 
 class ViewCNN(nn.Module):

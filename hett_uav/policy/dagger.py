@@ -34,7 +34,7 @@ import math
 import os
 import time
 from collections.abc import Iterator, Sequence
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
@@ -46,6 +46,7 @@ from hett_uav.citynav.env import Flight, fly_batch
 from hett_uav.citynav.geo import Pose, wrap_pi
 from hett_uav.citynav.tasks import Benchmark, NavAgent, Task, select
 from hett_uav.errors import HettError
+from hett_uav.io import config_from_dict
 from hett_uav.policy.evaluate import better_validation, evaluate
 from hett_uav.policy.text import Vocabulary
 
@@ -229,10 +230,7 @@ class LoopConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> LoopConfig:
-        unknown = sorted(set(d) - {f.name for f in fields(cls)})
-        if unknown:
-            raise TrainError(f"unknown training config fields {unknown}")
-        return cls(**d)
+        return config_from_dict(cls, d, TrainError, "training config")
 
 
 @dataclass

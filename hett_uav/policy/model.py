@@ -45,7 +45,7 @@ Choices the paper leaves open, made here:
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field
 from itertools import pairwise
 from typing import Any
 
@@ -55,6 +55,7 @@ import torch.nn.functional as F
 
 from hett_uav.citynav.navmap import ALT_SCALE_M
 from hett_uav.errors import HettError
+from hett_uav.io import config_from_dict
 from hett_uav.policy.darknet import FULL_DEPTH, Darknet53
 from hett_uav.policy.text import Vocabulary, build_text_encoder
 from hett_uav.policy.viewpath import ViewPath, ViewPathConfig, ViewPathError, ViewPathFeatures, hett_view_input
@@ -154,14 +155,8 @@ class HettConfig:
 
     @classmethod
     def from_dict(cls, d: Any) -> HettConfig:
-        if not isinstance(d, dict):
-            raise ConfigError(f"config must be a JSON object, got {type(d).__name__}")
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(d) - known)
-        if unknown:
-            raise ConfigError(f"unknown config fields {unknown}")
         try:
-            return cls(**d)
+            return config_from_dict(cls, d, ConfigError, "config")
         except TypeError as e:
             raise ConfigError(f"bad config: {e}") from e
 

@@ -36,7 +36,7 @@ from __future__ import annotations
 import contextlib
 import math
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
 from typing import Any
 
 import numpy as np
@@ -45,6 +45,7 @@ import torch
 from hett_uav.citynav.geo import wrap_pi
 from hett_uav.citynav.navmap import ALT_SCALE_M, NavFrame, Polygon
 from hett_uav.errors import HettError
+from hett_uav.io import config_from_dict
 from hett_uav.policy.decision import Decision
 from hett_uav.policy.history import (
     MEMORY_SOURCES,
@@ -101,12 +102,7 @@ class PolicyConfig:
 
     @classmethod
     def from_dict(cls, d: Any) -> PolicyConfig:
-        if not isinstance(d, dict):
-            raise PolicyInputError(f"policy config must be a JSON object, got {type(d).__name__}")
-        unknown = sorted(set(d) - {f.name for f in fields(cls)})
-        if unknown:
-            raise PolicyInputError(f"unknown policy config fields {unknown}")
-        return cls(**d)
+        return config_from_dict(cls, d, PolicyInputError, "policy config")
 
 
 @dataclass

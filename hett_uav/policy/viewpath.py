@@ -31,7 +31,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
 from typing import Any
 
 import cv2
@@ -41,6 +41,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from hett_uav.errors import HettError
+from hett_uav.io import config_from_dict
 from hett_uav.policy.cue import parse_target
 from hett_uav.policy.text import HashedTextEncoder, Vocabulary
 
@@ -82,10 +83,7 @@ class ViewPathConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> ViewPathConfig:
-        unknown = sorted(set(d) - {f.name for f in fields(cls)})
-        if unknown:
-            raise ViewPathError(f"unknown view path config fields {unknown}")
-        return cls(**d)
+        return config_from_dict(cls, d, ViewPathError, "view path config")
 
 
 def view_input(

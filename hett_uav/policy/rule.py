@@ -46,7 +46,7 @@ from hett_uav.citynav.geo import wrap_pi
 from hett_uav.citynav.navmap import NavFrame, Polygon
 from hett_uav.policy.cue import TargetCue, car_palette, parse_target, roof_palette  # noqa: F401 (re-exported)
 from hett_uav.policy.decision import Decision
-from hett_uav.policy.history import GroundingMemory, map_to_view
+from hett_uav.policy.history import GroundingMemory, map_to_view, view_to_map
 
 NAME = "rule (colour + height detector, training-free)"
 COMPASS_DEG = {
@@ -288,10 +288,9 @@ class RulePolicy:
         return None if c is None else map_to_view(pose, *c.xy_map)
 
     def _move_to_blob(self, pose, blob: tuple[float, float]) -> Decision:
-        x, y, z, yaw = (float(v) for v in pose)
+        z, yaw = float(pose[2]), float(pose[3])
         fwd_m, left_m = blob
-        bx = x + fwd_m * math.cos(yaw) - left_m * math.sin(yaw)
-        by = y + fwd_m * math.sin(yaw) + left_m * math.cos(yaw)
+        bx, by = view_to_map(pose, fwd_m, left_m)
         self._goal = (bx, by)
         return self._move("fine", bx, by, z, yaw, turn_rad=math.atan2(left_m, fwd_m))
 

@@ -56,7 +56,6 @@ def load_agent(kind: str, checkpoint: str | None, device: str = "cpu", seed: int
     rule_memory = memory == "on"
 
     if kind == "hett":
-        from hett_uav.policy.checkpoint import load_checkpoint
         from hett_uav.policy.evaluate import HettAgent
         from hett_uav.policy.policy import PolicyBatch, PolicyConfig
 

@@ -38,6 +38,11 @@ def free_port(kind=socket.SOCK_DGRAM) -> int:
     return port
 
 
+def thread_cpu_s(thread) -> float:
+    """CPU seconds `thread` has used: a cost that a loaded machine does not inflate, unlike wall time."""
+    return time.clock_gettime(time.pthread_getcpuclockid(thread.ident))
+
+
 def make_raster(size_px: int = 2000, seed: int = 3) -> MapRaster:
     """A 200 m x 200 m map at 0.1 m: textured ground and a few boxes of known height."""
     rng = np.random.default_rng(seed)

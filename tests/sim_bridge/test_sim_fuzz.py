@@ -13,7 +13,7 @@ import time
 
 import pytest
 from hypothesis import HealthCheck, given, settings, strategies as st
-from sim_helpers import Gcs, free_port
+from sim_helpers import Gcs, free_port, thread_cpu_s
 
 from sim_bridge import camera as C, redteam as R
 from sim_bridge.commander import Mode
@@ -219,10 +219,6 @@ def test_drop_reports_are_rate_limited():
 
 
 # ---------------------------------------------------------------------------------------- over loopback
-def _thread_cpu_s(thread) -> float:
-    return time.clock_gettime(time.pthread_getcpuclockid(thread.ident))
-
-
 def _telemetry_window(g: Gcs, v: SimVehicle, kind: str, sim_s: float, frames: int = 0) -> tuple[float, float]:
     """Receive for `sim_s` of the vehicle's time and until it has taken in `frames` more frames: (`kind`
     messages per sim second, by their time_boot_ms; CPU seconds the vehicle's thread used per sim second).
@@ -230,7 +226,7 @@ def _telemetry_window(g: Gcs, v: SimVehicle, kind: str, sim_s: float, frames: in
     down without changing any of them."""
     g.drain()  # what queued before the window is not part of the rate
     stamps_ms = []
-    sim0, cpu0, rx0 = v.clock.now_s, _thread_cpu_s(v._thread), v.rx.total
+    sim0, cpu0, rx0 = v.clock.now_s, thread_cpu_s(v._thread), v.rx.total
     deadline = time.monotonic() + 60.0
     while v.clock.now_s < sim0 + sim_s or v.rx.total < rx0 + frames:
         assert time.monotonic() < deadline, (f"in 60 s wall: {v.clock.now_s - sim0:.2f} s sim, "
@@ -238,7 +234,7 @@ def _telemetry_window(g: Gcs, v: SimVehicle, kind: str, sim_s: float, frames: in
         m = g.recv(0.02)
         if m is not None and m.get_type() == kind:
             stamps_ms.append(m.time_boot_ms)
-    cpu_per_sim_s = (_thread_cpu_s(v._thread) - cpu0) / (v.clock.now_s - sim0)
+    cpu_per_sim_s = (thread_cpu_s(v._thread) - cpu0) / (v.clock.now_s - sim0)
     span_s = (stamps_ms[-1] - stamps_ms[0]) / 1000.0 if len(stamps_ms) > 1 else 0.0
     return ((len(stamps_ms) - 1) / span_s if span_s > 0 else 0.0), cpu_per_sim_s
 

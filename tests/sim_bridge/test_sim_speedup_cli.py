@@ -11,15 +11,11 @@ import time
 import cv2
 import pytest
 import tifffile
-from sim_helpers import Gcs, free_port, make_raster, nan7
+from sim_helpers import Gcs, free_port, make_raster, nan7, thread_cpu_s
 
 from hett_uav.citynav.mapinfo import write_bounds_csv
 
 pytestmark = pytest.mark.mavlink
-
-
-def _thread_cpu_s(thread) -> float:
-    return time.clock_gettime(time.pthread_getcpuclockid(thread.ident))
 
 
 def test_takeoff_fly_land_runs_at_least_20x_real_time(make_vehicle):
@@ -28,7 +24,7 @@ def test_takeoff_fly_land_runs_at_least_20x_real_time(make_vehicle):
     the wall-clock ratio depends on the load beside it (bench/bench_sim_speedup.py measures it)."""
     v, g = make_vehicle(speedup=50, params={"MIS_TAKEOFF_ALT": 10.0})
     geo, (cx, cy) = v.config.world.geo, v.config.world.centre_xy
-    wall0, sim0, cpu0 = time.monotonic(), v.clock.now_s, _thread_cpu_s(v._thread)
+    wall0, sim0, cpu0 = time.monotonic(), v.clock.now_s, thread_cpu_s(v._thread)
     g.wait_armable(30)
     assert g.command(400, 1) == 0 and g.command(22, *nan7()) == 0
     g.wait("GLOBAL_POSITION_INT", lambda m: m.relative_alt > 9500, 30)
@@ -37,7 +33,7 @@ def test_takeoff_fly_land_runs_at_least_20x_real_time(make_vehicle):
     g.wait("GLOBAL_POSITION_INT", lambda m: abs(m.lat / 1e7 - lat) < 3e-6 and abs(m.lon / 1e7 - lon) < 5e-6, 30)
     assert g.command(21) == 0
     g.wait("HEARTBEAT", lambda m: m.get_srcComponent() == 1 and not m.base_mode & 128, 60)
-    sim_s, wall_s, cpu_s = v.clock.now_s - sim0, time.monotonic() - wall0, _thread_cpu_s(v._thread) - cpu0
+    sim_s, wall_s, cpu_s = v.clock.now_s - sim0, time.monotonic() - wall0, thread_cpu_s(v._thread) - cpu0
     assert sim_s > 30.0  # a real flight: climb, 72 m cruise, descent
     assert sim_s / cpu_s >= 20.0, f"{sim_s:.1f} sim s cost {cpu_s:.2f} s of the vehicle thread's CPU"
     # paced, never faster than asked: a clock that fell behind catches up by at most max_lag_wall_s

@@ -132,7 +132,7 @@ def test_baseline_fit_writes_the_shared_checkpoints_and_resumes(bench, tmp_path,
     resumed.fit(log=None)
     assert len(resumed.buffer) > 8  # iteration 1 added teacher and student rollouts
     assert load_checkpoint(run / "last.safetensors", kind=kind).meta["iteration"] == 1
-    with pytest.raises(TrainError, match="holds a hett policy|does not exist"):
+    with pytest.raises(TrainError, match="resume requested but .* does not exist"):
         BaselineTrainer(BaselineTrainConfig(**{**cfg, "out": str(tmp_path / "none"), "resume": True}), bench=bench)
 
 

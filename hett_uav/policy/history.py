@@ -246,6 +246,11 @@ def view_attention_map(view_attn: Any, o, e, e_mask):
     return att.mean(1).view(b, h, w)
 
 
+#: a candidate's least score in a 56 x 56 view path heatmap (softmax over its cells): ~60 x a cell's uniform
+#: share, an a priori threshold, not tuned; HETT's own view path and the view path detector both use it
+HEATMAP_MIN_SCORE = 0.02
+
+
 class ModelGrounding:
     """Scores from the network, computed in the policy's network step: the view path's heatmap (softmax
     over its G x G cells) when the model has one, else its view attention (`view_attention_map`)."""
@@ -253,9 +258,9 @@ class ModelGrounding:
     needs_network = True
 
     def min_score_for(self, model: Any) -> float:
-        """0.02 of a 56 x 56 view path heatmap (~60 x a cell's uniform share), 0.2 of a 7 x 7 attention
-        map (10 x): a priori thresholds, not tuned."""
-        return 0.02 if getattr(model, "viewpath", None) is not None else 0.2
+        """HEATMAP_MIN_SCORE of a view path heatmap, 0.2 of a 7 x 7 attention map (10 x a cell's uniform
+        share): a priori thresholds, not tuned."""
+        return HEATMAP_MIN_SCORE if getattr(model, "viewpath", None) is not None else 0.2
 
 
 class DetectorGrounding:

@@ -46,7 +46,7 @@ from hett_uav.citynav.geo import wrap_pi
 from hett_uav.citynav.navmap import NavFrame, Polygon
 from hett_uav.policy.cue import TargetCue, car_palette, parse_target, roof_palette  # noqa: F401 (re-exported)
 from hett_uav.policy.decision import Decision
-from hett_uav.policy.history import GroundingMemory, map_to_view, view_to_map
+from hett_uav.policy.history import HEATMAP_MIN_SCORE, GroundingMemory, map_to_view, view_to_map
 
 NAME = "rule (colour + height detector, training-free)"
 COMPASS_DEG = {
@@ -187,7 +187,7 @@ class ViewPathDetector:
     the view's cells) is the blob score, so the same look / fly / re-centre rule tests what it
     learned."""
 
-    memory_min_score = 0.02  # HETT's grounding memory: ~60 x a cell's uniform share of the 56 x 56 softmax
+    memory_min_score = HEATMAP_MIN_SCORE  # HETT's grounding memory reads the heatmap as HETT's own view path
 
     def __init__(self, net):
         self.net = net.eval()

@@ -226,24 +226,11 @@ def view_attention_map(view_attn: Any, o, e, e_mask):
     """HETT's grounding score without a view path: the weights (B, h, w) of its instruction query's
     attention over the view's feature cells (`model.InstructionVisualAttention`), averaged over the
     heads; each map sums to 1 (uniform = 1 / (h w)). o (B, C, h, w), e (B, N, D), e_mask (B, N)."""
-    import torch
-
-    try:
-        b, _, h, w = o.shape
-        tokens = view_attn.vis(o.flatten(2).transpose(1, 2))
-        kv = view_attn.ln_kv(tokens + view_attn.pos)
-        m = e_mask.unsqueeze(-1).to(e.dtype)
-        e_mean = (e * m).sum(1, keepdim=True) / m.sum(1, keepdim=True).clamp(min=1.0)
-        query = view_attn.q0 + view_attn.text_q(e_mean)
-        d, nh = query.shape[-1], view_attn.n_head
-        hd = d // nh
-        q = view_attn.q(query).view(b, 1, nh, hd).transpose(1, 2)  # (B, h, 1, hd)
-        k = view_attn.kv(kv).split(d, dim=2)[0].view(b, h * w, nh, hd).transpose(1, 2)  # (B, h, hw, hd)
-    except AttributeError as exc:
-        raise GroundingMemoryError(f"the model's view attention has no {exc.name!r}: memory='model' needs "
-                           f"InstructionVisualAttention's query/key layers") from exc
-    att = torch.softmax(q @ k.transpose(-1, -2) / math.sqrt(hd), dim=-1)  # (B, heads, 1, hw)
-    return att.mean(1).view(b, h, w)
+    weights = getattr(view_attn, "attention_weights", None)
+    if weights is None:
+        raise GroundingMemoryError(f"the model's view attention ({type(view_attn).__name__}) has no "
+                                   "attention_weights: memory='model' needs InstructionVisualAttention's")
+    return weights(o, e, e_mask)
 
 
 #: a candidate's least score in a 56 x 56 view path heatmap (softmax over its cells): ~60 x a cell's uniform

@@ -322,8 +322,10 @@ class InstructionVisualAttention(nn.Module):
         self.mlp = nn.Sequential(nn.Linear(d, 2 * d), nn.GELU(), nn.Linear(2 * d, d))
         nn.init.normal_(self.pos, std=0.02)
 
-    def forward(self, o: torch.Tensor, e: torch.Tensor, e_mask: torch.Tensor) -> torch.Tensor:
-        b, c, h, w = o.shape  # o (B, C, 7, 7), e (B, N, D), e_mask (B, N)
+    def _query_keys_values(self, o: torch.Tensor, e: torch.Tensor, e_mask: torch.Tensor):
+        """(query (B, 1, D), q (B, h, 1, hd), k, v (B, h, 49, hd)) for o (B, C, 7, 7), e (B, N, D),
+        e_mask (B, N)."""
+        b, c, h, w = o.shape
         tokens = self.vis(o.flatten(2).transpose(1, 2))  # (B, 49, D)
         if tokens.shape[1] != self.pos.shape[1]:
             raise ValueError(f"visual feature map {h}x{w} does not match the {self.pos.shape[1]} position embeddings")
@@ -335,9 +337,21 @@ class InstructionVisualAttention(nn.Module):
         hd = d // self.n_head
         q = self.q(query).view(b, 1, self.n_head, hd).transpose(1, 2)  # (B, h, 1, hd)
         k, v = (z.view(b, h * w, self.n_head, hd).transpose(1, 2) for z in self.kv(kv).split(d, dim=2))
+        return query, q, k, v
+
+    def forward(self, o: torch.Tensor, e: torch.Tensor, e_mask: torch.Tensor) -> torch.Tensor:
+        query, q, k, v = self._query_keys_values(o, e, e_mask)
+        b, d = query.shape[0], query.shape[-1]
         y = F.scaled_dot_product_attention(q, k, v).transpose(1, 2).reshape(b, 1, d)  # (B, 1, D)
         x = query + self.proj(y)
         return (x + self.mlp(self.ln(x))).squeeze(1)  # (B, D)
+
+    def attention_weights(self, o: torch.Tensor, e: torch.Tensor, e_mask: torch.Tensor) -> torch.Tensor:
+        """(B, h, w): the instruction query's attention weights over the view's cells, averaged over the
+        heads (each map sums to 1): the weights `forward` attends with."""
+        _, q, k, _ = self._query_keys_values(o, e, e_mask)
+        att = torch.softmax(q @ k.transpose(-1, -2) / math.sqrt(q.shape[-1]), dim=-1)  # (B, heads, 1, hw)
+        return att.mean(1).view(o.shape[0], o.shape[2], o.shape[3])
 
 
 def grid_cell_ids(uv: torch.Tensor, s: int) -> torch.Tensor:

@@ -106,7 +106,7 @@ class ActionPolicy(nn.Module):
 
     def __init__(self, cfg: BaselineConfig, vocab: Vocabulary):
         super().__init__()
-        self.cfg = self.config = cfg
+        self.config = cfg
         d = cfg.d
         self.instruction = InstructionEncoder(cfg, vocab)
         self.cnn = ViewCNN()
@@ -123,14 +123,14 @@ class ActionPolicy(nn.Module):
         return self.instruction(texts, device)  # (B, N, d), (B, N)
 
     def init_state(self, b: int, device) -> list[torch.Tensor]:
-        return [torch.zeros(b, self.cfg.d, device=device) for _ in range(2)]
+        return [torch.zeros(b, self.config.d, device=device) for _ in range(2)]
 
     def step(self, view, prev_action, e, e_mask, state):
         """view (B, 4, 32, 32), prev_action (B,) long -> logits (B, 6), new state."""
         cells = self.vis(self.cnn(view).flatten(2).transpose(1, 2))  # (B, 16, d)
         v = cells.mean(1)
         pa = self.prev(prev_action)
-        if self.cfg.kind == "seq2seq":
+        if self.config.kind == "seq2seq":
             h = self.gru1(torch.cat([v, pa, masked_mean(e, e_mask)], -1), state[0])
             return self.head(h), [h, state[1]]
         h1 = self.gru1(torch.cat([v, pa], -1), state[0])
@@ -160,7 +160,7 @@ class MGPNet(nn.Module):
 
     def __init__(self, cfg: BaselineConfig, vocab: Vocabulary):
         super().__init__()
-        self.cfg = self.config = cfg
+        self.config = cfg
         d = cfg.d
         self.instruction = InstructionEncoder(cfg, vocab)
         chans = [3 + 2, 32, 64, 64, 128]  # + 2 coordinate channels

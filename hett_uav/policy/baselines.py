@@ -189,7 +189,7 @@ class ActionAgent:
 
     def __init__(self, model: ActionPolicy, device="cpu"):
         self.model = model.eval().to(device)
-        self.name = model.cfg.kind
+        self.name = model.config.kind
         self.device = torch.device(device)
 
     @torch.inference_mode()

@@ -37,3 +37,5 @@ def test_example_program(vehicle, program):
         assert i >= 0, f"{program} on {vehicle.name}: {line!r} missing after offset {pos}:\n{out}"
         if program not in ANY_ORDER:
             pos = i + len(line)
+    if vehicle.name == "sim_bridge":  # our vehicle takes the stock flow at once; only PX4's race may need the retry
+        assert "-- Offboard denied" not in out, f"{program} on sim_bridge needed a retry:\n{out}"

@@ -1,7 +1,10 @@
 """MAVSDK example: arm, send one setpoint, start Offboard, fly a square of NED positions, stop, land.
 
 As MAVSDK's example, one initial setpoint is sent before offboard.start() (PX4 needs a setpoint
-fresher than COM_OF_LOSS_T, not a long stream); if the vehicle refuses Offboard, it disarms and exits.
+fresher than COM_OF_LOSS_T, not a long stream). PX4's commander judges that freshness in its own loop, so a
+start sent the instant after the first setpoint is now and then denied (seen on PX4 SIH in CI); the program
+then tries once more 0.5 s later, with MAVSDK still resending the setpoint. If the vehicle refuses Offboard
+again, it disarms and exits.
 The square is flown relative to where the vehicle stands, at 5 m, turning to face each leg.
 """
 
@@ -46,7 +49,12 @@ async def run(url: str) -> None:
         await offboard.set_position_ned(PositionNedYaw(n0, e0, d0, 0.0))
         print("-- Starting offboard")
         try:
-            await offboard.start()
+            try:
+                await offboard.start()
+            except OffboardError as error:
+                print(f"-- Offboard denied ({error}); retrying once in 0.5 s")
+                await asyncio.sleep(0.5)
+                await offboard.start()
         except OffboardError as error:
             print(f"Starting offboard failed: {error}; disarming", file=sys.stderr)
             await action.disarm()

@@ -4,25 +4,47 @@
 #
 #     bash scripts/train_default.sh
 #
-# Budget: at most an hour on 2 CPU cores (the default CPU network; frozen, BN-calibrated Darknet
-# features are cached per visited state, see hett_uav/policy/train.py). Recipe: a goal warm-up of the
-# coarse stage on translated copies of the training problems, then DAgger iterations (teacher-forced +
-# student rollouts, teacher relabelling) whose every step also keeps the goal loss on translated
-# problems (--goal-aux); rollouts, validation and the kept weights use a moving average of the weights
-# (--ema); the best iteration on val_unseen SR is kept with its tuned stop threshold.
-# Environment overrides: OUT (run folder), THREADS, SEED, DATA (a CityNav root instead of the built-in
-# city), the recipe sizes WARMUP, AUX, EMA, ITERS, EPISODES, STEPS, VAL, and for the ablation rows of
-# scripts/run_ablations.sh (same recipe): EXTRA (more `hett-uav train` arguments) and INSTALL=0.
+# Budget: at most an hour on 2 CPU cores. Two phases:
+# 1. the view path (`hett-uav train-viewpath`, policy/viewpath.py): a 112 px RGB + height-above-ground CNN
+#    conditioned on the instruction token by token, trained on dense near-target walks of train_seen to say
+#    where the described target is (a heatmap). It is HETT's view encoder: its pooled feature map gives the
+#    visual tokens, its heatmap the fine stage's heatmap token and the grounding memory's candidates.
+# 2. HETT (`hett-uav train`) on top of it, the view path frozen and its outputs cached per visited state: a goal
+#    warm-up of the coarse stage on translated copies of the training problems, then DAgger iterations
+#    (teacher-forced + student rollouts, teacher relabelling) whose every step also keeps the goal loss on
+#    translated problems (--goal-aux); rollouts, validation and the kept weights use a moving average of the
+#    weights (--ema); the best iteration on val_unseen SR is kept with its tuned stop threshold. The policy
+#    flies with the grounding memory of the view path's heatmap (memory=model).
+# Environment overrides: OUT (run folder), THREADS, SEED, DATA (a CityNav root instead of the built-in city),
+# VIEW_PATH (an already trained view path: phase 1 is skipped), the recipe sizes WARMUP, AUX, EMA, ITERS,
+# EPISODES, STEPS, VAL, and for the ablation rows of scripts/run_ablations.sh (same recipe): EXTRA (more
+# `hett-uav train` arguments) and INSTALL=0. ENCODER=darknet trains the earlier recipe's model (the random
+# frozen Darknet as view encoder, no view path, no memory).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 HETT=${HETT:-hett-uav}
 OUT=${OUT:-runs/hett_default}
-ARGS=()
-if [[ -n "${DATA:-}" ]]; then ARGS+=(--data "$DATA"); fi
+THREADS=${THREADS:-2}
+DATA_ARGS=()
+if [[ -n "${DATA:-}" ]]; then DATA_ARGS=(--data "$DATA"); fi
+ARGS=("${DATA_ARGS[@]}")
 if [[ "${INSTALL:-1}" == 1 ]]; then ARGS+=(--install hett_uav/assets/hett_default.safetensors); fi
+if [[ "${ENCODER:-viewpath}" == viewpath ]]; then
+  VIEW_PATH=${VIEW_PATH:-}
+  if [[ -z "$VIEW_PATH" ]]; then
+    VIEW_PATH=$OUT/viewpath.safetensors
+    mkdir -p "$OUT"
+    $HETT train-viewpath "${DATA_ARGS[@]}" --out "$VIEW_PATH" --seed "${SEED:-0}" --threads "$THREADS"
+  fi
+  ARGS+=(--view-path-init "$VIEW_PATH" --model view_encoder=viewpath --model progress_weight=1.0
+         --policy memory=model)
+elif [[ "${ENCODER}" != darknet ]]; then
+  echo "train_default.sh: ENCODER must be viewpath or darknet, got '$ENCODER'" >&2
+  exit 2
+fi
 # shellcheck disable=SC2206  # EXTRA is a list of words on purpose
 ARGS+=(${EXTRA:-})
-exec $HETT train --agent hett --out "$OUT" --seed "${SEED:-0}" --threads "${THREADS:-2}" \
+exec $HETT train --agent hett --out "$OUT" --seed "${SEED:-0}" --threads "$THREADS" \
   --iterations "${ITERS:-5}" --episodes-per-iter "${EPISODES:-64}" --steps-per-iter "${STEPS:-60}" \
   --batch-size 8 --lr 5e-4 --val-split val_unseen --val-episodes "${VAL:-96}" \
   --goal-warmup "${WARMUP:-600}" --goal-aux "${AUX:-16}" --ema "${EMA:-0.98}" "${ARGS[@]}"

@@ -88,7 +88,7 @@ def load_agent(kind: str, checkpoint: str | None, device: str = "cpu", seed: int
 
         if not checkpoint:
             raise HettError("--agent viewpath needs --checkpoint (a view path from "
-                            "`scripts/probe_fine_heading.py --encoder viewpath --save VP`)")
+                            "`hett-uav train-viewpath --out VP`)")
         agent = RuleAgent(RuleConfig(memory=rule_memory), detector=ViewPathDetector(load_viewpath(checkpoint)),
                           name="viewpath")
         return agent, {"checkpoint": str(checkpoint), "rule_config": asdict(agent.config)}

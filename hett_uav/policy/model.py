@@ -23,6 +23,12 @@ so the commanded turn and the progress (stop) readouts attend to where the heatm
 path (`policy.viewpath`) uses HETT's vocabulary; its tokens ride in the batch's tokens under "vp_" keys
 (`HettModel.tokenize`).
 
+With `view_encoder="viewpath"` (needs `view_path`) the view path is HETT's only view encoder: no Darknet is built,
+and O_t is the view path's last, instruction-conditioned feature map average-pooled to 7 x 7:
+    (X_t, H_t) = ViewPath(view, instruction tokens)      X_t (B, c, 56, 56)
+    O_t = AvgPool_8(X_t)                                 (B, c, 7, 7)
+so one 0.1 GFLOP network gives both the visual tokens (V_t, the history grid's features) and the heatmap.
+
 Choices the paper leaves open, made here:
 * The readouts G_t, R_t, A_t are learned query tokens prepended to the sequence (as BERT's [CLS]).
 * g_t uses a sigmoid per coordinate: the paper writes Softmax, but a softmax over two numbers makes
@@ -61,6 +67,7 @@ from hett_uav.policy.text import Vocabulary, build_text_encoder
 from hett_uav.policy.viewpath import ViewPath, ViewPathConfig, ViewPathError, ViewPathFeatures, hett_view_input
 
 IMAGE_PX = 224
+VISUAL_GRID = 7  # O_t is VISUAL_GRID x VISUAL_GRID cells
 DEPTH_SCALE_M = 200.0
 POSE_FEATURES = 5
 
@@ -100,7 +107,8 @@ class HettConfig:
     # view
     darknet_width: float = 0.25
     darknet_depth: tuple[int, ...] = (1, 1, 2, 2, 1)
-    visual_channels: int = 128  # C
+    visual_channels: int = 128  # C (the Darknet's; with view_encoder "viewpath" the view path's channels)
+    view_encoder: str = "darknet"  # "darknet" or "viewpath": the view path's pooled feature map is O_t
     # history and ablations
     history_grid: int = 5  # S in {0, 3, 5, 7}; 0 = no history tokens
     two_stage: bool = True
@@ -138,6 +146,10 @@ class HettConfig:
             ViewPathConfig.from_dict(self.view_path_config)
         except (ViewPathError, TypeError, AttributeError) as e:
             raise ConfigError(f"bad view_path_config {self.view_path_config!r}: {e}") from e
+        if self.view_encoder not in ("darknet", "viewpath"):
+            raise ConfigError(f"view_encoder must be 'darknet' or 'viewpath', got {self.view_encoder!r}")
+        if self.view_encoder == "viewpath" and not self.view_path:
+            raise ConfigError("view_encoder 'viewpath' needs view_path true (the view path is the encoder)")
         if self.view_path and self.text_encoder != "hashed":
             raise ConfigError("view_path needs text_encoder='hashed' (the view path embeds HETT's vocabulary)")
 
@@ -186,8 +198,8 @@ class HettBatch:
     view:         (B, T, 4, 224, 224) float, `preprocess_view`; None when view_features are given
     pose:         (B, T, 5) float, `NavFrame.pose_features` (the first two are (u, v))
     step_mask:    (B, T) bool
-    view_features: (B, T, C, 7, 7) float, the views already through `HettModel.encode_views` (a frozen
-                  encoder's cached feature maps); the Darknet is then not run
+    view_features: (B, T, C, 7, 7) float, the views already through `HettModel.encode_visual` (a frozen
+                  encoder's cached feature maps); the view encoder is then not run
     view_heatmap: (B, T, G*G) float, the view path's logits already computed (a frozen view path's cache);
                   with view_path on and view None it must be given
     """
@@ -419,17 +431,24 @@ class HettModel(nn.Module):
         self.text_pos = nn.Parameter(torch.zeros(1, cfg.max_tokens, d))
         self.type_emb = nn.Embedding(6, d)
         self.landmark = LandmarkEncoder(d)
-        self.darknet = Darknet53(4, cfg.darknet_width, cfg.darknet_depth, cfg.visual_channels)
-        self.view_attn = InstructionVisualAttention(cfg.visual_channels, d, cfg.n_head)
-        self.pose = nn.Sequential(nn.Linear(POSE_FEATURES, d), nn.GELU(), nn.Linear(d, d))
-        self.history = HistoryGrid(cfg.history_grid, d) if cfg.history_grid > 0 else None
-        self.queries = nn.Parameter(torch.zeros(1, 3, d))  # goal, progress, heading readouts
         self.viewpath: ViewPath | None = None
+        self.darknet: Darknet53 | None = None
+        vis_channels = cfg.visual_channels
         if cfg.view_path:
             vp_cfg = ViewPathConfig.from_dict(cfg.view_path_config)
             self.viewpath = ViewPath(vp_cfg, vocab)
             self.heatmap_token = ViewPathFeatures(vp_cfg.grid, d)
             self.heatmap_type = nn.Parameter(torch.zeros(d))  # its token type (type_emb keeps its 6 rows)
+            if cfg.view_encoder == "viewpath":
+                if vp_cfg.grid % VISUAL_GRID:
+                    raise ConfigError(f"view path grid {vp_cfg.grid} must be a multiple of {VISUAL_GRID}")
+                vis_channels = vp_cfg.channels
+        if cfg.view_encoder == "darknet":
+            self.darknet = Darknet53(4, cfg.darknet_width, cfg.darknet_depth, cfg.visual_channels)
+        self.view_attn = InstructionVisualAttention(vis_channels, d, cfg.n_head)
+        self.pose = nn.Sequential(nn.Linear(POSE_FEATURES, d), nn.GELU(), nn.Linear(d, d))
+        self.history = HistoryGrid(cfg.history_grid, d) if cfg.history_grid > 0 else None
+        self.queries = nn.Parameter(torch.zeros(1, 3, d))  # goal, progress, heading readouts
         self.coarse = Transformer(cfg) if cfg.two_stage else None
         self.fine = Transformer(cfg)
         self.goal_head = _head(d, 2)
@@ -479,7 +498,22 @@ class HettModel(nn.Module):
 
     def encode_views(self, view: torch.Tensor) -> torch.Tensor:
         """The Darknet feature maps of preprocessed views: (B, 4, 224, 224) -> (B, C, 7, 7)."""
+        if self.darknet is None:
+            raise ValueError("view_encoder is 'viewpath': encode views with encode_visual (it needs the tokens)")
         return self.darknet(view)
+
+    def encode_visual(self, view: torch.Tensor, alt_agl_m: torch.Tensor, tokens: dict[str, torch.Tensor],
+                      darknet: nn.Module | None = None) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """(O_t (B, C, 7, 7), the view path's logits (B, G*G) or None without it) of preprocessed views
+        (B, 4, 224, 224) at altitudes above the ground (B,), for `tokenize` tokens (B rows). Runs the view
+        encoder once; `darknet` stands in for the model's own (a fused copy, `policy.inference`)."""
+        if self.config.view_encoder == "viewpath":
+            x = hett_view_input(view, alt_agl_m, self.viewpath.config.image_px)
+            feats, logits = self.viewpath.forward_maps(x, self.view_path_tokens(tokens))
+            return F.adaptive_avg_pool2d(feats, VISUAL_GRID), logits
+        o = (darknet or self.darknet)(view)
+        logits = self.encode_heatmap(view, alt_agl_m, tokens) if self.viewpath is not None else None
+        return o, logits
 
     def encode_view(self, view: torch.Tensor | None, e: torch.Tensor, e_mask: torch.Tensor,
                     features: torch.Tensor | None = None) -> torch.Tensor:
@@ -541,11 +575,20 @@ class HettModel(nn.Module):
         n = e.shape[1]
         e_bt = e.unsqueeze(1).expand(b, t, n, -1).reshape(b * t, n, -1)  # (B*T, N, D)
         em_bt = e_mask.unsqueeze(1).expand(b, t, n).reshape(b * t, n)
+        logits = None
         if batch.view_features is not None:
-            feats = batch.view_features
-            v = self.encode_view(None, e_bt, em_bt, feats.reshape(b * t, *feats.shape[2:]))  # (B*T, D)
+            o = batch.view_features.reshape(b * t, *batch.view_features.shape[2:])
+            if self.viewpath is not None and batch.view_heatmap is None:
+                raise ValueError("view_path is on: cached view_features need their view_heatmap")
+        elif batch.view is not None:
+            vp_tok = {k: v_.repeat_interleave(t, 0) for k, v_ in batch.tokens.items() if k.startswith("vp_")}
+            o, logits = self.encode_visual(batch.view.reshape(b * t, *batch.view.shape[2:]),
+                                           pose[..., 2].reshape(b * t) * ALT_SCALE_M, vp_tok)
         else:
-            v = self.encode_view(batch.view.reshape(b * t, *batch.view.shape[2:]), e_bt, em_bt)
+            raise ValueError("the batch needs view or view_features")
+        if self.viewpath is not None and batch.view_heatmap is not None:  # cached logits win over the view's
+            logits = batch.view_heatmap.reshape(b * t, -1)
+        v = self.encode_view(None, e_bt, em_bt, o)  # (B*T, D)
         p = self.encode_pose(pose.reshape(b * t, -1))  # (B*T, D)
         causal = torch.tril(torch.ones(t, t, dtype=torch.bool, device=step_mask.device))  # (T, T)
         hist_mask = (causal.unsqueeze(0) & step_mask.unsqueeze(1)).reshape(b * t, t)  # (B*T, T') t' <= t
@@ -553,17 +596,7 @@ class HettModel(nn.Module):
         uv = pose[..., :2].unsqueeze(1).expand(b, t, t, 2).reshape(b * t, t, 2)
         f, f_mask = self.history_tokens(m, uv, hist_mask, e_bt, em_bt)
         l_bt = lmk.unsqueeze(1).expand(b, t, -1).reshape(b * t, -1)
-        h = None
-        if self.viewpath is not None:
-            if batch.view_heatmap is not None:
-                logits = batch.view_heatmap.reshape(b * t, -1)
-            elif batch.view is not None:
-                vp_tok = {k: v_.repeat_interleave(t, 0) for k, v_ in batch.tokens.items() if k.startswith("vp_")}
-                logits = self.encode_heatmap(batch.view.reshape(b * t, *batch.view.shape[2:]),
-                                             pose[..., 2].reshape(b * t) * ALT_SCALE_M, vp_tok)
-            else:
-                raise ValueError("view_path is on: the batch needs view or view_heatmap")
-            h = self.encode_heatmap_token(logits)
+        h = self.encode_heatmap_token(logits) if logits is not None else None
         out = self.decide(e_bt, em_bt, l_bt, f, f_mask, v, p, h)
         out = HettOutput(out.goal.view(b, t, 2), out.heading_vec.view(b, t, 2), out.turn_rad.view(b, t),
                          out.progress.view(b, t))
@@ -590,7 +623,7 @@ class HettModel(nn.Module):
 
     def num_params(self, exclude_darknet: bool = False) -> int:
         """Trainable + buffer-free parameter count (a frozen BERT is not counted: it is not stored)."""
-        skip = {id(p) for p in self.darknet.parameters()} if exclude_darknet else set()
+        skip = {id(p) for p in self.darknet.parameters()} if exclude_darknet and self.darknet is not None else set()
         return sum(p.numel() for p in self.parameters() if id(p) not in skip)
 
     def estimate_flops(self, n_tokens: int = 32, history_steps: int = 10) -> dict[str, int]:
@@ -598,7 +631,7 @@ class HettModel(nn.Module):
 
         Counts conv and linear layers plus attention matmuls; 'step' is what `Policy.step` runs
         (view encoder, pose, history grid, both stages), 'reset' the per-episode text + landmark encoders,
-        'darknet' the visual backbone alone.
+        'darknet' the Darknet backbone alone (0 when the view path is the view encoder).
         """
         counts = {"conv_linear": 0}
 
@@ -622,20 +655,21 @@ class HettModel(nn.Module):
                 self.encode_landmarks(torch.zeros(1, 1, cfg.landmark_px, cfg.landmark_px, device=dev))
                 reset = counts["conv_linear"]
                 counts["conv_linear"] = 0
-                self.darknet(torch.zeros(1, 4, IMAGE_PX, IMAGE_PX, device=dev))
-                darknet = counts["conv_linear"]
-                counts["conv_linear"] = 0
-                v = self.view_attn(self.darknet(torch.zeros(1, 4, IMAGE_PX, IMAGE_PX, device=dev)), e, e_mask)
+                view0 = torch.zeros(1, 4, IMAGE_PX, IMAGE_PX, device=dev)
+                alt0 = torch.full((1,), 50.0, device=dev)
+                darknet = 0
+                if self.darknet is not None:
+                    self.darknet(view0)
+                    darknet = counts["conv_linear"]
+                    counts["conv_linear"] = 0
+                o, logits = self.encode_visual(view0, alt0, tokens)
+                v = self.view_attn(o, e, e_mask)
                 p = self.encode_pose(torch.zeros(1, POSE_FEATURES, device=dev))
                 m = v.unsqueeze(1).expand(1, history_steps, d)
                 uv = torch.rand(1, history_steps, 2, device=dev)
                 steps = torch.ones(1, history_steps, dtype=torch.bool, device=dev)
                 f, f_mask = self.history_tokens(m, uv, steps, e, e_mask)
-                h = None
-                if self.viewpath is not None:
-                    view0 = torch.zeros(1, 4, IMAGE_PX, IMAGE_PX, device=dev)
-                    h = self.encode_heatmap_token(self.encode_heatmap(view0, torch.full((1,), 50.0, device=dev),
-                                                                      tokens))
+                h = self.encode_heatmap_token(logits) if logits is not None else None
                 self.decide(e, e_mask, v.new_zeros(1, d), f, torch.ones_like(f_mask), v, p, h)
             self.train(was_training)
         finally:

@@ -167,11 +167,12 @@ class PolicyBatch:
                  detector: Any = None, fuse_darknet: bool = False):
         """detector: the grounding memory's detector when `config.memory` is "detector"
         (`rule.ViewPathDetector` for a trained view path, `rule.ColourDetector`). fuse_darknet: run a
-        snapshot of the Darknet with its batch norms folded (`policy.inference`; evaluation of a fixed
+        snapshot of the Darknet (when the model has one) with its batch norms folded (`policy.inference`; evaluation of a fixed
         checkpoint only: later weight updates are not seen)."""
         self.model = model.to(device)
         self._darknet = None
-        if fuse_darknet:
+        self.visual_hook: Any = None  # called with (O_t, view path logits or None) of every network step
+        if fuse_darknet and model.darknet is not None:
             from hett_uav.policy.inference import fused_darknet
 
             self._darknet = fused_darknet(self.model.darknet)
@@ -250,14 +251,13 @@ class PolicyBatch:
         view = preprocess_view(torch.from_numpy(np.stack(rgbs)).to(dev), torch.from_numpy(np.stack(depths)).to(dev))
         feats = np.stack([self._episodes[i].frame.pose_features(*p) for i, p in zip(run, poses, strict=True)])
         pose_t = torch.from_numpy(feats).to(dev)  # (A, 5)
-        o = model.encode_views(view) if self._darknet is None else self._darknet(view)  # (A, C, h, w)
+        vp_tokens = {k: t[idx] for k, t in self._vp_tokens.items()}
+        o, vp_logits = model.encode_visual(view, pose_t[:, 2] * ALT_SCALE_M, vp_tokens, self._darknet)
+        if self.visual_hook is not None:
+            self.visual_hook(o, vp_logits)
         v = model.encode_view(None, e, e_mask, features=o)  # (A, D)
         p = model.encode_pose(pose_t)  # (A, D)
-        h = vp_logits = None
-        if model.viewpath is not None:
-            vp_tokens = {k: t[idx] for k, t in self._vp_tokens.items()}
-            vp_logits = model.encode_heatmap(view, pose_t[:, 2] * ALT_SCALE_M, vp_tokens)  # (A, G*G)
-            h = model.encode_heatmap_token(vp_logits)
+        h = model.encode_heatmap_token(vp_logits) if vp_logits is not None else None
         if self.grounding is not None:
             self._remember(run, poses, observations, o, e, e_mask, vp_logits)
         for k, i in enumerate(run):

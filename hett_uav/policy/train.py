@@ -21,9 +21,11 @@ encoded once (teacher states once per episode, student states by a hook during t
 training only runs the rest of the network on the cached 7 x 7 feature maps, which it hands to the model
 as `HettBatch.view_features`. `freeze_visual=False` trains end to end, re-rendering every view (for GPUs).
 
-`view_path_init` (a `scripts/probe_fine_heading.py --encoder viewpath --save` file) turns on HETT's view path
+`view_path_init` (a `hett-uav train-viewpath` file) turns on HETT's view path
 token (`HettConfig.view_path`) with those weights; with `freeze_visual` it is frozen too and its heatmap
-logits are cached per visited state like the Darknet features (`HettBatch.view_heatmap`).
+logits are cached per visited state like the Darknet features (`HettBatch.view_heatmap`). With the model
+override `view_encoder="viewpath"` the view path is the only view encoder (no Darknet): its pooled feature
+maps are the cached features.
 """
 
 from __future__ import annotations
@@ -93,6 +95,8 @@ class TrainConfig(LoopConfig):
             unknown = sorted(set(overrides) - {f.name for f in fields(cls)})
             if unknown:
                 raise TrainError(f"unknown {what} config fields {unknown} (see {cls.__name__})")
+            if what == "model" and self.view_path_init:  # the loaded view path turns view_path on
+                overrides = {**overrides, "view_path": True}
             cls(**overrides)  # range checks raise their own HettError
 
 
@@ -138,17 +142,22 @@ def near_target_walk(task: Task, rng: np.random.Generator, n_states: int = 8, sp
 
 
 class _FeatureRecorder:
-    """A `HettAgent` whose network calls are recorded: per episode, the Darknet feature map of every view
-    the network encoded (`captured` is filled by a forward hook on the encoder, one tensor per act())."""
+    """A `HettAgent` whose network calls are recorded: per episode, the visual feature map (and view path
+    logits) of every view the network encoded (`capture` is the policy's `visual_hook`, once per act())."""
 
     def __init__(self, agent: HettAgent, max_steps: int, record: bool = True, record_heatmaps: bool = False):
         self.agent, self.max_steps, self.record = agent, max_steps, record
         self.record_heatmaps = record_heatmaps
         self.name, self.needs_observation, self.max_calls = agent.name, agent.needs_observation, agent.max_calls
         self.captured: list[torch.Tensor] = []
-        self.captured_heatmaps: list[torch.Tensor] = []  # the view path's logits, by a hook like `captured`
+        self.captured_heatmaps: list[torch.Tensor] = []  # the view path's logits, with `captured`
         self.feats: list[list[torch.Tensor]] = []
         self.heatmaps: list[list[torch.Tensor]] = []
+
+    def capture(self, o: torch.Tensor, logits: torch.Tensor | None) -> None:
+        self.captured.append(o)
+        if logits is not None:
+            self.captured_heatmaps.append(logits)
 
     def reset(self, tasks: Sequence[Task]) -> None:
         self.agent.reset(tasks)
@@ -203,6 +212,13 @@ class Trainer(DaggerTrainer):
         model = HettModel(HettConfig(**model_cfg), vocab)
         if vp_init is not None:
             model.viewpath.load_state_dict(vp_init.state_dict())
+        if model.darknet is None:
+            if cfg.darknet_weights or cfg.visual_init:
+                raise TrainError("--darknet-weights / --visual-init need the Darknet: the model's view_encoder is "
+                                 "'viewpath'")
+            if cfg.freeze_visual and vp_init is None:
+                raise TrainError("view_encoder 'viewpath' with a frozen encoder needs a trained view path "
+                                 "(--view-path-init), or --train-visual to train it end to end")
         if cfg.darknet_weights:
             from hett_uav.policy.darknet import load_darknet_weights
 
@@ -236,19 +252,20 @@ class Trainer(DaggerTrainer):
         self.darknet = self.model.darknet
         self.cache_heatmaps = cfg.freeze_visual and self.model.viewpath is not None
         if cfg.freeze_visual:
-            self.darknet.requires_grad_(False)
-            self.darknet.eval()
-            if self.model.viewpath is not None:
-                self.model.viewpath.requires_grad_(False)
-                self.model.viewpath.eval()
-        self._calibrated = bool(cfg.darknet_weights or cfg.visual_init) or not cfg.freeze_visual
+            for enc in self._visual_encoders():
+                enc.requires_grad_(False)
+                enc.eval()
+        self._calibrated = (bool(cfg.darknet_weights or cfg.visual_init) or not cfg.freeze_visual
+                            or self.darknet is None)
+
+    def _visual_encoders(self) -> list[torch.nn.Module]:
+        return [m for m in (self.darknet, self.model.viewpath) if m is not None]
 
     def train_mode(self, on: bool = True) -> None:
         self.model.train(on)
         if self.cfg.freeze_visual:
-            self.darknet.eval()
-            if self.model.viewpath is not None:
-                self.model.viewpath.eval()
+            for enc in self._visual_encoders():
+                enc.eval()
 
     def checkpoint_meta(self) -> dict:
         return {"stop_threshold": self.stop_threshold}
@@ -278,22 +295,22 @@ class Trainer(DaggerTrainer):
         depth = torch.from_numpy(np.stack([o.depth_m for o in obs]))
         return preprocess_view(rgb, depth)
 
-    def _features(self, views: torch.Tensor) -> torch.Tensor:
-        with torch.no_grad():
-            out = [self.model.encode_views(views[lo: lo + 16].to(self.device)) for lo in range(0, len(views), 16)]
-        return torch.cat(out).to(torch.float16).cpu()
-
-    def _heatmaps(self, task: Task, views: torch.Tensor, poses: np.ndarray) -> torch.Tensor:
-        """(T, G*G) float16 view path logits of a rollout's preprocessed views, for the task's instruction."""
+    def _visual(self, task: Task, views: torch.Tensor, poses: np.ndarray) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """(T, C, 7, 7) float16 feature maps and, with a view path, (T, G*G) float16 logits of a rollout's
+        preprocessed views, for the task's instruction (`HettModel.encode_visual`, as the policy runs it)."""
         tokens = {k: v.to(self.device) for k, v in self.model.tokenize([task.instruction]).items()}
         alt = torch.as_tensor(np.asarray(poses)[:, 2] - task.ground_level_m, dtype=torch.float32)
-        out = []
+        feats, heat = [], []
         with torch.no_grad():
             for lo in range(0, len(views), 16):
                 v = views[lo: lo + 16].to(self.device)
                 rep = {k: t.expand(len(v), *t.shape[1:]) for k, t in tokens.items()}
-                out.append(self.model.encode_heatmap(v, alt[lo: lo + 16].to(self.device), rep))
-        return torch.cat(out).to(torch.float16).cpu()
+                o, logits = self.model.encode_visual(v, alt[lo: lo + 16].to(self.device), rep)
+                feats.append(o)
+                if logits is not None:
+                    heat.append(logits)
+        return (torch.cat(feats).to(torch.float16).cpu(),
+                torch.cat(heat).to(torch.float16).cpu() if heat else None)
 
     def landmark_map(self, ti: int, task_list: Sequence[Task] | None = None) -> torch.Tensor:
         """The landmark map of task ti of task_list (default: the training tasks, whose maps are cached)."""
@@ -312,10 +329,7 @@ class Trainer(DaggerTrainer):
         views are rendered for every batch)."""
         if not self.cfg.freeze_visual:
             return
-        views = self.render_views(task, rollout.poses)
-        rollout.feats = self._features(views)
-        if self.cache_heatmaps:
-            rollout.heatmaps = self._heatmaps(task, views, rollout.poses)
+        rollout.feats, rollout.heatmaps = self._visual(task, self.render_views(task, rollout.poses), rollout.poses)
 
     def has_features(self, rollout: Rollout) -> bool:
         if not self.cfg.freeze_visual:
@@ -351,19 +365,14 @@ class Trainer(DaggerTrainer):
 
     @contextlib.contextmanager
     def student_agent(self) -> Iterator[_FeatureRecorder]:
-        """`HettAgent` on the network with its rollout stop threshold; frozen, forward hooks on the encoder
-        (and the view path) record the feature map (and heatmap) of every view it encodes."""
+        """`HettAgent` on the network with its rollout stop threshold; frozen, the policy's visual hook records
+        the feature map (and heatmap) of every view it encodes."""
         pcfg = self.saved_policy_config()
-        agent = _FeatureRecorder(HettAgent(PolicyBatch(self.model, pcfg, self.device)), pcfg.max_steps,
+        policy = PolicyBatch(self.model, pcfg, self.device)
+        agent = _FeatureRecorder(HettAgent(policy), pcfg.max_steps,
                                  record=self.cfg.freeze_visual, record_heatmaps=self.cache_heatmaps)
-        hooks = [self.darknet.register_forward_hook(lambda m, i, o: agent.captured.append(o))]
-        if self.cache_heatmaps:
-            hooks.append(self.model.viewpath.register_forward_hook(lambda m, i, o: agent.captured_heatmaps.append(o)))
-        try:
-            yield agent
-        finally:
-            for hook in hooks:
-                hook.remove()
+        policy.visual_hook = agent.capture
+        yield agent
 
     def student_rollout(self, ti: int, flight: Flight, agent: _FeatureRecorder, k: int) -> Rollout | None:
         """The pose (and, frozen, the recorded features) of every decision the network took."""

@@ -170,6 +170,12 @@ class ViewPath(nn.Module):
         return torch.einsum("bkn,bnd->bkd", w, self.value(e)), w
 
     def forward(self, view: torch.Tensor, tokens: dict[str, torch.Tensor]) -> torch.Tensor:
+        """Heatmap logits (B, G*G) of views (B, 4, S, S) for `tokenize` tokens."""
+        return self.forward_maps(view, tokens)[1]
+
+    def forward_maps(self, view: torch.Tensor, tokens: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+        """(last feature map (B, channels, G, G), heatmap logits (B, G*G)): the feature map is what HETT reads
+        as its visual tokens when the view path is its view encoder (`HettConfig.view_encoder`)."""
         c = self.config
         q, _ = self.attend(tokens)
         b = view.shape[0]
@@ -192,7 +198,7 @@ class ViewPath(nn.Module):
         film = self.film(film_in).view(b, len(self.layers), 2, -1)
         for k, layer in enumerate(self.layers):
             h = layer(h, film[:, k, 0], film[:, k, 1])
-        return self.out(h).flatten(1)  # (B, G*G)
+        return h, self.out(h).flatten(1)  # (B, ch, G, G), (B, G*G)
 
     def num_params(self) -> int:
         return sum(p.numel() for p in self.parameters())

@@ -177,7 +177,8 @@ def test_hett_with_view_path_saves_loads_and_flies_a_step(tmp_path):
     assert runs[0] == runs[1] and all(d.turn_rad is not None for d in runs[0])
 
 
-def test_trainer_loads_a_view_path_freezes_it_and_caches_its_heatmaps(tmp_path):
+@pytest.mark.parametrize("encoder", ["darknet", "viewpath"])
+def test_trainer_loads_a_view_path_freezes_it_and_caches_its_heatmaps(tmp_path, encoder):
     from hett_uav.policy.train import TrainConfig, Trainer, TrainError, near_target_walk
 
     from .fake_city import TINY, make_bench
@@ -190,21 +191,26 @@ def test_trainer_loads_a_view_path_freezes_it_and_caches_its_heatmaps(tmp_path):
     path = tmp_path / "vp.safetensors"
     save_viewpath(path, vp)
     cfg = TrainConfig(out=str(tmp_path / "run"), episodes_per_iter=2, steps_per_iter=1, batch_size=2, lr=1e-2,
-                      model=TINY, val_episodes=2, progress=False, seed=1, view_path_init=str(path))
+                      model={**TINY, "view_encoder": encoder}, val_episodes=2, progress=False, seed=1,
+                      view_path_init=str(path))
     tr = Trainer(cfg, bench=bench)
     assert tr.model.config.view_path and tr.model.config.view_path_config["channels"] == 8
     assert torch.equal(tr.model.viewpath.out.weight, vp.out.weight)
+    assert (tr.model.darknet is None) == (encoder == "viewpath")
     rng = np.random.default_rng(0)
     tr.ensure_calibrated([0, 1])
     walks = [tr.encode_rollout(tr.train_tasks[i], i, near_target_walk(tr.train_tasks[i], rng, n_states=3), "walk")
              for i in range(2)]
     students = tr.student_rollouts([0, 1], batch=2)
+    channels = 8 if encoder == "viewpath" else TINY["visual_channels"]
     for r in walks + students:
         assert r.heatmaps is not None and r.heatmaps.shape == (len(r.poses), 56 * 56)
-    # the hook's logits during the flight are what the view path gives for that view and instruction
-    again = tr._heatmaps(tr.train_tasks[students[0].task], tr.render_views(tr.train_tasks[students[0].task],
-                         students[0].poses), students[0].poses)
-    assert torch.allclose(again.float(), students[0].heatmaps.float(), atol=2e-2)
+        assert r.feats.shape == (len(r.poses), channels, 7, 7)
+    # what the policy's hook recorded during the flight is what the encoders give for that view and instruction
+    task = tr.train_tasks[students[0].task]
+    feats, heat = tr._visual(task, tr.render_views(task, students[0].poses), students[0].poses)
+    assert torch.allclose(heat.float(), students[0].heatmaps.float(), atol=2e-2)
+    assert torch.allclose(feats.float(), students[0].feats.float(), atol=2e-2)
     batch, _ = tr.make_batch(walks)
     assert batch.view_heatmap is not None and batch.view_heatmap.shape == (2, 3, 56 * 56)
     tr.buffer = walks + students
@@ -216,6 +222,56 @@ def test_trainer_loads_a_view_path_freezes_it_and_caches_its_heatmaps(tmp_path):
     save_viewpath(tmp_path / "other.safetensors", other)
     with pytest.raises(TrainError, match="vocabulary"):
         Trainer(TrainConfig(**{**cfg.to_dict(), "view_path_init": str(tmp_path / "other.safetensors")}), bench=bench)
+
+
+def test_view_path_as_the_only_view_encoder(tmp_path):
+    """view_encoder "viewpath": no Darknet, O_t is the view path's pooled feature map, the policy's decisions
+    equal the training forward's on the same views, and a frozen one needs trained weights."""
+    from hett_uav.citynav.navmap import NavFrame
+    from hett_uav.policy.checkpoint import load_policy, save_checkpoint
+    from hett_uav.policy.model import ConfigError, HettBatch, HettConfig, HettModel
+    from hett_uav.policy.train import TrainConfig, Trainer, TrainError
+
+    from .conftest import make_obs
+    from .fake_city import TINY, make_bench
+
+    torch.manual_seed(0)
+    cfg = HettConfig(**TINY, view_path=True, view_encoder="viewpath", view_path_config={"channels": 8})
+    model = HettModel(cfg, Vocabulary.build(TEXTS)).eval()
+    assert model.darknet is None and not any(k.startswith("darknet.") for k in model.state_dict())
+    flops = model.estimate_flops()
+    assert flops["darknet"] == 0 and flops["step"] > 0
+    path = save_checkpoint(tmp_path / "vp_only.safetensors", model)
+    policy = load_policy(path)
+    assert policy.model.darknet is None
+    frame = NavFrame(0.0, 410.0, 10.0)
+    policy.reset(TEXTS[0], [[(0.0, 100.0), (40.0, 100.0), (40.0, 150.0)]], frame=frame)
+    poses = [(50.0, 120.0, 60.0, 0.0), (55.0, 121.0, 60.0, 0.3), (58.0, 125.0, 60.0, 0.5)]
+    obs = [make_obs(i) for i in range(3)]
+    decisions = [policy.step(o, p) for o, p in zip(obs, poses, strict=True)]
+    from hett_uav.policy.model import make_batch
+
+    with torch.no_grad():
+        b = make_batch(model, [TEXTS[0]], frame.landmark_map([[(0.0, 100.0), (40.0, 100.0), (40.0, 150.0)]],
+                                                            cfg.landmark_px)[None],
+                       np.stack([o.rgb for o in obs])[None], np.stack([o.depth_m for o in obs])[None],
+                       np.stack([frame.pose_features(*p) for p in poses])[None], np.ones((1, 3), bool))
+        out = model(b)
+    for k, d in enumerate(decisions):
+        if d.stop:
+            break
+        assert d.turn_rad == pytest.approx(float(out.turn_rad[0, k]), abs=1e-4)
+        assert d.progress == pytest.approx(float(out.progress[0, k]), abs=1e-4)
+    with pytest.raises(ConfigError, match="view_path"):
+        HettConfig(**TINY, view_encoder="viewpath")
+    with pytest.raises(ConfigError, match="view_encoder"):
+        HettConfig(**TINY, view_encoder="resnet")
+    with pytest.raises(ValueError, match="encode_visual"):
+        model.encode_views(torch.zeros(1, 4, 224, 224))
+    with pytest.raises(TrainError, match="view-path-init"):
+        Trainer(TrainConfig(out=str(tmp_path / "run"), model={**TINY, "view_path": True, "view_encoder": "viewpath"},
+                            progress=False), bench=make_bench())
+    assert isinstance(HettBatch, type)
 
 
 def test_mirror_moves_the_label_with_the_image():

@@ -271,9 +271,17 @@ def issue10_checks(evals, earlier, probe) -> list[str]:
            None if h is None else h >= 44.0)
     _claim(out, f"Test unseen: shipped HETT above the rule agent ({_sr_cell(evals, 'hett', 'test_unseen')} vs "
                 f"{_sr_cell(evals, 'rule', 'test_unseen')})", beyond_2se(evals, "hett", "rule", "test_unseen"))
-    m = sr(evals, "mgp", "test_unseen")
-    _claim(out, "Test unseen: shipped HETT >= 2.65 x MGP" + ("" if m is not None else
-                " (MGP not rerun on these splits)"), None if m is None or h is None else h >= 2.65 * m)
+    m, m_se = sr_se(evals, "mgp", "test_unseen")
+    if m is None or h is None:
+        _claim(out, "Test unseen: shipped HETT >= 2.65 x MGP beyond 2 SE (MGP not rerun on these splits)", None)
+    else:
+        ratio = "–" if m == 0 else f"{h / m:.2f}"
+        _claim(out, f"Test unseen: shipped HETT >= 2.65 x MGP beyond 2 SE ({_sr_cell(evals, 'hett', 'test_unseen')} "
+                    f"vs 2.65 x {_sr_cell(evals, 'mgp', 'test_unseen')} = {2.65 * m:.2f} ± {2.65 * m_se:.2f}; "
+                    f"ratio {ratio})", beyond_2se(evals, "hett", "mgp", "test_unseen", 2.65))
+    for b, title in (("seq2seq", "Seq2Seq"), ("cma", "CMA")):
+        _claim(out, f"Test unseen: shipped HETT above {title} beyond 2 SE ({_sr_cell(evals, 'hett', 'test_unseen')} "
+                    f"vs {_sr_cell(evals, b, 'test_unseen')})", beyond_2se(evals, "hett", b, "test_unseen"))
     for row, title in (("hett", "shipped HETT"), ("rule", "rule agent")):
         for s in ("val_unseen", "test_unseen"):
             rep = evals.get((row, s))
@@ -431,13 +439,18 @@ def render(evals, source: str, earlier: dict | None = None, earlier_source: str 
     if notes:
         parts += [notes.strip(), ""]
     if earlier:
+        rows_then = sorted({r for r, _ in earlier})
+        rerun = [r for r in rows_then if any((r, s) in evals for s in SPLITS)]
+        not_rerun = [r for r in rows_then if r not in rerun]
         parts += [
-            "## Earlier evaluations (rows not rerun on the current splits)",
+            "## Earlier evaluations (the earlier, smaller splits)",
             "",
             "These reports are on " + _roots(earlier) + f" (episodes: {_counts(earlier)}), whose val/test unseen "
-            "splits were 183 / 322 episodes (SR standard error about 3 / 2.5 points): their checkpoints were not "
-            "kept, and retraining them by the recipe did not fit this session. Compare them with the main table "
-            "only loosely: the unseen splits differ.",
+            "splits were 183 / 322 episodes (SR standard error about 3 / 2.5 points). "
+            + (f"Evaluated again on the current splits (the main table): {', '.join(rerun)}. " if rerun else "")
+            + (f"Not rerun: {', '.join(not_rerun)}; their checkpoints were not kept, and retraining them by the "
+               "recipe did not fit. " if not_rerun else "")
+            + "Compare them with the main table only loosely: the unseen splits differ.",
             "",
             *main_table(earlier),
             "",

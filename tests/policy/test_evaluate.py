@@ -265,11 +265,27 @@ def test_make_results_builds_the_tables_and_checks(tmp_path):
     assert "- MISSING: Val seen: HETT with a 7 x 7 grid" in text
     assert "- PASS: Val unseen has >= 1,000 episodes (1000)" in text
     assert "- FAIL: Test unseen: shipped HETT SR >= 44 % (30.00 ± 1.45)" in text
+    # issue 10's baseline checks: 30 % is 3.0 x MGP's 10 %, but not beyond 2 SE of 2.65 x MGP on 1,000 episodes
+    assert ("- FAIL: Test unseen: shipped HETT >= 2.65 x MGP beyond 2 SE (30.00 ± 1.45 vs 2.65 x 10.00 ± 0.95 = "
+            "26.50 ± 2.51; ratio 3.00)") in text
+    assert "- PASS: Test unseen: shipped HETT above Seq2Seq beyond 2 SE (30.00 ± 1.45 vs 1.00 ± 0.31)" in text
+    assert "- PASS: Test unseen: shipped HETT above CMA beyond 2 SE (30.00 ± 1.45 vs 2.00 ± 0.44)" in text
+    write_report(evals / "mgp.test_unseen.json", report("mgp", 8.0))
+    assert mr.main(["--evals", str(evals), "--out", str(out)]) == 0
+    assert "- PASS: Test unseen: shipped HETT >= 2.65 x MGP beyond 2 SE" in out.read_text()
+    write_report(evals / "mgp.test_unseen.json", report("mgp", 10.0))
     # 2 SE decide: 31 % vs 30 % on 1,000 episodes each is within noise
     write_report(evals / "abl_g3.val_seen.json", report("hett", 29.0))
     assert mr.main(["--evals", str(evals), "--out", str(out)]) == 0
     assert "- FAIL: Val seen: HETT with a 3 x 3 grid has lower SR (29.00 ± 1.43 vs 30.00 ± 1.45)" in out.read_text()
     assert mr.main(["--evals", str(tmp_path / "none"), "--out", str(out)]) == 2
+    # earlier reports: the section names which of its rows the main table has on the current splits
+    earlier = tmp_path / "earlier"
+    write_report(earlier / "mgp.val_unseen.json", report("mgp", 9.0))
+    write_report(earlier / "abl_s1.val_unseen.json", report("hett", 20.0))
+    assert mr.main(["--evals", str(evals), "--out", str(out), "--earlier", str(earlier)]) == 0
+    text = out.read_text()
+    assert "Evaluated again on the current splits (the main table): mgp. Not rerun: abl_s1;" in text
     slim = tmp_path / "slim"
     assert mr.main(["--evals", str(evals), "--out", str(out), "--summaries-to", str(slim)]) == 0
     kept = json.loads((slim / "hett.val_unseen.json").read_text())

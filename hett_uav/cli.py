@@ -17,6 +17,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "train": ("hett_uav.policy.cli_train", "train HETT (DAgger) or a baseline"),
     "pretrain-visual": ("hett_uav.policy.cli_pretrain",
                         "pretrain the CPU Darknet on training-map views (colour layout)"),
+    "train-viewpath": ("hett_uav.policy.cli_viewpath",
+                       "train the view path (target heatmap) HETT's fine stage reads (train --view-path-init)"),
     "eval": ("hett_uav.policy.cli_eval", "evaluate an agent on a split"),
     "plot": ("hett_uav.policy.cli_plot", "draw an evaluated episode on the orthophoto"),
     "fly": ("hett_uav.onboard.cli_fly", "fly a vehicle to a goal described in plain language"),

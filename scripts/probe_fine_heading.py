@@ -34,16 +34,11 @@ import torch
 from hett_uav.errors import HettError
 from hett_uav.io import write_json
 from hett_uav.policy.train import TrainConfig, Trainer, near_target_walk
-
-FAR_M = 8.0
+from hett_uav.policy.viewpath_train import ViewPathTrainConfig, error_row, round_line, train_view_path
 
 
 def report(row: dict) -> None:
-    loss = f" (loss {row['loss']:.4f})" if "loss" in row else ""
-    far = {k[: -len("_far_deg")]: v for k, v in row.items() if k.endswith("_far_deg")}
-    parts = [f"{k[: -len('_deg')]} {v:5.1f} (>= {FAR_M:.0f} m: {far.get(k[: -len('_deg')], float('nan')):5.1f})"
-             for k, v in row.items() if k.endswith("_deg") and not k.endswith("_far_deg")]
-    print(f"step {row['steps']:5d}: heading error (deg) " + ", ".join(parts) + loss, flush=True)
+    print(round_line(row), flush=True)
 
 
 def _errors_deg(tr, rollouts, task_list) -> tuple[np.ndarray, np.ndarray]:
@@ -67,75 +62,22 @@ def _errors_deg(tr, rollouts, task_list) -> tuple[np.ndarray, np.ndarray]:
     return np.concatenate(errs), np.concatenate(dists)
 
 
-def _row(name: str, errs: np.ndarray, dists: np.ndarray) -> dict:
-    return {f"{name}_deg": float(errs.mean()), f"{name}_far_deg": float(errs[dists >= FAR_M].mean())}
-
-
 def probe_darknet_rows(tr, seen, held, held_tasks) -> dict:
-    return {**_row("train", *_errors_deg(tr, seen, None)), **_row("heldout", *_errors_deg(tr, held, held_tasks))}
+    return {**error_row("train", *_errors_deg(tr, seen, None)),
+            **error_row("heldout", *_errors_deg(tr, held, held_tasks))}
 
 
 def probe_viewpath(a) -> tuple[list[dict], dict]:
-    """Train the view path on train_seen walks; rows of heading errors on seen and unseen walks, and the
-    rule's errors on the same held-out walks."""
-    from hett_uav.citynav.cache import ensure_data
-    from hett_uav.citynav.tasks import Benchmark, select
-    from hett_uav.policy import viewpath as vp, viewpath_train as vt
-    from hett_uav.policy.text import Vocabulary
-
-    t0 = time.perf_counter()
-    world = Benchmark(ensure_data(a.data))
-    train_tasks = world.tasks("train_seen")
-    cfg = vp.ViewPathConfig(cue_channels=a.cue, channels=a.channels)
-    sets = {}
-    for split in ("val_seen", "val_unseen", "test_unseen"):
-        tasks = select(world.tasks(split), a.heldout, seed=a.seed)
-        sets[split] = (vt.render_walks(world, tasks, len(tasks), np.random.default_rng(a.seed + 1), cfg,
-                                       pick_random=False, rule=True), [t.instruction for t in tasks])
-    rule = {}
-    for k, (d, _) in sets.items():
-        rule.update(_row(k, d.rule_err_deg, d.dist_m))
-    print("rule (colour + height, no training) on the same walks: heading error (deg) "
-          + ", ".join(f"{k} {rule[k + '_deg']:5.1f} (>= {FAR_M:.0f} m: {rule[k + '_far_deg']:5.1f})" for k in sets),
-          flush=True)
-    if a.rule_only:
-        return [], rule
-    train = vt.render_walks(world, train_tasks, a.walks, np.random.default_rng(a.seed), cfg)
-    sub = np.arange(min(len(train.views), 8 * a.heldout))
-    train_sub = vt.WalkViews(*(getattr(train, f)[sub] for f in ("views", "task", "turn_rad", "cell", "dist_m")))
-    instr = [t.instruction for t in train_tasks]
-    print(f"{len(train.views)} training views ({a.walks} walks of train_seen), held-out "
-          + ", ".join(f"{k} {len(v[0].views)}" for k, v in sets.items()) + f"; rendered in {vt.elapsed(t0)}",
-          flush=True)
-    torch.manual_seed(a.seed)
-    net = vp.ViewPath(cfg, Vocabulary.build(instr))
-    opt = torch.optim.AdamW(net.parameters(), lr=a.lr, weight_decay=1e-4)
-    schedule = torch.optim.lr_scheduler.OneCycleLR(opt, a.lr, total_steps=a.steps, pct_start=0.1) if a.cosine else None
-    gen = torch.Generator().manual_seed(a.seed)
-
-    def rows_now(steps, loss=None):
-        row = {"steps": steps, **_row("train", vt.heading_errors_deg(net, train_sub, instr), train_sub.dist_m)}
-        for k, (d, ins) in sets.items():
-            row.update(_row(k, vt.heading_errors_deg(net, d, ins), d.dist_m))
-        if loss is not None:
-            row["loss"] = loss
-        row["seconds"] = time.perf_counter() - t0
-        return row
-
-    rows = [rows_now(0)]
-    report(rows[0])
-    done = 0
-    for r in range(a.rounds):
-        n = a.steps * (r + 1) // a.rounds - done
-        losses = vt.train_steps(net, opt, train, instr, n, a.batch, gen, a.label_sigma, schedule, a.flip)
-        done += n
-        rows.append(rows_now(done, float(np.mean(losses[-50:]))))
-        report(rows[-1])
-        if a.save:
-            vp.save_viewpath(a.save, net, {"steps": done, "walks": a.walks, "rows": rows})
-    print(f"view path: {net.num_params()} parameters, {vp.view_macs(net) / 1e6:.0f} M multiply-adds a view, "
-          f"{vt.elapsed(t0)} in all")
-    return rows, rule
+    """Train the view path on train_seen walks (`viewpath_train.train_view_path`, what `hett-uav
+    train-viewpath` runs); rows of heading errors on seen and unseen walks, and the rule's errors on the
+    same held-out walks."""
+    cfg = ViewPathTrainConfig(data=a.data, out=a.save, walks=a.walks, steps=a.steps, rounds=a.rounds,
+                              heldout=a.heldout, batch=a.batch, lr=a.lr, seed=a.seed, threads=a.threads,
+                              cue_channels=a.cue, channels=a.channels, label_sigma=a.label_sigma,
+                              one_cycle=a.cosine, flip=a.flip, rule=True, rule_only=a.rule_only,
+                              save_every_round=True, write_report=False)
+    result = train_view_path(cfg)
+    return result["rounds"], result["rule"]
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -1,19 +1,24 @@
 """Training the view path (`policy.viewpath`) on near-target walks, and measuring its heading.
 
+    report = train_view_path(ViewPathTrainConfig(out="runs/viewpath.safetensors"))   # the whole phase
     data = render_walks(world, tasks, n_walks, rng, config)          # rendered, labelled walk states
     losses = train_steps(net, opt, data, instructions, n, batch, gen, label_sigma_cells=1.0)
     errs = heading_errors_deg(net, heldout, instructions)            # per-state |turn error|, degrees
 
 Walks are `train.near_target_walk` (states like the fine stage's); each state's label is the target's
-heatmap cell and the turn to face it. `scripts/probe_fine_heading.py --encoder viewpath` drives these.
+heatmap cell and the turn to face it. `train_view_path` is the phase `hett-uav train-viewpath` runs and
+`scripts/probe_fine_heading.py --encoder viewpath` probes with: its vocabulary is built from the train_seen
+instructions as HETT's trainer builds its own, so `hett-uav train --view-path-init` accepts the file.
 """
 
 from __future__ import annotations
 
 import math
+import os
 import time
-from collections.abc import Sequence
-from dataclasses import dataclass
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -21,7 +26,18 @@ import torch.nn.functional as F
 
 from hett_uav.citynav.geo import wrap_pi
 from hett_uav.policy.train import near_target_walk
-from hett_uav.policy.viewpath import ViewPath, ViewPathConfig, heading_of, rotate90, target_cell, view_input
+from hett_uav.policy.viewpath import (
+    ViewPath,
+    ViewPathConfig,
+    ViewPathError,
+    heading_of,
+    rotate90,
+    target_cell,
+    view_input,
+)
+
+FAR_M = 8.0  # rows also give the error at states this far from the target (nearer ones succeed whatever the heading)
+HELDOUT_SPLITS = ("val_seen", "val_unseen", "test_unseen")
 
 
 @dataclass
@@ -177,3 +193,168 @@ def train_steps(
 
 def elapsed(t0: float) -> str:
     return f"{time.perf_counter() - t0:.0f} s"
+
+
+@dataclass
+class ViewPathTrainConfig:
+    """One view path training phase. The defaults are the shipped default's first phase (the view path
+    `hett-uav train --view-path-init` then loads)."""
+
+    data: str | None = None  # data root; None = the built-in synthetic city
+    out: str = "runs/viewpath.safetensors"  # the checkpoint (+ .json report beside it); "" writes nothing
+    walks: int = 3000  # near-target walks of train_seen (8 states each)
+    steps: int = 600  # AdamW steps
+    rounds: int = 3  # held-out reports (and checkpoints, with save_every_round) during training
+    heldout: int = 150  # episodes per held-out split, one walk each
+    batch: int = 32  # views per step
+    lr: float = 3e-3
+    seed: int = 0
+    threads: int = 0  # torch CPU threads (0 = torch's default)
+    cue_channels: bool = True  # the parsed colour cue's per-pixel similarity and height bands as inputs
+    channels: int = 16  # conv channels
+    label_sigma: float = 1.0  # the target cell's label spread over its neighbours (Gaussian sigma, cells; 0 one-hot)
+    one_cycle: bool = True  # one-cycle learning rate (10 % warm-up, cosine decay to the end of `steps`)
+    flip: bool = True  # mirror half the training batches left-right
+    rule: bool = False  # also the training-free rule's heading error on the same held-out walks
+    rule_only: bool = False  # render the held-out walks and report the rule only; train and write nothing
+    save_every_round: bool = False  # write the checkpoint after every round, not only at the end
+    write_report: bool = True  # the JSON report beside `out` (the probe writes its own --json instead)
+
+    def __post_init__(self) -> None:
+        counts = {"walks": self.walks, "steps": self.steps, "rounds": self.rounds, "heldout": self.heldout,
+                  "batch": self.batch, "channels": self.channels}
+        bad = [f"{k} {v}" for k, v in counts.items() if not (isinstance(v, int) and v >= 1)]
+        if bad:
+            raise ViewPathError(f"walks, steps, rounds, heldout, batch and channels must be positive: {', '.join(bad)}")
+        if self.rounds > self.steps:
+            raise ViewPathError(f"rounds ({self.rounds}) cannot exceed steps ({self.steps})")
+        if not (self.lr > 0 and math.isfinite(self.lr)):
+            raise ViewPathError(f"lr must be a positive number, got {self.lr}")
+        if not (self.label_sigma >= 0 and math.isfinite(self.label_sigma)):
+            raise ViewPathError(f"label_sigma must be >= 0, got {self.label_sigma}")
+        if self.threads < 0:
+            raise ViewPathError(f"threads must be >= 0, got {self.threads}")
+        if self.out and Path(self.out).suffix != ".safetensors":
+            raise ViewPathError(f"the view path file {self.out} must end in .safetensors")
+
+
+def check_writable(path: str | Path) -> Path:
+    """`path` as a Path, or ViewPathError when the file could not be written there: the path is a folder,
+    or its nearest existing ancestor is not a writable folder. Creates nothing (the folders are made when
+    the file is written)."""
+    path = Path(path)
+    if path.is_dir():
+        raise ViewPathError(f"{path} is a folder, not a file to write")
+    folder = path.parent
+    while not folder.exists() and folder != folder.parent:
+        folder = folder.parent
+    if not folder.is_dir():
+        raise ViewPathError(f"cannot write {path}: {folder} is not a folder")
+    if not os.access(folder, os.W_OK | os.X_OK):
+        raise ViewPathError(f"cannot write {path}: {folder} is not writable")
+    return path
+
+
+def error_row(name: str, errs: np.ndarray, dists: np.ndarray) -> dict:
+    """{name_deg: mean error, name_far_deg: mean error at states >= FAR_M from the target}."""
+    return {f"{name}_deg": float(errs.mean()), f"{name}_far_deg": float(errs[dists >= FAR_M].mean())}
+
+
+def round_line(row: dict) -> str:
+    """One round's heading errors, one line: `step N: heading error (deg) train 40.1 (>= 8 m: 38.0), ...`."""
+    loss = f" (loss {row['loss']:.4f})" if "loss" in row else ""
+    far = {k[: -len("_far_deg")]: v for k, v in row.items() if k.endswith("_far_deg")}
+    parts = [f"{k[: -len('_deg')]} {v:5.1f} (>= {FAR_M:.0f} m: {far.get(k[: -len('_deg')], float('nan')):5.1f})"
+             for k, v in row.items() if k.endswith("_deg") and not k.endswith("_far_deg")]
+    return f"step {row['steps']:5d}: heading error (deg) " + ", ".join(parts) + loss
+
+
+def _print(line: str) -> None:
+    print(line, flush=True)
+
+
+def train_view_path(cfg: ViewPathTrainConfig, bench=None, log: Callable[[str], None] | None = _print) -> dict:
+    """Train a view path on `cfg.walks` near-target walks of train_seen and report its heading error on
+    `cfg.heldout` walks of each held-out split (and at states >= FAR_M m) before training and after each
+    of `cfg.rounds` rounds. With `cfg.out` set, writes the checkpoint (`save_viewpath`; meta: steps, walks,
+    rows, args) and then a JSON report beside it (.json, unless not `cfg.write_report`), both atomically.
+    `bench`: a Benchmark instead of `cfg.data`'s. Returns the report: args, rounds (rows), rule, views,
+    parameters, macs_per_view, seconds."""
+    from hett_uav.citynav.tasks import Benchmark, select
+    from hett_uav.io import write_json
+    from hett_uav.policy.text import Vocabulary
+    from hett_uav.policy.viewpath import save_viewpath, view_macs
+
+    say = log or (lambda line: None)
+    out = check_writable(cfg.out) if cfg.out and not cfg.rule_only else None
+    if cfg.threads > 0:
+        torch.set_num_threads(cfg.threads)
+    t0 = time.perf_counter()
+    if bench is None:
+        from hett_uav.citynav.cache import ensure_data
+
+        bench = Benchmark(ensure_data(cfg.data))
+    train_tasks = bench.tasks("train_seen")
+    if not train_tasks:
+        raise ViewPathError("the data root has no train_seen episodes to walk near")
+    vcfg = ViewPathConfig(cue_channels=cfg.cue_channels, channels=cfg.channels)
+    sets = {}
+    for split in HELDOUT_SPLITS:
+        tasks = select(bench.tasks(split), cfg.heldout, seed=cfg.seed)
+        if not tasks:
+            raise ViewPathError(f"the data root has no {split} episodes to report on")
+        sets[split] = (render_walks(bench, tasks, len(tasks), np.random.default_rng(cfg.seed + 1), vcfg,
+                                    pick_random=False, rule=cfg.rule or cfg.rule_only),
+                       [t.instruction for t in tasks])
+    report = {"args": asdict(cfg), "rounds": [], "rule": {},
+              "views": {k: len(d.views) for k, (d, _) in sets.items()}}
+    if cfg.rule or cfg.rule_only:
+        for k, (d, _) in sets.items():
+            report["rule"].update(error_row(k, d.rule_err_deg, d.dist_m))
+        rule = report["rule"]
+        say("rule (colour + height, no training) on the same walks: heading error (deg) "
+            + ", ".join(f"{k} {rule[k + '_deg']:5.1f} (>= {FAR_M:.0f} m: {rule[k + '_far_deg']:5.1f})" for k in sets))
+    if cfg.rule_only:
+        report["seconds"] = time.perf_counter() - t0
+        return report
+    train = render_walks(bench, train_tasks, cfg.walks, np.random.default_rng(cfg.seed), vcfg)
+    sub = np.arange(min(len(train.views), 8 * cfg.heldout))
+    train_sub = WalkViews(*(getattr(train, f)[sub] for f in ("views", "task", "turn_rad", "cell", "dist_m")))
+    instr = [t.instruction for t in train_tasks]
+    report["views"] = {"train": len(train.views), **report["views"]}
+    say(f"{len(train.views)} training views ({cfg.walks} walks of train_seen), held-out "
+        + ", ".join(f"{k} {len(v[0].views)}" for k, v in sets.items()) + f"; rendered in {elapsed(t0)}")
+    torch.manual_seed(cfg.seed)
+    net = ViewPath(vcfg, Vocabulary.build(instr))  # as HETT's trainer builds its vocabulary (Trainer._load_view_path)
+    opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=1e-4)
+    schedule = (torch.optim.lr_scheduler.OneCycleLR(opt, cfg.lr, total_steps=cfg.steps, pct_start=0.1)
+                if cfg.one_cycle else None)
+    gen = torch.Generator().manual_seed(cfg.seed)
+
+    def row_now(steps: int, loss: float | None = None) -> dict:
+        row = {"steps": steps, **error_row("train", heading_errors_deg(net, train_sub, instr), train_sub.dist_m)}
+        for k, (d, ins) in sets.items():
+            row.update(error_row(k, heading_errors_deg(net, d, ins), d.dist_m))
+        if loss is not None:
+            row["loss"] = loss
+        row["seconds"] = time.perf_counter() - t0
+        return row
+
+    rows = report["rounds"]
+    rows.append(row_now(0))
+    say(round_line(rows[0]))
+    done = 0
+    for r in range(cfg.rounds):
+        n = cfg.steps * (r + 1) // cfg.rounds - done
+        losses = train_steps(net, opt, train, instr, n, cfg.batch, gen, cfg.label_sigma, schedule, cfg.flip)
+        done += n
+        rows.append(row_now(done, float(np.mean(losses[-50:]))))
+        say(round_line(rows[-1]))
+        if out is not None and (cfg.save_every_round or r == cfg.rounds - 1):
+            save_viewpath(out, net, {"steps": done, "walks": cfg.walks, "rows": rows, "args": asdict(cfg)})
+    report.update(parameters=net.num_params(), macs_per_view=view_macs(net), seconds=time.perf_counter() - t0)
+    say(f"view path: {net.num_params()} parameters, {view_macs(net) / 1e6:.0f} M multiply-adds a view, "
+        f"{elapsed(t0)} in all")
+    if out is not None and cfg.write_report:
+        write_json(out.with_suffix(".json"), report, indent=1)
+    return report

@@ -1,0 +1,87 @@
+"""`hett-uav train-viewpath`: its flags, parsed without importing torch (the work is viewpath_train.train_view_path)."""
+
+from __future__ import annotations
+
+import argparse
+import math
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {value}")
+    return value
+
+
+def _non_negative_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {value}")
+    return value
+
+
+def _positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}") from None
+    if not (value > 0 and math.isfinite(value)):
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text}")
+    return value
+
+
+def _non_negative_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number >= 0, got {text!r}") from None
+    if not (value >= 0 and math.isfinite(value)):
+        raise argparse.ArgumentTypeError(f"expected a number >= 0, got {text}")
+    return value
+
+
+def add_arguments(p) -> None:
+    p.add_argument("--data", metavar="ROOT", help="CityNav data root (default: the built-in synthetic city)")
+    p.add_argument("--out", default="runs/viewpath.safetensors",
+                   help="the view path checkpoint (+ .json report beside it), for `hett-uav train --view-path-init`")
+    p.add_argument("--walks", type=_positive_int, default=3000, help="near-target walks of train_seen (8 states each)")
+    p.add_argument("--steps", type=_positive_int, default=600, help="AdamW steps")
+    p.add_argument("--rounds", type=_positive_int, default=3, help="held-out reports during training")
+    p.add_argument("--heldout", type=_positive_int, default=150,
+                   help="episodes of each of val_seen, val_unseen, test_unseen the errors are read on (one walk each)")
+    p.add_argument("--batch-size", type=_positive_int, default=32, help="views per step")
+    p.add_argument("--lr", type=_positive_float, default=3e-3, help="AdamW (peak) learning rate")
+    p.add_argument("--seed", type=int, default=0, help="seed of the walks, the initial weights and the batches")
+    p.add_argument("--threads", type=_non_negative_int, default=0, help="torch CPU threads (0 = torch's default)")
+    p.add_argument("--channels", type=_positive_int, default=16, help="conv channels")
+    p.add_argument("--label-sigma", type=_non_negative_float, default=1.0,
+                   help="spread the target cell's label over its neighbours (Gaussian sigma, cells; 0: one-hot)")
+    p.add_argument("--cue", action=argparse.BooleanOptionalAction, default=True,
+                   help="the parsed colour cue's per-pixel similarity and height bands as input channels (default: on)")
+    p.add_argument("--one-cycle", action=argparse.BooleanOptionalAction, default=True,
+                   help="one-cycle learning rate: warm-up, cosine decay to the end of --steps (default: on)")
+    p.add_argument("--flip", action=argparse.BooleanOptionalAction, default=True,
+                   help="mirror half the training batches left-right (default: on)")
+    p.add_argument("--rule", action="store_true",
+                   help="also print the training-free rule's heading error on the same held-out walks")
+
+
+def run(args) -> int:
+    from hett_uav.policy.viewpath_train import FAR_M, ViewPathTrainConfig, train_view_path
+
+    cfg = ViewPathTrainConfig(data=args.data, out=args.out, walks=args.walks, steps=args.steps, rounds=args.rounds,
+                              heldout=args.heldout, batch=args.batch_size, lr=args.lr, seed=args.seed,
+                              threads=args.threads, cue_channels=args.cue, channels=args.channels,
+                              label_sigma=args.label_sigma, one_cycle=args.one_cycle, flip=args.flip, rule=args.rule)
+    report = train_view_path(cfg)
+    last = report["rounds"][-1]
+    print(f"wrote {cfg.out} (+ .json): after {last['steps']} steps, heading error on val_unseen "
+          f"{last['val_unseen_deg']:.1f} deg (>= {FAR_M:.0f} m: {last['val_unseen_far_deg']:.1f}), test_unseen "
+          f"{last['test_unseen_deg']:.1f} deg; `hett-uav train --view-path-init {cfg.out}` loads it")
+    return 0

@@ -15,7 +15,8 @@ Files are named `{row}.{split}.json`; rows:
 Every SR is printed with its standard error (100 sqrt(p (1 - p) / n)); an ordering check passes only when
 the difference is beyond 2 standard errors of the difference. `--earlier DIR` adds the reports of rows that
 were not rerun on the current splits (e.g. the ablations on the v1 city), in their own, labelled sections;
-`--probe JSON` adds the view path's heading probe (`scripts/probe_fine_heading.py --encoder viewpath --json`).
+`--probe JSON` adds the view path's heading probe (`scripts/probe_fine_heading.py --encoder viewpath --json`, or
+the report `hett-uav train-viewpath` writes beside its checkpoint: the same training and rows).
 The paper's numbers (real CityNav, `hett-paper.tex` tables) are printed beside ours for reference only:
 the built-in city is a different, smaller world, so only the orderings are comparable.
 """
@@ -41,7 +42,7 @@ ENCODERS = {"random": "none", "human": "none (demonstrations)", "oracle": "none 
             "viewpath": "view path (`policy/viewpath.py`: 112 px RGB + height above ground, token-level FiLM, "
                         "heatmap; the parsed colour cue as input channels when its config has cue_channels), "
                         "trained on CPU by `scripts/probe_fine_heading.py --encoder viewpath` "
-                        "(the checkpoint its report names)",
+                        "(the checkpoint its report names; `hett-uav train-viewpath` runs the same training)",
             "hett": "random frozen Darknet-53 at 0.25 width (7 x 7), the CPU recipe"}
 
 # Paper: Table "Quantitative results" (NE, SR, OSR, SPL per split); HETT = original annotations, HETT* = refined.
@@ -417,15 +418,16 @@ def render(evals, source: str, earlier: dict | None = None, earlier_source: str 
         parts += ["## Ablations", "", *ablation_sections(evals)]
     if probe:
         parts += ["## The view path's heading probe", "",
-                  "`scripts/probe_fine_heading.py --encoder viewpath` (`hett_uav/policy/viewpath.py`): mean "
+                  "`scripts/probe_fine_heading.py --encoder viewpath` (`hett_uav/policy/viewpath.py`, trained by "
+                  "`viewpath_train.train_view_path` as `hett-uav train-viewpath` trains it): mean "
                   "heading error (degrees; 90 = chance) of the turn to the heatmap's best cell on near-target "
                   "walks (`train.near_target_walk`), trained on walks of train_seen; val_seen walks are seen maps "
                   "with held-out targets. In brackets: states >= 8 m from the target. The rule row: the "
                   "training-free colour + height rule's turn to the blob it would fly to, on the same held-out "
                   "walks (90 degrees where it finds none). Args: "
                   + ", ".join(f"{k}={v}" for k, v in probe.get("args", {}).items()
-                              if k in ("walks", "steps", "batch", "lr", "heldout", "seed", "cue", "channels",
-                                       "label_sigma", "cosine", "flip")) + ".", "",
+                              if k in ("walks", "steps", "batch", "lr", "heldout", "seed", "cue", "cue_channels",
+                                       "channels", "label_sigma", "cosine", "one_cycle", "flip")) + ".", "",
                   *probe_table(probe), ""]
     parts += ["## Issue 10: what is shown", "", *issue10_checks(evals, earlier, probe), ""]
     if notes:
@@ -453,7 +455,8 @@ def main(argv=None) -> int:
     ap.add_argument("--evals", required=True, help="folder of {row}.{split}.json evaluation reports")
     ap.add_argument("--out", default="docs/results.md")
     ap.add_argument("--earlier", metavar="DIR", help="reports of rows not rerun on the current splits")
-    ap.add_argument("--probe", metavar="JSON", help="the view path probe's --json output")
+    ap.add_argument("--probe", metavar="JSON",
+                    help="the view path probe's --json output, or the .json report of `hett-uav train-viewpath`")
     ap.add_argument("--probe-rule", metavar="JSON",
                     help="the rule's errors on the probe's walks (`probe_fine_heading.py --encoder viewpath "
                          "--rule-only --json`), when the --probe JSON has none")

@@ -12,7 +12,8 @@ need before `scripts/run_ablations.sh` can show their effect.
     python scripts/probe_fine_heading.py --encoder viewpath [--walks 1500] [--steps 3000] [--save VP]
     python scripts/probe_fine_heading.py --view-path-init VP [--walks 600] [--steps 800]
 
-`--encoder viewpath` trains the view path instead (`hett_uav/policy/viewpath.py`: 112 px RGB + height
+`--encoder viewpath` trains the view path instead, by the training `hett-uav train-viewpath` runs
+(`viewpath_train.train_view_path`; `hett_uav/policy/viewpath.py`: 112 px RGB + height
 above ground, token-level FiLM, heatmap; its heading is the turn to the heatmap's best cell) on walks of
 train_seen and reports it on walks of val_seen (seen maps, held-out targets), val_unseen and test_unseen.
 The view path's inputs include, by default, each pixel's similarity to the colour the instruction names and

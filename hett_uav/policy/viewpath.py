@@ -24,7 +24,9 @@ cell.
 token HETT's fine stage reads when `HettConfig.view_path` is on (`hett_view_input` makes its input from
 HETT's preprocessed views).
 
-    python scripts/probe_fine_heading.py --encoder viewpath     # train and probe on unseen maps
+    hett-uav train-viewpath --out runs/viewpath.safetensors     # train it (viewpath_train.train_view_path)
+    hett-uav train --view-path-init runs/viewpath.safetensors    # HETT whose fine stage reads its heatmap
+    python scripts/probe_fine_heading.py --encoder viewpath     # the same training, beside the rule's errors
 """
 
 from __future__ import annotations

@@ -1,0 +1,106 @@
+"""`hett-uav train-viewpath`: the view path it writes loads, HETT's training accepts its vocabulary, the
+probe trains the same weights through the same function, and bad input is refused before anything is
+written."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+from pathlib import Path
+
+import pytest
+import torch
+
+from hett_uav.cli import main
+from hett_uav.policy.viewpath import load_viewpath
+
+from .fake_city import TINY, write_root
+
+TINY_RUN = ["--walks", "4", "--steps", "3", "--rounds", "3", "--heldout", "2", "--channels", "4", "--threads", "1"]
+
+
+@pytest.fixture(scope="module")
+def root(tmp_path_factory) -> Path:
+    path = tmp_path_factory.mktemp("city")
+    write_root(path)
+    return path
+
+
+def _code(argv: list[str]) -> int:
+    try:
+        return main(argv)
+    except SystemExit as e:  # argparse's refusals
+        return int(e.code)
+
+
+def test_the_command_writes_a_view_path_that_hett_training_loads(root, tmp_path, capsys):
+    from hett_uav.policy.train import TrainConfig, Trainer
+
+    out = tmp_path / "new" / "vp.safetensors"
+    assert main(["train-viewpath", "--data", str(root), "--out", str(out), *TINY_RUN]) == 0
+    lines = capsys.readouterr().out.strip().splitlines()
+    rounds = [ln for ln in lines if ln.startswith("step ")]
+    assert [int(ln.split()[1].rstrip(":")) for ln in rounds] == [0, 1, 2, 3]
+    assert all("val_seen" in ln and "val_unseen" in ln and "test_unseen" in ln for ln in rounds)
+    assert lines[-1].startswith(f"wrote {out} ")
+    net = load_viewpath(out)
+    assert net.config.cue_channels and net.config.channels == 4
+    report = json.loads(out.with_suffix(".json").read_text())
+    assert [r["steps"] for r in report["rounds"]] == [0, 1, 2, 3] and report["args"]["walks"] == 4
+    assert report["views"] == {"train": 32, "val_seen": 16, "val_unseen": 16, "test_unseen": 16}
+    assert sorted(p.name for p in out.parent.iterdir()) == ["vp.json", "vp.safetensors"]  # no temp files left
+    cfg = TrainConfig(data=str(root), out=str(tmp_path / "run"), episodes_per_iter=2, steps_per_iter=1, batch_size=2,
+                      model=TINY, val_episodes=2, progress=False, view_path_init=str(out))
+    tr = Trainer(cfg)  # refuses a view path whose vocabulary is not the one it builds from train_seen
+    assert tr.model.config.view_path and tr.model.viewpath.text.vocab.words == net.text.vocab.words
+    for (k, a), b in zip(net.state_dict().items(), tr.model.viewpath.state_dict().values(), strict=True):
+        assert torch.equal(a, b), k
+
+
+def test_the_probe_trains_bit_identical_weights_through_the_same_function(root, tmp_path, capsys):
+    script = Path(__file__).parents[2] / "scripts" / "probe_fine_heading.py"
+    spec = importlib.util.spec_from_file_location("probe_fine_heading", script)
+    probe = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(probe)
+    a, b = tmp_path / "probe.safetensors", tmp_path / "command.safetensors"
+    assert probe.main(["--encoder", "viewpath", "--data", str(root), "--save", str(a), "--lr", "3e-3", "--flip",
+                       *TINY_RUN]) == 0
+    assert "rule (colour + height, no training)" in capsys.readouterr().out
+    assert main(["train-viewpath", "--data", str(root), "--out", str(b), *TINY_RUN]) == 0
+    na, nb = load_viewpath(a), load_viewpath(b)
+    assert na.text.vocab.words == nb.text.vocab.words
+    for (k, x), y in zip(na.state_dict().items(), nb.state_dict().values(), strict=True):
+        assert torch.equal(x, y), k
+    main(["train-viewpath", "--data", str(root), "--out", str(b), *TINY_RUN, "--seed", "1"])
+    assert not torch.equal(load_viewpath(b).out.weight, na.out.weight)  # the comparison can tell runs apart
+
+
+@pytest.mark.parametrize("extra, message", [
+    (["--walks", "0"], "argument --walks: expected a positive integer, got 0"),
+    (["--steps", "-2"], "argument --steps: expected a positive integer, got -2"),
+    (["--heldout", "many"], "argument --heldout: expected a positive integer, got 'many'"),
+    (["--lr", "0"], "argument --lr: expected a positive number"),
+    (["--rounds", "5", "--steps", "2"], "rounds (5) cannot exceed steps (2)"),
+])
+def test_bad_counts_are_refused(root, tmp_path, capsys, extra, message):
+    out = tmp_path / "vp.safetensors"
+    assert _code(["train-viewpath", "--data", str(root), "--out", str(out), *extra]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and err.startswith("hett-uav train-viewpath: error: ") and message in err
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_an_unwritable_out_or_a_root_that_is_not_citynav_is_refused_before_rendering(root, tmp_path, capsys):
+    (tmp_path / "a_file").write_text("")
+    (tmp_path / "dir.safetensors").mkdir()
+    for argv, message in (
+            (["--data", str(root), "--out", str(tmp_path / "a_file" / "vp.safetensors")], "a_file is not a folder"),
+            (["--data", str(root), "--out", str(tmp_path / "dir.safetensors")], "is a folder, not a file"),
+            (["--data", str(root), "--out", str(tmp_path / "vp.pt")], "must end in .safetensors"),
+            (["--data", str(tmp_path), "--out", str(tmp_path / "vp.safetensors")], "is not a CityNav root")):
+        assert _code(["train-viewpath", *argv, *TINY_RUN]) == 2, argv
+        captured = capsys.readouterr()
+        err = captured.err.strip()
+        assert len(err.splitlines()) == 1 and message in err, err
+        assert "step " not in captured.out  # refused before any walk was rendered
+        assert sorted(p.name for p in tmp_path.iterdir()) == ["a_file", "dir.safetensors"]

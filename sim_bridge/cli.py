@@ -120,11 +120,12 @@ def _a_landmark(data: str | None, map_name: str) -> str:
     """A named landmark of the map (the first by id), for an instruction that grounds as pasted."""
     try:
         from hett_uav.citynav.cache import ensure_data
-        from hett_uav.citynav.formats import load_objects
+        from hett_uav.citynav.formats import load_map_objects
         from hett_uav.citynav.layout import DataRoot
+        from hett_uav.errors import UnknownMapError
 
-        objects = load_objects(DataRoot(ensure_data(data)).objects_path, only_map=map_name).get(map_name, {})
-    except (OSError, ValueError, KeyError):
+        objects = load_map_objects(DataRoot(ensure_data(data)).objects_path, map_name)
+    except (OSError, ValueError, KeyError, UnknownMapError):
         return ""
     named = sorted((o for o in objects.values() if o.name.strip()), key=lambda o: o.id)
     return named[0].name if named else ""

@@ -166,16 +166,16 @@ def _landmarks(args) -> int:
     """The names an instruction can ground on: map, id, name, type, centroid xy_map, size, descriptions."""
     import json
 
-    from hett_uav.citynav.formats import load_objects
+    from hett_uav.citynav.formats import load_map_objects, load_objects
     from hett_uav.citynav.layout import DataRoot
 
     root = DataRoot(_root(args))
-    objects = load_objects(root.objects_path)
     if args.map_name is not None:
         root.require_map(args.map_name)
-        if args.map_name not in objects:
-            raise HettError(f"map {args.map_name!r} has no entry in {root.objects_path}")
-    maps = [args.map_name] if args.map_name else sorted(objects)
+        objects = {args.map_name: load_map_objects(root.objects_path, args.map_name)}
+    else:
+        objects = load_objects(root.objects_path)
+    maps = sorted(objects)
     rows = []
     for m in maps:
         for obj in sorted(objects[m].values(), key=lambda o: o.id):

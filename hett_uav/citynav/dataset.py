@@ -20,7 +20,8 @@ from hett_uav.citynav.formats import (
     Episode,
     load_descriptions,
     load_episodes,
-    load_objects,
+    map_objects_from_json,
+    no_entry_error,
     objects_from_json,
     read_json_file,
 )
@@ -54,9 +55,9 @@ class CityNavDataset:
         self.refined = bool(refined)
         self.max_cached_maps = max(1, int(max_cached_maps))
         self._episodes: dict[tuple[str, str | None], list[Episode]] = {}
-        self._objects: dict[str, dict[int, CityObject]] | None = None
-        self._objects_json = None  # objects.json as parsed, for one map's objects at a time
-        self._map_objects: dict[str, dict[int, CityObject]] = {}
+        self._objects_json = None  # objects.json as read, kept until every map's records are checked
+        self._map_objects: dict[str, dict[int, CityObject]] = {}  # the maps checked so far
+        self._all_maps_checked = False  # `objects` ran: _map_objects holds every map of the file
         self._descriptions = None
         self._landmarks: dict[str, dict[str, CityObject]] = {}
         self._rasters: OrderedDict[str, MapRaster] = OrderedDict()
@@ -124,26 +125,29 @@ class CityNavDataset:
         return self._difficulty[split].get(episode.episode_id)
 
     # -- objects and descriptions --------------------------------------------------------------------
+    def _objects_file(self):
+        if self._objects_json is None:
+            self._objects_json = read_json_file(self.root.objects_path)
+        return self._objects_json
+
     @property
     def objects(self) -> dict[str, dict[int, CityObject]]:
-        if self._objects is None:
-            if self._objects_json is None:
-                self._objects = load_objects(self.root.objects_path)
-            else:
-                self._objects = objects_from_json(self._objects_json, self.root.objects_path)
-                self._objects_json = None
-        return self._objects
+        """Every map's objects, every record checked; objects.json is read once per dataset."""
+        if not self._all_maps_checked:
+            whole = objects_from_json(self._objects_file(), self.root.objects_path)
+            self._map_objects = {m: self._map_objects.get(m, objs) for m, objs in whole.items()}
+            self._all_maps_checked, self._objects_json = True, None
+        return self._map_objects
 
     def map_objects(self, map_name: str) -> dict[int, CityObject]:
         """One map's objects; until every map's are asked for (`objects`), only that map's records are
-        checked (a flight needs one map: a third of a second less on the built-in city)."""
-        if self._objects is not None:
-            return self._objects.get(map_name, {})
+        checked (a flight needs one map: a third of a second less on the built-in city). UnknownMapError
+        naming the map where objects.json has no entry for it."""
         if map_name not in self._map_objects:
-            if self._objects_json is None:
-                self._objects_json = read_json_file(self.root.objects_path)
-            self._map_objects[map_name] = objects_from_json(self._objects_json, self.root.objects_path,
-                                                            only_map=map_name).get(map_name, {})
+            if self._all_maps_checked:
+                raise no_entry_error(self.root.objects_path, map_name)
+            self._map_objects[map_name] = map_objects_from_json(self._objects_file(), self.root.objects_path,
+                                                                map_name)
         return self._map_objects[map_name]
 
     @property

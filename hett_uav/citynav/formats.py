@@ -13,7 +13,7 @@ from pathlib import Path
 from typing import Any
 
 from hett_uav.citynav.mapinfo import map_name
-from hett_uav.errors import FormatError
+from hett_uav.errors import FormatError, UnknownMapError
 from hett_uav.io import write_json
 
 OBJECT_TYPES = ("Building", "Car", "Ground", "Parking")
@@ -286,15 +286,36 @@ def object_from_json(rec: Any, path: Path, index: str) -> CityObject:
     )
 
 
-def load_objects(path: str | Path, only_map: str | None = None) -> dict[str, dict[int, CityObject]]:
-    """Read `objects.json`: {map_name: {object_id: CityObject}}. With `only_map`, only that map's
-    records are checked and returned (a third of a second less per process on the built-in city)."""
+def load_objects(path: str | Path) -> dict[str, dict[int, CityObject]]:
+    """Read `objects.json`: {map_name: {object_id: CityObject}}, every record checked (one map's:
+    `load_map_objects`, a third of a second less per process on the built-in city)."""
     path = Path(path)
-    return objects_from_json(_read_json(path), path, only_map)
+    return objects_from_json(_read_json(path), path)
+
+
+def load_map_objects(path: str | Path, map_name: str) -> dict[int, CityObject]:
+    """One map's objects of `objects.json`, only its records checked; UnknownMapError naming the map
+    when the file has no entry for it (an entry with no objects gives an empty dict)."""
+    path = Path(path)
+    return map_objects_from_json(_read_json(path), path, map_name)
+
+
+def map_objects_from_json(data: Any, path: str | Path, map_name: str) -> dict[int, CityObject]:
+    """`load_map_objects` on an already parsed `objects.json` (`path` names it in errors)."""
+    objects = objects_from_json(data, path, only_map=map_name)
+    if map_name not in objects:
+        raise no_entry_error(path, map_name)
+    return objects[map_name]
+
+
+def no_entry_error(path: str | Path, map_name: str) -> UnknownMapError:
+    """The refusal of a map that `objects.json` (at `path`) has no entry for."""
+    return UnknownMapError(f"map {map_name!r} has no entry in {path}")
 
 
 def objects_from_json(data: Any, path: str | Path, only_map: str | None = None) -> dict[str, dict[int, CityObject]]:
-    """`load_objects` on an already parsed `objects.json` (`path` names it in errors)."""
+    """`load_objects` on an already parsed `objects.json` (`path` names it in errors); with `only_map`,
+    only that map's records are checked and returned."""
     path = Path(path)
     if not isinstance(data, dict):
         raise FormatError(path, None, None, "expected an object keyed by map name")

@@ -149,7 +149,7 @@ class FlightPlan:
 def plan_flight(args) -> FlightPlan:
     """Resolve data, map, instruction, landmarks, bounds: every refusal happens here, before any link."""
     from hett_uav.citynav import cache
-    from hett_uav.citynav.formats import load_objects
+    from hett_uav.citynav.formats import load_map_objects
     from hett_uav.citynav.geo import default_anchor, load_anchors
     from hett_uav.citynav.layout import DataRoot
     from hett_uav.citynav.raster import map_bounds_for
@@ -158,7 +158,7 @@ def plan_flight(args) -> FlightPlan:
 
     root = cache.ensure_data(args.data)
     droot = DataRoot(root)
-    start, target_xy, label, landmarks = args.start, None, None, None
+    start, target_xy, label, landmarks, ds = args.start, None, None, None, None
     instruction = args.instruction
     if args.episode is not None:
         from hett_uav.citynav.dataset import CityNavDataset
@@ -181,11 +181,10 @@ def plan_flight(args) -> FlightPlan:
     if not instruction or not instruction.strip():
         raise HettError("no instruction: pass --instruction \"...\" or --episode SPLIT:N")
     droot.require_map(map_name)
-    objects = load_objects(droot.objects_path, only_map=map_name)
-    if map_name not in objects:
-        raise UnknownMapError(f"map {map_name!r} has no entry in {droot.objects_path}")
+    # an episode's dataset keeps the objects.json it read (for the target, the phrases): one read per flight
+    objects = ds.map_objects(map_name) if ds is not None else load_map_objects(droot.objects_path, map_name)
     if landmarks is None:
-        landmarks = ground_instruction(instruction, objects[map_name], map_name)
+        landmarks = ground_instruction(instruction, objects, map_name)
     bounds = map_bounds_for(droot, map_name)
     if bounds is None:
         raise UnknownMapError(f"map {map_name!r} is in no bounds table ({droot.bounds_path} or the published one)")

@@ -237,12 +237,12 @@ def resolve_landmarks(m: Mission, data_root: str | Path) -> Mission:
     if not any(_PLACEHOLDER.search(t or "") for t in (m.instruction, m.expect.target_landmark)):
         return m
     from hett_uav.citynav import cache
-    from hett_uav.citynav.formats import load_objects
+    from hett_uav.citynav.formats import load_map_objects
     from hett_uav.citynav.layout import DataRoot
     from hett_uav.onboard.grounding import landmarks_of
 
     name = m.map or cache.default_map_name(data_root)
-    names = [o.name for o in landmarks_of(load_objects(DataRoot(data_root).objects_path, only_map=name).get(name, {}))]
+    names = [o.name for o in landmarks_of(load_map_objects(DataRoot(data_root).objects_path, name))]
 
     def sub(text: str | None, fld: str) -> str | None:
         if text is None:
@@ -379,13 +379,13 @@ def _target_of(m: Mission, data_root: Path, map_name: str | None) -> tuple[float
     if e.target_landmark is None:
         return None
     from hett_uav.citynav import cache
-    from hett_uav.citynav.formats import load_objects
+    from hett_uav.citynav.formats import load_map_objects
     from hett_uav.citynav.layout import DataRoot
     from hett_uav.onboard.grounding import landmarks_of, normalise
     from hett_uav.onboard.scripted import polygon_centroid
 
     name = map_name or cache.default_map_name(data_root)
-    objs = load_objects(DataRoot(data_root).objects_path, only_map=name).get(name, {})
+    objs = load_map_objects(DataRoot(data_root).objects_path, name)
     for obj in landmarks_of(objs):
         if normalise(obj.name) == normalise(e.target_landmark):
             return polygon_centroid(obj.contour)

@@ -202,3 +202,27 @@ def test_one_maps_objects_are_read_without_checking_the_others(tiny_root, tmp_pa
     assert fresh.map_objects(first) == whole[first]
     with pytest.raises(FormatError, match=other):
         _ = fresh.objects
+
+
+def test_a_map_without_an_entry_in_objects_json_is_refused_by_name(tiny_root, tmp_path):
+    """`load_map_objects` (and the dataset's `map_objects`, before and after `objects`) tells a map
+    objects.json has no entry for, refused naming the map, from a map whose entry holds no objects."""
+    import shutil
+
+    from hett_uav.citynav.formats import load_map_objects
+    from hett_uav.errors import UnknownMapError
+
+    root = DataRoot(shutil.copytree(tiny_root, tmp_path / "root"))
+    data = json.loads(root.objects_path.read_text())
+    data["emptyville_block_1"] = {}
+    root.objects_path.write_text(json.dumps(data))
+    assert load_map_objects(root.objects_path, MAP_B) == load_objects(root.objects_path)[MAP_B]
+    assert load_map_objects(root.objects_path, "emptyville_block_1") == {}
+    with pytest.raises(UnknownMapError, match="'nowhere_block_9' has no entry in .*objects.json"):
+        load_map_objects(root.objects_path, "nowhere_block_9")
+    ds = CityNavDataset(root)
+    assert ds.map_objects("emptyville_block_1") == {}
+    for _ in range(2):
+        with pytest.raises(UnknownMapError, match="'nowhere_block_9' has no entry"):
+            ds.map_objects("nowhere_block_9")
+        assert ds.objects["emptyville_block_1"] == {}

@@ -149,3 +149,35 @@ def test_the_simulator_starts_before_the_policy_loads_and_a_bad_checkpoint_stops
                  "--checkpoint", str(tmp_path / "none.safetensors"), "--log-dir", str(tmp_path / "logs")])
     out, err = capsys.readouterr()
     assert code == 2 and "does not exist" in err and "starting the simulator" not in out
+
+
+def test_flying_an_episode_reads_objects_json_once(tmp_path, monkeypatch):
+    """`fly --episode`: the episode's dataset reads objects.json for its landmark phrases, and the flight's
+    landmarks come from that same read, not from a second one."""
+    from pathlib import Path
+
+    from tinycity import MAP
+
+    from hett_uav.citynav import formats
+    from hett_uav.citynav.formats import Description, Episode, save_descriptions, save_episodes
+    from hett_uav.citynav.layout import DataRoot
+    from hett_uav.cli import build_parser
+    from hett_uav.onboard.cli_fly import plan_flight
+
+    root = DataRoot(make_tiny_city(tmp_path / "city"))
+    ep = Episode("tinytown", 1, [9], [0], ["the car south west of Merton Hall"], [[1120.0, 2120.0, 62.0, 0.0, 0.0]],
+                 [[1100.0, 2100.0, 14.0]], [[1100.0, 2100.0, 12.0]], 1.0, 0.0, "val_seen")
+    save_episodes(root.episodes_path("val_seen", refined=True), [ep])
+    save_descriptions(root.descriptions_path, {MAP: {9: [Description("car", ["merton hall"], [])]}})
+    opened = []
+
+    def counting_open(path, *args, **kwargs):
+        if Path(path) == root.objects_path:
+            opened.append(path)
+        return open(path, *args, **kwargs)
+
+    monkeypatch.setattr(formats, "open", counting_open, raising=False)
+    plan = plan_flight(build_parser("fly").parse_args(["fly", "--data", str(root.path), "--episode", "val_seen:0"]))
+    assert plan.episode_label.startswith("val_seen:0")
+    assert [lm.name for lm in plan.landmarks] == ["Merton Hall"]
+    assert len(opened) == 1

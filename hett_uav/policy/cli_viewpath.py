@@ -58,7 +58,8 @@ def add_arguments(p) -> None:
     p.add_argument("--batch-size", type=_positive_int, default=32, help="views per step")
     p.add_argument("--lr", type=_positive_float, default=3e-3, help="AdamW (peak) learning rate")
     p.add_argument("--seed", type=int, default=0, help="seed of the walks, the initial weights and the batches")
-    p.add_argument("--threads", type=_non_negative_int, default=0, help="torch CPU threads (0 = torch's default)")
+    p.add_argument("--threads", type=_non_negative_int, default=0,
+                   help="torch CPU threads (0 = torch's default); the weights' last bits depend on the count")
     p.add_argument("--channels", type=_positive_int, default=16, help="conv channels")
     p.add_argument("--label-sigma", type=_non_negative_float, default=1.0,
                    help="spread the target cell's label over its neighbours (Gaussian sigma, cells; 0: one-hot)")

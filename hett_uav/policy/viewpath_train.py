@@ -209,7 +209,7 @@ class ViewPathTrainConfig:
     batch: int = 32  # views per step
     lr: float = 3e-3
     seed: int = 0
-    threads: int = 0  # torch CPU threads (0 = torch's default)
+    threads: int = 0  # torch CPU threads (0 = torch's default); the weights' last bits depend on it
     cue_channels: bool = True  # the parsed colour cue's per-pixel similarity and height bands as inputs
     channels: int = 16  # conv channels
     label_sigma: float = 1.0  # the target cell's label spread over its neighbours (Gaussian sigma, cells; 0 one-hot)

@@ -300,6 +300,8 @@ class BaselineTrainConfig(LoopConfig):
         super().__post_init__()
         if self.max_train_actions < 1:
             raise TrainError(f"max_train_actions must be at least 1, got {self.max_train_actions}")
+        if self.goal_warmup_steps and self.kind != "mgp":
+            raise TrainError(f"the goal warm-up applies to hett and mgp, not {self.kind} (goal_warmup_steps must be 0)")
         if not isinstance(self.model, dict) or "kind" in self.model:
             raise TrainError("model overrides must be a mapping of BaselineConfig fields other than kind")
         try:
@@ -400,9 +402,10 @@ class BaselineTrainer(DaggerTrainer):
 
     def warmup_loss(self, rng: np.random.Generator) -> torch.Tensor:
         """MGP: the goal from the landmark channel alone (view and explored empty, as before the first
-        step) on translated copies of the training problems, the same augmentation HETT's warm-up uses."""
+        step) on translated copies of the training problems, the same augmentation HETT's warm-up uses.
+        Seq2Seq and CMA have none: the shared loop's refusal (their configs refuse goal_warmup_steps)."""
         if self.cfg.kind != "mgp":
-            raise TrainError(f"the goal warm-up applies to hett and mgp, not {self.cfg.kind}")
+            return super().warmup_loss(rng)
         n = min(self.cfg.goal_warmup_batch, len(self.train_tasks))
         tasks = [self.train_tasks[i] for i in rng.choice(len(self.train_tasks), size=n, replace=False)]
         maps, goals = [], []

@@ -160,7 +160,15 @@ def test_mgp_goal_warmup_lowers_the_goal_loss(bench, tmp_path):
     losses = tr.goal_warmup(40, np.random.default_rng(0))
     assert np.mean(losses[-5:]) < 0.5 * np.mean(losses[:5])
     s2s = BaselineTrainer(BaselineTrainConfig(**{**cfg.to_dict(), "kind": "seq2seq"}), bench=bench)
-    with pytest.raises(TrainError, match="applies to hett and mgp"):
+    with pytest.raises(TrainError, match="seq2seq has no goal warm-up"):
         s2s.goal_warmup(1, np.random.default_rng(0))
     with pytest.raises(TrainError, match="d = 0 is out of range"):
         BaselineTrainConfig(kind="mgp", model={"d": 0})
+
+
+@pytest.mark.parametrize("kind", ["seq2seq", "cma"])
+def test_a_goal_warmup_for_a_baseline_without_one_is_refused_by_its_config(kind, tmp_path):
+    """The refusal comes when the config is made, before any benchmark loads (no data root, no trainer)."""
+    with pytest.raises(TrainError, match=f"the goal warm-up applies to hett and mgp, not {kind}"):
+        BaselineTrainConfig(kind=kind, out=str(tmp_path / "m"), goal_warmup_steps=1)
+    assert BaselineTrainConfig(kind="mgp", out=str(tmp_path / "m"), goal_warmup_steps=1).goal_warmup_steps == 1

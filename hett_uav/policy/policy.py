@@ -167,8 +167,8 @@ class PolicyBatch:
                  detector: Any = None, fuse_darknet: bool = False):
         """detector: the grounding memory's detector when `config.memory` is "detector"
         (`rule.ViewPathDetector` for a trained view path, `rule.ColourDetector`). fuse_darknet: run a
-        snapshot of the Darknet (when the model has one) with its batch norms folded (`policy.inference`; evaluation of a fixed
-        checkpoint only: later weight updates are not seen)."""
+        snapshot of the Darknet (when the model has one) with its batch norms folded (`policy.inference`;
+        evaluation of a fixed checkpoint only: later weight updates are not seen)."""
         self.model = model.to(device)
         self._darknet = None
         self.visual_hook: Any = None  # called with (O_t, view path logits or None) of every network step

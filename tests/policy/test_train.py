@@ -99,7 +99,8 @@ def test_student_rollouts_record_every_decision_with_its_features(tmp_path):
         assert 1 <= len(r.poses) <= 4
         assert r.feats.shape == (len(r.poses), TINY["visual_channels"], 7, 7)
         # the recorded features are the frozen encoder's output for the recorded poses
-        again = tr._features(tr.render_views(tr.train_tasks[r.task], r.poses))
+        task = tr.train_tasks[r.task]
+        again, _ = tr._visual(task, tr.render_views(task, r.poses), r.poses)
         torch.testing.assert_close(again.float(), r.feats.float(), atol=2e-3, rtol=1e-2)
 
 
@@ -275,4 +276,5 @@ def test_a_frozen_encoder_stays_in_eval_mode_through_warm_up_and_validation(tmp_
     assert all(torch.equal(a, b) for a, b in zip(stats, [t for n, t in tr.darknet.state_dict().items()
                                                          if "running" in n], strict=True))
     tr.darknet.eval()
-    torch.testing.assert_close(tr._features(tr.render_views(tr.train_tasks[2], r.poses)).float(), r.feats.float())
+    again, _ = tr._visual(tr.train_tasks[2], tr.render_views(tr.train_tasks[2], r.poses), r.poses)
+    torch.testing.assert_close(again.float(), r.feats.float())

@@ -115,8 +115,8 @@ class EpisodeResult:
                 "spl": self.spl, "path_length_m": self.path_length}
 
     def record(self) -> dict:
-        """The episode as a `summarise` record: its metrics, difficulty and (diagnostic) 3-D distance."""
-        return {**self.metrics(), "difficulty": self.difficulty, "ne_3d_m": self.ne_3d}
+        """The episode as a `summarise` record: its metrics, difficulty and (diagnostic) 3-D distance and success."""
+        return {**self.metrics(), "difficulty": self.difficulty, "ne_3d_m": self.ne_3d, "success_3d": self.success_3d}
 
     def to_json(self) -> dict:
         d = asdict(self)
@@ -208,11 +208,12 @@ def _end_reasons(episodes: Sequence[dict]) -> dict[str, int]:
 
 def diagnostic_3d(records: Sequence[dict]) -> dict:
     """Diagnostic only (not the benchmark's number, which is 2-D): the mean final 3-D distance and the
-    3-D SR of records that carry `ne_3d_m` (`EpisodeResult.record`); {} when none does."""
-    d3 = [float(e["ne_3d_m"]) for e in records if "ne_3d_m" in e]
-    if not d3:
+    3-D SR (`EpisodeResult.success_3d`) of records that carry them (`EpisodeResult.record`); {} when none does."""
+    rows = [e for e in records if "ne_3d_m" in e]
+    if not rows:
         return {}
-    return {"ne_3d_m": sum(d3) / len(d3), "sr_3d_pct": 100.0 * sum(d <= SUCCESS_RADIUS_M for d in d3) / len(d3)}
+    return {"ne_3d_m": sum(float(e["ne_3d_m"]) for e in rows) / len(rows),
+            "sr_3d_pct": 100.0 * sum(bool(e["success_3d"]) for e in rows) / len(rows)}
 
 
 def by_split(results: Iterable[EpisodeResult], diagnostics: Diagnostics | None = None) -> dict[str, dict]:

@@ -44,6 +44,9 @@ def test_episode_results_and_summary(tmp_path):
     assert allm["spl_pct"] == pytest.approx(100 / 3)
     assert allm["sr_se_pct"] == pytest.approx(100 * math.sqrt(2 / 9 / 3))
     assert allm["sr_3d_pct"] == 0.0 and "sr_3d_pct" not in M.summarise([a, b, c])["all"]  # only when asked
+    d = M.EpisodeResult(("m", 4, 0), "val_seen", [(0, 0, 60), (95, 0, 25)], g, "easy")  # 15.8 m off in 3-D
+    assert d.success_3d and M.diagnostic_3d([a.record(), d.record()]) == pytest.approx(
+        {"ne_3d_m": (a.ne_3d + d.ne_3d) / 2, "sr_3d_pct": 50.0})
     assert allm["end_reasons"]["stop"] == 3  # records without an end reason count as stops
     assert s["val_seen"]["easy"]["n"] == 1 and s["val_seen"]["hard"]["n"] == 2 and "medium" not in s["val_seen"]
     assert M.summarise([a, b, c]) == M.summarise([r.record() for r in (a, b, c)])

@@ -126,17 +126,17 @@ def exit_without_teardown(code: int, command: str | None = None) -> None:
 def main(argv: list[str] | None = None) -> int:
     """Run one command; as the program itself (`argv` None: the process's own command line) it may end
     the process without the interpreter's teardown once the command is done."""
-    code = _main(argv)
+    words = list(sys.argv[1:] if argv is None else argv)
+    first = next((a for a in words if not a.startswith("-")), None)  # the command, if one is named
+    code = _main(words, first)
     if argv is None:
-        exit_without_teardown(code, next((a for a in sys.argv[1:] if not a.startswith("-")), None))
+        exit_without_teardown(code, first)
     return code
 
 
-def _main(argv: list[str] | None) -> int:
+def _main(argv: list[str], first: str | None) -> int:
     from hett_uav.errors import EXIT_INTERNAL, EXIT_INTERRUPTED, EXIT_OK, EXIT_REFUSED, HettError
 
-    argv = list(sys.argv[1:] if argv is None else argv)
-    first = next((a for a in argv if not a.startswith("-")), None)
     only = first if first in COMMANDS else None
     parser = build_parser(only)
     args, extra = parser.parse_known_args(argv)

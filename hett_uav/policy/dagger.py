@@ -466,8 +466,9 @@ class DaggerTrainer:
             self.model = self.build_model(Vocabulary.build(t.instruction for t in self.train_tasks))
         self.model.to(self.device)
         self.prepare_model()
-        params = [p for p in self.model.parameters() if p.requires_grad]
-        self.opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
+        # what the optimizer steps and `_step` clips: fixed here, as only `prepare_model` sets requires_grad
+        self._trained_params = [p for p in self.model.parameters() if p.requires_grad]
+        self.opt = torch.optim.AdamW(self._trained_params, lr=cfg.lr, weight_decay=cfg.weight_decay)
         self.ddp = None
         if resume_ck is not None:
             meta = resume_ck.meta
@@ -531,7 +532,7 @@ class DaggerTrainer:
     def _step(self, loss: torch.Tensor, synced: bool) -> None:
         """One optimizer step on `loss`; `synced`: its gradients were averaged over ranks by DDP's forward
         (otherwise they are averaged here)."""
-        params = [p for p in self.model.parameters() if p.requires_grad]
+        params = self._trained_params
         self.opt.zero_grad(set_to_none=True)
         loss.backward()
         if not synced and self.ddp is not None:

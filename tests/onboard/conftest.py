@@ -1,4 +1,4 @@
-"""Fixtures for the onboard agent's unit tests: a small map, its geo frame, a fake camera."""
+"""Fixtures for the onboard agent's unit tests: a small map, its geo frame, a fake camera, the tiny city."""
 
 from __future__ import annotations
 
@@ -7,6 +7,7 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 from fakemap import GROUND_M
+from tinycity import make_tiny_city
 
 from hett_uav.citynav.geo import GeoAnchor, MapGeo
 from hett_uav.citynav.mapinfo import MapBounds
@@ -36,6 +37,12 @@ class FakeCamera:
             self.stale_for -= 1
             t -= 5.0
         return FakeFrame(np.zeros((224, 224, 3), np.uint8), np.full((256, 256), 50.0, np.float32), t)
+
+
+@pytest.fixture(scope="module")
+def tiny_root(tmp_path_factory):
+    """The tiny city data root (tinycity.py), made once per test module."""
+    return make_tiny_city(tmp_path_factory.mktemp("tinycity"))
 
 
 @pytest.fixture

@@ -5,7 +5,6 @@ from pathlib import Path
 
 import pytest
 from pymavlink import mavutil
-from tinycity import make_tiny_city
 
 from hett_uav import px4
 from hett_uav.onboard.logs import read_jsonl
@@ -13,11 +12,6 @@ from hett_uav.onboard.missions import load_mission, run_mission
 
 pytestmark = [pytest.mark.mavlink, pytest.mark.slow]
 HERE = Path(__file__).parent / "missions"
-
-
-@pytest.fixture(scope="module")
-def tiny_root(tmp_path_factory):
-    return make_tiny_city(tmp_path_factory.mktemp("tinycity"))
 
 
 def fly(name, root, tmp_path):

@@ -9,7 +9,7 @@ import time
 import pytest
 from fakemap import GROUND_M
 from flightcheck import fly_cli, read_flight, step_errors_m
-from tinycity import MAP, START, make_tiny_city
+from tinycity import MAP, START
 
 from hett_uav.onboard.agent import Agent, AgentConfig
 from hett_uav.onboard.scripted import ScriptedPolicy
@@ -37,11 +37,6 @@ def test_two_flights_on_one_fake_vehicle(vehicle, camera, geo, limits):
     assert math.hypot(t.home_north_m, t.home_east_m) > 50.0  # home moved at the second arm; the origin did not
     # landed, the vehicle was back in Offboard (as PX4), where it cannot arm: the agent chose Hold first
     assert sum("fails its pre-arm checks in OFFBOARD: switching to HOLD" in ln for ln in lines) == 1
-
-
-@pytest.fixture(scope="module")
-def tiny_root(tmp_path_factory):
-    return make_tiny_city(tmp_path_factory.mktemp("tinycity"))
 
 
 @pytest.mark.mavlink

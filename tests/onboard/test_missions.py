@@ -91,13 +91,6 @@ def test_mission_run_exit_codes(tmp_path, monkeypatch, capsys, passed, code):
     assert "m9.yaml" in capsys.readouterr().err
 
 
-@pytest.fixture(scope="module")
-def tiny_root(tmp_path_factory):
-    from tinycity import make_tiny_city
-
-    return make_tiny_city(tmp_path_factory.mktemp("tiny"))
-
-
 @pytest.mark.parametrize("body, problem", [
     ('map: nowhere_block_3\ninstruction: "Merton Hall"\npolicy: scripted\n', "nowhere_block_3"),
     ('episode: "val_seen:99"\npolicy: scripted\n', "val_seen"),

@@ -52,13 +52,6 @@ def test_sim_argv_matches_the_sim_command():
     assert "--lockstep-boot-timeout" not in unheld.sim_argv()
 
 
-@pytest.fixture(scope="module")
-def tiny_root(tmp_path_factory):
-    from tinycity import make_tiny_city
-
-    return make_tiny_city(tmp_path_factory.mktemp("tiny"))
-
-
 def test_a_simulator_started_without_waiting_is_ready_after_wait_ready(tiny_root, tmp_path):
     """`SimProcess(..., wait=False)` returns with the simulator loading (fly loads its policy meanwhile);
     `wait_ready` then gives its endpoints, or the simulator's own exit code and error when it refused."""

@@ -9,7 +9,7 @@ import torch
 from hett_uav.citynav.teacher import Action
 from hett_uav.policy.baseline_models import ActionPolicy, BaselineConfig, BaselineError, MGPNet, build_baseline
 from hett_uav.policy.baselines import BaselineTrainConfig, BaselineTrainer, make_agent, nav_maps_along
-from hett_uav.policy.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from hett_uav.policy.checkpoint import load_checkpoint, save_checkpoint
 from hett_uav.policy.dagger import TrainError
 from hett_uav.policy.evaluate import evaluate
 from hett_uav.policy.text import Vocabulary
@@ -136,16 +136,8 @@ def test_baseline_fit_writes_the_shared_checkpoints_and_resumes(bench, tmp_path,
         BaselineTrainer(BaselineTrainConfig(**{**cfg, "out": str(tmp_path / "none"), "resume": True}), bench=bench)
 
 
-def test_baseline_checkpoint_errors(tmp_path):
-    p = save_checkpoint(tmp_path / "m.safetensors",
-                        build_baseline(BaselineConfig(kind="mgp", d=16), Vocabulary.build(["a"])))
-    with pytest.raises(CheckpointError, match="not cma"):
-        load_checkpoint(p, kind="cma")
-    p.write_bytes(p.read_bytes() + b"x")
-    with pytest.raises(CheckpointError, match="sha256"):
-        load_checkpoint(p, kind=None)
-    with pytest.raises(CheckpointError, match="does not exist"):
-        load_checkpoint(tmp_path / "none.safetensors", kind="mgp")
+def test_baseline_config_errors():
+    """(A baseline checkpoint's wrong kind, corruption or absence: tests/policy/test_checkpoint_kinds.py.)"""
     with pytest.raises(BaselineError, match="unknown learned baseline"):
         BaselineConfig(kind="aerialvln")
     with pytest.raises(BaselineError, match="d = 0 is out of range"):

@@ -60,6 +60,16 @@ def test_every_kind_saves_and_loads_the_same_way(tmp_path, kind, model, no_unpic
         load_checkpoint(h, kind="mgp")
 
 
+def test_a_corrupt_or_missing_baseline_checkpoint_is_refused(tmp_path):
+    p = save_checkpoint(tmp_path / "m.safetensors", build_baseline(BaselineConfig(kind="mgp", **SMALL),
+                                                                   Vocabulary.build(INSTRUCTIONS)))
+    p.write_bytes(p.read_bytes() + b"x")
+    with pytest.raises(CheckpointError, match=r"m.safetensors: tensors do not match the sidecar m.json \(sha256"):
+        load_checkpoint(p, kind=None)
+    with pytest.raises(CheckpointError, match="checkpoint file .*none.safetensors does not exist"):
+        load_checkpoint(tmp_path / "none.safetensors", kind="mgp")
+
+
 def test_an_edited_kind_or_config_no_longer_matches(tmp_path):
     net = build_baseline(BaselineConfig(kind="seq2seq", **SMALL), Vocabulary.build(INSTRUCTIONS))
     p = save_checkpoint(tmp_path / "s.safetensors", net)

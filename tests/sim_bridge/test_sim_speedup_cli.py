@@ -1,4 +1,4 @@
-"""Accelerated time (a whole flight at >= 20x) and `hett-uav sim` as its own process."""
+"""Accelerated time (a whole flight's CPU cost per sim second, its pacing) and `hett-uav sim` as its own process."""
 
 from __future__ import annotations
 
@@ -18,7 +18,7 @@ from hett_uav.citynav.mapinfo import write_bounds_csv
 pytestmark = pytest.mark.mavlink
 
 
-def test_takeoff_fly_land_runs_at_least_20x_real_time(make_vehicle):
+def test_takeoff_fly_land_costs_under_a_twentieth_cpu_second_per_sim_second(make_vehicle):
     """A whole flight asked at 50x. Its speed is judged by the CPU time the vehicle's thread used: one sim
     second must cost under 1/20 s of one core, so a machine that gives the vehicle a core runs it >= 20x;
     the wall-clock ratio depends on the load beside it (bench/bench_sim_speedup.py measures it)."""

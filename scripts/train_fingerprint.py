@@ -3,12 +3,20 @@
     PYTHONPATH=CHECKOUT python scripts/train_fingerprint.py OUT.json   # the code (and test city) of CHECKOUT
 
 Run it in two checkouts with the same seed and compare the JSONs to see whether a change to the training
-code changed what training does. HETT: the losses, validation rows and weights digest of a 2-iteration run
+code changed what training does; against a reference commit REF:
+
+    mkdir -p /tmp/ref && git archive REF | tar -x -C /tmp/ref
+    PYTHONPATH=/tmp/ref nice -n 15 python scripts/train_fingerprint.py /tmp/ref.json
+    PYTHONPATH=$PWD nice -n 15 python scripts/train_fingerprint.py /tmp/new.json
+    cmp /tmp/ref.json /tmp/new.json   # identical: training did the same, bit for bit
+
+It runs on one torch thread. HETT: the losses, validation rows and weights digest of a 2-iteration run
 (goal warm-up, goal aux, EMA) and of the same run resumed after iteration 0. Baselines (MGP, Seq2Seq,
 CMA): the initial weights digest, the cached teacher inputs, the loss on a fixed batch (MGP's state picks
 drawn by Python's `random`, seeded, as before the shared loop) and a 2-iteration run's losses. It reads
 trees from before the shared DAgger loop too (`teacher_seq` / `_loss`), which is how the loop was checked.
 """
+import argparse
 import hashlib
 import json
 import random
@@ -16,8 +24,12 @@ import sys
 import tempfile
 from pathlib import Path
 
-import numpy as np
-import torch
+_parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+_parser.add_argument("out", help="the JSON file to write (it is printed too)")
+OUT = Path(_parser.parse_args().out)
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
 
 import hett_uav  # noqa: E402
 
@@ -86,5 +98,5 @@ with tempfile.TemporaryDirectory() as tmp:
         out[kind] = {"init_weights": w0, "teacher_inputs": h.hexdigest()[:16], "fixed_batch_loss": loss,
                      "history": [{k: r[k] for k in ("loss_first", "loss_last")} | {"sr_pct": r["val"]["sr_pct"],
                                  "ne_m": r["val"]["ne_m"]} for r in res["history"]]}
-Path(sys.argv[1]).write_text(json.dumps(out, indent=1))
+OUT.write_text(json.dumps(out, indent=1))
 print(json.dumps(out, indent=1))

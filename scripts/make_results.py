@@ -44,6 +44,21 @@ ENCODERS = {"random": "none", "human": "none (demonstrations)", "oracle": "none 
                         "trained on CPU by `scripts/probe_fine_heading.py --encoder viewpath` "
                         "(the checkpoint its report names; `hett-uav train-viewpath` runs the same training)",
             "hett": "random frozen Darknet-53 at 0.25 width (7 x 7), the CPU recipe"}
+#: HETT's encoder when its checkpoint's model config says view_encoder "viewpath"
+HETT_VIEWPATH_ENCODER = ("the view path as HETT's only view encoder (no Darknet): trained on near-target walks by "
+                         "`hett-uav train-viewpath` (phase 1 of `scripts/train_default.sh`), frozen in HETT's DAgger "
+                         "training; its feature map pooled to 7 x 7 is O_t, its heatmap the fine stage's token and "
+                         "the grounding memory's candidates")
+
+
+def encoder_of(evals, row) -> str:
+    """The view encoder of a row: HETT rows read it from their checkpoint's model config (in the report)."""
+    if row.startswith("hett") or row.startswith("abl_"):
+        for s in SPLITS:
+            mc = ((evals.get((row, s)) or {}).get("meta") or {}).get("model_config") or {}
+            if mc:
+                return HETT_VIEWPATH_ENCODER if mc.get("view_encoder") == "viewpath" else ENCODERS["hett"]
+    return ENCODERS.get(row, "?")
 
 # Paper: Table "Quantitative results" (NE, SR, OSR, SPL per split); HETT = original annotations, HETT* = refined.
 PAPER_MAIN = {
@@ -156,7 +171,7 @@ def encoder_table(evals) -> list[str]:
     lines = ["| row | view encoder |", "|---|---|"]
     for row, title in MAIN_ROWS:
         if any((row, s) in evals for s in SPLITS):
-            lines.append(f"| {title} | {ENCODERS.get(row, '?')} |")
+            lines.append(f"| {title} | {encoder_of(evals, row)} |")
     return lines
 
 

@@ -264,7 +264,8 @@ def issue10_checks(evals, earlier, probe) -> list[str]:
     """Issue 10's Show items that these reports can decide, with the measured numbers."""
     out = []
     for s in ("val_unseen", "test_unseen"):
-        ns = [rep["summary"]["all"]["n"] for (r, sp), rep in evals.items() if sp == s]
+        ns = [rep["summary"]["all"]["n"] for (r, sp), rep in evals.items()
+              if sp == s and rep.get("meta", {}).get("refined", True)]  # the refined splits, as issue 10 counts
         n = max(ns) if ns else None
         _claim(out, f"{SPLIT_TITLES[s]} has >= 1,000 episodes ({n})", None if n is None else n >= 1000)
     h, _ = sr_se(evals, "hett", "test_unseen")
@@ -422,7 +423,7 @@ def render(evals, source: str, earlier: dict | None = None, earlier_source: str 
               "the mean angle between the heading the fine stage (HETT) or the blob step (rule, view path) "
               "commands and the bearing to the target; 90 degrees is chance (`evaluate._diagnostics`).", "",
               *diag_table(evals), ""]
-    if any(r.startswith("abl_") for r, _ in evals):
+    if any(r.startswith("abl_") or r == "mgp_original" for r, _ in evals):
         parts += ["## Ablations", "", *ablation_sections(evals)]
     if probe:
         parts += ["## The view path's heading probe", "",
@@ -449,7 +450,7 @@ def render(evals, source: str, earlier: dict | None = None, earlier_source: str 
             "",
             "These reports are on " + _roots(earlier) + f" (episodes: {_counts(earlier)}), whose val/test unseen "
             "splits were 183 / 322 episodes (SR standard error about 3 / 2.5 points). "
-            + (f"Evaluated again on the current splits (the main table): {', '.join(rerun)}. " if rerun else "")
+            + (f"Evaluated again on the current splits (above): {', '.join(rerun)}. " if rerun else "")
             + (f"Not rerun: {', '.join(not_rerun)}; their checkpoints were not kept, and retraining them by the "
                "recipe did not fit. " if not_rerun else "")
             + "Compare them with the main table only loosely: the unseen splits differ.",

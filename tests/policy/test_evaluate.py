@@ -279,13 +279,28 @@ def test_make_results_builds_the_tables_and_checks(tmp_path):
     assert mr.main(["--evals", str(evals), "--out", str(out)]) == 0
     assert "- FAIL: Val seen: HETT with a 3 x 3 grid has lower SR (29.00 ± 1.43 vs 30.00 ± 1.45)" in out.read_text()
     assert mr.main(["--evals", str(tmp_path / "none"), "--out", str(out)]) == 2
+    # MGP on the original annotations alone brings the ablation tables (its row in the annotations table)
+    base = tmp_path / "base"
+    for row, agent, sr_pct in (("hett", "hett", 30.0), ("mgp", "mgp", 10.0), ("mgp_original", "mgp", 5.0)):
+        write_report(base / f"{row}.val_seen.json", report(agent, sr_pct))
+    assert mr.main(["--evals", str(base), "--out", str(out)]) == 0
+    text = out.read_text()
+    assert "| MGP | original | 30.0 / 5.00 ± 0.69 / 10.00 | – / – / – | – / – / – |" in text
+    assert "- PASS: Val seen: MGP refined beats original annotations (10.00 ± 0.95 vs 5.00 ± 0.69)" in text
+    # the episode count issue 10 asks for is the refined split's: an original-annotation report does not count
+    orig = report("mgp", 5.0)
+    orig["summary"]["all"]["n"], orig["meta"]["refined"] = 1200, False
+    write_report(base / "mgp_original.val_unseen.json", orig)
+    write_report(base / "mgp.val_unseen.json", report("mgp", 10.0) | {"meta": {"refined": True}})
+    assert mr.main(["--evals", str(base), "--out", str(out)]) == 0
+    assert "- PASS: Val unseen has >= 1,000 episodes (1000)" in out.read_text()
     # earlier reports: the section names which of its rows the main table has on the current splits
     earlier = tmp_path / "earlier"
     write_report(earlier / "mgp.val_unseen.json", report("mgp", 9.0))
     write_report(earlier / "abl_s1.val_unseen.json", report("hett", 20.0))
     assert mr.main(["--evals", str(evals), "--out", str(out), "--earlier", str(earlier)]) == 0
     text = out.read_text()
-    assert "Evaluated again on the current splits (the main table): mgp. Not rerun: abl_s1;" in text
+    assert "Evaluated again on the current splits (above): mgp. Not rerun: abl_s1;" in text
     slim = tmp_path / "slim"
     assert mr.main(["--evals", str(evals), "--out", str(out), "--summaries-to", str(slim)]) == 0
     kept = json.loads((slim / "hett.val_unseen.json").read_text())

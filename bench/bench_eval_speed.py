@@ -1,26 +1,42 @@
 #!/usr/bin/env python3
-"""Evaluation speed of the shipped HETT: where the time goes, and the faster path against the current one.
+"""Evaluation speed of a HETT checkpoint: where the time goes, the faster paths, and a baseline checkpoint.
 
     python bench/bench_eval_speed.py [--episodes 64] [--threads 1] [--repeats 2] [--split val_unseen]
+    python bench/bench_eval_speed.py --baseline f5d5762    # the shipped default against f5d5762's
+    python bench/bench_eval_speed.py --checkpoint CK.safetensors --baseline OTHER.safetensors
 
-Rows (the same episodes, renderers built beforehand): `current` is what `hett-uav eval` runs (batch 16);
-`batch 64` steps 64 episodes per network call; `fused` folds the Darknet's batch norms into its
-convolutions (`policy.inference`). Each row prints episodes/s, the ratio against `current`, SR, and how
-many episodes flew exactly the same trajectory and had the same success as under `current` (float
-rounding moves the continuous goal a little, so trajectories differ in the last digits), and the largest
-change of an episode's NE. Then the share of `current`'s time
-in the Darknet, the rest of the network, rendering, and the rest (timers around each), and the renderer's
-pyramid build (once per map) before and after the strided max-pool. Issue 10 asks for 20 episodes/s.
+`--checkpoint` (default: the shipped one) is the checkpoint under test. Rows (the same episodes, renderers
+built beforehand): `current` is what `hett-uav eval` runs (batch 16); `batch 64` steps 64 episodes per
+network call; `fused` folds the Darknet's batch norms into its convolutions (`policy.inference`), only for
+a model with a Darknet ("n/a" for a view path encoder). Each row prints episodes/s, the ratio against
+`current`, SR, and how many episodes flew exactly the same trajectory and had the same success as under
+`current` (float rounding moves the continuous goal a little, so trajectories differ in the last digits),
+and the largest change of an episode's NE.
+
+`--baseline REV_OR_PATH`: a checkpoint file, or a git revision whose shipped checkpoint pair is extracted
+(`git show REV:hett_uav/assets/hett_default.safetensors` and its .json). It runs as `current` does, in the
+same round robin, and the comparison prints each one's episodes/s, decisions an episode (a stop that ends
+episodes sooner is part of the speed), decisions/s, SR and the ratios checkpoint / baseline.
+
+Then the share of `current`'s time in the view encoder (`HettModel.encode_visual`: the Darknet and/or the
+view path), the rest of the network, rendering, and the rest (timers around each); the view encoder's GFLOP
+a decision (the Darknet's from `estimate_flops`, the view path's 2 x `viewpath.view_macs`) and the GFLOP/s
+that 20 episodes/s (issue 10) would need at the measured decisions an episode; and the renderer's pyramid
+build (once per map) before and after the strided max-pool. Times on a loaded machine are noisy: read the
+ratios, measured interleaved in one run.
 """
 
 from __future__ import annotations
 
 import argparse
 import sys
+import tempfile
 import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+import _common  # noqa: E402  (bench/, on sys.path as the script's folder)
 
 
 def main() -> int:
@@ -30,8 +46,24 @@ def main() -> int:
     ap.add_argument("--episodes", type=int, default=64, help="episodes (batch 64 needs 64 to differ from 16)")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--repeats", type=int, default=2, help="runs of each path (the best is kept)")
+    ap.add_argument("--checkpoint", help="the HETT checkpoint under test (default: the shipped one)")
+    ap.add_argument("--baseline", metavar="REV_OR_PATH",
+                    help="a checkpoint file, or a git revision whose shipped checkpoint to compare against")
     args = ap.parse_args()
+    if args.episodes < 1 or args.repeats < 1:
+        ap.error("--episodes and --repeats must be >= 1")
 
+    from hett_uav.errors import HettError
+
+    try:
+        with tempfile.TemporaryDirectory(prefix="bench-eval-speed-") as tmp:
+            return run(args, Path(tmp))
+    except HettError as exc:
+        print(f"bench_eval_speed: {exc}", file=sys.stderr)
+        return exc.exit_code
+
+
+def run(args, tmp: Path) -> int:
     import numpy as np
     import torch
 
@@ -44,9 +76,12 @@ def main() -> int:
     from hett_uav.policy.policy import PolicyBatch
 
     torch.set_num_threads(args.threads)
+    ck_path = Path(args.checkpoint) if args.checkpoint else DEFAULT_CHECKPOINT
+    ck = load_checkpoint(ck_path)
+    base_path = _common.checkpoint_at(args.baseline, tmp) if args.baseline else None
+    bk = load_checkpoint(base_path) if base_path is not None else None
     bench = Benchmark(ensure_data(args.data))
     tasks = select(bench.tasks(args.split), args.episodes, seed=0)
-    ck = load_checkpoint(DEFAULT_CHECKPOINT)
     maps = sorted({t.map_name for t in tasks})
 
     raster = bench.raster(maps[0])
@@ -65,41 +100,67 @@ def main() -> int:
     print(f"{len(tasks)} {args.split} episodes on {len(maps)} maps, torch threads {torch.get_num_threads()}; "
           f"renderers built in {t_build:.1f} s; first pyramid max-pool of {maps[0]} {t_old:.2f} s (reshape) -> "
           f"{t_new:.2f} s (strided)")
+    print(f"checkpoint {ck_path}: {_common.describe_view_encoder(ck.model)}")
+    if bk is not None:
+        print(f"baseline {args.baseline} ({base_path}): {_common.describe_view_encoder(bk.model)}")
 
-    def run(batch: int, fuse: bool):
-        agent = HettAgent(PolicyBatch(ck.model, ck.policy_config, fuse_darknet=fuse))
+    def run_path(model_ck, batch: int, fuse: bool):
+        agent = HettAgent(PolicyBatch(model_ck.model, model_ck.policy_config, fuse_darknet=fuse))
         t = time.perf_counter()
         res = run_episodes(agent, bench, tasks, batch)
         return time.perf_counter() - t, res
 
-    paths = (("current", 16, False), ("batch 64", 64, False), ("fused", 16, True), ("fused, batch 64", 64, True))
+    has_darknet = ck.model.darknet is not None
+    paths = [("current", ck, 16, False), ("batch 64", ck, 64, False)]
+    if has_darknet:
+        paths += [("fused", ck, 16, True), ("fused, batch 64", ck, 64, True)]
+    if bk is not None:
+        paths.append(("baseline", bk, 16, False))
     best: dict[str, float] = {}
     results: dict[str, list] = {}
     for _ in range(args.repeats):  # round robin, so that a change of the machine's load hits every path
-        for name, batch, fuse in paths:
-            s, res = run(batch, fuse)
+        for name, model_ck, batch, fuse in paths:
+            s, res = run_path(model_ck, batch, fuse)
             best[name] = min(best.get(name, float("inf")), s)
             results[name] = res
     base_s, base = best["current"], results["current"]
-    print(f"best of {args.repeats} runs each, interleaved")
+    print(f"checkpoint under test, best of {args.repeats} runs each, interleaved")
     print(f"{'path':<18}{'episodes/s':>12}{'ratio':>8}   SR %   same trajectory / success, max |NE change| m")
-    for name, _, _ in paths:
+    for name, model_ck, _, _ in paths:
+        if model_ck is not ck:
+            continue
         s, res = best[name], results[name]
         same = sum(a["trajectory"] == b["trajectory"] for a, b in zip(base, res, strict=True))
         succ = sum(a["success"] == b["success"] for a, b in zip(base, res, strict=True))
         dne = max(abs(a["ne_m"] - b["ne_m"]) for a, b in zip(base, res, strict=True))
         print(f"{name:<18}{len(tasks) / s:>12.2f}{base_s / s:>8.2f}{_sr(res):>7.1f}   {same} / {succ} of "
               f"{len(tasks)}, {dne:.2f}")
+    if not has_darknet:
+        for name in ("fused", "fused, batch 64"):
+            print(f"{name:<18}{'n/a':>12}{'n/a':>8}{'n/a':>7}   (no Darknet in this model: nothing to fuse)")
 
-    timers = {"darknet": 0.0, "network (rest)": 0.0, "render": 0.0}
+    if bk is not None:
+        print(f"checkpoint against baseline (batch 16, as `hett-uav eval`; best of {args.repeats}, interleaved)")
+        print(f"{'':<12}{'episodes/s':>12}{'decisions/ep':>14}{'decisions/s':>13}{'SR %':>7}")
+        figs = {}
+        for label, name in (("checkpoint", "current"), ("baseline", "baseline")):
+            dec = _decisions(results[name])
+            figs[label] = (len(tasks) / best[name], dec / len(tasks), dec / best[name])
+            print(f"{label:<12}{figs[label][0]:>12.2f}{figs[label][1]:>14.2f}{figs[label][2]:>13.1f}"
+                  f"{_sr(results[name]):>7.1f}")
+        c, b = figs["checkpoint"], figs["baseline"]
+        print(f"checkpoint / baseline: episodes/s {c[0] / b[0]:.2f} x, decisions an episode {c[1] / b[1]:.2f} x, "
+              f"decisions/s {c[2] / b[2]:.2f} x")
+
+    timers = {"view encoder": 0.0, "network (rest)": 0.0, "render": 0.0}
     policy = PolicyBatch(ck.model, ck.policy_config)
     model = policy.model
-    enc, step, rend = model.encode_views, PolicyBatch._network_step, render.Renderer.render
+    enc, step, rend = model.encode_visual, PolicyBatch._network_step, render.Renderer.render
 
-    def timed_enc(view):
+    def timed_enc(*a, **kw):
         t = time.perf_counter()
-        out = enc(view)
-        timers["darknet"] += time.perf_counter() - t
+        out = enc(*a, **kw)
+        timers["view encoder"] += time.perf_counter() - t
         return out
 
     def timed_step(self, *a):
@@ -114,29 +175,45 @@ def main() -> int:
         timers["render"] += time.perf_counter() - t
         return out
 
-    model.encode_views = timed_enc
+    model.encode_visual = timed_enc
     PolicyBatch._network_step = timed_step
     render.Renderer.render = timed_render
     try:
         t = time.perf_counter()
-        run_episodes(HettAgent(policy), bench, tasks, 16)
+        timed = run_episodes(HettAgent(policy), bench, tasks, 16)
         total = time.perf_counter() - t
     finally:
-        del model.encode_views
+        del model.encode_visual
         PolicyBatch._network_step = step
         render.Renderer.render = rend
-    timers["network (rest)"] -= timers["darknet"]
+    if timers["view encoder"] == 0.0:
+        raise RuntimeError("the view encoder timer read 0: PolicyBatch no longer calls HettModel.encode_visual")
+    timers["network (rest)"] -= timers["view encoder"]
     rest = total - sum(timers.values())
     print(f"current path, {total:.1f} s: " + ", ".join(f"{k} {100 * v / total:.0f} %" for k, v in timers.items())
           + f", the rest (control, metrics, Python) {100 * rest / total:.0f} %")
-    flops = model.estimate_flops()["darknet"]
-    print(f"the Darknet: {flops / 1e9:.2f} GFLOP a decision; 20 episodes/s at 18 decisions an episode needs "
-          f"{20 * 18 * flops / 1e9:.0f} GFLOP/s for it alone")
+    for label, model_ck, res in (("checkpoint", ck, timed), ("baseline", bk, results.get("baseline"))):
+        if model_ck is None:
+            continue
+        flops = _common.view_encoder_flops(model_ck.model)
+        gflop = sum(flops.values()) / 1e9
+        per_ep = _decisions(res) / len(res)
+        parts = " + ".join(f"{k} {v / 1e9:.3f}" for k, v in flops.items() if v) or "none"
+        ran = (f"; it ran at {_decisions(timed) * gflop / timers['view encoder']:.1f} GFLOP/s here"
+               if model_ck is ck else "")
+        note = " (no Darknet in this model)" if model_ck.model.darknet is None else ""
+        print(f"{label} view encoder: {parts} = {gflop:.3f} GFLOP a decision{note}; 20 episodes/s at the "
+              f"measured {per_ep:.1f} decisions an episode needs {20 * per_ep * gflop:.1f} GFLOP/s for it "
+              f"alone{ran}")
     return 0
 
 
 def _sr(results) -> float:
     return 100.0 * sum(r["success"] for r in results) / len(results)
+
+
+def _decisions(results) -> int:
+    return sum(len(r["predictions"]) for r in results)
 
 
 if __name__ == "__main__":

@@ -2,13 +2,14 @@
 """Training and evaluation throughput of HETT (and the MGP baseline) on the built-in city; prints figures.
 
     python bench/bench_train_eval.py [--data ROOT] [--threads 2] [--episodes 32] [--steps 20]
-    python bench/bench_train_eval.py --eval-only [--episodes 64]    # the shipped default and the rule agent
+    python bench/bench_train_eval.py --eval-only [--episodes 64] [--checkpoint CK]   # HETT and the rule agent
 
-Figures: rollout states/s (teacher-forced and student, incl. rendering and the frozen Darknet),
+Figures: rollout states/s (teacher-forced and student, incl. rendering and the frozen view encoder),
 training samples/s (episode prefixes per second in AdamW steps, and states per second), evaluation
-episodes/s batched (16 episodes a step) vs one at a time, for the default CPU network. `--eval-only`:
-evaluation episodes/s of the shipped default checkpoint (batch 16 and 64; issue 10 asks for 20) with the
-share of time in its Darknet and what 20 episodes/s would need in Darknet GFLOP/s, and of the rule agent.
+episodes/s batched (16 episodes a step) vs one at a time, for the default CPU network (`HettConfig()`).
+`--eval-only`: evaluation episodes/s of a HETT checkpoint (`--checkpoint`, default the shipped one; batch 16
+and 64; issue 10 asks for 20) with the share of time in its view encoder (`HettModel.encode_visual`: the
+Darknet and/or the view path), what 20 episodes/s would need in view encoder GFLOP/s, and of the rule agent.
 """
 
 from __future__ import annotations
@@ -20,6 +21,8 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+import _common  # noqa: E402  (bench/, on sys.path as the script's folder)
+
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -28,9 +31,18 @@ def main() -> int:
     ap.add_argument("--episodes", type=int, default=32, help="episodes for the rollout and evaluation figures")
     ap.add_argument("--steps", type=int, default=20, help="training steps timed")
     ap.add_argument("--eval-only", action="store_true", help="only the evaluation figures of the shipped agents")
+    ap.add_argument("--checkpoint", help="--eval-only: the HETT checkpoint (default: the shipped one)")
     args = ap.parse_args()
+    if args.checkpoint and not args.eval_only:
+        ap.error("--checkpoint applies to --eval-only (the other figures train a fresh default network)")
     if args.eval_only:
-        return eval_only(args)
+        from hett_uav.errors import HettError
+
+        try:
+            return eval_only(args)
+        except HettError as exc:
+            print(f"bench_train_eval: {exc}", file=sys.stderr)
+            return exc.exit_code
 
     import numpy as np
     import torch
@@ -49,7 +61,8 @@ def main() -> int:
     cfg = TrainConfig(out="/tmp/hett-bench-run", iterations=1, episodes_per_iter=args.episodes, steps_per_iter=0,
                       val_episodes=4, progress=False)
     tr = Trainer(cfg, bench=bench)
-    print(f"torch threads {torch.get_num_threads()}, HETT default config, "
+    encoder = "Darknet" if tr.model.darknet is not None else "view path"
+    print(f"torch threads {torch.get_num_threads()}, HETT default config (view encoder: {encoder}), "
           f"{tr.model.num_params() / 1e6:.2f} M parameters")
     ids = tr.iteration_tasks(0)
 
@@ -58,7 +71,7 @@ def main() -> int:
     dt = time.perf_counter() - t
     n = sum(len(r.poses) for r in teacher)
     print(f"teacher-forced rollouts: {n} states in {dt:.1f} s = {n / dt:.1f} states/s "
-          "(render + Darknet, incl. BN calibration)")
+          f"(render + {encoder}{', incl. BN calibration' if tr.model.darknet is not None else ''})")
     t = time.perf_counter()
     student = tr.student_rollouts(ids)
     dt = time.perf_counter() - t
@@ -98,7 +111,8 @@ def main() -> int:
 
 
 def eval_only(args) -> int:
-    """Episodes/s of the shipped HETT default and of the rule agent on val_unseen episodes."""
+    """Episodes/s of a HETT checkpoint (the shipped default unless --checkpoint) and of the rule agent on
+    val_unseen episodes."""
     import torch
 
     from hett_uav.citynav.cache import ensure_data
@@ -111,22 +125,24 @@ def eval_only(args) -> int:
     bench = Benchmark(ensure_data(args.data))
     tasks = select(bench.tasks("val_unseen"), args.episodes, seed=0)
     print(f"torch threads {torch.get_num_threads()}, {len(tasks)} val_unseen episodes")
-    agent, _ = load_agent("hett", None)
+    agent, info = load_agent("hett", args.checkpoint)
     model = agent.policy.model
-    darknet = model.darknet
+    flops = _common.view_encoder_flops(model)
+    print(f"HETT {info['checkpoint']}: {_common.describe_view_encoder(model)}")
     spent = [0.0]
-    started = {}
+    encode = model.encode_visual
 
-    def before(module, inputs):
-        started["t0"] = time.perf_counter()
+    def timed_encode(*a, **kw):
+        t0 = time.perf_counter()
+        out = encode(*a, **kw)
+        spent[0] += time.perf_counter() - t0
+        return out
 
-    def after(module, inputs, output):
-        spent[0] += time.perf_counter() - started.pop("t0")
-
-    darknet.register_forward_pre_hook(before)
-    darknet.register_forward_hook(after)
+    model.encode_visual = timed_encode  # what PolicyBatch calls: the Darknet and/or the view path
     run_episodes(agent, bench, tasks[:4], batch_size=4)  # warm-up
-    gflop = model.estimate_flops()["darknet"] / 1e9
+    if spent[0] == 0.0:
+        raise RuntimeError("the view encoder timer read 0: PolicyBatch no longer calls HettModel.encode_visual")
+    gflop = sum(flops.values()) / 1e9
     for batch in (16, 64):
         spent[0] = 0.0
         t = time.perf_counter()
@@ -134,8 +150,8 @@ def eval_only(args) -> int:
         dt = time.perf_counter() - t
         calls = sum(len(r["predictions"]) for r in res)
         eps = len(tasks) / dt
-        print(f"shipped HETT evaluation, batch {batch:>2}: {eps:.2f} episodes/s ({eps / 20:.2f} x the 20 asked), "
-              f"{calls / len(res):.1f} decisions an episode, {calls / dt:.1f} decisions/s, Darknet "
+        print(f"HETT evaluation, batch {batch:>2}: {eps:.2f} episodes/s ({eps / 20:.2f} x the 20 asked), "
+              f"{calls / len(res):.1f} decisions an episode, {calls / dt:.1f} decisions/s, view encoder "
               f"{100 * spent[0] / dt:.0f} % of the time ({gflop:.2f} GFLOP a decision: 20 episodes/s needs "
               f"{20 * calls / len(res) * gflop:.0f} GFLOP/s; it ran at {calls * gflop / max(spent[0], 1e-9):.0f})")
     t = time.perf_counter()

@@ -115,26 +115,28 @@ def test_baseline_checkpoints_of_the_earlier_format_still_load(tmp_path, no_unpi
         load_checkpoint(p, kind="mgp")
 
 
-#: What the shipped default decided on this fixed input when it was trained, before the checkpoint format
-#: covered baselines (stage, goal x, y, target x, y, target yaw, turn, progress); regenerate only together
-#: with a retrained default.
+#: What the shipped default decided on this fixed input when it was trained (stage, goal x, y, target x, y,
+#: target yaw, turn, progress); regenerate only together with a retrained default (the view-path default of
+#: scripts/train_default.sh: view_encoder "viewpath", memory "model").
 DEFAULT_DECISIONS = [
-    ("coarse", 172.371, 222.692, 88.416, 101.141, 0.96634, -0.91383, 0.43927),
-    ("coarse", 171.236, 223.057, 116.512, 142.5, 0.97409, -1.67356, 0.46288),
-    ("coarse", 171.226, 223.056, 144.605, 183.862, 0.97416, -1.66937, 0.46274),
-    ("coarse", 170.243, 223.365, 170.243, 223.365, 0.99512, -2.15826, 0.48131),
-    ("fine", 169.383, 223.615, 171.194, 218.456, -1.37942, -2.37455, 0.49551),
-    ("fine", 169.377, 223.616, 167.183, 221.442, 2.50178, -2.40198, 0.49659),
-    ("fine", 169.377, 223.614, 172.145, 222.055, 0.12299, -2.37879, 0.49598),
-    ("fine", 169.375, 223.615, 168.953, 218.207, -2.26341, -2.38639, 0.49573),
+    ("coarse", 168.493, 198.634, 90.815, 99.376, 0.90676, -0.59077, 0.46628),
+    ("coarse", 168.722, 197.155, 121.972, 138.481, 0.89803, -0.93367, 0.52496),
+    ("coarse", 168.722, 197.155, 153.130, 177.586, 0.89803, -0.93059, 0.52472),
+    ("coarse", 168.958, 195.809, 168.958, 195.809, 0.85563, -2.68134, 0.58304),
+    ("fine", 169.203, 194.600, 167.702, 190.970, -1.82473, -2.68036, 0.62631),
+    ("fine", 169.203, 194.600, 167.577, 195.968, 1.59578, -2.86268, 0.64362),
+    ("fine", 169.203, 194.600, 172.173, 193.999, -0.40490, -2.00067, 0.60422),
+    ("fine", 169.203, 194.600, 167.879, 191.437, -2.60370, -2.19880, 0.60474),
 ]
 
 
 def test_the_shipped_default_loads_and_decides_as_it_did(no_unpickling):
     path = default_checkpoint_path()
     assert path is not None, "the shipped HETT checkpoint (hett_uav/assets) is missing"
-    assert json.loads(sidecar_path(path).read_text())["version"] == 1  # written before kinds existed
-    assert load_checkpoint(path).kind == "hett"
+    side = json.loads(sidecar_path(path).read_text())
+    assert side["version"] == 2 and side["kind"] == "hett"
+    assert side["model_config"]["view_encoder"] == "viewpath" and side["policy_config"]["memory"] == "model"
+    assert load_checkpoint(path).kind == "hett" and load_checkpoint(path).model.darknet is None
     policy = load_policy(path)
     policy.reset("the grey car parked south of the first row of the parking lot",
                  [[(150.0, 260.0), (210.0, 260.0), (210.0, 220.0), (150.0, 220.0)]], frame=NavFrame(0.0, 410.0, 10.0))

@@ -71,15 +71,33 @@ def add_arguments(p) -> None:
                    help="mirror half the training batches left-right (default: on)")
     p.add_argument("--rule", action="store_true",
                    help="also print the training-free rule's heading error on the same held-out walks")
+    p.add_argument("--eval", metavar="CKPT", default=None,
+                   help="train nothing: report this trained view path's heading error on the same held-out walks "
+                        "(a train-viewpath file, or a HETT checkpoint with a view path, e.g. the shipped default)")
+    p.add_argument("--json", metavar="OUT", default=None, help="with --eval: write the report here")
 
 
 def run(args) -> int:
-    from hett_uav.policy.viewpath_train import FAR_M, ViewPathTrainConfig, train_view_path
+    from hett_uav.policy.viewpath import ViewPathError
+    from hett_uav.policy.viewpath_train import FAR_M, ViewPathTrainConfig, evaluate_view_path, train_view_path
 
-    cfg = ViewPathTrainConfig(data=args.data, out=args.out, walks=args.walks, steps=args.steps, rounds=args.rounds,
+    if args.json and not args.eval:
+        raise ViewPathError("--json goes with --eval (training writes its report beside --out)")
+    cfg = ViewPathTrainConfig(data=args.data, out="" if args.eval else args.out, walks=args.walks, steps=args.steps,
+                              rounds=args.rounds,
                               heldout=args.heldout, batch=args.batch_size, lr=args.lr, seed=args.seed,
                               threads=args.threads, cue_channels=args.cue, channels=args.channels,
                               label_sigma=args.label_sigma, one_cycle=args.one_cycle, flip=args.flip, rule=args.rule)
+    if args.eval:
+        from hett_uav.io import write_json
+        from hett_uav.policy.viewpath_train import check_writable
+
+        if args.json:
+            check_writable(args.json)
+        report = evaluate_view_path(args.eval, cfg)
+        if args.json:
+            write_json(args.json, report, indent=1)
+        return 0
     report = train_view_path(cfg)
     last = report["rounds"][-1]
     print(f"wrote {cfg.out} (+ .json): after {last['steps']} steps, heading error on val_unseen "

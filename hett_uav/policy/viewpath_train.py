@@ -266,11 +266,108 @@ def round_line(row: dict) -> str:
     far = {k[: -len("_far_deg")]: v for k, v in row.items() if k.endswith("_far_deg")}
     parts = [f"{k[: -len('_deg')]} {v:5.1f} (>= {FAR_M:.0f} m: {far.get(k[: -len('_deg')], float('nan')):5.1f})"
              for k, v in row.items() if k.endswith("_deg") and not k.endswith("_far_deg")]
-    return f"step {row['steps']:5d}: heading error (deg) " + ", ".join(parts) + loss
+    steps = "    ?" if row["steps"] is None else f"{row['steps']:5d}"
+    return f"step {steps}: heading error (deg) " + ", ".join(parts) + loss
 
 
 def _print(line: str) -> None:
     print(line, flush=True)
+
+
+def _heldout_walks(bench, cfg: ViewPathTrainConfig, vcfg: ViewPathConfig, say) -> tuple[dict, dict]:
+    """The held-out walks every report reads (`cfg.heldout` seeded episodes of each held-out split, one
+    walk each) and the report they start, with the rule's errors on them when `cfg.rule`."""
+    from hett_uav.citynav.tasks import select
+
+    sets = {}
+    for split in HELDOUT_SPLITS:
+        tasks = select(bench.tasks(split), cfg.heldout, seed=cfg.seed)
+        if not tasks:
+            raise ViewPathError(f"the data root has no {split} episodes to report on")
+        sets[split] = (render_walks(bench, tasks, len(tasks), np.random.default_rng(cfg.seed + 1), vcfg,
+                                    pick_random=False, rule=cfg.rule or cfg.rule_only),
+                       [t.instruction for t in tasks])
+    report = {"args": asdict(cfg), "rounds": [], "rule": {},
+              "views": {k: len(d.views) for k, (d, _) in sets.items()}}
+    if cfg.rule or cfg.rule_only:
+        for k, (d, _) in sets.items():
+            report["rule"].update(error_row(k, d.rule_err_deg, d.dist_m))
+        rule = report["rule"]
+        say("rule (colour + height, no training) on the same walks: heading error (deg) "
+            + ", ".join(f"{k} {rule[k + '_deg']:5.1f} (>= {FAR_M:.0f} m: {rule[k + '_far_deg']:5.1f})" for k in sets))
+    return sets, report
+
+
+def load_trained_view_path(path: str | Path) -> ViewPath:
+    """A trained view path from a `hett-uav train-viewpath` file or from a HETT checkpoint whose model has
+    one (the shipped default: its frozen first phase); ViewPathError naming the file otherwise."""
+    from hett_uav.policy.viewpath import load_viewpath
+
+    try:
+        return load_viewpath(path)
+    except ViewPathError as first:
+        from hett_uav.policy.checkpoint import CheckpointError, load_checkpoint
+
+        try:
+            model = load_checkpoint(path, kind="hett").model
+        except CheckpointError:
+            raise first from None
+        if getattr(model, "viewpath", None) is None:
+            raise ViewPathError(f"{path}: a HETT checkpoint without a view path (its view encoder is the Darknet)") \
+                from None
+        return model.viewpath.eval()
+
+
+def evaluate_view_path(path: str | Path, cfg: ViewPathTrainConfig, bench=None,
+                       log: Callable[[str], None] | None = _print) -> dict:
+    """A trained view path's heading error on the held-out walks `train_view_path` reports on (the same
+    seeded walks for the same `cfg.seed` and `cfg.heldout`), and on the first `cfg.heldout` of its
+    training walks; trains and writes nothing. Returns a report in `train_view_path`'s form with one round
+    (its `steps` from the file's metadata where it has them, else None)."""
+    from hett_uav.citynav.tasks import Benchmark
+    from hett_uav.policy.viewpath import view_macs
+
+    say = log or (lambda line: None)
+    if cfg.threads > 0:
+        torch.set_num_threads(cfg.threads)
+    t0 = time.perf_counter()
+    net = load_trained_view_path(path)
+    if bench is None:
+        from hett_uav.citynav.cache import ensure_data
+
+        bench = Benchmark(ensure_data(cfg.data))
+    train_tasks = bench.tasks("train_seen")
+    if not train_tasks:
+        raise ViewPathError("the data root has no train_seen episodes to walk near")
+    instr = [t.instruction for t in train_tasks]
+    sets, report = _heldout_walks(bench, cfg, net.config, say)
+    # the training run's walks come from one generator in order, so its first walks are these
+    train_sub = render_walks(bench, train_tasks, min(cfg.walks, cfg.heldout), np.random.default_rng(cfg.seed),
+                             net.config)
+    row = {"steps": _trained_steps(path),
+           **error_row("train", heading_errors_deg(net, train_sub, instr), train_sub.dist_m)}
+    for k, (d, ins) in sets.items():
+        row.update(error_row(k, heading_errors_deg(net, d, ins), d.dist_m))
+    row["seconds"] = time.perf_counter() - t0
+    report["args"]["checkpoint"] = str(path)
+    report["views"] = {"train": len(train_sub.views), **report["views"]}
+    report["rounds"].append(row)
+    report.update(parameters=net.num_params(), macs_per_view=view_macs(net), seconds=row["seconds"])
+    say(round_line(row))
+    return report
+
+
+def _trained_steps(path) -> int | None:
+    import json
+
+    from safetensors import SafetensorError, safe_open
+
+    try:
+        with safe_open(str(path), "pt") as f:
+            md = f.metadata() or {}
+        return json.loads(md.get("meta", "{}")).get("steps") if md.get("kind") == "hett-viewpath" else None
+    except (OSError, ValueError, SafetensorError):
+        return None
 
 
 def train_view_path(cfg: ViewPathTrainConfig, bench=None, log: Callable[[str], None] | None = _print) -> dict:
@@ -280,7 +377,7 @@ def train_view_path(cfg: ViewPathTrainConfig, bench=None, log: Callable[[str], N
     rows, args) and then a JSON report beside it (.json, unless not `cfg.write_report`), both atomically.
     `bench`: a Benchmark instead of `cfg.data`'s. Returns the report: args, rounds (rows), rule, views,
     parameters, macs_per_view, seconds."""
-    from hett_uav.citynav.tasks import Benchmark, select
+    from hett_uav.citynav.tasks import Benchmark
     from hett_uav.io import write_json
     from hett_uav.policy.text import Vocabulary
     from hett_uav.policy.viewpath import save_viewpath, view_macs
@@ -298,22 +395,7 @@ def train_view_path(cfg: ViewPathTrainConfig, bench=None, log: Callable[[str], N
     if not train_tasks:
         raise ViewPathError("the data root has no train_seen episodes to walk near")
     vcfg = ViewPathConfig(cue_channels=cfg.cue_channels, channels=cfg.channels)
-    sets = {}
-    for split in HELDOUT_SPLITS:
-        tasks = select(bench.tasks(split), cfg.heldout, seed=cfg.seed)
-        if not tasks:
-            raise ViewPathError(f"the data root has no {split} episodes to report on")
-        sets[split] = (render_walks(bench, tasks, len(tasks), np.random.default_rng(cfg.seed + 1), vcfg,
-                                    pick_random=False, rule=cfg.rule or cfg.rule_only),
-                       [t.instruction for t in tasks])
-    report = {"args": asdict(cfg), "rounds": [], "rule": {},
-              "views": {k: len(d.views) for k, (d, _) in sets.items()}}
-    if cfg.rule or cfg.rule_only:
-        for k, (d, _) in sets.items():
-            report["rule"].update(error_row(k, d.rule_err_deg, d.dist_m))
-        rule = report["rule"]
-        say("rule (colour + height, no training) on the same walks: heading error (deg) "
-            + ", ".join(f"{k} {rule[k + '_deg']:5.1f} (>= {FAR_M:.0f} m: {rule[k + '_far_deg']:5.1f})" for k in sets))
+    sets, report = _heldout_walks(bench, cfg, vcfg, say)
     if cfg.rule_only:
         report["seconds"] = time.perf_counter() - t0
         return report

@@ -75,6 +75,32 @@ def test_the_probe_trains_bit_identical_weights_through_the_same_function(root, 
     assert not torch.equal(load_viewpath(b).out.weight, na.out.weight)  # the comparison can tell runs apart
 
 
+def test_eval_reports_a_trained_view_path_on_the_walks_its_training_reported_on(root, tmp_path, capsys):
+    out, rep = tmp_path / "vp.safetensors", tmp_path / "eval.json"
+    assert main(["train-viewpath", "--data", str(root), "--out", str(out), *TINY_RUN]) == 0
+    trained = json.loads(out.with_suffix(".json").read_text())["rounds"][-1]
+    capsys.readouterr()
+    assert main(["train-viewpath", "--data", str(root), "--eval", str(out), "--json", str(rep), *TINY_RUN]) == 0
+    assert capsys.readouterr().out.startswith("step     3: heading error (deg) train")
+    report = json.loads(rep.read_text())
+    (row,) = report["rounds"]
+    assert row["steps"] == 3 and report["args"]["checkpoint"] == str(out)
+    for k, v in trained.items():
+        if k.endswith("_deg"):
+            assert row[k] == pytest.approx(v, abs=1e-4), k
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["eval.json", "vp.json", "vp.safetensors"]
+
+
+def test_eval_refuses_a_file_that_holds_no_view_path(root, tmp_path, capsys):
+    bad = tmp_path / "x.safetensors"
+    bad.write_bytes(b"not a checkpoint")
+    assert _code(["train-viewpath", "--data", str(root), "--eval", str(bad), *TINY_RUN]) == 2
+    assert "x.safetensors" in capsys.readouterr().err
+    assert _code(["train-viewpath", "--data", str(root), "--json", str(tmp_path / "r.json"), *TINY_RUN]) == 2
+    assert "--json goes with --eval" in capsys.readouterr().err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["x.safetensors"]
+
+
 @pytest.mark.parametrize("extra, message", [
     (["--walks", "0"], "argument --walks: expected a positive integer, got 0"),
     (["--steps", "-2"], "argument --steps: expected a positive integer, got -2"),

@@ -335,7 +335,8 @@ def probe_table(probe) -> list[str]:
     lines = ["| steps | " + " | ".join(f"{c} (>= 8 m)" for c in cols) + " | seconds |",
              "|---|" + "---|" * (len(cols) + 1)]
     for r in probe["rounds"]:
-        lines.append(f"| {r['steps']} | " + " | ".join(f"{r[c + '_deg']:.1f} ({r[c + '_far_deg']:.1f})" for c in cols)
+        steps = "?" if r["steps"] is None else r["steps"]
+        lines.append(f"| {steps} | " + " | ".join(f"{r[c + '_deg']:.1f} ({r[c + '_far_deg']:.1f})" for c in cols)
                      + f" | {r.get('seconds', 0):.0f} |")
     rule = probe.get("rule") or {}
     if rule:
@@ -441,9 +442,15 @@ def render(evals, source: str, earlier: dict | None = None, earlier_source: str 
     if any(r.startswith("abl_") or r == "mgp_original" for r, _ in evals):
         parts += ["## Ablations", "", *ablation_sections(evals)]
     if probe:
+        ckpt = probe.get("args", {}).get("checkpoint")
+        what = (f"`hett-uav train-viewpath --eval {ckpt} --rule`: the trained view path in `{ckpt}`, measured "
+                "on the held-out walks its training run reports on (no training; steps `?` where the file does "
+                "not record them), "
+                if ckpt else
+                "`scripts/probe_fine_heading.py --encoder viewpath` (`hett_uav/policy/viewpath.py`, trained by "
+                "`viewpath_train.train_view_path` as `hett-uav train-viewpath` trains it): ")
         parts += ["## The view path's heading probe", "",
-                  "`scripts/probe_fine_heading.py --encoder viewpath` (`hett_uav/policy/viewpath.py`, trained by "
-                  "`viewpath_train.train_view_path` as `hett-uav train-viewpath` trains it): mean "
+                  what + "mean "
                   "heading error (degrees; 90 = chance) of the turn to the heatmap's best cell on near-target "
                   "walks (`train.near_target_walk`), trained on walks of train_seen; val_seen walks are seen maps "
                   "with held-out targets. In brackets: states >= 8 m from the target. The rule row: the "

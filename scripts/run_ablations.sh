@@ -11,7 +11,9 @@
 # each (EXTRA), so each row differs from the default in its ablated component only. The baselines use a
 # smaller recipe, set by ITERS, EPISODES, STEPS, VAL, WARMUP. EVAL_EPISODES evaluates a seeded subset of
 # each split (empty = whole splits), SUB_EVAL_EPISODES a smaller one for the 500-action Seq2Seq / CMA;
-# JOBS runs that many trainings / evaluations at once with THREADS torch threads each.
+# JOBS runs that many trainings / evaluations at once with THREADS torch threads each. VIEW_PATH (a trained
+# view path, e.g. `hett-uav train-viewpath`'s, or one taken from the shipped default) is phase 1 of every
+# ablation row but abl_original, which trains its own on the original annotations.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 HETT=${HETT:-hett-uav}
@@ -67,7 +69,9 @@ if [[ "$STAGE" == all || "$STAGE" == train ]]; then
     for entry in "${HETT_ROWS[@]}"; do
       row=${entry%%|*}; args=${entry#*|}
       if [[ -n "${ROWS:-}" && " $ROWS " != *" $row "* ]]; then continue; fi
-      echo "env -u WARMUP -u ITERS -u EPISODES -u STEPS -u VAL OUT=$RUNS/$row THREADS=$THREADS INSTALL=0 EXTRA='--no-progress $args' bash scripts/train_default.sh > $RUNS/$row.log 2>&1 && echo trained $row"
+      unset_vp=""  # the original-annotation row trains its own view path on them (train_default.sh)
+      if [[ $row == abl_original ]]; then unset_vp="-u VIEW_PATH"; fi
+      echo "env -u WARMUP -u ITERS -u EPISODES -u STEPS -u VAL $unset_vp OUT=$RUNS/$row THREADS=$THREADS INSTALL=0 EXTRA='--no-progress $args' bash scripts/train_default.sh > $RUNS/$row.log 2>&1 && echo trained $row"
     done
     for entry in "${TRAIN_ROWS[@]}"; do
       row=${entry%%|*}; args=${entry#*|}

@@ -34,7 +34,11 @@ if [[ "${ENCODER:-viewpath}" == viewpath ]]; then
   if [[ -z "$VIEW_PATH" ]]; then
     VIEW_PATH=$OUT/viewpath.safetensors
     mkdir -p "$OUT"
-    $HETT train-viewpath "${DATA_ARGS[@]}" --out "$VIEW_PATH" --seed "${SEED:-0}" --threads "$THREADS"
+    VP_ARGS=("${DATA_ARGS[@]}")
+    # an ablation on the original annotations (EXTRA --original) walks to their targets too: its vocabulary
+    # is theirs, which HETT's training requires of the view path it loads
+    if [[ " ${EXTRA:-} " == *" --original "* ]]; then VP_ARGS+=(--original); fi
+    $HETT train-viewpath "${VP_ARGS[@]}" --out "$VIEW_PATH" --seed "${SEED:-0}" --threads "$THREADS"
   fi
   ARGS+=(--view-path-init "$VIEW_PATH" --model view_encoder=viewpath --model progress_weight=1.0
          --policy memory=model)

@@ -302,3 +302,21 @@ def load_policy(path: str | Path, device: str | torch.device = "cpu", detector: 
     ck = load_checkpoint(path, map_location=device, kind="hett")
     cfg = PolicyConfig.from_dict({**ck.policy_config.to_dict(), **overrides})
     return Policy(ck.model, cfg, device, detector)
+
+
+def load_trained_view_path(path: str | Path):
+    """A trained view path from a `hett-uav train-viewpath` file or from a HETT checkpoint whose model has
+    one (the shipped default: its frozen first phase); ViewPathError naming the file otherwise."""
+    from hett_uav.policy.viewpath import ViewPathError, load_viewpath
+
+    try:
+        return load_viewpath(path)
+    except ViewPathError as first:
+        try:
+            model = load_checkpoint(path, kind="hett").model
+        except CheckpointError:
+            raise first from None
+        if getattr(model, "viewpath", None) is None:
+            raise ViewPathError(f"{path}: a HETT checkpoint without a view path (its view encoder is the Darknet)") \
+                from None
+        return model.viewpath.eval()

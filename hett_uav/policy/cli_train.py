@@ -53,7 +53,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="HETT: Darknet state from `hett-uav pretrain-visual`, loaded before the encoder is frozen")
     p.add_argument("--darknet-weights", metavar="PATH", help="Darknet/YOLOv3 .weights for the visual encoder")
     p.add_argument("--view-path-init", metavar="PATH",
-                   help="HETT: a trained view path (`hett-uav train-viewpath`) whose "
+                   help="HETT: a trained view path (`hett-uav train-viewpath`'s file, or a HETT checkpoint's) whose "
                         "heatmap the fine stage reads (model view_path on; frozen with the Darknet)")
     p.add_argument("--model", action="append", default=[], metavar="KEY=VALUE",
                    help="network config override (HettConfig field, e.g. history_grid=3; for a baseline a "

@@ -48,6 +48,8 @@ def _non_negative_float(text: str) -> float:
 
 def add_arguments(p) -> None:
     p.add_argument("--data", metavar="ROOT", help="CityNav data root (default: the built-in synthetic city)")
+    p.add_argument("--original", action="store_true",
+                   help="walk to the original (noisy) annotations' targets, not the refined ones (as train --original)")
     p.add_argument("--out", default="runs/viewpath.safetensors",
                    help="the view path checkpoint (+ .json report beside it), for `hett-uav train --view-path-init`")
     p.add_argument("--walks", type=_positive_int, default=3000, help="near-target walks of train_seen (8 states each)")
@@ -83,8 +85,8 @@ def run(args) -> int:
 
     if args.json and not args.eval:
         raise ViewPathError("--json goes with --eval (training writes its report beside --out)")
-    cfg = ViewPathTrainConfig(data=args.data, out="" if args.eval else args.out, walks=args.walks, steps=args.steps,
-                              rounds=args.rounds,
+    cfg = ViewPathTrainConfig(data=args.data, refined=not args.original, out="" if args.eval else args.out,
+                              walks=args.walks, steps=args.steps, rounds=args.rounds,
                               heldout=args.heldout, batch=args.batch_size, lr=args.lr, seed=args.seed,
                               threads=args.threads, cue_channels=args.cue, channels=args.channels,
                               label_sigma=args.label_sigma, one_cycle=args.one_cycle, flip=args.flip, rule=args.rule)

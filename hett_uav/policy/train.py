@@ -74,7 +74,7 @@ class TrainConfig(LoopConfig):
     freeze_visual: bool = True
     darknet_weights: str = ""
     visual_init: str = ""  # a `hett-uav pretrain-visual` result loaded into the Darknet before freezing it
-    view_path_init: str = ""  # a trained view path (`viewpath.save_viewpath`): HETT's fine stage reads its heatmap
+    view_path_init: str = ""  # a trained view path (`save_viewpath`'s file or a HETT checkpoint's): HETT reads it
     teacher_spacing_m: float = 50.0
     goal_aux_batch: int = 0  # translated goal problems added to every DAgger step's loss (0 = none)
     max_states: int = 20
@@ -234,10 +234,11 @@ class Trainer(DaggerTrainer):
 
     def _load_view_path(self, vocab: Vocabulary):
         """The `view_path_init` view path; its vocabulary must be HETT's (both built from train_seen)."""
-        from hett_uav.policy.viewpath import ViewPathError, load_viewpath
+        from hett_uav.policy.checkpoint import load_trained_view_path
+        from hett_uav.policy.viewpath import ViewPathError
 
         try:
-            net = load_viewpath(self.cfg.view_path_init)
+            net = load_trained_view_path(self.cfg.view_path_init)
         except ViewPathError as e:
             raise TrainError(str(e)) from e
         if net.text.vocab.words != vocab.words:

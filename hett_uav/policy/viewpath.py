@@ -370,3 +370,4 @@ def load_viewpath(path) -> ViewPath:
     )
     net.load_state_dict(state)
     return net.eval()
+

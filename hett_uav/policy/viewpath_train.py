@@ -201,6 +201,7 @@ class ViewPathTrainConfig:
     `hett-uav train --view-path-init` then loads)."""
 
     data: str | None = None  # data root; None = the built-in synthetic city
+    refined: bool = True  # walk to the refined annotations' targets (False: the original, noisy ones)
     out: str = "runs/viewpath.safetensors"  # the checkpoint (+ .json report beside it); "" writes nothing
     walks: int = 3000  # near-target walks of train_seen (8 states each)
     steps: int = 600  # AdamW steps
@@ -298,26 +299,6 @@ def _heldout_walks(bench, cfg: ViewPathTrainConfig, vcfg: ViewPathConfig, say) -
     return sets, report
 
 
-def load_trained_view_path(path: str | Path) -> ViewPath:
-    """A trained view path from a `hett-uav train-viewpath` file or from a HETT checkpoint whose model has
-    one (the shipped default: its frozen first phase); ViewPathError naming the file otherwise."""
-    from hett_uav.policy.viewpath import load_viewpath
-
-    try:
-        return load_viewpath(path)
-    except ViewPathError as first:
-        from hett_uav.policy.checkpoint import CheckpointError, load_checkpoint
-
-        try:
-            model = load_checkpoint(path, kind="hett").model
-        except CheckpointError:
-            raise first from None
-        if getattr(model, "viewpath", None) is None:
-            raise ViewPathError(f"{path}: a HETT checkpoint without a view path (its view encoder is the Darknet)") \
-                from None
-        return model.viewpath.eval()
-
-
 def evaluate_view_path(path: str | Path, cfg: ViewPathTrainConfig, bench=None,
                        log: Callable[[str], None] | None = _print) -> dict:
     """A trained view path's heading error on the held-out walks `train_view_path` reports on (the same
@@ -331,11 +312,13 @@ def evaluate_view_path(path: str | Path, cfg: ViewPathTrainConfig, bench=None,
     if cfg.threads > 0:
         torch.set_num_threads(cfg.threads)
     t0 = time.perf_counter()
+    from hett_uav.policy.checkpoint import load_trained_view_path
+
     net = load_trained_view_path(path)
     if bench is None:
         from hett_uav.citynav.cache import ensure_data
 
-        bench = Benchmark(ensure_data(cfg.data))
+        bench = Benchmark(ensure_data(cfg.data), refined=cfg.refined)
     train_tasks = bench.tasks("train_seen")
     if not train_tasks:
         raise ViewPathError("the data root has no train_seen episodes to walk near")
@@ -390,7 +373,7 @@ def train_view_path(cfg: ViewPathTrainConfig, bench=None, log: Callable[[str], N
     if bench is None:
         from hett_uav.citynav.cache import ensure_data
 
-        bench = Benchmark(ensure_data(cfg.data))
+        bench = Benchmark(ensure_data(cfg.data), refined=cfg.refined)
     train_tasks = bench.tasks("train_seen")
     if not train_tasks:
         raise ViewPathError("the data root has no train_seen episodes to walk near")

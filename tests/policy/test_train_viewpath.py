@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import shutil
 from pathlib import Path
 
 import pytest
@@ -55,6 +56,34 @@ def test_the_command_writes_a_view_path_that_hett_training_loads(root, tmp_path,
     assert tr.model.config.view_path and tr.model.viewpath.text.vocab.words == net.text.vocab.words
     for (k, a), b in zip(net.state_dict().items(), tr.model.viewpath.state_dict().values(), strict=True):
         assert torch.equal(a, b), k
+    # a HETT checkpoint holding that view path gives it back, to `--eval` and to the next run's --view-path-init
+    from hett_uav.policy.checkpoint import load_trained_view_path, save_checkpoint
+
+    hett = save_checkpoint(tmp_path / "hett.safetensors", tr.model)
+    again = Trainer(TrainConfig(**{**cfg.__dict__, "out": str(tmp_path / "run2"), "view_path_init": str(hett)}))
+    for (k, a), b, c in zip(net.state_dict().items(), load_trained_view_path(hett).state_dict().values(),
+                            again.model.viewpath.state_dict().values(), strict=True):
+        assert torch.equal(a, b) and torch.equal(a, c), k
+
+
+def test_original_walks_to_the_original_annotations_and_builds_their_vocabulary(root, tmp_path):
+    from hett_uav.citynav.tasks import Benchmark
+    from hett_uav.policy.text import Vocabulary
+
+    city = tmp_path / "city"
+    shutil.copytree(root, city)
+    original = city / "citynav" / "citynav_train_seen.json"  # the original annotations say it differently
+    episodes = json.loads(original.read_text())
+    episodes[0]["descriptions"] = ["the crimson car east of the white hall"]
+    original.write_text(json.dumps(episodes))
+    a, b = tmp_path / "refined.safetensors", tmp_path / "original.safetensors"
+    assert main(["train-viewpath", "--data", str(city), "--out", str(a), *TINY_RUN]) == 0
+    assert main(["train-viewpath", "--data", str(city), "--out", str(b), "--original", *TINY_RUN]) == 0
+    for path, refined in ((a, True), (b, False)):
+        words = Vocabulary.build([t.instruction for t in Benchmark(city, refined=refined).tasks("train_seen")]).words
+        assert load_viewpath(path).text.vocab.words == words
+        assert ("crimson" in words) is not refined
+        assert json.loads(path.with_suffix(".json").read_text())["args"]["refined"] is refined
 
 
 def test_the_probe_trains_bit_identical_weights_through_the_same_function(root, tmp_path, capsys):

@@ -370,4 +370,3 @@ def load_viewpath(path) -> ViewPath:
     )
     net.load_state_dict(state)
     return net.eval()
-

@@ -321,3 +321,10 @@ def test_make_results_builds_the_tables_and_checks(tmp_path):
     assert "- PASS: View path probe, val_unseen walks: below the rule's error on the same walks (44.0 vs 48.1" in text
     assert "- FAIL: View path probe, test_unseen walks: below the rule's error on the same walks (47.0 vs 46.0" in text
     assert "walks=10, cue=True" in text
+    # a `train-viewpath --eval` report: one round of a checkpoint whose steps are not recorded
+    probe.write_text(json.dumps({"args": {"walks": 10, "checkpoint": "ck.safetensors"},
+                                 "rounds": [row | {"steps": None}]}))
+    assert mr.main(["--evals", str(evals), "--out", str(out), "--probe", str(probe)]) == 0
+    text = out.read_text()
+    assert "`hett-uav train-viewpath --eval ck.safetensors --rule`: the trained view path in `ck.safetensors`" in text
+    assert "| ? | 30.0 (28.0) | 40.0 (38.0) | 44.0 (42.0) | 47.0 (45.0) | 5 |" in text

@@ -271,7 +271,7 @@ def test_fly_memory_flag_gives_the_onboard_policy_the_colour_memory():
 
     from hett_uav.errors import HettError
     from hett_uav.onboard.cli_fly import add_arguments, load_requested_policy, policy_request
-    from hett_uav.policy.history import DetectorGrounding
+    from hett_uav.policy.history import DetectorGrounding, ModelGrounding
 
     p = argparse.ArgumentParser()
     add_arguments(p)
@@ -281,7 +281,10 @@ def test_fly_memory_flag_gives_the_onboard_policy_the_colour_memory():
     policy = load_requested_policy(req)
     assert isinstance(policy._batch.grounding, DetectorGrounding) and policy.config.memory == "detector"
     assert load_requested_policy(policy_request(p.parse_args(["--policy", "rule", "--memory", "colour"]))).config.memory
-    assert load_requested_policy(policy_request(p.parse_args([])))._batch.grounding is None
+    # without --memory the checkpoint's own memory (the shipped default's: its view path's heatmap), --memory off none
+    default = load_requested_policy(policy_request(p.parse_args([])))
+    assert default.config.memory == "model" and isinstance(default._batch.grounding, ModelGrounding)
+    assert load_requested_policy(policy_request(p.parse_args(["--memory", "off"])))._batch.grounding is None
     with pytest.raises(HettError, match="not scripted"):
         policy_request(p.parse_args(["--policy", "scripted", "--memory", "colour"]))
 

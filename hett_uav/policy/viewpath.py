@@ -369,4 +369,5 @@ def load_viewpath(path) -> ViewPath:
         Vocabulary.from_json(json.loads(md["vocab"])),
     )
     net.load_state_dict(state)
+    net.meta = json.loads(md.get("meta", "{}"))  # what the training run recorded (steps, walks, rows, args)
     return net.eval()

@@ -299,38 +299,49 @@ def _heldout_walks(bench, cfg: ViewPathTrainConfig, vcfg: ViewPathConfig, say) -
     return sets, report
 
 
+def _train_tasks(cfg: ViewPathTrainConfig, bench):
+    """The benchmark (`bench`, else `cfg.data`'s with `cfg.refined`) and its train_seen tasks, which the
+    training walks and the vocabulary come from."""
+    if bench is None:
+        from hett_uav.citynav.cache import ensure_data
+        from hett_uav.citynav.tasks import Benchmark
+
+        bench = Benchmark(ensure_data(cfg.data), refined=cfg.refined)
+    train_tasks = bench.tasks("train_seen")
+    if not train_tasks:
+        raise ViewPathError("the data root has no train_seen episodes to walk near")
+    return bench, train_tasks
+
+
+def _round_row(net: ViewPath, steps: int | None, train_sub: WalkViews, instr: Sequence[str], sets: dict) -> dict:
+    """One report round: the heading errors on the training subset and on every held-out split."""
+    row = {"steps": steps, **error_row("train", heading_errors_deg(net, train_sub, instr), train_sub.dist_m)}
+    for k, (d, ins) in sets.items():
+        row.update(error_row(k, heading_errors_deg(net, d, ins), d.dist_m))
+    return row
+
+
 def evaluate_view_path(path: str | Path, cfg: ViewPathTrainConfig, bench=None,
                        log: Callable[[str], None] | None = _print) -> dict:
     """A trained view path's heading error on the held-out walks `train_view_path` reports on (the same
     seeded walks for the same `cfg.seed` and `cfg.heldout`), and on the first `cfg.heldout` of its
     training walks; trains and writes nothing. Returns a report in `train_view_path`'s form with one round
     (its `steps` from the file's metadata where it has them, else None)."""
-    from hett_uav.citynav.tasks import Benchmark
+    from hett_uav.policy.checkpoint import load_trained_view_path
     from hett_uav.policy.viewpath import view_macs
 
     say = log or (lambda line: None)
     if cfg.threads > 0:
         torch.set_num_threads(cfg.threads)
     t0 = time.perf_counter()
-    from hett_uav.policy.checkpoint import load_trained_view_path
-
     net = load_trained_view_path(path)
-    if bench is None:
-        from hett_uav.citynav.cache import ensure_data
-
-        bench = Benchmark(ensure_data(cfg.data), refined=cfg.refined)
-    train_tasks = bench.tasks("train_seen")
-    if not train_tasks:
-        raise ViewPathError("the data root has no train_seen episodes to walk near")
+    bench, train_tasks = _train_tasks(cfg, bench)
     instr = [t.instruction for t in train_tasks]
     sets, report = _heldout_walks(bench, cfg, net.config, say)
     # the training run's walks come from one generator in order, so its first walks are these
     train_sub = render_walks(bench, train_tasks, min(cfg.walks, cfg.heldout), np.random.default_rng(cfg.seed),
                              net.config)
-    row = {"steps": _trained_steps(path),
-           **error_row("train", heading_errors_deg(net, train_sub, instr), train_sub.dist_m)}
-    for k, (d, ins) in sets.items():
-        row.update(error_row(k, heading_errors_deg(net, d, ins), d.dist_m))
+    row = _round_row(net, getattr(net, "meta", {}).get("steps"), train_sub, instr, sets)
     row["seconds"] = time.perf_counter() - t0
     report["args"]["checkpoint"] = str(path)
     report["views"] = {"train": len(train_sub.views), **report["views"]}
@@ -340,19 +351,6 @@ def evaluate_view_path(path: str | Path, cfg: ViewPathTrainConfig, bench=None,
     return report
 
 
-def _trained_steps(path) -> int | None:
-    import json
-
-    from safetensors import SafetensorError, safe_open
-
-    try:
-        with safe_open(str(path), "pt") as f:
-            md = f.metadata() or {}
-        return json.loads(md.get("meta", "{}")).get("steps") if md.get("kind") == "hett-viewpath" else None
-    except (OSError, ValueError, SafetensorError):
-        return None
-
-
 def train_view_path(cfg: ViewPathTrainConfig, bench=None, log: Callable[[str], None] | None = _print) -> dict:
     """Train a view path on `cfg.walks` near-target walks of train_seen and report its heading error on
     `cfg.heldout` walks of each held-out split (and at states >= FAR_M m) before training and after each
@@ -360,7 +358,6 @@ def train_view_path(cfg: ViewPathTrainConfig, bench=None, log: Callable[[str], N
     rows, args) and then a JSON report beside it (.json, unless not `cfg.write_report`), both atomically.
     `bench`: a Benchmark instead of `cfg.data`'s. Returns the report: args, rounds (rows), rule, views,
     parameters, macs_per_view, seconds."""
-    from hett_uav.citynav.tasks import Benchmark
     from hett_uav.io import write_json
     from hett_uav.policy.text import Vocabulary
     from hett_uav.policy.viewpath import save_viewpath, view_macs
@@ -370,13 +367,7 @@ def train_view_path(cfg: ViewPathTrainConfig, bench=None, log: Callable[[str], N
     if cfg.threads > 0:
         torch.set_num_threads(cfg.threads)
     t0 = time.perf_counter()
-    if bench is None:
-        from hett_uav.citynav.cache import ensure_data
-
-        bench = Benchmark(ensure_data(cfg.data), refined=cfg.refined)
-    train_tasks = bench.tasks("train_seen")
-    if not train_tasks:
-        raise ViewPathError("the data root has no train_seen episodes to walk near")
+    bench, train_tasks = _train_tasks(cfg, bench)
     vcfg = ViewPathConfig(cue_channels=cfg.cue_channels, channels=cfg.channels)
     sets, report = _heldout_walks(bench, cfg, vcfg, say)
     if cfg.rule_only:
@@ -397,9 +388,7 @@ def train_view_path(cfg: ViewPathTrainConfig, bench=None, log: Callable[[str], N
     gen = torch.Generator().manual_seed(cfg.seed)
 
     def row_now(steps: int, loss: float | None = None) -> dict:
-        row = {"steps": steps, **error_row("train", heading_errors_deg(net, train_sub, instr), train_sub.dist_m)}
-        for k, (d, ins) in sets.items():
-            row.update(error_row(k, heading_errors_deg(net, d, ins), d.dist_m))
+        row = _round_row(net, steps, train_sub, instr, sets)
         if loss is not None:
             row["loss"] = loss
         row["seconds"] = time.perf_counter() - t0

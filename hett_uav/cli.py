@@ -20,6 +20,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "train-viewpath": ("hett_uav.policy.cli_viewpath",
                        "train the view path (target heatmap) HETT's fine stage reads (train --view-path-init)"),
     "eval": ("hett_uav.policy.cli_eval", "evaluate an agent on a split"),
+    "tune-stop": ("hett_uav.policy.cli_tune_stop",
+                  "choose a HETT checkpoint's stop threshold on a whole validation split"),
     "plot": ("hett_uav.policy.cli_plot", "draw an evaluated episode on the orthophoto"),
     "fly": ("hett_uav.onboard.cli_fly", "fly a vehicle to a goal described in plain language"),
     "mission": ("hett_uav.onboard.cli_mission", "run scripted missions closed loop"),

@@ -4,7 +4,7 @@
 #
 #     bash scripts/train_default.sh
 #
-# Budget: at most an hour on 2 CPU cores. Two phases:
+# Budget: at most an hour on 2 CPU cores. Three phases:
 # 1. the view path (`hett-uav train-viewpath`, policy/viewpath.py): a 112 px RGB + height-above-ground CNN
 #    conditioned on the instruction token by token, trained on dense near-target walks of train_seen to say
 #    where the described target is (a heatmap). It is HETT's view encoder: its pooled feature map gives the
@@ -13,8 +13,12 @@
 #    warm-up of the coarse stage on translated copies of the training problems, then DAgger iterations
 #    (teacher-forced + student rollouts, teacher relabelling) whose every step also keeps the goal loss on
 #    translated problems (--goal-aux); rollouts, validation and the kept weights use a moving average of the
-#    weights (--ema); the best iteration on val_unseen SR is kept with its tuned stop threshold. The policy
-#    flies with the grounding memory of the view path's heatmap (memory=model).
+#    weights (--ema); the best iteration on SR over 96 val_unseen episodes is kept. The policy flies without
+#    the grounding memory (memory=off: with the view path's heatmap as memory, memory=model, the same
+#    weights scored 6 points lower on val_unseen, docs/results/issue10.md); `--memory model` still turns it on.
+# 3. the stop threshold (`hett-uav tune-stop`): one run of the whole val_unseen split that never stops on
+#    progress scores every threshold; the one-standard-error rule keeps the best SPL among those whose SR
+#    is within one SE of the best (SR alone picks a threshold that never fires).
 # Environment overrides: OUT (run folder), THREADS, SEED, DATA (a CityNav root instead of the built-in city),
 # VIEW_PATH (an already trained view path: phase 1 is skipped), the recipe sizes WARMUP, AUX, EMA, ITERS,
 # EPISODES, STEPS, VAL, and for the ablation rows of scripts/run_ablations.sh (same recipe): EXTRA (more
@@ -28,7 +32,6 @@ THREADS=${THREADS:-2}
 DATA_ARGS=()
 if [[ -n "${DATA:-}" ]]; then DATA_ARGS=(--data "$DATA"); fi
 ARGS=("${DATA_ARGS[@]}")
-if [[ "${INSTALL:-1}" == 1 ]]; then ARGS+=(--install hett_uav/assets/hett_default.safetensors); fi
 if [[ "${ENCODER:-viewpath}" == viewpath ]]; then
   VIEW_PATH=${VIEW_PATH:-}
   if [[ -z "$VIEW_PATH" ]]; then
@@ -41,14 +44,20 @@ if [[ "${ENCODER:-viewpath}" == viewpath ]]; then
     $HETT train-viewpath "${VP_ARGS[@]}" --out "$VIEW_PATH" --seed "${SEED:-0}" --threads "$THREADS"
   fi
   ARGS+=(--view-path-init "$VIEW_PATH" --model view_encoder=viewpath --model progress_weight=1.0
-         --policy memory=model)
+         --policy memory=off)
 elif [[ "${ENCODER}" != darknet ]]; then
   echo "train_default.sh: ENCODER must be viewpath or darknet, got '$ENCODER'" >&2
   exit 2
 fi
 # shellcheck disable=SC2206  # EXTRA is a list of words on purpose
 ARGS+=(${EXTRA:-})
-exec $HETT train --agent hett --out "$OUT" --seed "${SEED:-0}" --threads "$THREADS" \
+$HETT train --agent hett --out "$OUT" --seed "${SEED:-0}" --threads "$THREADS" \
   --iterations "${ITERS:-5}" --episodes-per-iter "${EPISODES:-64}" --steps-per-iter "${STEPS:-60}" \
   --batch-size 8 --lr 5e-4 --val-split val_unseen --val-episodes "${VAL:-96}" \
   --goal-warmup "${WARMUP:-600}" --goal-aux "${AUX:-16}" --ema "${EMA:-0.98}" "${ARGS[@]}"
+# 3. the stop threshold on the whole val_unseen split (one run, every threshold; the one-SE rule)
+TUNE_ARGS=("${DATA_ARGS[@]}")
+if [[ " ${EXTRA:-} " == *" --original "* ]]; then TUNE_ARGS+=(--original); fi
+if [[ "${INSTALL:-1}" == 1 ]]; then TUNE_ARGS+=(--install hett_uav/assets/hett_default.safetensors); fi
+exec $HETT tune-stop --checkpoint "$OUT/best.safetensors" --split val_unseen --threads "$THREADS" \
+  --json "$OUT/tune_stop.val_unseen.json" --no-progress "${TUNE_ARGS[@]}"

@@ -75,9 +75,7 @@ def load_agent(kind: str, checkpoint: str | None, device: str = "cpu", seed: int
 
                 detector = ColourDetector()
         return HettAgent(PolicyBatch(ck.model, pcfg, device, detector=detector)), {
-            "checkpoint": str(path), "model_config": ck.model.config.to_dict(), "policy_config": pcfg.to_dict(),
-            "memory_detector": "colour" if detector is not None else None,
-            "train_config": ck.meta.get("train_config")}
+            **hett_description(path, ck, pcfg), "memory_detector": "colour" if detector is not None else None}
     if stop_threshold is not None:
         raise HettError("--stop-threshold applies to --agent hett only")
     if kind == "viewpath":
@@ -111,14 +109,42 @@ def load_agent(kind: str, checkpoint: str | None, device: str = "cpu", seed: int
     return baselines.make_agent(kind, seed=seed), {}
 
 
-def run(args) -> int:
-    from hett_uav.citynav.cache import ensure_data
+def hett_description(path, ck, pcfg) -> dict:
+    """What a report says about the HETT checkpoint it evaluated, flown with policy config `pcfg`."""
+    return {"checkpoint": str(path), "model_config": ck.model.config.to_dict(), "policy_config": pcfg.to_dict(),
+            "train_config": ck.meta.get("train_config")}
+
+
+def check_split(split: str) -> None:
+    """EvalError unless `split` is one of the benchmark's, before anything is loaded."""
     from hett_uav.citynav.layout import SPLITS
+    from hett_uav.policy.evaluate import EvalError
+
+    if split not in SPLITS:
+        raise EvalError(f"unknown split {split!r}; expected one of {', '.join(SPLITS)}")
+
+
+def split_tasks(data: str | None, split: str, original: bool, episodes: int | None, seed: int):
+    """(benchmark, the split's tasks or a seeded subset, the report meta that names them); the built-in
+    city is generated on first use. EvalError when the split has no episodes."""
+    from hett_uav.citynav.cache import ensure_data
     from hett_uav.citynav.tasks import Benchmark, select
+    from hett_uav.policy.evaluate import EvalError
+
+    root = ensure_data(data)
+    bench = Benchmark(root, refined=not original)
+    tasks = select(bench.tasks(split), episodes, seed=seed)
+    if not tasks:
+        raise EvalError(f"split {split!r} of {root} has no episodes")
+    label = str(root) if data else f"built-in synthetic city ({root.name})"  # not this machine's cache path
+    return bench, tasks, {"data_root": label, "builtin_city": not data, "refined": not original,
+                          "episodes_requested": episodes, "seed": seed}
+
+
+def run(args) -> int:
     from hett_uav.policy.evaluate import EvalError, evaluate, write_report
 
-    if args.split not in SPLITS:
-        raise EvalError(f"unknown split {args.split!r}; expected one of {', '.join(SPLITS)}")
+    check_split(args.split)
     if args.batch_size < 1:
         raise EvalError(f"--batch-size must be positive, got {args.batch_size}")
     import torch
@@ -128,19 +154,13 @@ def run(args) -> int:
     torch.set_num_threads(args.threads)
     agent, loaded = load_agent(args.agent, args.checkpoint, args.device, args.seed, args.stop_threshold,
                                args.memory)
-    root = ensure_data(args.data)
-    bench = Benchmark(root, refined=not args.original)
-    tasks = select(bench.tasks(args.split), args.episodes, seed=args.seed)
-    if not tasks:
-        raise EvalError(f"split {args.split!r} of {root} has no episodes")
+    bench, tasks, data_meta = split_tasks(args.data, args.split, args.original, args.episodes, args.seed)
     rank, world_size = 0, 1
     if int(os.environ.get("WORLD_SIZE", "1")) > 1:
         from hett_uav.policy.dagger import init_distributed
 
         rank, world_size, _ = init_distributed("cpu" if args.device == "cpu" else args.device)
-    label = str(root) if args.data else f"built-in synthetic city ({root.name})"  # not this machine's cache path
-    meta = {"data_root": label, "builtin_city": not args.data, "refined": not args.original,
-            "episodes_requested": args.episodes, "seed": args.seed, "world_size": world_size, **loaded}
+    meta = {**data_meta, "world_size": world_size, **loaded}
     try:
         report = evaluate(agent, bench, tasks, args.split, args.batch_size, progress=not args.no_progress and rank == 0,
                           meta=meta, rank=rank, world_size=world_size)

@@ -3,27 +3,8 @@
 from __future__ import annotations
 
 import argparse
-import math
 
-
-def _checked(cast, ok, what: str):
-    """An argparse type: `cast` the text, then refuse it unless `ok(value)`, naming `what` it expects."""
-    def convert(text: str):
-        try:
-            value = cast(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}") from None
-        if not ok(value):
-            raise argparse.ArgumentTypeError(f"expected {what}, got {value}")
-        return value
-
-    return convert
-
-
-_positive_int = _checked(int, lambda v: v >= 1, "a positive integer")
-_non_negative_int = _checked(int, lambda v: v >= 0, "an integer >= 0")
-_positive_float = _checked(float, lambda v: v > 0 and math.isfinite(v), "a positive number")
-_non_negative_float = _checked(float, lambda v: v >= 0 and math.isfinite(v), "a number >= 0")
+from hett_uav.argtypes import non_negative_float, non_negative_int, positive_float, positive_int
 
 
 def add_arguments(p) -> None:
@@ -32,18 +13,18 @@ def add_arguments(p) -> None:
                    help="walk to the original (noisy) annotations' targets, not the refined ones (as train --original)")
     p.add_argument("--out", default="runs/viewpath.safetensors",
                    help="the view path checkpoint (+ .json report beside it), for `hett-uav train --view-path-init`")
-    p.add_argument("--walks", type=_positive_int, default=3000, help="near-target walks of train_seen (8 states each)")
-    p.add_argument("--steps", type=_positive_int, default=600, help="AdamW steps")
-    p.add_argument("--rounds", type=_positive_int, default=3, help="held-out reports during training")
-    p.add_argument("--heldout", type=_positive_int, default=150,
+    p.add_argument("--walks", type=positive_int, default=3000, help="near-target walks of train_seen (8 states each)")
+    p.add_argument("--steps", type=positive_int, default=600, help="AdamW steps")
+    p.add_argument("--rounds", type=positive_int, default=3, help="held-out reports during training")
+    p.add_argument("--heldout", type=positive_int, default=150,
                    help="episodes of each of val_seen, val_unseen, test_unseen the errors are read on (one walk each)")
-    p.add_argument("--batch-size", type=_positive_int, default=32, help="views per step")
-    p.add_argument("--lr", type=_positive_float, default=3e-3, help="AdamW (peak) learning rate")
+    p.add_argument("--batch-size", type=positive_int, default=32, help="views per step")
+    p.add_argument("--lr", type=positive_float, default=3e-3, help="AdamW (peak) learning rate")
     p.add_argument("--seed", type=int, default=0, help="seed of the walks, the initial weights and the batches")
-    p.add_argument("--threads", type=_non_negative_int, default=0,
+    p.add_argument("--threads", type=non_negative_int, default=0,
                    help="torch CPU threads (0 = torch's default); the weights' last bits depend on the count")
-    p.add_argument("--channels", type=_positive_int, default=16, help="conv channels")
-    p.add_argument("--label-sigma", type=_non_negative_float, default=1.0,
+    p.add_argument("--channels", type=positive_int, default=16, help="conv channels")
+    p.add_argument("--label-sigma", type=non_negative_float, default=1.0,
                    help="spread the target cell's label over its neighbours (Gaussian sigma, cells; 0: one-hot)")
     p.add_argument("--cue", action=argparse.BooleanOptionalAction, default=True,
                    help="the parsed colour cue's per-pixel similarity and height bands as input channels (default: on)")

@@ -221,6 +221,20 @@ def tune_stop_threshold(results: Sequence[dict], thresholds: Sequence[float]) ->
 DEFAULT_THRESHOLDS = tuple(round(x, 2) for x in np.arange(0.5, 1.0, 0.02))
 
 
+def one_se_stop_threshold(table: dict[float, dict]) -> float:
+    """The one-standard-error rule over a `tune_stop_threshold` table: among the thresholds whose SR is
+    within one standard error of the best SR, the one with the highest SPL (ties: higher SR, then the
+    higher threshold). SR alone cannot tell a stop at the goal from hovering there until the step limit,
+    so its best is often a threshold that never fires; within the SR the split cannot tell apart, SPL
+    prefers the flights that end at the goal instead of wandering on."""
+    if not table:
+        raise EvalError("no stop thresholds to choose from")
+    best_sr = max(table.values(), key=lambda row: row["sr_pct"])
+    floor = best_sr["sr_pct"] - best_sr.get("sr_se_pct", 0.0)
+    near = [th for th, row in table.items() if row["sr_pct"] >= floor]
+    return max(near, key=lambda th: (table[th]["spl_pct"], table[th]["sr_pct"], th))
+
+
 def write_report(path: str | Path, report: dict) -> None:
     write_json(path, report, indent=None)
 

@@ -117,16 +117,16 @@ def test_baseline_checkpoints_of_the_earlier_format_still_load(tmp_path, no_unpi
 
 #: What the shipped default decided on this fixed input when it was trained (stage, goal x, y, target x, y,
 #: target yaw, turn, progress); regenerate only together with a retrained default (the view-path default of
-#: scripts/train_default.sh: view_encoder "viewpath", memory "model").
+#: scripts/train_default.sh: view_encoder "viewpath", memory "off", the stop threshold of tune-stop).
 DEFAULT_DECISIONS = [
-    ("coarse", 168.493, 198.634, 90.815, 99.376, 0.90676, -0.59077, 0.46628),
-    ("coarse", 168.722, 197.155, 121.972, 138.481, 0.89803, -0.93367, 0.52496),
-    ("coarse", 168.722, 197.155, 153.130, 177.586, 0.89803, -0.93059, 0.52472),
-    ("coarse", 168.958, 195.809, 168.958, 195.809, 0.85563, -2.68134, 0.58304),
-    ("fine", 169.203, 194.600, 167.702, 190.970, -1.82473, -2.68036, 0.62631),
-    ("fine", 169.203, 194.600, 167.577, 195.968, 1.59578, -2.86268, 0.64362),
-    ("fine", 169.203, 194.600, 172.173, 193.999, -0.40490, -2.00067, 0.60422),
-    ("fine", 169.203, 194.600, 167.879, 191.437, -2.60370, -2.19880, 0.60474),
+    ("coarse", 152.006, 225.416, 84.304, 103.696, 1.06320, 0.14849, 0.06260),
+    ("coarse", 151.398, 225.639, 108.407, 147.503, 1.06779, 0.31930, 0.31852),
+    ("coarse", 151.400, 225.638, 132.511, 191.309, 1.06778, 0.32694, 0.32542),
+    ("coarse", 150.904, 225.831, 150.904, 225.831, 1.08127, 0.47173, 0.60983),
+    ("fine", 150.903, 225.831, 151.185, 230.823, 1.51451, 0.43325, 0.60305),
+    ("fine", 150.902, 225.831, 149.205, 235.415, 1.97790, 0.46338, 0.60034),
+    ("fine", 150.902, 225.831, 148.537, 240.370, 1.70488, -0.27301, 0.39197),
+    ("fine", 150.902, 225.831, 149.014, 245.347, 1.47522, -0.22966, 0.41592),
 ]
 
 
@@ -135,7 +135,10 @@ def test_the_shipped_default_loads_and_decides_as_it_did(no_unpickling):
     assert path is not None, "the shipped HETT checkpoint (hett_uav/assets) is missing"
     side = json.loads(sidecar_path(path).read_text())
     assert side["version"] == 2 and side["kind"] == "hett"
-    assert side["model_config"]["view_encoder"] == "viewpath" and side["policy_config"]["memory"] == "model"
+    assert side["model_config"]["view_encoder"] == "viewpath" and side["policy_config"]["memory"] == "off"
+    tuning = side["meta"]["stop_tuning"]  # the threshold is tune-stop's, on the whole val_unseen split
+    assert tuning["split"] == "val_unseen" and tuning["episodes"] >= 1000
+    assert tuning["stop_threshold"] == side["policy_config"]["stop_threshold"] < 0.92
     assert load_checkpoint(path).kind == "hett" and load_checkpoint(path).model.darknet is None
     policy = load_policy(path)
     policy.reset("the grey car parked south of the first row of the parking lot",

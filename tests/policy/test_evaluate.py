@@ -328,3 +328,53 @@ def test_make_results_builds_the_tables_and_checks(tmp_path):
     text = out.read_text()
     assert "`hett-uav train-viewpath --eval ck.safetensors --rule`: the trained view path in `ck.safetensors`" in text
     assert "| ? | 30.0 (28.0) | 40.0 (38.0) | 44.0 (42.0) | 47.0 (45.0) | 5 |" in text
+
+
+def test_one_se_rule_takes_the_best_spl_among_srs_the_split_cannot_tell_apart():
+    from hett_uav.policy.evaluate import EvalError, one_se_stop_threshold
+
+    def row(sr, se, spl):
+        return {"sr_pct": sr, "sr_se_pct": se, "spl_pct": spl}
+
+    table = {0.8: row(40.0, 1.5, 38.0), 0.88: row(52.7, 1.5, 44.2), 0.9: row(53.3, 1.5, 41.7),
+             0.92: row(53.5, 1.5, 39.7), 0.98: row(53.5, 1.5, 39.7)}
+    assert one_se_stop_threshold(table) == 0.88  # 52.7 >= 53.5 - 1.5; 0.8 is too far below
+    assert one_se_stop_threshold({**table, 0.88: row(51.9, 1.5, 44.2)}) == 0.9  # now beyond one SE
+    tie = {0.92: row(53.5, 1.5, 39.7), 0.98: row(53.5, 1.5, 39.7)}
+    assert one_se_stop_threshold(tie) == 0.98  # a tie keeps the threshold that stops later
+    with pytest.raises(EvalError):
+        one_se_stop_threshold({})
+
+
+def test_cli_tune_stop_rewrites_the_threshold_and_keeps_the_weights(tmp_path, capsys, net):
+    """tune-stop on a data root: the chosen threshold is the rule's over the very table it printed, the
+    saved pair loads with it, the network is unchanged, and a bad --out is refused before any work."""
+    from hett_uav.policy.checkpoint import load_checkpoint
+    from hett_uav.policy.evaluate import DEFAULT_THRESHOLDS, one_se_stop_threshold
+
+    from .fake_city import write_root
+
+    root = tmp_path / "city"
+    write_root(root)
+    src = save_checkpoint(tmp_path / "h.safetensors", net, PolicyConfig(max_steps=6, stop_threshold=0.5))
+    before = (tmp_path / "h.safetensors").read_bytes()
+    assert main(["tune-stop", "--checkpoint", str(src), "--data", str(root), "--out", str(tmp_path / "x.pt")]) == 2
+    assert "must end in .safetensors" in capsys.readouterr().err
+    assert (tmp_path / "h.safetensors").read_bytes() == before
+    out, installed, rep = tmp_path / "t.safetensors", tmp_path / "i.safetensors", tmp_path / "r.json"
+    assert main(["tune-stop", "--checkpoint", str(src), "--data", str(root), "--out", str(out), "--install",
+                 str(installed), "--json", str(rep), "--no-progress"]) == 0
+    printed = capsys.readouterr().out
+    report = load_report(rep)
+    assert report["meta"]["policy_config"]["stop_threshold"] == 1.0
+    _, table = tune_stop_threshold(report["episodes"], DEFAULT_THRESHOLDS)
+    chosen = one_se_stop_threshold(table)
+    tuned = load_checkpoint(out)
+    assert tuned.policy_config.stop_threshold == chosen and tuned.policy_config.max_steps == 6
+    assert tuned.meta["stop_tuning"]["previous_stop_threshold"] == 0.5
+    assert tuned.meta["stop_tuning"]["episodes"] == report["summary"]["all"]["n"]
+    assert f"* {chosen:.2f}" in printed and f"-> {chosen:.2f}" in printed
+    for k, v in net.state_dict().items():
+        assert torch.equal(tuned.model.state_dict()[k], v)
+    assert load_checkpoint(installed).policy_config.stop_threshold == chosen
+    assert (tmp_path / "h.safetensors").read_bytes() == before  # --out given: the source is left alone

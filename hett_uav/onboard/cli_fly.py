@@ -82,10 +82,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "(NOT HETT; the bar HETT must beat); or scripted: fly to the first grounded "
                              "landmark (NOT HETT; for testing the flight loop without a checkpoint)")
     parser.add_argument("--checkpoint", default=None, help="HETT checkpoint (default: the shipped one)")
-    parser.add_argument("--memory", choices=("off", "colour"), default=None,
-                        help="HETT's grounding memory (policy/history.py): colour = remember where the rule's "
-                             "colour + height detector saw the described target and return to it (default: "
-                             "the checkpoint's setting); the rule policy with it falls back to blobs seen on the way")
+    parser.add_argument("--memory", choices=("off", "model", "colour"), default=None,
+                        help="HETT's grounding memory (policy/history.py): model = remember the peaks of its view "
+                             "path's heatmap, colour = where the rule's colour + height detector saw the described "
+                             "target, and return to them (default: the checkpoint's setting); the rule policy "
+                             "with colour falls back to blobs seen on the way")
     parser.add_argument("--threads", type=int, default=1, metavar="N",
                         help="CPU threads for the policy (default 1: the other cores stay with the setpoint stream "
                              "and the simulator, whose offboard-loss timeout is K times shorter at speedup K)")
@@ -207,7 +208,7 @@ class PolicyRequest:
     label: str  # how logs and the summary name it
     checkpoint: Path | None = None
     threads: int = 1
-    memory: str | None = None  # --memory: None = the checkpoint's, "off" or "colour"
+    memory: str | None = None  # --memory: None = the checkpoint's, "off", "model" or "colour"
 
 
 def policy_request(args) -> PolicyRequest:
@@ -222,6 +223,8 @@ def policy_request(args) -> PolicyRequest:
     if args.policy == "rule":
         from hett_uav.policy.rule import NAME as RULE_NAME
 
+        if memory == "model":
+            raise HettError("--memory model needs HETT's view path: the rule policy takes off or colour")
         return PolicyRequest("rule", "rule", RULE_NAME, memory=memory)
     from hett_uav.policy.shipped import default_checkpoint_path
 
@@ -259,8 +262,8 @@ def load_requested_policy(req: PolicyRequest):
         from hett_uav.policy.rule import ColourDetector
 
         return ck.load_policy(req.checkpoint, detector=ColourDetector(), memory="detector")
-    if req.memory == "off":
-        return ck.load_policy(req.checkpoint, memory="off")
+    if req.memory in ("off", "model"):
+        return ck.load_policy(req.checkpoint, memory=req.memory)
     return ck.load_policy(req.checkpoint)
 
 

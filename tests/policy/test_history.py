@@ -281,10 +281,14 @@ def test_fly_memory_flag_gives_the_onboard_policy_the_colour_memory():
     policy = load_requested_policy(req)
     assert isinstance(policy._batch.grounding, DetectorGrounding) and policy.config.memory == "detector"
     assert load_requested_policy(policy_request(p.parse_args(["--policy", "rule", "--memory", "colour"]))).config.memory
-    # without --memory the checkpoint's own memory (the shipped default's: its view path's heatmap), --memory off none
+    # without --memory the checkpoint's own memory (the shipped default's: off); model: its view path's heatmap
     default = load_requested_policy(policy_request(p.parse_args([])))
-    assert default.config.memory == "model" and isinstance(default._batch.grounding, ModelGrounding)
+    assert default.config.memory == "off" and default._batch.grounding is None
+    model = load_requested_policy(policy_request(p.parse_args(["--memory", "model"])))
+    assert model.config.memory == "model" and isinstance(model._batch.grounding, ModelGrounding)
     assert load_requested_policy(policy_request(p.parse_args(["--memory", "off"])))._batch.grounding is None
+    with pytest.raises(HettError, match="needs HETT's view path"):
+        policy_request(p.parse_args(["--policy", "rule", "--memory", "model"]))
     with pytest.raises(HettError, match="not scripted"):
         policy_request(p.parse_args(["--policy", "scripted", "--memory", "colour"]))
 

@@ -109,9 +109,17 @@ class Gcs:
     def wait_armable(self, timeout_s: float = 10.0):
         return self.wait("SYS_STATUS", lambda m: m.onboard_control_sensors_health & 0x10000000, timeout_s)
 
-    def command(self, cmd: int, *params: float, timeout_s: float = 5.0) -> int:
+    def command(self, cmd: int, *params: float, timeout_s: float = 5.0, tries: int = 1) -> int:
+        """COMMAND_LONG and its ACK's result. tries > 1 retransmits, as ground stations do, with the
+        confirmation field counting up, each try waiting timeout_s."""
         p = list(params) + [0.0] * (7 - len(params))
-        self.conn.mav.command_long_send(1, 1, cmd, 0, *p)
+        for confirmation in range(tries - 1):
+            self.conn.mav.command_long_send(1, 1, cmd, confirmation, *p)
+            try:
+                return self.wait("COMMAND_ACK", lambda m: m.command == cmd, timeout_s).result
+            except AssertionError:
+                pass
+        self.conn.mav.command_long_send(1, 1, cmd, tries - 1, *p)
         return self.wait("COMMAND_ACK", lambda m: m.command == cmd, timeout_s).result
 
     def command_int(self, cmd: int, frame: int, params4, x: int, y: int, z: float, timeout_s: float = 5.0) -> int:

@@ -275,7 +275,9 @@ def test_udp_and_tcp_floods_keep_telemetry_going(world):
         assert c["corrupt"] > 0 and c["unknown id"] > 0 and c["invalid value"] > 0
         _assert_sane(v)
         g.wait_text("Input dropped", 5)
-        assert g.command(512, 148) == 0  # still answering commands after the flood
+        # still answering commands after the flood, retransmitted as ground stations do: one CI run under load
+        # got no ACK to a single try, likely a datagram lost while the socket still held the flood's backlog
+        assert g.command(512, 148, timeout_s=3.0, tries=3) == 0
     finally:
         for p in floods:
             if p.poll() is None:

@@ -4,7 +4,8 @@
     python scripts/make_results.py --evals runs/evals --out docs/results.md
 
 Files are named `{row}.{split}.json`; rows:
-  main table      random, human, seq2seq, cma, mgp, hett (the shipped default), oracle (refined annotations)
+  main table      random, human, seq2seq, cma, mgp, hett (the shipped default), hett_prev (the default it
+                  replaced, when its reports are kept), oracle (refined annotations)
   ablations       trained by scripts/train_default.sh with one change each (scripts/run_ablations.sh); the
                   full-HETT row of each table is the shipped default, `hett`:
   components      abl_s1_g0 (one stage, no history), abl_g0 (two-stage, no history),
@@ -34,7 +35,9 @@ SPLITS = ("val_seen", "val_unseen", "test_unseen")
 SPLIT_TITLES = {"val_seen": "Val seen", "val_unseen": "Val unseen", "test_unseen": "Test unseen"}
 MAIN_ROWS = (("random", "Random"), ("human", "Human"), ("seq2seq", "Seq2Seq"), ("cma", "CMA"), ("mgp", "MGP"),
              ("rule", "Rule (colour + height, no training)"), ("viewpath", "View path + the rule's flight (learned)"),
-             ("hett", "HETT* (shipped default)"), ("oracle", "Oracle"))
+             ("hett", "HETT* (shipped default)"),
+             ("hett_prev", "HETT, the previous default (memory `model`, stop tuned on 96 episodes)"),
+             ("oracle", "Oracle"))
 #: which view encoder each row's agent uses
 ENCODERS = {"random": "none", "human": "none (demonstrations)", "oracle": "none (the target's position)",
             "seq2seq": "CNN of the baseline", "cma": "CNN of the baseline", "mgp": "MGP's map encoder",
@@ -47,8 +50,8 @@ ENCODERS = {"random": "none", "human": "none (demonstrations)", "oracle": "none 
 #: HETT's encoder when its checkpoint's model config says view_encoder "viewpath"
 HETT_VIEWPATH_ENCODER = ("the view path as HETT's only view encoder (no Darknet): trained on near-target walks by "
                          "`hett-uav train-viewpath` (phase 1 of `scripts/train_default.sh`), frozen in HETT's DAgger "
-                         "training; its feature map pooled to 7 x 7 is O_t, its heatmap the fine stage's token and "
-                         "the grounding memory's candidates")
+                         "training; its feature map pooled to 7 x 7 is O_t, its heatmap the fine stage's token (and, "
+                         "with the policy's memory `model`, the grounding memory's candidates)")
 
 
 def encoder_of(evals, row) -> str:
@@ -215,7 +218,8 @@ def small_table(evals, rows, paper, first_cols: list[str], label_of) -> list[str
     return lines
 
 
-DIAG_ROWS = (("hett", "HETT (default)"), ("rule", "rule agent"), ("viewpath", "view path agent"),
+DIAG_ROWS = (("hett", "HETT (default)"), ("hett_prev", "HETT (previous default)"), ("rule", "rule agent"),
+             ("viewpath", "view path agent"),
              ("abl_g0", "no history"), ("abl_g3", "3 x 3 grid"), ("abl_g7", "7 x 7 grid"),
              ("abl_s1", "one stage"), ("abl_s1_g0", "one stage, no history"), ("abl_original", "original annotations"),
              ("mgp", "MGP"))

@@ -454,10 +454,11 @@ def offboard(v) -> dict:
         obs["one_setpoint_then_offboard"] = c.set_mode(px4.OFFBOARD)
         obs["heartbeat_shows_offboard"] = c.wait_mode("OFFBOARD", 3)
         obs["offboard_within_1.5s_sim_of_the_setpoint"] = c.boot_s - t_sp < 1.5
-        # stream at 20 Hz wall (MAVSDK's rate) to 6 m north, until there (at most 12 s sim)
-        end = time.monotonic() + c.wall_s(12.0)
+        # stream at 20 Hz wall (MAVSDK's rate) to 6 m north, until there: at most 12 s on the vehicle's clock
+        # (a loaded host slows PX4 below its speed factor), with a wall backstop of four times that
+        t_go, end = c.boot_s, time.monotonic() + 4 * c.wall_s(12.0)
         there = False
-        while time.monotonic() < end and not there:
+        while time.monotonic() < end and c.boot_s - t_go < 12.0 and not there:
             c.setpoint_local(lp.x + 6.0, lp.y, lp.z)
             q = c.wait("LOCAL_POSITION_NED", timeout_s=0.0, sim=False)
             there = q is not None and math.hypot(q.x - lp.x - 6.0, q.y - lp.y) < 1.0 and abs(q.z - lp.z) < 1.0

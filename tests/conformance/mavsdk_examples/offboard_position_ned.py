@@ -5,10 +5,14 @@ fresher than COM_OF_LOSS_T, not a long stream). PX4's commander judges that fres
 start sent the instant after the first setpoint is now and then denied (seen on PX4 SIH in CI); the program
 then tries once more 0.5 s later, with MAVSDK still resending the setpoint. If the vehicle refuses Offboard
 again, it disarms and exits.
-The square is flown relative to where the vehicle stands, at 5 m, turning to face each leg.
+The square is flown relative to where the vehicle stands, at 5 m, turning to face each leg. MAVSDK's
+telemetry holds NaN until the first LOCAL_POSITION_NED arrives, and the health flag can come first: a start
+point read then is NaN, every setpoint made from it PX4 drops as "SET_POSITION_TARGET_LOCAL_NED invalid" and
+Offboard is denied (seen in CI), so the program waits for a finite position too.
 """
 
 import asyncio
+import math
 import sys
 import time
 
@@ -39,7 +43,10 @@ async def run(url: str) -> None:
         action, telemetry, offboard = ActionAsync(system), TelemetryAsync(system), OffboardAsync(system)
 
         async def local_ok():
-            return (await telemetry.health()).is_local_position_ok
+            if not (await telemetry.health()).is_local_position_ok:
+                return False
+            p = (await telemetry.position_velocity_ned()).position
+            return all(math.isfinite(v) for v in (p.north_m, p.east_m, p.down_m))
         await wait_until("local position", local_ok)
         start = (await telemetry.position_velocity_ned()).position
         n0, e0, d0 = start.north_m, start.east_m, start.down_m

@@ -35,6 +35,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "else its view attention) or "
                         "'colour' (the rule's detector), default the checkpoint's; rule / viewpath 'on' or 'off' "
                         "(default off)")
+    p.add_argument("--fine-turn", choices=("model", "heatmap"),
+                   help="HETT: the fine stage's turn from its heading readout ('model', the checkpoint's "
+                        "default) or towards its view path's heatmap peak ('heatmap': an ablation of the "
+                        "fine stage's transformer)")
     p.add_argument("--device", default="cpu")
     p.add_argument("--threads", type=int, default=1,
                    help="torch CPU threads (default 1: measured fastest on a busy 2-core machine, README 'Threads')")
@@ -42,7 +46,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def load_agent(kind: str, checkpoint: str | None, device: str = "cpu", seed: int = 0,
-               stop_threshold: float | None = None, memory: str | None = None):
+               stop_threshold: float | None = None, memory: str | None = None, fine_turn: str | None = None):
     """(agent, description of what was loaded) for an agent name and checkpoint."""
     from hett_uav.policy import baselines
     from hett_uav.policy.baseline_models import LEARNED
@@ -67,6 +71,8 @@ def load_agent(kind: str, checkpoint: str | None, device: str = "cpu", seed: int
         pcfg = ck.policy_config
         if stop_threshold is not None:
             pcfg = PolicyConfig(**{**pcfg.to_dict(), "stop_threshold": stop_threshold})
+        if fine_turn is not None:
+            pcfg = PolicyConfig(**{**pcfg.to_dict(), "fine_turn": fine_turn})
         detector = None
         if memory is not None:
             pcfg = PolicyConfig(**{**pcfg.to_dict(), "memory": "detector" if memory == "colour" else memory})
@@ -78,6 +84,8 @@ def load_agent(kind: str, checkpoint: str | None, device: str = "cpu", seed: int
             **hett_description(path, ck, pcfg), "memory_detector": "colour" if detector is not None else None}
     if stop_threshold is not None:
         raise HettError("--stop-threshold applies to --agent hett only")
+    if fine_turn is not None:
+        raise HettError("--fine-turn applies to --agent hett only")
     if kind == "viewpath":
         from dataclasses import asdict
 
@@ -153,7 +161,7 @@ def run(args) -> int:
         raise EvalError(f"--threads must be >= 1, got {args.threads}")
     torch.set_num_threads(args.threads)
     agent, loaded = load_agent(args.agent, args.checkpoint, args.device, args.seed, args.stop_threshold,
-                               args.memory)
+                               args.memory, args.fine_turn)
     bench, tasks, data_meta = split_tasks(args.data, args.split, args.original, args.episodes, args.seed)
     rank, world_size = 0, 1
     if int(os.environ.get("WORLD_SIZE", "1")) > 1:

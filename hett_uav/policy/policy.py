@@ -14,7 +14,9 @@ Control rule (PolicyConfig):
 * once the agent is within `coarse_arrive_m` (5 m) of the predicted goal the fine stage takes over for
   the rest of the episode. `fine_mode="turn_move"` (default, issue 4): turn by a_t and move
   `fine_step_m` (5 m) along the new yaw. `fine_mode="released"` (the released code): move 5 m forward
-  if |a_t| < 15 deg, else only rotate by a_t;
+  if |a_t| < 15 deg, else only rotate by a_t. `fine_turn="heatmap"` (a diagnostic ablation of the fine
+  stage's transformer, models with a view path only) takes a_t from the view path's heatmap instead: the
+  turn towards its peak cell (`ViewPathFeatures.summary`), the same token the transformer reads;
 * stop, in either stage, when r_t > `stop_threshold` (tune it on validation), or when `max_steps` (20)
   moves have been made: the call after the 20th move returns a stop without running the network.
 * grounding memory (`memory`, off by default; `hett_uav.policy.history`): every view's grounding map (the
@@ -64,6 +66,9 @@ class PolicyInputError(HettError):
     """An observation, pose, instruction or call order the policy cannot accept."""
 
 
+FINE_TURNS = ("model", "heatmap")
+
+
 @dataclass
 class PolicyConfig:
     """Control-rule parameters (saved in checkpoints beside the network config)."""
@@ -72,6 +77,7 @@ class PolicyConfig:
     coarse_arrive_m: float = 5.0
     fine_step_m: float = 5.0
     fine_mode: str = "turn_move"  # "turn_move" or "released"
+    fine_turn: str = "model"  # "model" (the heading readout a_t) or "heatmap" (the turn to the heatmap's peak)
     released_turn_min_rad: float = math.radians(15.0)
     stop_threshold: float = 0.9
     max_steps: int = 20
@@ -85,6 +91,8 @@ class PolicyConfig:
     def __post_init__(self) -> None:
         if self.fine_mode not in ("turn_move", "released"):
             raise PolicyInputError(f"fine_mode must be 'turn_move' or 'released', got {self.fine_mode!r}")
+        if self.fine_turn not in FINE_TURNS:
+            raise PolicyInputError(f"fine_turn must be one of {', '.join(FINE_TURNS)}, got {self.fine_turn!r}")
         if not 0.0 <= self.stop_threshold <= 1.0:
             raise PolicyInputError(f"stop_threshold must be in [0, 1], got {self.stop_threshold}")
         if self.max_steps < 1 or self.coarse_max_step_m <= 0 or self.fine_step_m <= 0 or self.coarse_arrive_m < 0:
@@ -177,6 +185,8 @@ class PolicyBatch:
 
             self._darknet = fused_darknet(self.model.darknet)
         self.config = config or PolicyConfig()
+        if self.config.fine_turn == "heatmap" and model.viewpath is None:
+            raise PolicyInputError("fine_turn 'heatmap' needs a model with a view path (HettConfig view_path)")
         self.device = torch.device(device)
         try:
             self.grounding = make_grounding(self.config.memory, detector)
@@ -277,7 +287,11 @@ class PolicyBatch:
         f, f_mask = model.history_tokens(m, uv, m_mask, e, e_mask)
         pred = model.decide(e, e_mask, lmk, f, f_mask, v, p, h)
         goal = pred.goal.cpu().numpy().astype(np.float64)
-        turn = pred.turn_rad.cpu().numpy().astype(np.float64)
+        turn_rad = pred.turn_rad
+        if self.config.fine_turn == "heatmap":
+            peak = model.heatmap_token.summary(vp_logits.float())  # (A, 10): sin, cos of the peak's turn at 6, 7
+            turn_rad = torch.atan2(peak[:, 6], peak[:, 7])
+        turn = turn_rad.cpu().numpy().astype(np.float64)
         prog = pred.progress.cpu().numpy().astype(np.float64)
         return [self._control(self._episodes[i], poses[k], goal[k], float(turn[k]), float(prog[k]))
                 for k, i in enumerate(run)]

@@ -184,6 +184,8 @@ def test_cli_rejects_a_bad_split_and_agent(capsys):
     assert "needs --checkpoint" in capsys.readouterr().err
     assert main(["eval", "--split", "val_unseen", "--agent", "oracle", "--checkpoint", "x.safetensors"]) == 2
     assert "takes no checkpoint" in capsys.readouterr().err
+    assert main(["eval", "--split", "val_unseen", "--agent", "rule", "--fine-turn", "heatmap"]) == 2
+    assert "--fine-turn applies to --agent hett only" in capsys.readouterr().err
 
 
 def test_cli_rejects_a_baseline_checkpoint_of_the_wrong_kind(tmp_path, capsys):

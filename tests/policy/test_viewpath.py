@@ -285,3 +285,48 @@ def test_mirror_moves_the_label_with_the_image():
     rr, cc = divmod(int(cl[0]), g)
     assert (rr, cc) == (10, 15) and float(v[0, 0, 2 * rr: 2 * rr + 2, 2 * cc: 2 * cc + 2].mean()) == 1.0
     assert int(mirror(view, torch.tensor([-1]), g)[1][0]) == -1
+
+
+def test_fine_turn_heatmap_flies_towards_the_heatmap_peak():
+    """fine_turn="heatmap" replaces the heading readout by the turn to the heatmap's peak cell, and a model
+    without a view path refuses it."""
+    from hett_uav.citynav.navmap import NavFrame
+    from hett_uav.policy.policy import PolicyBatch, PolicyConfig, PolicyInputError
+
+    from .conftest import make_obs
+    from .fake_city import TINY
+
+    model = _hett_with_view_path()
+    g = model.viewpath.config.grid
+    fwd, left = cell_offsets(g)
+    peak = g * (g // 4) + (3 * g) // 4  # a quarter down from the top (ahead), a quarter in from the right
+    encode = model.encode_visual
+
+    def encode_visual(*args, **kwargs):
+        o, logits = encode(*args, **kwargs)
+        forced = torch.full_like(logits, -10.0)
+        forced[:, peak] = 10.0
+        return o, forced
+
+    model.encode_visual = encode_visual
+    frame = NavFrame(0.0, 410.0, 10.0)
+    lm = [[(0.0, 100.0), (40.0, 100.0), (40.0, 150.0)]]
+    turns = {}
+    for mode in ("model", "heatmap"):
+        cfg = PolicyConfig(fine_turn=mode, coarse_arrive_m=1000.0, stop_threshold=1.0)
+        batch = PolicyBatch(model, cfg)
+        batch.reset([TEXTS[0]], [lm], [frame])
+        d = batch.step([make_obs(0)], [(50.0, 120.0, 60.0, 0.3)])[0]
+        assert d.stage == "fine" and d.target_yaw_rad == pytest.approx(math.remainder(0.3 + d.turn_rad, math.tau))
+        turns[mode] = d.turn_rad
+    want = math.atan2(float(left[peak]), float(fwd[peak]))
+    assert want < -0.5  # to the right
+    assert turns["heatmap"] == pytest.approx(want, abs=1e-5)
+    assert abs(turns["model"] - want) > 1e-3  # the untrained readout says something else
+    from hett_uav.policy.model import HettConfig, HettModel
+
+    plain = HettModel(HettConfig(**TINY), Vocabulary.build(TEXTS))
+    with pytest.raises(PolicyInputError, match="view path"):
+        PolicyBatch(plain, PolicyConfig(fine_turn="heatmap"))
+    with pytest.raises(PolicyInputError, match="fine_turn"):
+        PolicyConfig(fine_turn="peak")

@@ -532,10 +532,20 @@ def mission_protocol(v) -> dict:
             mav.mission_item_int_send(v.sysid, 1, 0, 6, 5000, 0, 1, 0, 0, 0, 0, lat, lon, 10.0, 0)
         ack = c.wait("MISSION_ACK", timeout_s=8)
         obs["upload_unsupported_item.ack"] = None if ack is None else ack.type
+        # drain what the last transfer may still send (a resent request or ACK on a loaded host), so the ACK
+        # waited for is the clear's; a count read before the clear took effect is read once more, 1 s later
+        c.pump(c.wall_s(0.5))
         mav.mission_clear_all_send(v.sysid, 1, 0)
         c.wait("MISSION_ACK", timeout_s=8)
-        mav.mission_request_list_send(v.sysid, 1, 0)
-        cnt = c.wait("MISSION_COUNT", timeout_s=8)
+        cnt = None
+        for attempt in range(2):
+            if attempt:
+                mav.mission_ack_send(v.sysid, 1, 0, 0)
+                c.pump(c.wall_s(1.0))
+            mav.mission_request_list_send(v.sysid, 1, 0)
+            cnt = c.wait("MISSION_COUNT", timeout_s=8)
+            if cnt is not None and cnt.count == 0:
+                break
         obs["download_after_clear.count"] = None if cnt is None else cnt.count
         if cnt is not None and cnt.count == 0:
             pass

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import os
+from dataclasses import replace
 from pathlib import Path
 
 from hett_uav.errors import HettError
@@ -61,25 +62,21 @@ def load_agent(kind: str, checkpoint: str | None, device: str = "cpu", seed: int
 
     if kind == "hett":
         from hett_uav.policy.evaluate import HettAgent
-        from hett_uav.policy.policy import PolicyBatch, PolicyConfig
+        from hett_uav.policy.policy import PolicyBatch
 
         path = Path(checkpoint) if checkpoint else DEFAULT_CHECKPOINT
         if not checkpoint and not path.exists():
             raise HettError(f"no --checkpoint given and the shipped default {path} is missing "
                             f"(train it with scripts/train_default.sh)")
         ck = load_checkpoint(path, map_location=device, kind="hett")
-        pcfg = ck.policy_config
-        if stop_threshold is not None:
-            pcfg = PolicyConfig(**{**pcfg.to_dict(), "stop_threshold": stop_threshold})
-        if fine_turn is not None:
-            pcfg = PolicyConfig(**{**pcfg.to_dict(), "fine_turn": fine_turn})
+        overrides = {"stop_threshold": stop_threshold, "fine_turn": fine_turn,
+                     "memory": "detector" if memory == "colour" else memory}
+        pcfg = replace(ck.policy_config, **{k: v for k, v in overrides.items() if v is not None})
         detector = None
-        if memory is not None:
-            pcfg = PolicyConfig(**{**pcfg.to_dict(), "memory": "detector" if memory == "colour" else memory})
-            if memory == "colour":
-                from hett_uav.policy.rule import ColourDetector
+        if memory == "colour":
+            from hett_uav.policy.rule import ColourDetector
 
-                detector = ColourDetector()
+            detector = ColourDetector()
         return HettAgent(PolicyBatch(ck.model, pcfg, device, detector=detector)), {
             **hett_description(path, ck, pcfg), "memory_detector": "colour" if detector is not None else None}
     if stop_threshold is not None:

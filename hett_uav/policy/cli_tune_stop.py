@@ -13,6 +13,7 @@ its metadata (`stop_tuning`), in place unless --out is given; --install also cop
 from __future__ import annotations
 
 import argparse
+from dataclasses import replace
 
 from hett_uav.argtypes import positive_int
 from hett_uav.errors import HettError
@@ -45,7 +46,7 @@ def run(args) -> int:
         tune_stop_threshold,
         write_report,
     )
-    from hett_uav.policy.policy import PolicyBatch, PolicyConfig
+    from hett_uav.policy.policy import PolicyBatch
 
     check_split(args.split)
     for flag in ("out", "install"):
@@ -54,7 +55,7 @@ def run(args) -> int:
             raise HettError(f"--{flag} {value}: a checkpoint path must end in .safetensors")
     torch.set_num_threads(args.threads)
     ck = load_checkpoint(args.checkpoint, kind="hett")
-    never_stops = PolicyConfig(**{**ck.policy_config.to_dict(), "stop_threshold": 1.0})
+    never_stops = replace(ck.policy_config, stop_threshold=1.0)
     agent = HettAgent(PolicyBatch(ck.model, never_stops))
     bench, tasks, data_meta = split_tasks(args.data, args.split, args.original, args.episodes, seed=0)
     report = evaluate(agent, bench, tasks, args.split, args.batch_size, progress=not args.no_progress,
@@ -65,7 +66,7 @@ def run(args) -> int:
     chosen = one_se_stop_threshold(table)
     print(format_table(table, chosen, args.split))
     before = ck.policy_config.stop_threshold
-    pcfg = PolicyConfig(**{**ck.policy_config.to_dict(), "stop_threshold": chosen})
+    pcfg = replace(ck.policy_config, stop_threshold=chosen)
     tuning = {"split": args.split, "episodes": len(tasks), "refined": not args.original,
               "rule": "one standard error (evaluate.one_se_stop_threshold)", "stop_threshold": chosen,
               "previous_stop_threshold": before,

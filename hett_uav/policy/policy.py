@@ -289,8 +289,7 @@ class PolicyBatch:
         goal = pred.goal.cpu().numpy().astype(np.float64)
         turn_rad = pred.turn_rad
         if self.config.fine_turn == "heatmap":
-            peak = model.heatmap_token.summary(vp_logits.float())  # (A, 10): sin, cos of the peak's turn at 6, 7
-            turn_rad = torch.atan2(peak[:, 6], peak[:, 7])
+            turn_rad = model.heatmap_token.peak_turn_rad(vp_logits.float())
         turn = turn_rad.cpu().numpy().astype(np.float64)
         prog = pred.progress.cpu().numpy().astype(np.float64)
         return [self._control(self._episodes[i], poses[k], goal[k], float(turn[k]), float(prog[k]))

@@ -311,12 +311,19 @@ class ViewPathFeatures(nn.Module):
             nn.Linear(self.N_SUMMARY, d_model), nn.GELU(), nn.Linear(d_model, d_model)
         )
 
+    def peak_turn_rad(self, logits: torch.Tensor) -> torch.Tensor:
+        """The turn (B,), left positive, towards the peak cell of heatmap logits (B, G*G)."""
+        return self._turn_to_cell(logits.softmax(-1).argmax(-1))
+
+    def _turn_to_cell(self, i: torch.Tensor) -> torch.Tensor:
+        return torch.atan2(self.left[i], self.fwd[i])
+
     def summary(self, logits: torch.Tensor) -> torch.Tensor:
         p = logits.softmax(-1)
         i = p.argmax(-1)
         ent = -(p * torch.log(p + 1e-9)).sum(-1) / math.log(p.shape[-1])
         e_fwd, e_left = (p * self.fwd).sum(-1), (p * self.left).sum(-1)
-        peak_turn = torch.atan2(self.left[i], self.fwd[i])
+        peak_turn = self._turn_to_cell(i)
         mean_turn = torch.atan2(e_left, e_fwd)
         return torch.stack(
             [e_fwd, e_left, self.fwd[i], self.left[i], p.max(-1).values, ent,

@@ -239,6 +239,11 @@ class CityNavDataset:
             self._renderers.pop(old, None)
         return raster
 
+    def release_maps(self) -> None:
+        """Drop every cached raster and renderer (their memory); a later use loads the map again."""
+        self._rasters.clear()
+        self._renderers.clear()
+
     def renderer(self, map_name: str):
         """A render.Renderer for a map, built once per cached raster."""
         from hett_uav.citynav.render import Renderer

@@ -135,6 +135,11 @@ class Benchmark:
             self._renderers[map_name] = Renderer(self.raster(map_name))
         return self._renderers[map_name]
 
+    def release_maps(self) -> None:
+        """Drop the cached rasters and renderers of a data root's maps (a later use loads them again)."""
+        if self.dataset is not None:
+            self.dataset.release_maps()
+
     def map_bounds(self, map_name: str) -> tuple[float, float, float, float]:
         """(x_min, y_min, x_max, y_max) of a map in xy_map: leaving it ends an evaluated episode."""
         if map_name not in self._bounds:

@@ -9,6 +9,10 @@ from hett_uav.argtypes import non_negative_float, non_negative_int, positive_flo
 
 def add_arguments(p) -> None:
     p.add_argument("--data", metavar="ROOT", help="CityNav data root (default: the built-in synthetic city)")
+    p.add_argument("--train-data", metavar="ROOT", action="append", default=[],
+                   help="another data root whose train_seen maps add training walks (repeatable; e.g. `hett-uav "
+                        "data synth --seed 7`): more maps, the same --walks in all; vocabulary and held-out walks "
+                        "stay --data's")
     p.add_argument("--original", action="store_true",
                    help="walk to the original (noisy) annotations' targets, not the refined ones (as train --original)")
     p.add_argument("--out", default="runs/viewpath.safetensors",
@@ -46,7 +50,10 @@ def run(args) -> int:
 
     if args.json and not args.eval:
         raise ViewPathError("--json goes with --eval (training writes its report beside --out)")
-    cfg = ViewPathTrainConfig(data=args.data, refined=not args.original, out="" if args.eval else args.out,
+    if args.train_data and args.eval:
+        raise ViewPathError("--train-data goes with training, not --eval (held-out walks are --data's)")
+    cfg = ViewPathTrainConfig(data=args.data, extra_data=tuple(args.train_data), refined=not args.original,
+                              out="" if args.eval else args.out,
                               walks=args.walks, steps=args.steps, rounds=args.rounds,
                               heldout=args.heldout, batch=args.batch_size, lr=args.lr, seed=args.seed,
                               threads=args.threads, cue_channels=args.cue, channels=args.channels,

@@ -13,6 +13,7 @@ instructions as HETT's trainer builds its own, so `hett-uav train --view-path-in
 
 from __future__ import annotations
 
+import hashlib
 import math
 import os
 import time
@@ -201,6 +202,9 @@ class ViewPathTrainConfig:
     `hett-uav train --view-path-init` then loads)."""
 
     data: str | None = None  # data root; None = the built-in synthetic city
+    # more data roots (e.g. `hett-uav data synth --seed 7`) whose train_seen maps add training walks: more maps,
+    # not more walks (`walks` stays the total); the vocabulary and the held-out walks stay `data`'s
+    extra_data: tuple[str, ...] = ()
     refined: bool = True  # walk to the refined annotations' targets (False: the original, noisy ones)
     out: str = "runs/viewpath.safetensors"  # the checkpoint (+ .json report beside it); "" writes nothing
     walks: int = 3000  # near-target walks of train_seen (8 states each)
@@ -235,6 +239,7 @@ class ViewPathTrainConfig:
             raise ViewPathError(f"label_sigma must be >= 0, got {self.label_sigma}")
         if self.threads < 0:
             raise ViewPathError(f"threads must be >= 0, got {self.threads}")
+        self.extra_data = tuple(str(p) for p in self.extra_data)
         if self.out and Path(self.out).suffix != ".safetensors":
             raise ViewPathError(f"the view path file {self.out} must end in .safetensors")
 
@@ -313,6 +318,64 @@ def _train_tasks(cfg: ViewPathTrainConfig, bench):
     return bench, train_tasks
 
 
+def _extra_sources(cfg: ViewPathTrainConfig, bench) -> list:
+    """(Benchmark, train_seen tasks) of each `cfg.extra_data` root, less its maps whose RGB raster is byte for
+    byte one of `bench`'s unseen maps (the held-out walks must stay on unseen maps; a map of the same name in
+    another synthetic city is another map). A root with no train_seen map left, or `bench`'s own root, is
+    refused."""
+    from hett_uav.citynav.layout import DataRoot
+    from hett_uav.citynav.tasks import Benchmark
+
+    def digest(root: Path, name: str) -> str:
+        return hashlib.sha256(DataRoot(root).rgb_path(name).read_bytes()).hexdigest()
+
+    if not cfg.extra_data:
+        return []
+    if bench.root is None:
+        raise ViewPathError("--train-data needs the --data benchmark on disk (its unseen maps are compared)")
+    main_root = Path(bench.root)
+    unseen = {digest(main_root, m) for m in {t.map_name for s in ("val_unseen", "test_unseen") for t in bench.tasks(s)}}
+    out = []
+    for root in cfg.extra_data:
+        extra = Benchmark(Path(root), refined=cfg.refined)
+        if Path(extra.root).resolve() == main_root.resolve():
+            raise ViewPathError(f"--train-data {root} is the --data root itself")
+        tasks = extra.tasks("train_seen")
+        same = sorted({t.map_name for t in tasks if digest(extra.root, t.map_name) in unseen})
+        tasks = [t for t in tasks if t.map_name not in same]
+        if not tasks:
+            raise ViewPathError(f"--train-data {root} has no train_seen map that is not one of --data's unseen maps"
+                                + (f" (the same rasters: {', '.join(same)})" if same else ""))
+        out.append((extra, tasks))
+    return out
+
+
+def _training_walks(sources: list, cfg: ViewPathTrainConfig, vcfg: ViewPathConfig) -> tuple[WalkViews, list, dict]:
+    """`cfg.walks` training walks over the sources' tasks (each source's share in proportion to its tasks,
+    the first source's walks first), their instructions (indexed by `WalkViews.task`) and the maps walked,
+    by root. With one source this is `render_walks(bench, tasks, cfg.walks, rng(seed))` exactly."""
+    rng = np.random.default_rng(cfg.seed)
+    total = sum(len(tasks) for _, tasks in sources)
+    parts, instr, maps = [], [], {}
+    left = cfg.walks
+    for k, (world, tasks) in enumerate(sources):
+        n = left if k == len(sources) - 1 else min(left, round(cfg.walks * len(tasks) / total))
+        left -= n
+        if n:
+            w = render_walks(world, tasks, n, rng, vcfg)
+            w.task = w.task + len(instr)
+            parts.append(w)
+        if k > 0:
+            world.release_maps()  # an extra root's maps are not walked again (many maps, much memory)
+        instr.extend(t.instruction for t in tasks)
+        maps[str(world.root or "built-in")] = sorted({t.map_name for t in tasks})
+    fields = ("views", "task", "turn_rad", "cell", "dist_m")
+    if len(parts) == 1:
+        return parts[0], instr, maps
+    walks = WalkViews(*(np.concatenate([getattr(p, f) for p in parts]) for f in fields))
+    return walks, instr, maps
+
+
 def _round_row(net: ViewPath, steps: int | None, train_sub: WalkViews, instr: Sequence[str], sets: dict) -> dict:
     """One report round: the heading errors on the training subset and on every held-out split."""
     row = {"steps": steps, **error_row("train", heading_errors_deg(net, train_sub, instr), train_sub.dist_m)}
@@ -373,15 +436,17 @@ def train_view_path(cfg: ViewPathTrainConfig, bench=None, log: Callable[[str], N
     if cfg.rule_only:
         report["seconds"] = time.perf_counter() - t0
         return report
-    train = render_walks(bench, train_tasks, cfg.walks, np.random.default_rng(cfg.seed), vcfg)
+    vocab = Vocabulary.build(t.instruction for t in train_tasks)  # as HETT's trainer builds its own
+    sources = [(bench, train_tasks)] + _extra_sources(cfg, bench)
+    train, instr, report["train_maps"] = _training_walks(sources, cfg, vcfg)
     sub = np.arange(min(len(train.views), 8 * cfg.heldout))
     train_sub = WalkViews(*(getattr(train, f)[sub] for f in ("views", "task", "turn_rad", "cell", "dist_m")))
-    instr = [t.instruction for t in train_tasks]
     report["views"] = {"train": len(train.views), **report["views"]}
-    say(f"{len(train.views)} training views ({cfg.walks} walks of train_seen), held-out "
+    n_maps = sum(len(m) for m in report["train_maps"].values())
+    say(f"{len(train.views)} training views ({cfg.walks} walks of train_seen, {n_maps} maps), held-out "
         + ", ".join(f"{k} {len(v[0].views)}" for k, v in sets.items()) + f"; rendered in {elapsed(t0)}")
     torch.manual_seed(cfg.seed)
-    net = ViewPath(vcfg, Vocabulary.build(instr))  # as HETT's trainer builds its vocabulary (Trainer._load_view_path)
+    net = ViewPath(vcfg, vocab)  # Trainer._load_view_path checks it is HETT's
     opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=1e-4)
     schedule = (torch.optim.lr_scheduler.OneCycleLR(opt, cfg.lr, total_steps=cfg.steps, pct_start=0.1)
                 if cfg.one_cycle else None)

@@ -86,6 +86,42 @@ def test_original_walks_to_the_original_annotations_and_builds_their_vocabulary(
         assert json.loads(path.with_suffix(".json").read_text())["args"]["refined"] is refined
 
 
+def test_train_data_adds_another_citys_maps_and_never_an_unseen_one(root, tmp_path, capsys):
+    """--train-data: the walks spread over both roots' train_seen maps (as many in all), the vocabulary stays
+    --data's (HETT's training accepts the file), and a map that is one of --data's unseen maps is refused."""
+    from hett_uav.citynav.layout import DataRoot
+    from hett_uav.citynav.raster import read_rgb_png, write_rgb_png
+    from hett_uav.citynav.tasks import Benchmark
+    from hett_uav.policy.text import Vocabulary
+
+    other = tmp_path / "other"
+    shutil.copytree(root, other)
+    rgb_path = DataRoot(other).rgb_path(Benchmark(other).tasks("train_seen")[0].map_name)
+    rgb = read_rgb_png(rgb_path)
+    write_rgb_png(rgb_path, 255 - rgb)  # another city's map of the same name
+    out = tmp_path / "vp.safetensors"
+    assert main(["train-viewpath", "--data", str(root), "--train-data", str(other), "--out", str(out),
+                 *TINY_RUN]) == 0
+    report = json.loads(out.with_suffix(".json").read_text())
+    assert report["views"]["train"] == 32 and report["args"]["extra_data"] == [str(other)]
+    assert sorted(report["train_maps"]) == sorted([str(root), str(other)])
+    words = Vocabulary.build([t.instruction for t in Benchmark(root).tasks("train_seen")]).words
+    assert load_viewpath(out).text.vocab.words == words
+    capsys.readouterr()
+    write_rgb_png(rgb_path, rgb)  # now byte for byte --data's map, which is also its unseen splits' map
+    bad = tmp_path / "bad.safetensors"
+    assert _code(["train-viewpath", "--data", str(root), "--train-data", str(other), "--out", str(bad),
+                  *TINY_RUN]) == 2
+    assert "no train_seen map that is not one of --data's unseen maps" in capsys.readouterr().err
+    assert _code(["train-viewpath", "--data", str(root), "--train-data", str(root), "--out", str(bad),
+                  *TINY_RUN]) == 2
+    assert "is the --data root itself" in capsys.readouterr().err
+    assert _code(["train-viewpath", "--data", str(root), "--train-data", str(other), "--eval", str(out),
+                  *TINY_RUN]) == 2
+    assert "--train-data goes with training, not --eval" in capsys.readouterr().err
+    assert not bad.exists()
+
+
 def test_the_probe_trains_bit_identical_weights_through_the_same_function(root, tmp_path, capsys):
     script = Path(__file__).parents[2] / "scripts" / "probe_fine_heading.py"
     spec = importlib.util.spec_from_file_location("probe_fine_heading", script)

@@ -7,11 +7,12 @@ Files are named `{row}.{split}.json`; rows:
   main table      random, human, seq2seq, cma, mgp, hett (the shipped default), hett_prev (the default it
                   replaced, when its reports are kept), oracle (refined annotations)
   ablations       trained by scripts/train_default.sh with one change each (scripts/run_ablations.sh); the
-                  full-HETT row of each table is the shipped default, `hett`:
+                  full-HETT row of each table, `abl_base`, is the default they were trained beside
+                  (`--ablation-base ROW`; the shipped default, `hett`, unless it was replaced since):
   components      abl_s1_g0 (one stage, no history), abl_g0 (two-stage, no history),
-                  abl_s1 (one stage, history), hett (both)
-  grid size       abl_g0, abl_g3, hett (5 x 5), abl_g7
-  annotations     abl_original / hett (trained and evaluated on original / refined), mgp_original / mgp
+                  abl_s1 (one stage, history), abl_base (both)
+  grid size       abl_g0, abl_g3, abl_base (5 x 5), abl_g7
+  annotations     abl_original / abl_base (trained and evaluated on original / refined), mgp_original / mgp
   rule            the training-free colour + height rule agent (`--agent rule`), in the main table
 Every SR is printed with its standard error (100 sqrt(p (1 - p) / n)); an ordering check passes only when
 the difference is beyond 2 standard errors of the difference. `--earlier DIR` adds the reports of rows that
@@ -36,7 +37,7 @@ SPLIT_TITLES = {"val_seen": "Val seen", "val_unseen": "Val unseen", "test_unseen
 MAIN_ROWS = (("random", "Random"), ("human", "Human"), ("seq2seq", "Seq2Seq"), ("cma", "CMA"), ("mgp", "MGP"),
              ("rule", "Rule (colour + height, no training)"), ("viewpath", "View path + the rule's flight (learned)"),
              ("hett", "HETT* (shipped default)"),
-             ("hett_prev", "HETT, the previous default (memory `model`, stop tuned on 96 episodes)"),
+             ("hett_prev", "HETT, the previous default (view path trained on the 4 training maps)"),
              ("oracle", "Oracle"))
 #: which view encoder each row's agent uses
 ENCODERS = {"random": "none", "human": "none (demonstrations)", "oracle": "none (the target's position)",
@@ -72,29 +73,31 @@ PAPER_MAIN = {
     "mgp": ((53.0, 16.93, 29.90, 14.38), (73.8, 8.35, 17.91, 7.07), (86.1, 10.90, 20.24, 9.94)),
     "hett": ((37.2, 31.09, 51.86, 25.76), (51.3, 19.10, 34.78, 16.70), (40.4, 28.90, 49.56, 23.79)),
 }
+#: the full-HETT row of the ablation tables: the default the ablation rows were trained beside
+ABL_BASE = "abl_base"
 # Paper: component ablation (refined data), (NE, SR, OSR) on val seen / val unseen.
 PAPER_COMPONENTS = {
     "abl_s1_g0": ((39.72, 24.98, 42.59), (56.32, 13.27, 29.11)),
     "abl_g0": ((40.47, 26.19, 48.58), (56.33, 14.68, 34.71)),
     "abl_s1": ((36.38, 29.31, 41.78), (52.99, 15.28, 26.88)),
-    "hett": ((37.24, 31.09, 51.86), (51.34, 19.10, 34.78)),
+    ABL_BASE: ((37.24, 31.09, 51.86), (51.34, 19.10, 34.78)),
 }
-COMPONENT_ROWS = (("abl_s1_g0", "-", "-"), ("abl_g0", "yes", "-"), ("abl_s1", "-", "yes"), ("hett", "yes", "yes"))
+COMPONENT_ROWS = (("abl_s1_g0", "-", "-"), ("abl_g0", "yes", "-"), ("abl_s1", "-", "yes"), (ABL_BASE, "yes", "yes"))
 PAPER_GRID = {
     "abl_g0": ((40.47, 26.19, 48.58), (56.33, 14.68, 34.71)),
     "abl_g3": ((39.92, 27.87, 52.11), (53.98, 18.61, 36.41)),
-    "hett": ((37.24, 31.09, 51.86), (51.34, 19.10, 34.78)),
+    ABL_BASE: ((37.24, 31.09, 51.86), (51.34, 19.10, 34.78)),
     "abl_g7": ((37.28, 27.45, 41.26), (54.43, 17.87, 32.81)),
 }
-GRID_ROWS = (("abl_g0", "0 x 0"), ("abl_g3", "3 x 3"), ("hett", "5 x 5"), ("abl_g7", "7 x 7"))
+GRID_ROWS = (("abl_g0", "0 x 0"), ("abl_g3", "3 x 3"), (ABL_BASE, "5 x 5"), ("abl_g7", "7 x 7"))
 # Paper: dataset refinement ablation for MGP (NE, SR, OSR); HETT rows from the main table.
 PAPER_ANNOT = {
     "mgp_original": ((53.0, 16.93, 29.90), (73.8, 8.35, 17.91)),
     "mgp": ((48.1, 19.17, 35.51), (66.5, 10.47, 28.06)),
     "abl_original": ((45.2, 25.16, 48.40), (62.1, 17.48, 25.09)),
-    "hett": ((37.2, 31.09, 51.86), (51.3, 19.10, 34.78)),
+    ABL_BASE: ((37.2, 31.09, 51.86), (51.3, 19.10, 34.78)),
 }
-ANNOT_ROWS = (("abl_original", "HETT", "original"), ("hett", "HETT", "refined"),
+ANNOT_ROWS = (("abl_original", "HETT", "original"), (ABL_BASE, "HETT", "refined"),
               ("mgp_original", "MGP", "original"), ("mgp", "MGP", "refined"))
 
 
@@ -115,6 +118,12 @@ def load_evals(folder: Path) -> dict[tuple[str, str], dict]:
             rep["summary"] = summarise(rep["episodes"], agent_diagnostics)
         out[(row, split)] = rep
     return out
+
+
+def with_ablation_base(evals, base_row: str = "hett") -> dict:
+    """`evals` with the ablation tables' full row, `abl_base`: the reports of `base_row` (the default the
+    ablation rows were trained beside; the shipped one, `hett`, unless it has been replaced since)."""
+    return {**evals, **{(ABL_BASE, s): rep for (r, s), rep in evals.items() if r == base_row}}
 
 
 def _fmt(v, digits=1) -> str:
@@ -272,8 +281,8 @@ def checks(evals) -> list[str]:
                           ("abl_s1_g0", "without both"), ("abl_g3", "with a 3 x 3 grid"),
                           ("abl_g7", "with a 7 x 7 grid")):
             claim(f"{SPLIT_TITLES[s]}: HETT {what} has lower SR ({_sr_cell(evals, row, s)} vs "
-                  f"{_sr_cell(evals, 'hett', s)})", beyond_2se(evals, "hett", row, s))
-        for a, ref_row, orig_row in (("HETT", "hett", "abl_original"), ("MGP", "mgp", "mgp_original")):
+                  f"{_sr_cell(evals, ABL_BASE, s)})", beyond_2se(evals, ABL_BASE, row, s))
+        for a, ref_row, orig_row in (("HETT", ABL_BASE, "abl_original"), ("MGP", "mgp", "mgp_original")):
             claim(f"{SPLIT_TITLES[s]}: {a} refined beats original annotations ({_sr_cell(evals, ref_row, s)} vs "
                   f"{_sr_cell(evals, orig_row, s)})", beyond_2se(evals, ref_row, orig_row, s))
     return out
@@ -370,7 +379,8 @@ def _counts(evals) -> str:
     return ", ".join(f"{SPLIT_TITLES[s]} {'/'.join(str(v) for v in n[s]) or '–'}" for s in SPLITS)
 
 
-def ablation_sections(evals) -> list[str]:
+def ablation_sections(evals, base_row: str = "hett") -> list[str]:
+    evals = with_ablation_base(evals, base_row)
     return [
         "### Component ablation (two-stage policy x historical grid map)",
         "",
@@ -401,7 +411,7 @@ def ablation_sections(evals) -> list[str]:
 
 
 def render(evals, source: str, earlier: dict | None = None, earlier_source: str = "",
-           probe: dict | None = None, notes: str = "") -> str:
+           probe: dict | None = None, notes: str = "", ablation_base: str = "hett") -> str:
     earlier = earlier or {}
     parts = [
         "# Results",
@@ -416,7 +426,10 @@ def render(evals, source: str, earlier: dict | None = None, earlier_source: str 
         "`scripts/train_default.sh` and `scripts/run_ablations.sh`); the paper's (in small print) are on the "
         "real CityNav data with the full model on GPUs, for reference only. Our HETT rows are trained and "
         "evaluated on the refined annotations unless marked original, as the paper's HETT*. The full-HETT "
-        "row of every ablation table is the shipped default; each ablation row (`abl_*`) is trained by the "
+        "row of every ablation table is " + ("the shipped default" if ablation_base == "hett" else
+                                             f"the default the ablation rows were trained beside (`{ablation_base}`"
+                                             ", not the shipped one: they were not retrained for it)")
+        + "; each ablation row (`abl_*`) is trained by the "
         "same command and recipe (`scripts/train_default.sh`) with one component changed "
         "(`scripts/run_ablations.sh`). The paper reports its ablations on the validation splits only.",
         "",
@@ -444,7 +457,7 @@ def render(evals, source: str, earlier: dict | None = None, earlier_source: str 
               "commands and the bearing to the target; 90 degrees is chance (`evaluate._diagnostics`).", "",
               *diag_table(evals), ""]
     if any(r.startswith("abl_") or r == "mgp_original" for r, _ in evals):
-        parts += ["## Ablations", "", *ablation_sections(evals)]
+        parts += ["## Ablations", "", *ablation_sections(evals, ablation_base)]
     if probe:
         ckpt = probe.get("args", {}).get("checkpoint")
         what = (f"`hett-uav train-viewpath --eval {ckpt} --rule`: the trained view path in `{ckpt}`, measured "
@@ -500,6 +513,9 @@ def main(argv=None) -> int:
     ap.add_argument("--probe-rule", metavar="JSON",
                     help="the rule's errors on the probe's walks (`probe_fine_heading.py --encoder viewpath "
                          "--rule-only --json`), when the --probe JSON has none")
+    ap.add_argument("--ablation-base", metavar="ROW", default="hett",
+                    help="the row whose reports are the ablation tables' full HETT: the default the ablation rows "
+                         "were trained beside (default: the shipped one, hett)")
     ap.add_argument("--notes", metavar="MD", help="a markdown file appended after the issue 10 checks")
     ap.add_argument("--summaries-to", metavar="DIR",
                     help="also write each report without its per-episode records into DIR "
@@ -534,7 +550,7 @@ def main(argv=None) -> int:
         probe["rule"] = json.loads(Path(args.probe_rule).read_text(encoding="utf-8")).get("rule", {})
     notes = Path(args.notes).read_text(encoding="utf-8") if args.notes else ""
     with atomic_write(args.out) as f:
-        f.write(render(evals, source, earlier, args.earlier or "", probe, notes))
+        f.write(render(evals, source, earlier, args.earlier or "", probe, notes, args.ablation_base))
     print(f"wrote {args.out} from {len(evals)} reports")
     return 0
 

@@ -15,7 +15,7 @@ from __future__ import annotations
 import argparse
 from dataclasses import replace
 
-from hett_uav.argtypes import positive_int
+from hett_uav.argtypes import positive_int, share
 from hett_uav.errors import HettError
 
 
@@ -30,6 +30,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", metavar="OUT", help="write the threshold-1 evaluation report here")
     p.add_argument("--batch-size", type=positive_int, default=16, help="episodes stepped together")
     p.add_argument("--threads", type=positive_int, default=1, help="torch CPU threads")
+    p.add_argument("--min-stop-share", type=share, default=0.5, metavar="F",
+                   help="only thresholds whose stop ends more than this fraction of their successes take part "
+                        "(default 0.5: most of them; 0: every threshold); none does: every threshold does")
     p.add_argument("--no-progress", action="store_true")
 
 
@@ -43,6 +46,7 @@ def run(args) -> int:
         HettAgent,
         evaluate,
         one_se_stop_threshold,
+        stop_share,
         tune_stop_threshold,
         write_report,
     )
@@ -63,12 +67,16 @@ def run(args) -> int:
     if args.json:
         write_report(args.json, report)
     _, table = tune_stop_threshold(report["episodes"], DEFAULT_THRESHOLDS)
-    chosen = one_se_stop_threshold(table)
-    print(format_table(table, chosen, args.split))
+    chosen = one_se_stop_threshold(table, args.min_stop_share)
+    share_met = stop_share(table[chosen]) > args.min_stop_share
+    print(format_table(table, chosen, args.split, args.min_stop_share))
+    if not share_met:
+        print(f"no threshold's stop ends more than {args.min_stop_share:.0%} of its successes: chosen among all")
     before = ck.policy_config.stop_threshold
     pcfg = replace(ck.policy_config, stop_threshold=chosen)
     tuning = {"split": args.split, "episodes": len(tasks), "refined": not args.original,
               "rule": "one standard error (evaluate.one_se_stop_threshold)", "stop_threshold": chosen,
+              "min_stop_share": args.min_stop_share, "min_stop_share_met": share_met,
               "previous_stop_threshold": before,
               "table": {f"{th:.2f}": {k: row[k] for k in ("sr_pct", "sr_se_pct", "spl_pct", "ne_m", "end_reasons")}
                         for th, row in table.items()}}
@@ -80,10 +88,11 @@ def run(args) -> int:
     return 0
 
 
-def format_table(table: dict[float, dict], chosen: float, split: str) -> str:
+def format_table(table: dict[float, dict], chosen: float, split: str, min_stop_share: float = 0.0) -> str:
     """One line a threshold: SR with its standard error, SPL, stops and successes by the stop."""
     n = next(iter(table.values()))["n"]
-    lines = [f"stop thresholds on {split} ({n} episodes); * = chosen (best SPL within one SE of the best SR)",
+    among = f" among those whose stop ends > {min_stop_share:.0%} of their successes" if min_stop_share else ""
+    lines = [f"stop thresholds on {split} ({n} episodes); * = chosen (best SPL within one SE of the best SR{among})",
              "threshold   SR % +- SE   SPL %   stops   successes by stop / successes"]
     for th in sorted(table):
         row = table[th]

@@ -221,14 +221,26 @@ def tune_stop_threshold(results: Sequence[dict], thresholds: Sequence[float]) ->
 DEFAULT_THRESHOLDS = tuple(round(x, 2) for x in np.arange(0.5, 1.0, 0.02))
 
 
-def one_se_stop_threshold(table: dict[float, dict]) -> float:
+def stop_share(row: dict) -> float:
+    """The fraction of a summary row's successes that ended by the agent's stop (0 without successes)."""
+    succ = round(row["sr_pct"] * row["n"] / 100)
+    return row["end_reasons"]["successes_by_stop"] / succ if succ else 0.0
+
+
+def one_se_stop_threshold(table: dict[float, dict], min_stop_share: float = 0.0) -> float:
     """The one-standard-error rule over a `tune_stop_threshold` table: among the thresholds whose SR is
     within one standard error of the best SR, the one with the highest SPL (ties: higher SR, then the
     higher threshold). SR alone cannot tell a stop at the goal from hovering there until the step limit,
     so its best is often a threshold that never fires; within the SR the split cannot tell apart, SPL
-    prefers the flights that end at the goal instead of wandering on."""
+    prefers the flights that end at the goal instead of wandering on. With `min_stop_share` only the
+    thresholds whose stop ends more than that fraction of their successes take part (0.5: a stop that ends
+    most of them); where none does, every threshold does (`stop_share` of the choice tells)."""
     if not table:
         raise EvalError("no stop thresholds to choose from")
+    if not 0.0 <= min_stop_share < 1.0:
+        raise EvalError(f"min_stop_share must be in [0, 1), got {min_stop_share}")
+    eligible = {th: row for th, row in table.items() if stop_share(row) > min_stop_share} if min_stop_share else {}
+    table = eligible or table
     best_sr = max(table.values(), key=lambda row: row["sr_pct"])
     floor = best_sr["sr_pct"] - best_sr.get("sr_se_pct", 0.0)
     near = [th for th, row in table.items() if row["sr_pct"] >= floor]

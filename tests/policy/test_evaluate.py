@@ -281,6 +281,18 @@ def test_make_results_builds_the_tables_and_checks(tmp_path):
     assert mr.main(["--evals", str(evals), "--out", str(out)]) == 0
     assert "- FAIL: Val seen: HETT with a 3 x 3 grid has lower SR (29.00 ± 1.43 vs 30.00 ± 1.45)" in out.read_text()
     assert mr.main(["--evals", str(tmp_path / "none"), "--out", str(out)]) == 2
+    # a new shipped default: the ablation rows are judged against the default they were trained beside
+    for split in ("val_seen", "val_unseen", "test_unseen"):
+        write_report(evals / f"hett_prev.{split}.json", report("hett", 40.0))
+    assert mr.main(["--evals", str(evals), "--out", str(out), "--ablation-base", "hett_prev"]) == 0
+    text = out.read_text()
+    assert "- PASS: Val unseen: HETT without the history grid has lower SR (35.00 ± 1.51 vs 40.00 ± 1.55)" in text
+    assert "| 5 x 5 | 30.0 / 40.00 ± 1.55 / 45.00 |" in text
+    assert "the default the ablation rows were trained beside (`hett_prev`" in text
+    assert "| HETT* (shipped default) | 30.0 / 30.00 ± 1.45 / 35.00 / 15.00 (1000)" in text  # the main table's
+    assert "- FAIL: Test unseen: shipped HETT SR >= 44 % (30.00 ± 1.45)" in text
+    for split in ("val_seen", "val_unseen", "test_unseen"):
+        (evals / f"hett_prev.{split}.json").unlink()
     # MGP on the original annotations alone brings the ablation tables (its row in the annotations table)
     base = tmp_path / "base"
     for row, agent, sr_pct in (("hett", "hett", 30.0), ("mgp", "mgp", 10.0), ("mgp_original", "mgp", 5.0)):
@@ -348,6 +360,27 @@ def test_one_se_rule_takes_the_best_spl_among_srs_the_split_cannot_tell_apart():
         one_se_stop_threshold({})
 
 
+def test_a_minimum_stop_share_keeps_only_thresholds_whose_stop_ends_most_successes():
+    """The table tune-stop printed for a view path trained on 36 maps (val unseen, 1,099 episodes): by the
+    one-SE rule alone 0.80, whose stop ends 251 of 651 successes; with the stop asked to end most, 0.78."""
+    from hett_uav.policy.evaluate import EvalError, one_se_stop_threshold, stop_share
+
+    def row(sr, se, spl, by_stop):
+        return {"sr_pct": sr, "sr_se_pct": se, "spl_pct": spl, "n": 1099,
+                "end_reasons": {"successes_by_stop": by_stop}}
+
+    table = {0.76: row(53.78, 1.50, 46.89, 519), 0.78: row(57.32, 1.49, 48.02, 458),
+             0.80: row(59.24, 1.48, 46.18, 251), 0.82: row(59.51, 1.48, 44.04, 28), 0.84: row(59.51, 1.48, 43.79, 0)}
+    assert one_se_stop_threshold(table) == 0.80
+    assert one_se_stop_threshold(table, 0.5) == 0.78
+    assert stop_share(table[0.78]) == pytest.approx(458 / 630) and stop_share(table[0.80]) < 0.5
+    never = {th: r for th, r in table.items() if th >= 0.80}  # no threshold's stop ends most: all take part
+    assert one_se_stop_threshold(never, 0.5) == one_se_stop_threshold(never) == 0.80
+    assert stop_share(row(0.0, 0.0, 0.0, 0)) == 0.0
+    with pytest.raises(EvalError, match="min_stop_share"):
+        one_se_stop_threshold(table, 1.0)
+
+
 def test_cli_tune_stop_rewrites_the_threshold_and_keeps_the_weights(tmp_path, capsys, net):
     """tune-stop on a data root: the chosen threshold is the rule's over the very table it printed, the
     saved pair loads with it, the network is unchanged, and a bad --out is refused before any work."""
@@ -370,10 +403,11 @@ def test_cli_tune_stop_rewrites_the_threshold_and_keeps_the_weights(tmp_path, ca
     report = load_report(rep)
     assert report["meta"]["policy_config"]["stop_threshold"] == 1.0
     _, table = tune_stop_threshold(report["episodes"], DEFAULT_THRESHOLDS)
-    chosen = one_se_stop_threshold(table)
+    chosen = one_se_stop_threshold(table, 0.5)  # the default --min-stop-share
     tuned = load_checkpoint(out)
     assert tuned.policy_config.stop_threshold == chosen and tuned.policy_config.max_steps == 6
     assert tuned.meta["stop_tuning"]["previous_stop_threshold"] == 0.5
+    assert tuned.meta["stop_tuning"]["min_stop_share"] == 0.5
     assert tuned.meta["stop_tuning"]["episodes"] == report["summary"]["all"]["n"]
     assert f"* {chosen:.2f}" in printed and f"-> {chosen:.2f}" in printed
     for k, v in net.state_dict().items():

@@ -4,9 +4,8 @@ policy: hett
 speedup: max
 timeout_s: 300
 expect:
-  # the shipped checkpoint finds this target: its coarse goal lands 4-5 m from the yellow car and the fine
-  # stage ends 2.6 m from it, but its progress (at most 0.878) stays under its 0.88 stop threshold, so the flight
-  # ends by the 20-decision limit (step_limit, exit 3), a success by distance, not by its stop (measured on
-  # the built-in city, the same at every speedup under lockstep; README "Quickstart")
+  # the shipped checkpoint finds this target and stops there: its coarse goal and one fine step end 8.0 m
+  # from the yellow car, where its progress passes its 0.78 stop threshold (arrived, exit 0, after 5 decisions;
+  # measured on the built-in city with `fly --episode val_seen:2`; README "Quickstart")
   reach_within_m: 10
-  outcome: step_limit
+  outcome: arrived

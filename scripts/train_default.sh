@@ -7,8 +7,10 @@
 # Budget: at most an hour on 2 CPU cores. Three phases:
 # 1. the view path (`hett-uav train-viewpath`, policy/viewpath.py): a 112 px RGB + height-above-ground CNN
 #    conditioned on the instruction token by token, trained on dense near-target walks of train_seen to say
-#    where the described target is (a heatmap). It is HETT's view encoder: its pooled feature map gives the
-#    visual tokens, its heatmap the fine stage's heatmap token and the grounding memory's candidates.
+#    where the described target is (a heatmap): 1,200 steps on 6,000 walks over the built-in city's 4
+#    training maps and the 32 training maps of two more synthetic cities (TRAIN_CITIES; the unseen maps it is
+#    scored on stay unseen). It is HETT's view encoder: its pooled feature map gives the visual tokens, its
+#    heatmap the fine stage's heatmap token and the grounding memory's candidates.
 # 2. HETT (`hett-uav train`) on top of it, the view path frozen and its outputs cached per visited state: a goal
 #    warm-up of the coarse stage on translated copies of the training problems, then DAgger iterations
 #    (teacher-forced + student rollouts, teacher relabelling) whose every step also keeps the goal loss on
@@ -18,9 +20,11 @@
 #    weights scored 6 points lower on val_unseen, docs/results/issue10.md); `--memory model` still turns it on.
 # 3. the stop threshold (`hett-uav tune-stop`): one run of the whole val_unseen split that never stops on
 #    progress scores every threshold; the one-standard-error rule keeps the best SPL among those whose SR
-#    is within one SE of the best (SR alone picks a threshold that never fires).
+#    is within one SE of the best (SR alone picks a threshold that never fires), among the thresholds whose
+#    stop ends most of their successes (`--min-stop-share`, 0.5).
 # Environment overrides: OUT (run folder), THREADS, SEED, DATA (a CityNav root instead of the built-in city),
-# VIEW_PATH (an already trained view path: phase 1 is skipped), the recipe sizes WARMUP, AUX, EMA, ITERS,
+# VIEW_PATH (an already trained view path: phase 1 is skipped), TRAIN_CITIES (seeds of the extra cities phase 1
+# walks; empty: none, the default on a DATA root), the recipe sizes WARMUP, AUX, EMA, ITERS,
 # EPISODES, STEPS, VAL, and for the ablation rows of scripts/run_ablations.sh (same recipe): EXTRA (more
 # `hett-uav train` arguments) and INSTALL=0. ENCODER=darknet trains the earlier recipe's model (the random
 # frozen Darknet as view encoder, no view path, no memory).
@@ -38,10 +42,23 @@ if [[ "${ENCODER:-viewpath}" == viewpath ]]; then
     VIEW_PATH=$OUT/viewpath.safetensors
     mkdir -p "$OUT"
     VP_ARGS=("${DATA_ARGS[@]}")
+    # more maps for the view path: the train_seen maps of more synthetic cities, one per seed in TRAIN_CITIES
+    # (16 maps each; generated once into $OUT/cities; their unseen maps are never walked). Default: seeds 7 and
+    # 8 on the built-in city, none on a DATA root (set TRAIN_CITIES to add them to real data too)
+    if [[ -z "${DATA:-}" ]]; then TRAIN_CITIES=${TRAIN_CITIES-7 8}; else TRAIN_CITIES=${TRAIN_CITIES-}; fi
+    for seed in $TRAIN_CITIES; do
+      city=$OUT/cities/seed-$seed
+      if [[ ! -f $city/synth.json ]]; then
+        $HETT data synth --out "$city" --seed "$seed" --n-seen-maps 16 --n-val-unseen-maps 1 \
+          --n-test-unseen-maps 1 --no-progress
+      fi
+      VP_ARGS+=(--train-data "$city")
+    done
     # an ablation on the original annotations (EXTRA --original) walks to their targets too: its vocabulary
     # is theirs, which HETT's training requires of the view path it loads
     if [[ " ${EXTRA:-} " == *" --original "* ]]; then VP_ARGS+=(--original); fi
-    $HETT train-viewpath "${VP_ARGS[@]}" --out "$VIEW_PATH" --seed "${SEED:-0}" --threads "$THREADS"
+    $HETT train-viewpath "${VP_ARGS[@]}" --walks 6000 --steps 1200 --rounds 4 --out "$VIEW_PATH" \
+      --seed "${SEED:-0}" --threads "$THREADS"
   fi
   ARGS+=(--view-path-init "$VIEW_PATH" --model view_encoder=viewpath --model progress_weight=1.0
          --policy memory=off)

@@ -117,16 +117,16 @@ def test_baseline_checkpoints_of_the_earlier_format_still_load(tmp_path, no_unpi
 
 #: What the shipped default decided on this fixed input when it was trained (stage, goal x, y, target x, y,
 #: target yaw, turn, progress); regenerate only together with a retrained default (the view-path default of
-#: scripts/train_default.sh: view_encoder "viewpath", memory "off", the stop threshold of tune-stop).
+#: scripts/train_default.sh: view_encoder "viewpath" trained on 36 maps, memory "off", tune-stop's threshold).
 DEFAULT_DECISIONS = [
-    ("coarse", 152.006, 225.416, 84.304, 103.696, 1.06320, 0.14849, 0.06260),
-    ("coarse", 151.398, 225.639, 108.407, 147.503, 1.06779, 0.31930, 0.31852),
-    ("coarse", 151.400, 225.638, 132.511, 191.309, 1.06778, 0.32694, 0.32542),
-    ("coarse", 150.904, 225.831, 150.904, 225.831, 1.08127, 0.47173, 0.60983),
-    ("fine", 150.903, 225.831, 151.185, 230.823, 1.51451, 0.43325, 0.60305),
-    ("fine", 150.902, 225.831, 149.205, 235.415, 1.97790, 0.46338, 0.60034),
-    ("fine", 150.902, 225.831, 148.537, 240.370, 1.70488, -0.27301, 0.39197),
-    ("fine", 150.902, 225.831, 149.014, 245.347, 1.47522, -0.22966, 0.41592),
+    ("coarse", 168.677, 195.512, 91.282, 99.006, 0.89485, -0.40299, 0.23674),
+    ("coarse", 168.220, 194.971, 122.558, 138.016, 0.89500, -0.82772, 0.35248),
+    ("coarse", 168.220, 194.970, 153.834, 177.026, 0.89500, -0.87150, 0.35589),
+    ("coarse", 167.857, 194.452, 167.857, 194.452, 0.89318, -1.86809, 0.55119),
+    ("fine", 167.570, 193.969, 168.957, 189.574, -1.34892, -2.24210, 0.67590),
+    ("fine", 167.570, 193.969, 165.020, 192.657, 2.47729, -2.45698, 0.71053),
+    ("fine", 167.570, 193.969, 169.391, 195.084, 0.50690, -1.97038, 0.64233),
+    ("fine", 167.570, 193.969, 167.767, 190.356, -1.90178, -2.40868, 0.69730),
 ]
 
 

@@ -68,7 +68,8 @@ def run(args) -> int:
         write_report(args.json, report)
     _, table = tune_stop_threshold(report["episodes"], DEFAULT_THRESHOLDS)
     chosen = one_se_stop_threshold(table, args.min_stop_share)
-    share_met = stop_share(table[chosen]) > args.min_stop_share
+    # with no minimum every threshold takes part by design: nothing to meet
+    share_met = not args.min_stop_share or stop_share(table[chosen]) > args.min_stop_share
     print(format_table(table, chosen, args.split, args.min_stop_share))
     if not share_met:
         print(f"no threshold's stop ends more than {args.min_stop_share:.0%} of its successes: chosen among all")
@@ -90,6 +91,8 @@ def run(args) -> int:
 
 def format_table(table: dict[float, dict], chosen: float, split: str, min_stop_share: float = 0.0) -> str:
     """One line a threshold: SR with its standard error, SPL, stops and successes by the stop."""
+    from hett_uav.policy.evaluate import successes
+
     n = next(iter(table.values()))["n"]
     among = f" among those whose stop ends > {min_stop_share:.0%} of their successes" if min_stop_share else ""
     lines = [f"stop thresholds on {split} ({n} episodes); * = chosen (best SPL within one SE of the best SR{among})",
@@ -97,7 +100,7 @@ def format_table(table: dict[float, dict], chosen: float, split: str, min_stop_s
     for th in sorted(table):
         row = table[th]
         ends = row["end_reasons"]
-        succ = round(row["sr_pct"] * row["n"] / 100)
+        succ = successes(row)
         mark = "*" if th == chosen else " "
         lines.append(f"{mark} {th:.2f}   {row['sr_pct']:6.2f} +- {row['sr_se_pct']:4.2f}  {row['spl_pct']:6.2f}"
                      f"   {ends['stop']:5d}   {ends['successes_by_stop']:5d} / {succ}")

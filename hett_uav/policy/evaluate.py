@@ -221,9 +221,14 @@ def tune_stop_threshold(results: Sequence[dict], thresholds: Sequence[float]) ->
 DEFAULT_THRESHOLDS = tuple(round(x, 2) for x in np.arange(0.5, 1.0, 0.02))
 
 
+def successes(row: dict) -> int:
+    """How many episodes of a summary row succeeded (from its SR and episode count)."""
+    return round(row["sr_pct"] * row["n"] / 100)
+
+
 def stop_share(row: dict) -> float:
     """The fraction of a summary row's successes that ended by the agent's stop (0 without successes)."""
-    succ = round(row["sr_pct"] * row["n"] / 100)
+    succ = successes(row)
     return row["end_reasons"]["successes_by_stop"] / succ if succ else 0.0
 
 

@@ -54,6 +54,10 @@ class WalkViews:
     rule_err_deg: np.ndarray | None = None  # (V,) the rule's heading error per state, when rendered with rule
 
 
+#: the per-state arrays every WalkViews has (rule_err_deg only when rendered with the rule)
+WALK_FIELDS = ("views", "task", "turn_rad", "cell", "dist_m")
+
+
 def render_walks(
     world,
     tasks,
@@ -341,7 +345,7 @@ def _extra_sources(cfg: ViewPathTrainConfig, bench) -> list:
         if Path(extra.root).resolve() == main_root.resolve():
             raise ViewPathError(f"--train-data {root} is the --data root itself")
         tasks = extra.tasks("train_seen")
-        same = sorted({t.map_name for t in tasks if digest(extra.root, t.map_name) in unseen})
+        same = sorted(m for m in {t.map_name for t in tasks} if digest(extra.root, m) in unseen)
         tasks = [t for t in tasks if t.map_name not in same]
         if not tasks:
             raise ViewPathError(f"--train-data {root} has no train_seen map that is not one of --data's unseen maps"
@@ -369,10 +373,9 @@ def _training_walks(sources: list, cfg: ViewPathTrainConfig, vcfg: ViewPathConfi
             world.release_maps()  # an extra root's maps are not walked again (many maps, much memory)
         instr.extend(t.instruction for t in tasks)
         maps[str(world.root or "built-in")] = sorted({t.map_name for t in tasks})
-    fields = ("views", "task", "turn_rad", "cell", "dist_m")
     if len(parts) == 1:
         return parts[0], instr, maps
-    walks = WalkViews(*(np.concatenate([getattr(p, f) for p in parts]) for f in fields))
+    walks = WalkViews(*(np.concatenate([getattr(p, f) for p in parts]) for f in WALK_FIELDS))
     return walks, instr, maps
 
 
@@ -440,7 +443,7 @@ def train_view_path(cfg: ViewPathTrainConfig, bench=None, log: Callable[[str], N
     sources = [(bench, train_tasks)] + _extra_sources(cfg, bench)
     train, instr, report["train_maps"] = _training_walks(sources, cfg, vcfg)
     sub = np.arange(min(len(train.views), 8 * cfg.heldout))
-    train_sub = WalkViews(*(getattr(train, f)[sub] for f in ("views", "task", "turn_rad", "cell", "dist_m")))
+    train_sub = WalkViews(*(getattr(train, f)[sub] for f in WALK_FIELDS))
     report["views"] = {"train": len(train.views), **report["views"]}
     n_maps = sum(len(m) for m in report["train_maps"].values())
     say(f"{len(train.views)} training views ({cfg.walks} walks of train_seen, {n_maps} maps), held-out "

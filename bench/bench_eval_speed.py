@@ -6,12 +6,14 @@
     python bench/bench_eval_speed.py --checkpoint CK.safetensors --baseline OTHER.safetensors
 
 `--checkpoint` (default: the shipped one) is the checkpoint under test. Rows (the same episodes, renderers
-built beforehand): `current` is what `hett-uav eval` runs (batch 16); `batch 64` steps 64 episodes per
-network call; `fused` folds the Darknet's batch norms into its convolutions (`policy.inference`), only for
-a model with a Darknet ("n/a" for a view path encoder). Each row prints episodes/s, the ratio against
-`current`, SR, and how many episodes flew exactly the same trajectory and had the same success as under
-`current` (float rounding moves the continuous goal a little, so trajectories differ in the last digits),
-and the largest change of an episode's NE.
+built beforehand): `current` is what `hett-uav eval` runs (batch 16); `N workers` is `hett-uav eval
+--workers N`: current's batches flown by N forked processes of one torch thread each (--workers, default 2:
+the two cores issue 10 asks 20 episodes/s of; the same results as `current` at --threads 1); `batch 64`
+steps 64 episodes per network call; `fused` folds the Darknet's batch norms into its convolutions
+(`policy.inference`), only for a model with a Darknet ("n/a" for a view path encoder). Each row prints
+episodes/s, the ratio against `current`, SR, and how many episodes flew exactly the same trajectory and
+had the same success as under `current` (float rounding moves the continuous goal a little, so trajectories
+differ in the last digits), and the largest change of an episode's NE.
 
 `--baseline REV_OR_PATH`: a checkpoint file, or a git revision whose shipped checkpoint pair is extracted
 (`git show REV:hett_uav/assets/hett_default.safetensors` and its .json). It runs as `current` does, in the
@@ -46,12 +48,15 @@ def main() -> int:
     ap.add_argument("--episodes", type=int, default=64, help="episodes (batch 64 needs 64 to differ from 16)")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--repeats", type=int, default=2, help="runs of each path (the best is kept)")
+    ap.add_argument("--workers", type=int, default=2,
+                    help="the `workers` path's processes (`hett-uav eval --workers`; default 2, one per core "
+                         "of the 2-core machine issue 10 asks 20 episodes/s of)")
     ap.add_argument("--checkpoint", help="the HETT checkpoint under test (default: the shipped one)")
     ap.add_argument("--baseline", metavar="REV_OR_PATH",
                     help="a checkpoint file, or a git revision whose shipped checkpoint to compare against")
     args = ap.parse_args()
-    if args.episodes < 1 or args.repeats < 1:
-        ap.error("--episodes and --repeats must be >= 1")
+    if args.episodes < 1 or args.repeats < 1 or args.workers < 1:
+        ap.error("--episodes, --repeats and --workers must be >= 1")
 
     from hett_uav.errors import HettError
 
@@ -104,29 +109,30 @@ def run(args, tmp: Path) -> int:
     if bk is not None:
         print(f"baseline {args.baseline} ({base_path}): {_common.describe_view_encoder(bk.model)}")
 
-    def run_path(model_ck, batch: int, fuse: bool):
+    def run_path(model_ck, batch: int, fuse: bool, workers: int):
         agent = HettAgent(PolicyBatch(model_ck.model, model_ck.policy_config, fuse_darknet=fuse))
         t = time.perf_counter()
-        res = run_episodes(agent, bench, tasks, batch)
+        res = run_episodes(agent, bench, tasks, batch, workers=workers)
         return time.perf_counter() - t, res
 
     has_darknet = ck.model.darknet is not None
-    paths = [("current", ck, 16, False), ("batch 64", ck, 64, False)]
+    workers_path = f"{args.workers} workers"
+    paths = [("current", ck, 16, False, 1), ("batch 64", ck, 64, False, 1), (workers_path, ck, 16, False, args.workers)]
     if has_darknet:
-        paths += [("fused", ck, 16, True), ("fused, batch 64", ck, 64, True)]
+        paths += [("fused", ck, 16, True, 1), ("fused, batch 64", ck, 64, True, 1)]
     if bk is not None:
-        paths.append(("baseline", bk, 16, False))
+        paths.append(("baseline", bk, 16, False, 1))
     best: dict[str, float] = {}
     results: dict[str, list] = {}
     for _ in range(args.repeats):  # round robin, so that a change of the machine's load hits every path
-        for name, model_ck, batch, fuse in paths:
-            s, res = run_path(model_ck, batch, fuse)
+        for name, model_ck, batch, fuse, workers in paths:
+            s, res = run_path(model_ck, batch, fuse, workers)
             best[name] = min(best.get(name, float("inf")), s)
             results[name] = res
     base_s, base = best["current"], results["current"]
     print(f"checkpoint under test, best of {args.repeats} runs each, interleaved")
     print(f"{'path':<18}{'episodes/s':>12}{'ratio':>8}   SR %   same trajectory / success, max |NE change| m")
-    for name, model_ck, _, _ in paths:
+    for name, model_ck, *_ in paths:
         if model_ck is not ck:
             continue
         s, res = best[name], results[name]
@@ -205,6 +211,9 @@ def run(args, tmp: Path) -> int:
         print(f"{label} view encoder: {parts} = {gflop:.3f} GFLOP a decision{note}; 20 episodes/s at the "
               f"measured {per_ep:.1f} decisions an episode needs {20 * per_ep * gflop:.1f} GFLOP/s for it "
               f"alone{ran}")
+    w = len(tasks) / best[workers_path]
+    print(f"issue 10 asks >= 20 episodes/s on 2 cores: {workers_path} {w:.2f} episodes/s "
+          f"({'met' if w >= 20 else 'not met'} here, {args.threads} thread(s) in `current`)")
     return 0
 
 

@@ -137,7 +137,14 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _main(argv: list[str], first: str | None) -> int:
-    from hett_uav.errors import EXIT_INTERNAL, EXIT_INTERRUPTED, EXIT_OK, EXIT_REFUSED, HettError
+    from hett_uav.errors import (
+        EXIT_BROKEN_PIPE,
+        EXIT_INTERNAL,
+        EXIT_INTERRUPTED,
+        EXIT_OK,
+        EXIT_REFUSED,
+        HettError,
+    )
 
     only = first if first in COMMANDS else None
     parser = build_parser(only)
@@ -156,6 +163,12 @@ def _main(argv: list[str], first: str | None) -> int:
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return EXIT_INTERRUPTED
+    except BrokenPipeError:  # not a bug: stdout's reader is gone; later writes to it go nowhere
+        try:
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        except (OSError, ValueError):  # no file descriptor behind sys.stdout
+            pass
+        return EXIT_BROKEN_PIPE
     except Exception as exc:  # a bug: one line naming it, the traceback in a file
         try:
             where = f"traceback in {write_traceback(args.command, argv)}"

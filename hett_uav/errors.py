@@ -12,6 +12,7 @@ EXIT_INCOMPLETE = 3  # a flight that ended without the policy's stop: step limit
 EXIT_OPERATOR = 4  # an operator took over (mode change from a ground station)
 EXIT_FLIGHT_FAILED = 5  # a flight that failed: failsafe, link, telemetry or camera lost, a dead thread
 EXIT_INTERRUPTED = 130  # SIGINT / SIGTERM (after the vehicle was told to hold)
+EXIT_BROKEN_PIPE = 141  # the reader of stdout went away (`| head`): 128 + SIGPIPE, as a shell tool's
 
 
 class HettError(Exception):

@@ -15,7 +15,10 @@ Files are named `{row}.{split}.json`; rows:
   annotations     abl_original / abl_base (trained and evaluated on original / refined), mgp_original / mgp
   rule            the training-free colour + height rule agent (`--agent rule`), in the main table
 Every SR is printed with its standard error (100 sqrt(p (1 - p) / n)); an ordering check passes only when
-the difference is beyond 2 standard errors of the difference. `--earlier DIR` adds the reports of rows that
+the difference is beyond 2 standard errors of the difference: paired on the same episodes where both reports
+name them (`paired` below), else from the two SEs as independent samples. A report keeps `paired` (its
+episode ids' sha256 and each episode's success, in order) from its per-episode records; `--summaries-to`
+keeps it in the slim copies. `--earlier DIR` adds the reports of rows that
 were not rerun on the current splits (e.g. the ablations on the v1 city), in their own, labelled sections;
 `--probe JSON` adds the view path's heading probe (`scripts/probe_fine_heading.py --encoder viewpath --json`, or
 the report `hett-uav train-viewpath` writes beside its checkpoint: the same training and rows).
@@ -116,8 +119,34 @@ def load_evals(folder: Path) -> dict[tuple[str, str], dict]:
             from hett_uav.policy.evaluate import agent_diagnostics
 
             rep["summary"] = summarise(rep["episodes"], agent_diagnostics)
+            rep["paired"] = paired_record(rep["episodes"])
         out[(row, split)] = rep
     return out
+
+
+def paired_record(episodes) -> dict:
+    """What a paired comparison needs of a report: the sha256 of its episode ids (in order) and '0'/'1' for
+    each episode's success."""
+    import hashlib
+
+    ids = "\n".join(str(e["episode_id"]) for e in episodes)
+    return {"episode_ids_sha256": hashlib.sha256(ids.encode()).hexdigest(),
+            "successes": "".join("1" if e["success"] else "0" for e in episodes)}
+
+
+def paired_difference(evals, hi_row, lo_row, split):
+    """(SR(hi) - SR(lo), its standard error), both in points, paired on the same episodes: None unless both
+    reports keep `paired` records of the same episodes in the same order."""
+    a, b = (evals.get((r, split), {}).get("paired") for r in (hi_row, lo_row))
+    if not a or not b or a["episode_ids_sha256"] != b["episode_ids_sha256"]:
+        return None
+    d = [int(x) - int(y) for x, y in zip(a["successes"], b["successes"], strict=True)]
+    n = len(d)
+    if n < 2:
+        return None
+    mean = sum(d) / n
+    var = sum((x - mean) ** 2 for x in d) / (n - 1)
+    return 100.0 * mean, 100.0 * (var / n) ** 0.5
 
 
 def with_ablation_base(evals, base_row: str = "hett") -> dict:
@@ -250,13 +279,29 @@ def diag_table(evals) -> list[str]:
 
 
 def beyond_2se(evals, hi_row, lo_row, split, hi_factor: float = 1.0):
-    """True when SR(hi_row) - hi_factor x SR(lo_row) exceeds 2 standard errors of that difference (the two
-    splits' episodes are independent samples); None when a report is missing."""
+    """True when SR(hi_row) - hi_factor x SR(lo_row) exceeds 2 standard errors of that difference: paired on
+    the same episodes where both reports name them (hi_factor 1), else as independent samples; None when a
+    report is missing."""
     a, sa = sr_se(evals, hi_row, split)
     b, sb = sr_se(evals, lo_row, split)
     if a is None or b is None:
         return None
+    paired = paired_difference(evals, hi_row, lo_row, split) if hi_factor == 1.0 else None
+    if paired is not None:
+        return paired[0] > 2.0 * paired[1]
     return a - hi_factor * b > 2.0 * (sa ** 2 + (hi_factor * sb) ** 2) ** 0.5
+
+
+def _vs(evals, hi_row, lo_row, split) -> str:
+    """'A vs B' of two rows' SR cells, with the paired difference where the reports allow one."""
+    cells = f"{_sr_cell(evals, hi_row, split)} vs {_sr_cell(evals, lo_row, split)}"
+    return cells + _paired(evals, hi_row, lo_row, split)
+
+
+def _paired(evals, hi_row, lo_row, split) -> str:
+    """'; paired difference +d ± se' (hi_row - lo_row on the same episodes), or '' where no pairing is known."""
+    paired = paired_difference(evals, hi_row, lo_row, split)
+    return "" if paired is None else f"; paired difference {paired[0]:+.2f} ± {paired[1]:.2f}"
 
 
 def _claim(out, text, ok):
@@ -274,17 +319,17 @@ def checks(evals) -> list[str]:
         claim(f"{SPLIT_TITLES[s]}: HETT SR ({_sr_cell(evals, 'hett', s)}) >= 2 x MGP SR ({_sr_cell(evals, 'mgp', s)}) "
               "beyond 2 SE", beyond_2se(evals, "hett", "mgp", s, 2.0))
         for b in ("seq2seq", "cma", "mgp"):
-            claim(f"{SPLIT_TITLES[s]}: HETT SR above {b} ({_sr_cell(evals, 'hett', s)} vs {_sr_cell(evals, b, s)})",
-                  beyond_2se(evals, "hett", b, s))
+            claim(f"{SPLIT_TITLES[s]}: HETT SR above {b} ({_vs(evals, 'hett', b, s)})", beyond_2se(evals, "hett", b, s))
     for s in SPLITS:
         for row, what in (("abl_g0", "without the history grid"), ("abl_s1", "without the two-stage policy"),
                           ("abl_s1_g0", "without both"), ("abl_g3", "with a 3 x 3 grid"),
                           ("abl_g7", "with a 7 x 7 grid")):
             claim(f"{SPLIT_TITLES[s]}: HETT {what} has lower SR ({_sr_cell(evals, row, s)} vs "
-                  f"{_sr_cell(evals, ABL_BASE, s)})", beyond_2se(evals, ABL_BASE, row, s))
+                  f"{_sr_cell(evals, ABL_BASE, s)}{_paired(evals, ABL_BASE, row, s)})",
+                  beyond_2se(evals, ABL_BASE, row, s))
         for a, ref_row, orig_row in (("HETT", ABL_BASE, "abl_original"), ("MGP", "mgp", "mgp_original")):
-            claim(f"{SPLIT_TITLES[s]}: {a} refined beats original annotations ({_sr_cell(evals, ref_row, s)} vs "
-                  f"{_sr_cell(evals, orig_row, s)})", beyond_2se(evals, ref_row, orig_row, s))
+            claim(f"{SPLIT_TITLES[s]}: {a} refined beats original annotations ({_vs(evals, ref_row, orig_row, s)})",
+                  beyond_2se(evals, ref_row, orig_row, s))
     return out
 
 
@@ -299,8 +344,8 @@ def issue10_checks(evals, earlier, probe) -> list[str]:
     h, _ = sr_se(evals, "hett", "test_unseen")
     _claim(out, f"Test unseen: shipped HETT SR >= 44 % ({_sr_cell(evals, 'hett', 'test_unseen')})",
            None if h is None else h >= 44.0)
-    _claim(out, f"Test unseen: shipped HETT above the rule agent ({_sr_cell(evals, 'hett', 'test_unseen')} vs "
-                f"{_sr_cell(evals, 'rule', 'test_unseen')})", beyond_2se(evals, "hett", "rule", "test_unseen"))
+    _claim(out, f"Test unseen: shipped HETT above the rule agent ({_vs(evals, 'hett', 'rule', 'test_unseen')})",
+           beyond_2se(evals, "hett", "rule", "test_unseen"))
     m, m_se = sr_se(evals, "mgp", "test_unseen")
     if m is None or h is None:
         _claim(out, "Test unseen: shipped HETT >= 2.65 x MGP beyond 2 SE (MGP not rerun on these splits)", None)
@@ -310,8 +355,8 @@ def issue10_checks(evals, earlier, probe) -> list[str]:
                     f"vs 2.65 x {_sr_cell(evals, 'mgp', 'test_unseen')} = {2.65 * m:.2f} ± {2.65 * m_se:.2f}; "
                     f"ratio {ratio})", beyond_2se(evals, "hett", "mgp", "test_unseen", 2.65))
     for b, title in (("seq2seq", "Seq2Seq"), ("cma", "CMA")):
-        _claim(out, f"Test unseen: shipped HETT above {title} beyond 2 SE ({_sr_cell(evals, 'hett', 'test_unseen')} "
-                    f"vs {_sr_cell(evals, b, 'test_unseen')})", beyond_2se(evals, "hett", b, "test_unseen"))
+        _claim(out, f"Test unseen: shipped HETT above {title} beyond 2 SE ({_vs(evals, 'hett', b, 'test_unseen')})",
+               beyond_2se(evals, "hett", b, "test_unseen"))
     for row, title in (("hett", "shipped HETT"), ("rule", "rule agent")):
         for s in ("val_unseen", "test_unseen"):
             rep = evals.get((row, s))

@@ -45,6 +45,25 @@ def test_refusal_and_interrupt_keep_their_codes(monkeypatch, capsys):
     assert cli.main(["boom"]) == EXIT_INTERRUPTED
 
 
+def test_a_reader_that_goes_away_keeps_the_report(tmp_path):
+    """`hett-uav eval ... --json R | head`: the table cannot reach stdout; the report is written all the
+    same, and the exit is 141 (128 + SIGPIPE) without an 'internal error'."""
+    import json
+    import subprocess
+
+    from hett_uav.errors import EXIT_BROKEN_PIPE
+
+    report = tmp_path / "r.json"
+    proc = subprocess.Popen([sys.executable, "-m", "hett_uav.cli", "eval", "--split", "val_unseen", "--agent",
+                             "random", "--episodes", "3", "--no-progress", "--json", str(report)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    proc.stdout.close()  # the reader is gone before the command prints anything
+    err = proc.stderr.read().decode()
+    assert proc.wait(timeout=300) == EXIT_BROKEN_PIPE, err
+    assert "internal error" not in err
+    assert len(json.loads(report.read_text())["episodes"]) == 3
+
+
 def test_docs_list_every_exit_code():
     """docs/onboard.md's table has one row per constant of hett_uav/errors.py, with its number."""
     from pathlib import Path
@@ -54,7 +73,7 @@ def test_docs_list_every_exit_code():
     doc = (Path(__file__).resolve().parent.parent / "docs" / "onboard.md").read_text(encoding="utf-8")
     table = doc.split("## Exit codes", 1)[1]
     codes = {name: value for name, value in vars(errors).items() if name.startswith("EXIT_")}
-    assert len(codes) == 7
+    assert len(codes) == 8
     for name, value in codes.items():
         assert f"| {value} | `{name}` |" in table, name
 

@@ -13,6 +13,7 @@ import os
 from dataclasses import replace
 from pathlib import Path
 
+from hett_uav.argtypes import positive_int
 from hett_uav.errors import HettError
 
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parent.parent / "assets" / "hett_default.safetensors"
@@ -43,6 +44,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--device", default="cpu")
     p.add_argument("--threads", type=int, default=1,
                    help="torch CPU threads (default 1: measured fastest on a busy 2-core machine, README 'Threads')")
+    p.add_argument("--workers", type=positive_int, default=1,
+                   help="processes flying the batches, one torch thread each (default 1; one per free core): the "
+                        "results are those of one process on one thread")
     p.add_argument("--no-progress", action="store_true")
 
 
@@ -120,6 +124,16 @@ def hett_description(path, ck, pcfg) -> dict:
             "train_config": ck.meta.get("train_config")}
 
 
+def check_workers(workers: int, threads: int) -> None:
+    """EvalError for --workers > 1 with --threads > 1: each worker runs one torch thread (a forked process
+    cannot run a team of OpenMP threads, evaluate.run_episodes)."""
+    from hett_uav.policy.evaluate import EvalError
+
+    if workers > 1 and threads != 1:
+        raise EvalError(f"--workers {workers} runs one torch thread in each worker; --threads {threads} "
+                        f"cannot apply (use --workers alone, one per core)")
+
+
 def check_split(split: str) -> None:
     """EvalError unless `split` is one of the benchmark's, before anything is loaded."""
     from hett_uav.citynav.layout import SPLITS
@@ -156,19 +170,23 @@ def run(args) -> int:
 
     if args.threads < 1:
         raise EvalError(f"--threads must be >= 1, got {args.threads}")
+    check_workers(args.workers, args.threads)
     torch.set_num_threads(args.threads)
     agent, loaded = load_agent(args.agent, args.checkpoint, args.device, args.seed, args.stop_threshold,
                                args.memory, args.fine_turn)
     bench, tasks, data_meta = split_tasks(args.data, args.split, args.original, args.episodes, args.seed)
     rank, world_size = 0, 1
     if int(os.environ.get("WORLD_SIZE", "1")) > 1:
+        if args.workers > 1:
+            raise EvalError("--workers applies to one process, not under torchrun (its ranks already share the "
+                            "batches)")
         from hett_uav.policy.dagger import init_distributed
 
         rank, world_size, _ = init_distributed("cpu" if args.device == "cpu" else args.device)
-    meta = {**data_meta, "world_size": world_size, **loaded}
+    meta = {**data_meta, "world_size": world_size, "workers": args.workers, **loaded}
     try:
         report = evaluate(agent, bench, tasks, args.split, args.batch_size, progress=not args.no_progress and rank == 0,
-                          meta=meta, rank=rank, world_size=world_size)
+                          meta=meta, rank=rank, world_size=world_size, workers=args.workers)
     finally:
         if world_size > 1:
             import torch.distributed as dist
@@ -176,9 +194,10 @@ def run(args) -> int:
             dist.destroy_process_group()
     if rank != 0:
         return 0
+    if args.json:  # before the table: a reader that goes away (`| head`) cannot lose the report
+        write_report(args.json, report)
     print(format_summary(report))
     if args.json:
-        write_report(args.json, report)
         print(f"wrote {args.json}")
     return 0
 

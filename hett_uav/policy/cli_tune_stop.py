@@ -30,6 +30,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", metavar="OUT", help="write the threshold-1 evaluation report here")
     p.add_argument("--batch-size", type=positive_int, default=16, help="episodes stepped together")
     p.add_argument("--threads", type=positive_int, default=1, help="torch CPU threads")
+    p.add_argument("--workers", type=positive_int, default=1,
+                   help="processes flying the batches, one torch thread each (as `hett-uav eval --workers`)")
     p.add_argument("--min-stop-share", type=share, default=0.5, metavar="F",
                    help="only thresholds whose stop ends more than this fraction of their successes take part "
                         "(default 0.5: most of them; 0: every threshold); none does: every threshold does")
@@ -40,7 +42,7 @@ def run(args) -> int:
     import torch
 
     from hett_uav.policy.checkpoint import copy_checkpoint, load_checkpoint, save_checkpoint
-    from hett_uav.policy.cli_eval import check_split, hett_description, split_tasks
+    from hett_uav.policy.cli_eval import check_split, check_workers, hett_description, split_tasks
     from hett_uav.policy.evaluate import (
         DEFAULT_THRESHOLDS,
         HettAgent,
@@ -53,6 +55,7 @@ def run(args) -> int:
     from hett_uav.policy.policy import PolicyBatch
 
     check_split(args.split)
+    check_workers(args.workers, args.threads)
     for flag in ("out", "install"):
         value = getattr(args, flag)
         if value is not None and not value.endswith(".safetensors"):
@@ -63,7 +66,8 @@ def run(args) -> int:
     agent = HettAgent(PolicyBatch(ck.model, never_stops))
     bench, tasks, data_meta = split_tasks(args.data, args.split, args.original, args.episodes, seed=0)
     report = evaluate(agent, bench, tasks, args.split, args.batch_size, progress=not args.no_progress,
-                      meta={**data_meta, "world_size": 1, **hett_description(args.checkpoint, ck, never_stops)})
+                      meta={**data_meta, "world_size": 1, "workers": args.workers,
+                            **hett_description(args.checkpoint, ck, never_stops)}, workers=args.workers)
     if args.json:
         write_report(args.json, report)
     _, table = tune_stop_threshold(report["episodes"], DEFAULT_THRESHOLDS)

@@ -114,25 +114,83 @@ def agent_diagnostics(episodes: Sequence[dict]) -> dict[str, float]:
 
 
 def run_episodes(agent: NavAgent, bench: Benchmark, tasks: Sequence[Task], batch_size: int = 16,
-                 progress: bool = False, desc: str = "eval") -> list[dict]:
-    """Drive `agent` over `tasks` in batches; one result dict per task, in task order."""
+                 progress: bool = False, desc: str = "eval", workers: int = 1) -> list[dict]:
+    """Drive `agent` over `tasks` in batches; one result dict per task, in task order.
+
+    The batches are tasks[0:batch_size], tasks[batch_size:2 * batch_size], ... whatever `workers` is: with
+    workers > 1 that many forked processes of one torch thread each fly them (each takes the next batch when
+    it is done; what the parent loaded, renderers included, is shared), so the results are those of one
+    process on one thread (a batch's results depend on which episodes share it and on the thread count, not
+    on who flies it)."""
     if batch_size < 1:
         raise EvalError(f"batch size must be positive, got {batch_size}")
+    if workers < 1:
+        raise EvalError(f"workers must be >= 1, got {workers}")
     tasks = list(tasks)
+    chunks = [tasks[lo: lo + batch_size] for lo in range(0, len(tasks), batch_size)]
     results: list[dict] = []
     bar = None
     if progress:
         from tqdm import tqdm
 
         bar = tqdm(total=len(tasks), desc=desc, unit="ep", leave=False)
-    for lo in range(0, len(tasks), batch_size):
-        chunk = tasks[lo: lo + batch_size]
-        results.extend(_run_batch(agent, bench, chunk))
+    batches = (_forked_batches(agent, bench, chunks, min(workers, len(chunks))) if workers > 1 and chunks
+               else (_run_batch(agent, bench, chunk) for chunk in chunks))
+    for res in batches:
+        results.extend(res)
         if bar is not None:
-            bar.update(len(chunk))
+            bar.update(len(res))
     if bar is not None:
         bar.close()
     return results
+
+
+_FORKED: tuple | None = None  # (agent, bench, chunks) while forked workers fly them
+
+
+def _forked_batches(agent: NavAgent, bench: Benchmark, chunks: list[list[Task]], workers: int):
+    """Each chunk's results, in chunk order, flown by `workers` forked processes of one torch thread each
+    (GNU OpenMP cannot run a team of threads in a process forked from one that has had one: it hangs)."""
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+    from concurrent.futures.process import BrokenProcessPool
+
+    global _FORKED
+    if _FORKED is not None:
+        raise EvalError("run_episodes with workers > 1 cannot nest")
+    for name in sorted({t.map_name for chunk in chunks for t in chunk}):
+        bench.renderer(name)  # built once here, shared by the workers
+    _FORKED = (agent, bench, chunks)
+    pool = ProcessPoolExecutor(workers, mp_context=mp.get_context("fork"), initializer=_init_worker)
+    finished = False
+    try:
+        yield from pool.map(_fly_chunk, range(len(chunks)))
+        finished = True
+    except BrokenProcessPool as e:
+        raise RuntimeError(f"an evaluation worker died (killed, out of memory?): {e}") from e
+    finally:
+        _FORKED = None
+        # an error or Ctrl-C: the batches in flight are not waited for (no public way to end them before 3.14)
+        procs = [] if finished else list((getattr(pool, "_processes", None) or {}).values())
+        pool.shutdown(wait=finished, cancel_futures=True)
+        for proc in procs:
+            proc.kill()
+            proc.join()
+
+
+def _init_worker() -> None:
+    import signal
+
+    import torch
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's: it ends the workers
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    torch.set_num_threads(1)
+
+
+def _fly_chunk(k: int) -> list[dict]:
+    agent, bench, chunks = _FORKED  # type: ignore[misc]
+    return _run_batch(agent, bench, chunks[k])
 
 
 def _run_batch(agent: NavAgent, bench: Benchmark, tasks: list[Task]) -> list[dict]:
@@ -151,15 +209,17 @@ def _run_batch(agent: NavAgent, bench: Benchmark, tasks: list[Task]) -> list[dic
 
 
 def evaluate(agent: NavAgent, bench: Benchmark, tasks: Sequence[Task], split: str, batch_size: int = 16,
-             progress: bool = False, meta: dict | None = None, rank: int = 0, world_size: int = 1) -> dict:
-    """Evaluate `agent` on `tasks`; with world_size > 1 each rank runs tasks[rank::world_size] and the
-    results are gathered (torch.distributed must be initialised). Returns the JSON report."""
+             progress: bool = False, meta: dict | None = None, rank: int = 0, world_size: int = 1,
+             workers: int = 1) -> dict:
+    """Evaluate `agent` on `tasks` (`run_episodes`: `workers` processes); with world_size > 1 rank r flies
+    batches r, r + world_size, ... (the same batches as one process) and the results are gathered
+    (torch.distributed must be initialised). Returns the JSON report."""
     tasks = list(tasks)
     t0 = time.perf_counter()
-    mine = tasks[rank::world_size] if world_size > 1 else tasks
-    results = run_episodes(agent, bench, mine, batch_size, progress, desc=f"eval {split}")
+    mine = rank_share(tasks, batch_size, rank, world_size)
+    results = run_episodes(agent, bench, mine, batch_size, progress, desc=f"eval {split}", workers=workers)
     if world_size > 1:
-        results = gather_results(results, len(tasks), rank, world_size)
+        results = gather_results(results, len(tasks), batch_size, world_size)
     seconds = time.perf_counter() - t0
     return {
         "kind": REPORT_KIND, "version": REPORT_VERSION, "agent": agent.name, "split": split,
@@ -169,18 +229,31 @@ def evaluate(agent: NavAgent, bench: Benchmark, tasks: Sequence[Task], split: st
     }
 
 
-def gather_results(results: list[dict], n_total: int, rank: int, world_size: int) -> list[dict]:
-    """All ranks' shards (rank r holds tasks r, r + W, ...) back in task order, on every rank."""
+def rank_share(tasks: Sequence[Task], batch_size: int, rank: int, world_size: int) -> list:
+    """The tasks of rank `rank`'s batches: batches rank, rank + world_size, ... of `run_episodes`' batching."""
+    tasks = list(tasks)
+    return [t for lo in range(rank * batch_size, len(tasks), world_size * batch_size)
+            for t in tasks[lo: lo + batch_size]]
+
+
+def gather_results(results: list[dict], n_total: int, batch_size: int, world_size: int) -> list[dict]:
+    """All ranks' `rank_share` results back in task order, on every rank."""
     import torch.distributed as dist
 
     shards: list[Any] = [None] * world_size
     dist.all_gather_object(shards, results)
-    out: list[dict] = [None] * n_total  # type: ignore[list-item]
-    for r, shard in enumerate(shards):
-        for k, res in enumerate(shard):
-            out[r + k * world_size] = res
-    if any(o is None for o in out):
-        raise EvalError(f"gathered {sum(o is not None for o in out)} of {n_total} evaluation results")
+    return interleave_shards(shards, n_total, batch_size)
+
+
+def interleave_shards(shards: Sequence[Sequence], n_total: int, batch_size: int) -> list:
+    """Rank shards (each its `rank_share` of n_total items) back in the original order."""
+    out, pos = [], [0] * len(shards)
+    for k, lo in enumerate(range(0, n_total, batch_size)):
+        r, n = k % len(shards), min(batch_size, n_total - lo)
+        out.extend(shards[r][pos[r]: pos[r] + n])
+        pos[r] += n
+    if len(out) != n_total or any(p != len(s) for p, s in zip(pos, shards, strict=True)):
+        raise EvalError(f"gathered {sum(map(len, shards))} evaluation results for {n_total} episodes")
     return out
 
 

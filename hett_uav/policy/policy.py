@@ -156,12 +156,14 @@ def _check_pose(pose: Any, i: int) -> tuple[float, float, float, float]:
 def _eval_mode(model: torch.nn.Module):
     """Eval mode and no autograd for one call, restoring the caller's train/eval mode (DAgger rollouts)."""
     was_training = model.training
-    model.eval()
+    if was_training:  # a walk over every submodule: only when there is a mode to change
+        model.eval()
     try:
         with torch.inference_mode():
             yield
     finally:
-        model.train(was_training)
+        if was_training:
+            model.train()
 
 
 class PolicyBatch:

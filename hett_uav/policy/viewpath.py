@@ -121,7 +121,10 @@ class _FiLMConv(nn.Module):
 
     def forward(self, x, gamma, beta):
         x = self.norm(self.conv(x))
-        return F.relu(x * (1.0 + gamma[..., None, None]) + beta[..., None, None])
+        if torch.is_grad_enabled():
+            return F.relu(x * (1.0 + gamma[..., None, None]) + beta[..., None, None])
+        # inference: the same arithmetic in place (no 112 px temporaries; bit for bit the same)
+        return x.mul_(1.0 + gamma[..., None, None]).add_(beta[..., None, None]).relu_()
 
 
 class ViewPath(nn.Module):

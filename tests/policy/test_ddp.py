@@ -118,4 +118,4 @@ def test_two_gloo_ranks_agree(tmp_path):
     assert len(single["episodes"]) == 5
     assert [e["episode_id"] for e in single["episodes"]] == [e["episode_id"] for e in res[0]["episodes"]]
     for a, b in zip(single["episodes"], res[0]["episodes"], strict=True):
-        np.testing.assert_allclose(a["trajectory"], b["trajectory"], atol=0.05)  # batch-size float drift
+        np.testing.assert_allclose(a["trajectory"], b["trajectory"], atol=0.05)  # thread-count float drift

@@ -14,11 +14,15 @@ from hett_uav.citynav.tasks import TaskError, select
 from hett_uav.cli import main
 from hett_uav.policy.checkpoint import save_checkpoint
 from hett_uav.policy.evaluate import (
+    EvalError,
     HettAgent,
     agent_diagnostics,
     better_validation,
     evaluate,
+    interleave_shards,
     load_report,
+    rank_share,
+    run_episodes,
     truncate_at_threshold,
     tune_stop_threshold,
     write_report,
@@ -82,6 +86,50 @@ def test_evaluation_decisions_equal_a_policy_replay(bench, net):
             assert d.goal_xy_map == pytest.approx(p["goal_xy_map"], abs=2e-3)
             assert d.progress == pytest.approx(p["progress"], abs=1e-4)
         assert ep["trajectory"][-1][:2] == pytest.approx(list(pose[:2]), abs=2e-3)
+
+
+def test_forked_workers_fly_the_same_batches_as_one_process(bench, net):
+    """run_episodes(workers=2): the same results, in task order, as one process on one thread (the batches
+    are the same whoever flies them), even after the parent ran a team of threads (GNU OpenMP hangs a
+    forked team); a worker that dies is an error, not a hang; the ranks' share of torchrun evaluation is
+    whole batches, put back in order."""
+    tasks = bench.tasks("val_unseen")
+    agent = HettAgent(PolicyBatch(net, PolicyConfig(max_steps=5)))
+    threads = torch.get_num_threads()
+    run_episodes(agent, bench, tasks, batch_size=2)  # the parent has run a team of threads before it forks
+    two = run_episodes(agent, bench, tasks, batch_size=2, workers=2)
+    assert [e["episode_id"] for e in two] == [t.episode_id for t in tasks]
+    assert torch.get_num_threads() == threads
+    with pytest.raises(EvalError, match="workers must be >= 1"):
+        run_episodes(agent, bench, tasks, workers=0)
+    torch.set_num_threads(1)  # one process on one thread: what each worker is
+    try:
+        one = run_episodes(agent, bench, tasks, batch_size=2)
+    finally:
+        torch.set_num_threads(threads)
+    assert two == one
+    assert run_episodes(agent, bench, tasks[:2], batch_size=2, workers=4) == one[:2]  # fewer batches than workers
+    for n in range(12):
+        for bs in (1, 2, 5):
+            for w in (1, 2, 3):
+                shards = [rank_share(list(range(n)), bs, r, w) for r in range(w)]
+                for r, shard in enumerate(shards):  # rank r holds batches r, r + w, ...
+                    assert shard == [i for i in range(n) if (i // bs) % w == r]
+                assert interleave_shards(shards, n, bs) == list(range(n))
+    with pytest.raises(EvalError, match="gathered 1 evaluation results for 3"):
+        interleave_shards([[0], []], 3, 1)
+
+
+def test_a_worker_that_dies_is_an_error_not_a_hang(bench, net, monkeypatch):
+    import os
+
+    from hett_uav.policy import evaluate as ev
+
+    monkeypatch.setattr(ev, "_run_batch", lambda *a: os._exit(7))  # the forked workers inherit it
+    agent = HettAgent(PolicyBatch(net, PolicyConfig(max_steps=5)))
+    with pytest.raises(RuntimeError, match="an evaluation worker died"):
+        run_episodes(agent, bench, bench.tasks("val_unseen"), batch_size=2, workers=2)
+    assert ev._FORKED is None
 
 
 def test_threshold_truncation_equals_a_real_run(bench, net):
@@ -186,6 +234,11 @@ def test_cli_rejects_a_bad_split_and_agent(capsys):
     assert "takes no checkpoint" in capsys.readouterr().err
     assert main(["eval", "--split", "val_unseen", "--agent", "rule", "--fine-turn", "heatmap"]) == 2
     assert "--fine-turn applies to --agent hett only" in capsys.readouterr().err
+    assert main(["eval", "--split", "val_unseen", "--agent", "rule", "--workers", "2", "--threads", "2"]) == 2
+    assert "--workers 2 runs one torch thread in each worker" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["eval", "--split", "val_unseen", "--agent", "rule", "--workers", "0"])
+    assert "--workers" in capsys.readouterr().err
 
 
 def test_cli_rejects_a_baseline_checkpoint_of_the_wrong_kind(tmp_path, capsys):
@@ -315,6 +368,36 @@ def test_make_results_builds_the_tables_and_checks(tmp_path):
     assert mr.main(["--evals", str(evals), "--out", str(out), "--earlier", str(earlier)]) == 0
     text = out.read_text()
     assert "Evaluated again on the current splits (above): mgp. Not rerun: abl_s1;" in text
+    # reports with their episodes: the orderings are judged on the paired difference (same episodes). Full
+    # HETT 52 % vs the ablation 48 % on 400 episodes: independent SEs 2.50 + 2.50 -> 2 SE of the difference
+    # 7.07 (FAIL); paired, the two differ on 24 episodes (20 vs 4): +4.00 ± 1.21 (PASS)
+    paired_dir = tmp_path / "paired"
+
+    def with_episodes(agent, wins):
+        eps = []
+        for k in range(400):
+            traj = [[0.0, 0.0, 50.0, 0.0], [100.0 if k in wins else 50.0, 0.0, 50.0, 0.0]]
+            eps.append({"episode_id": f"m/{k}", "difficulty": "easy", "trajectory": traj, "decision_at": [0],
+                        "predictions": [], "end_reason": "progress", **episode_metrics(traj, (100.0, 0.0))})
+        return {"kind": "hett-eval", "agent": agent, "split": "x", "summary": {}, "meta": {}, "episodes": eps}
+
+    both = set(range(188))
+    for split in ("val_seen", "val_unseen", "test_unseen"):
+        write_report(paired_dir / f"hett.{split}.json", with_episodes("hett", both | set(range(200, 220))))
+        write_report(paired_dir / f"abl_g0.{split}.json", with_episodes("hett", both | set(range(300, 304))))
+    assert mr.main(["--evals", str(paired_dir), "--out", str(out)]) == 0
+    text = out.read_text()
+    assert ("- PASS: Val unseen: HETT without the history grid has lower SR (48.00 ± 2.50 vs 52.00 ± 2.50; "
+            "paired difference +4.00 ± 1.21)") in text
+    mr_evals = mr.load_evals(paired_dir)
+    assert mr.beyond_2se(mr_evals, "hett", "abl_g0", "val_unseen")
+    mr_evals[("abl_g0", "val_unseen")]["paired"]["episode_ids_sha256"] = "other episodes"
+    assert mr.paired_difference(mr_evals, "hett", "abl_g0", "val_unseen") is None
+    assert not mr.beyond_2se(mr_evals, "hett", "abl_g0", "val_unseen")  # independent: 4.00 < 7.07
+    slim_p = tmp_path / "slim_paired"
+    assert mr.main(["--evals", str(paired_dir), "--out", str(out), "--summaries-to", str(slim_p)]) == 0
+    assert mr.main(["--evals", str(slim_p), "--out", str(out)]) == 0  # the slim copies keep the pairing
+    assert "paired difference +4.00 ± 1.21)" in out.read_text()
     slim = tmp_path / "slim"
     assert mr.main(["--evals", str(evals), "--out", str(out), "--summaries-to", str(slim)]) == 0
     kept = json.loads((slim / "hett.val_unseen.json").read_text())
@@ -414,3 +497,56 @@ def test_cli_tune_stop_rewrites_the_threshold_and_keeps_the_weights(tmp_path, ca
         assert torch.equal(tuned.model.state_dict()[k], v)
     assert load_checkpoint(installed).policy_config.stop_threshold == chosen
     assert (tmp_path / "h.safetensors").read_bytes() == before  # --out given: the source is left alone
+
+
+def _group_members(pgid: int) -> list[int]:
+    """Live processes of process group `pgid` (from /proc)."""
+    import os
+
+    out = []
+    for d in os.listdir("/proc"):
+        if not d.isdigit():
+            continue
+        try:
+            with open(f"/proc/{d}/stat", encoding="ascii", errors="replace") as f:
+                fields = f.read().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[2]) == pgid and fields[0] != "Z":  # state, ppid, pgrp
+            out.append(int(d))
+    return out
+
+
+@pytest.mark.skipif(not __import__("os").path.isdir("/proc"), reason="needs /proc to find the workers")
+def test_ctrl_c_ends_eval_workers_and_leaves_no_process(tmp_path):
+    """Ctrl-C at a terminal (SIGINT to the whole process group) during `eval --workers 2`: exit 130,
+    'interrupted', no report half-written, and every worker gone."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from hett_uav.errors import EXIT_INTERRUPTED
+
+    report = tmp_path / "r.json"
+    proc = subprocess.Popen([sys.executable, "-m", "hett_uav.cli", "eval", "--split", "val_unseen", "--agent",
+                             "rule", "--workers", "2", "--batch-size", "2", "--no-progress", "--json", str(report)],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True)
+    try:
+        deadline = time.monotonic() + 240
+        while len(_group_members(proc.pid)) < 3:  # the command and its two workers
+            assert proc.poll() is None and time.monotonic() < deadline, "the workers never started"
+            time.sleep(0.2)
+        os.killpg(proc.pid, signal.SIGINT)
+        assert proc.wait(timeout=60) == EXIT_INTERRUPTED
+        assert "interrupted" in proc.stderr.read().decode()
+        assert not report.exists()
+        deadline = time.monotonic() + 10
+        while _group_members(proc.pid) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert _group_members(proc.pid) == []
+    finally:
+        if proc.poll() is None or _group_members(proc.pid):
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()

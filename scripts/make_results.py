@@ -140,13 +140,12 @@ def paired_difference(evals, hi_row, lo_row, split):
     a, b = (evals.get((r, split), {}).get("paired") for r in (hi_row, lo_row))
     if not a or not b or a["episode_ids_sha256"] != b["episode_ids_sha256"]:
         return None
+    from hett_uav.citynav.metrics import standard_error_pct
+
     d = [int(x) - int(y) for x, y in zip(a["successes"], b["successes"], strict=True)]
-    n = len(d)
-    if n < 2:
+    if len(d) < 2:
         return None
-    mean = sum(d) / n
-    var = sum((x - mean) ** 2 for x in d) / (n - 1)
-    return 100.0 * mean, 100.0 * (var / n) ** 0.5
+    return 100.0 * sum(d) / len(d), standard_error_pct(d)  # the SE every SR of the tables has
 
 
 def with_ablation_base(evals, base_row: str = "hett") -> dict:

@@ -147,8 +147,9 @@ def end_kind(reason: str) -> str:
 
 
 def standard_error_pct(values: Sequence[float]) -> float:
-    """The standard error of a mean of per-episode values in [0, 1], in points (%): 100 sd / sqrt(n),
-    which for a success rate p is 100 sqrt(p (1 - p) / n) (population sd; 0 for n < 2)."""
+    """The standard error of a mean of per-episode values (in [0, 1], or two rows' paired differences in
+    [-1, 1]), in points (%): 100 sd / sqrt(n), which for a success rate p is 100 sqrt(p (1 - p) / n)
+    (population sd; 0 for n < 2)."""
     n = len(values)
     if n < 2:
         return 0.0

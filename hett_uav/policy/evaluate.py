@@ -127,16 +127,16 @@ def run_episodes(agent: NavAgent, bench: Benchmark, tasks: Sequence[Task], batch
     if workers < 1:
         raise EvalError(f"workers must be >= 1, got {workers}")
     tasks = list(tasks)
-    chunks = [tasks[lo: lo + batch_size] for lo in range(0, len(tasks), batch_size)]
+    chunks = batches_of(tasks, batch_size)
     results: list[dict] = []
     bar = None
     if progress:
         from tqdm import tqdm
 
         bar = tqdm(total=len(tasks), desc=desc, unit="ep", leave=False)
-    batches = (_forked_batches(agent, bench, chunks, min(workers, len(chunks))) if workers > 1 and chunks
-               else (_run_batch(agent, bench, chunk) for chunk in chunks))
-    for res in batches:
+    flown = (_forked_batches(agent, bench, chunks, min(workers, len(chunks))) if workers > 1 and chunks
+             else (_run_batch(agent, bench, chunk) for chunk in chunks))
+    for res in flown:
         results.extend(res)
         if bar is not None:
             bar.update(len(res))
@@ -229,11 +229,16 @@ def evaluate(agent: NavAgent, bench: Benchmark, tasks: Sequence[Task], split: st
     }
 
 
+def batches_of(items: Sequence, batch_size: int) -> list[list]:
+    """items[0:batch_size], items[batch_size:2 * batch_size], ...: the batches `run_episodes` flies, whoever
+    flies them (its workers, torchrun's ranks)."""
+    items = list(items)
+    return [items[lo: lo + batch_size] for lo in range(0, len(items), batch_size)]
+
+
 def rank_share(tasks: Sequence[Task], batch_size: int, rank: int, world_size: int) -> list:
-    """The tasks of rank `rank`'s batches: batches rank, rank + world_size, ... of `run_episodes`' batching."""
-    tasks = list(tasks)
-    return [t for lo in range(rank * batch_size, len(tasks), world_size * batch_size)
-            for t in tasks[lo: lo + batch_size]]
+    """The tasks of rank `rank`'s batches: batches rank, rank + world_size, ... of `batches_of`."""
+    return [t for batch in batches_of(tasks, batch_size)[rank::world_size] for t in batch]
 
 
 def gather_results(results: list[dict], n_total: int, batch_size: int, world_size: int) -> list[dict]:
@@ -248,8 +253,8 @@ def gather_results(results: list[dict], n_total: int, batch_size: int, world_siz
 def interleave_shards(shards: Sequence[Sequence], n_total: int, batch_size: int) -> list:
     """Rank shards (each its `rank_share` of n_total items) back in the original order."""
     out, pos = [], [0] * len(shards)
-    for k, lo in enumerate(range(0, n_total, batch_size)):
-        r, n = k % len(shards), min(batch_size, n_total - lo)
+    for k, batch in enumerate(batches_of(range(n_total), batch_size)):
+        r, n = k % len(shards), len(batch)
         out.extend(shards[r][pos[r]: pos[r] + n])
         pos[r] += n
     if len(out) != n_total or any(p != len(s) for p, s in zip(pos, shards, strict=True)):

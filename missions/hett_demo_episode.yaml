@@ -4,8 +4,8 @@ policy: hett
 speedup: max
 timeout_s: 300
 expect:
-  # the shipped checkpoint finds this target and stops there: its coarse goal and one fine step end 8.0 m
-  # from the yellow car, where its progress passes its 0.78 stop threshold (arrived, exit 0, after 5 decisions;
-  # measured on the built-in city with `fly --episode val_seen:2`; README "Quickstart")
+  # the shipped checkpoint finds this target and stops there: four coarse steps and four fine steps of 5 m
+  # end 2.8 m from the yellow car, where its progress (0.884) passes its 0.88 stop threshold (arrived, exit 0,
+  # after 9 decisions; measured on the built-in city with `fly --episode val_seen:2`; README "Quickstart")
   reach_within_m: 10
   outcome: arrived

@@ -40,6 +40,8 @@ SPLIT_TITLES = {"val_seen": "Val seen", "val_unseen": "Val unseen", "test_unseen
 MAIN_ROWS = (("random", "Random"), ("human", "Human"), ("seq2seq", "Seq2Seq"), ("cma", "CMA"), ("mgp", "MGP"),
              ("rule", "Rule (colour + height, no training)"), ("viewpath", "View path + the rule's flight (learned)"),
              ("hett", "HETT* (shipped default)"),
+             ("hett_s0", "HETT, recipe seed 0 (the previous shipped default; the ablation rows' base)"),
+             ("hett_s2", "HETT, recipe seed 2"),
              ("hett_prev", "HETT, the previous default (view path trained on the 4 training maps)"),
              ("oracle", "Oracle"))
 #: which view encoder each row's agent uses
@@ -255,7 +257,8 @@ def small_table(evals, rows, paper, first_cols: list[str], label_of) -> list[str
     return lines
 
 
-DIAG_ROWS = (("hett", "HETT (default)"), ("hett_prev", "HETT (previous default)"), ("rule", "rule agent"),
+DIAG_ROWS = (("hett", "HETT (default)"), ("hett_s0", "HETT, recipe seed 0"), ("hett_s2", "HETT, recipe seed 2"),
+             ("hett_prev", "HETT (previous default)"), ("rule", "rule agent"),
              ("viewpath", "view path agent"),
              ("abl_g0", "no history"), ("abl_g3", "3 x 3 grid"), ("abl_g7", "7 x 7 grid"),
              ("abl_s1", "one stage"), ("abl_s1_g0", "one stage, no history"), ("abl_original", "original annotations"),
@@ -375,30 +378,40 @@ def issue10_checks(evals, earlier, probe) -> list[str]:
         last = probe["rounds"][-1]
         for s in ("val_unseen", "test_unseen"):
             v = last.get(f"{s}_deg")
-            _claim(out, f"View path probe, {s} walks: mean heading error <= 45 deg ({_fmt(v)} deg; >= 8 m from the "
-                        f"target {_fmt(last.get(s + '_far_deg'))})", None if v is None else v <= 45.0)
+            _claim(out, f"View path probe, {s} walks: mean heading error <= 45 deg ({_deg(last, s + '_deg')} deg; "
+                        f">= 8 m from the target {_deg(last, s + '_far_deg')})", None if v is None else v <= 45.0)
             seen = last.get("val_seen_deg")
             _claim(out, f"View path probe, {s} within 10 deg of seen maps ({_fmt(v)} vs val_seen {_fmt(seen)} deg)",
                    None if v is None or seen is None else v - seen <= 10.0)
             r = (probe.get("rule") or {}).get(f"{s}_deg")
             if r is not None:
-                _claim(out, f"View path probe, {s} walks: below the rule's error on the same walks ({_fmt(v)} vs "
-                            f"{_fmt(r)} deg)", None if v is None else v < r)
+                _claim(out, f"View path probe, {s} walks: below the rule's error on the same walks "
+                            f"({_deg(last, s + '_deg')} vs {_deg(probe['rule'], s + '_deg')} deg)",
+                       None if v is None else v < r)
     return out
 
 
+def _deg(row: dict, key: str) -> str:
+    """row[key] in degrees, with its standard error (key's `_se_deg`) where the report has one."""
+    v = row.get(key)
+    if v is None:
+        return "–"
+    se = row.get(key[: -len("_deg")] + "_se_deg")
+    return f"{v:.1f}" + ("" if se is None else f" ± {se:.1f}")
+
+
 def probe_table(probe) -> list[str]:
-    cols = [k[:-4] for k in probe["rounds"][0] if k.endswith("_deg") and not k.endswith("_far_deg")]
+    cols = [k[:-4] for k in probe["rounds"][0] if k.endswith("_deg") and not k.endswith(("_far_deg", "_se_deg"))]
     lines = ["| steps | " + " | ".join(f"{c} (>= 8 m)" for c in cols) + " | seconds |",
              "|---|" + "---|" * (len(cols) + 1)]
     for r in probe["rounds"]:
         steps = "?" if r["steps"] is None else r["steps"]
-        lines.append(f"| {steps} | " + " | ".join(f"{r[c + '_deg']:.1f} ({r[c + '_far_deg']:.1f})" for c in cols)
+        lines.append(f"| {steps} | " + " | ".join(f"{_deg(r, c + '_deg')} ({_deg(r, c + '_far_deg')})" for c in cols)
                      + f" | {r.get('seconds', 0):.0f} |")
     rule = probe.get("rule") or {}
     if rule:
         lines.append("| rule, same walks (no training) | " + " | ".join(
-            f"{rule[c + '_deg']:.1f} ({rule[c + '_far_deg']:.1f})" if c + "_deg" in rule else "–" for c in cols)
+            f"{_deg(rule, c + '_deg')} ({_deg(rule, c + '_far_deg')})" if c + "_deg" in rule else "–" for c in cols)
             + " | – |")
     return lines
 
@@ -454,6 +467,69 @@ def ablation_sections(evals, base_row: str = "hett") -> list[str]:
     ]
 
 
+def _seed_of(evals, row) -> int | None:
+    for sp in SPLITS:
+        tc = ((evals.get((row, sp)) or {}).get("meta") or {}).get("train_config") or {}
+        if "seed" in tc:
+            return tc["seed"]
+    return None
+
+
+def seed_rows(evals) -> list[tuple[int, str, str]]:
+    """(seed, default-recipe row, no-history row) for every phase-2 seed with both: the default recipe's rows
+    are `hett` (shipped) and `hett_s*`, its no-history rows `abl_g0` and `abl_g0_s*`, paired by the training
+    seed their checkpoints record."""
+    rows = {r for r, _ in evals}
+    full = {_seed_of(evals, r): r for r in sorted(rows) if r == "hett" or r.startswith("hett_s")}
+    g0 = {_seed_of(evals, r): r for r in sorted(rows) if r == "abl_g0" or r.startswith("abl_g0_s")}
+    return [(k, full[k], g0[k]) for k in sorted(set(full) & set(g0)) if k is not None]
+
+
+def seed_section(evals) -> list[str]:
+    """The history ablation over phase-2 seeds: each seed's pair (paired differences), their mean, and the
+    standard error of that mean over seeds (which holds the run-to-run spread a single pair cannot show)."""
+    import statistics
+
+    pairs = seed_rows(evals)
+    if len(pairs) < 2:
+        return []
+    unseen = ("val_unseen", "test_unseen")
+    lines = ["| seed | rows | " + " | ".join(f"{SPLIT_TITLES[s]}: 5 x 5 / no history / paired difference / "
+                                                "5 x 5 - rule" for s in unseen) + " |",
+             "|---|---|" + "---|" * len(unseen)]
+    diffs = {s: [] for s in unseen}
+    vs_rule = {s: [] for s in unseen}
+    for k, hi, lo in pairs:
+        cells = []
+        for s in unseen:
+            d = paired_difference(evals, hi, lo, s)
+            r = paired_difference(evals, hi, "rule", s)
+            if d is not None:
+                diffs[s].append(d[0])
+            if r is not None:
+                vs_rule[s].append(r[0])
+            cells.append(f"{_sr_cell(evals, hi, s)} / {_sr_cell(evals, lo, s)} / "
+                         + ("–" if d is None else f"{d[0]:+.2f} ± {d[1]:.2f}") + " / "
+                         + ("–" if r is None else f"{r[0]:+.2f} ± {r[1]:.2f}"))
+        lines.append(f"| {k} | `{hi}`, `{lo}` | " + " | ".join(cells) + " |")
+    out = ["### The history ablation over phase-2 seeds", "",
+           "The default recipe (5 x 5 grid) and its no-history row (0 x 0), each trained by "
+           "`scripts/train_default.sh` with the same view path and `SEED=k` for phase 2 and 3; paired on the "
+           "same episodes. The check: the mean over seeds of the paired difference beyond 2 standard errors of "
+           "that mean, the SE taken over the seeds' differences (it holds both the episode sampling and the "
+           "training runs' spread; with few seeds it is itself uncertain).", "", *lines, ""]
+    for what, table in (("HETT without the history grid has lower SR", diffs),
+                        ("the default recipe is above the rule agent", vs_rule)):
+        for s in unseen:
+            d = table[s]
+            if len(d) < 2:
+                continue
+            mean, se = statistics.mean(d), statistics.stdev(d) / len(d) ** 0.5
+            _claim(out, f"{SPLIT_TITLES[s]}: over {len(d)} seeds, {what} (mean paired difference {mean:+.2f} ± "
+                        f"{se:.2f} over seeds)", mean > 2.0 * se)
+    return out + [""]
+
+
 def render(evals, source: str, earlier: dict | None = None, earlier_source: str = "",
            probe: dict | None = None, notes: str = "", ablation_base: str = "hett") -> str:
     earlier = earlier or {}
@@ -501,12 +577,15 @@ def render(evals, source: str, earlier: dict | None = None, earlier_source: str 
               "commands and the bearing to the target; 90 degrees is chance (`evaluate._diagnostics`).", "",
               *diag_table(evals), ""]
     if any(r.startswith("abl_") or r == "mgp_original" for r, _ in evals):
-        parts += ["## Ablations", "", *ablation_sections(evals, ablation_base)]
+        parts += ["## Ablations", "", *ablation_sections(evals, ablation_base), *seed_section(evals)]
     if probe:
         ckpt = probe.get("args", {}).get("checkpoint")
-        what = (f"`hett-uav train-viewpath --eval {ckpt} --rule`: the trained view path in `{ckpt}`, measured "
-                "on the held-out walks its training run reports on (no training; steps `?` where the file does "
-                "not record them), "
+        heldout = probe.get("args", {}).get("heldout")
+        what = (f"`hett-uav train-viewpath --eval {ckpt} --rule --heldout {heldout}`: the trained view path in "
+                f"`{ckpt}`, measured on one seeded walk for each of up to {heldout} episodes of every held-out split "
+                "(walks per split: " + ", ".join(f"{k} {v // 8}" for k, v in probe.get("views", {}).items()
+                                                  if k != "train") + "; no training; steps `?` where the file "
+                "does not record them), "
                 if ckpt else
                 "`scripts/probe_fine_heading.py --encoder viewpath` (`hett_uav/policy/viewpath.py`, trained by "
                 "`viewpath_train.train_view_path` as `hett-uav train-viewpath` trains it): ")
@@ -516,7 +595,9 @@ def render(evals, source: str, earlier: dict | None = None, earlier_source: str 
                   "walks (`train.near_target_walk`), trained on walks of train_seen; val_seen walks are seen maps "
                   "with held-out targets. In brackets: states >= 8 m from the target. The rule row: the "
                   "training-free colour + height rule's turn to the blob it would fly to, on the same held-out "
-                  "walks (90 degrees where it finds none). Args: "
+                  "walks (90 degrees where it finds none). ± is the standard error of the mean over walks (a "
+                  "walk's 8 states are not independent; `viewpath_train.clustered_se`), where the report has it. "
+                  "Args: "
                   + ", ".join(f"{k}={v}" for k, v in probe.get("args", {}).items()
                               if k in ("walks", "steps", "batch", "lr", "heldout", "seed", "cue", "cue_channels",
                                        "channels", "label_sigma", "cosine", "one_cycle", "flip")) + ".", "",

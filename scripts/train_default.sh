@@ -21,7 +21,12 @@
 # 3. the stop threshold (`hett-uav tune-stop`): one run of the whole val_unseen split that never stops on
 #    progress scores every threshold; the one-standard-error rule keeps the best SPL among those whose SR
 #    is within one SE of the best (SR alone picks a threshold that never fires), among the thresholds whose
-#    stop ends most of their successes (`--min-stop-share`, 0.5).
+#    stop ends most of their successes (`--min-stop-share`, 0.5) and whose SR is within 2 SE of the best (a stop
+#    that costs more is not forced: then every threshold takes part).
+# The shipped checkpoint is phase 2 and 3 of `SEED=1 THREADS=1 VIEW_PATH=<phase 1 of the SEED=0 run>`: the best
+# of phase-2 seeds 0, 1, 2 on val_unseen SR (one recipe spans 6 points of test_unseen SR across seeds;
+# docs/results/issue10.md). The shipped file holds that view path, so VIEW_PATH=hett_uav/assets/hett_default.safetensors
+# reruns it.
 # Environment overrides: OUT (run folder), THREADS, SEED, DATA (a CityNav root instead of the built-in city),
 # VIEW_PATH (an already trained view path: phase 1 is skipped), TRAIN_CITIES (seeds of the extra cities phase 1
 # walks; empty: none, the default on a DATA root), the recipe sizes WARMUP, AUX, EMA, ITERS,

@@ -34,7 +34,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="processes flying the batches, one torch thread each (as `hett-uav eval --workers`)")
     p.add_argument("--min-stop-share", type=share, default=0.5, metavar="F",
                    help="only thresholds whose stop ends more than this fraction of their successes take part "
-                        "(default 0.5: most of them; 0: every threshold); none does: every threshold does")
+                        "(default 0.5: most of them; 0: every threshold), and only those whose SR is within "
+                        "2 SE of the best threshold's; none is: every threshold takes part")
     p.add_argument("--no-progress", action="store_true")
 
 
@@ -45,6 +46,7 @@ def run(args) -> int:
     from hett_uav.policy.cli_eval import check_split, check_workers, hett_description, split_tasks
     from hett_uav.policy.evaluate import (
         DEFAULT_THRESHOLDS,
+        STOP_MAX_COST_SE,
         HettAgent,
         evaluate,
         one_se_stop_threshold,
@@ -76,12 +78,14 @@ def run(args) -> int:
     share_met = not args.min_stop_share or stop_share(table[chosen]) > args.min_stop_share
     print(format_table(table, chosen, args.split, args.min_stop_share))
     if not share_met:
-        print(f"no threshold's stop ends more than {args.min_stop_share:.0%} of its successes: chosen among all")
+        print(f"no threshold within {STOP_MAX_COST_SE:g} SE of the best SR has a stop that ends more than "
+              f"{args.min_stop_share:.0%} of its successes: chosen among all")
     before = ck.policy_config.stop_threshold
     pcfg = replace(ck.policy_config, stop_threshold=chosen)
     tuning = {"split": args.split, "episodes": len(tasks), "refined": not args.original,
               "rule": "one standard error (evaluate.one_se_stop_threshold)", "stop_threshold": chosen,
-              "min_stop_share": args.min_stop_share, "min_stop_share_met": share_met,
+              "min_stop_share": args.min_stop_share, "max_cost_se": STOP_MAX_COST_SE,
+              "min_stop_share_met": share_met,
               "previous_stop_threshold": before,
               "table": {f"{th:.2f}": {k: row[k] for k in ("sr_pct", "sr_se_pct", "spl_pct", "ne_m", "end_reasons")}
                         for th, row in table.items()}}
@@ -95,10 +99,11 @@ def run(args) -> int:
 
 def format_table(table: dict[float, dict], chosen: float, split: str, min_stop_share: float = 0.0) -> str:
     """One line a threshold: SR with its standard error, SPL, stops and successes by the stop."""
-    from hett_uav.policy.evaluate import successes
+    from hett_uav.policy.evaluate import STOP_MAX_COST_SE, successes
 
     n = next(iter(table.values()))["n"]
-    among = f" among those whose stop ends > {min_stop_share:.0%} of their successes" if min_stop_share else ""
+    among = (f" among those whose stop ends > {min_stop_share:.0%} of their successes and whose SR is within "
+             f"{STOP_MAX_COST_SE:g} SE of the best" if min_stop_share else "")
     lines = [f"stop thresholds on {split} ({n} episodes); * = chosen (best SPL within one SE of the best SR{among})",
              "threshold   SR % +- SE   SPL %   stops   successes by stop / successes"]
     for th in sorted(table):

@@ -304,25 +304,39 @@ def successes(row: dict) -> int:
     return round(row["sr_pct"] * row["n"] / 100)
 
 
+#: how far (standard errors of SR) below the best threshold's SR a threshold may be and still count as the
+#: stop that ends most successes (`one_se_stop_threshold`)
+STOP_MAX_COST_SE = 2.0
+
+
 def stop_share(row: dict) -> float:
     """The fraction of a summary row's successes that ended by the agent's stop (0 without successes)."""
     succ = successes(row)
     return row["end_reasons"]["successes_by_stop"] / succ if succ else 0.0
 
 
-def one_se_stop_threshold(table: dict[float, dict], min_stop_share: float = 0.0) -> float:
+def one_se_stop_threshold(table: dict[float, dict], min_stop_share: float = 0.0,
+                          max_cost_se: float = STOP_MAX_COST_SE) -> float:
     """The one-standard-error rule over a `tune_stop_threshold` table: among the thresholds whose SR is
     within one standard error of the best SR, the one with the highest SPL (ties: higher SR, then the
     higher threshold). SR alone cannot tell a stop at the goal from hovering there until the step limit,
     so its best is often a threshold that never fires; within the SR the split cannot tell apart, SPL
     prefers the flights that end at the goal instead of wandering on. With `min_stop_share` only the
     thresholds whose stop ends more than that fraction of their successes take part (0.5: a stop that ends
-    most of them); where none does, every threshold does (`stop_share` of the choice tells)."""
+    most of them), and of those only the ones whose SR is within `max_cost_se` standard errors of the best
+    threshold's: a progress head whose every firing threshold fires far from the goal (measured: 21 % SR
+    where never stopping scored 56 %) must not be made to stop. Where none is left, every threshold takes
+    part (`stop_share` of the choice tells)."""
     if not table:
         raise EvalError("no stop thresholds to choose from")
     if not 0.0 <= min_stop_share < 1.0:
         raise EvalError(f"min_stop_share must be in [0, 1), got {min_stop_share}")
-    eligible = {th: row for th, row in table.items() if stop_share(row) > min_stop_share} if min_stop_share else {}
+    if not max_cost_se >= 0.0:
+        raise EvalError(f"max_cost_se must be >= 0, got {max_cost_se}")
+    best_all = max(table.values(), key=lambda row: row["sr_pct"])
+    cost_floor = best_all["sr_pct"] - max_cost_se * best_all.get("sr_se_pct", 0.0)
+    eligible = ({th: row for th, row in table.items()
+                 if stop_share(row) > min_stop_share and row["sr_pct"] >= cost_floor} if min_stop_share else {})
     table = eligible or table
     best_sr = max(table.values(), key=lambda row: row["sr_pct"])
     floor = best_sr["sr_pct"] - best_sr.get("sr_se_pct", 0.0)

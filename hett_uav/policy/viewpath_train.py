@@ -265,19 +265,45 @@ def check_writable(path: str | Path) -> Path:
     return path
 
 
-def error_row(name: str, errs: np.ndarray, dists: np.ndarray) -> dict:
-    """{name_deg: mean error, name_far_deg: mean error at states >= FAR_M from the target}."""
-    return {f"{name}_deg": float(errs.mean()), f"{name}_far_deg": float(errs[dists >= FAR_M].mean())}
+def clustered_se(values: np.ndarray, clusters: np.ndarray) -> float:
+    """The standard error of values.mean() when the values come in correlated clusters (the states of one
+    walk): the cluster-robust variance sum_c (sum_{i in c} (v_i - mean))^2 / n^2, times C / (C - 1).
+    NaN with fewer than two clusters."""
+    labels, inv = np.unique(clusters, return_inverse=True)
+    if len(labels) < 2:
+        return float("nan")
+    resid = np.bincount(inv, weights=values - values.mean(), minlength=len(labels))
+    var = (resid**2).sum() / len(values) ** 2 * len(labels) / (len(labels) - 1)
+    return float(math.sqrt(var))
+
+
+def error_row(name: str, errs: np.ndarray, dists: np.ndarray, walks: np.ndarray | None = None) -> dict:
+    """{name_deg: mean error, name_far_deg: mean error at states >= FAR_M from the target}; with `walks`
+    (each state's walk) also their standard errors name_se_deg, name_far_se_deg (`clustered_se`: a walk's
+    states are not independent draws)."""
+    far = dists >= FAR_M
+    row = {f"{name}_deg": float(errs.mean()), f"{name}_far_deg": float(errs[far].mean())}
+    if walks is not None:
+        row[f"{name}_se_deg"] = clustered_se(errs, walks)
+        row[f"{name}_far_se_deg"] = clustered_se(errs[far], walks[far])
+    return row
+
+
+def error_text(row: dict) -> str:
+    """A row's heading errors: `train 40.1 (>= 8 m: 38.0), val_unseen 45.9 +- 1.1 (>= 8 m: 43.0 +- 1.2), ...`."""
+    def fmt(key: str) -> str:
+        se = row.get(key[: -len("_deg")] + "_se_deg")
+        return f"{row.get(key, float('nan')):5.1f}" + ("" if se is None else f" +- {se:.1f}")
+
+    names = [k[: -len("_deg")] for k in row if k.endswith("_deg") and not k.endswith(("_far_deg", "_se_deg"))]
+    return ", ".join(f"{n} {fmt(n + '_deg')} (>= {FAR_M:.0f} m: {fmt(n + '_far_deg')})" for n in names)
 
 
 def round_line(row: dict) -> str:
     """One round's heading errors, one line: `step N: heading error (deg) train 40.1 (>= 8 m: 38.0), ...`."""
     loss = f" (loss {row['loss']:.4f})" if "loss" in row else ""
-    far = {k[: -len("_far_deg")]: v for k, v in row.items() if k.endswith("_far_deg")}
-    parts = [f"{k[: -len('_deg')]} {v:5.1f} (>= {FAR_M:.0f} m: {far.get(k[: -len('_deg')], float('nan')):5.1f})"
-             for k, v in row.items() if k.endswith("_deg") and not k.endswith("_far_deg")]
     steps = "    ?" if row["steps"] is None else f"{row['steps']:5d}"
-    return f"step {steps}: heading error (deg) " + ", ".join(parts) + loss
+    return f"step {steps}: heading error (deg) " + error_text(row) + loss
 
 
 def _print(line: str) -> None:
@@ -301,10 +327,8 @@ def _heldout_walks(bench, cfg: ViewPathTrainConfig, vcfg: ViewPathConfig, say) -
               "views": {k: len(d.views) for k, (d, _) in sets.items()}}
     if cfg.rule or cfg.rule_only:
         for k, (d, _) in sets.items():
-            report["rule"].update(error_row(k, d.rule_err_deg, d.dist_m))
-        rule = report["rule"]
-        say("rule (colour + height, no training) on the same walks: heading error (deg) "
-            + ", ".join(f"{k} {rule[k + '_deg']:5.1f} (>= {FAR_M:.0f} m: {rule[k + '_far_deg']:5.1f})" for k in sets))
+            report["rule"].update(error_row(k, d.rule_err_deg, d.dist_m, d.task))
+        say("rule (colour + height, no training) on the same walks: heading error (deg) " + error_text(report["rule"]))
     return sets, report
 
 
@@ -383,7 +407,7 @@ def _round_row(net: ViewPath, steps: int | None, train_sub: WalkViews, instr: Se
     """One report round: the heading errors on the training subset and on every held-out split."""
     row = {"steps": steps, **error_row("train", heading_errors_deg(net, train_sub, instr), train_sub.dist_m)}
     for k, (d, ins) in sets.items():
-        row.update(error_row(k, heading_errors_deg(net, d, ins), d.dist_m))
+        row.update(error_row(k, heading_errors_deg(net, d, ins), d.dist_m, d.task))
     return row
 
 

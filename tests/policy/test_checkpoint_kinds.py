@@ -117,16 +117,17 @@ def test_baseline_checkpoints_of_the_earlier_format_still_load(tmp_path, no_unpi
 
 #: What the shipped default decided on this fixed input when it was trained (stage, goal x, y, target x, y,
 #: target yaw, turn, progress); regenerate only together with a retrained default (the view-path default of
-#: scripts/train_default.sh: view_encoder "viewpath" trained on 36 maps, memory "off", tune-stop's threshold).
+#: scripts/train_default.sh: view_encoder "viewpath" trained on 36 maps, memory "off", tune-stop's threshold;
+#: phase-2 seed 1).
 DEFAULT_DECISIONS = [
-    ("coarse", 168.677, 195.512, 91.282, 99.006, 0.89485, -0.40299, 0.23674),
-    ("coarse", 168.220, 194.971, 122.558, 138.016, 0.89500, -0.82772, 0.35248),
-    ("coarse", 168.220, 194.970, 153.834, 177.026, 0.89500, -0.87150, 0.35589),
-    ("coarse", 167.857, 194.452, 167.857, 194.452, 0.89318, -1.86809, 0.55119),
-    ("fine", 167.570, 193.969, 168.957, 189.574, -1.34892, -2.24210, 0.67590),
-    ("fine", 167.570, 193.969, 165.020, 192.657, 2.47729, -2.45698, 0.71053),
-    ("fine", 167.570, 193.969, 169.391, 195.084, 0.50690, -1.97038, 0.64233),
-    ("fine", 167.570, 193.969, 167.767, 190.356, -1.90178, -2.40868, 0.69730),
+    ("coarse", 168.640, 215.461, 88.641, 100.984, 0.96086, -0.52387, 0.04012),
+    ("coarse", 166.709, 215.935, 116.732, 142.347, 0.97421, -1.90688, 0.08437),
+    ("coarse", 166.706, 215.933, 144.823, 183.710, 0.97422, -1.95447, 0.08331),
+    ("coarse", 165.275, 216.366, 165.275, 216.366, 1.01128, -2.20625, 0.22905),
+    ("fine", 164.267, 216.796, 166.468, 211.511, -1.32982, -2.34110, 0.46713),
+    ("fine", 164.268, 216.797, 161.483, 211.115, -3.06235, -1.73253, 0.34741),
+    ("fine", 164.268, 216.797, 164.645, 214.989, 0.88630, -2.33453, 0.45827),
+    ("fine", 164.268, 216.797, 165.227, 210.023, -1.45406, -2.34036, 0.46148),
 ]
 
 

@@ -423,7 +423,8 @@ def test_make_results_builds_the_tables_and_checks(tmp_path):
                                  "rounds": [row | {"steps": None}]}))
     assert mr.main(["--evals", str(evals), "--out", str(out), "--probe", str(probe)]) == 0
     text = out.read_text()
-    assert "`hett-uav train-viewpath --eval ck.safetensors --rule`: the trained view path in `ck.safetensors`" in text
+    assert "`hett-uav train-viewpath --eval ck.safetensors --rule --heldout" in text
+    assert "the trained view path in `ck.safetensors`" in text
     assert "| ? | 30.0 (28.0) | 40.0 (38.0) | 44.0 (42.0) | 47.0 (45.0) | 5 |" in text
 
 
@@ -462,6 +463,31 @@ def test_a_minimum_stop_share_keeps_only_thresholds_whose_stop_ends_most_success
     assert stop_share(row(0.0, 0.0, 0.0, 0)) == 0.0
     with pytest.raises(EvalError, match="min_stop_share"):
         one_se_stop_threshold(table, 1.0)
+    with pytest.raises(EvalError, match="max_cost_se"):
+        one_se_stop_threshold(table, 0.5, max_cost_se=-1.0)
+
+
+def test_a_stop_that_costs_more_than_two_se_of_success_is_not_forced():
+    """The table tune-stop printed for a no-history ablation of seed 2 (val unseen, 1,099 episodes): its
+    progress head never leaves 0.62-0.68, so the only thresholds whose stop ends most successes fire far
+    from the goal (21 % against 56 % never stopping). The stop share is not bought at that price: the choice
+    falls back to every threshold. A stop that costs less than 2 SE (the shipped default's 0.78, 2.2 points
+    below 59.5 +- 1.5) still counts."""
+    from hett_uav.policy.evaluate import one_se_stop_threshold, stop_share
+
+    def row(sr, se, spl, by_stop):
+        return {"sr_pct": sr, "sr_se_pct": se, "spl_pct": spl, "n": 1099,
+                "end_reasons": {"successes_by_stop": by_stop}}
+
+    collapsed = {0.62: row(0.91, 0.29, 0.9, 10), 0.64: row(4.55, 0.63, 4.4, 49), 0.66: row(21.47, 1.24, 20.6, 228),
+                 0.68: row(56.32, 1.50, 41.0, 0), 0.98: row(56.32, 1.50, 41.0, 0)}
+    assert stop_share(collapsed[0.66]) > 0.5
+    assert one_se_stop_threshold(collapsed, 0.5) == 0.98
+    assert one_se_stop_threshold(collapsed, 0.5, max_cost_se=30.0) == 0.66  # no cap: the old choice
+    shipped = {0.78: row(57.32, 1.49, 48.02, 458), 0.80: row(59.24, 1.48, 46.18, 251),
+               0.82: row(59.51, 1.48, 44.04, 28)}
+    assert one_se_stop_threshold(shipped, 0.5) == 0.78
+    assert one_se_stop_threshold(shipped, 0.5, max_cost_se=1.0) == 0.80  # 2.2 points is more than 1 SE
 
 
 def test_cli_tune_stop_rewrites_the_threshold_and_keeps_the_weights(tmp_path, capsys, net):

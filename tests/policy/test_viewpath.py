@@ -330,3 +330,20 @@ def test_fine_turn_heatmap_flies_towards_the_heatmap_peak():
         PolicyBatch(plain, PolicyConfig(fine_turn="heatmap"))
     with pytest.raises(PolicyInputError, match="fine_turn"):
         PolicyConfig(fine_turn="peak")
+
+
+def test_probe_standard_error_counts_walks_not_states():
+    from hett_uav.policy.viewpath_train import clustered_se, error_row
+
+    rng = np.random.default_rng(0)
+    v = rng.normal(40.0, 10.0, 50)
+    # one state a walk: the ordinary standard error of the mean
+    assert clustered_se(v, np.arange(50)) == pytest.approx(v.std(ddof=1) / math.sqrt(50))
+    # eight identical states a walk carry one walk's information, not eight
+    walks = np.repeat(np.arange(50), 8)
+    assert clustered_se(np.repeat(v, 8), walks) == pytest.approx(v.std(ddof=1) / math.sqrt(50))
+    assert math.isnan(clustered_se(v, np.zeros(50)))
+    row = error_row("val_unseen", np.repeat(v, 8), np.tile(np.arange(8.0) * 2, 50), walks)
+    assert row["val_unseen_deg"] == pytest.approx(v.mean())
+    assert row["val_unseen_se_deg"] > 0 and row["val_unseen_far_se_deg"] > 0
+    assert "val_unseen_se_deg" not in error_row("val_unseen", v, np.full(50, 9.0))

@@ -42,7 +42,7 @@ def fly_episode(root, episode: str, tmp_path) -> tuple[dict, list[float]]:
 @pytest.mark.parametrize("episode", (DEMO, *UNSEEN))
 def test_episodes_fly_on_px4(data_root, tmp_path, episode):
     """HETT may or may not find the target (on sim_bridge the shipped checkpoint ends the demo episode by
-    its stop, 8.0 m from it, after 5 decisions: README "Quickstart"); the flight itself must run to its end
+    its stop, 2.8 m from it, after 9 decisions: README "Quickstart"); the flight itself must run to its end
     on PX4, every step tracked within 2 m."""
     s, errors = fly_episode(data_root, episode, tmp_path)
     assert s["policy"].startswith("HETT") and s["vehicle"].startswith("simulator"), s

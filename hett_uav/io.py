@@ -57,3 +57,20 @@ def config_from_dict(cls: type[T], d: Any, error: type[Exception], what: str) ->
     if unknown:
         raise error(f"unknown {what} fields {unknown}")
     return cls(**d)
+
+
+def check_writable(path: str | Path, error: type[Exception]) -> Path:
+    """`path` as a Path, or `error` when the file could not be written there: the path is a folder, or its
+    nearest existing ancestor is not a writable folder. Creates nothing (the folders are made when the file
+    is written), so a command can refuse a bad output path before its work."""
+    path = Path(path)
+    if path.is_dir():
+        raise error(f"{path} is a folder, not a file to write")
+    folder = path.parent
+    while not folder.exists() and folder != folder.parent:
+        folder = folder.parent
+    if not folder.is_dir():
+        raise error(f"cannot write {path}: {folder} is not a folder")
+    if not os.access(folder, os.W_OK | os.X_OK):
+        raise error(f"cannot write {path}: {folder} is not writable")
+    return path

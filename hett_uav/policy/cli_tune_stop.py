@@ -62,6 +62,10 @@ def run(args) -> int:
         value = getattr(args, flag)
         if value is not None and not value.endswith(".safetensors"):
             raise HettError(f"--{flag} {value}: a checkpoint path must end in .safetensors")
+    if args.json:
+        from hett_uav.io import check_writable
+
+        check_writable(args.json, HettError)  # before the evaluation, not after the checkpoint is rewritten
     torch.set_num_threads(args.threads)
     ck = load_checkpoint(args.checkpoint, kind="hett")
     never_stops = replace(ck.policy_config, stop_threshold=1.0)
@@ -70,8 +74,6 @@ def run(args) -> int:
     report = evaluate(agent, bench, tasks, args.split, args.batch_size, progress=not args.no_progress,
                       meta={**data_meta, "world_size": 1, "workers": args.workers,
                             **hett_description(args.checkpoint, ck, never_stops)}, workers=args.workers)
-    if args.json:
-        write_report(args.json, report)
     _, table = tune_stop_threshold(report["episodes"], DEFAULT_THRESHOLDS)
     chosen = one_se_stop_threshold(table, args.min_stop_share)
     # with no minimum every threshold takes part by design: nothing to meet
@@ -94,6 +96,8 @@ def run(args) -> int:
     print(f"stop threshold {before:.2f} -> {chosen:.2f}; wrote {out}")
     if args.install:
         print(f"installed as {copy_checkpoint(out, args.install)}")
+    if args.json:  # last: a script waiting for the report finds the tuned checkpoint in place
+        write_report(args.json, report)
     return 0
 
 

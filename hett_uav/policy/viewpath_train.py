@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import hashlib
 import math
-import os
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
@@ -249,20 +248,10 @@ class ViewPathTrainConfig:
 
 
 def check_writable(path: str | Path) -> Path:
-    """`path` as a Path, or ViewPathError when the file could not be written there: the path is a folder,
-    or its nearest existing ancestor is not a writable folder. Creates nothing (the folders are made when
-    the file is written)."""
-    path = Path(path)
-    if path.is_dir():
-        raise ViewPathError(f"{path} is a folder, not a file to write")
-    folder = path.parent
-    while not folder.exists() and folder != folder.parent:
-        folder = folder.parent
-    if not folder.is_dir():
-        raise ViewPathError(f"cannot write {path}: {folder} is not a folder")
-    if not os.access(folder, os.W_OK | os.X_OK):
-        raise ViewPathError(f"cannot write {path}: {folder} is not writable")
-    return path
+    """`io.check_writable` with a ViewPathError (the view path's commands report their errors as theirs)."""
+    from hett_uav.io import check_writable as check
+
+    return check(path, ViewPathError)
 
 
 def clustered_se(values: np.ndarray, clusters: np.ndarray) -> float:

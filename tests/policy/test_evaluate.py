@@ -505,6 +505,10 @@ def test_cli_tune_stop_rewrites_the_threshold_and_keeps_the_weights(tmp_path, ca
     assert main(["tune-stop", "--checkpoint", str(src), "--data", str(root), "--out", str(tmp_path / "x.pt")]) == 2
     assert "must end in .safetensors" in capsys.readouterr().err
     assert (tmp_path / "h.safetensors").read_bytes() == before
+    # a --json that cannot be written is refused before the evaluation and before the checkpoint is rewritten
+    assert main(["tune-stop", "--checkpoint", str(src), "--data", str(root), "--json", str(tmp_path)]) == 2
+    assert "is a folder, not a file to write" in capsys.readouterr().err
+    assert (tmp_path / "h.safetensors").read_bytes() == before
     out, installed, rep = tmp_path / "t.safetensors", tmp_path / "i.safetensors", tmp_path / "r.json"
     assert main(["tune-stop", "--checkpoint", str(src), "--data", str(root), "--out", str(out), "--install",
                  str(installed), "--json", str(rep), "--no-progress"]) == 0

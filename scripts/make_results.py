@@ -42,7 +42,7 @@ MAIN_ROWS = (("random", "Random"), ("human", "Human"), ("seq2seq", "Seq2Seq"), (
              ("hett", "HETT* (shipped default)"),
              ("hett_s0", "HETT, recipe seed 0 (the previous shipped default; the ablation rows' base)"),
              ("hett_s2", "HETT, recipe seed 2"),
-             ("hett_prev", "HETT, the previous default (view path trained on the 4 training maps)"),
+             ("hett_prev", "HETT, an earlier default (view path trained on the 4 training maps)"),
              ("oracle", "Oracle"))
 #: which view encoder each row's agent uses
 ENCODERS = {"random": "none", "human": "none (demonstrations)", "oracle": "none (the target's position)",
@@ -258,7 +258,7 @@ def small_table(evals, rows, paper, first_cols: list[str], label_of) -> list[str
 
 
 DIAG_ROWS = (("hett", "HETT (default)"), ("hett_s0", "HETT, recipe seed 0"), ("hett_s2", "HETT, recipe seed 2"),
-             ("hett_prev", "HETT (previous default)"), ("rule", "rule agent"),
+             ("hett_prev", "HETT (earlier default)"), ("rule", "rule agent"),
              ("viewpath", "view path agent"),
              ("abl_g0", "no history"), ("abl_g3", "3 x 3 grid"), ("abl_g7", "7 x 7 grid"),
              ("abl_s1", "one stage"), ("abl_s1_g0", "one stage, no history"), ("abl_original", "original annotations"),

@@ -303,7 +303,12 @@ def _vs(evals, hi_row, lo_row, split) -> str:
 def _paired(evals, hi_row, lo_row, split) -> str:
     """'; paired difference +d ± se' (hi_row - lo_row on the same episodes), or '' where no pairing is known."""
     paired = paired_difference(evals, hi_row, lo_row, split)
-    return "" if paired is None else f"; paired difference {paired[0]:+.2f} ± {paired[1]:.2f}"
+    return "" if paired is None else f"; paired difference {_diff_cell(paired)}"
+
+
+def _diff_cell(paired) -> str:
+    """'+d ± se' of a `paired_difference`, '–' for None."""
+    return "–" if paired is None else f"{paired[0]:+.2f} ± {paired[1]:.2f}"
 
 
 def _claim(out, text, ok):
@@ -508,9 +513,7 @@ def seed_section(evals) -> list[str]:
                 diffs[s].append(d[0])
             if r is not None:
                 vs_rule[s].append(r[0])
-            cells.append(f"{_sr_cell(evals, hi, s)} / {_sr_cell(evals, lo, s)} / "
-                         + ("–" if d is None else f"{d[0]:+.2f} ± {d[1]:.2f}") + " / "
-                         + ("–" if r is None else f"{r[0]:+.2f} ± {r[1]:.2f}"))
+            cells.append(f"{_sr_cell(evals, hi, s)} / {_sr_cell(evals, lo, s)} / {_diff_cell(d)} / {_diff_cell(r)}")
         lines.append(f"| {k} | `{hi}`, `{lo}` | " + " | ".join(cells) + " |")
     out = ["### The history ablation over phase-2 seeds", "",
            "The default recipe (5 x 5 grid) and its no-history row (0 x 0), each trained by "

@@ -8,7 +8,10 @@
 `--checkpoint` (default: the shipped one) is the checkpoint under test. Rows (the same episodes, renderers
 built beforehand): `current` is what `hett-uav eval` runs (batch 16); `N workers` is `hett-uav eval
 --workers N`: current's batches flown by N forked processes of one torch thread each (--workers, default 2:
-the two cores issue 10 asks 20 episodes/s of; the same results as `current` at --threads 1); `batch 64`
+the two cores issue 10 asks 20 episodes/s of; the same results as `current` at --threads 1); `plain` and
+`plain, N workers` run them without the evaluation's exact shortcuts (`viewpath.exact_shortcuts`: the view
+path's pixel stages two views at a time, the last transformer block over the query rows only, and the exact
+2 x 2 area pool; the same bits, so "same trajectory" must be every episode); `batch 64`
 steps 64 episodes per network call; `fused` folds the Darknet's batch norms into its convolutions
 (`policy.inference`), only for a model with a Darknet ("n/a" for a view path encoder). Each row prints
 episodes/s, the ratio against `current`, SR, and how many episodes flew exactly the same trajectory and
@@ -31,6 +34,7 @@ ratios, measured interleaved in one run.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import sys
 import tempfile
 import time
@@ -109,24 +113,28 @@ def run(args, tmp: Path) -> int:
     if bk is not None:
         print(f"baseline {args.baseline} ({base_path}): {_common.describe_view_encoder(bk.model)}")
 
-    def run_path(model_ck, batch: int, fuse: bool, workers: int):
+    def run_path(model_ck, batch: int, fuse: bool, workers: int, plain: bool):
         agent = HettAgent(PolicyBatch(model_ck.model, model_ck.policy_config, fuse_darknet=fuse))
-        t = time.perf_counter()
-        res = run_episodes(agent, bench, tasks, batch, workers=workers)
-        return time.perf_counter() - t, res
+        with _plain_computation() if plain else contextlib.nullcontext():
+            t = time.perf_counter()
+            res = run_episodes(agent, bench, tasks, batch, workers=workers)
+            return time.perf_counter() - t, res
 
     has_darknet = ck.model.darknet is not None
     workers_path = f"{args.workers} workers"
-    paths = [("current", ck, 16, False, 1), ("batch 64", ck, 64, False, 1), (workers_path, ck, 16, False, args.workers)]
+    plain_workers = f"plain, {args.workers} workers"
+    paths = [("current", ck, 16, False, 1, False), ("plain", ck, 16, False, 1, True),
+             ("batch 64", ck, 64, False, 1, False), (workers_path, ck, 16, False, args.workers, False),
+             (plain_workers, ck, 16, False, args.workers, True)]
     if has_darknet:
-        paths += [("fused", ck, 16, True, 1), ("fused, batch 64", ck, 64, True, 1)]
+        paths += [("fused", ck, 16, True, 1, False), ("fused, batch 64", ck, 64, True, 1, False)]
     if bk is not None:
-        paths.append(("baseline", bk, 16, False, 1))
+        paths.append(("baseline", bk, 16, False, 1, False))
     best: dict[str, float] = {}
     results: dict[str, list] = {}
     for _ in range(args.repeats):  # round robin, so that a change of the machine's load hits every path
-        for name, model_ck, batch, fuse, workers in paths:
-            s, res = run_path(model_ck, batch, fuse, workers)
+        for name, model_ck, batch, fuse, workers, plain in paths:
+            s, res = run_path(model_ck, batch, fuse, workers, plain)
             best[name] = min(best.get(name, float("inf")), s)
             results[name] = res
     base_s, base = best["current"], results["current"]
@@ -213,8 +221,27 @@ def run(args, tmp: Path) -> int:
               f"alone{ran}")
     w = len(tasks) / best[workers_path]
     print(f"issue 10 asks >= 20 episodes/s on 2 cores: {workers_path} {w:.2f} episodes/s "
-          f"({'met' if w >= 20 else 'not met'} here, {args.threads} thread(s) in `current`)")
+          f"({'met' if w >= 20 else 'not met'} here, {args.threads} thread(s) in `current`); the shortcuts "
+          f"{best[plain_workers] / best[workers_path]:.2f} x the plain computation's "
+          f"{len(tasks) / best[plain_workers]:.2f}")
     return 0
+
+
+@contextlib.contextmanager
+def _plain_computation():
+    """The network without the evaluation's exact shortcuts: the view path's pixel stages over the whole batch,
+    every transformer row through the last block, the area pool of torch (forked workers inherit it)."""
+    import torch.nn.functional as F
+
+    from hett_uav.policy import model, viewpath
+
+    saved = model.exact_shortcuts, viewpath.exact_shortcuts, viewpath.area_halve
+    model.exact_shortcuts = viewpath.exact_shortcuts = lambda: False
+    viewpath.area_halve = lambda x, size: F.adaptive_avg_pool2d(x, size)
+    try:
+        yield
+    finally:
+        model.exact_shortcuts, viewpath.exact_shortcuts, viewpath.area_halve = saved
 
 
 def _sr(results) -> float:

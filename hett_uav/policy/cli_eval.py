@@ -171,6 +171,10 @@ def run(args) -> int:
     if args.threads < 1:
         raise EvalError(f"--threads must be >= 1, got {args.threads}")
     check_workers(args.workers, args.threads)
+    if args.json:
+        from hett_uav.io import check_writable
+
+        check_writable(args.json, EvalError)  # before the evaluation: a bad path must not cost its minutes
     torch.set_num_threads(args.threads)
     agent, loaded = load_agent(args.agent, args.checkpoint, args.device, args.seed, args.stop_threshold,
                                args.memory, args.fine_turn)

@@ -64,7 +64,15 @@ from hett_uav.errors import HettError
 from hett_uav.io import config_from_dict
 from hett_uav.policy.darknet import FULL_DEPTH, Darknet53
 from hett_uav.policy.text import Vocabulary, build_text_encoder
-from hett_uav.policy.viewpath import ViewPath, ViewPathConfig, ViewPathError, ViewPathFeatures, hett_view_input
+from hett_uav.policy.viewpath import (
+    ViewPath,
+    ViewPathConfig,
+    ViewPathError,
+    ViewPathFeatures,
+    exact_shortcuts,
+    hett_view_input,
+    in_view_chunks,
+)
 
 IMAGE_PX = 224
 VISUAL_GRID = 7  # O_t is VISUAL_GRID x VISUAL_GRID cells
@@ -256,6 +264,10 @@ class HettOutput:
 # ---------------------------------------------------------------------------------------------------
 # modules
 
+# Rows a matrix product gets at least (`Block.forward_rows`): measured on torch 2.13's CPU build at one thread, a
+# Linear over 1 to 3 rows rounds differently from the same rows inside a larger one.
+MIN_GEMM_ROWS = 4
+
 
 class Block(nn.Module):
     """Pre-LN transformer block with masked multi-head self-attention."""
@@ -281,6 +293,19 @@ class Block(nn.Module):
         x = x + self.drop(self.proj(y.transpose(1, 2).reshape(b, t, d)))
         return x + self.drop(self.mlp(self.ln2(x)))
 
+    def forward_rows(self, x: torch.Tensor, mask: torch.Tensor, rows: int) -> torch.Tensor:
+        """`forward(x, mask)[:, :rows]` without the projection and MLP of the other rows (the last block at
+        inference: nothing reads them), bit for bit the same at one thread: the attention still runs over every
+        row (a shorter query block rounds differently), and at least MIN_GEMM_ROWS rows go through each matrix
+        product (fewer take another BLAS path, which rounds differently too)."""
+        b, t, d = x.shape
+        n = min(t, max(rows, -(-MIN_GEMM_ROWS // b)))
+        q, k, v = self.qkv(self.ln1(x)).split(d, dim=2)
+        q, k, v = (z.view(b, t, self.n_head, d // self.n_head).transpose(1, 2) for z in (q, k, v))
+        y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask[:, None, None, :])[:, :, :n]  # (B, h, n, hd)
+        x = x[:, :n] + self.proj(y.transpose(1, 2).reshape(b, n, d))
+        return (x + self.mlp(self.ln2(x)))[:, :rows]
+
 
 class Transformer(nn.Module):
     """The multi-layer transformer (MLT): n_layer blocks + final LayerNorm; (B, T, D) -> (B, T, D)."""
@@ -291,10 +316,15 @@ class Transformer(nn.Module):
                                     for _ in range(cfg.n_layer))
         self.ln = nn.LayerNorm(cfg.d_model)
 
-    def forward(self, x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-        for blk in self.blocks:
+    def forward(self, x: torch.Tensor, mask: torch.Tensor, rows: int | None = None) -> torch.Tensor:
+        """All T outputs, or with `rows` only the first `rows` (B, rows, D): the query tokens a decision reads
+        (the last block over those rows only when `exact_shortcuts`)."""
+        last = len(self.blocks) - 1
+        for i, blk in enumerate(self.blocks):
+            if i == last and rows is not None and not blk.training and exact_shortcuts():
+                return self.ln(blk.forward_rows(x, mask, rows))
             x = blk(x, mask)
-        return self.ln(x)
+        return self.ln(x) if rows is None else self.ln(x)[:, :rows]  # autograd's graph as it always was
 
 
 class LandmarkEncoder(nn.Module):
@@ -508,9 +538,10 @@ class HettModel(nn.Module):
         (B, 4, 224, 224) at altitudes above the ground (B,), for `tokenize` tokens (B rows). Runs the view
         encoder once; `darknet` stands in for the model's own (a fused copy, `policy.inference`)."""
         if self.config.view_encoder == "viewpath":
-            x = hett_view_input(view, alt_agl_m, self.viewpath.config.image_px)
-            feats, logits = self.viewpath.forward_maps(x, self.view_path_tokens(tokens))
-            return F.adaptive_avg_pool2d(feats, VISUAL_GRID), logits
+            vp, px = self.viewpath, self.viewpath.config.image_px
+            feats = in_view_chunks(lambda v, a, *cond: vp.pixels(hett_view_input(v, a, px), *cond),
+                                   view, alt_agl_m, *vp.condition(self.view_path_tokens(tokens)))
+            return F.adaptive_avg_pool2d(feats, VISUAL_GRID), vp.out(feats).flatten(1)
         o = (darknet or self.darknet)(view)
         logits = self.encode_heatmap(view, alt_agl_m, tokens) if self.viewpath is not None else None
         return o, logits
@@ -551,13 +582,13 @@ class HettModel(nn.Module):
         local_mask = e_mask.new_ones(b, local.shape[1])
         if self.coarse is not None:
             x = torch.cat([q[:, :1], *ctx], 1)  # (B, 1 + N + 1 + S*S, D)
-            g_tok = self.coarse(x, torch.cat([ones, *ctx_mask], 1))[:, 0]  # G_t (B, D)
+            g_tok = self.coarse(x, torch.cat([ones, *ctx_mask], 1), rows=1)[:, 0]  # G_t (B, D)
             x = torch.cat([q[:, 1:], *ctx, local], 1)  # (B, 2 + N + 1 + S*S + 2|3, D)
-            y = self.fine(x, torch.cat([ones, ones, *ctx_mask, local_mask], 1))
+            y = self.fine(x, torch.cat([ones, ones, *ctx_mask, local_mask], 1), rows=2)
             r_tok, a_tok = y[:, 0], y[:, 1]  # R_t, A_t (B, D)
         else:
             x = torch.cat([q, *ctx, local], 1)  # single stage (B, 3 + N + 1 + S*S + 2|3, D)
-            y = self.fine(x, torch.cat([ones, ones, ones, *ctx_mask, local_mask], 1))
+            y = self.fine(x, torch.cat([ones, ones, ones, *ctx_mask, local_mask], 1), rows=3)
             g_tok, r_tok, a_tok = y[:, 0], y[:, 1], y[:, 2]
         goal = torch.sigmoid(self.goal_head(g_tok))  # (B, 2)
         progress = torch.sigmoid(self.progress_head(r_tok)).squeeze(-1)  # (B,)

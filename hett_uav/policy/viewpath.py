@@ -109,8 +109,38 @@ def hett_view_input(view: torch.Tensor, alt_agl_m: torch.Tensor, size: int = 112
     altitude above the ground (B,): (B, 4, size, size), RGB and height above ground / 10 m, area-resized."""
     rgb, depth_m = view[:, :3].float(), view[:, 3:4].float() * depth_scale_m
     hag = torch.where(depth_m > 0, alt_agl_m.float().view(-1, 1, 1, 1) - depth_m, torch.zeros_like(depth_m))
-    x = F.adaptive_avg_pool2d(torch.cat([rgb, hag], 1), size)
-    return torch.cat([x[:, :3], (x[:, 3:] / HEIGHT_SCALE_M).clamp(0.0, 5.0)], 1)
+    return torch.cat([area_halve(rgb, size), (area_halve(hag, size) / HEIGHT_SCALE_M).clamp(0.0, 5.0)], 1)
+
+
+def area_halve(x: torch.Tensor, size: int) -> torch.Tensor:
+    """`F.adaptive_avg_pool2d(x, size)` of maps (B, C, H, W), bit for bit, and for the view path's 224 -> 112 px
+    (H = W = 2 size) about twice as fast: each 2 x 2 block summed in the pool kernel's order, over 4."""
+    if x.shape[-2:] != (2 * size, 2 * size):
+        return F.adaptive_avg_pool2d(x, size)
+    return (((x[..., 0::2, 0::2] + x[..., 0::2, 1::2]) + x[..., 1::2, 0::2]) + x[..., 1::2, 1::2]) / 4.0
+
+
+# Views per pass of the pixel stage (`in_view_chunks`). A batch of 16 views' 112 px activations (13 MB a layer)
+# overflow the core's cache and ran the conv stack 2.3 x slower than 2 views at a time; a convolution, a
+# GroupNorm and the elementwise maps give every view the same bits whatever the batch (the 1 x 1 output
+# convolution and the text side's linear layers do not: they stay one call over the batch).
+VIEW_CHUNK = 2
+
+
+def exact_shortcuts() -> bool:
+    """Whether the evaluation's shortcuts (`in_view_chunks`, `model.Block.forward_rows`) run: outside autograd
+    (training's gradients keep the plain computation) and on one torch thread, as `hett-uav eval` and its
+    workers run. Their bits were measured equal to the plain computation's there; with more threads the
+    matrix products split rows between threads by the batch's size, and they are left as they were."""
+    return not torch.is_grad_enabled() and torch.get_num_threads() == 1
+
+
+def in_view_chunks(fn, *rows: torch.Tensor) -> torch.Tensor:
+    """fn(*rows), VIEW_CHUNK rows at a time when `exact_shortcuts` (the pixel stages: the same bits, faster)."""
+    b = rows[0].shape[0]
+    if b <= VIEW_CHUNK or not exact_shortcuts():
+        return fn(*rows)
+    return torch.cat([fn(*(t[i:i + VIEW_CHUNK] for t in rows)) for i in range(0, b, VIEW_CHUNK)])
 
 
 class _FiLMConv(nn.Module):
@@ -181,29 +211,39 @@ class ViewPath(nn.Module):
     def forward_maps(self, view: torch.Tensor, tokens: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
         """(last feature map (B, channels, G, G), heatmap logits (B, G*G)): the feature map is what HETT reads
         as its visual tokens when the view path is its view encoder (`HettConfig.view_encoder`)."""
+        feats = in_view_chunks(self.pixels, view, *self.condition(tokens))
+        return feats, self.out(feats).flatten(1)  # (B, ch, G, G), (B, G*G)
+
+    def condition(self, tokens: dict[str, torch.Tensor]) -> tuple[torch.Tensor, ...]:
+        """The text side, one call over the batch: prototype colours (B, P, 3), their inverse variances (B, P),
+        FiLM (B, layers, 2, channels) and, with cue_channels, the cue (B, CUE_DIM): `pixels`' conditioning."""
         c = self.config
-        q, _ = self.attend(tokens)
-        b = view.shape[0]
-        x = view.float()
-        pr = self.proto(q[:, : c.prototypes])  # (B, P, 4)
-        colour = torch.sigmoid(pr[..., :3])
-        inv_var = torch.exp(
-            -2.0 * (pr[..., 3] - 2.0)
-        )  # sigma starts near e^-2 ~ 0.14 (36 RGB units)
-        diff = x[:, None, :3] - colour[..., None, None]  # (B, P, 3, S, S)
-        sim = torch.exp(-0.5 * (diff**2).sum(2) * inv_var[..., None, None])  # (B, P, S, S)
-        parts = [x, self.coords.expand(b, -1, -1, -1), sim]
-        film_in = q.flatten(1)
+        cue = None
         if c.cue_channels:
             if "cue" not in tokens:
                 raise ViewPathError("this view path has cue_channels: tokenize the instructions with its tokenize()")
-            parts.append(cue_maps(x, tokens["cue"]))
-            film_in = torch.cat([film_in, tokens["cue"]], 1)
+            cue = tokens["cue"]
+        q, _ = self.attend(tokens)
+        pr = self.proto(q[:, : c.prototypes])  # (B, P, 4)
+        colour = torch.sigmoid(pr[..., :3])
+        inv_var = torch.exp(-2.0 * (pr[..., 3] - 2.0))  # sigma starts near e^-2 ~ 0.14 (36 RGB units)
+        film_in = q.flatten(1) if cue is None else torch.cat([q.flatten(1), cue], 1)
+        film = self.film(film_in).view(q.shape[0], len(self.layers), 2, -1)
+        return (colour, inv_var, film) if cue is None else (colour, inv_var, film, cue)
+
+    def pixels(self, view: torch.Tensor, colour: torch.Tensor, inv_var: torch.Tensor, film: torch.Tensor,
+               cue: torch.Tensor | None = None) -> torch.Tensor:
+        """The last feature map (B, channels, G, G) of views (B, 4, S, S) under their `condition`."""
+        x = view.float()
+        diff = x[:, None, :3] - colour[..., None, None]  # (B, P, 3, S, S)
+        sim = torch.exp(-0.5 * (diff**2).sum(2) * inv_var[..., None, None])  # (B, P, S, S)
+        parts = [x, self.coords.expand(x.shape[0], -1, -1, -1), sim]
+        if cue is not None:
+            parts.append(cue_maps(x, cue))
         h = torch.cat(parts, 1)
-        film = self.film(film_in).view(b, len(self.layers), 2, -1)
         for k, layer in enumerate(self.layers):
             h = layer(h, film[:, k, 0], film[:, k, 1])
-        return h, self.out(h).flatten(1)  # (B, ch, G, G), (B, G*G)
+        return h
 
     def num_params(self) -> int:
         return sum(p.numel() for p in self.parameters())

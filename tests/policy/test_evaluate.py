@@ -241,6 +241,20 @@ def test_cli_rejects_a_bad_split_and_agent(capsys):
     assert "--workers" in capsys.readouterr().err
 
 
+def test_cli_eval_refuses_an_unwritable_json_before_evaluating(tmp_path, capsys, monkeypatch):
+    from hett_uav.policy import evaluate as evaluate_mod
+
+    def no_evaluation(*a, **kw):
+        raise AssertionError("evaluated before the --json path was checked")
+
+    monkeypatch.setattr(evaluate_mod, "evaluate", no_evaluation)
+    assert main(["eval", "--split", "val_seen", "--agent", "random", "--json", str(tmp_path)]) == 2
+    assert "is a folder, not a file to write" in capsys.readouterr().err
+    (tmp_path / "file").write_text("")
+    assert main(["eval", "--split", "val_seen", "--agent", "random", "--json", str(tmp_path / "file" / "r.json")]) == 2
+    assert "is not a folder" in capsys.readouterr().err
+
+
 def test_cli_rejects_a_baseline_checkpoint_of_the_wrong_kind(tmp_path, capsys):
     from hett_uav.policy.baseline_models import BaselineConfig, build_baseline
 

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 from dataclasses import replace
+from pathlib import Path
 
 from hett_uav.argtypes import positive_int, share
 from hett_uav.errors import HettError
@@ -43,7 +44,13 @@ def run(args) -> int:
     import torch
 
     from hett_uav.policy.checkpoint import copy_checkpoint, load_checkpoint, save_checkpoint
-    from hett_uav.policy.cli_eval import check_split, check_workers, hett_description, split_tasks
+    from hett_uav.policy.cli_eval import (
+        DEFAULT_CHECKPOINT,
+        check_split,
+        check_workers,
+        hett_description,
+        split_tasks,
+    )
     from hett_uav.policy.evaluate import (
         DEFAULT_THRESHOLDS,
         STOP_MAX_COST_SE,
@@ -58,6 +65,9 @@ def run(args) -> int:
 
     check_split(args.split)
     check_workers(args.workers, args.threads)
+    if args.out is None and Path(args.checkpoint).resolve() == DEFAULT_CHECKPOINT:
+        raise HettError(f"--checkpoint {args.checkpoint} is the shipped checkpoint: tuning it in place would rewrite "
+                        f"the installed package; give --out P for the tuned copy")
     for flag in ("out", "install"):
         value = getattr(args, flag)
         if value is not None and not value.endswith(".safetensors"):

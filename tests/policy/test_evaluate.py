@@ -504,6 +504,16 @@ def test_a_stop_that_costs_more_than_two_se_of_success_is_not_forced():
     assert one_se_stop_threshold(shipped, 0.5, max_cost_se=1.0) == 0.80  # 2.2 points is more than 1 SE
 
 
+def test_cli_tune_stop_refuses_to_rewrite_the_shipped_checkpoint_in_place(capsys):
+    from hett_uav.policy.cli_eval import DEFAULT_CHECKPOINT
+
+    before = DEFAULT_CHECKPOINT.read_bytes()
+    assert main(["tune-stop", "--checkpoint", str(DEFAULT_CHECKPOINT), "--episodes", "2", "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert "is the shipped checkpoint" in err and "give --out P" in err
+    assert DEFAULT_CHECKPOINT.read_bytes() == before
+
+
 def test_cli_tune_stop_rewrites_the_threshold_and_keeps_the_weights(tmp_path, capsys, net):
     """tune-stop on a data root: the chosen threshold is the rule's over the very table it printed, the
     saved pair loads with it, the network is unchanged, and a bad --out is refused before any work."""

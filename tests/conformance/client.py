@@ -43,6 +43,7 @@ class Client:
         self.log: list = []  # (wall monotonic, message) in arrival order
         self.texts: list[tuple[float, str, str]] = []  # (wall, severity name, text)
         self.modes: list[str] = []  # autopilot HEARTBEAT mode names, consecutive duplicates dropped
+        self.heartbeats = 0  # autopilot HEARTBEATs received
         self.armed: bool | None = None
         self.boot_s: float | None = None  # the vehicle's clock (time_boot_ms) at the latest timed message
         self._beat()
@@ -68,6 +69,7 @@ class Client:
         if kind == "STATUSTEXT":
             self.texts.append((now, SEVERITY_NAMES.get(m.severity, str(m.severity)), m.text))
         elif kind == "HEARTBEAT" and m.get_srcComponent() == 1:
+            self.heartbeats += 1
             name = mode_name(m.custom_mode)
             if not self.modes or self.modes[-1] != name:
                 self.modes.append(name)
@@ -78,6 +80,15 @@ class Client:
         end = time.monotonic() + wall_s
         while time.monotonic() < end:
             self.recv(min(0.05, max(end - time.monotonic(), 0.001)))
+
+    def pump_heartbeats(self, n: int, timeout_s: float = 10.0) -> bool:
+        """Receive until n more autopilot HEARTBEATs have come (timeout_s sim seconds at most): a mode the vehicle
+        changed to before them is in `modes` then, however late a loaded machine delivers it."""
+        target = self.heartbeats + n
+        deadline = time.monotonic() + self.wall_s(timeout_s) + 1.0
+        while self.heartbeats < target and time.monotonic() < deadline:
+            self.recv()
+        return self.heartbeats >= target
 
     def sim_s(self, wall_s: float) -> float:
         return wall_s * self.speed

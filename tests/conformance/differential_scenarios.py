@@ -371,6 +371,7 @@ def commands(v) -> dict:
             t0, n0 = time.monotonic(), len(c.modes)
             obs[label] = c.command(*args)
             c.pump(c.wall_s(settle_s))
+            c.pump_heartbeats(2)  # a heartbeat late under load is still this command's, not the next one's
             # the mode the command led to (PX4 may move on at once, e.g. Return on the ground -> Hold)
             obs[f"{label}.mode"] = c.modes[n0] if len(c.modes) > n0 else c.modes[-1] if c.modes else "?"
             if label in _TEXT_EXPECTED:
